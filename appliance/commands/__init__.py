@@ -1,0 +1,20 @@
+"""One module per `mvcap` sub-command. Each defines `NAME`, `HELP`, `add_arguments(parser)` and `run(args)`.
+
+Modules import their heavy dependencies inside `run`, so that `mvcap --help` stays fast.
+"""
+
+# Order is the order `mvcap --help` lists them.
+COMMAND_MODULES = (
+    "run",
+    "render",
+    "detect",
+    "simulate",
+    "process",
+    "export",
+    "evaluate",
+    "recover",
+    "calibrate",
+    "check_config",
+    "list_devices",
+    "bench",
+)

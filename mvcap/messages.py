@@ -1,0 +1,279 @@
+"""The messages between stages: camera frame → 2D blobs → subsystem local tracks → fused tracks → feedback.
+
+These are the boundaries of the distributed architecture (paper §II, Fig. 1). Every message except `Frame`
+is plain data with `to_dict()` / `from_dict()` into JSON-safe types, so that subsystems on capture nodes and a
+fusion centre elsewhere can exchange them over any messaging engine, and so that MCAP records them as they are.
+
+Arrays are struct-of-arrays (one row per blob or marker) so that the hot path never builds per-marker objects.
+NaN marks an unobserved value. Timestamps are monotonic nanoseconds (`time.monotonic_ns()` domain).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+class TrackState(IntEnum):
+    """2D tracking state of a marker in one camera (paper §IV, Tables I–III)."""
+
+    INVISIBLE = 0
+    RIGHT = 1
+    OCCLUDED = 2
+    NEW = 3
+
+
+class MarkerClass(IntEnum):
+    """The paper's five classes of marker (§III.B.2)."""
+
+    SUBSYSTEM = 1  # visible in ≥1 subsystem, right state: fuse the 3D positions
+    TEMPORARY_PAIR = 2  # in no subsystem but in ≥2 cameras in right state: temporary pair, cross line
+    PREDICTED = 3  # in neither: replaced by the prediction
+    NEW = 4  # new in a subsystem: associate (Steps 5–6) before fusing
+    OCCLUDED = 5  # occluded in a subsystem: only feed the fused track back
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One image from one camera. `image` is (H, W) uint8 and must not be written to.
+
+    `t_sensor_ns` is the camera's own timestamp (or the trigger's) and `t_host_ns` is `time.monotonic_ns()`
+    taken right after the grab. `trigger_seq` is -1 in free-run mode.
+    """
+
+    camera_id: int
+    driver_seq: int
+    trigger_seq: int
+    t_sensor_ns: int
+    t_host_ns: int
+    image: NDArray[np.uint8]
+    exposure_us: float = math.nan
+
+
+def _arr(values: Any, dtype: Any, shape_tail: tuple[int, ...]) -> Any:
+    a = np.asarray(values, dtype=dtype)
+    if a.size == 0:
+        return np.zeros((0, *shape_tail), dtype=dtype)
+    return a.reshape((-1, *shape_tail))
+
+
+def _nan_to_none(a: FloatArray) -> list[Any]:
+    out: list[Any] = np.where(np.isfinite(a), a, np.nan).tolist()
+
+    def fix(x: Any) -> Any:
+        if isinstance(x, list):
+            return [fix(v) for v in x]
+        return None if isinstance(x, float) and math.isnan(x) else x
+
+    return [fix(v) for v in out]
+
+
+def _none_to_nan(values: Any) -> Any:
+    if isinstance(values, list):
+        return [_none_to_nan(v) for v in values]
+    return math.nan if values is None else values
+
+
+@dataclass(frozen=True, eq=False)
+class Blobs2D:
+    """Detected blobs of one camera frame. Arrays have one row per blob: `xy_px` (N, 2) distorted pixels."""
+
+    camera_id: int
+    frame_index: int
+    t_ns: int
+    xy_px: FloatArray
+    area_px: FloatArray = field(default_factory=lambda: np.zeros(0))
+    radius_px: FloatArray = field(default_factory=lambda: np.zeros(0))
+    roundness: FloatArray = field(default_factory=lambda: np.zeros(0))
+    peak: FloatArray = field(default_factory=lambda: np.zeros(0))
+    merged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    def __len__(self) -> int:
+        return int(self.xy_px.shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "camera_id": self.camera_id,
+            "frame_index": self.frame_index,
+            "t_ns": self.t_ns,
+            "xy_px": np.round(self.xy_px, 4).tolist(),
+            "area_px": np.round(self.area_px, 2).tolist(),
+            "radius_px": np.round(self.radius_px, 3).tolist(),
+            "roundness": np.round(self.roundness, 3).tolist(),
+            "peak": np.round(self.peak, 1).tolist(),
+            "merged": self.merged.astype(bool).tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Blobs2D:
+        n = len(d["xy_px"])
+
+        def col(key: str) -> FloatArray:
+            return _arr(d.get(key) or np.zeros(n), np.float64, ())  # type: ignore[no-any-return]
+
+        return cls(
+            camera_id=int(d["camera_id"]),
+            frame_index=int(d["frame_index"]),
+            t_ns=int(d["t_ns"]),
+            xy_px=_arr(d["xy_px"], np.float64, (2,)),
+            area_px=col("area_px"),
+            radius_px=col("radius_px"),
+            roundness=col("roundness"),
+            peak=col("peak"),
+            merged=_arr(d.get("merged") or np.zeros(n, dtype=bool), np.bool_, ()),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class LocalTracks:
+    """One subsystem's local 3D tracks for one frame set (paper §II: 2D position, 3D position, state).
+
+    Rows are markers the subsystem tracks: `local_id` (M,), `global_id` (M,) (-1 until feedback names it),
+    `state` (M, 2) left/right `TrackState`, `uv_px` (M, 2, 2) left/right distorted pixels (NaN if unseen),
+    `p_mm` (M, 3) triangulated position (NaN when not both right), `residual_mm` (M,) ray gap.
+    """
+
+    subsystem_id: int
+    cameras: tuple[int, int]
+    frame_index: int
+    t_ns: int
+    local_id: IntArray
+    global_id: IntArray
+    state: NDArray[np.int8]
+    uv_px: FloatArray
+    p_mm: FloatArray
+    residual_mm: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.local_id.shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "subsystem_id": self.subsystem_id,
+            "cameras": list(self.cameras),
+            "frame_index": self.frame_index,
+            "t_ns": self.t_ns,
+            "local_id": self.local_id.tolist(),
+            "global_id": self.global_id.tolist(),
+            "state": self.state.tolist(),
+            "uv_px": _nan_to_none(np.round(self.uv_px, 4)),
+            "p_mm": _nan_to_none(np.round(self.p_mm, 4)),
+            "residual_mm": _nan_to_none(np.round(self.residual_mm, 4)),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LocalTracks:
+        a, b = d["cameras"]
+        return cls(
+            subsystem_id=int(d["subsystem_id"]),
+            cameras=(int(a), int(b)),
+            frame_index=int(d["frame_index"]),
+            t_ns=int(d["t_ns"]),
+            local_id=_arr(d["local_id"], np.int64, ()),
+            global_id=_arr(d["global_id"], np.int64, ()),
+            state=_arr(d["state"], np.int8, (2,)),
+            uv_px=_arr(_none_to_nan(d["uv_px"]), np.float64, (2, 2)),
+            p_mm=_arr(_none_to_nan(d["p_mm"]), np.float64, (3,)),
+            residual_mm=_arr(_none_to_nan(d["residual_mm"]), np.float64, ()),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Feedback:
+    """Fusion centre → one subsystem (paper Step 9): global IDs for its local tracks and fused positions.
+
+    `local_id` (K,) ↔ `global_id` (K,); `p_mm` (K, 3) is the fused (or predicted) position the subsystem uses
+    to carry an occluded track (class 5) or to confirm a new one (class 4).
+    """
+
+    subsystem_id: int
+    frame_index: int
+    local_id: IntArray
+    global_id: IntArray
+    p_mm: FloatArray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "subsystem_id": self.subsystem_id,
+            "frame_index": self.frame_index,
+            "local_id": self.local_id.tolist(),
+            "global_id": self.global_id.tolist(),
+            "p_mm": _nan_to_none(np.round(self.p_mm, 4)),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Feedback:
+        return cls(
+            subsystem_id=int(d["subsystem_id"]),
+            frame_index=int(d["frame_index"]),
+            local_id=_arr(d["local_id"], np.int64, ()),
+            global_id=_arr(d["global_id"], np.int64, ()),
+            p_mm=_arr(_none_to_nan(d["p_mm"]), np.float64, (3,)),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class FusedFrame:
+    """The fusion centre's output for one frame set: one row per global marker (n rows, n known in advance).
+
+    `p_mm`, `v_mm_s`, `a_mm_s2` (n, 3) are the filter state (paper Eq. 1); `err_p_mm` (n, 3) is the predictive
+    error Δp; `marker_class` (n,) the `MarkerClass` used this frame (0 = not yet acquired); `n_sources` (n,)
+    how many local tracks or cameras were fused. Rows with NaN `p_mm` are not acquired yet.
+    `timestamps_ns` holds the pipeline stamps: exposure, grab, detected, fused, sent.
+    """
+
+    frame_index: int
+    ids: IntArray
+    labels: tuple[str, ...]
+    p_mm: FloatArray
+    v_mm_s: FloatArray
+    a_mm_s2: FloatArray
+    err_p_mm: FloatArray
+    marker_class: NDArray[np.int8]
+    n_sources: NDArray[np.int16]
+    timestamps_ns: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def predicted(self) -> NDArray[np.bool_]:
+        """Rows whose position is a prediction, not a measurement (class 3)."""
+        return np.asarray(self.marker_class == MarkerClass.PREDICTED, dtype=np.bool_)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frame_index": self.frame_index,
+            "ids": self.ids.tolist(),
+            "labels": list(self.labels),
+            "p_mm": _nan_to_none(np.round(self.p_mm, 3)),
+            "v_mm_s": _nan_to_none(np.round(self.v_mm_s, 2)),
+            "a_mm_s2": _nan_to_none(np.round(self.a_mm_s2, 1)),
+            "err_p_mm": _nan_to_none(np.round(self.err_p_mm, 3)),
+            "marker_class": self.marker_class.tolist(),
+            "n_sources": self.n_sources.tolist(),
+            "timestamps_ns": dict(self.timestamps_ns),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FusedFrame:
+        return cls(
+            frame_index=int(d["frame_index"]),
+            ids=_arr(d["ids"], np.int64, ()),
+            labels=tuple(d["labels"]),
+            p_mm=_arr(_none_to_nan(d["p_mm"]), np.float64, (3,)),
+            v_mm_s=_arr(_none_to_nan(d["v_mm_s"]), np.float64, (3,)),
+            a_mm_s2=_arr(_none_to_nan(d["a_mm_s2"]), np.float64, (3,)),
+            err_p_mm=_arr(_none_to_nan(d["err_p_mm"]), np.float64, (3,)),
+            marker_class=_arr(d["marker_class"], np.int8, ()),
+            n_sources=_arr(d["n_sources"], np.int16, ()),
+            timestamps_ns={str(k): int(v) for k, v in dict(d.get("timestamps_ns", {})).items()},
+        )

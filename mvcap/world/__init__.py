@@ -1,0 +1,94 @@
+"""The synthetic (and replayed) world that the mock cameras render: marker trajectories over time.
+
+Owns `Scene` and the scene registry (`get_scene("walk")`, `get_scene("c3d:PATH")`). Scene generators live in
+their own modules and register a factory here. Not here: rendering pixels (`drivers.mock`), cameras
+(`mvcap.geometry`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mvcap.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Marker trajectories: `positions_mm` (F, M, 3), NaN = the marker is missing in that frame.
+
+    `normals` (F, M, 3) optional unit vectors the markers face (for "faces away" occlusion); `body_axis_mm`
+    (F, 2, 3) optional bottom/top of the body's occluding capsule of `body_radius_mm`; `hidden` maps a
+    (marker index, camera name) to the [start, stop) frame ranges in which that camera cannot see it
+    (scripted occlusion, e.g. the paper scene). `up_axis` is the world's up; all coordinates are mm.
+    """
+
+    name: str
+    rate_hz: float
+    positions_mm: FloatArray
+    labels: tuple[str, ...]
+    marker_diameter_mm: float = 25.0
+    up_axis: str = "z"
+    normals: FloatArray | None = None
+    body_axis_mm: FloatArray | None = None
+    body_radius_mm: float = 0.0
+    hidden: dict[tuple[int, str], tuple[tuple[int, int], ...]] = field(default_factory=dict)
+    meta: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.positions_mm.shape[0])
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.positions_mm.shape[1])
+
+    def bbox_mm(self) -> tuple[FloatArray, FloatArray]:
+        """Axis-aligned bounds of every present sample: (min (3,), max (3,))."""
+        flat = self.positions_mm.reshape(-1, 3)
+        flat = flat[np.all(np.isfinite(flat), axis=1)]
+        if flat.size == 0:
+            raise ConfigError(f"scene {self.name}: has no present marker samples")
+        return flat.min(axis=0), flat.max(axis=0)
+
+
+SceneFactory = Callable[[str, int], Scene]
+"""factory(argument, seed) -> Scene; `argument` is what follows "name:" in the spec ("" if none)."""
+
+_REGISTRY: dict[str, SceneFactory] = {}
+
+
+def register_scene(name: str, factory: SceneFactory) -> None:
+    _REGISTRY[name] = factory
+
+
+def scene_names() -> list[str]:
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def get_scene(spec: str, seed: int = 0) -> Scene:
+    """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, ..."""
+    _load_builtin()
+    name, _, arg = spec.partition(":")
+    factory = _REGISTRY.get(name)
+    if factory is None:
+        raise ConfigError(f"unknown scene {spec!r}; choose one of {', '.join(sorted(_REGISTRY))} (or c3d:PATH, trc:PATH)")
+    return factory(arg, seed)
+
+
+def _load_builtin() -> None:
+    # Imported lazily so that `mvcap.world` stays cheap and free of import cycles.
+    import importlib
+
+    for module in ("mvcap.world.actor", "mvcap.world.files", "mvcap.world.calibration_scenes"):
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise

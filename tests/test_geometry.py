@@ -1,0 +1,104 @@
+"""Camera model, presets and rig files, checked against OpenCV and against a real vendor calibration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mvcap.errors import DataFileError, GeometryError
+from mvcap.geometry import Camera, midpoint_two_rays, triangulate_dlt
+from mvcap.presets import make_preset
+from mvcap.rigfile import load_rig, save_rig
+
+
+def _camera(dist: list[float]) -> Camera:
+    rng = np.random.default_rng(1)
+    R, _ = cv2.Rodrigues(rng.normal(size=3) * 0.3)
+    K = np.array([[610.0, 0.4, 371.0], [0.0, 605.0, 243.0], [0, 0, 1]])
+    return Camera("a", 0, (752, 480), K, np.array(dist), R, np.array([30.0, -50.0, 3000.0]))
+
+
+@pytest.mark.parametrize(
+    "dist",
+    [[], [-0.3, 0.1, 0.001, -0.002], [-0.28, 0.05, 0.001, -0.0005, 0.02], [-0.2, 0.05, 0.001, 0.001, 0.01, 0.1, 0.01, 0.002],
+     [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0, 0.002, 0.0]],
+)
+def test_projection_matches_opencv(dist: list[float]) -> None:
+    cam = _camera(dist)
+    pts = np.random.default_rng(2).uniform(-800, 800, size=(200, 3))
+    ours = cam.project(pts)
+    ref, _ = cv2.projectPoints(pts, cam.rvec, cam.t_mm, cam.K, cam.dist if cam.dist.size else None)
+    assert np.max(np.abs(ours - ref.reshape(-1, 2))) < 1e-6
+
+
+def test_undistort_and_rays_invert_projection() -> None:
+    cam = _camera([-0.28, 0.05, 0.001, -0.0005, 0.02])
+    pts = np.random.default_rng(3).uniform(-600, 600, size=(50, 3))
+    uv = cam.project(pts)
+    origin, dirs = cam.rays(uv)
+    to_pts = pts - origin
+    to_pts /= np.linalg.norm(to_pts, axis=1, keepdims=True)
+    assert np.max(np.linalg.norm(dirs - to_pts, axis=1)) < 1e-9
+
+
+def test_triangulation_midpoint_and_dlt_recover_points() -> None:
+    rig = make_preset("paper")
+    pts = np.random.default_rng(4).uniform([-500, -500, 200], [500, 500, 1600], size=(25, 3))
+    a, b = rig.cameras[0], rig.cameras[1]
+    oa, da = a.rays(a.project(pts))
+    ob, db = b.rays(b.project(pts))
+    mid, gap = midpoint_two_rays(oa, da, ob, db)
+    assert np.max(np.abs(mid - pts)) < 1e-6 and np.max(gap) < 1e-6
+    P = np.stack([c.P for c in rig.cameras])
+    uv = np.stack([c.undistort_px(c.project(pts)) for c in rig.cameras], axis=1)
+    uv[::3, 2:5] = np.nan  # some views unseen
+    assert np.max(np.abs(triangulate_dlt(P, uv) - pts)) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["paper", "ring"])
+def test_presets_see_the_volume(kind: str) -> None:
+    rig = make_preset(kind)
+    assert len(rig) == 8 and rig.pairs == ((0, 1), (2, 3), (4, 5), (6, 7))
+    vol = np.random.default_rng(5).uniform([-1000, -1000, 0], [1000, 1000, 1800], size=(500, 3))
+    for cam in rig.cameras:
+        assert np.all(cam.depth_mm(vol) > 500)
+        assert cam.in_image(cam.project(vol)).mean() > 0.97, cam.name
+
+
+def test_preset_placed_around_a_y_up_motion() -> None:
+    lo, hi = np.array([-2000.0, 0.0, -500.0]), np.array([2500.0, 1800.0, 700.0])
+    rig = make_preset("ring", lo, hi, up_axis="y")
+    vol = np.random.default_rng(6).uniform(lo, hi, size=(300, 3))
+    for cam in rig.cameras:
+        assert cam.in_image(cam.project(vol)).mean() > 0.97
+        assert cam.center_mm[1] > hi[1]  # cameras above the motion, along +Y
+
+
+def test_rig_file_round_trips(tmp_path: Path) -> None:
+    rig = make_preset("paper")
+    path = tmp_path / "rig.json"
+    save_rig(rig, path)
+    back = load_rig(path)
+    assert [c.name for c in back.cameras] == [c.name for c in rig.cameras]
+    assert back.pairs == rig.pairs and back.up_axis == rig.up_axis
+    for c0, c1 in zip(rig.cameras, back.cameras, strict=True):
+        for attr in ("K", "dist", "R", "t_mm"):
+            np.testing.assert_array_equal(getattr(c0, attr), getattr(c1, attr))
+        assert c0.image_size == c1.image_size
+
+
+def test_bad_rig_files_name_the_problem(tmp_path: Path) -> None:
+    p = tmp_path / "bad.json"
+    with pytest.raises(DataFileError, match="no such rig file"):
+        load_rig(p)
+    p.write_text("{not json")
+    with pytest.raises(DataFileError, match="bad.json"):
+        load_rig(p)
+    p.write_text('{"format": "mvcap-rig", "schema_version": 1, "cameras": [{"name": "a", "image_size": [10, 10], "K": [[1,0,0],[0,1,0]], "R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,0]}]}')
+    with pytest.raises(DataFileError, match=r"camera a: K must have shape \(3, 3\)"):
+        load_rig(p)
+    with pytest.raises(GeometryError, match="not a rotation"):
+        Camera("x", 0, (10, 10), np.eye(3), np.zeros(5), np.diag([1.0, 1.0, -1.0]), np.zeros(3))
