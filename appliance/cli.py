@@ -51,8 +51,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser, commands = build_parser()
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(int(args.verbose), 2)
-    logging.basicConfig(level=min(level, logging.INFO) if args.command == "run" else level,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=min(level, logging.INFO) if args.command == "run" else level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     if not args.command:
         parser.print_help()
         return 0

@@ -62,7 +62,9 @@ class Camera:
         object.__setattr__(self, "t_mm", _as_matrix(self.t_mm, (3,), f"camera {self.name}: t"))
         dist = np.asarray(self.dist, dtype=np.float64).ravel()
         if dist.size not in (0, 4, 5, 8, 12, 14):
-            raise GeometryError(f"camera {self.name}: dist must have 0, 4, 5, 8, 12 or 14 values, got {dist.size}")
+            raise GeometryError(
+                f"camera {self.name}: dist must have 0, 4, 5, 8, 12 or 14 values, got {dist.size}"
+            )
         object.__setattr__(self, "dist", dist)
         w, h = self.image_size
         if w <= 0 or h <= 0:
@@ -210,14 +212,16 @@ class Rig:
         for i, cam in enumerate(self.cameras):
             if cam.name == name:
                 return i
-        raise GeometryError(f"rig {self.name}: no camera named {name!r} (cameras: {[c.name for c in self.cameras]})")
+        raise GeometryError(
+            f"rig {self.name}: no camera named {name!r} (cameras: {[c.name for c in self.cameras]})"
+        )
 
     def camera(self, name: str) -> Camera:
         return self.cameras[self.index(name)]
 
     @property
     def up_vector(self) -> FloatArray:
-        return np.eye(3)["xyz".index(self.up_axis)]
+        return np.asarray(np.eye(3)["xyz".index(self.up_axis)], dtype=np.float64)
 
     def with_cameras(self, cameras: Sequence[Camera]) -> Rig:
         return Rig(tuple(cameras), self.pairs, self.name, self.units, self.up_axis, dict(self.meta))
@@ -276,7 +280,7 @@ def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatAr
     NaN for views that do not see the point. Points seen by fewer than two views come back NaN. Returns (N, 3).
     """
     uv = np.asarray(uv_ideal_px, dtype=np.float64)
-    n, v, _ = uv.shape
+    n = uv.shape[0]
     seen = np.all(np.isfinite(uv), axis=2)  # (N, V)
     uvz = np.where(seen[..., None], uv, 0.0)
     P = np.asarray(projections, dtype=np.float64)

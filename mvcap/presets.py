@@ -48,13 +48,17 @@ def make_preset(
     Without a box the capture volume is the paper's: an actor of 1.8 m within ±1.2 m of the origin.
     """
     if kind not in PRESETS:
-        raise ConfigError(f"unknown rig preset {kind!r}; choose one of {', '.join(PRESETS)} or give a rig JSON file")
+        raise ConfigError(
+            f"unknown rig preset {kind!r}; choose one of {', '.join(PRESETS)} or give a rig JSON file"
+        )
     M = _LOCAL_TO_WORLD[up_axis]
     if bbox_min_mm is None or bbox_max_mm is None:
         lo_l, hi_l = np.array([-1200.0, -1200.0, 0.0]), np.array([1200.0, 1200.0, 1800.0])
     else:
         lo_w, hi_w = np.asarray(bbox_min_mm, dtype=float), np.asarray(bbox_max_mm, dtype=float)
-        corners = np.array([[x, y, z] for x in (lo_w[0], hi_w[0]) for y in (lo_w[1], hi_w[1]) for z in (lo_w[2], hi_w[2])])
+        corners = np.array(
+            [[x, y, z] for x in (lo_w[0], hi_w[0]) for y in (lo_w[1], hi_w[1]) for z in (lo_w[2], hi_w[2])]
+        )
         local = corners @ M  # world→local is Mᵀ, applied to rows
         lo_l, hi_l = local.min(axis=0), local.max(axis=0)
     centre = (lo_l + hi_l) / 2
@@ -63,10 +67,16 @@ def make_preset(
     # Bounding sphere of the volume must fit the vertical field of view with a 15 % margin.
     sphere_r = float(np.linalg.norm(half))
     radius = max(2500.0, sphere_r / (0.85 * math.sin(half_fov_v)))
-    K = np.array([[FOCAL_PX, 0.0, IMAGE_SIZE_PX[0] / 2 - 0.5], [0.0, FOCAL_PX, IMAGE_SIZE_PX[1] / 2 - 0.5], [0.0, 0.0, 1.0]])
+    K = np.array(
+        [
+            [FOCAL_PX, 0.0, IMAGE_SIZE_PX[0] / 2 - 0.5],
+            [0.0, FOCAL_PX, IMAGE_SIZE_PX[1] / 2 - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     cams = []
     top = hi_l[2]
-    for i, az in enumerate(_azimuths_deg(kind)):  # type: ignore[arg-type]
+    for i, az in enumerate(_azimuths_deg(kind)):
         a = math.radians(az)
         height = top + (300.0 if i % 2 == 0 else 900.0)
         c_local = np.array([centre[0] + radius * math.cos(a), centre[1] + radius * math.sin(a), height])

@@ -106,7 +106,12 @@ def load_rig(path: str | Path) -> Rig:
     if not isinstance(data, dict):
         raise DataFileError(p, "a rig file must hold a JSON object")
     try:
-        if "format" not in data and "cameras" in data and data["cameras"] and "R_world_to_cam" in data["cameras"][0]:
+        if (
+            "format" not in data
+            and "cameras" in data
+            and data["cameras"]
+            and "R_world_to_cam" in data["cameras"][0]
+        ):
             return import_multiview_calibration(data, name=p.parent.name or p.stem)
         return rig_from_dict(data, source=str(p))
     except GeometryError as err:
@@ -128,7 +133,7 @@ def import_multiview_calibration(data: dict[str, Any], name: str = "multiview") 
 
     Converted to mm; the file's axes are kept (so `up_axis` is taken from `world_up_axis`).
     """
-    scale = _UNIT_TO_MM.get(str(data.get("units", "m")), None)
+    scale = _UNIT_TO_MM.get(str(data.get("units", "m")))
     if scale is None:
         raise GeometryError(f"{name}: unknown units {data.get('units')!r} (expected m, cm or mm)")
     up_text = str(data.get("world_up_axis", "+Z")).lower()

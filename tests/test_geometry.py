@@ -23,8 +23,13 @@ def _camera(dist: list[float]) -> Camera:
 
 @pytest.mark.parametrize(
     "dist",
-    [[], [-0.3, 0.1, 0.001, -0.002], [-0.28, 0.05, 0.001, -0.0005, 0.02], [-0.2, 0.05, 0.001, 0.001, 0.01, 0.1, 0.01, 0.002],
-     [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0, 0.002, 0.0]],
+    [
+        [],
+        [-0.3, 0.1, 0.001, -0.002],
+        [-0.28, 0.05, 0.001, -0.0005, 0.02],
+        [-0.2, 0.05, 0.001, 0.001, 0.01, 0.1, 0.01, 0.002],
+        [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.001, 0.0, 0.002, 0.0],
+    ],
 )
 def test_projection_matches_opencv(dist: list[float]) -> None:
     cam = _camera(dist)
@@ -95,9 +100,11 @@ def test_bad_rig_files_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(DataFileError, match="no such rig file"):
         load_rig(p)
     p.write_text("{not json")
-    with pytest.raises(DataFileError, match="bad.json"):
+    with pytest.raises(DataFileError, match=r"bad\.json"):
         load_rig(p)
-    p.write_text('{"format": "mvcap-rig", "schema_version": 1, "cameras": [{"name": "a", "image_size": [10, 10], "K": [[1,0,0],[0,1,0]], "R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,0]}]}')
+    p.write_text(
+        '{"format": "mvcap-rig", "schema_version": 1, "cameras": [{"name": "a", "image_size": [10, 10], "K": [[1,0,0],[0,1,0]], "R": [[1,0,0],[0,1,0],[0,0,1]], "t": [0,0,0]}]}'
+    )
     with pytest.raises(DataFileError, match=r"camera a: K must have shape \(3, 3\)"):
         load_rig(p)
     with pytest.raises(GeometryError, match="not a rotation"):

@@ -78,7 +78,9 @@ def get_scene(spec: str, seed: int = 0) -> Scene:
     name, _, arg = spec.partition(":")
     factory = _REGISTRY.get(name)
     if factory is None:
-        raise ConfigError(f"unknown scene {spec!r}; choose one of {', '.join(sorted(_REGISTRY))} (or c3d:PATH, trc:PATH)")
+        raise ConfigError(
+            f"unknown scene {spec!r}; choose one of {', '.join(sorted(_REGISTRY))} (or c3d:PATH, trc:PATH)"
+        )
     return factory(arg, seed)
 
 
