@@ -108,3 +108,13 @@ def open_camera(url: str, options: dict[str, Any] | None = None) -> CameraDevice
         raise DeviceNotFoundError(url, f"backend {scheme!r} is not available here ({err})") from err
     opener: CameraOpener = getattr(module, func_name)
     return opener(url, dict(options or {}))
+
+
+def open_trigger_box(url: str | None, options: dict[str, Any] | None = None) -> TriggerBox:
+    """Open the trigger box at a serial URL (`/dev/mvcap/trigger`, `loop://`, ...), or free-run if `url` is None.
+
+    See `drivers.trigger` for the `status()` keys (`synchronised` is False in free-run).
+    """
+    from drivers.trigger import open_trigger
+
+    return open_trigger(url, options)

@@ -26,6 +26,8 @@ class Scene:
     (F, 2, 3) optional bottom/top of the body's occluding capsule of `body_radius_mm`; `hidden` maps a
     (marker index, camera name) to the [start, stop) frame ranges in which that camera cannot see it
     (scripted occlusion, e.g. the paper scene). `up_axis` is the world's up; all coordinates are mm.
+    `capsules_mm` (F, K, 2, 3) optional further occluding capsules (limbs, head) with radii `capsule_radii_mm`
+    (K,), for scenes that know their body (the procedural actor).
     """
 
     name: str
@@ -38,6 +40,8 @@ class Scene:
     body_axis_mm: FloatArray | None = None
     body_radius_mm: float = 0.0
     hidden: dict[tuple[int, str], tuple[tuple[int, int], ...]] = field(default_factory=dict)
+    capsules_mm: FloatArray | None = None
+    capsule_radii_mm: FloatArray | None = None
     meta: dict[str, object] = field(default_factory=dict)
 
     @property

@@ -1,0 +1,126 @@
+"""The internal bus from the pipeline thread to its readers (WebSocket clients, tests, the bench).
+
+Owns `Bus` and `Subscription`: `publish()` is called from any thread and never blocks; every subscriber has
+its own bounded queue that drops its oldest item (and counts it) when the subscriber falls behind, so a slow or
+stalled WebSocket client slows neither the pipeline nor the other clients. A subscriber reads with `await
+sub.get()` (asyncio) or `sub.get_blocking()` (threads). NOT here: what the items are or how they are sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections import deque
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+
+class Subscription(Generic[T]):
+    """One reader's bounded queue (drop-oldest). Created by `Bus.subscribe()`."""
+
+    def __init__(self, bus: Bus[T], maxsize: int) -> None:
+        self._bus = bus
+        self._items: deque[T] = deque(maxlen=maxsize)
+        self._cond = threading.Condition()
+        self._waiter: tuple[asyncio.AbstractEventLoop, asyncio.Future[None]] | None = None
+        self.dropped = 0
+        self.received = 0
+        self.closed = False
+
+    def _put(self, item: T) -> None:
+        with self._cond:
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1  # deque(maxlen) discards the oldest on append
+            self._items.append(item)
+            self.received += 1
+            self._cond.notify()
+            waiter, self._waiter = self._waiter, None
+        if waiter is not None:
+            loop, fut = waiter
+            loop.call_soon_threadsafe(_wake, fut)
+
+    def get_nowait(self) -> T | None:
+        with self._cond:
+            return self._items.popleft() if self._items else None
+
+    def get_blocking(self, timeout_s: float | None = None) -> T | None:
+        """The next item, or None after `timeout_s` (or when closed)."""
+        with self._cond:
+            if not self._items and not self.closed:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+    async def get(self, timeout_s: float | None = None) -> T | None:
+        """The next item, or None after `timeout_s` (or when closed)."""
+        loop = asyncio.get_running_loop()
+        with self._cond:
+            if self._items:
+                return self._items.popleft()
+            if self.closed:
+                return None
+            fut: asyncio.Future[None] = loop.create_future()
+            self._waiter = (loop, fut)
+        try:
+            await asyncio.wait_for(fut, timeout_s)
+        except TimeoutError:
+            pass
+        finally:
+            with self._cond:
+                if self._waiter is not None and self._waiter[1] is fut:
+                    self._waiter = None
+        return self.get_nowait()
+
+    def close(self) -> None:
+        self._bus._unsubscribe(self)
+        with self._cond:
+            self.closed = True
+            self._cond.notify_all()
+            waiter, self._waiter = self._waiter, None
+        if waiter is not None:
+            waiter[0].call_soon_threadsafe(_wake, waiter[1])
+
+    def __enter__(self) -> Subscription[T]:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _wake(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class Bus(Generic[T]):
+    """Fan-out of items to any number of subscribers; `publish` never blocks on a subscriber."""
+
+    def __init__(self, default_maxsize: int = 64) -> None:
+        self._subs: tuple[Subscription[T], ...] = ()
+        self._lock = threading.Lock()
+        self.default_maxsize = default_maxsize
+        self.published = 0
+
+    def subscribe(self, maxsize: int | None = None) -> Subscription[T]:
+        sub = Subscription(self, maxsize or self.default_maxsize)
+        with self._lock:
+            self._subs = (*self._subs, sub)
+        return sub
+
+    def _unsubscribe(self, sub: Subscription[T]) -> None:
+        with self._lock:
+            self._subs = tuple(s for s in self._subs if s is not sub)
+
+    @property
+    def subscriber_count(self) -> int:
+        return len(self._subs)
+
+    @property
+    def dropped(self) -> int:
+        """Items dropped so far across the current subscribers."""
+        return sum(s.dropped for s in self._subs)
+
+    def publish(self, item: T) -> None:
+        self.published += 1
+        for sub in self._subs:  # a snapshot tuple: subscribing concurrently is safe
+            sub._put(item)

@@ -1,0 +1,553 @@
+"""Capture: one named thread per camera (`cam:3`), its reconnect supervisor, and frame-set assembly.
+
+Owns `CameraWorker` (open → apply settings → grab loop that tolerates a few failures, then closes and reopens
+the camera with exponential backoff; optional blob detection right in the thread, where OpenCV releases the
+GIL; a latest-frame slot for previews; per-camera metrics), `FrameSetAssembler` (groups frames by trigger
+sequence, or by host time in free-run; emits a set once every connected camera delivered or its deadline
+passed; records spread, late and missing frames; bounded, drop-oldest, counted) and `CaptureSystem` (all of it
+for one rig). NOT here: fusion (`appliance.pipeline`), device protocols (`drivers.base`).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivers.base import CameraDevice, CameraInfo
+from mvcap.messages import Blobs2D, Frame
+
+log = logging.getLogger(__name__)
+
+Opener = Callable[[str, dict[str, Any]], CameraDevice]
+Detector = Callable[[int, Frame, int], Blobs2D]
+"""detector(camera_index, frame, frame_index) -> the frame's blobs."""
+
+_FPS_WINDOW_NS = 500_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class CapturedFrame:
+    """A frame as it leaves its capture thread: the frame, its blobs if detected there, and when."""
+
+    camera_index: int
+    frame: Frame
+    blobs: Blobs2D | None
+    t_detected_ns: int
+
+
+@dataclass(frozen=True, eq=False)
+class FrameSet:
+    """One frame per camera for one instant (`frames[i]` is None when camera i is missing)."""
+
+    index: int
+    frames: tuple[CapturedFrame | None, ...]
+    missing: tuple[int, ...]
+    late: tuple[int, ...]
+    spread_ns: int
+    t_exposure_ns: int
+    t_grab_ns: int
+    t_detected_ns: int
+    t_assembled_ns: int
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing
+
+    def stats(self) -> dict[str, Any]:
+        """JSON-safe summary recorded per set (MCAP `frameset` channel, live status)."""
+        return {
+            "frame": self.index,
+            "cameras": len(self.frames) - len(self.missing),
+            "missing": list(self.missing),
+            "late": list(self.late),
+            "spread_ns": self.spread_ns,
+            "complete": self.complete,
+            "t_exposure_ns": self.t_exposure_ns,
+            "t_grab_ns": self.t_grab_ns,
+        }
+
+
+@dataclass
+class _Pending:
+    key: int
+    t_created_ns: int
+    t_ref_ns: int
+    frames: list[CapturedFrame | None]
+    arrivals_ns: list[int]
+    n: int = 0
+
+
+@dataclass
+class AssemblerMetrics:
+    sets: int = 0
+    complete: int = 0
+    incomplete: int = 0
+    dropped: int = 0  # sets dropped because fusion fell behind (oldest first)
+    late_frames: int = 0  # frames that arrived after their set was emitted
+    duplicate_frames: int = 0
+    last_spread_ns: int = 0
+
+
+def _exposure_ns(frame: Frame) -> int:
+    """The exposure instant in the monotonic domain: the sensor stamp when it is in that domain (mock,
+    trigger-corrected drivers), else the host grab stamp."""
+    if abs(frame.t_sensor_ns - frame.t_host_ns) < 1_000_000_000:
+        return frame.t_sensor_ns
+    return frame.t_host_ns
+
+
+class FrameSetAssembler:
+    """Groups `CapturedFrame`s into `FrameSet`s; thread-safe (`add` from capture threads, `get` from fusion)."""
+
+    def __init__(
+        self,
+        n_cameras: int,
+        period_ns: int,
+        deadline_ns: int,
+        queue_size: int = 4,
+        max_pending: int = 16,
+    ) -> None:
+        self.n_cameras = n_cameras
+        self.period_ns = period_ns
+        self.deadline_ns = deadline_ns
+        self.max_pending = max_pending
+        self.metrics = AssemblerMetrics()
+        self._pending: dict[int, _Pending] = {}
+        self._ready: deque[FrameSet] = deque(maxlen=queue_size)
+        self._cond = threading.Condition()
+        self._expected = [True] * n_cameras
+        self._last_key = -1  # highest key emitted (trigger mode)
+        self._last_t_ref_ns = -(2**62)  # newest emitted reference time (free-run)
+        self._next_free_key = 0
+
+    def set_expected(self, camera_index: int, expected: bool) -> None:
+        """A disconnected camera is not waited for (its sets complete without it)."""
+        with self._cond:
+            self._expected[camera_index] = expected
+            for key in [k for k, p in self._pending.items() if self._is_full(p)]:
+                self._emit(key)
+            self._cond.notify_all()
+
+    def _key_for(self, cf: CapturedFrame) -> int | None:
+        f = cf.frame
+        if f.trigger_seq >= 0:
+            return None if f.trigger_seq <= self._last_key else f.trigger_seq
+        half = self.period_ns // 2
+        for key, p in self._pending.items():
+            if abs(f.t_host_ns - p.t_ref_ns) < half and p.frames[cf.camera_index] is None:
+                return key
+        if f.t_host_ns < self._last_t_ref_ns + half:
+            return None
+        key = self._next_free_key
+        self._next_free_key += 1
+        return key
+
+    def _is_full(self, p: _Pending) -> bool:
+        return all(p.frames[i] is not None or not self._expected[i] for i in range(self.n_cameras))
+
+    def add(self, cf: CapturedFrame) -> None:
+        now = time.monotonic_ns()
+        with self._cond:
+            key = self._key_for(cf)
+            if key is None:
+                self.metrics.late_frames += 1
+                return
+            p = self._pending.get(key)
+            if p is None:
+                p = _Pending(key, now, cf.frame.t_host_ns, [None] * self.n_cameras, [0] * self.n_cameras)
+                self._pending[key] = p
+            if p.frames[cf.camera_index] is not None:
+                self.metrics.duplicate_frames += 1
+                return
+            p.frames[cf.camera_index] = cf
+            p.arrivals_ns[cf.camera_index] = now
+            p.n += 1
+            if self._is_full(p):
+                # A camera that delivered this set will not deliver an older one: flush those first, in order.
+                for older in [k for k in self._pending if k < key]:
+                    self._emit(older)
+                self._emit(key)
+            while len(self._pending) > self.max_pending:
+                self._emit(min(self._pending))
+            self._cond.notify_all()
+
+    def _emit(self, key: int) -> None:
+        p = self._pending.pop(key)
+        present = [cf for cf in p.frames if cf is not None]
+        exposures = [_exposure_ns(cf.frame) for cf in present]
+        first_arrival = min(a for cf, a in zip(p.frames, p.arrivals_ns, strict=True) if cf is not None)
+        late = tuple(
+            i
+            for i, (cf, a) in enumerate(zip(p.frames, p.arrivals_ns, strict=True))
+            if cf is not None and a - first_arrival > self.period_ns
+        )
+        fs = FrameSet(
+            index=key,
+            frames=tuple(p.frames),
+            missing=tuple(i for i, cf in enumerate(p.frames) if cf is None),
+            late=late,
+            spread_ns=max(exposures) - min(exposures),
+            t_exposure_ns=min(exposures),
+            t_grab_ns=max(cf.frame.t_host_ns for cf in present),
+            t_detected_ns=max(cf.t_detected_ns for cf in present),
+            t_assembled_ns=time.monotonic_ns(),
+        )
+        m = self.metrics
+        m.sets += 1
+        m.last_spread_ns = fs.spread_ns
+        if fs.complete:
+            m.complete += 1
+        else:
+            m.incomplete += 1
+        if len(self._ready) == self._ready.maxlen:
+            m.dropped += 1  # deque(maxlen) discards the oldest
+        self._ready.append(fs)
+        self._last_key = max(self._last_key, key)
+        self._last_t_ref_ns = max(self._last_t_ref_ns, p.t_ref_ns)
+
+    def _expire(self, now_ns: int) -> int | None:
+        """Emit pending sets whose deadline passed; return ns until the next deadline (None if none)."""
+        for key in sorted(self._pending):
+            p = self._pending[key]
+            wait = p.t_created_ns + self.deadline_ns - now_ns
+            if wait > 0:
+                return wait
+            self._emit(key)
+        return None
+
+    def get(self, timeout_s: float) -> FrameSet | None:
+        """The next frame set in order, or None after `timeout_s`."""
+        end = time.monotonic_ns() + int(timeout_s * 1e9)
+        with self._cond:
+            while True:
+                now = time.monotonic_ns()
+                wait_ns = self._expire(now)
+                if self._ready:
+                    return self._ready.popleft()
+                left = end - now
+                if left <= 0:
+                    return None
+                self._cond.wait(min(left, wait_ns if wait_ns is not None else left) / 1e9)
+
+    def clear(self) -> None:
+        with self._cond:
+            self._pending.clear()
+            self._ready.clear()
+            self._last_key = -1
+            self._last_t_ref_ns = -(2**62)
+
+
+@dataclass
+class CameraMetrics:
+    """What the status shows per camera."""
+
+    connected: bool = False
+    frames: int = 0
+    fps_hz: float = 0.0
+    drops: int = 0  # frames lost: sequence gaps, time going backwards
+    reconnects: int = 0
+    failures: int = 0
+    last_error: str | None = None
+    info: CameraInfo | None = None
+
+
+@dataclass
+class _SettingsRequest:
+    settings: dict[str, Any]
+    result: Future[dict[str, Any]] = field(default_factory=Future)
+
+
+class CameraWorker(threading.Thread):
+    """The capture thread of one camera: open, grab, check, detect, hand over; reconnect on failure."""
+
+    def __init__(
+        self,
+        index: int,
+        url: str,
+        options: dict[str, Any],
+        settings: dict[str, Any],
+        opener: Opener,
+        sink: Callable[[CapturedFrame], None],
+        on_connected: Callable[[int, bool], None],
+        detector: Detector | None = None,
+        grab_timeout_s: float = 1.0,
+        failures_before_reconnect: int = 3,
+        backoff_s: float = 0.5,
+        backoff_max_s: float = 10.0,
+    ) -> None:
+        super().__init__(name=f"cam:{index}", daemon=True)
+        self.index = index
+        self.url = url
+        self.options = options
+        self.settings = {k: v for k, v in settings.items() if v is not None}
+        self._opener = opener
+        self._sink = sink
+        self._on_connected = on_connected
+        self._detector = detector
+        self._grab_timeout_s = grab_timeout_s
+        self._failures_limit = failures_before_reconnect
+        self._backoff_s = backoff_s
+        self._backoff_max_s = backoff_max_s
+        self.metrics = CameraMetrics()
+        self.latest: Frame | None = None
+        self.first_attempt = threading.Event()
+        self._stop_event = threading.Event()
+        self._requests: queue.SimpleQueue[_SettingsRequest] = queue.SimpleQueue()
+        self._device: CameraDevice | None = None
+        self._log = log.getChild(f"cam{index}")
+        self._last_seq: int | None = None
+        self._last_trigger = -1
+        self._last_t_ns = -1
+        self._fps_t0_ns = 0
+        self._fps_n0 = 0
+        self._ever_connected = False
+        self._consecutive_failures = 0
+
+    # -- control (any thread) ------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def request_settings(self, settings: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
+        """Apply settings in the capture thread (which owns the device); returns what the device reports.
+        While disconnected the settings are stored and applied on reconnect."""
+        req = _SettingsRequest(dict(settings))
+        if self._device is None or not self.is_alive():
+            self.settings.update(req.settings)
+            return dict(self.settings)
+        self._requests.put(req)
+        return req.result.result(timeout=timeout_s)
+
+    # -- the thread ----------------------------------------------------------------------------------------
+    def run(self) -> None:
+        backoff = self._backoff_s
+        try:
+            while not self._stop_event.is_set():
+                if self._device is None:
+                    if not self._connect():
+                        self.first_attempt.set()
+                        self._stop_event.wait(backoff)
+                        backoff = min(backoff * 2, self._backoff_max_s)
+                        continue
+                    self.first_attempt.set()
+                    backoff = self._backoff_s
+                self._serve_requests()
+                self._grab_once()
+        finally:
+            self._disconnect()
+            self.first_attempt.set()
+
+    def _connect(self) -> bool:
+        try:
+            device = self._opener(self.url, dict(self.options))
+        except Exception as err:  # any backend failure: report it and retry with backoff
+            self._failed(f"cannot open: {err}")
+            return False
+        try:
+            if self.settings:
+                device.apply_settings(dict(self.settings))
+            info = device.info
+        except Exception as err:  # roll back: a half-configured camera is closed again
+            device.close()
+            self._failed(f"cannot configure: {err}")
+            return False
+        self._device = device
+        self.metrics.info = info
+        self.metrics.connected = True
+        self.metrics.last_error = None
+        if self._ever_connected:
+            self.metrics.reconnects += 1
+            self._log.info("camera %d (%s) reconnected", self.index, self.url)
+        self._ever_connected = True
+        self._last_seq = None
+        self._consecutive_failures = 0
+        self._on_connected(self.index, True)
+        return True
+
+    def _failed(self, message: str) -> None:
+        if self.metrics.last_error is None:
+            self._log.warning("camera %d (%s): %s", self.index, self.url, message)
+        self.metrics.failures += 1
+        self.metrics.last_error = message
+
+    def _disconnect(self) -> None:
+        device, self._device = self._device, None
+        if device is not None:
+            try:
+                device.close()
+            except Exception as err:  # closing a broken device must not kill the supervisor
+                self._log.debug("camera %d: close failed: %s", self.index, err)
+            self.metrics.connected = False
+            self._on_connected(self.index, False)
+
+    def _serve_requests(self) -> None:
+        while True:
+            try:
+                req = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            assert self._device is not None
+            try:
+                reported = self._device.apply_settings(req.settings)
+                self.settings.update(req.settings)
+                req.result.set_result(reported)
+            except Exception as err:  # handed to the caller, who reports it
+                req.result.set_exception(err)
+
+    def _grab_once(self) -> None:
+        assert self._device is not None
+        try:
+            frame = self._device.grab(self._grab_timeout_s)
+        except Exception as err:  # tolerate a few, then reconnect
+            self._consecutive_failures += 1
+            self._failed(f"grab failed: {err}")
+            if self._consecutive_failures >= self._failures_limit:
+                self._log.warning(
+                    "camera %d: %d grabs failed in a row; reconnecting",
+                    self.index,
+                    self._consecutive_failures,
+                )
+                self._disconnect()
+            return
+        self._consecutive_failures = 0
+        self.metrics.last_error = None
+        if not self._check_order(frame):
+            return
+        self._count(frame.t_host_ns)
+        self.latest = frame
+        index = frame.trigger_seq if frame.trigger_seq >= 0 else frame.driver_seq
+        blobs = self._detector(self.index, frame, index) if self._detector is not None else None
+        self._sink(CapturedFrame(self.index, frame, blobs, time.monotonic_ns()))
+
+    def _check_order(self, frame: Frame) -> bool:
+        """Count sequence gaps as drops; drop (and count) frames whose sequence or time goes backwards."""
+        m = self.metrics
+        if self._last_seq is not None:
+            if frame.driver_seq <= self._last_seq or frame.t_sensor_ns < self._last_t_ns:
+                m.drops += 1
+                return False
+            gap = frame.driver_seq - self._last_seq - 1
+            if frame.trigger_seq >= 0 and self._last_trigger >= 0:
+                gap = max(gap, frame.trigger_seq - self._last_trigger - 1)  # the device skipped triggers
+            m.drops += gap
+        self._last_seq = frame.driver_seq
+        self._last_trigger = frame.trigger_seq
+        self._last_t_ns = frame.t_sensor_ns
+        return True
+
+    def _count(self, now_ns: int) -> None:
+        m = self.metrics
+        m.frames += 1
+        if now_ns - self._fps_t0_ns >= _FPS_WINDOW_NS:
+            if self._fps_t0_ns:
+                m.fps_hz = (m.frames - self._fps_n0) * 1e9 / (now_ns - self._fps_t0_ns)
+            self._fps_t0_ns, self._fps_n0 = now_ns, m.frames
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """How to open one camera: URL, backend options, settings."""
+
+    url: str
+    options: dict[str, Any]
+    settings: dict[str, Any]
+
+
+class CaptureSystem:
+    """All capture threads of a rig and their assembler."""
+
+    def __init__(
+        self,
+        cameras: Sequence[CameraSpec],
+        fps_hz: float,
+        opener: Opener,
+        detector: Detector | None = None,
+        deadline_ms: float = 25.0,
+        queue_size: int = 4,
+        grab_timeout_s: float = 1.0,
+        failures_before_reconnect: int = 3,
+        backoff_s: float = 0.5,
+        backoff_max_s: float = 10.0,
+    ) -> None:
+        self.specs = list(cameras)
+        self.fps_hz = fps_hz
+        self._opener = opener
+        self._detector = detector
+        self._worker_kwargs: dict[str, Any] = {
+            "grab_timeout_s": grab_timeout_s,
+            "failures_before_reconnect": failures_before_reconnect,
+            "backoff_s": backoff_s,
+            "backoff_max_s": backoff_max_s,
+        }
+        self.assembler = FrameSetAssembler(
+            len(self.specs), int(1e9 / fps_hz), int(deadline_ms * 1e6), queue_size=queue_size
+        )
+        self.workers: list[CameraWorker] = []
+        self._stopped_metrics: list[CameraMetrics] = [CameraMetrics() for _ in self.specs]
+        self._settings = [dict(s.settings) for s in self.specs]
+
+    @property
+    def running(self) -> bool:
+        return bool(self.workers)
+
+    def start(self) -> None:
+        if self.workers:
+            return
+        self.assembler.clear()
+        self.workers = [
+            CameraWorker(
+                i,
+                spec.url,
+                spec.options,
+                self._settings[i],
+                self._opener,
+                self.assembler.add,
+                self.assembler.set_expected,
+                self._detector,
+                **self._worker_kwargs,
+            )
+            for i, spec in enumerate(self.specs)
+        ]
+        for w in self.workers:
+            w.start()
+
+    def wait_first_attempts(self, timeout_s: float) -> bool:
+        """Wait until every camera tried to open once (READY is sent after this)."""
+        end = time.monotonic() + timeout_s
+        return all(w.first_attempt.wait(max(0.0, end - time.monotonic())) for w in self.workers)
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        workers, self.workers = self.workers, []
+        for w in workers:
+            w.stop()
+        for w in workers:
+            w.join(timeout_s)
+            if w.is_alive():
+                log.warning("capture thread %s did not stop within %.1f s", w.name, timeout_s)
+            self._settings[w.index] = dict(w.settings)
+            w.metrics.connected = False
+            w.metrics.fps_hz = 0.0
+            self._stopped_metrics[w.index] = w.metrics
+
+    def metrics(self, index: int) -> CameraMetrics:
+        if self.workers:
+            return self.workers[index].metrics
+        return self._stopped_metrics[index]
+
+    def settings(self, index: int) -> dict[str, Any]:
+        return dict(self.workers[index].settings) if self.workers else dict(self._settings[index])
+
+    def latest(self, index: int) -> Frame | None:
+        return self.workers[index].latest if self.workers else None
+
+    def apply_settings(self, index: int, settings: dict[str, Any]) -> dict[str, Any]:
+        if self.workers:
+            return self.workers[index].request_settings(settings)
+        self._settings[index].update(settings)
+        return dict(self._settings[index])

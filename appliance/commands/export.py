@@ -1,0 +1,23 @@
+"""`mvcap export`: write a recording's fused marker tracks as C3D, TRC or CSV (mm, world frame, gaps kept)."""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "export"
+HELP = "export fused marker tracks of a recording to C3D, TRC or CSV"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="a .mcap recording")
+    p.add_argument("--format", required=True, choices=("c3d", "trc", "csv"), help="output format")
+    p.add_argument("--out", required=True, help="output file")
+    p.add_argument("--include-predicted", action="store_true", help="write predicted samples instead of gaps")
+
+
+def run(args: argparse.Namespace) -> int:
+    from appliance.export import export_recording
+
+    n = export_recording(args.recording, args.format, args.out, include_predicted=args.include_predicted)
+    print(f"exported {n} frames → {args.out}")  # noqa: T201 - CLI output
+    return 0

@@ -1,0 +1,354 @@
+"""The appliance's configuration: one TOML file validated by pydantic v2.
+
+Owns the schema (`AppConfig` and its sections, `extra="forbid"`, a description and bounds on every field),
+loading it from a file or from the embedded default (`appliance/default.toml`: 8 mock cameras on the `paper`
+rig filming the `walk` scene), and turning validation failures into one `ConfigError` that names the file, the
+field and the problem. NOT here: opening devices (`drivers`), running anything (`appliance.services`).
+
+Settings are read once in `main()` (`mvcap run`, `mvcap check-config`) and passed down as an `AppConfig`.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+
+from mvcap.errors import ConfigError
+
+SCHEMA_VERSION = 1
+DEFAULT_CONFIG_NAME = "default.toml"
+
+OptionValue = str | int | float | bool
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CameraSettings(_Section):
+    """Settings applied to a camera once it is open (and again after every reconnect)."""
+
+    exposure_us: float | None = Field(
+        default=None,
+        title="Exposure",
+        description="Exposure time in µs; unset = driver default.",
+        ge=1.0,
+        le=1e6,
+    )
+    gain_db: float | None = Field(
+        default=None,
+        title="Gain",
+        description="Analogue gain in dB; unset = driver default.",
+        ge=0.0,
+        le=48.0,
+    )
+
+
+class CameraConfig(_Section):
+    """One camera: its URL and settings. Cameras map in order onto the rig's cameras."""
+
+    url: str = Field(
+        title="Camera URL",
+        description="Device URL: mock://<rig>/<index>, v4l2:///dev/v4l/by-id/..., aravis://<device-id>.",
+        min_length=4,
+        max_length=500,
+        pattern=r"^[a-z0-9+]+://",
+    )
+    settings: CameraSettings = Field(
+        default_factory=CameraSettings, title="Settings", description="Exposure and gain."
+    )
+    options: dict[str, OptionValue] = Field(
+        default_factory=dict,
+        title="Backend options",
+        description="Extra open options passed to the camera backend as they are (e.g. pixel_format).",
+    )
+
+
+class TriggerConfig(_Section):
+    """A hardware trigger box. Without this section the cameras free-run (not hardware-synchronised)."""
+
+    url: str = Field(
+        title="Trigger URL",
+        description="Serial URL for pyserial (/dev/ttyACM0, loop://, socket://host:port) or 'emulator'.",
+        min_length=1,
+        max_length=500,
+    )
+    baudrate: int = Field(
+        default=115200, title="Baud rate", description="Serial speed in baud.", ge=1200, le=4_000_000
+    )
+
+
+class CaptureConfig(_Section):
+    """Capture threads, frame-set assembly and reconnection."""
+
+    fps_hz: float = Field(
+        default=120.0, title="Frame rate", description="Camera frame rate in Hz.", gt=0.0, le=1000.0
+    )
+    autostart: bool = Field(
+        default=True, title="Autostart", description="Open the cameras and stream as soon as mvcap runs."
+    )
+    set_deadline_ms: float = Field(
+        default=25.0,
+        title="Frame-set deadline",
+        description="How long after a set's first frame to wait for the others before emitting it incomplete.",
+        ge=1.0,
+        le=2000.0,
+    )
+    queue_size: int = Field(
+        default=4,
+        title="Fusion queue",
+        description="Frame sets waiting for fusion; when full the oldest is dropped and counted.",
+        ge=1,
+        le=1000,
+    )
+    grab_timeout_s: float = Field(
+        default=1.0, title="Grab timeout", description="Seconds a grab may block.", gt=0.0, le=60.0
+    )
+    failures_before_reconnect: int = Field(
+        default=3,
+        title="Failures before reconnect",
+        description="Consecutive grab failures tolerated before the camera is closed and reopened.",
+        ge=1,
+        le=1000,
+    )
+    reconnect_backoff_s: float = Field(
+        default=0.5, title="Reconnect backoff", description="First reconnect delay in s.", gt=0.0, le=60.0
+    )
+    reconnect_backoff_max_s: float = Field(
+        default=10.0,
+        title="Maximum reconnect backoff",
+        description="The delay doubles per failed reconnect up to this, in s.",
+        gt=0.0,
+        le=600.0,
+    )
+    detect_in_capture_threads: bool = Field(
+        default=False,
+        title="Detect in capture threads",
+        description="Detect blobs in each camera's thread rather than in the fusion thread. Pays off only when "
+        "detection is mostly GIL-free C code; with mvcap.detection on 2 cores the fusion thread is faster.",
+    )
+
+
+class DetectionSettings(_Section):
+    """Blob detection; unset fields keep `mvcap.detection.DetectionConfig`'s defaults."""
+
+    threshold: int | None = Field(
+        default=None,
+        title="Threshold",
+        description="Grey level a marker pixel exceeds (0–255).",
+        ge=0,
+        le=255,
+    )
+    min_area_px: float | None = Field(
+        default=None, title="Minimum area", description="Smallest blob area in px².", ge=0.0, le=1e6
+    )
+    max_area_px: float | None = Field(
+        default=None, title="Maximum area", description="Largest blob area in px².", gt=0.0, le=1e7
+    )
+    max_elongation: float | None = Field(
+        default=None,
+        title="Maximum elongation",
+        description="Largest ratio of a blob's long to short axis.",
+        ge=1.0,
+        le=100.0,
+    )
+
+    def as_kwargs(self) -> dict[str, Any]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class FusionConfig(_Section):
+    """The tracker (binocular subsystems + fusion centre)."""
+
+    mode: str = Field(
+        default="paper",
+        title="Fusion mode",
+        description="Fusion mode name from fusion.modes (e.g. 'paper').",
+        min_length=1,
+        max_length=64,
+    )
+    options: dict[str, OptionValue] = Field(
+        default_factory=dict, title="Mode options", description="Options passed to the fusion mode."
+    )
+
+
+class RecordingConfig(_Section):
+    """Takes: where they go and how they are written."""
+
+    folder: str | None = Field(
+        default=None,
+        title="Recordings folder",
+        description="Where takes are written. Unset = $STATE_DIRECTORY/recordings under systemd, else ./recordings.",
+        max_length=4096,
+    )
+    min_free_mb: float = Field(
+        default=200.0,
+        title="Minimum free space",
+        description="A take does not start, or stops cleanly, when the disk has less than this free, in MB.",
+        ge=0.0,
+        le=1e7,
+    )
+    queue_size: int = Field(
+        default=4096,
+        title="Writer queue",
+        description="Messages waiting for the writer thread; when full the oldest is dropped and counted.",
+        ge=16,
+        le=1_000_000,
+    )
+    blobs: bool = Field(default=True, title="Record blobs", description="Record every camera's 2D blobs.")
+    local_tracks: bool = Field(
+        default=True, title="Record local tracks", description="Record every subsystem's local tracks."
+    )
+
+    def resolved_folder(self) -> Path:
+        if self.folder is not None:
+            return Path(self.folder).expanduser()
+        state = os.environ.get("STATE_DIRECTORY")
+        if state:
+            return Path(state.split(":")[0]) / "recordings"
+        return Path("recordings")
+
+
+class ServerConfig(_Section):
+    """The REST/WebSocket server."""
+
+    host: str = Field(
+        default="127.0.0.1",
+        title="Bind address",
+        description="Address to listen on. 127.0.0.1 = this machine only; set 0.0.0.0 with a token.",
+        min_length=1,
+        max_length=255,
+    )
+    port: int = Field(default=8080, title="Port", description="TCP port (0 = any free).", ge=0, le=65535)
+    token: SecretStr | None = Field(
+        default=None,
+        title="API token",
+        description="When set, mutating requests need 'Authorization: Bearer <token>'.",
+        min_length=8,
+    )
+    live_queue_size: int = Field(
+        default=64,
+        title="Live queue per client",
+        description="Frames buffered per WebSocket client; a slow client loses the oldest.",
+        ge=1,
+        le=10_000,
+    )
+
+
+class AppConfig(_Section):
+    """The whole appliance configuration (one TOML file)."""
+
+    schema_version: Literal[1] = Field(
+        default=1, title="Schema version", description="Version of this file's layout; currently 1."
+    )
+    rig: str = Field(
+        default="paper",
+        title="Rig",
+        description="Rig preset name ('paper', 'ring') or path to a rig JSON file.",
+        min_length=1,
+        max_length=4096,
+    )
+    scene: str = Field(
+        default="walk",
+        title="Scene",
+        description="What mock cameras film (walk, paper, c3d:PATH, ...); also gives the marker labels.",
+        min_length=1,
+        max_length=4096,
+    )
+    seed: int = Field(default=0, title="Seed", description="Seed for mock cameras' noise.", ge=0, le=2**31)
+    labels: list[str] | None = Field(
+        default=None,
+        title="Marker labels",
+        description="Marker set to track; unset = the scene's labels.",
+        min_length=1,
+        max_length=1000,
+    )
+    cameras: list[CameraConfig] = Field(
+        title="Cameras", description="The cameras, in rig order.", min_length=1, max_length=64
+    )
+    trigger: TriggerConfig | None = Field(
+        default=None, title="Trigger box", description="Hardware trigger; absent = free-run."
+    )
+    capture: CaptureConfig = Field(default_factory=CaptureConfig, title="Capture", description="Capture.")
+    detection: DetectionSettings = Field(
+        default_factory=DetectionSettings, title="Detection", description="Blob detection."
+    )
+    fusion: FusionConfig = Field(default_factory=FusionConfig, title="Fusion", description="Tracker.")
+    recording: RecordingConfig = Field(
+        default_factory=RecordingConfig, title="Recording", description="Takes."
+    )
+    server: ServerConfig = Field(default_factory=ServerConfig, title="Server", description="REST/WebSocket.")
+
+    @field_validator("labels")
+    @classmethod
+    def _unique_labels(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise ValueError("labels must be unique")
+        return v
+
+    def redacted(self) -> dict[str, Any]:
+        """The configuration as JSON-safe data with the token replaced by '***'."""
+        data = self.model_dump(mode="json")
+        if self.server.token is not None:
+            data["server"]["token"] = "***"
+        return data
+
+    def with_server(self, host: str | None = None, port: int | None = None) -> AppConfig:
+        """A copy with the command line's --host/--port applied (validated like the file)."""
+        server = self.server.model_dump()
+        if host is not None:
+            server["host"] = host
+        if port is not None:
+            server["port"] = port
+        data = self.model_dump()
+        data["server"] = server
+        return AppConfig.model_validate(data)
+
+
+def _format_errors(source: str, err: ValidationError) -> str:
+    problems = []
+    for e in err.errors():
+        field = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        problems.append(f"{field}: {e['msg']}")
+    return f"{source}: " + "; ".join(problems) + " (run `mvcap check-config FILE` after fixing it)"
+
+
+def parse_config(data: dict[str, Any], source: str = "config") -> AppConfig:
+    """Validate already-parsed TOML data; errors name `source`, the field and the problem."""
+    version = data.get("schema_version", SCHEMA_VERSION)
+    if version != SCHEMA_VERSION:
+        raise ConfigError(
+            f"{source}: schema_version: {version!r} is not supported; this mvcap reads version {SCHEMA_VERSION}"
+        )
+    try:
+        return AppConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(source, err)) from err
+
+
+def load_config(path: str | Path) -> AppConfig:
+    """Read and validate a TOML config file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read the config file ({err.strerror or err})") from err
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: not valid TOML: {err}") from err
+    return parse_config(data, str(p))
+
+
+def default_config_text() -> str:
+    return resources.files("appliance").joinpath(DEFAULT_CONFIG_NAME).read_text(encoding="utf-8")
+
+
+def default_config() -> AppConfig:
+    """The embedded default: 8 mock cameras on the paper rig filming the walk scene."""
+    return parse_config(tomllib.loads(default_config_text()), f"(embedded {DEFAULT_CONFIG_NAME})")

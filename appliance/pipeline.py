@@ -1,0 +1,257 @@
+"""The real-time pipeline thread (`fusion`): frame set → (detection) → subsystems → fusion → bus and take.
+
+Owns `Pipeline` (pulls ordered `FrameSet`s from the assembler, detects blobs for frames not detected in their
+capture thread, runs the tracker, stamps the frame's monotonic timestamps — exposure, grab, detected, fused —
+publishes a `LiveFrame` on the bus, hands it to the active take, pings the systemd watchdog while it makes
+progress, and keeps rate and latency figures), `LiveFrame` (one fused frame and its JSON, built once and
+shared by every WebSocket client; the `sent` stamp is taken when it is first serialised) and `LatencyWindow`.
+NOT here: capture threads (`appliance.capture`), writing files (`appliance.takes`), HTTP (`web`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from appliance import sdnotify
+from appliance.capture import FrameSet, FrameSetAssembler
+from mvcap.messages import Blobs2D, Frame, FusedFrame, LocalTracks
+
+log = logging.getLogger(__name__)
+
+STAMP_KEYS = ("exposure", "grab", "detected", "fused", "sent")
+
+
+class Fuser(Protocol):
+    """What the pipeline needs of `fusion.tracker.Tracker`."""
+
+    def step(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> FusedFrame: ...
+
+    @property
+    def last_local_tracks(self) -> list[LocalTracks]: ...
+
+    def reset(self) -> None: ...
+
+
+class LatencyWindow:
+    """The last `size` latencies (ns) in a ring buffer; percentiles on demand. One writer thread."""
+
+    def __init__(self, size: int = 4096) -> None:
+        self._buf = np.zeros(size, dtype=np.int64)
+        self._n = 0
+
+    def add(self, value_ns: int) -> None:
+        self._buf[self._n % self._buf.size] = value_ns
+        self._n += 1
+
+    def summary_ms(self) -> dict[str, float | int]:
+        n = min(self._n, self._buf.size)
+        if n == 0:
+            return {"n": 0}
+        vals = self._buf[:n].astype(np.float64) / 1e6
+        p50, p90, p99 = np.percentile(vals, [50, 90, 99])
+        return {
+            "n": n,
+            "p50_ms": round(p50, 3),
+            "p90_ms": round(p90, 3),
+            "p99_ms": round(p99, 3),
+            "max_ms": round(float(vals.max()), 3),
+        }
+
+
+def _rows(a: np.ndarray[Any, Any], decimals: int) -> list[Any]:
+    return np.round(a, decimals).tolist()  # type: ignore[no-any-return]
+
+
+@dataclass(eq=False)
+class LiveFrame:
+    """One fused frame as the live view sends it; `to_json` is built once per variant and cached."""
+
+    fused: FusedFrame
+    blobs: tuple[Blobs2D, ...]
+    local_tracks: tuple[LocalTracks, ...]
+    stats: dict[str, Any]
+    timestamps_ns: dict[str, int]
+    on_sent: Callable[[LiveFrame], None] | None = None
+    _json: dict[bool, str] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def frame_index(self) -> int:
+        return self.fused.frame_index
+
+    def markers(self) -> list[dict[str, Any]]:
+        """Acquired markers: id, label, p (mm), v (mm/s), class."""
+        f = self.fused
+        ok = np.flatnonzero(np.all(np.isfinite(f.p_mm), axis=1))
+        p = _rows(f.p_mm[ok], 2)
+        v = _rows(np.nan_to_num(f.v_mm_s[ok]), 1)
+        ids = f.ids[ok].tolist()
+        cls = f.marker_class[ok].tolist()
+        labels = f.labels
+        return [
+            {
+                "id": ids[j],
+                "label": labels[i] if i < len(labels) else str(ids[j]),
+                "p": p[j],
+                "v": v[j],
+                "class": cls[j],
+            }
+            for j, i in enumerate(ok.tolist())
+        ]
+
+    def to_json(self, include_blobs: bool = False) -> str:
+        with self._lock:
+            text = self._json.get(include_blobs)
+            if text is not None:
+                return text
+            first = not self._json
+            if first:
+                self.timestamps_ns["sent"] = time.monotonic_ns()
+            msg: dict[str, Any] = {
+                "frame": self.frame_index,
+                "markers": self.markers(),
+                "timestamps_ns": self.timestamps_ns,
+                "set": {k: self.stats[k] for k in ("cameras", "missing", "spread_ns", "complete")},
+            }
+            if include_blobs:
+                msg["blobs"] = [{"camera": b.camera_id, "xy_px": _rows(b.xy_px, 2)} for b in self.blobs]
+            text = json.dumps(msg, separators=(",", ":"))
+            self._json[include_blobs] = text
+        if first and self.on_sent is not None:
+            self.on_sent(self)
+        return text
+
+
+@dataclass
+class PipelineMetrics:
+    sets: int = 0
+    fused: int = 0
+    errors: int = 0
+    fps_hz: float = 0.0
+    last_error: str | None = None
+    last_frame: int = -1
+    heartbeat_ns: int = 0
+
+
+class Pipeline(threading.Thread):
+    """The fusion thread. Runs for the appliance's lifetime; idles (and keeps pinging) while capture is off."""
+
+    def __init__(
+        self,
+        assembler: FrameSetAssembler,
+        tracker: Fuser,
+        publish: Callable[[LiveFrame], None],
+        n_cameras: int,
+        detector: Callable[[int, Frame, int], Blobs2D] | None = None,
+    ) -> None:
+        super().__init__(name="fusion", daemon=True)
+        self.assembler = assembler
+        self.tracker = tracker
+        self._publish = publish
+        self._n_cameras = n_cameras
+        self._detector = detector
+        self.sink: Callable[[LiveFrame], None] | None = None
+        self.metrics = PipelineMetrics()
+        self.latest: LiveFrame | None = None
+        self.latency_fused = LatencyWindow()  # exposure → fused
+        self.latency_sent = LatencyWindow()  # exposure → first serialised for the live view
+        self._stop_event = threading.Event()
+        self._reset_event = threading.Event()
+        self._watchdog_s = sdnotify.watchdog_interval_s()
+        self._last_ping_ns = 0
+        self._fps_t0_ns = 0
+        self._fps_n0 = 0
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def reset(self) -> None:
+        """Forget tracks (capture restarted); done in the fusion thread before the next set."""
+        self._reset_event.set()
+
+    def run(self) -> None:
+        while not self._stop_event.is_set():
+            self._heartbeat()
+            fs = self.assembler.get(0.2)
+            if self._reset_event.is_set():
+                self._reset_event.clear()
+                self.tracker.reset()
+            if fs is None:
+                continue
+            try:
+                self._process(fs)
+            except Exception as err:  # a bad frame set must not stop the appliance; counted and shown
+                self.metrics.errors += 1
+                if self.metrics.last_error is None:
+                    log.exception("fusion failed on frame set %d", fs.index)
+                self.metrics.last_error = f"frame {fs.index}: {err}"
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic_ns()
+        self.metrics.heartbeat_ns = now
+        if self._watchdog_s is not None and now - self._last_ping_ns >= self._watchdog_s * 1e9:
+            sdnotify.notify("WATCHDOG=1")
+            self._last_ping_ns = now
+
+    def _blobs(self, fs: FrameSet) -> tuple[Blobs2D, ...]:
+        out = []
+        for i, cf in enumerate(fs.frames):
+            if cf is None:
+                continue  # the tracker treats a camera without blobs as seeing nothing
+            b = cf.blobs
+            if b is None:
+                assert self._detector is not None, "no detector configured for frames without blobs"
+                b = self._detector(i, cf.frame, fs.index)
+            elif b.frame_index != fs.index:
+                b = replace(b, frame_index=fs.index)
+            out.append(b)
+        return tuple(out)
+
+    def _process(self, fs: FrameSet) -> None:
+        self.metrics.sets += 1
+        blobs = self._blobs(fs)
+        t_detected = fs.t_detected_ns if self._detector is None else time.monotonic_ns()
+        fused = self.tracker.step(blobs, fs.index, fs.t_exposure_ns)
+        t_fused = time.monotonic_ns()
+        stamps = {
+            "exposure": fs.t_exposure_ns,
+            "grab": fs.t_grab_ns,
+            "detected": t_detected,
+            "fused": t_fused,
+        }
+        fused = replace(fused, timestamps_ns=stamps)
+        live = LiveFrame(
+            fused, blobs, tuple(self.tracker.last_local_tracks), fs.stats(), stamps, self._on_sent
+        )
+        self.latency_fused.add(t_fused - fs.t_exposure_ns)
+        self.latest = live
+        self._publish(live)
+        sink = self.sink
+        if sink is not None:
+            sink(live)
+        self._count(t_fused, fs.index)
+
+    def _on_sent(self, live: LiveFrame) -> None:
+        self.latency_sent.add(live.timestamps_ns["sent"] - live.timestamps_ns["exposure"])
+
+    def _count(self, now_ns: int, index: int) -> None:
+        m = self.metrics
+        m.fused += 1
+        m.last_frame = index
+        if now_ns - self._fps_t0_ns >= 500_000_000:
+            if self._fps_t0_ns:
+                m.fps_hz = (m.fused - self._fps_n0) * 1e9 / (now_ns - self._fps_t0_ns)
+            self._fps_t0_ns, self._fps_n0 = now_ns, m.fused
+
+    def idle(self) -> None:
+        """Capture stopped: the rate is 0 until frames flow again."""
+        self.metrics.fps_hz = 0.0
+        self._fps_t0_ns = 0

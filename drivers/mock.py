@@ -1,0 +1,527 @@
+"""The mock camera: a first-class camera backend that renders a scene through one camera of a rig.
+
+Responsible for: turning marker trajectories (`mvcap.world`) into 8-bit mono frames as an IR mocap camera would
+see them (each visible marker a bright blob of diameter f · d / depth placed to 1/16 px from pre-rendered
+sub-pixel stamps, a background level, sensor noise from a precomputed noise bank, optional stray reflections
+and dropped frames, brightness scaled by exposure and gain), the truth the frames were made from (pixel
+positions, ghosts), and, as `MockCamera`, the `drivers.base.CameraDevice` contract: driver sequence, trigger
+sequence and monotonic timestamps on one schedule shared by every mock camera of the same fps, paced in real
+time (live appliance) or unpaced (offline runs, tests). Same seed → byte-identical frames.
+
+NOT responsible for: which marker a camera can see (`mvcap.world.visibility` decides), detecting blobs
+(`mvcap.detection`), threads, queues or frame-set assembly (`appliance`), motion blur (markers are rendered
+as if the exposure were instantaneous; exposure only scales brightness).
+
+URLs: `mock://<preset>/<camera index or name>` (`mock://paper/0`, `mock://ring/c`) or
+`mock:///path/to/rig.json/<camera>`. Options are `MockCameraConfig` fields.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Literal
+from urllib.parse import urlsplit
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from drivers.base import CameraInfo
+from mvcap.errors import ConfigError, DeviceTimeoutError, DriverError, MvcapError
+from mvcap.geometry import Camera, Rig
+from mvcap.messages import Frame
+from mvcap.presets import PRESETS, make_preset
+from mvcap.rigfile import load_rig
+from mvcap.world import Scene, get_scene
+from mvcap.world.visibility import VisibilityConfig, visibility
+
+FloatArray = NDArray[np.float64]
+ImageU8 = NDArray[np.uint8]
+
+SUBPIXEL = 16  # stamps are pre-rendered on a 1/16 px grid
+PSF_SIGMA_PX = 0.6  # lens blur of the blob edge
+DIAMETER_STEP_PX = 0.25  # size buckets
+MIN_DIAMETER_PX, MAX_DIAMETER_PX = 1.0, 80.0
+REFERENCE_EXPOSURE_US = 1000.0  # `marker_peak` is the brightness at this exposure and 0 dB gain
+NOISE_BANK_SIZE = 8
+NOISE_PAD_PX = 32
+MAX_LAG_FRAMES = 4  # a real camera's buffer: a consumer further behind loses the oldest frames
+
+
+class MockCameraConfig(BaseModel):
+    """Options of a mock camera (the `options` dict of `open_camera("mock://...", options)`)."""
+
+    model_config = ConfigDict(extra="forbid", title="Mock camera", frozen=True)
+
+    kind: Literal["mock"] = Field("mock", title="Backend", description="Discriminator: this is the mock backend.")
+    scene: str = Field(
+        "walk",
+        title="Scene",
+        description="What the camera films: walk, paper, wand, lframe, c3d:PATH or trc:PATH.",
+        min_length=1,
+    )
+    fps: float = Field(240.0, title="Frame rate (Hz)", description="Frames per second of the shared schedule.", gt=0, le=2000)
+    seed: int = Field(0, title="Seed", description="Seed of noise, ghosts and drops: same seed, same frames.", ge=0, le=2**31 - 1)
+    realtime: bool = Field(True, title="Real-time pacing", description="Pace grab() to the schedule; false runs as fast as possible.")
+    start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
+    loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
+    noise_sigma: float = Field(2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40)
+    background: float = Field(12.0, title="Background (grey level)", description="Mean dark level of the image.", ge=0, le=200)
+    marker_peak: float = Field(
+        235.0, title="Marker brightness", description="Blob peak grey level at 1000 µs and 0 dB.", ge=1, le=255
+    )
+    exposure_us: float = Field(1000.0, title="Exposure (µs)", description="Exposure time; scales brightness.", gt=0, le=1e6)
+    gain_db: float = Field(0.0, title="Gain (dB)", description="Analog gain; scales brightness.", ge=-12, le=24)
+    ghosts_per_frame: float = Field(
+        0.0, title="Stray reflections", description="Mean number of ghost blobs per frame (Poisson).", ge=0, le=50
+    )
+    drop_prob: float = Field(0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1)
+
+
+# -- pixels --------------------------------------------------------------------------------------------------
+@lru_cache(maxsize=512)
+def _stamps(diameter_q: int, level: int) -> ImageU8:
+    """Blob stamps (SUB, SUB, S, S) uint8 of diameter `diameter_q` × step, for every 1/SUB px offset.
+
+    The profile is a disc blurred by the PSF (edge ½·erfc), integrated over each pixel by 4×4 supersampling.
+    Pixel (i, j) covers [j − ½, j + ½] × [i − ½, i + ½], the convention of `Camera.project`.
+    """
+    from scipy.special import erfc
+
+    radius = diameter_q * DIAMETER_STEP_PX / 2
+    half = math.ceil(radius + 3 * PSF_SIGMA_PX + 1)
+    grid = np.arange(-half, half + 1, dtype=np.float64)
+    sup = (np.arange(4) + 0.5) / 4 - 0.5
+    pts = (grid[:, None] + sup[None, :]).ravel()  # (S*4,)
+    offsets = (np.arange(SUBPIXEL) + 0.5) / SUBPIXEL - 0.5
+    size = grid.size
+    out = np.empty((SUBPIXEL, SUBPIXEL, size, size), dtype=np.uint8)
+    for iy, oy in enumerate(offsets):
+        dy2 = (pts - oy) ** 2
+        for ix, ox in enumerate(offsets):
+            rho = np.sqrt(dy2[:, None] + ((pts - ox) ** 2)[None, :])
+            val = 0.5 * erfc((rho - radius) / (math.sqrt(2) * PSF_SIGMA_PX))
+            pix = val.reshape(size, 4, size, 4).mean(axis=(1, 3))
+            out[iy, ix] = np.round(level * pix).astype(np.uint8)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _noise_bank(seed: int, height: int, width: int, sigma: float, background: float) -> tuple[ImageU8, ...]:
+    """Padded noise frames; a frame is a shifted window of one of them (fresh Gaussian noise costs 5 ms)."""
+    rng = np.random.default_rng([seed, 0x4E015E])
+    shape = (height + NOISE_PAD_PX, width + NOISE_PAD_PX)
+    bank = []
+    for _ in range(NOISE_BANK_SIZE):
+        frame = np.clip(np.rint(rng.normal(background, sigma, shape)), 0, 255).astype(np.uint8)
+        frame.setflags(write=False)
+        bank.append(frame)
+    return tuple(bank)
+
+
+def _mix(*values: int) -> int:
+    """splitmix64 of the values: a cheap deterministic hash for per-frame choices."""
+    h = 0x9E3779B97F4A7C15
+    for v in values:
+        h = (h ^ (v & 0xFFFFFFFFFFFFFFFF)) * 0xBF58476D1CE4E5B9 & 0xFFFFFFFFFFFFFFFF
+        h = (h ^ (h >> 27)) * 0x94D049BB133111EB & 0xFFFFFFFFFFFFFFFF
+        h ^= h >> 31
+    return h
+
+
+@dataclass(frozen=True)
+class Ghosts:
+    """Stray reflections of one frame: `xy_px` (G, 2), `diameter_px` (G,), `elongated` (G,) streaks.
+
+    Diameter 1 is a single-pixel sparkle (drawn into the nearest pixel); 3–6 px look like markers; 30 px is a
+    lamp or a shiny surface; streaks are ghosts smeared 5 diameters long.
+    """
+
+    xy_px: FloatArray
+    diameter_px: FloatArray
+    elongated: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _CameraTruth:
+    uv_px: FloatArray  # (F, M, 2) NaN = not visible
+    diameter_px: FloatArray  # (F, M)
+
+
+class MockRenderer:
+    """Renders frames of `scene` through the cameras of `rig`. Thread-safe for different cameras."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        scene: Scene,
+        seed: int = 0,
+        noise_sigma: float = 2.0,
+        ghosts_per_frame: float = 0.0,
+        drop_prob: float = 0.0,
+        exposure_us: float = REFERENCE_EXPOSURE_US,
+        background: float = 12.0,
+        marker_peak: float = 235.0,
+        gain_db: float = 0.0,
+        visibility_config: VisibilityConfig | None = None,
+    ) -> None:
+        self.rig = rig
+        self.scene = scene
+        self.seed = int(seed)
+        self.noise_sigma = float(noise_sigma)
+        self.ghosts_per_frame = float(ghosts_per_frame)
+        self.drop_prob = float(drop_prob)
+        self.background = float(background)
+        self.marker_peak = float(marker_peak)
+        self.exposure_us = float(exposure_us)
+        self.gain_db = float(gain_db)
+        self._vis_config = visibility_config
+        self._truth: dict[int, _CameraTruth] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def level(self) -> int:
+        """Blob peak grey level after exposure and gain (saturates at 255)."""
+        scale = self.exposure_us / REFERENCE_EXPOSURE_US * 10 ** (self.gain_db / 20)
+        return int(min(255, max(1, round(self.marker_peak * scale))))
+
+    def _camera_truth(self, camera_index: int) -> _CameraTruth:
+        truth = self._truth.get(camera_index)
+        if truth is None:
+            if not 0 <= camera_index < len(self.rig):
+                raise ConfigError(f"rig {self.rig.name} has no camera index {camera_index} (0..{len(self.rig) - 1})")
+            cam = self.rig.cameras[camera_index]
+            frames = np.arange(self.scene.n_frames)
+            _, uv = visibility(self.scene, self.rig, frames, [camera_index], self._vis_config)
+            pts = np.nan_to_num(self.scene.positions_mm.reshape(-1, 3))
+            depth = cam.depth_mm(pts).reshape(self.scene.n_frames, self.scene.n_markers)
+            focal = float(cam.K[0, 0] + cam.K[1, 1]) / 2
+            with np.errstate(divide="ignore", invalid="ignore"):
+                diameter = focal * self.scene.marker_diameter_mm / depth
+            truth = _CameraTruth(uv[:, 0], diameter)
+            with self._lock:
+                self._truth[camera_index] = truth
+        return truth
+
+    def prepare(self, camera_index: int) -> None:
+        """Compute this camera's truth for the whole scene and warm the stamps (slow once, then fast)."""
+        self._camera_truth(camera_index)
+        self.render(camera_index, 0)
+
+    def _frame_index(self, scene_frame: int) -> int:
+        if not 0 <= scene_frame < self.scene.n_frames:
+            raise ConfigError(f"scene {self.scene.name} has frames 0..{self.scene.n_frames - 1}, not {scene_frame}")
+        return scene_frame
+
+    def truth_px(self, camera_index: int, scene_frame: int) -> FloatArray:
+        """(M, 2) distorted pixel positions of the markers, NaN where this camera cannot see them."""
+        return self._camera_truth(camera_index).uv_px[self._frame_index(scene_frame)].copy()
+
+    def diameter_px(self, camera_index: int, scene_frame: int) -> FloatArray:
+        """(M,) apparent marker diameters, f · d / depth (NaN for missing markers)."""
+        return self._camera_truth(camera_index).diameter_px[self._frame_index(scene_frame)].copy()
+
+    def ghosts(self, camera_index: int, scene_frame: int) -> Ghosts:
+        """The stray reflections drawn into this frame: some marker-like, some tiny, large or streaks."""
+        if self.ghosts_per_frame <= 0:
+            return Ghosts(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=bool))
+        rng = np.random.default_rng([self.seed, 0x6405, camera_index, scene_frame])
+        n = int(rng.poisson(self.ghosts_per_frame))
+        w, h = self.rig.cameras[camera_index].image_size
+        xy = rng.uniform([12.0, 12.0], [w - 13.0, h - 13.0], size=(n, 2))
+        diameter = rng.choice([1.0, 3.0, 4.0, 5.0, 6.0, 30.0], size=n)
+        elongated = rng.random(n) < 0.25
+        return Ghosts(xy, diameter, elongated)
+
+    def dropped(self, camera_index: int, trigger_seq: int) -> bool:
+        """Whether this camera loses the frame of trigger `trigger_seq` (deterministic per seed)."""
+        if self.drop_prob <= 0:
+            return False
+        return _mix(self.seed, 0xD409, camera_index, trigger_seq) / 2**64 < self.drop_prob
+
+    def _noise(self, camera: Camera, camera_index: int, scene_frame: int) -> ImageU8:
+        w, h = camera.image_size
+        bank = _noise_bank(self.seed, h, w, self.noise_sigma, self.background)
+        r = _mix(self.seed, camera_index, scene_frame)
+        dy, dx = r % NOISE_PAD_PX, (r >> 8) % NOISE_PAD_PX
+        return bank[(r >> 16) % NOISE_BANK_SIZE][dy : dy + h, dx : dx + w].copy()
+
+    def render(self, camera_index: int, scene_frame: int) -> ImageU8:
+        """The (H, W) uint8 image camera `camera_index` takes of scene frame `scene_frame`."""
+        truth = self._camera_truth(camera_index)
+        k = self._frame_index(scene_frame)
+        cam = self.rig.cameras[camera_index]
+        img = self._noise(cam, camera_index, k)
+        uv = truth.uv_px[k]
+        seen = np.isfinite(uv[:, 0])
+        level = self.level
+        for (u, v), d in zip(uv[seen].tolist(), truth.diameter_px[k][seen].tolist(), strict=True):
+            _draw(img, u, v, d, level)
+        ghosts = self.ghosts(camera_index, k)
+        for (u, v), d, streak in zip(ghosts.xy_px.tolist(), ghosts.diameter_px.tolist(), ghosts.elongated.tolist(), strict=True):
+            if streak:
+                for s in np.linspace(-2.5, 2.5, 11) * d:
+                    _draw(img, u + s, v + 0.4 * s, d, level)
+            elif d <= MIN_DIAMETER_PX:
+                img[round(v), round(u)] = level
+            else:
+                _draw(img, u, v, d, level)
+        return img
+
+
+def _draw(img: ImageU8, u: float, v: float, diameter_px: float, level: int) -> None:
+    """Max-blend one blob stamp centred at (u, v) into `img`, clipped at the borders."""
+    q = round(min(max(diameter_px, MIN_DIAMETER_PX), MAX_DIAMETER_PX) / DIAMETER_STEP_PX)
+    stamps = _stamps(q, level)
+    xi, yi = math.floor(u + 0.5), math.floor(v + 0.5)
+    ix = min(int((u - xi + 0.5) * SUBPIXEL), SUBPIXEL - 1)
+    iy = min(int((v - yi + 0.5) * SUBPIXEL), SUBPIXEL - 1)
+    size = stamps.shape[-1]
+    half = size // 2
+    h, w = img.shape
+    x0, y0 = xi - half, yi - half
+    cx0, cy0 = max(x0, 0), max(y0, 0)
+    cx1, cy1 = min(x0 + size, w), min(y0 + size, h)
+    if cx0 >= cx1 or cy0 >= cy1:
+        return
+    roi = img[cy0:cy1, cx0:cx1]
+    np.maximum(roi, stamps[iy, ix, cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0], out=roi)
+
+
+# -- rig and scene from a URL ---------------------------------------------------------------------------------
+def rig_for_scene(rig_spec: str, scene: Scene) -> Rig:
+    """The rig a scene is filmed with: a preset name or a rig JSON path.
+
+    Presets are placed around the motion's bounding box for scenes from files (`c3d:`, `trc:`), whose
+    coordinates are the file's own; procedural scenes use the preset's default volume.
+    """
+    if rig_spec in PRESETS:
+        if scene.name.startswith(("c3d:", "trc:")):
+            up = scene.up_axis if scene.up_axis in ("x", "y", "z") else "z"
+            return make_preset(rig_spec, *scene.bbox_mm(), up_axis=up)  # type: ignore[arg-type]
+        return make_preset(rig_spec)
+    if not rig_spec.endswith(".json") and not Path(rig_spec).exists():
+        raise ConfigError(f"rig {rig_spec!r}: not a preset ({', '.join(PRESETS)}) nor a rig JSON file")
+    return load_rig(rig_spec)
+
+
+def _split_url(url: str) -> tuple[str, str]:
+    """`mock://paper/0` → ("paper", "0"); `mock:///x/rig.json/2` → ("/x/rig.json", "2")."""
+    parts = urlsplit(url)
+    if parts.scheme != "mock":
+        raise ConfigError(f"camera URL {url!r} is not a mock:// URL")
+    full = parts.netloc + parts.path
+    rig_spec, sep, camera = full.rpartition("/")
+    if not sep or not rig_spec or not camera:
+        raise ConfigError(
+            f"camera URL {url!r}: expected mock://<paper|ring>/<camera> or mock:///path/rig.json/<camera>"
+        )
+    return rig_spec, camera
+
+
+def _camera_index(url: str, rig: Rig, camera: str) -> int:
+    if camera.isdigit():
+        index = int(camera)
+        if index < len(rig):
+            return index
+    else:
+        for i, cam in enumerate(rig.cameras):
+            if cam.name == camera:
+                return i
+    names = ", ".join(c.name for c in rig.cameras)
+    raise ConfigError(f"camera URL {url!r}: rig {rig.name} has no camera {camera!r} (0..{len(rig) - 1} or {names})")
+
+
+@lru_cache(maxsize=8)
+def _shared_scene(spec: str, seed: int) -> Scene:
+    return get_scene(spec, seed)
+
+
+# -- the device -----------------------------------------------------------------------------------------------
+class _Schedule:
+    """One trigger schedule per frame rate: frame k is exposed at t0 + k · period (monotonic ns)."""
+
+    _lock = threading.Lock()
+    _by_period: dict[int, _Schedule] = {}
+
+    def __init__(self, period_ns: int) -> None:
+        self.period_ns = period_ns
+        self.t0_ns = time.monotonic_ns()
+
+    @classmethod
+    def for_fps(cls, fps: float) -> _Schedule:
+        period = round(1e9 / fps)
+        with cls._lock:
+            sched = cls._by_period.get(period)
+            if sched is None:
+                sched = cls._by_period[period] = cls(period)
+            return sched
+
+    def t_ns(self, k: int) -> int:
+        return self.t0_ns + k * self.period_ns
+
+    def next_index(self, now_ns: int) -> int:
+        return max(0, -(-(now_ns - self.t0_ns) // self.period_ns))
+
+
+class MockCamera:
+    """A `CameraDevice` that renders its frames. `open_camera(url, options)` builds one from a URL."""
+
+    def __init__(self, url: str, renderer: MockRenderer, camera_index: int, config: MockCameraConfig) -> None:
+        self._url = url
+        self._renderer = renderer
+        self._index = camera_index
+        self._camera = renderer.rig.cameras[camera_index]
+        self._config = config
+        self._schedule = _Schedule.for_fps(config.fps)
+        self._next_k: int | None = None
+        self._driver_seq = 0
+        self._free_run = False
+        self._closed = False
+        self.frames_delivered = 0
+        self.frames_dropped = 0
+
+    @property
+    def info(self) -> CameraInfo:
+        return CameraInfo(
+            url=self._url,
+            model="mvcap mock camera",
+            serial=f"mock-{self._renderer.rig.name}-{self._camera.name}",
+            image_size=self._camera.image_size,
+            hardware_trigger=True,
+            hardware_timestamps=True,
+            settings=self._settings(),
+        )
+
+    def _settings(self) -> dict[str, Any]:
+        r = self._renderer
+        return {
+            "exposure_us": r.exposure_us,
+            "gain_db": r.gain_db,
+            "fps": self._config.fps,
+            "trigger_mode": "free_run" if self._free_run else "hardware",
+            "scene": r.scene.name,
+        }
+
+    def _scene_frame(self, k: int) -> int:
+        scene = self._renderer.scene
+        sf = self._config.start_frame + round(k * scene.rate_hz / self._config.fps)
+        return sf % scene.n_frames if self._config.loop else min(sf, scene.n_frames - 1)
+
+    def _first_index(self) -> int:
+        return self._schedule.next_index(time.monotonic_ns()) if self._config.realtime else 0
+
+    def _wait_for(self, k: int, timeout_s: float) -> int:
+        """Block until frame k has been read out; return k or, if the consumer fell behind, a newer frame."""
+        exposure_ns = round(self._renderer.exposure_us * 1e3)
+        now = time.monotonic_ns()
+        newest = self._schedule.next_index(now - exposure_ns) - 1
+        if newest - k >= MAX_LAG_FRAMES:
+            self.frames_dropped += newest - k
+            return newest
+        ready = self._schedule.t_ns(k) + exposure_ns
+        wait_s = (ready - now) / 1e9
+        if wait_s > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            raise DeviceTimeoutError(self._url, f"no frame within {timeout_s:.3f} s (fps {self._config.fps})")
+        if wait_s > 0:
+            time.sleep(wait_s)
+        return k
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        if self._closed:
+            raise DriverError(self._url, "camera is closed; open it again")
+        k = self._first_index() if self._next_k is None else self._next_k
+        while self._renderer.dropped(self._index, k):
+            self.frames_dropped += 1
+            k += 1
+        if self._config.realtime:
+            k = self._wait_for(k, timeout_s)
+        self._next_k = k + 1
+        image = self._renderer.render(self._index, self._scene_frame(k))
+        image.setflags(write=False)
+        t_host = time.monotonic_ns()
+        frame = Frame(
+            camera_id=self._camera.id,
+            driver_seq=self._driver_seq,
+            trigger_seq=-1 if self._free_run else k,
+            t_sensor_ns=self._schedule.t_ns(k),
+            t_host_ns=t_host,
+            image=image,
+            exposure_us=self._renderer.exposure_us,
+        )
+        self._driver_seq += 1
+        self.frames_delivered += 1
+        return frame
+
+    def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
+        """Apply exposure_us, gain_db, fps, trigger_mode ("hardware" | "free_run"); return the settings now."""
+        known = {"exposure_us", "gain_db", "fps", "trigger_mode"}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise ConfigError(f"{self._url}: unknown camera setting(s) {unknown}; known: {sorted(known)}")
+        update = {k: v for k, v in settings.items() if k in ("exposure_us", "gain_db", "fps")}
+        try:
+            self._config = self._config.model_copy(update=update)
+            MockCameraConfig.model_validate(self._config.model_dump())
+        except ValidationError as err:
+            raise ConfigError(f"{self._url}: bad setting: {_first_error(err)}") from err
+        mode = settings.get("trigger_mode")
+        if mode is not None:
+            if mode not in ("hardware", "free_run"):
+                raise ConfigError(f"{self._url}: trigger_mode must be 'hardware' or 'free_run', not {mode!r}")
+            self._free_run = mode == "free_run"
+        self._renderer.exposure_us = self._config.exposure_us
+        self._renderer.gain_db = self._config.gain_db
+        if "fps" in update:
+            self._schedule = _Schedule.for_fps(self._config.fps)
+            self._next_k = None
+        return self._settings()
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def _first_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "options"
+    return f"{where}: {first['msg']}"
+
+
+def parse_config(url: str, options: dict[str, Any]) -> MockCameraConfig:
+    try:
+        return MockCameraConfig.model_validate(options)
+    except ValidationError as err:
+        raise ConfigError(f"camera {url!r}: bad mock option {_first_error(err)}") from err
+
+
+def open_camera(url: str, options: dict[str, Any] | None = None) -> MockCamera:
+    """Open `mock://<preset or rig.json>/<camera>` with `MockCameraConfig` options."""
+    config = parse_config(url, dict(options or {}))
+    rig_spec, camera = _split_url(url)
+    try:
+        scene = _shared_scene(config.scene, config.seed)
+        rig = rig_for_scene(rig_spec, scene)
+    except MvcapError as err:
+        raise ConfigError(f"camera URL {url!r}: {err}") from err
+    index = _camera_index(url, rig, camera)
+    renderer = MockRenderer(
+        rig,
+        scene,
+        seed=config.seed,
+        noise_sigma=config.noise_sigma,
+        ghosts_per_frame=config.ghosts_per_frame,
+        drop_prob=config.drop_prob,
+        exposure_us=config.exposure_us,
+        background=config.background,
+        marker_peak=config.marker_peak,
+        gain_db=config.gain_db,
+    )
+    renderer.prepare(index)
+    return MockCamera(url, renderer, index, config)

@@ -1,0 +1,123 @@
+"""The paper's "extended 3D Kalman filter": an α-β tracker over n markers at once (paper §III.A, Eqs. 1–7).
+
+Owns `AlphaBetaFilter`, the per-marker motion state of Eq. (1), held as (n, 3) arrays so that one call updates
+every marker. Not here: deciding which measurement belongs to which marker (`fusion.paper`), triangulation
+(`fusion.subsystem`).
+
+Reading of the paper's equations (they leave two points open; the choices are stated here and in docs/fusion.md):
+- the "calculated" velocity and acceleration are finite differences of the fused positions,
+  v_{k+1} = (p_{k+1} − p_last) / (frames since the last measurement · Δt), a_{k+1} = (v̂_{k+1} − v̂_k) / Δt;
+- Eq. (2) predicts with the filtered v̂ and â (with α = β = 1 this is exactly the raw v and a);
+- Δp is measured as |p − p̂| whenever the marker is measured (the paper's Table II "Error"), and propagated by
+  Eq. (3) while the marker is only predicted, so the adaptive gate ε2 widens during an occlusion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """α weighs the newest velocity (Eqs. 4–5), β the newest acceleration (Eqs. 6–7); 0 ≤ α, β ≤ 1."""
+
+    alpha: float = 0.6
+    beta: float = 0.3
+    rate_hz: float = 240.0
+    predict_acceleration: bool = True  # use â in Eq. (2); off = constant-velocity prediction
+
+
+class AlphaBetaFilter:
+    """The ten parameters of Eq. (1) for n markers: p, p̂, Δp, v, v̂, Δv, a, â, Δa (each (n, 3), mm and s).
+
+    `p` is NaN for a marker that has never been measured. `acquired` (n,) says which markers have a state.
+    """
+
+    def __init__(self, n_markers: int, config: FilterConfig | None = None) -> None:
+        self.config = config or FilterConfig()
+        if not (0.0 <= self.config.alpha <= 1.0 and 0.0 <= self.config.beta <= 1.0):
+            raise ValueError(f"alpha and beta must be in [0, 1], got {self.config.alpha}, {self.config.beta}")
+        self.n = n_markers
+        self.dt_s = 1.0 / self.config.rate_hz
+        self.reset()
+
+    def reset(self) -> None:
+        n = self.n
+        nan = np.full((n, 3), np.nan)
+        self.p, self.p_hat = nan.copy(), nan.copy()
+        self.v, self.v_hat, self.a, self.a_hat = (np.zeros((n, 3)) for _ in range(4))
+        self.dp, self.dv, self.da = (np.zeros((n, 3)) for _ in range(3))
+        self.dp_hat = np.zeros((n, 3))  # Eq. (3) predicted error for the next frame
+        self.p_last = nan.copy()  # last measured position
+        self.frames_since = np.zeros(n, dtype=np.int64)  # frames since the last measurement
+        self.n_measured = np.zeros(n, dtype=np.int64)
+
+    @property
+    def acquired(self) -> BoolArray:
+        return np.asarray(np.isfinite(self.p[:, 0]), dtype=np.bool_)
+
+    def predict(self) -> FloatArray:
+        """Step 1, Eqs. (2) and (3): p̂_{k+1} = p_k + v̂_k Δt + ½ â_k Δt², Δp̂_{k+1} = Δp_k + Δv_k Δt + ½ Δa_k Δt².
+
+        Returns p̂ (n, 3); NaN for markers never measured.
+        """
+        dt = self.dt_s
+        acc = self.a_hat if self.config.predict_acceleration else np.zeros_like(self.a_hat)
+        dacc = self.da if self.config.predict_acceleration else np.zeros_like(self.da)
+        self.p_hat = self.p + self.v_hat * dt + 0.5 * acc * dt * dt
+        self.dp_hat = self.dp + self.dv * dt + 0.5 * dacc * dt * dt
+        return self.p_hat
+
+    def update(self, measured_mm: FloatArray, is_measured: BoolArray) -> FloatArray:
+        """Step 8, Eqs. (3)–(7): take the fused positions (n, 3) of the markers with `is_measured` (n,).
+
+        Measured markers: p = measurement, Δp = |p − p̂| (Table II), new v, a and their errors by Eqs. (4)–(7).
+        First measurement: p = measurement, v = a = 0. Others keep v̂, â; p = p̂ and Δp = Δp̂ (Eq. 3).
+        Returns Δp (n, 3).
+        """
+        cfg, dt = self.config, self.dt_s
+        m = np.asarray(is_measured, dtype=bool) & np.all(np.isfinite(measured_mm), axis=1)
+        first = m & (self.n_measured == 0)
+        cont = m & ~first
+        pred_only = ~m & self.acquired
+
+        # Continuing markers: finite-difference velocity over the frames since the last measurement.
+        steps = (self.frames_since[cont] + 1).astype(np.float64)[:, None]
+        v_new = (measured_mm[cont] - self.p_last[cont]) / (steps * dt)
+        v_hat_new = cfg.alpha * v_new + (1 - cfg.alpha) * self.v_hat[cont]  # Eq. (4)
+        dv_new = cfg.alpha * np.abs(v_hat_new - v_new) + (1 - cfg.alpha) * self.dv[cont]  # Eq. (5)
+        a_new = np.where(self.n_measured[cont, None] >= 2, (v_hat_new - self.v_hat[cont]) / (steps * dt), 0.0)
+        a_hat_new = cfg.beta * a_new + (1 - cfg.beta) * self.a_hat[cont]  # Eq. (6)
+        da_new = cfg.beta * np.abs(a_hat_new - a_new) + (1 - cfg.beta) * self.da[cont]  # Eq. (7)
+        has_pred = np.isfinite(self.p_hat[cont, 0])[:, None]
+        self.dp[cont] = np.where(has_pred, np.abs(measured_mm[cont] - self.p_hat[cont]), self.dp[cont])
+        self.v[cont], self.v_hat[cont], self.dv[cont] = v_new, v_hat_new, dv_new
+        self.a[cont], self.a_hat[cont], self.da[cont] = a_new, a_hat_new, da_new
+
+        for arr in (self.v, self.v_hat, self.a, self.a_hat, self.dp, self.dv, self.da):
+            arr[first] = 0.0
+        self.p[m] = measured_mm[m]
+        self.p_last[m] = measured_mm[m]
+        self.frames_since[m] = 0
+        self.n_measured[m] += 1
+
+        # Predicted only (class 3): the prediction stands in for the track; the error grows by Eq. (3).
+        self.p[pred_only] = self.p_hat[pred_only]
+        self.dp[pred_only] = self.dp_hat[pred_only]
+        self.frames_since[pred_only] += 1
+        return self.dp
+
+    def drop(self, lost: BoolArray) -> None:
+        """Forget the state of markers (n,) bool, e.g. after a prediction ran too long to be trusted."""
+        for arr in (self.p, self.p_hat, self.p_last):
+            arr[lost] = np.nan
+        for arr in (self.v, self.v_hat, self.a, self.a_hat, self.dp, self.dv, self.da, self.dp_hat):
+            arr[lost] = 0.0
+        self.frames_since[lost] = 0
+        self.n_measured[lost] = 0

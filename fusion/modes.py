@@ -1,0 +1,75 @@
+"""Fusion modes: the pluggable strategy of the fusion centre, and their registry.
+
+A mode turns the local tracks of every binocular subsystem (one `LocalTracks` message each) into one
+`FusedFrame` of the n known markers, plus one `Feedback` per subsystem (paper Step 9). The interface is the
+plain serialisable messages, so a mode can run apart from the subsystems. Modes register a factory by name;
+`paper` (faithful to Zheng et al., `fusion.paper`) is built in. Later modes (N-view triangulation, outlier
+rejection, covariance Kalman filter, global assignment) register the same way and reuse `fusion.subsystem`.
+
+Not here: 2D tracking and stereo matching (`fusion.subsystem`), running a frame end to end (`fusion.tracker`).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+from mvcap.errors import ConfigError
+from mvcap.geometry import Rig
+from mvcap.messages import Feedback, FusedFrame, LocalTracks
+
+
+class FusionMode(Protocol):
+    """One fusion strategy. `fuse` is called once per frame set, in frame order."""
+
+    name: str
+
+    def fuse(
+        self, local: Sequence[LocalTracks], frame_index: int, t_ns: int
+    ) -> tuple[FusedFrame, list[Feedback]]:
+        """Fuse one frame set's local tracks into the n global markers; return the frame and the feedback."""
+        ...
+
+    def reset(self) -> None:
+        """Forget every marker (a new take)."""
+        ...
+
+    def stats(self) -> dict[str, Any]:
+        """Counters of the last frame (JSON-safe), for the timing/diagnostics channel."""
+        ...
+
+
+ModeFactory = Callable[..., FusionMode]
+"""factory(rig=Rig, labels=Sequence[str], rate_hz=float, marker_diameter_mm=float, **config) -> FusionMode."""
+
+_REGISTRY: dict[str, ModeFactory] = {}
+_BUILTIN = {"paper": "fusion.paper"}
+
+
+def register_mode(name: str, factory: ModeFactory) -> None:
+    _REGISTRY[name] = factory
+
+
+def mode_names() -> list[str]:
+    for module in _BUILTIN.values():
+        importlib.import_module(module)
+    return sorted(_REGISTRY)
+
+
+def get_mode(
+    name: str,
+    *,
+    rig: Rig,
+    labels: Sequence[str],
+    rate_hz: float,
+    marker_diameter_mm: float = 25.0,
+    **config: Any,
+) -> FusionMode:
+    """Build fusion mode `name` for the rig and the n = len(labels) markers known in advance."""
+    if name in _BUILTIN:
+        importlib.import_module(_BUILTIN[name])
+    factory = _REGISTRY.get(name)
+    if factory is None:
+        raise ConfigError(f"unknown fusion mode {name!r}; choose one of {', '.join(mode_names())}")
+    return factory(rig=rig, labels=labels, rate_hz=rate_hz, marker_diameter_mm=marker_diameter_mm, **config)

@@ -1,0 +1,430 @@
+"""The `paper` fusion mode: Zheng et al.'s fusion centre, Steps 1–9 of §III.C, faithful to the paper.
+
+Owns `PaperFusion` and `PaperConfig`. Per frame set it predicts every marker (Step 1, Eq. 2), classifies the n
+known markers into the paper's five classes, fuses subsystem tracks (class 1), builds temporary pairs from any two
+cameras in the right state (class 2, cross line), stands in the prediction (class 3), associates new local tracks
+by nearest neighbour with the gates ε1 (to fused markers, Eq. 9) and ε2 (to unresolved ones, Eq. 10), averages
+with uniform weights (Eq. 11), updates the α-β filter (Eqs. 3–7) and feeds the global IDs and fused positions
+back to the subsystems (Step 9; class 5 markers are the occluded local tracks carried by that feedback).
+
+The paper leaves three things open; the choices (also in docs/fusion.md):
+- ε2 = r_marker + k·|Δp̂| (Δp̂ the Eq. 3 predictive error, k = `eps2_k`), capped at `eps2_max_mm`;
+- acquisition: n is known in advance; a new track that no marker claims takes a free ID only when
+  `min_support` subsystems agree on it within ε1, or when it has been a new track for `confirm_frames` frames.
+  Otherwise it is "an invalid marker" (ghost) and, once all n IDs are held, it is fed back as `GHOST_ID`;
+- the space-time constraint (§III.B.1): a subsystem track whose position leaves the gate max(ε1, ε2) around the
+  marker's prediction loses its global ID and is treated as new (this corrects a subsystem's ID swap).
+
+Not here: 2D tracking and triangulation in the subsystems (`fusion.subsystem`), the filter (`fusion.filter`).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.filter import AlphaBetaFilter, FilterConfig
+from fusion.modes import register_mode
+from fusion.subsystem import GHOST_ID, gated_assignment
+from mvcap.errors import ConfigError
+from mvcap.geometry import Rig, midpoint_two_rays
+from mvcap.messages import Feedback, FusedFrame, LocalTracks, MarkerClass, TrackState
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+RIGHT, NEW = int(TrackState.RIGHT), int(TrackState.NEW)
+
+
+@dataclass(frozen=True)
+class PaperConfig:
+    """Gates and filter constants of the paper mode (mm, frames)."""
+
+    eps1_mm: float = 30.0  # Step 5 gate to fused markers (the paper: 30 mm)
+    eps2_k: float = 3.0  # Step 6: ε2 = r_marker + k·|Δp̂|
+    eps2_max_mm: float = 150.0
+    alpha: float = 0.6
+    beta: float = 0.3
+    predict_acceleration: bool = True
+    max_predict_s: float = 0.1  # a marker predicted longer than this is lost (output gap, ID free again)
+    min_support: int = 2
+    confirm_frames: int = 5
+    max_pair_gap_mm: float = 12.0  # class 2: largest ray gap of a temporary pair
+    min_pair_angle_deg: float = 5.0
+
+
+@dataclass
+class _Rows:
+    """All local-track rows of one frame set, concatenated over subsystems. R rows."""
+
+    sub: IntArray  # (R,) subsystem id
+    local_id: IntArray  # (R,)
+    gid: IntArray  # (R,) global id after this frame's decisions (-1 = none, GHOST_ID = invalid)
+    state: NDArray[np.int8]  # (R, 2)
+    cams: IntArray  # (R, 2) rig camera indices
+    uv: FloatArray  # (R, 2, 2)
+    p: FloatArray  # (R, 3)
+    used: BoolArray  # (R,) fused into its marker this frame
+
+    @classmethod
+    def build(cls, local: Sequence[LocalTracks]) -> _Rows:
+        def cat(arrays: list[Any], tail: tuple[int, ...], dtype: Any) -> Any:
+            return np.concatenate(arrays) if arrays else np.zeros((0, *tail), dtype=dtype)
+
+        return cls(
+            sub=cat([np.full(len(t), t.subsystem_id, dtype=np.int64) for t in local], (), np.int64),
+            local_id=cat([t.local_id for t in local], (), np.int64),
+            gid=cat([t.global_id.copy() for t in local], (), np.int64),
+            state=cat([t.state for t in local], (2,), np.int8),
+            cams=cat([np.tile(np.asarray(t.cameras), (len(t), 1)) for t in local], (2,), np.int64),
+            uv=cat([t.uv_px for t in local], (2, 2), np.float64),
+            p=cat([t.p_mm for t in local], (3,), np.float64),
+            used=np.zeros(sum(len(t) for t in local), dtype=bool),
+        )
+
+
+class PaperFusion:
+    """The paper's fusion centre for n = len(labels) markers."""
+
+    name = "paper"
+
+    def __init__(
+        self,
+        rig: Rig,
+        labels: Sequence[str],
+        rate_hz: float,
+        marker_diameter_mm: float = 25.0,
+        config: PaperConfig | None = None,
+    ) -> None:
+        if not labels:
+            raise ConfigError("paper fusion needs the marker set: at least one label (n known in advance)")
+        self.rig = rig
+        self.labels = tuple(labels)
+        self.n = len(self.labels)
+        self.rate_hz = float(rate_hz)
+        self.radius_mm = marker_diameter_mm / 2
+        self.config = config or PaperConfig()
+        c = self.config
+        self.filter = AlphaBetaFilter(
+            self.n, FilterConfig(c.alpha, c.beta, self.rate_hz, c.predict_acceleration)
+        )
+        self._max_predict = max(1, round(c.max_predict_s * self.rate_hz))
+        self._centers = np.stack([cam.center_mm for cam in rig.cameras])
+        self.reset()
+
+    def reset(self) -> None:
+        self.filter.reset()
+        self._ever = np.zeros(self.n, dtype=bool)  # ID ever held
+        self._last_p = np.full((self.n, 3), np.nan)  # last position of lost markers
+        self._last_v = np.zeros((self.n, 3))  # and their velocity, mm/s
+        self._lost_frame = np.zeros(self.n, dtype=np.int64)
+        self._frame_index = 0
+        self._cleared = np.zeros(0, dtype=np.int64)
+        self._new_age: dict[tuple[int, int], int] = {}
+        self._stats: dict[str, Any] = {}
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self._stats)
+
+    # -- gates ------------------------------------------------------------------------------------------
+    def eps2_mm(self) -> FloatArray:
+        """Step 6's adaptive gate (n,): ε2 = r_marker + k·|Δp̂|, capped at `eps2_max_mm`."""
+        err = np.linalg.norm(self.filter.dp_hat, axis=1)
+        eps2 = np.minimum(self.radius_mm + self.config.eps2_k * err, self.config.eps2_max_mm)
+        # Until three measurements give a velocity and an error, the prediction is only a position.
+        return np.asarray(np.where(self.filter.n_measured < 3, self.config.eps2_max_mm, eps2))
+
+    # -- the procedure ----------------------------------------------------------------------------------
+    def fuse(
+        self, local: Sequence[LocalTracks], frame_index: int, t_ns: int
+    ) -> tuple[FusedFrame, list[Feedback]]:
+        """Steps 1–9 for one frame set."""
+        rows = _Rows.build(local)
+        self._frame_index = frame_index
+        p_hat = self.filter.predict()  # Step 1
+        eps2 = self.eps2_mm()
+        acquired = self.filter.acquired
+        cls = np.zeros(self.n, dtype=np.int8)
+        self._space_time_constraint(rows, p_hat, eps2, acquired)
+        total, count = self._step2_subsystem_tracks(rows, cls)
+        cross = self._step3_temporary_pairs(rows, cls, acquired, p_hat, eps2)
+        cls[acquired & (cls == 0)] = MarkerClass.PREDICTED  # Step 4 (may still be claimed in Step 6)
+        um = self._new_rows(rows)
+        self._step5_associate_fused(rows, um, total, count)
+        self._step6_associate_unresolved(rows, um, cls, cross, p_hat, eps2, total, count)
+        self._acquire_free(rows, um, cls, total, count, frame_index)
+        fused, measured = self._step7_mean(cls, total, count, cross)
+        self.filter.update(fused, measured)  # Step 8
+        self._lose_stale(cls)
+        frame = self._frame(frame_index, cls, count, t_ns)
+        feedback = self._step9_feedback(rows, local, frame_index)
+        return frame, feedback
+
+    def _space_time_constraint(self, rows: _Rows, p_hat: FloatArray, eps2: FloatArray, acquired: BoolArray) -> None:
+        """§III.B.1: a subsystem track far from its marker's prediction loses the ID (it becomes new)."""
+        has = (rows.gid >= 0) & (rows.gid < self.n)
+        rows.gid[(rows.gid >= self.n) | (rows.gid == GHOST_ID)] = -1
+        idx = np.flatnonzero(has & np.isfinite(rows.p[:, 0]))
+        g = rows.gid[idx]
+        ok_pred = acquired[g] & np.isfinite(p_hat[g, 0])
+        d = np.linalg.norm(rows.p[idx] - np.where(ok_pred[:, None], p_hat[g], rows.p[idx]), axis=1)
+        gate = np.maximum(eps2[g], self.config.eps1_mm)
+        rows.gid[idx[d > gate]] = -1
+        self._cleared = idx[d > gate]  # may join a marker in Steps 5–6 but not take a free ID
+        # An ID held for a marker that is not acquired any more is stale.
+        stale = has & (rows.gid >= 0)
+        stale_idx = np.flatnonzero(stale)
+        rows.gid[stale_idx[~acquired[rows.gid[stale_idx]] & self._ever[rows.gid[stale_idx]]]] = -1
+
+    def _step2_subsystem_tracks(self, rows: _Rows, cls: NDArray[np.int8]) -> tuple[FloatArray, IntArray]:
+        """Step 2 (class 1): markers with a subsystem track in the right state in both cameras."""
+        good = (rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
+        total = np.zeros((self.n, 3))
+        count = np.zeros(self.n, dtype=np.int64)
+        np.add.at(total, rows.gid[good], rows.p[good])
+        np.add.at(count, rows.gid[good], 1)
+        rows.used |= good
+        cls[count > 0] = MarkerClass.SUBSYSTEM
+        return total, count
+
+    def _step3_temporary_pairs(
+        self, rows: _Rows, cls: NDArray[np.int8], acquired: BoolArray, p_hat: FloatArray, eps2: FloatArray
+    ) -> FloatArray:
+        """Step 3 (class 2): two cameras in the right state, in no common subsystem, joined by the cross line."""
+        cross = np.full((self.n, 3), np.nan)
+        todo = np.flatnonzero(acquired & (cls == 0))
+        if todo.size == 0:
+            return cross
+        ids = rows.gid
+        for j in todo:
+            sel = np.flatnonzero(ids == j)
+            obs = [(int(rows.cams[r, s]), rows.uv[r, s]) for r in sel for s in (0, 1) if rows.state[r, s] == RIGHT]
+            by_cam = dict(obs)
+            if len(by_cam) < 2:
+                continue
+            point = self._best_cross_line(by_cam, p_hat[j])
+            if point is not None and np.linalg.norm(point - p_hat[j]) <= max(eps2[j], self.config.eps1_mm):
+                cross[j] = point
+                cls[j] = MarkerClass.TEMPORARY_PAIR
+        return cross
+
+    def _best_cross_line(self, by_cam: dict[int, FloatArray], p_hat: FloatArray) -> FloatArray | None:
+        """The cross line of the camera pair with the smallest ray gap (wide enough angle). None if none fits."""
+        cams = self.rig.cameras
+        rays = {c: cams[c].rays(uv.reshape(1, 2))[1][0] for c, uv in by_cam.items()}
+        best, best_gap = None, self.config.max_pair_gap_mm
+        min_cos = np.cos(np.radians(self.config.min_pair_angle_deg))
+        for a, b in itertools.combinations(sorted(by_cam), 2):
+            if abs(float(rays[a] @ rays[b])) > min_cos:
+                continue
+            pt, gap = midpoint_two_rays(
+                self._centers[a], rays[a][None], self._centers[b], rays[b][None]
+            )
+            if np.isfinite(gap[0]) and gap[0] <= best_gap:
+                best, best_gap = pt[0], float(gap[0])
+        return best
+
+    def _new_rows(self, rows: _Rows) -> IntArray:
+        """The new local tracks UM_i: no global ID, a 3D position, both cameras right or new."""
+        ok = np.isin(rows.state, (RIGHT, NEW)).all(axis=1)
+        return np.flatnonzero((rows.gid < 0) & ok & np.isfinite(rows.p[:, 0]))
+
+    def _associate(
+        self, rows: _Rows, um: IntArray, targets: IntArray, ref: FloatArray, gate: FloatArray
+    ) -> tuple[IntArray, IntArray]:
+        """Nearest neighbour within `gate` (per target), one-to-one inside each subsystem (a subsystem cannot
+        see one marker twice) and never onto a marker the subsystem already holds. → (row, marker) pairs."""
+        free = um[rows.gid[um] < 0]
+        out_r: list[IntArray] = []
+        out_t: list[IntArray] = []
+        if free.size == 0 or targets.size == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        for sub in np.unique(rows.sub[free]):
+            r_idx = free[rows.sub[free] == sub]
+            held = rows.gid[(rows.sub == sub) & (rows.gid >= 0)]
+            d = np.linalg.norm(rows.p[r_idx][:, None, :] - ref[targets][None, :, :], axis=2)
+            d = np.where(np.isin(targets, held)[None, :] | (d > gate[targets][None, :]), np.inf, d)
+            r, c = gated_assignment(d, float(np.max(gate[targets])))
+            out_r.append(r_idx[r])
+            out_t.append(targets[c])
+        return np.concatenate(out_r), np.concatenate(out_t)
+
+    def _step5_associate_fused(self, rows: _Rows, um: IntArray, total: FloatArray, count: IntArray) -> None:
+        """Step 5, Eq. (9): a new track joins a fused marker when within ε1 of the mean of its local tracks."""
+        targets = np.flatnonzero(count > 0)
+        mean = np.divide(total, np.maximum(count, 1)[:, None])
+        gate = np.full(self.n, self.config.eps1_mm)
+        r, t = self._associate(rows, um, targets, mean, gate)
+        rows.gid[r] = t
+        rows.used[r] = True
+        np.add.at(total, t, rows.p[r])
+        np.add.at(count, t, 1)
+
+    def _step6_associate_unresolved(
+        self,
+        rows: _Rows,
+        um: IntArray,
+        cls: NDArray[np.int8],
+        cross: FloatArray,
+        p_hat: FloatArray,
+        eps2: FloatArray,
+        total: FloatArray,
+        count: IntArray,
+    ) -> None:
+        """Step 6, Eq. (10): a new track claims an unresolved marker (class 2 or 3) within ε2 of its prediction."""
+        targets = np.flatnonzero(np.isin(cls, (MarkerClass.TEMPORARY_PAIR, MarkerClass.PREDICTED)))
+        ref = np.where(np.isfinite(cross), cross, p_hat)
+        r, t = self._associate(rows, um, targets, ref, eps2)
+        if r.size == 0:
+            return
+        rows.gid[r] = t
+        rows.used[r] = True
+        np.add.at(total, t, rows.p[r])
+        np.add.at(count, t, 1)
+        cls[t] = MarkerClass.NEW
+        cross[t] = np.nan
+
+    def _acquire_free(
+        self, rows: _Rows, um: IntArray, cls: NDArray[np.int8], total: FloatArray, count: IntArray, frame: int
+    ) -> None:
+        """New tracks nobody claimed: confirmed ones take a free ID; the rest are invalid markers (ghosts)."""
+        left = um[rows.gid[um] < 0]
+        keys = [(int(rows.sub[r]), int(rows.local_id[r])) for r in left]
+        self._new_age = {k: self._new_age.get(k, 0) + 1 for k in keys}
+        if left.size == 0:
+            return
+        measured = np.flatnonzero(count > 0)
+        mean = np.divide(total, np.maximum(count, 1)[:, None])
+        if measured.size:
+            d = np.linalg.norm(rows.p[left][:, None] - mean[measured][None], axis=2).min(axis=1)
+            dup = d < self.config.eps1_mm
+        else:
+            dup = np.zeros(left.size, dtype=bool)
+        free_ids = np.flatnonzero(~self.filter.acquired & (cls == 0))
+        cand = left[~dup & ~np.isin(left, self._cleared)]
+        for cluster in _clusters(rows.p[cand], rows.sub[cand], self.config.eps1_mm):
+            members = cand[cluster]
+            support = np.unique(rows.sub[members]).size
+            age = max(self._new_age.get((int(rows.sub[r]), int(rows.local_id[r])), 0) for r in members)
+            if free_ids.size == 0 or (support < self.config.min_support and age < self.config.confirm_frames):
+                continue
+            j = self._pick_free_id(free_ids, rows.p[members].mean(axis=0))
+            free_ids = free_ids[free_ids != j]
+            rows.gid[members] = j
+            rows.used[members] = True
+            np.add.at(total, np.full(members.size, j), rows.p[members])
+            count[j] += members.size
+            cls[j] = MarkerClass.NEW
+            self._ever[j] = True
+        if free_ids.size == 0:
+            ghosts = left[rows.gid[left] < 0]
+            rows.gid[ghosts] = GHOST_ID
+
+    def _pick_free_id(self, free_ids: IntArray, p: FloatArray) -> int:
+        """A lost ID whose last position is near `p`, else a never-used ID, else the nearest lost ID."""
+        elapsed_s = (self._frame_index - self._lost_frame[free_ids])[:, None] / self.rate_hz
+        last = self._last_p[free_ids] + self._last_v[free_ids] * elapsed_s  # extrapolated from the loss
+        d = np.linalg.norm(last - p, axis=1)
+        d = np.where(np.isfinite(d), d, np.inf)
+        if d.size and d.min() <= self.config.eps2_max_mm:
+            return int(free_ids[np.argmin(d)])
+        never = free_ids[~self._ever[free_ids]]
+        if never.size:
+            return int(never[0])
+        return int(free_ids[np.argmin(d)])
+
+    def _step7_mean(
+        self, cls: NDArray[np.int8], total: FloatArray, count: IntArray, cross: FloatArray
+    ) -> tuple[FloatArray, BoolArray]:
+        """Step 7, Eq. (11): uniform mean of the local tracks of each marker; class 2 takes its cross line."""
+        fused = np.full((self.n, 3), np.nan)
+        has = count > 0
+        fused[has] = total[has] / count[has, None]
+        pair = cls == MarkerClass.TEMPORARY_PAIR
+        fused[pair] = cross[pair]
+        return fused, has | pair
+
+    def _lose_stale(self, cls: NDArray[np.int8]) -> None:
+        stale = self.filter.acquired & (self.filter.frames_since > self._max_predict)
+        if stale.any():
+            self._last_p[stale] = self.filter.p_last[stale]
+            self._last_v[stale] = self.filter.v_hat[stale]
+            self._lost_frame[stale] = self._frame_index - self.filter.frames_since[stale]
+            self.filter.drop(stale)
+            cls[stale] = 0
+
+    def _frame(self, frame_index: int, cls: NDArray[np.int8], count: IntArray, t_ns: int) -> FusedFrame:
+        f = self.filter
+        self._stats = {
+            "frame_index": frame_index,
+            "classes": {str(int(c)): int((cls == c).sum()) for c in MarkerClass},
+            "acquired": int(f.acquired.sum()),
+        }
+        return FusedFrame(
+            frame_index=frame_index,
+            ids=np.arange(self.n, dtype=np.int64),
+            labels=self.labels,
+            p_mm=f.p.copy(),
+            v_mm_s=np.where(f.acquired[:, None], f.v_hat, np.nan),
+            a_mm_s2=np.where(f.acquired[:, None], f.a_hat, np.nan),
+            err_p_mm=np.where(f.acquired[:, None], f.dp, np.nan),
+            marker_class=cls.copy(),
+            n_sources=np.where(cls == MarkerClass.TEMPORARY_PAIR, 2, count).astype(np.int16),
+            timestamps_ns={"fused": t_ns},
+        )
+
+    def _step9_feedback(self, rows: _Rows, local: Sequence[LocalTracks], frame_index: int) -> list[Feedback]:
+        """Step 9: feed the global IDs and fused positions back to every subsystem (classes 4 and 5 are the
+        ones that change anything there: new tracks get their ID, occluded tracks the position to carry on).
+        Tracks that lost their ID get -1, invalid ones `GHOST_ID`."""
+        p = self.filter.p
+        out = []
+        for t in local:
+            sel = rows.sub == t.subsystem_id
+            gid = rows.gid[sel]
+            pos = np.full((gid.size, 3), np.nan)
+            named = gid >= 0
+            pos[named] = p[gid[named]]
+            out.append(Feedback(t.subsystem_id, frame_index, rows.local_id[sel].copy(), gid.copy(), pos))
+        self._stats["ghost_tracks"] = int((rows.gid == GHOST_ID).sum())
+        self._stats["local_rows"] = int(rows.gid.size)
+        self._stats["used_rows"] = int(rows.used.sum())
+        return out
+
+
+def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
+    """Group points (K, 3) closer than `radius_mm` (single link), at most one per subsystem `sub` (K,)."""
+    k = len(p)
+    if k == 0:
+        return []
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    label = np.full(k, -1)
+    out = []
+    for i in np.argsort(-(d < radius_mm).sum(axis=1)):
+        if label[i] >= 0:
+            continue
+        near = np.flatnonzero((d[i] < radius_mm) & (label < 0))
+        _, first = np.unique(sub[near], return_index=True)
+        members = near[first]
+        label[members] = len(out)
+        out.append(members)
+    return out
+
+
+def _factory(
+    *, rig: Rig, labels: Sequence[str], rate_hz: float, marker_diameter_mm: float = 25.0, **config: Any
+) -> PaperFusion:
+    known = {f.name for f in fields(PaperConfig)}
+    unknown = sorted(set(config) - known)
+    if unknown:
+        raise ConfigError(f"paper fusion: unknown option(s) {unknown}; known: {sorted(known)}")
+    return PaperFusion(rig, labels, rate_hz, marker_diameter_mm, PaperConfig(**config))
+
+
+register_mode("paper", _factory)

@@ -1,0 +1,286 @@
+"""Capture threads, frame-set assembly and the bus, with a small in-test camera (no mock renderer needed).
+
+What an operator notices: frame sets arrive in order; a dead camera does not stop the others; a camera that
+fails comes back by itself and the reconnect is counted; drops are counted; a stalled reader never blocks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from appliance.bus import Bus
+from appliance.capture import CameraSpec, CapturedFrame, CaptureSystem, FrameSetAssembler
+from drivers.base import CameraInfo
+from mvcap.errors import DeviceNotFoundError, DeviceTimeoutError
+from mvcap.messages import Blobs2D, Frame
+
+PERIOD_NS = 5_000_000  # 200 Hz
+
+
+class Schedule:
+    """Shared clock for the fake cameras: frame k is exposed at t0 + k * period (like the mock)."""
+
+    def __init__(self, period_ns: int = PERIOD_NS) -> None:
+        self.period_ns = period_ns
+        self.t0_ns = time.monotonic_ns()
+
+
+class FakeCamera:
+    """A CameraDevice that paces itself on the shared schedule; can be told to fail or skip frames."""
+
+    def __init__(self, url: str, schedule: Schedule, plan: dict[str, Any]) -> None:
+        self.url = url
+        self.schedule = schedule
+        self.plan = plan
+        self.seq = 0
+        self.closed = False
+        self.applied: dict[str, Any] = {}
+        self.k = max(0, (time.monotonic_ns() - schedule.t0_ns) // schedule.period_ns)
+
+    @property
+    def info(self) -> CameraInfo:
+        return CameraInfo(self.url, "fake", "0", (8, 8))
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        if self.plan.get("fail_grabs", 0) > 0:
+            self.plan["fail_grabs"] -= 1
+            time.sleep(0.002)
+            raise DeviceTimeoutError(self.url, "no frame")
+        if self.plan.get("hang"):
+            time.sleep(min(timeout_s, 0.05))
+            raise DeviceTimeoutError(self.url, "no frame")
+        while self.k in self.plan.get("skip", ()):
+            self.k += 1
+            self.seq += 1
+        t = self.schedule.t0_ns + self.k * self.schedule.period_ns
+        delay = (t - time.monotonic_ns()) / 1e9
+        if delay > 0:
+            time.sleep(delay)
+        f = Frame(0, self.seq, self.k, t, time.monotonic_ns(), np.zeros((8, 8), np.uint8))
+        self.k += 1
+        self.seq += 1
+        return f
+
+    def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
+        self.applied.update(settings)
+        return dict(self.applied)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class FakeOpener:
+    def __init__(self, plans: dict[str, dict[str, Any]]) -> None:
+        self.schedule = Schedule()
+        self.plans = plans
+        self.opened: list[str] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, url: str, options: dict[str, Any]) -> FakeCamera:
+        plan = self.plans.setdefault(url, {})
+        with self.lock:
+            self.opened.append(url)
+        if plan.get("open_failures", 0) > 0:
+            plan["open_failures"] -= 1
+            raise DeviceNotFoundError(url, "unplugged")
+        return FakeCamera(url, self.schedule, plan)
+
+
+def detector(camera: int, frame: Frame, index: int) -> Blobs2D:
+    return Blobs2D(camera, index, frame.t_sensor_ns, np.zeros((0, 2)))
+
+
+def system(n: int, plans: dict[str, dict[str, Any]], **kw: Any) -> tuple[CaptureSystem, FakeOpener]:
+    opener = FakeOpener(plans)
+    specs = [CameraSpec(f"fake://{i}", {}, {"exposure_us": 500.0}) for i in range(n)]
+    kw.setdefault("deadline_ms", 20.0)
+    kw.setdefault("queue_size", 64)
+    cs = CaptureSystem(specs, 200.0, opener, detector, backoff_s=0.02, backoff_max_s=0.05, **kw)
+    return cs, opener
+
+
+def collect(cs: CaptureSystem, n_sets: int, timeout_s: float = 10.0) -> list[Any]:
+    out: list[Any] = []
+    end = time.monotonic() + timeout_s
+    while len(out) < n_sets and time.monotonic() < end:
+        fs = cs.assembler.get(0.2)
+        if fs is not None:
+            out.append(fs)
+    return out
+
+
+def test_sets_arrive_in_order_complete_with_named_threads_and_blobs() -> None:
+    cs, _ = system(4, {})
+    cs.start()
+    try:
+        assert sorted(t.name for t in threading.enumerate() if t.name.startswith("cam:")) == [
+            "cam:0",
+            "cam:1",
+            "cam:2",
+            "cam:3",
+        ]
+        sets = collect(cs, 40)
+    finally:
+        cs.stop()
+    assert len(sets) == 40
+    idx = [s.index for s in sets]
+    assert idx == sorted(idx)
+    full = [s for s in sets[2:] if s.complete]
+    assert len(full) >= 30
+    s = full[-1]
+    assert all(cf is not None and cf.blobs is not None and cf.blobs.frame_index == s.index for cf in s.frames)
+    assert s.spread_ns == 0  # trigger-sequenced sets share the exposure stamp
+    assert s.t_exposure_ns <= s.t_grab_ns <= s.t_detected_ns <= s.t_assembled_ns
+    assert all(cs.metrics(i).connected for i in range(4)) is False  # stopped now
+    assert cs.metrics(0).frames >= 40
+
+
+def test_dead_camera_never_blocks_the_others_and_sets_say_it_is_missing() -> None:
+    cs, _ = system(3, {"fake://2": {"hang": True}}, failures_before_reconnect=1000)
+    cs.start()
+    try:
+        sets = collect(cs, 20)
+    finally:
+        cs.stop()
+    assert len(sets) == 20
+    assert all(s.missing == (2,) for s in sets)
+    assert all(s.stats()["cameras"] == 2 and s.stats()["complete"] is False for s in sets)
+
+
+def test_failing_camera_is_reconnected_with_backoff_and_counted() -> None:
+    plans = {"fake://1": {"fail_grabs": 5, "open_failures": 0}}
+    cs, opener = system(2, plans, failures_before_reconnect=3)
+    cs.start()
+    try:
+        # 3 failures → reconnect; 2 more failures tolerated; then frames flow again.
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (
+            cs.metrics(1).reconnects >= 1 and cs.metrics(1).frames > 10
+        ):
+            cs.assembler.get(0.05)
+        m = cs.metrics(1)
+        assert m.reconnects == 1
+        assert m.connected
+        assert m.failures == 5
+        assert opener.opened.count("fake://1") == 2
+        sets = collect(cs, 10)
+        assert any(s.complete for s in sets)
+    finally:
+        cs.stop()
+
+
+def test_camera_that_cannot_open_is_retried_until_it_appears() -> None:
+    plans = {"fake://0": {"open_failures": 3}}
+    cs, opener = system(1, plans)
+    cs.start()
+    try:
+        assert cs.wait_first_attempts(5)
+        sets = collect(cs, 5)
+    finally:
+        cs.stop()
+    assert len(sets) == 5
+    assert opener.opened.count("fake://0") == 4
+    assert cs.metrics(0).failures == 3
+    assert cs.metrics(0).last_error is None
+
+
+def test_sequence_gaps_are_counted_as_drops_and_the_set_lacks_that_camera() -> None:
+    opener = FakeOpener({"fake://1": {"skip": set(range(20, 23))}})
+    cs = CaptureSystem(
+        [CameraSpec(f"fake://{i}", {}, {}) for i in range(2)], 200.0, opener, detector, 20.0, 64
+    )
+    cs.start()
+    try:
+        sets = collect(cs, 60)
+    finally:
+        cs.stop()
+    assert cs.metrics(1).drops == 3
+    by_index = {s.index: s for s in sets}
+    assert any(by_index[k].missing == (1,) for k in range(20, 23) if k in by_index)
+
+
+def test_settings_are_applied_in_the_capture_thread_and_survive_reconnects() -> None:
+    cs, _ = system(1, {})
+    cs.start()
+    try:
+        assert cs.wait_first_attempts(5)
+        reported = cs.apply_settings(0, {"gain_db": 6.0})
+        assert reported == {"exposure_us": 500.0, "gain_db": 6.0}
+    finally:
+        cs.stop()
+    assert cs.settings(0) == {"exposure_us": 500.0, "gain_db": 6.0}
+
+
+def _cf(cam: int, seq: int, t_ns: int) -> CapturedFrame:
+    f = Frame(cam, seq, -1, t_ns, t_ns, np.zeros((1, 1), np.uint8))
+    return CapturedFrame(cam, f, None, t_ns)
+
+
+def test_free_run_frames_are_grouped_by_time_and_stale_frames_are_late() -> None:
+    asm = FrameSetAssembler(2, PERIOD_NS, 10**9, queue_size=8)
+    t0 = time.monotonic_ns()
+    asm.add(_cf(0, 0, t0))
+    asm.add(_cf(1, 0, t0 + 1_000_000))  # 1 ms apart: same set
+    asm.add(_cf(0, 1, t0 + PERIOD_NS))
+    asm.add(_cf(1, 1, t0 + PERIOD_NS - 500_000))
+    a, b = asm.get(0.1), asm.get(0.1)
+    assert a is not None and b is not None
+    assert (a.index, b.index) == (0, 1)
+    assert a.complete and a.spread_ns == 1_000_000
+    asm.add(_cf(0, 2, t0 + 100_000))  # older than what was emitted
+    assert asm.metrics.late_frames == 1
+
+
+def test_full_fusion_queue_drops_the_oldest_set_and_counts_it() -> None:
+    asm = FrameSetAssembler(1, PERIOD_NS, 10**9, queue_size=2)
+    t0 = time.monotonic_ns()
+    for k in range(5):
+        asm.add(_cf(0, k, t0 + k * PERIOD_NS))
+    assert asm.metrics.dropped == 3
+    got = [asm.get(0.01) for _ in range(3)]
+    assert [g.index for g in got if g is not None] == [3, 4]
+
+
+def test_bus_stalled_subscriber_never_blocks_publisher_or_others() -> None:
+    bus: Bus[int] = Bus(default_maxsize=4)
+    stalled = bus.subscribe()
+    live = bus.subscribe(maxsize=1000)
+    for i in range(500):
+        bus.publish(i)
+    assert stalled.dropped == 496
+    assert [stalled.get_nowait() for _ in range(4)] == [496, 497, 498, 499]
+    assert live.dropped == 0 and live.received == 500
+    stalled.close()
+    assert bus.subscriber_count == 1
+
+
+def test_bus_wakes_an_asyncio_reader_from_another_thread() -> None:
+    bus: Bus[str] = Bus()
+
+    async def main() -> list[str | None]:
+        sub = bus.subscribe()
+        threading.Timer(0.05, bus.publish, args=("hello",)).start()
+        first = await sub.get(timeout_s=5)
+        second = await sub.get(timeout_s=0.05)
+        sub.close()
+        return [first, second]
+
+    assert asyncio.run(main()) == ["hello", None]
+
+
+@pytest.mark.parametrize("closed_first", [True, False])
+def test_bus_close_releases_a_waiting_reader(closed_first: bool) -> None:
+    bus: Bus[int] = Bus()
+    sub = bus.subscribe()
+    if closed_first:
+        sub.close()
+        assert sub.get_blocking(5) is None
+    else:
+        threading.Timer(0.05, sub.close).start()
+        assert sub.get_blocking(5) is None

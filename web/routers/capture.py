@@ -1,0 +1,33 @@
+"""`/capture`: start and stop the cameras and the live pipeline."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from web.deps import Authorized, ServicesDep
+from web.models import CaptureOut, ErrorOut
+
+router = APIRouter(prefix="/capture", tags=["capture"])
+
+
+@router.get("", summary="Capture state", response_model=CaptureOut)
+def get_capture(services: ServicesDep) -> CaptureOut:
+    return CaptureOut.model_validate(services.capture_status())
+
+
+@router.post(
+    "/start", summary="Open the cameras and stream", response_model=CaptureOut, dependencies=[Authorized]
+)
+def start_capture(services: ServicesDep) -> CaptureOut:
+    return CaptureOut.model_validate(services.start_capture())
+
+
+@router.post(
+    "/stop",
+    summary="Stop the cameras",
+    response_model=CaptureOut,
+    dependencies=[Authorized],
+    responses={409: {"model": ErrorOut, "description": "A take is recording."}},
+)
+def stop_capture(services: ServicesDep) -> CaptureOut:
+    return CaptureOut.model_validate(services.stop_capture())
