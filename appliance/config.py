@@ -126,6 +126,14 @@ class CaptureConfig(_Section):
         gt=0.0,
         le=600.0,
     )
+    gil_switch_interval_us: float = Field(
+        default=200.0,
+        title="GIL switch interval",
+        description="Python's thread switch interval (sys.setswitchinterval) set by `mvcap run`, in µs. The "
+        "default 5000 µs starves the fusion thread behind 8 capture threads (measured: 54 vs 119 sets/s at 120 Hz).",
+        ge=50.0,
+        le=100_000.0,
+    )
     detect_in_capture_threads: bool = Field(
         default=False,
         title="Detect in capture threads",

@@ -163,7 +163,7 @@ class RecordingWriter:
         self._w.add_attachment(0, 0, "rig.json", "application/json", json.dumps(rig_to_dict(rig)).encode())
         markers = {"labels": list(labels), "marker_diameter_mm": float(marker_diameter_mm)}
         self._w.add_attachment(0, 0, "markers.json", "application/json", json.dumps(markers).encode())
-        self._w.flush()
+        self._w.flush()  # type: ignore[no-untyped-call]
 
     def _channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
@@ -182,7 +182,7 @@ class RecordingWriter:
         if self._last_flush_ns is None:
             self._last_flush_ns = int(log_ns)
         if self._pending >= self._chunk_bytes or int(log_ns) - self._last_flush_ns >= self._flush_ns:
-            self._w.flush()  # closes the chunk and writes it out
+            self._w.flush()  # type: ignore[no-untyped-call]  # closes the chunk, writes it
             self._pending = 0
             self._last_flush_ns = int(log_ns)
 
@@ -205,7 +205,7 @@ class RecordingWriter:
             return
         self._closed = True
         try:
-            self._w.finish()
+            self._w.finish()  # type: ignore[no-untyped-call]
         finally:
             self._file.close()
 
@@ -293,30 +293,13 @@ def recover(src: str | Path, dst: str | Path) -> int:
 
     Reads with a lenient stream reader until the truncation. Returns the number of messages saved.
     """
-    from mcap.records import Attachment, Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Metadata
     from mcap.writer import CompressionType, Writer
 
     src_p, dst_p = Path(src), Path(dst)
     if not src_p.is_file():
         raise DataFileError(src_p, "no such recording")
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: list[Message] = []
-    extras: list[Attachment | Metadata] = []
-    with open(src_p, "rb") as f:
-        try:
-            for record in StreamReader(f, skip_magic=False).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    messages.append(record)
-                elif isinstance(record, (Attachment, Metadata)):
-                    extras.append(record)
-        except Exception:  # any decode error marks where the file was cut
-            pass
+    schemas, channels, messages, extras = _read_lenient(src_p)
     if not channels and not extras:
         raise DataFileError(src_p, "holds no readable MCAP records; nothing to recover")
     with open(dst_p, "wb") as out:
@@ -339,5 +322,30 @@ def recover(src: str | Path, dst: str | Path) -> int:
             if m.channel_id in chan_map:
                 w.add_message(chan_map[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
                 saved += 1
-        w.finish()
+        w.finish()  # type: ignore[no-untyped-call]
     return saved
+
+
+def _read_lenient(src_p: Path) -> tuple[dict[int, Any], dict[int, Any], list[Any], list[Any]]:
+    """Schemas, channels, messages and attachments/metadata of an MCAP file, up to where it was cut."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    messages: list[Any] = []
+    extras: list[Any] = []
+    with open(src_p, "rb") as f:
+        try:
+            for record in StreamReader(f, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    messages.append(record)
+                elif isinstance(record, (Attachment, Metadata)):
+                    extras.append(record)
+        except Exception:  # any decode error marks where the file was cut
+            pass
+    return schemas, channels, messages, extras

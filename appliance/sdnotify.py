@@ -23,7 +23,10 @@ def notify(state: str) -> bool:
         addr = "\0" + addr[1:]  # abstract namespace socket
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
-            sock.sendto(state.encode(), addr)
+            # Never block the caller (the pipeline thread pings the watchdog): a full queue drops the message.
+            sock.sendto(state.encode(), socket.MSG_DONTWAIT, addr)
+    except BlockingIOError:
+        return False
     except OSError as err:
         log.warning("cannot notify systemd at %s: %s", os.environ.get("NOTIFY_SOCKET"), err)
         return False

@@ -40,17 +40,47 @@ def _errors(truth: np.ndarray, xy: np.ndarray) -> tuple[list[float], int, int]:
 
 
 def figure(renderer: MockRenderer, path: str, camera: int = 3, frame: int = 100) -> None:
+    """The frame with detections circled, beside a zoomed crop of the actor with each centroid crossed."""
     image = renderer.render(camera, frame)
-    drawn = overlay_image(image, detect_blobs(image, camera, frame, 0), renderer.truth_px(camera, frame))
+    blobs = detect_blobs(image, camera, frame, 0)
+    none = np.zeros((0, 2))
+    full = overlay_image(image, blobs, none)
     truth = renderer.truth_px(camera, frame)
-    cx, cy = np.nanmean(truth, axis=0).round().astype(int)
-    crop = drawn[max(cy - 70, 0) : cy + 70, max(cx - 55, 0) : cx + 55]
-    inset = cv2.resize(crop, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
-    h, w = inset.shape[:2]
-    drawn[8 : 8 + h, -8 - w : -8] = inset
-    cv2.rectangle(drawn, (drawn.shape[1] - 9 - w, 7), (drawn.shape[1] - 8, 8 + h), (200, 200, 200), 1)
-    cv2.putText(drawn, "3x", (drawn.shape[1] - w, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (200, 200, 200), 1)
-    cv2.imwrite(path, drawn)
+    lo, hi = np.nanmin(truth, axis=0), np.nanmax(truth, axis=0)
+    height = int(hi[1] - lo[1] + 40)
+    zoom = image.shape[0] / height
+    width = int(max(hi[0] - lo[0] + 30, 110))
+    x0 = int(max((lo[0] + hi[0]) / 2 - width / 2, 0))
+    y0 = int(min(max((lo[1] + hi[1]) / 2 - height / 2, 0), image.shape[0] - height))
+    crop = image[y0 : y0 + height, x0 : x0 + width]
+    big = cv2.resize(crop, (round(width * zoom), image.shape[0]), interpolation=cv2.INTER_NEAREST)
+    zoomed = cv2.cvtColor(big, cv2.COLOR_GRAY2BGR)
+    for (x, y), r, merged in zip(
+        blobs.xy_px.tolist(), blobs.radius_px.tolist(), blobs.merged.tolist(), strict=True
+    ):
+        u, v = (x - x0 + 0.5) * zoom - 0.5, (y - y0 + 0.5) * zoom - 0.5
+        colour = (0, 165, 255) if merged else (0, 220, 0)
+        cv2.circle(
+            zoomed, (round(u * 16), round(v * 16)), round((r + 2.5) * zoom * 16), colour, 1, cv2.LINE_AA, 4
+        )
+        for du, dv in ((4, 0), (0, 4)):
+            p0 = (round((u - du) * 16), round((v - dv) * 16))
+            p1 = (round((u + du) * 16), round((v + dv) * 16))
+            cv2.line(zoomed, p0, p1, (40, 40, 255), 1, cv2.LINE_AA, 4)
+    cv2.rectangle(full, (x0, y0), (x0 + width, y0 + height), (200, 200, 200), 1)
+    cv2.putText(
+        zoomed,
+        f"{zoom:.1f}x, + = centroid",
+        (8, zoomed.shape[0] - 10),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.55,
+        (200, 200, 200),
+        1,
+    )
+    cv2.putText(full, f"camera {renderer.rig.cameras[camera].name}, walk frame {frame}: {len(blobs)} blobs",
+                (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (200, 200, 200), 1)  # fmt: skip
+    gap = np.full((full.shape[0], 4, 3), 90, np.uint8)
+    cv2.imwrite(path, np.hstack([full, gap, zoomed[: full.shape[0]]]))
 
 
 def main() -> None:

@@ -119,7 +119,15 @@ def _tangent_basis(d: FloatArray) -> tuple[FloatArray, FloatArray]:
 class _Problem:
     """Parameter layout, residuals and Jacobian sparsity of one wand bundle adjustment."""
 
-    def __init__(self, rig: Rig, uv_px: FloatArray, use: NDArray[np.bool_], spec: WandSpec, fixed: int, opts: BundleOptions):
+    def __init__(
+        self,
+        rig: Rig,
+        uv_px: FloatArray,
+        use: NDArray[np.bool_],
+        spec: WandSpec,
+        fixed: int,
+        opts: BundleOptions,
+    ):
         self.rig, self.spec, self.fixed, self.opts = rig, spec, fixed, opts
         self.n_cams = len(rig)
         f_idx, c_idx, k_idx = np.nonzero(use)
@@ -262,7 +270,9 @@ def bundle_adjust_wand(
     full = seen.all(axis=2)  # (F, C)
     use = seen & full[:, :, None] & (full.sum(axis=1) >= 2)[:, None, None]
     if use.sum() == 0:
-        raise CalibrationError("no wand frame is seen completely by two cameras; wave the wand where cameras overlap")
+        raise CalibrationError(
+            "no wand frame is seen completely by two cameras; wave the wand where cameras overlap"
+        )
     fixed = int(np.argmax(full.sum(axis=0))) if fixed_camera is None else fixed_camera
     points0 = triangulate_frames(rig, np.where(use[..., None], uv_px, np.nan))
     ok_frames = np.all(np.isfinite(points0), axis=(1, 2))

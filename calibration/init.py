@@ -83,7 +83,9 @@ class RelativePose:
     inliers: float
 
 
-def relative_pose(cam_a: Camera, cam_b: Camera, uv_a: FloatArray, uv_b: FloatArray, spec: WandSpec) -> RelativePose:
+def relative_pose(
+    cam_a: Camera, cam_b: Camera, uv_a: FloatArray, uv_b: FloatArray, spec: WandSpec
+) -> RelativePose:
     """Pose of b relative to a from the wand markers both saw: `uv_a`, `uv_b` (F, K, 2) distorted px."""
     k = spec.n_markers
     xa = cam_a.undistort(uv_a.reshape(-1, 2))
@@ -111,7 +113,10 @@ def relative_pose(cam_a: Camera, cam_b: Camera, uv_a: FloatArray, uv_b: FloatArr
         )
     scale = spec.length_mm / float(np.median(lengths))
     return RelativePose(
-        np.asarray(R, np.float64), scale * np.asarray(t, np.float64).ravel(), int(good.sum()), float(inl.mean())
+        np.asarray(R, np.float64),
+        scale * np.asarray(t, np.float64).ravel(),
+        int(good.sum()),
+        float(inl.mean()),
     )
 
 

@@ -90,7 +90,9 @@ class IntrinsicsResult:
 
     def rig(self, name: str = "cam0") -> Rig:
         """A one-camera rig (identity pose) whose `meta["calibration"]["intrinsics"]` holds this summary."""
-        return Rig((self.camera(name),), name=name, meta={"calibration": {"intrinsics": {name: self.summary()}}})
+        return Rig(
+            (self.camera(name),), name=name, meta={"calibration": {"intrinsics": {name: self.summary()}}}
+        )
 
 
 def _view_rms(views: BoardViews, K: FloatArray, dist: FloatArray, rvecs: Any, tvecs: Any) -> list[float]:
@@ -111,10 +113,14 @@ def calibrate_views(views: BoardViews, flags: int = 0) -> IntrinsicsResult:
         )
     obj = [o.astype(np.float32) for o in views.object_points]
     img = [i.astype(np.float32).reshape(-1, 1, 2) for i in views.image_points]
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, views.image_size, None, None, flags=flags)
-    K = np.asarray(K, dtype=np.float64)
-    dist = np.asarray(dist, dtype=np.float64).ravel()
-    return IntrinsicsResult(K, dist, views.image_size, float(rms), _view_rms(views, K, dist, rvecs, tvecs), views)
+    rms, K_raw, dist_raw, rvecs, tvecs = cv2.calibrateCamera(
+        obj, img, views.image_size, None, None, flags=flags
+    )
+    K: FloatArray = np.asarray(K_raw, dtype=np.float64)
+    dist: FloatArray = np.asarray(dist_raw, dtype=np.float64).ravel()
+    return IntrinsicsResult(
+        K, dist, views.image_size, float(rms), _view_rms(views, K, dist, rvecs, tvecs), views
+    )
 
 
 def calibrate_intrinsics(images: Sequence[str | Path], board: BoardSpec, flags: int = 0) -> IntrinsicsResult:

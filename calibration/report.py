@@ -121,10 +121,13 @@ def ray_residual_mm(rig: Rig, uv_px: FloatArray, points_mm: FloatArray) -> float
 def _wand_lengths(points_mm: FloatArray) -> FloatArray:
     ends = points_mm[:, -1] - points_mm[:, 0]
     length = np.linalg.norm(ends, axis=1)
-    return length[np.isfinite(length)]
+    out: FloatArray = length[np.isfinite(length)]
+    return out
 
 
-def _pair_entry(rig: Rig, uv_px: FloatArray, residuals_px: FloatArray, a: int, b: int, wand: WandSpec | None) -> dict[str, Any]:
+def _pair_entry(
+    rig: Rig, uv_px: FloatArray, residuals_px: FloatArray, a: int, b: int, wand: WandSpec | None
+) -> dict[str, Any]:
     both = np.all(np.isfinite(uv_px[:, [a, b]]), axis=(1, 3))  # (F, K)
     res = residuals_px[:, [a, b]][np.repeat(both[:, None, :], 2, axis=1)]
     entry: dict[str, Any] = {"rms_px": _rms(res), "points": int(both.sum())}
@@ -148,17 +151,37 @@ def _camera_checks(rig: Rig, cams: dict[str, dict[str, Any]], th: QualityThresho
     for cam in rig.cameras:
         c = cams[cam.name]
         st = _status_low(c["points"], th.points_warn, th.points_fail)
-        checks.append(_check(f"camera {cam.name} points", c["points"], st, f"≥ {th.points_warn}",
-                             f"camera {cam.name}: {c['points']} points — wave the wand more in front of camera {cam.name}"))
+        checks.append(
+            _check(
+                f"camera {cam.name} points",
+                c["points"],
+                st,
+                f"≥ {th.points_warn}",
+                f"camera {cam.name}: {c['points']} points — wave the wand more in front of camera {cam.name}",
+            )
+        )
         st = _status_high(c["rms_px"], th.rms_px_warn, th.rms_px_fail)
-        checks.append(_check(f"camera {cam.name} rms_px", c["rms_px"], st, f"≤ {th.rms_px_warn}",
-                             f"camera {cam.name}: reprojection RMS {c['rms_px']:.3f} px — check its focus, "
-                             "intrinsics and that it did not move during the capture"))
+        checks.append(
+            _check(
+                f"camera {cam.name} rms_px",
+                c["rms_px"],
+                st,
+                f"≤ {th.rms_px_warn}",
+                f"camera {cam.name}: reprojection RMS {c['rms_px']:.3f} px — check its focus, "
+                "intrinsics and that it did not move during the capture",
+            )
+        )
         st = _status_low(c["image_coverage"], th.image_coverage_warn, th.image_coverage_fail)
-        checks.append(_check(f"camera {cam.name} image_coverage", c["image_coverage"], st,
-                             f"≥ {th.image_coverage_warn}",
-                             f"camera {cam.name}: the wand covered {100 * c['image_coverage']:.0f} % of the image — "
-                             f"wave it into the corners of camera {cam.name}'s view"))
+        checks.append(
+            _check(
+                f"camera {cam.name} image_coverage",
+                c["image_coverage"],
+                st,
+                f"≥ {th.image_coverage_warn}",
+                f"camera {cam.name}: the wand covered {100 * c['image_coverage']:.0f} % of the image — "
+                f"wave it into the corners of camera {cam.name}'s view",
+            )
+        )
         c["status"] = max((ch["status"] for ch in checks[-3:]), key=STATUS_ORDER.__getitem__)
     return checks
 
@@ -185,15 +208,26 @@ def quality_report(
     checks = _camera_checks(rig, cams, th)
     points = triangulate_frames(rig, used_uv)
     residual = ray_residual_mm(rig, used_uv, points)
-    checks.append(_check("residual_3d_mean_mm", residual, _status_high(residual, th.residual_mm_warn, th.residual_mm_fail),
-                         f"≤ {th.residual_mm_warn}", f"mean 3D ray residual {residual:.3f} mm"))
+    checks.append(
+        _check(
+            "residual_3d_mean_mm",
+            residual,
+            _status_high(residual, th.residual_mm_warn, th.residual_mm_fail),
+            f"≤ {th.residual_mm_warn}",
+            f"mean 3D ray residual {residual:.3f} mm",
+        )
+    )
     report: dict[str, Any] = {
         "reprojection_rms_px": _rms(residuals_px),
         "points": int(np.all(np.isfinite(residuals_px), axis=-1).sum()),
         "residual_3d_mean_mm": residual,
         "cameras": cams,
-        "pairs": {f"{rig.cameras[a].name}-{rig.cameras[b].name}": _pair_entry(rig, used_uv, residuals_px, a, b, wand)
-                  for a, b in rig.pairs},
+        "pairs": {
+            f"{rig.cameras[a].name}-{rig.cameras[b].name}": _pair_entry(
+                rig, used_uv, residuals_px, a, b, wand
+            )
+            for a, b in rig.pairs
+        },
     }
     if wand is not None:
         lengths = _wand_lengths(points)
@@ -204,20 +238,36 @@ def quality_report(
             "length_mm": wand.length_mm,
             "length_mean_mm": float(lengths.mean()) if lengths.size else float("nan"),
             "length_sd_mm": sd,
-            "length_rmse_mm": float(np.sqrt(np.mean((lengths - wand.length_mm) ** 2))) if lengths.size else float("nan"),
+            "length_rmse_mm": float(np.sqrt(np.mean((lengths - wand.length_mm) ** 2)))
+            if lengths.size
+            else float("nan"),
         }
-        checks.append(_check("wand_length_sd_mm", sd, _status_high(sd, th.wand_sd_mm_warn, th.wand_sd_mm_fail),
-                             f"≤ {th.wand_sd_mm_warn}", f"wand length SD {sd:.3f} mm"))
+        checks.append(
+            _check(
+                "wand_length_sd_mm",
+                sd,
+                _status_high(sd, th.wand_sd_mm_warn, th.wand_sd_mm_fail),
+                f"≤ {th.wand_sd_mm_warn}",
+                f"wand length SD {sd:.3f} mm",
+            )
+        )
     cov = volume_coverage(rig, points, th.voxel_mm)
     report["coverage"] = cov
-    checks.append(_check("volume_coverage", cov["share"], "warn" if cov["share"] < th.volume_coverage_warn else "pass",
-                         f"≥ {th.volume_coverage_warn}",
-                         f"points fill {100 * cov['share']:.0f} % of the volume seen by ≥ 2 cameras — "
-                         "wave the wand through the empty parts (low and high, near the edges)"))
+    checks.append(
+        _check(
+            "volume_coverage",
+            cov["share"],
+            "warn" if cov["share"] < th.volume_coverage_warn else "pass",
+            f"≥ {th.volume_coverage_warn}",
+            f"points fill {100 * cov['share']:.0f} % of the volume seen by ≥ 2 cameras — "
+            "wave the wand through the empty parts (low and high, near the edges)",
+        )
+    )
     report["checks"] = checks
     report["status"] = max((c["status"] for c in checks), key=STATUS_ORDER.__getitem__, default="pass")
     report["thresholds"] = asdict(th)
-    return _json_safe(report)
+    safe: dict[str, Any] = _json_safe(report)
+    return safe
 
 
 def _json_safe(obj: Any) -> Any:
@@ -235,19 +285,28 @@ def _json_safe(obj: Any) -> Any:
 
 def format_report(report: dict[str, Any]) -> str:
     """A short text summary: overall figures, per camera and pair lines, then warnings and failures."""
+
     def f(v: Any, spec: str = ".3f") -> str:
         return "—" if v is None else format(v, spec)
 
-    lines = [f"calibration {report['status'].upper()}: reprojection RMS {f(report['reprojection_rms_px'])} px "
-             f"over {report['points']} points, 3D residual {f(report['residual_3d_mean_mm'])} mm"]
+    lines = [
+        f"calibration {report['status'].upper()}: reprojection RMS {f(report['reprojection_rms_px'])} px "
+        f"over {report['points']} points, 3D residual {f(report['residual_3d_mean_mm'])} mm"
+    ]
     if "wand" in report:
         w = report["wand"]
-        lines.append(f"wand {f(w['length_mm'], '.1f')} mm: mean {f(w['length_mean_mm'])} mm, "
-                     f"SD {f(w['length_sd_mm'])} mm over {w['frames']} frames")
-    lines.append(f"volume coverage {100 * report['coverage']['share']:.0f} % of {report['coverage']['voxels_seen_by_2']} voxels")
+        lines.append(
+            f"wand {f(w['length_mm'], '.1f')} mm: mean {f(w['length_mean_mm'])} mm, "
+            f"SD {f(w['length_sd_mm'])} mm over {w['frames']} frames"
+        )
+    lines.append(
+        f"volume coverage {100 * report['coverage']['share']:.0f} % of {report['coverage']['voxels_seen_by_2']} voxels"
+    )
     for name, c in report["cameras"].items():
-        lines.append(f"  camera {name}: RMS {f(c['rms_px'])} px, {c['points']} points, "
-                     f"image coverage {100 * c['image_coverage']:.0f} % [{c['status']}]")
+        lines.append(
+            f"  camera {name}: RMS {f(c['rms_px'])} px, {c['points']} points, "
+            f"image coverage {100 * c['image_coverage']:.0f} % [{c['status']}]"
+        )
     for name, p in report["pairs"].items():
         extra = f", wand SD {f(p.get('wand_length_sd_mm'))} mm" if "wand_length_sd_mm" in p else ""
         lines.append(f"  pair {name}: RMS {f(p['rms_px'])} px, {p['points']} points{extra}")

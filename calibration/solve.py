@@ -94,7 +94,11 @@ def calibrate_wand(
         report_progress(0.1 + 0.8 * fraction, message)
 
     solution = bundle_adjust_wand(start, uv_px, spec, options, progress=ba_progress)
-    solved = _anchor_to(solution.rig, rig) if use_initial_poses else provisional_world(solution.rig, solution.points_mm)
+    solved = (
+        _anchor_to(solution.rig, rig)
+        if use_initial_poses
+        else provisional_world(solution.rig, solution.points_mm)
+    )
     report_progress(0.92, "quality report")
     report = quality_report(solved, uv_px, solution.residuals_px, spec, thresholds)
     report["solver"] = {

@@ -65,7 +65,11 @@ def _common(
             continue
         a, b = li[str(ln)], ri[str(rn)]
         keys_b = {tuple(np.round(p, 6)): j for j, p in enumerate(rv.object_points[b])}
-        rows = [(i, keys_b[k]) for i, p in enumerate(lv.object_points[a]) if (k := tuple(np.round(p, 6))) in keys_b]
+        rows = [
+            (i, keys_b[k])
+            for i, p in enumerate(lv.object_points[a])
+            if (k := tuple(np.round(p, 6))) in keys_b
+        ]
         if len(rows) < 6:
             continue
         ia, ib = np.array(rows).T
@@ -109,4 +113,6 @@ def calibrate_stereo(
         criteria=criteria,
         flags=cv2.CALIB_FIX_INTRINSIC,
     )
-    return StereoResult(left, right, np.asarray(R, np.float64), np.asarray(T, np.float64).ravel(), float(rms), len(obj))
+    return StereoResult(
+        left, right, np.asarray(R, np.float64), np.asarray(T, np.float64).ravel(), float(rms), len(obj)
+    )

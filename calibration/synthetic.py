@@ -55,7 +55,9 @@ def perturb_rig(rig: Rig, position_mm: float = 50.0, angle_deg: float = 2.0, see
     return rig.with_cameras(cams)
 
 
-def umeyama(src: FloatArray, dst: FloatArray, with_scale: bool = True) -> tuple[float, FloatArray, FloatArray]:
+def umeyama(
+    src: FloatArray, dst: FloatArray, with_scale: bool = True
+) -> tuple[float, FloatArray, FloatArray]:
     """Similarity (s, R, t) minimising ‖dst − (s R src + t)‖² over rows of `src`, `dst` (N, 3) (Umeyama 1991)."""
     mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
     a, b = src - mu_s, dst - mu_d

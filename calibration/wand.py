@@ -55,7 +55,9 @@ class WandSpec:
         try:
             values = tuple(float(v) for v in text.replace(";", ",").split(","))
         except ValueError as err:
-            raise ConfigError(f"--wand: expected marker positions in mm like 0,120,500, got {text!r}") from err
+            raise ConfigError(
+                f"--wand: expected marker positions in mm like 0,120,500, got {text!r}"
+            ) from err
         return cls(values)
 
     @property
@@ -69,7 +71,8 @@ class WandSpec:
     @property
     def normalised(self) -> FloatArray:
         p = np.asarray(self.positions_mm, dtype=float)
-        return (p - p[0]) / (p[-1] - p[0])
+        out: FloatArray = (p - p[0]) / (p[-1] - p[0])
+        return out
 
 
 def _cross_ratio(t: FloatArray) -> float:

@@ -122,6 +122,7 @@ class AravisCamera:
         self.url = config.url
         self._log = log.getChild(device_id_from_url(config.url))
         self._closed = False
+        self._final_stream_stats: dict[str, int] = {}
         self._lost = False
         self._last_id = -1
         self._seq = -1
@@ -178,7 +179,9 @@ class AravisCamera:
 
     def stats(self) -> dict[str, int]:
         """frames, bad_buffers, missing_frames (frame-id gaps), timeouts, time_backwards, and stream counters."""
-        out = dict(self._stats)
+        out: dict[str, int] = dict(self._stats)
+        if self._stream is None:
+            return out | self._final_stream_stats
         with contextlib.suppress(Exception):
             for i in range(self._stream.get_n_infos()):
                 out[f"stream_{self._stream.get_info_name(i)}"] = int(self._stream.get_info_uint64(i))
@@ -289,6 +292,7 @@ class AravisCamera:
         self._closed = True
         with contextlib.suppress(Exception):
             self._cam.stop_acquisition()
+        self._final_stream_stats = {k: v for k, v in self.stats().items() if k.startswith("stream_")}
         self._stream = None
         self._cam = None
 

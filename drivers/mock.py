@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -50,6 +50,7 @@ MIN_DIAMETER_PX, MAX_DIAMETER_PX = 1.0, 80.0
 REFERENCE_EXPOSURE_US = 1000.0  # `marker_peak` is the brightness at this exposure and 0 dB gain
 NOISE_BANK_SIZE = 8
 NOISE_PAD_PX = 32
+TRUTH_BLOCK_FRAMES = 128  # truth (visibility + projection) is computed per block of scene frames
 MAX_LAG_FRAMES = 4  # a real camera's buffer: a consumer further behind loses the oldest frames
 
 
@@ -58,29 +59,61 @@ class MockCameraConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", title="Mock camera", frozen=True)
 
-    kind: Literal["mock"] = Field("mock", title="Backend", description="Discriminator: this is the mock backend.")
+    kind: Literal["mock"] = Field(
+        "mock", title="Backend", description="Discriminator: this is the mock backend."
+    )
     scene: str = Field(
         "walk",
         title="Scene",
         description="What the camera films: walk, paper, wand, lframe, c3d:PATH or trc:PATH.",
         min_length=1,
     )
-    fps: float = Field(240.0, title="Frame rate (Hz)", description="Frames per second of the shared schedule.", gt=0, le=2000)
-    seed: int = Field(0, title="Seed", description="Seed of noise, ghosts and drops: same seed, same frames.", ge=0, le=2**31 - 1)
-    realtime: bool = Field(True, title="Real-time pacing", description="Pace grab() to the schedule; false runs as fast as possible.")
+    fps: float = Field(
+        240.0, title="Frame rate (Hz)", description="Frames per second of the shared schedule.", gt=0, le=2000
+    )
+    seed: int = Field(
+        0,
+        title="Seed",
+        description="Seed of noise, ghosts and drops: same seed, same frames.",
+        ge=0,
+        le=2**31 - 1,
+    )
+    realtime: bool = Field(
+        True,
+        title="Real-time pacing",
+        description="Pace grab() to the schedule; false runs as fast as possible.",
+    )
     start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
     loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
-    noise_sigma: float = Field(2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40)
-    background: float = Field(12.0, title="Background (grey level)", description="Mean dark level of the image.", ge=0, le=200)
+    noise_sigma: float = Field(
+        2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40
+    )
+    background: float = Field(
+        12.0, title="Background (grey level)", description="Mean dark level of the image.", ge=0, le=200
+    )
     marker_peak: float = Field(
-        235.0, title="Marker brightness", description="Blob peak grey level at 1000 µs and 0 dB.", ge=1, le=255
+        235.0,
+        title="Marker brightness",
+        description="Blob peak grey level at 1000 µs and 0 dB.",
+        ge=1,
+        le=255,
     )
-    exposure_us: float = Field(1000.0, title="Exposure (µs)", description="Exposure time; scales brightness.", gt=0, le=1e6)
-    gain_db: float = Field(0.0, title="Gain (dB)", description="Analog gain; scales brightness.", ge=-12, le=24)
+    exposure_us: float = Field(
+        1000.0, title="Exposure (µs)", description="Exposure time; scales brightness.", gt=0, le=1e6
+    )
+    gain_db: float = Field(
+        0.0, title="Gain (dB)", description="Analog gain; scales brightness.", ge=-12, le=24
+    )
     ghosts_per_frame: float = Field(
-        0.0, title="Stray reflections", description="Mean number of ghost blobs per frame (Poisson).", ge=0, le=50
+        0.0,
+        title="Stray reflections",
+        description="Mean number of ghost blobs per frame (Poisson).",
+        ge=0,
+        le=50,
     )
-    drop_prob: float = Field(0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1)
+    drop_prob: float = Field(
+        0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1
+    )
 
 
 # -- pixels --------------------------------------------------------------------------------------------------
@@ -150,8 +183,8 @@ class Ghosts:
 
 @dataclass(frozen=True)
 class _CameraTruth:
-    uv_px: FloatArray  # (F, M, 2) NaN = not visible
-    diameter_px: FloatArray  # (F, M)
+    uv_px: FloatArray  # (B, M, 2) NaN = not visible, for one block of B frames
+    diameter_px: FloatArray  # (B, M)
 
 
 class MockRenderer:
@@ -182,7 +215,7 @@ class MockRenderer:
         self.exposure_us = float(exposure_us)
         self.gain_db = float(gain_db)
         self._vis_config = visibility_config
-        self._truth: dict[int, _CameraTruth] = {}
+        self._truth: dict[tuple[int, int], _CameraTruth] = {}
         self._lock = threading.Lock()
 
     @property
@@ -191,41 +224,49 @@ class MockRenderer:
         scale = self.exposure_us / REFERENCE_EXPOSURE_US * 10 ** (self.gain_db / 20)
         return int(min(255, max(1, round(self.marker_peak * scale))))
 
-    def _camera_truth(self, camera_index: int) -> _CameraTruth:
-        truth = self._truth.get(camera_index)
+    def _truth_at(self, camera_index: int, scene_frame: int) -> tuple[FloatArray, FloatArray]:
+        """(M, 2) pixels (NaN = unseen) and (M,) diameters, computed per block of frames on first use."""
+        if not 0 <= camera_index < len(self.rig):
+            raise ConfigError(
+                f"rig {self.rig.name} has no camera index {camera_index} (0..{len(self.rig) - 1})"
+            )
+        if not 0 <= scene_frame < self.scene.n_frames:
+            raise ConfigError(
+                f"scene {self.scene.name} has frames 0..{self.scene.n_frames - 1}, not {scene_frame}"
+            )
+        block, row = divmod(scene_frame, TRUTH_BLOCK_FRAMES)
+        truth = self._truth.get((camera_index, block))
         if truth is None:
-            if not 0 <= camera_index < len(self.rig):
-                raise ConfigError(f"rig {self.rig.name} has no camera index {camera_index} (0..{len(self.rig) - 1})")
-            cam = self.rig.cameras[camera_index]
-            frames = np.arange(self.scene.n_frames)
-            _, uv = visibility(self.scene, self.rig, frames, [camera_index], self._vis_config)
-            pts = np.nan_to_num(self.scene.positions_mm.reshape(-1, 3))
-            depth = cam.depth_mm(pts).reshape(self.scene.n_frames, self.scene.n_markers)
-            focal = float(cam.K[0, 0] + cam.K[1, 1]) / 2
-            with np.errstate(divide="ignore", invalid="ignore"):
-                diameter = focal * self.scene.marker_diameter_mm / depth
-            truth = _CameraTruth(uv[:, 0], diameter)
+            truth = self._compute_truth(camera_index, block)
             with self._lock:
-                self._truth[camera_index] = truth
-        return truth
+                self._truth[(camera_index, block)] = truth
+        return truth.uv_px[row], truth.diameter_px[row]
+
+    def _compute_truth(self, camera_index: int, block: int) -> _CameraTruth:
+        cam = self.rig.cameras[camera_index]
+        lo = block * TRUTH_BLOCK_FRAMES
+        frames = np.arange(lo, min(lo + TRUTH_BLOCK_FRAMES, self.scene.n_frames))
+        _, uv = visibility(self.scene, self.rig, frames, [camera_index], self._vis_config)
+        pts = np.nan_to_num(self.scene.positions_mm[frames].reshape(-1, 3))
+        depth = cam.depth_mm(pts).reshape(frames.size, self.scene.n_markers)
+        focal = float(cam.K[0, 0] + cam.K[1, 1]) / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            diameter = focal * self.scene.marker_diameter_mm / depth
+        return _CameraTruth(uv[:, 0], diameter)
 
     def prepare(self, camera_index: int) -> None:
-        """Compute this camera's truth for the whole scene and warm the stamps (slow once, then fast)."""
-        self._camera_truth(camera_index)
+        """Compute this camera's truth for the whole scene and warm the stamps, so that frames come fast."""
+        for k in range(0, self.scene.n_frames, TRUTH_BLOCK_FRAMES):
+            self._truth_at(camera_index, k)
         self.render(camera_index, 0)
-
-    def _frame_index(self, scene_frame: int) -> int:
-        if not 0 <= scene_frame < self.scene.n_frames:
-            raise ConfigError(f"scene {self.scene.name} has frames 0..{self.scene.n_frames - 1}, not {scene_frame}")
-        return scene_frame
 
     def truth_px(self, camera_index: int, scene_frame: int) -> FloatArray:
         """(M, 2) distorted pixel positions of the markers, NaN where this camera cannot see them."""
-        return self._camera_truth(camera_index).uv_px[self._frame_index(scene_frame)].copy()
+        return np.array(self._truth_at(camera_index, scene_frame)[0], dtype=np.float64)
 
     def diameter_px(self, camera_index: int, scene_frame: int) -> FloatArray:
         """(M,) apparent marker diameters, f · d / depth (NaN for missing markers)."""
-        return self._camera_truth(camera_index).diameter_px[self._frame_index(scene_frame)].copy()
+        return np.array(self._truth_at(camera_index, scene_frame)[1], dtype=np.float64)
 
     def ghosts(self, camera_index: int, scene_frame: int) -> Ghosts:
         """The stray reflections drawn into this frame: some marker-like, some tiny, large or streaks."""
@@ -254,17 +295,18 @@ class MockRenderer:
 
     def render(self, camera_index: int, scene_frame: int) -> ImageU8:
         """The (H, W) uint8 image camera `camera_index` takes of scene frame `scene_frame`."""
-        truth = self._camera_truth(camera_index)
-        k = self._frame_index(scene_frame)
+        uv, diameter = self._truth_at(camera_index, scene_frame)
+        k = scene_frame
         cam = self.rig.cameras[camera_index]
         img = self._noise(cam, camera_index, k)
-        uv = truth.uv_px[k]
         seen = np.isfinite(uv[:, 0])
         level = self.level
-        for (u, v), d in zip(uv[seen].tolist(), truth.diameter_px[k][seen].tolist(), strict=True):
+        for (u, v), d in zip(uv[seen].tolist(), diameter[seen].tolist(), strict=True):
             _draw(img, u, v, d, level)
         ghosts = self.ghosts(camera_index, k)
-        for (u, v), d, streak in zip(ghosts.xy_px.tolist(), ghosts.diameter_px.tolist(), ghosts.elongated.tolist(), strict=True):
+        for (u, v), d, streak in zip(
+            ghosts.xy_px.tolist(), ghosts.diameter_px.tolist(), ghosts.elongated.tolist(), strict=True
+        ):
             if streak:
                 for s in np.linspace(-2.5, 2.5, 11) * d:
                     _draw(img, u + s, v + 0.4 * s, d, level)
@@ -335,7 +377,9 @@ def _camera_index(url: str, rig: Rig, camera: str) -> int:
             if cam.name == camera:
                 return i
     names = ", ".join(c.name for c in rig.cameras)
-    raise ConfigError(f"camera URL {url!r}: rig {rig.name} has no camera {camera!r} (0..{len(rig) - 1} or {names})")
+    raise ConfigError(
+        f"camera URL {url!r}: rig {rig.name} has no camera {camera!r} (0..{len(rig) - 1} or {names})"
+    )
 
 
 @lru_cache(maxsize=8)
@@ -347,8 +391,8 @@ def _shared_scene(spec: str, seed: int) -> Scene:
 class _Schedule:
     """One trigger schedule per frame rate: frame k is exposed at t0 + k · period (monotonic ns)."""
 
-    _lock = threading.Lock()
-    _by_period: dict[int, _Schedule] = {}
+    _lock: ClassVar[threading.Lock] = threading.Lock()
+    _by_period: ClassVar[dict[int, _Schedule]] = {}
 
     def __init__(self, period_ns: int) -> None:
         self.period_ns = period_ns

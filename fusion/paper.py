@@ -166,7 +166,9 @@ class PaperFusion:
         feedback = self._step9_feedback(rows, local, frame_index)
         return frame, feedback
 
-    def _space_time_constraint(self, rows: _Rows, p_hat: FloatArray, eps2: FloatArray, acquired: BoolArray) -> None:
+    def _space_time_constraint(
+        self, rows: _Rows, p_hat: FloatArray, eps2: FloatArray, acquired: BoolArray
+    ) -> None:
         """§III.B.1: a subsystem track far from its marker's prediction loses the ID (it becomes new)."""
         has = (rows.gid >= 0) & (rows.gid < self.n)
         rows.gid[(rows.gid >= self.n) | (rows.gid == GHOST_ID)] = -1
@@ -204,7 +206,12 @@ class PaperFusion:
         ids = rows.gid
         for j in todo:
             sel = np.flatnonzero(ids == j)
-            obs = [(int(rows.cams[r, s]), rows.uv[r, s]) for r in sel for s in (0, 1) if rows.state[r, s] == RIGHT]
+            obs = [
+                (int(rows.cams[r, s]), rows.uv[r, s])
+                for r in sel
+                for s in (0, 1)
+                if rows.state[r, s] == RIGHT
+            ]
             by_cam = dict(obs)
             if len(by_cam) < 2:
                 continue
@@ -223,9 +230,7 @@ class PaperFusion:
         for a, b in itertools.combinations(sorted(by_cam), 2):
             if abs(float(rays[a] @ rays[b])) > min_cos:
                 continue
-            pt, gap = midpoint_two_rays(
-                self._centers[a], rays[a][None], self._centers[b], rays[b][None]
-            )
+            pt, gap = midpoint_two_rays(self._centers[a], rays[a][None], self._centers[b], rays[b][None])
             if np.isfinite(gap[0]) and gap[0] <= best_gap:
                 best, best_gap = pt[0], float(gap[0])
         return best
@@ -405,7 +410,7 @@ def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
         return []
     d = np.linalg.norm(p[:, None] - p[None], axis=2)
     label = np.full(k, -1)
-    out = []
+    out: list[IntArray] = []
     for i in np.argsort(-(d < radius_mm).sum(axis=1)):
         if label[i] >= 0:
             continue

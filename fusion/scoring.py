@@ -65,7 +65,9 @@ class Score:
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
-def _frame_matches(truth: FloatArray, hyp: FloatArray, gate_mm: float) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
+def _frame_matches(
+    truth: FloatArray, hyp: FloatArray, gate_mm: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
     """Hungarian matches within the gate of one frame: truth indices, hypothesis indices, distances (mm)."""
     ti = np.flatnonzero(np.isfinite(truth[:, 0]))
     hi = np.flatnonzero(np.isfinite(hyp[:, 0]))

@@ -220,7 +220,11 @@ class Subsystem:
         return idx, ambiguous
 
     def _reacquire(
-        self, idx: list[IntArray], uv_pred: FloatArray, norm: tuple[FloatArray, FloatArray], px: tuple[FloatArray, FloatArray]
+        self,
+        idx: list[IntArray],
+        uv_pred: FloatArray,
+        norm: tuple[FloatArray, FloatArray],
+        px: tuple[FloatArray, FloatArray],
     ) -> BoolArray:
         """Take back a lost side along the epipolar line of the seen side, near the projected prediction."""
         reacquired = np.zeros(len(self), dtype=bool)
@@ -247,7 +251,9 @@ class Subsystem:
         cl, cr = self.cam
         if len(norm_l) == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        p, gap = midpoint_two_rays(cl.center_mm, _rays_world(cl, norm_l), cr.center_mm, _rays_world(cr, norm_r))
+        p, gap = midpoint_two_rays(
+            cl.center_mm, _rays_world(cl, norm_l), cr.center_mm, _rays_world(cr, norm_r)
+        )
         ok = (cl.depth_mm(np.nan_to_num(p)) > self.config.min_depth_mm) & (
             cr.depth_mm(np.nan_to_num(p)) > self.config.min_depth_mm
         )
@@ -255,7 +261,11 @@ class Subsystem:
         return p, gap
 
     def _new_tracks(
-        self, idx: list[IntArray], norm: tuple[FloatArray, FloatArray], px: tuple[FloatArray, FloatArray], frame_index: int
+        self,
+        idx: list[IntArray],
+        norm: tuple[FloatArray, FloatArray],
+        px: tuple[FloatArray, FloatArray],
+        frame_index: int,
     ) -> int:
         """Stereo-match the blobs no track took (epipolar constraint, Hungarian) and open new local tracks."""
         free_l = np.setdiff1d(np.arange(len(px[0])), idx[0][idx[0] >= 0])
@@ -288,7 +298,8 @@ class Subsystem:
         if norm is None:
             norm = (self.cam[0].undistort(px[0]), self.cam[1].undistort(px[1]))
         merged = tuple(
-            b.merged.astype(bool) if b.merged.size == len(b) else np.zeros(len(b), dtype=bool) for b in (left, right)
+            b.merged.astype(bool) if b.merged.size == len(b) else np.zeros(len(b), dtype=bool)
+            for b in (left, right)
         )
         p_pred, uv_pred = self._predict(frame_index)
         idx_l, amb_l = self._track_side(uv_pred[:, 0], px[0], merged[0])

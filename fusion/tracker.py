@@ -52,9 +52,9 @@ def shared_view(rig: Rig, n_samples: int = 2000, seed: int = 0) -> FloatArray:
     centre = _volume_centre(rig)
     spread = 0.25 * float(np.median([np.linalg.norm(c.center_mm - centre) for c in rig.cameras]))
     pts = centre + np.random.default_rng(seed).normal(0.0, spread, (n_samples, 3))
-    seen = np.stack(
-        [cam.in_image(cam.project(pts)) & (cam.depth_mm(pts) > 0) for cam in rig.cameras]
-    ).astype(np.float64)
+    seen = np.stack([cam.in_image(cam.project(pts)) & (cam.depth_mm(pts) > 0) for cam in rig.cameras]).astype(
+        np.float64
+    )
     return np.asarray(seen @ seen.T / n_samples, dtype=np.float64)
 
 
@@ -140,7 +140,8 @@ class Tracker:
         per_cam = self._by_camera(blobs, frame_index, t_ns)
         used = {c for pair in self.rig.pairs for c in pair}
         norm = {
-            i: self.rig.cameras[i].undistort(per_cam[i].xy_px.reshape(-1, 2)) for i in itertools.chain(sorted(used))
+            i: self.rig.cameras[i].undistort(per_cam[i].xy_px.reshape(-1, 2))
+            for i in itertools.chain(sorted(used))
         }
         local = [
             s.step(per_cam[a], per_cam[b], frame_index, t_ns, (norm[a], norm[b]))

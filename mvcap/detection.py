@@ -14,7 +14,9 @@ Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid e
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,9 +26,13 @@ from mvcap.errors import ConfigError
 from mvcap.messages import Blobs2D
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 ImageU8 = NDArray[np.uint8]
 
 _DILATE = np.ones((3, 3), np.uint8)
+_HALF = 6
+_WINDOW = 2 * _HALF + 1  # fixed window of the batched path: blobs up to 9 px across with a 2 px margin
 
 
 @dataclass(frozen=True)
@@ -56,7 +62,9 @@ class DetectionConfig:
 
     def __post_init__(self) -> None:
         if not 0 < self.threshold < 255:
-            raise ConfigError(f"detection threshold must be between 1 and 254 grey levels, got {self.threshold}")
+            raise ConfigError(
+                f"detection threshold must be between 1 and 254 grey levels, got {self.threshold}"
+            )
         if not 0 <= self.min_area_px <= self.max_area_px:
             raise ConfigError(
                 f"detection areas: need 0 ≤ min_area_px ≤ max_area_px, got {self.min_area_px}, {self.max_area_px}"
@@ -124,6 +132,23 @@ class _Rows:
         self.peak.append(peak)
         self.merged.append(merged)
 
+    def extend(
+        self,
+        x: FloatArray,
+        y: FloatArray,
+        area: FloatArray,
+        roundness: FloatArray,
+        peak: FloatArray,
+        merged: BoolArray,
+    ) -> None:
+        self.x += x.tolist()
+        self.y += y.tolist()
+        self.area += area.tolist()
+        self.radius += np.sqrt(area / math.pi).tolist()
+        self.roundness += roundness.tolist()
+        self.peak += peak.tolist()
+        self.merged += merged.tolist()
+
     def blobs(self, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
         xy = np.column_stack([self.x, self.y]) if self.x else np.zeros((0, 2))
         order = np.lexsort((xy[:, 0], xy[:, 1])) if self.x else np.zeros(0, dtype=np.int64)
@@ -140,15 +165,114 @@ class _Rows:
         )
 
 
-def _crowded(rects: NDArray[np.int64], pad: int) -> list[bool]:
-    """Per blob: does another blob's bounding box reach into its ROI (padded by `pad`)? One (N, N) test."""
-    x0, y0 = rects[:, 0] - pad, rects[:, 1] - pad
-    x1, y1 = rects[:, 0] + rects[:, 2] + pad, rects[:, 1] + rects[:, 3] + pad
+def _crowded(x0: IntArray, y0: IntArray, x1: IntArray, y1: IntArray, rects: IntArray) -> BoolArray:
+    """(N,): does another blob's bounding box reach into blob i's window [x0, x1) × [y0, y1)?"""
     r = rects
     hit = (r[None, :, 0] < x1[:, None]) & (r[None, :, 0] + r[None, :, 2] > x0[:, None])
     hit &= (r[None, :, 1] < y1[:, None]) & (r[None, :, 1] + r[None, :, 3] > y0[:, None])
     np.fill_diagonal(hit, False)
-    return [bool(v) for v in hit.any(axis=1)]
+    return np.asarray(hit.any(axis=1), dtype=np.bool_)
+
+
+@dataclass
+class _Frame:
+    """One frame being detected: image, threshold mask, contours and their bounding boxes (N, 4)."""
+
+    img: ImageU8
+    binary: ImageU8
+    contours: Sequence[Any]
+    rects: IntArray
+    floor: int
+    cfg: DetectionConfig
+
+
+def _classify(
+    f: _Frame, rows: _Rows, centre: tuple[float, float], area: float, m: dict[str, float], peak: float
+) -> bool:
+    """Apply the shape rules to one measured blob and add it; False when it needs the split (slow) path."""
+    roundness, _ = _shape(m)
+    if roundness * f.cfg.max_elongation < 1.0:
+        return True
+    merged = roundness * f.cfg.merge_elongation < 1.0
+    if merged and roundness * f.cfg.split_elongation <= 1.0 <= roundness * f.cfg.max_split_elongation:
+        return False
+    rows.add(centre[0], centre[1], area, roundness, peak, merged)
+    return True
+
+
+def _one_blob(f: _Frame, i: int, crowded: bool, rows: _Rows) -> None:
+    """Measure blob i on its own padded ROI (masked by its contour if crowded); split it if it is two."""
+    x, y, w, h = (int(v) for v in f.rects[i])
+    area = float(cv2.countNonZero(f.binary[y : y + h, x : x + w]))
+    if not f.cfg.min_area_px <= area <= f.cfg.max_area_px:
+        return
+    pad = f.cfg.roi_pad_px
+    x0, y0 = max(x - pad, 0), max(y - pad, 0)
+    roi = f.img[y0 : y + h + pad, x0 : x + w + pad]
+    weights = cv2.subtract(roi, f.floor)  # type: ignore[call-overload]  # scalar form missing from cv2 stubs
+    if crowded:
+        mask = np.zeros_like(roi)
+        cv2.drawContours(mask, f.contours, i, 255, -1, offset=(-x0, -y0))
+        weights = cv2.bitwise_and(weights, cv2.dilate(mask, _DILATE, iterations=max(pad, 1)))
+    m = cv2.moments(weights)
+    if m["m00"] <= 0:
+        return
+    cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    peak = float(roi.max())
+    if not _classify(f, rows, (x0 + cx, y0 + cy), area, m, peak):
+        roundness, angle = _shape(m)
+        for px, py in _split(weights.astype(np.float64), cx, cy, angle):
+            rows.add(x0 + px, y0 + py, area / 2, roundness, peak, True)
+
+
+def _window_moments(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray) -> dict[str, FloatArray]:
+    """Grey moments of many blobs at once over fixed (S, S) windows at (x0, y0), each masked to its own
+    padded bounding box (so a neighbour further away never counts): arrays (K,)."""
+    grid = np.arange(_WINDOW)
+    pad = f.cfg.roi_pad_px
+    x, y, w, h = f.rects[idx].T
+    ys, xs = y0[:, None] + grid, x0[:, None] + grid  # (K, S)
+    in_x = (xs >= (x - pad)[:, None]) & (xs < (x + w + pad)[:, None])
+    in_y = (ys >= (y - pad)[:, None]) & (ys < (y + h + pad)[:, None])
+    win = f.img[ys[:, :, None], xs[:, None, :]]  # (K, S, S)
+    area = np.count_nonzero(f.binary[ys[:, :, None], xs[:, None, :]], axis=(1, 2)).astype(np.float64)
+    wt = np.maximum(win.astype(np.float32) - f.floor, 0.0) * (in_y[:, :, None] & in_x[:, None, :])
+    col, row = wt.sum(axis=1, dtype=np.float64), wt.sum(axis=2, dtype=np.float64)  # (K, S) over y, over x
+    m00 = col.sum(axis=1)
+    safe = np.maximum(m00, 1e-12)
+    cx, cy = col @ grid / safe, row @ grid / safe
+    dx, dy = grid[None, :] - cx[:, None], grid[None, :] - cy[:, None]  # (K, S)
+    return {
+        "x": x0 + cx, "y": y0 + cy, "area": area, "m00": m00,
+        "mu20": np.einsum("ks,ks->k", col, dx * dx), "mu02": np.einsum("ks,ks->k", row, dy * dy),
+        "mu11": ((wt * dy[:, :, None]).sum(axis=1, dtype=np.float64) * dx).sum(axis=1),
+        "peak": win.max(axis=(1, 2)).astype(np.float64),
+    }  # fmt: skip
+
+
+def _roundness(mu20: FloatArray, mu11: FloatArray, mu02: FloatArray) -> FloatArray:
+    """Vectorised `_shape` roundness (minor/major axis) of many blobs."""
+    half_diff = np.hypot((mu20 - mu02) / 2, mu11)
+    mean = (mu20 + mu02) / 2
+    lam1, lam2 = mean + half_diff, np.maximum(mean - half_diff, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.asarray(np.where(lam1 > 0, np.sqrt(lam2 / lam1), 1.0), dtype=np.float64)
+
+
+def _fast_blobs(f: _Frame, idx: IntArray, rows: _Rows) -> list[int]:
+    """Measure small, uncrowded blobs together; return those that need the one-by-one path (splits)."""
+    x0 = f.rects[idx, 0] + f.rects[idx, 2] // 2 - _HALF
+    y0 = f.rects[idx, 1] + f.rects[idx, 3] // 2 - _HALF
+    m = _window_moments(f, idx, x0, y0)
+    cfg = f.cfg
+    roundness = _roundness(m["mu20"], m["mu11"], m["mu02"])
+    ok = (m["area"] >= cfg.min_area_px) & (m["area"] <= cfg.max_area_px) & (m["m00"] > 0)
+    ok &= roundness * cfg.max_elongation >= 1.0
+    merged = roundness * cfg.merge_elongation < 1.0
+    split = merged & (roundness * cfg.split_elongation <= 1.0) & (roundness * cfg.max_split_elongation >= 1.0)
+    keep = ok & ~split
+    rows.extend(m["x"][keep], m["y"][keep], m["area"][keep], roundness[keep], m["peak"][keep], merged[keep])
+    return [int(i) for i in idx[ok & split].tolist()]
 
 
 def detect_blobs(
@@ -158,7 +282,11 @@ def detect_blobs(
     t_ns: int,
     config: DetectionConfig | None = None,
 ) -> Blobs2D:
-    """Blobs of one (H, W) uint8 frame, in distorted pixel coordinates (pixel centres at integers)."""
+    """Blobs of one (H, W) uint8 frame, in distorted pixel coordinates (pixel centres at integers).
+
+    Small blobs whose window touches no other blob are measured together in numpy over fixed 13×13 windows;
+    large, crowded or merged ones one by one on their own ROI.
+    """
     cfg = config or DetectionConfig()
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim != 2:
@@ -169,36 +297,16 @@ def detect_blobs(
     if not contours:
         return rows.blobs(camera_id, frame_index, t_ns)
     rects = np.array([cv2.boundingRect(c) for c in contours], dtype=np.int64)
-    floor = _floor(img, cfg)
-    h_img, w_img = img.shape
+    f = _Frame(img, np.asarray(binary, dtype=np.uint8), contours, rects, _floor(img, cfg), cfg)
+    x, y, w, h = rects.T
     pad = cfg.roi_pad_px
-    crowded = _crowded(rects, pad)
-    for i, (x, y, w, h) in enumerate(rects.tolist()):
-        if w * h < cfg.min_area_px:
-            continue
-        area = float(cv2.countNonZero(binary[y : y + h, x : x + w]))
-        if not cfg.min_area_px <= area <= cfg.max_area_px:
-            continue
-        x0, y0 = max(x - pad, 0), max(y - pad, 0)
-        x1, y1 = min(x + w + pad, w_img), min(y + h + pad, h_img)
-        roi = img[y0:y1, x0:x1]
-        weights = cv2.subtract(roi, floor)
-        if crowded[i]:
-            mask = np.zeros_like(roi)
-            cv2.drawContours(mask, contours, i, 255, -1, offset=(-x0, -y0))
-            weights = cv2.bitwise_and(weights, cv2.dilate(mask, _DILATE, iterations=max(pad, 1)))
-        m = cv2.moments(weights)
-        if m["m00"] <= 0:
-            continue
-        roundness, angle = _shape(m)
-        if roundness * cfg.max_elongation < 1.0:
-            continue
-        cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
-        peak = float(roi.max())
-        merged = roundness * cfg.merge_elongation < 1.0
-        if merged and roundness * cfg.split_elongation <= 1.0 <= roundness * cfg.max_split_elongation:
-            for px, py in _split(weights.astype(np.float64), cx, cy, angle):
-                rows.add(x0 + px, y0 + py, area / 2, roundness, peak, True)
-            continue
-        rows.add(x0 + cx, y0 + cy, area, roundness, peak, merged)
+    big = w * h >= cfg.min_area_px
+    wx0, wy0 = x + w // 2 - _HALF, y + h // 2 - _HALF
+    inside = (wx0 >= 0) & (wy0 >= 0) & (wx0 + _WINDOW <= img.shape[1]) & (wy0 + _WINDOW <= img.shape[0])
+    small = (w + 2 * pad <= _WINDOW) & (h + 2 * pad <= _WINDOW) & inside
+    crowded = _crowded(x - pad, y - pad, x + w + pad, y + h + pad, rects)
+    fast = big & small & ~crowded
+    slow = _fast_blobs(f, np.flatnonzero(fast), rows) if fast.any() else []
+    for i in sorted(slow + np.flatnonzero(big & ~fast).tolist()):
+        _one_blob(f, i, bool(crowded[i]), rows)
     return rows.blobs(camera_id, frame_index, t_ns)

@@ -39,7 +39,7 @@ def test_centroids_match_truth_to_a_twentieth_of_a_pixel(renderer: MockRenderer)
             sep = np.linalg.norm(truth[:, None] - truth[None], axis=2)
             np.fill_diagonal(sep, np.inf)
             alone = sep.min(axis=1) > 8  # markers not touching another marker in this image
-            rows, cols, dist = _match(truth, blobs.xy_px)
+            rows, _, dist = _match(truth, blobs.xy_px)
             ok = dist < 1.0
             isolated += int(alone.sum())
             isolated_found += int((alone[rows] & ok).sum())
@@ -73,7 +73,7 @@ def test_ghosts_are_blobs_unless_their_size_or_shape_rules_them_out() -> None:
                 if marker_like:
                     assert near.any(), f"marker-sized ghost at {x:.1f},{y:.1f} (d={d}) not detected"
                     kept += 1
-                elif d == 1.0 or d == 30.0 or streak:
+                elif d in {1.0, 30.0} or streak:
                     assert not near.any(), f"ghost d={d} streak={streak} should be rejected"
                     rejected += 1
     assert kept > 5 and rejected > 5
@@ -127,4 +127,4 @@ def test_empty_frame_and_bad_config() -> None:
     with pytest.raises(ConfigError, match="min_area_px"):
         DetectionConfig(min_area_px=50, max_area_px=10)
     with pytest.raises(ConfigError, match="uint8"):
-        detect_blobs(np.zeros((10, 10), np.float32), 0, 0, 0)  # type: ignore[arg-type]
+        detect_blobs(np.zeros((10, 10), np.float32), 0, 0, 0)

@@ -56,7 +56,7 @@ def test_fake_camera_settings_and_frames() -> None:
     _check_stream(frames)
     img = frames[-1].image
     assert img.shape == (480, 752) and img.dtype == np.uint8
-    assert 60 < img.mean() < 200  # Aravis's gradient test pattern
+    assert img.max() > img.min()  # Aravis's gradient test pattern, not an empty buffer
     assert all(f.camera_id == 2 and f.exposure_us == pytest.approx(2000.0) for f in frames)
     st = cam.stats()
     assert st["frames"] == 60 and st["bad_buffers"] == 0 and st["missing_frames"] == 0

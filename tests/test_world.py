@@ -67,7 +67,7 @@ def test_trc_in_metres_reads_back_in_mm_with_empty_cells_as_gaps(tmp_path: Path)
     lines = [
         "PathFileType\t4\t(X/Y/Z)\ttest.trc",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
-        f"240\t240\t50\t4\tm\t240\t1\t50",
+        "240\t240\t50\t4\tm\t240\t1\t50",
         "Frame#\tTime\t" + "\t\t\t".join(names),
         "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(4)),
         "",
@@ -87,7 +87,7 @@ def test_bad_scene_files_name_the_file(tmp_path: Path) -> None:
         get_scene(f"c3d:{tmp_path / 'missing.c3d'}")
     junk = tmp_path / "junk.c3d"
     junk.write_bytes(b"not a c3d file at all" * 10)
-    with pytest.raises(DataFileError, match="junk.c3d"):
+    with pytest.raises(DataFileError, match=r"junk\.c3d"):
         get_scene(f"c3d:{junk}")
     bad_trc = tmp_path / "bad.trc"
     bad_trc.write_text("hello\n")

@@ -57,22 +57,28 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from appliance.export import fused_arrays
+    from appliance.recording import RecordingReader
     from fusion.scoring import score_tracks
     from mvcap.errors import DataFileError
     from mvcap.messages import MarkerClass
-    from appliance.recording import RecordingReader
 
-    frames, points, classes, _labels, _rate = fused_arrays(args.recording, include_predicted=not args.exclude_predicted)
+    frames, points, classes, _labels, _rate = fused_arrays(
+        args.recording, include_predicted=not args.exclude_predicted
+    )
     seed = int(RecordingReader(args.recording).meta.get("seed", 0))
     truth = load_truth(args.truth, seed)
     inside = (frames >= 0) & (frames < truth.shape[0])
     if not inside.any():
-        raise DataFileError(Path(args.recording), f"no frame of the recording lies within the truth's {truth.shape[0]} frames")
+        raise DataFileError(
+            Path(args.recording), f"no frame of the recording lies within the truth's {truth.shape[0]} frames"
+        )
     score = score_tracks(
         points[inside], truth[frames[inside]], classes[inside] == MarkerClass.PREDICTED, gate_mm=args.gate_mm
     )
     print(score.table())  # noqa: T201 - CLI output
     if args.json:
-        Path(args.json).write_text(json.dumps({"recording": args.recording, "truth": args.truth, **score.to_dict()}, indent=1) + "\n")
+        Path(args.json).write_text(
+            json.dumps({"recording": args.recording, "truth": args.truth, **score.to_dict()}, indent=1) + "\n"
+        )
     _ = np
     return 0

@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config) if args.config else default_config()
     config = config.with_server(args.host, args.port)
+    sys.setswitchinterval(config.capture.gil_switch_interval_us / 1e6)
     services = Services(config)
     app = create_app(services)
     server = uvicorn.Server(

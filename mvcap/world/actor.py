@@ -79,7 +79,9 @@ def _gait(phase: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
 def _path(t_s: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Ground point under the pelvis (F, 3) and walking direction (F, 3) on the circle."""
     theta = 2 * np.pi * t_s / LAP_S
-    ground = np.stack([PATH_RADIUS_MM * np.cos(theta), PATH_RADIUS_MM * np.sin(theta), np.zeros_like(theta)], 1)
+    ground = np.stack(
+        [PATH_RADIUS_MM * np.cos(theta), PATH_RADIUS_MM * np.sin(theta), np.zeros_like(theta)], 1
+    )
     fwd = np.stack([-np.sin(theta), np.cos(theta), np.zeros_like(theta)], 1)
     return ground, fwd
 
@@ -111,7 +113,9 @@ def _arm(b: _Body, shoulder: FloatArray, phase: FloatArray, side: float) -> dict
 
     def direction(angle: FloatArray) -> FloatArray:
         return np.asarray(
-            np.sin(angle)[:, None] * b.fwd * math.cos(abd) + lateral - np.cos(angle)[:, None] * b.up * math.cos(abd)
+            np.sin(angle)[:, None] * b.fwd * math.cos(abd)
+            + lateral
+            - np.cos(angle)[:, None] * b.up * math.cos(abd)
         )
 
     elbow = shoulder + UPPER_ARM_MM * direction(swing)
@@ -260,7 +264,9 @@ def paper_scene(arg: str = "", seed: int = 0) -> Scene:
     """
     base = actor_scene("paper", PAPER_RATE_HZ, round(DURATION_S * PAPER_RATE_HZ), PAPER_START_S)
     tracked = MARKER_LABELS.index(PAPER_TRACKED_LABEL)
-    hidden = {(tracked, cam): (PAPER_HIDDEN_FRAMES,) for cam in PAPER_HIDDEN_CAMERAS}
+    hidden: dict[tuple[int, str], tuple[tuple[int, int], ...]] = {
+        (tracked, cam): (PAPER_HIDDEN_FRAMES,) for cam in PAPER_HIDDEN_CAMERAS
+    }
     meta = dict(base.meta)
     meta.update(
         tracked_marker=tracked,

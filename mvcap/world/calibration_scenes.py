@@ -87,7 +87,9 @@ def wand_scene(arg: str, seed: int) -> Scene:
 
 def lframe_scene(arg: str, seed: int) -> Scene:
     opts = _options(
-        "lframe", arg, {"frames": "120", "rate": "120", "long": "600", "short": "400", "mid": "200", "height": "8"}
+        "lframe",
+        arg,
+        {"frames": "120", "rate": "120", "long": "600", "short": "400", "mid": "200", "height": "8"},
     )
     try:
         n, rate = int(opts["frames"]), float(opts["rate"])

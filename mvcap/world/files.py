@@ -86,7 +86,9 @@ def read_c3d(path_text: str) -> Scene:
     rate = (_param(params, "POINT", "RATE") or [math.nan])[0]
     if not (isinstance(rate, int | float) and rate > 0):
         raise DataFileError(path, f"POINT:RATE is {rate!r}; expected a positive frame rate")
-    return _scene(f"c3d:{path}", path, float(rate), xyz, _c3d_labels(params, xyz.shape[1]), _c3d_up_axis(params))
+    return _scene(
+        f"c3d:{path}", path, float(rate), xyz, _c3d_labels(params, xyz.shape[1]), _c3d_up_axis(params)
+    )
 
 
 def _trc_header(path: Path, lines: list[str]) -> tuple[dict[str, str], list[str]]:

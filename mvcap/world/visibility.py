@@ -63,7 +63,9 @@ def _segment_distance(p0: FloatArray, d1: FloatArray, q0: FloatArray, d2: FloatA
     e_safe = np.maximum(e, 1e-12)
     denom = a * e - b * b
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(denom > 1e-9 * a_safe * e_safe, np.clip((b * f - c * e) / np.maximum(denom, 1e-300), 0, 1), 0.0)
+        s = np.where(
+            denom > 1e-9 * a_safe * e_safe, np.clip((b * f - c * e) / np.maximum(denom, 1e-300), 0, 1), 0.0
+        )
         t = np.where(e > 1e-12, (b * s + f) / e_safe, 0.0)
         s = np.where(t < 0, np.clip(-c / a_safe, 0, 1), np.where(t > 1, np.clip((b - c) / a_safe, 0, 1), s))
         t = np.clip(t, 0, 1)
@@ -165,9 +167,11 @@ def visibility(
     return vis, uv
 
 
-def visible_mask(scene: Scene, rig: Rig, scene_frame: int, config: VisibilityConfig | None = None) -> BoolArray:
+def visible_mask(
+    scene: Scene, rig: Rig, scene_frame: int, config: VisibilityConfig | None = None
+) -> BoolArray:
     """(C, M): which camera sees which marker in one scene frame."""
-    return visibility(scene, rig, [scene_frame], config=config)[0][0]
+    return np.asarray(visibility(scene, rig, [scene_frame], config=config)[0][0], dtype=np.bool_)
 
 
 def estimate_body(positions_mm: FloatArray, up_axis: str) -> tuple[FloatArray, float, FloatArray]:

@@ -1,0 +1,90 @@
+"""MCAP recordings: round trip of every channel, crash recovery, and exports that read back with ezc3d."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+import pytest
+
+from appliance.export import export_recording
+from appliance.recording import RecordingReader, RecordingWriter, recover
+from mvcap.messages import Blobs2D, FusedFrame, MarkerClass
+from mvcap.presets import make_preset
+
+
+def _fused(k: int) -> FusedFrame:
+    p = np.array([[k * 1.0, 0.0, 1000.0], [np.nan, np.nan, np.nan]])
+    cls = np.array([MarkerClass.SUBSYSTEM, 0], dtype=np.int8)
+    if k % 5 == 4:
+        cls[0] = MarkerClass.PREDICTED
+    z = np.zeros((2, 3))
+    return FusedFrame(k, np.arange(2), ("A", "B"), p, z, z, z, cls, np.array([2, 0], dtype=np.int16))
+
+
+def _write(path: Path, n: int, chunk_bytes: int = 512 * 1024) -> RecordingWriter:
+    rig = make_preset("paper")
+    w = RecordingWriter(path, rig, ["A", "B"], 25.0, {"rate_hz": 100.0}, chunk_bytes=chunk_bytes)
+    for k in range(n):
+        w.write_blobs(Blobs2D(0, k, k * 10_000_000, np.array([[1.0, 2.0]])), k, k)
+        w.write_fused(_fused(k), k, k)
+        w.write_frameset({"frame_index": k}, k)
+    return w
+
+
+def test_round_trip_keeps_rig_labels_blobs_and_fused(tmp_path: Path) -> None:
+    path = tmp_path / "take.mcap"
+    _write(path, 20).close()
+    r = RecordingReader(path)
+    assert r.labels == ("A", "B") and r.meta["rate_hz"] == 100.0
+    rig = r.rig()
+    assert rig is not None and len(rig.cameras) == 8 and rig.pairs == make_preset("paper").pairs
+    assert r.channel_counts() == {"/cameras/a/blobs": 20, "/fusion/tracks": 20, "/timing/frameset": 20}
+    frames = [f for f, _ in r.blobs_by_frame()]
+    assert frames == list(range(20))
+    fused = list(r.fused())
+    assert fused[3].p_mm[0, 0] == 3.0 and np.isnan(fused[3].p_mm[1, 0])
+
+
+def test_recover_after_kill_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "cut.mcap"
+    w = _write(path, 400, chunk_bytes=4096)  # never closed: like a SIGKILL, no summary, no footer
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:  # and the last write torn in half
+        f.truncate(size - 100)
+    with pytest.raises(Exception, match="recover"):
+        RecordingReader(path)
+    saved = recover(path, tmp_path / "fixed.mcap")
+    assert saved >= 3 * 400 - 3 * 60  # chunks of ~4 kB hold ~60 frames' messages at most
+    r = RecordingReader(tmp_path / "fixed.mcap")
+    assert r.rig() is not None and r.labels == ("A", "B")
+    assert len(list(r.fused())) >= 340
+    del w
+
+
+def test_c3d_export_has_gaps_not_zeros_and_the_rate(tmp_path: Path) -> None:
+    path = tmp_path / "take.mcap"
+    _write(path, 10).close()
+    export_recording(path, "c3d", tmp_path / "t.c3d")
+    c = ezc3d.c3d(str(tmp_path / "t.c3d"))
+    pts = c["data"]["points"]
+    assert c["parameters"]["POINT"]["RATE"]["value"][0] == 100.0
+    assert list(c["parameters"]["POINT"]["LABELS"]["value"]) == ["A", "B"]
+    assert np.isnan(pts[0, 1]).all()  # marker B never acquired: a gap
+    assert np.isnan(pts[0, 0, 4]) and pts[0, 0, 3] == 3.0  # frame 4 predicted: a gap unless asked
+    export_recording(path, "c3d", tmp_path / "p.c3d", include_predicted=True)
+    assert ezc3d.c3d(str(tmp_path / "p.c3d"))["data"]["points"][0, 0, 4] == 4.0
+
+
+def test_trc_and_csv_exports(tmp_path: Path) -> None:
+    path = tmp_path / "take.mcap"
+    _write(path, 5).close()
+    export_recording(path, "trc", tmp_path / "t.trc")
+    lines = (tmp_path / "t.trc").read_text().splitlines()
+    assert lines[2].split("\t")[:5] == ["100", "100", "5", "2", "mm"]
+    assert lines[7].split("\t")[2:5] == ["1.000", "0.000", "1000.000"]
+    export_recording(path, "csv", tmp_path / "t.csv")
+    rows = (tmp_path / "t.csv").read_text().splitlines()
+    assert rows[0].startswith("frame,time_s,A_x_mm") and rows[2].split(",")[2] == "1.000"
