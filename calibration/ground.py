@@ -112,45 +112,66 @@ def set_ground(rig: Rig, points_mm: FloatArray, spec: LFrameSpec) -> tuple[Rig, 
     return replace(moved, meta=meta), summary
 
 
-def _epipolar_match(rig: Rig, ref: int, other: int, xy_ref: FloatArray, xy_other: FloatArray) -> FloatArray:
-    """For each reference blob, the other camera's blob nearest its epipolar line (N, 2), NaN if > 3 px."""
+def _epipolar_candidates(rig: Rig, ref: int, other: int, xy_ref: FloatArray, xy_other: FloatArray) -> FloatArray:
+    """Epipolar distance (N, M) px in `other` of each of its blobs from each reference blob's epipolar line."""
     ca, cb = rig.cameras[ref], rig.cameras[other]
     R = cb.R @ ca.R.T
     t = cb.t_mm - R @ ca.t_mm
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    E = tx @ R
     xa = np.c_[ca.undistort(xy_ref), np.ones(len(xy_ref))]
     xb = np.c_[cb.undistort(xy_other), np.ones(len(xy_other))]
-    lines = xa @ E.T  # (N, 3) lines in b's normalised image
-    d = np.abs(lines @ xb.T) / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)  # (N, M)
-    d *= cb.K[0, 0]
-    out = np.full((len(xy_ref), 2), np.nan)
-    j = np.argmin(d, axis=1)
-    ok = d[np.arange(len(j)), j] < 3.0
-    # A blob claimed by two reference blobs is ambiguous for both.
-    counts = np.bincount(j[ok], minlength=len(xy_other))
-    ok &= counts[j] == 1
-    out[ok] = xy_other[j[ok]]
-    return out
+    lines = xa @ (tx @ R).T  # (N, 3) lines in b's normalised image
+    d = np.abs(lines @ xb.T) / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    return np.asarray(d * cb.K[0, 0], dtype=np.float64)
 
 
-def _frame_points(rig: Rig, frameset: Sequence[Blobs2D]) -> FloatArray:
+def _support(P: FloatArray, ideal: list[FloatArray], X: FloatArray, tol_px: float) -> tuple[int, float, FloatArray]:
+    """Cameras whose nearest blob lies within `tol_px` of X's projection: (count, total px, uv (C, 2) NaN)."""
+    uv = np.full((len(ideal), 2), np.nan)
+    total = 0.0
+    for ci, blobs in enumerate(ideal):
+        if blobs.shape[0] == 0:
+            continue
+        proj = P[ci] @ np.r_[X, 1.0]
+        d = np.linalg.norm(blobs - proj[:2] / proj[2], axis=1)
+        j = int(np.argmin(d))
+        if d[j] < tol_px:
+            uv[ci] = blobs[j]
+            total += float(d[j])
+    return int(np.isfinite(uv[:, 0]).sum()), total, uv
+
+
+def _frame_points(rig: Rig, frameset: Sequence[Blobs2D], tol_px: float = 2.0) -> FloatArray:
+    """Triangulate every blob of the best-seeing camera: each epipolar candidate in another camera proposes a
+    point; the one that the most cameras confirm (a blob within `tol_px` of its projection) wins."""
     by_cam = {b.camera_id: b.xy_px for b in frameset if len(b)}
-    ids = [c.id for c in rig.cameras]
-    present = [i for i, cid in enumerate(ids) if cid in by_cam]
+    present = [i for i, c in enumerate(rig.cameras) if c.id in by_cam]
     if len(present) < 2:
         return np.zeros((0, 3))
-    ref = max(present, key=lambda i: (len(by_cam[ids[i]]), -i))
-    xy_ref = by_cam[ids[ref]]
-    uv = np.full((len(xy_ref), len(rig), 2), np.nan)
-    uv[:, ref] = rig.cameras[ref].undistort_px(xy_ref)
-    for i in present:
-        if i != ref:
-            match = _epipolar_match(rig, ref, i, xy_ref, by_cam[ids[i]])
-            ok = np.all(np.isfinite(match), axis=1)
-            uv[ok, i] = rig.cameras[i].undistort_px(match[ok])
-    pts = triangulate_dlt(np.stack([c.P for c in rig.cameras]), uv)
-    return pts[np.all(np.isfinite(pts), axis=1)]
+    P = np.stack([c.P for c in rig.cameras])
+    ideal = [
+        c.undistort_px(by_cam[c.id]) if c.id in by_cam else np.zeros((0, 2)) for c in rig.cameras
+    ]
+    ref = max(present, key=lambda i: (len(by_cam[rig.cameras[i].id]), -i))
+    out = []
+    for r in range(ideal[ref].shape[0]):
+        best: tuple[int, float, FloatArray] | None = None
+        for other in present:
+            if other == ref:
+                continue
+            d = _epipolar_candidates(rig, ref, other, by_cam[rig.cameras[ref].id][r : r + 1], by_cam[rig.cameras[other].id])
+            for j in np.flatnonzero(d[0] < 3.0):
+                pair = np.full((1, len(rig), 2), np.nan)
+                pair[0, ref], pair[0, other] = ideal[ref][r], ideal[other][j]
+                X = triangulate_dlt(P, pair)[0]
+                if not np.all(np.isfinite(X)):
+                    continue
+                cand = _support(P, ideal, X, tol_px)
+                if best is None or (cand[0], -cand[1]) > (best[0], -best[1]):
+                    best = cand
+        if best is not None and best[0] >= 3:
+            out.append(triangulate_dlt(P, best[2][None])[0])
+    return np.asarray(out).reshape(-1, 3)
 
 
 def lframe_points(rig: Rig, framesets: Iterable[Sequence[Blobs2D]], cluster_mm: float = 20.0) -> FloatArray:
