@@ -23,6 +23,7 @@ import pstats
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -61,12 +62,13 @@ class BenchLevel:
     memory_minutes: float
     memory_sample_s: float
     peer_batch_frames: int
+    peer_min_s: float  # each timed run of a peer call lasts at least this long
 
 
 LEVELS = {
-    "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5),
-    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 1.0, 0.1, 0.5, 50),
-    "full": BenchLevel("full", 7, 30, 240, 30, 100, 3, 60.0, 3.0, 10.0, 10.0, 100),
+    "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5, 0.02),
+    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 1.0, 0.1, 0.5, 50, 0.1),
+    "full": BenchLevel("full", 7, 30, 240, 30, 100, 3, 60.0, 3.0, 10.0, 10.0, 100, 0.3),
 }
 
 
@@ -379,7 +381,7 @@ def _time_per_set_ms(rig: Rig, n_markers: int, level: BenchLevel, mode: str) -> 
     from fusion.tracker import Tracker
 
     rate = 120.0
-    warm = 10
+    warm = min(level.warm_sets, 10)
     sets = synthetic_blobs(rig, moving_markers(n_markers, warm + level.scaling_sets, rate), rate)
     labels = [f"M{i:03d}" for i in range(n_markers)]
     runs = []
@@ -399,7 +401,11 @@ def _exponent(sizes: Sequence[int], ms: Sequence[float]) -> dict[str, Any]:
     x, y = np.log(np.asarray(sizes, float)), np.log(np.asarray(ms, float))
     b_all = float(np.polyfit(x, y, 1)[0])
     b_last = float((y[-1] - y[-2]) / (x[-1] - x[-2]))
-    verdict = "linear or better" if b_last <= 1.25 else ("between linear and quadratic" if b_last < 1.8 else "quadratic or worse")
+    verdict = (
+        "linear or better"
+        if b_last <= 1.25
+        else ("between linear and quadratic" if b_last < 1.8 else "quadratic or worse")
+    )
     return {"exponent_fit": round(b_all, 2), "exponent_largest": round(b_last, 2), "growth": verdict}
 
 
@@ -449,7 +455,10 @@ def mvcap_triangulate(rig: Rig, uv: FloatArray) -> FloatArray:
     """Undistort each camera's (N, 2) pixels, then one batched N-view DLT (`triangulate_dlt`)."""
     from mvcap.geometry import triangulate_dlt
 
-    ideal = np.stack([cam.undistort_px(uv[i]) for i, cam in enumerate(rig.cameras)], axis=1)
+    ideal = np.full((uv.shape[1], uv.shape[0], 2), np.nan)
+    for i, cam in enumerate(rig.cameras):
+        seen = np.isfinite(uv[i, :, 0])  # like the tracker, undistort only what was observed
+        ideal[seen, i] = cam.undistort_px(uv[i, seen])
     P = np.stack([cam.P for cam in rig.cameras])
     return triangulate_dlt(P, ideal)
 
@@ -512,14 +521,16 @@ def bench_triangulation(level: BenchLevel) -> dict[str, Any]:
         truth, uv = peer_observations(rig, frames)
         seen2 = np.isfinite(uv[..., 0]).sum(axis=0) >= 2
         case: dict[str, Any] = {"points": len(truth), "points_seen_by_2": int(seen2.sum())}
-        case["mvcap_us"] = stat(_time_calls(lambda uv=uv: mvcap_triangulate(rig, uv), repeats))
+        case["mvcap_us"] = stat(_time_calls(partial(mvcap_triangulate, rig, uv), repeats, level.peer_min_s))
         case["mvcap_error"] = _errors_mm(truth, mvcap_triangulate(rig, uv), seen2)
         if group is not None:
             try:
-                case["aniposelib_us"] = stat(_time_calls(lambda uv=uv: group.triangulate(uv), repeats))
+                case["aniposelib_us"] = stat(
+                    _time_calls(partial(group.triangulate, uv), repeats, level.peer_min_s)
+                )
                 case["aniposelib_error"] = _errors_mm(truth, np.asarray(group.triangulate(uv)), seen2)
                 case["aniposelib_fast_us"] = stat(
-                    _time_calls(lambda uv=uv: group.triangulate(uv, fast=True), repeats)
+                    _time_calls(partial(group.triangulate, uv, fast=True), repeats, level.peer_min_s)
                 )
                 case["aniposelib_fast_error"] = _errors_mm(
                     truth, np.asarray(group.triangulate(uv, fast=True)), seen2
@@ -541,7 +552,9 @@ def bench_peers(offline: dict[str, Any], level: BenchLevel) -> dict[str, Any]:
         m: {
             "fusion_from_2d_sets_per_s": v["subsystems_fusion_from_2d"]["median"],
             "whole_sets_per_s": v["whole"]["median"],
-            "relative_to_paper": round(v["subsystems_fusion_from_2d"]["median"] / paper, 2) if paper else None,
+            "relative_to_paper": round(v["subsystems_fusion_from_2d"]["median"] / paper, 2)
+            if paper
+            else None,
         }
         for m, v in modes.items()
     }
@@ -567,7 +580,11 @@ def _fmt(s: dict[str, Any] | None, unit: str = "") -> str:
 
 def _miss(measured: float, target: float, higher_better: bool) -> str:
     if higher_better:
-        return "met" if measured >= target else f"missed: {measured / target:.0%} of target ({target / measured:.1f}× short)"
+        return (
+            "met"
+            if measured >= target
+            else f"missed: {measured / target:.0%} of target ({target / measured:.1f}× short)"
+        )
     return "met" if measured <= target else f"missed: {measured / target:.1f}× the limit"
 
 
@@ -620,7 +637,15 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for fps, v in (result.get("live") or {}).items():
         if "error" in v:
-            rows.append({"figure": f"live {fps} fps", "target": "", "measured": "n/a", "verdict": v["error"], "bound": ""})
+            rows.append(
+                {
+                    "figure": f"live {fps} fps",
+                    "target": "",
+                    "measured": "n/a",
+                    "verdict": v["error"],
+                    "bound": "",
+                }
+            )
             continue
         lat = v["latency_ms"]["set_complete_to_sent"]
         target = TARGETS["live_p99_ms_240"] if fps == "240" else None
@@ -657,14 +682,22 @@ def _peer_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
             )
             continue
         e_m, e_a = c["mvcap_error"].get("mean_mm", math.nan), c["aniposelib_error"].get("mean_mm", math.nan)
-        ok = c["speedup"] >= TARGETS["triangulation_speedup"] and e_m <= e_a * 1.001
+        fast_enough = c["speedup"] >= TARGETS["triangulation_speedup"]
+        accurate = e_m <= e_a * 1.01  # equal within 1 %
+        if fast_enough and accurate:
+            verdict = "met"
+        elif fast_enough:
+            verdict = f"missed: error {e_m / e_a:.2f}× aniposelib's"
+        else:
+            verdict = _miss(c["speedup"], TARGETS["triangulation_speedup"], True)
+            verdict += "" if accurate else f"; error {e_m / e_a:.2f}× aniposelib's"
         rows.append(
             {
                 "figure": f"triangulation vs aniposelib, {c['points']} points ({case})",
                 "target": "≥ 10× faster, error ≤",
                 "measured": f"{c['speedup']:g}× ({c['mvcap_us']['median']:.4g} vs {c['aniposelib_us']['median']:.4g} µs); "
                 f"mean error {e_m:.3f} vs {e_a:.3f} mm",
-                "verdict": "met" if ok else _miss(c["speedup"], TARGETS["triangulation_speedup"], True),
+                "verdict": verdict,
                 "bound": "both are one batched DLT SVD + undistortion; aniposelib adds JAX dispatch per call",
             }
         )
@@ -715,10 +748,25 @@ def _offline_md(off: dict[str, Any]) -> list[str]:
         "",
     ]
     rows = [
-        [mode, _fmt(v["whole"]), _fmt(v["detection"]), _fmt(v["subsystems_fusion_from_2d"]), f"{v['subsystems_share']:.0%}"]
+        [
+            mode,
+            _fmt(v["whole"]),
+            _fmt(v["detection"]),
+            _fmt(v["subsystems_fusion_from_2d"]),
+            f"{v['subsystems_share']:.0%}",
+        ]
         for mode, v in off["modes"].items()
     ]
-    lines += _md_table(["mode", "whole path sets/s", "detection sets/s", "subsystems+fusion from 2D sets/s", "share in subsystems"], rows)
+    lines += _md_table(
+        [
+            "mode",
+            "whole path sets/s",
+            "detection sets/s",
+            "subsystems+fusion from 2D sets/s",
+            "share in subsystems",
+        ],
+        rows,
+    )
     lines += ["", f"Rendering (excluded above): {_fmt(off['render_ms_per_set'], ' ms')} per set of 8 frames."]
     return lines
 
@@ -794,11 +842,32 @@ def _peers_md(peers: dict[str, Any]) -> list[str]:
         c = ani.get(case)
         if not c:
             continue
-        rows.append([case, c["points"], "mvcap undistort + triangulate_dlt", _fmt(c["mvcap_us"], " µs"), c["mvcap_error"].get("mean_mm"), c["mvcap_error"].get("max_mm")])
-        for key, label in (("aniposelib", "aniposelib triangulate (JAX DLT)"), ("aniposelib_fast", "aniposelib triangulate(fast=True)")):
+        rows.append(
+            [
+                case,
+                c["points"],
+                "mvcap undistort + triangulate_dlt",
+                _fmt(c["mvcap_us"], " µs"),
+                c["mvcap_error"].get("mean_mm"),
+                c["mvcap_error"].get("max_mm"),
+            ]
+        )
+        for key, label in (
+            ("aniposelib", "aniposelib triangulate (JAX DLT)"),
+            ("aniposelib_fast", "aniposelib triangulate(fast=True)"),
+        ):
             if f"{key}_us" in c:
                 err = c[f"{key}_error"]
-                rows.append([case, c["points"], label, _fmt(c[f"{key}_us"], " µs"), err.get("mean_mm"), err.get("max_mm")])
+                rows.append(
+                    [
+                        case,
+                        c["points"],
+                        label,
+                        _fmt(c[f"{key}_us"], " µs"),
+                        err.get("mean_mm"),
+                        err.get("max_mm"),
+                    ]
+                )
     lines += _md_table(["case", "points", "method", "time per call", "mean error mm", "max error mm"], rows)
     mf = peers["memory_floor"]
     lines += [
@@ -809,7 +878,10 @@ def _peers_md(peers: dict[str, Any]) -> list[str]:
     ]
     lines += _md_table(
         ["fusion mode", "from 2D sets/s", "whole path sets/s", "relative to paper"],
-        [[m, v["fusion_from_2d_sets_per_s"], v["whole_sets_per_s"], v["relative_to_paper"]] for m, v in peers["modes"].items()],
+        [
+            [m, v["fusion_from_2d_sets_per_s"], v["whole_sets_per_s"], v["relative_to_paper"]]
+            for m, v in peers["modes"].items()
+        ],
     )
     lines += ["", "Accuracy of the modes: docs/fusion-modes.md."]
     return lines

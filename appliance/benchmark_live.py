@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mvcap.errors import MvcapError
 
@@ -78,10 +79,17 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def percentiles_ms(values_ns: Sequence[int]) -> dict[str, float]:
+def percentiles_ms(values_ns: Sequence[int] | NDArray[np.int64]) -> dict[str, float]:
     """p50, p90, p99, p99.9 and max of nanosecond values, in ms."""
     if len(values_ns) == 0:
-        return {"n": 0, "p50": float("nan"), "p90": float("nan"), "p99": float("nan"), "p999": float("nan"), "max": float("nan")}
+        return {
+            "n": 0,
+            "p50": float("nan"),
+            "p90": float("nan"),
+            "p99": float("nan"),
+            "p999": float("nan"),
+            "max": float("nan"),
+        }
     a = np.asarray(values_ns, dtype=np.float64) / 1e6
     p50, p90, p99, p999 = np.percentile(a, [50, 90, 99, 99.9])
     return {
@@ -188,7 +196,9 @@ class Server:
         if not found:
             self.stop()
             tail = self.log_path.read_text(errors="replace")[-800:]
-            raise LiveBenchError(f"mvcap run did not serve within {STARTUP_TIMEOUT_S:.0f} s; its log ends: {tail}")
+            raise LiveBenchError(
+                f"mvcap run did not serve within {STARTUP_TIMEOUT_S:.0f} s; its log ends: {tail}"
+            )
         return found[0]
 
     def status(self) -> dict[str, Any]:
@@ -249,10 +259,17 @@ def _window(server: Server, client: LiveClient, seconds: float, fps: float) -> d
     unseen = (max(frames) - min(frames) + 1 - len(set(frames))) if frames else 0
     expected = fps * wall
     dropped = delta["dropped_sets"]
+    latency = _latency(client.got.stamps)
+    headline = latency["set_complete_to_sent"]
     return {
+        "latency_definition": "frame set complete (its last frame grabbed) → WebSocket message serialised to send",
+        "p50_ms": headline["p50"],
+        "p99_ms": headline["p99"],
+        "p999_ms": headline["p999"],
+        "max_ms": headline["max"],
         "seconds": round(wall, 2),
         "messages": len(frames),
-        "latency_ms": _latency(client.got.stamps),
+        "latency_ms": latency,
         "fused_per_s": round(delta["fused"] / wall, 1),
         "dropped": dropped,
         "dropped_percent": round(100.0 * dropped / max(expected, 1.0), 2),
@@ -314,7 +331,10 @@ def live_session(
     client: LiveClient | None = None
     try:
         pid = server.proc.pid
-        out: dict[str, Any] = {"startup_s": round(time.monotonic() - t_start, 2), "rss_start_mb": round(rss_mb(pid), 1)}
+        out: dict[str, Any] = {
+            "startup_s": round(time.monotonic() - t_start, 2),
+            "rss_start_mb": round(rss_mb(pid), 1),
+        }
         client = LiveClient(server.url.replace("http://", "ws://") + "/api/v1/live")
         client.start()
         client.connected.wait(15)

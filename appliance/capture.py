@@ -18,7 +18,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from drivers.base import CameraDevice, CameraInfo
 from mvcap.messages import Blobs2D, Frame
@@ -450,6 +450,41 @@ class CameraWorker(threading.Thread):
             self._fps_t0_ns, self._fps_n0 = now_ns, m.frames
 
 
+def encode_jpeg(image: Any, quality: int) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return bytes(buf.tobytes())
+
+
+class Capture(Protocol):
+    """What the services need of a capture system: threads here (`CaptureSystem`) or a capture-node process
+    (`appliance.nodes.ProcessCapture`)."""
+
+    specs: list[CameraSpec]
+    fps_hz: float
+    assembler: FrameSetAssembler
+
+    @property
+    def running(self) -> bool: ...
+
+    def start(self) -> None: ...
+
+    def stop(self, timeout_s: float = 3.0) -> None: ...
+
+    def wait_first_attempts(self, timeout_s: float) -> bool: ...
+
+    def metrics(self, index: int) -> CameraMetrics: ...
+
+    def settings(self, index: int) -> dict[str, Any]: ...
+
+    def apply_settings(self, index: int, settings: dict[str, Any]) -> dict[str, Any]: ...
+
+    def jpeg(self, index: int, quality: int = 80) -> bytes | None: ...
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     """How to open one camera: URL, backend options, settings."""
@@ -545,6 +580,11 @@ class CaptureSystem:
 
     def latest(self, index: int) -> Frame | None:
         return self.workers[index].latest if self.workers else None
+
+    def jpeg(self, index: int, quality: int = 80) -> bytes | None:
+        """The camera's latest frame as JPEG, or None if there is none."""
+        frame = self.latest(index)
+        return None if frame is None else encode_jpeg(frame.image, quality)
 
     def apply_settings(self, index: int, settings: dict[str, Any]) -> dict[str, Any]:
         if self.workers:

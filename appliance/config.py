@@ -126,6 +126,12 @@ class CaptureConfig(_Section):
         gt=0.0,
         le=600.0,
     )
+    workers: Literal["process", "threads"] = Field(
+        default="process",
+        title="Capture workers",
+        description="'process': the camera threads and blob detection run in a capture-node child process (a "
+        "second core); 'threads': everything in this process (one GIL).",
+    )
     gil_switch_interval_us: float = Field(
         default=200.0,
         title="GIL switch interval",

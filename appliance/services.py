@@ -21,7 +21,7 @@ from typing import Any
 
 from appliance import sdnotify
 from appliance.bus import Bus, Subscription
-from appliance.capture import CameraSpec, CaptureSystem, Detector, Opener
+from appliance.capture import CameraSpec, Capture, CaptureSystem, Detector, Opener
 from appliance.config import AppConfig
 from appliance.pipeline import Fuser, LiveFrame, Pipeline
 from appliance.takes import (
@@ -236,18 +236,38 @@ class Services:
             )
             for i, c in enumerate(config.cameras)
         ]
-        self.capture = CaptureSystem(
-            specs,
-            cap.fps_hz,
-            opener or open_camera,
-            det if in_capture else None,
-            deadline_ms=cap.set_deadline_ms,
-            queue_size=cap.queue_size,
-            grab_timeout_s=cap.grab_timeout_s,
-            failures_before_reconnect=cap.failures_before_reconnect,
-            backoff_s=cap.reconnect_backoff_s,
-            backoff_max_s=cap.reconnect_backoff_max_s,
-        )
+        worker_kwargs: dict[str, Any] = {
+            "grab_timeout_s": cap.grab_timeout_s,
+            "failures_before_reconnect": cap.failures_before_reconnect,
+            "backoff_s": cap.reconnect_backoff_s,
+            "backoff_max_s": cap.reconnect_backoff_max_s,
+        }
+        use_node = cap.workers == "process" and opener is None and detector is None
+        self.capture: Capture
+        if use_node:
+            from appliance.nodes import ProcessCapture
+
+            in_capture = True  # the node detects
+            self.capture = ProcessCapture(
+                specs,
+                cap.fps_hz,
+                [cam.id for cam in self.world.rig.cameras],
+                config.detection.as_kwargs(),
+                deadline_ms=cap.set_deadline_ms,
+                queue_size=cap.queue_size,
+                switch_interval_s=cap.gil_switch_interval_us / 1e6,
+                **worker_kwargs,
+            )
+        else:
+            self.capture = CaptureSystem(
+                specs,
+                cap.fps_hz,
+                opener or open_camera,
+                det if in_capture else None,
+                deadline_ms=cap.set_deadline_ms,
+                queue_size=cap.queue_size,
+                **worker_kwargs,
+            )
         self.bus: Bus[LiveFrame] = Bus(config.server.live_queue_size)
         self.pipeline = Pipeline(
             self.capture.assembler,
@@ -424,19 +444,14 @@ class Services:
         return self._camera_dict(i)
 
     def camera_jpeg(self, camera_id: int, quality: int = 80) -> bytes:
-        """The camera's latest frame as JPEG."""
-        import cv2
-
+        """The camera's latest frame as JPEG (encoded here or in the capture node, never in web)."""
         i = self._camera_index(camera_id)
-        frame = self.capture.latest(i)
-        if frame is None:
+        data = self.capture.jpeg(i, quality)
+        if data is None:
             raise NotFoundError(
                 f"camera {camera_id} has no frame yet (capture running: {self.capture.running})"
             )
-        ok, buf = cv2.imencode(".jpg", frame.image, [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
-        if not ok:
-            raise RecordingError(f"camera {camera_id}: JPEG encoding failed")
-        return bytes(buf.tobytes())
+        return data
 
     # -- live --------------------------------------------------------------------------------------------
     def subscribe_live(self, maxsize: int | None = None) -> Subscription[LiveFrame]:

@@ -18,9 +18,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from calibration.bundle import conditioned_dlt
 from calibration.solve import transform_rig
 from mvcap.errors import CalibrationError
-from mvcap.geometry import FloatArray, Rig, triangulate_dlt
+from mvcap.geometry import FloatArray, Rig
 from mvcap.messages import Blobs2D
 
 
@@ -112,7 +113,9 @@ def set_ground(rig: Rig, points_mm: FloatArray, spec: LFrameSpec) -> tuple[Rig, 
     return replace(moved, meta=meta), summary
 
 
-def _epipolar_candidates(rig: Rig, ref: int, other: int, xy_ref: FloatArray, xy_other: FloatArray) -> FloatArray:
+def _epipolar_candidates(
+    rig: Rig, ref: int, other: int, xy_ref: FloatArray, xy_other: FloatArray
+) -> FloatArray:
     """Epipolar distance (N, M) px in `other` of each of its blobs from each reference blob's epipolar line."""
     ca, cb = rig.cameras[ref], rig.cameras[other]
     R = cb.R @ ca.R.T
@@ -125,7 +128,9 @@ def _epipolar_candidates(rig: Rig, ref: int, other: int, xy_ref: FloatArray, xy_
     return np.asarray(d * cb.K[0, 0], dtype=np.float64)
 
 
-def _support(P: FloatArray, ideal: list[FloatArray], X: FloatArray, tol_px: float) -> tuple[int, float, FloatArray]:
+def _support(
+    P: FloatArray, ideal: list[FloatArray], X: FloatArray, tol_px: float
+) -> tuple[int, float, FloatArray]:
     """Cameras whose nearest blob lies within `tol_px` of X's projection: (count, total px, uv (C, 2) NaN)."""
     uv = np.full((len(ideal), 2), np.nan)
     total = 0.0
@@ -149,9 +154,7 @@ def _frame_points(rig: Rig, frameset: Sequence[Blobs2D], tol_px: float = 2.0) ->
     if len(present) < 2:
         return np.zeros((0, 3))
     P = np.stack([c.P for c in rig.cameras])
-    ideal = [
-        c.undistort_px(by_cam[c.id]) if c.id in by_cam else np.zeros((0, 2)) for c in rig.cameras
-    ]
+    ideal = [c.undistort_px(by_cam[c.id]) if c.id in by_cam else np.zeros((0, 2)) for c in rig.cameras]
     ref = max(present, key=lambda i: (len(by_cam[rig.cameras[i].id]), -i))
     out = []
     for r in range(ideal[ref].shape[0]):
@@ -159,18 +162,20 @@ def _frame_points(rig: Rig, frameset: Sequence[Blobs2D], tol_px: float = 2.0) ->
         for other in present:
             if other == ref:
                 continue
-            d = _epipolar_candidates(rig, ref, other, by_cam[rig.cameras[ref].id][r : r + 1], by_cam[rig.cameras[other].id])
+            d = _epipolar_candidates(
+                rig, ref, other, by_cam[rig.cameras[ref].id][r : r + 1], by_cam[rig.cameras[other].id]
+            )
             for j in np.flatnonzero(d[0] < 3.0):
                 pair = np.full((1, len(rig), 2), np.nan)
                 pair[0, ref], pair[0, other] = ideal[ref][r], ideal[other][j]
-                X = triangulate_dlt(P, pair)[0]
+                X = conditioned_dlt(rig, pair)[0]
                 if not np.all(np.isfinite(X)):
                     continue
                 cand = _support(P, ideal, X, tol_px)
                 if best is None or (cand[0], -cand[1]) > (best[0], -best[1]):
                     best = cand
         if best is not None and best[0] >= 3:
-            out.append(triangulate_dlt(P, best[2][None])[0])
+            out.append(conditioned_dlt(rig, best[2][None])[0])
     return np.asarray(out).reshape(-1, 3)
 
 

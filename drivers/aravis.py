@@ -92,8 +92,8 @@ def list_aravis_devices(enable_fake: bool = False) -> list[dict[str, str]]:
 
 def open_camera(url: str, options: dict[str, Any]) -> CameraDevice:
     """Scheme opener for `drivers.base.open_camera`: validate options, pick the binding, open."""
-    config = validate_options(AravisCameraConfig, url, {**options, "url": url})
     device_id = device_id_from_url(url)
+    config = validate_options(AravisCameraConfig, url, {**options, "url": url})
     if config.backend == "gi":
         return AravisCamera.create(config)
     import cv2
@@ -102,7 +102,7 @@ def open_camera(url: str, options: dict[str, Any]) -> CameraDevice:
     if config.backend == "opencv" and not has_cv_aravis:
         raise DriverError(
             url,
-            "this OpenCV build has no Aravis backend (PyPI wheels never do); set backend = \"gi\" or \"auto\"",
+            'this OpenCV build has no Aravis backend (PyPI wheels never do); set backend = "gi" or "auto"',
         )
     if has_cv_aravis:
         from drivers.v4l2 import open_opencv_aravis
@@ -127,7 +127,9 @@ class AravisCamera:
         self._last_id = -1
         self._seq = -1
         self._last_ts = -1
-        self._exposure_us = float(_safe(camera.get_exposure_time) or np.nan)  # cached: no register read per frame
+        self._exposure_us = float(
+            _safe(camera.get_exposure_time) or np.nan
+        )  # cached: no register read per frame
         self._stats = {"frames": 0, "bad_buffers": 0, "missing_frames": 0, "timeouts": 0, "time_backwards": 0}
         with contextlib.suppress(Exception):  # not every device type has the signal
             camera.get_device().connect("control-lost", self._on_control_lost)
@@ -170,7 +172,8 @@ class AravisCamera:
             with contextlib.suppress(Exception):
                 cam.stop_acquisition()
             raise DriverError(
-                config.url, f"cannot configure and start the camera ({err}); check the settings against its limits"
+                config.url,
+                f"cannot configure and start the camera ({err}); check the settings against its limits",
             ) from err
 
     @property
@@ -260,7 +263,9 @@ class AravisCamera:
         new = validate_options(AravisCameraConfig, self.url, merged)
         unknown = set(settings) - {"exposure_us", "gain_db", "fps", "trigger_mode", "trigger_source"}
         if unknown:
-            raise ConfigError(f"{self.url}: cannot change {sorted(unknown)} while streaming; re-open the camera")
+            raise ConfigError(
+                f"{self.url}: cannot change {sorted(unknown)} while streaming; re-open the camera"
+            )
         try:
             _configure_live(self._cam, new)
         except Exception as err:  # GLib.Error

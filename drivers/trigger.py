@@ -132,7 +132,9 @@ class SerialTriggerBox:
     def start(self, rate_hz: float) -> None:
         """Start the pulse train at `rate_hz`; the box restarts its sequence at 0."""
         if not 0.0 < rate_hz <= 2000.0:
-            raise DriverError(self.url, f"trigger rate {rate_hz} Hz is out of range (0, 2000]; change rate_hz")
+            raise DriverError(
+                self.url, f"trigger rate {rate_hz} Hz is out of range (0, 2000]; change rate_hz"
+            )
         self._rate_hz = float(rate_hz)
         self._want_running = True
         self._stats["last_seq"] = None  # the box restarts at 0: not a restart to report
@@ -179,7 +181,9 @@ class SerialTriggerBox:
             try:
                 port.write(line.encode("ascii") + b"\n")
             except Exception as err:  # serial.SerialException, OSError, write timeout
-                raise DriverError(self.url, f"cannot write to the trigger box ({err}); check the cable") from err
+                raise DriverError(
+                    self.url, f"cannot write to the trigger box ({err}); check the cable"
+                ) from err
 
     # ---- pulses ------------------------------------------------------------------------------------------
 
@@ -396,7 +400,9 @@ class FreeRunTrigger:
             return None
         if wait_s > 0:
             self._stop.wait(wait_s)
-        pulse = TriggerPulse(seq=self._seq, t_box_us=(due_ns - self._t0_ns) // 1000, t_host_ns=time.monotonic_ns())
+        pulse = TriggerPulse(
+            seq=self._seq, t_box_us=(due_ns - self._t0_ns) // 1000, t_host_ns=time.monotonic_ns()
+        )
         self._seq += 1
         return pulse
 
@@ -416,3 +422,13 @@ class FreeRunTrigger:
     def close(self) -> None:
         self._running = False
         self._stop.set()
+
+
+def list_serial_ports() -> list[dict[str, str]]:
+    """Serial ports pyserial sees (USB CDC-ACM, FTDI, UARTs), with their USB description where known."""
+    from serial.tools import list_ports
+
+    return [
+        {"path": p.device, "url": p.device, "description": p.description or "", "hwid": p.hwid or ""}
+        for p in sorted(list_ports.comports(), key=lambda p: p.device)
+    ]

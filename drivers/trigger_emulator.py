@@ -180,8 +180,11 @@ class TriggerEmulator:
         buf = b""
         while not self._stop.is_set():
             timeout_s = self._wait_s()
+            master = self._master
+            if master is None:
+                return
             try:
-                ready, _, _ = select.select([self._master], [], [], timeout_s)
+                ready, _, _ = select.select([master], [], [], timeout_s)
             except (OSError, ValueError):
                 return
             if ready:

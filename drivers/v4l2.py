@@ -97,7 +97,9 @@ def set_v4l2_control(path: str, name: str, value: int) -> None:
             )
         fcntl.ioctl(fd, VIDIOC_S_CTRL, bytearray(struct.pack(_CONTROL_FMT, controls[name], value)))
     except OSError as err:
-        problem = "is not a V4L2 device" if err.errno == errno.ENOTTY else f"refused control {name}={value} ({err})"
+        problem = (
+            "is not a V4L2 device" if err.errno == errno.ENOTTY else f"refused control {name}={value} ({err})"
+        )
         raise DriverError(path, problem) from err
     finally:
         os.close(fd)
@@ -128,7 +130,9 @@ def open_camera(url: str, options: dict[str, Any]) -> CameraDevice:
 def open_opencv_aravis(config: AravisCameraConfig, device_id: str) -> CameraDevice:
     """`aravis://` through OpenCV's CAP_ARAVIS (builds with Aravis only). The index is Aravis's device order."""
     if config.trigger_mode == "on":
-        raise ConfigError(f"{config.url}: OpenCV's Aravis backend cannot set trigger mode; use backend = \"gi\"")
+        raise ConfigError(
+            f'{config.url}: OpenCV\'s Aravis backend cannot set trigger mode; use backend = "gi"'
+        )
     if device_id.isdigit():
         index = int(device_id)
     else:
@@ -136,7 +140,9 @@ def open_opencv_aravis(config: AravisCameraConfig, device_id: str) -> CameraDevi
 
         ids = [d["id"] for d in list_aravis_devices(enable_fake=device_id.startswith("Fake_"))]
         if device_id not in ids:
-            raise DeviceNotFoundError(config.url, f"Aravis sees no {device_id!r} (it sees {ids}); check the cable")
+            raise DeviceNotFoundError(
+                config.url, f"Aravis sees no {device_id!r} (it sees {ids}); check the cable"
+            )
         index = ids.index(device_id)
     v4l2_config = V4L2CameraConfig(
         url=config.url,
@@ -177,12 +183,15 @@ class V4L2Camera:
         fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
         self._period_ns = round(1e9 / (config.fps or fps or 30.0))
         self._trigger = "off"
+        self._timeout_ms = config.read_timeout_ms
         self._unsupported: list[str] = []
         self._apply(config)
         self._info = self._make_info()
 
     @classmethod
-    def create(cls, config: V4L2CameraConfig, source: str | int | None = None, backend: str = "") -> V4L2Camera:
+    def create(
+        cls, config: V4L2CameraConfig, source: str | int | None = None, backend: str = ""
+    ) -> V4L2Camera:
         """Open the device or file and apply the settings; release it again if that fails."""
         import cv2
 
@@ -223,7 +232,10 @@ class V4L2Camera:
         cv2 = self._cv2
         if self.backend == "file":
             if config.trigger_mode:
-                raise ConfigError(f"{self.url}: a video file cannot be hardware-triggered; set trigger_mode = false")
+                raise ConfigError(
+                    f"{self.url}: a video file cannot be hardware-triggered; set trigger_mode = false"
+                )
+            self._unsupported += [n for n in ("exposure_us", "gain") if getattr(config, n) is not None]
             return
         self._set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, "read_timeout_ms", config.read_timeout_ms)
         if config.exposure_us is not None:
@@ -239,7 +251,13 @@ class V4L2Camera:
             self._trigger = f"vendor control {config.trigger_control}={config.trigger_value}"
 
     def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
-        """Change exposure_us, gain, trigger_mode while open (size, fps and FOURCC need a re-open)."""
+        """Change exposure_us, gain, trigger_mode while open (size, fps and FOURCC need a re-open).
+
+        `gain_db` (the appliance's camera setting) is accepted as `gain`: V4L2 gain has driver units, not dB.
+        """
+        settings = dict(settings)
+        if "gain_db" in settings:
+            settings["gain"] = settings.pop("gain_db")
         unknown = set(settings) - {"exposure_us", "gain", "trigger_mode", "trigger_control", "trigger_value"}
         if unknown:
             raise ConfigError(f"{self.url}: cannot change {sorted(unknown)} while open; re-open the camera")
@@ -289,11 +307,17 @@ class V4L2Camera:
     # ---- grabbing ----------------------------------------------------------------------------------------
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
-        """Grab the next frame (for real-time files: wait for its due time on the monotonic clock)."""
+        """Grab the next frame (for real-time files: wait for its due time on the monotonic clock).
+
+        On V4L2 `timeout_s` becomes the driver's select() timeout (CAP_PROP_READ_TIMEOUT_MSEC).
+        """
         if self._closed:
             raise DriverError(self.url, "camera is closed; open it again")
         if self.backend == "file" and self.config.realtime:
             self._pace(timeout_s)
+        elif self.backend == "v4l2" and round(timeout_s * 1000) != self._timeout_ms:
+            self._timeout_ms = round(timeout_s * 1000)
+            self._cap.set(self._cv2.CAP_PROP_READ_TIMEOUT_MSEC, self._timeout_ms)
         ok = self._cap.grab()
         t_host_ns = time.monotonic_ns()
         if not ok:
@@ -334,7 +358,9 @@ class V4L2Camera:
                 "the cable and the trigger",
             )
         if not (self.config.loop and self._seq >= 0):
-            raise DriverError(self.url, f"end of video file after {self._seq + 1} frames; set loop = true to replay")
+            raise DriverError(
+                self.url, f"end of video file after {self._seq + 1} frames; set loop = true to replay"
+            )
         self._stats["loops"] += 1
         self._loop_offset_ns = self._last_ts_ns + self._period_ns
         self._cap.set(self._cv2.CAP_PROP_POS_FRAMES, 0)
@@ -389,4 +415,19 @@ def _to_grey(cv2: Any, image: NDArray[Any]) -> NDArray[np.uint8]:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     out = np.ascontiguousarray(image, dtype=np.uint8)
     out.setflags(write=False)
+    return out
+
+
+def list_v4l2_devices(dev: Path = Path("/dev")) -> list[dict[str, str]]:
+    """V4L2 nodes: stable names first (`/dev/mvcap/*`, `/dev/v4l/by-id/*`, each with its target), then /dev/video*."""
+    out: list[dict[str, str]] = []
+    seen: set[str] = set()
+    for pattern in ("mvcap/cam-*", "v4l/by-id/*", "video*"):
+        for path in sorted(dev.glob(pattern)):
+            target = str(path.resolve())
+            kind = "node" if str(path) == target else "link"
+            if kind == "node" and target in seen:
+                continue
+            seen.add(target)
+            out.append({"path": str(path), "url": f"v4l2://{path}", "target": target, "kind": kind})
     return out

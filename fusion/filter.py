@@ -9,7 +9,13 @@ Reading of the paper's equations (they leave two points open; the choices are st
   v_{k+1} = (p_{k+1} − p_last) / (frames since the last measurement · Δt), a_{k+1} = (v̂_{k+1} − v̂_k) / Δt;
 - Eq. (2) predicts with the filtered v̂ and â (with α = β = 1 this is exactly the raw v and a);
 - Δp is measured as |p − p̂| whenever the marker is measured (the paper's Table II "Error"), and propagated by
-  Eq. (3) while the marker is only predicted, so the adaptive gate ε2 widens during an occlusion.
+  Eq. (3) while the marker is only predicted, so the adaptive gate ε2 widens during an occlusion;
+- while a marker is only predicted (class 3) the paper keeps extrapolating Eq. (2); with a walking body's
+  swing accelerations (several m/s²) that flies off quadratically within a tenth of a second, so v̂ and â may be
+  damped per predicted frame (`coast_v_decay`, `coast_a_decay`; 1.0 = the paper's undamped Eq. 2): v̂ relaxes
+  towards a common velocity given by the caller (the markers' shared motion; zero if none), â towards zero.
+  What the damping takes out of the prediction is added to the predictive errors Δv, Δa, so Eq. (3) — and the
+  gate ε2 built on it — still grows with the motion the prediction no longer follows.
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ class FilterConfig:
     beta: float = 0.3
     rate_hz: float = 240.0
     predict_acceleration: bool = True  # use â in Eq. (2); off = constant-velocity prediction
+    coast_v_decay: float = 1.0  # factor on v̂ per frame while only predicted (1.0 = undamped Eq. 2)
+    coast_a_decay: float = 1.0  # factor on â per frame while only predicted
 
 
 class AlphaBetaFilter:
@@ -74,12 +82,14 @@ class AlphaBetaFilter:
         self.dp_hat = self.dp + self.dv * dt + 0.5 * dacc * dt * dt
         return self.p_hat
 
-    def update(self, measured_mm: FloatArray, is_measured: BoolArray) -> FloatArray:
+    def update(
+        self, measured_mm: FloatArray, is_measured: BoolArray, coast_v_mm_s: FloatArray | None = None
+    ) -> FloatArray:
         """Step 8, Eqs. (3)–(7): take the fused positions (n, 3) of the markers with `is_measured` (n,).
 
         Measured markers: p = measurement, Δp = |p − p̂| (Table II), new v, a and their errors by Eqs. (4)–(7).
-        First measurement: p = measurement, v = a = 0. Others keep v̂, â; p = p̂ and Δp = Δp̂ (Eq. 3).
-        Returns Δp (n, 3).
+        First measurement: p = measurement, v = a = 0. Others: p = p̂ and Δp = Δp̂ (Eq. 3); v̂ relaxes towards
+        `coast_v_mm_s` (3,) (default zero) and â towards zero by the coast decays. Returns Δp (n, 3).
         """
         cfg, dt = self.config, self.dt_s
         m = np.asarray(is_measured, dtype=bool) & np.all(np.isfinite(measured_mm), axis=1)
@@ -110,6 +120,12 @@ class AlphaBetaFilter:
         # Predicted only (class 3): the prediction stands in for the track; the error grows by Eq. (3).
         self.p[pred_only] = self.p_hat[pred_only]
         self.dp[pred_only] = self.dp_hat[pred_only]
+        target = np.zeros(3) if coast_v_mm_s is None else np.nan_to_num(np.asarray(coast_v_mm_s, dtype=float))
+        v_new = target + (self.v_hat[pred_only] - target) * cfg.coast_v_decay
+        a_new = self.a_hat[pred_only] * cfg.coast_a_decay
+        self.dv[pred_only] += np.abs(v_new - self.v_hat[pred_only])
+        self.da[pred_only] += np.abs(a_new - self.a_hat[pred_only])
+        self.v_hat[pred_only], self.a_hat[pred_only] = v_new, a_new
         self.frames_since[pred_only] += 1
         return self.dp
 

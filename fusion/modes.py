@@ -15,9 +15,12 @@ import importlib
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
+import numpy as np
+from numpy.typing import NDArray
+
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig
-from mvcap.messages import Feedback, FusedFrame, LocalTracks
+from mvcap.messages import Blobs2D, Feedback, FusedFrame, LocalTracks
 
 
 class FusionMode(Protocol):
@@ -40,11 +43,31 @@ class FusionMode(Protocol):
         ...
 
 
+class BlobFusionMode(FusionMode, Protocol):
+    """A mode that also takes every camera's raw blobs (`uses_blobs = True`, e.g. `nview`).
+
+    `fusion.tracker.Tracker` passes `blobs` (one `Blobs2D` per rig camera, in rig order) and `norm` (their
+    undistorted normalised coordinates, (N_c, 2) each) as keywords; modes without the flag never see them.
+    """
+
+    uses_blobs: bool
+
+    def fuse(  # type: ignore[override]
+        self,
+        local: Sequence[LocalTracks],
+        frame_index: int,
+        t_ns: int,
+        *,
+        blobs: Sequence[Blobs2D] | None = None,
+        norm: Sequence[NDArray[np.float64]] | None = None,
+    ) -> tuple[FusedFrame, list[Feedback]]: ...
+
+
 ModeFactory = Callable[..., FusionMode]
 """factory(rig=Rig, labels=Sequence[str], rate_hz=float, marker_diameter_mm=float, **config) -> FusionMode."""
 
 _REGISTRY: dict[str, ModeFactory] = {}
-_BUILTIN = {"paper": "fusion.paper"}
+_BUILTIN = {"paper": "fusion.paper", "nview": "fusion.nview"}
 
 
 def register_mode(name: str, factory: ModeFactory) -> None:

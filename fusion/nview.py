@@ -57,7 +57,10 @@ _BIG = 1e12
 class NViewConfig:
     """Noise models and gates of the nview mode (ideal pixels, mm, s)."""
 
-    blob_sigma_px: float = 0.5  # centroid noise of one blob (1σ)
+    blob_sigma_px: float = 0.5  # centroid noise of one blob (1σ) at the start; then estimated from residuals
+    adapt_sigma: bool = True  # estimate the blob noise online from the reprojection residuals
+    min_sigma_px: float = 0.02
+    merged_sigma_px: float = 1.0  # centroid noise of a blob the detector flagged merged (two markers touching)
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius
@@ -164,8 +167,10 @@ class _Views:
         return np.asarray(self.used.sum(axis=1), dtype=np.int64)
 
 
-def _solve_points(cams: _Cams, uv: FloatArray, used: BoolArray, sigma_px: float) -> _Views:
-    """DLT on the used views of each point, then one Gauss–Newton step; covariance σ² (Σ Jᵀ J)⁻¹."""
+def _solve_points(cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray) -> _Views:
+    """DLT on the used views of each point, then one weighted Gauss–Newton step; covariance (Σ w Jᵀ J)⁻¹.
+
+    `w` (K, C) are the views' inverse variances, 1/px² (a merged blob's centroid weighs less)."""
     obs = np.where(used[..., None], uv, np.nan)
     X = triangulate_dlt(cams.P, obs)
     ok = np.isfinite(X[:, 0])
@@ -173,27 +178,29 @@ def _solve_points(cams: _Cams, uv: FloatArray, used: BoolArray, sigma_px: float)
     proj, J, _ = cams.project(Xz)  # (C, K, 2), (C, K, 2, 3)
     r = np.where(used.T[..., None], np.transpose(uv, (1, 0, 2)) - proj, 0.0)
     Jm = np.where(used.T[..., None, None], J, 0.0)
-    H = np.einsum("ckia,ckib->kab", Jm, Jm) + 1e-9 * np.eye(3)
-    g = np.einsum("ckia,cki->ka", Jm, r)
+    Jw = Jm * w.T[..., None, None]
+    H = np.einsum("ckia,ckib->kab", Jw, Jm) + 1e-9 * np.eye(3)
+    g = np.einsum("ckia,cki->ka", Jw, r)
     X = Xz + np.linalg.solve(H, g[..., None])[..., 0]
     proj, _, _ = cams.project(X)
     err = np.linalg.norm(np.transpose(proj, (1, 0, 2)) - uv, axis=2)
     err = np.where(used, err, np.nan)
     X[~ok] = np.nan
-    return _Views(X, used.copy(), err, sigma_px**2 * np.linalg.inv(H))
+    return _Views(X, used.copy(), err, np.linalg.inv(H))
 
 
 def triangulate_views(
-    cams: _Cams, uv: FloatArray, used: BoolArray, sigma_px: float, reproj_px: float, min_keep: int
+    cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray, reproj_px: float, min_keep: int
 ) -> _Views:
-    """N-view triangulation with outlier rejection of points (K) seen in views uv (K, C, 2), `used` (K, C).
+    """N-view triangulation with outlier rejection of points (K) seen in views uv (K, C, 2), `used` (K, C),
+    weighted by the views' inverse variances `w` (K, C), 1/px².
 
     Drops the worst view of a point while its reprojection error exceeds `reproj_px` and more than `min_keep`
     views remain (§V: the wrong position is eliminated). A point whose views still disagree keeps them; the
     caller rejects it by `consistent`.
     """
     used = used & np.all(np.isfinite(uv), axis=2)
-    res = _solve_points(cams, uv, used, sigma_px)
+    res = _solve_points(cams, uv, used, w)
     for _ in range(uv.shape[1]):
         worst_err = np.nanmax(np.where(res.used, res.err, -1.0), axis=1)
         redo = (worst_err > reproj_px) & (res.n_views > min_keep)
@@ -202,7 +209,7 @@ def triangulate_views(
         rows = np.flatnonzero(redo)
         worst = np.nanargmax(np.where(res.used[rows], res.err[rows], -1.0), axis=1)
         res.used[rows, worst] = False
-        sub = _solve_points(cams, uv[rows], res.used[rows], sigma_px)
+        sub = _solve_points(cams, uv[rows], res.used[rows], w[rows])
         res.X[rows], res.used[rows], res.err[rows], res.cov[rows] = sub.X, sub.used, sub.err, sub.cov
     return res
 
@@ -261,7 +268,7 @@ class _Frame:
     uv: FloatArray
     usable: BoolArray
     px: FloatArray
-    present: BoolArray
+    merged: BoolArray
 
     @classmethod
     def build(cls, cams: _Cams, blobs: Sequence[Blobs2D], norm: Sequence[FloatArray]) -> _Frame:
@@ -276,8 +283,14 @@ class _Frame:
             px[c, :k] = b.xy_px.reshape(-1, 2)
             if b.merged.size == k:
                 merged[c, :k] = b.merged
-        present = np.isfinite(uv[..., 0])
-        return cls(uv, present & ~merged, px, present)
+        # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
+        return cls(uv, np.isfinite(uv[..., 0]), px, merged)
+
+    def weights(self, blob: IntArray, sigma_px: float, merged_sigma_px: float) -> FloatArray:
+        """Inverse variances (K, C), 1/px², of the blobs `blob` (K, C) (-1 = none: weight 0)."""
+        cam = np.arange(self.uv.shape[0])[None, :]
+        m = self.merged[cam, np.maximum(blob, 0)]
+        return np.where(blob >= 0, np.where(m, merged_sigma_px**-2, sigma_px**-2), 0.0)
 
 
 class NViewFusion:
@@ -320,6 +333,7 @@ class NViewFusion:
         self.views = np.zeros(n, dtype=np.int16)
         self.blob_of = np.full((n, len(self.rig.cameras)), -1, dtype=np.int64)
         self._last_frame: int | None = None
+        self.sigma_px = self.config.blob_sigma_px  # current blob noise estimate (1σ)
         self._stats: dict[str, Any] = {}
 
     def stats(self) -> dict[str, Any]:
@@ -412,7 +426,7 @@ class NViewFusion:
             return measured
         uv_pred, J, z = self.cams.project(self.x[tracked, :3])
         S = J @ self.P[None, tracked, :3, :3] @ J.transpose(0, 1, 3, 2)
-        S = S + (cfg.blob_sigma_px**2 + cfg.gate_floor_px**2) * np.eye(2)
+        S = S + (self.sigma_px**2 + cfg.gate_floor_px**2) * np.eye(2)
         S_inv, det = _inv2(S)
         r = fr.uv[:, None, :, :] - uv_pred[:, :, None, :]  # (C, T, B, 2)
         d2 = np.einsum("ctbi,ctij,ctbj->ctb", r, S_inv, r)
@@ -425,8 +439,10 @@ class NViewFusion:
         cost = d2 + np.log(det)[:, :, None]
         assign = _assign_blocks(np.where(gate, cost, _BIG), gate)  # (T, C)
         uv = np.where((assign >= 0)[..., None], fr.uv[self._cam_index, np.maximum(assign, 0)], np.nan)
-        res = triangulate_views(self.cams, uv, assign >= 0, cfg.blob_sigma_px, cfg.reproj_px, cfg.min_views)
+        w = fr.weights(assign, self.sigma_px, cfg.merged_sigma_px)
+        res = triangulate_views(self.cams, uv, assign >= 0, w, cfg.reproj_px, cfg.min_views)
         ok = consistent(res, cfg.reproj_px, cfg.min_views)
+        self._adapt_sigma(res, ok & True, w)
         idx = tracked[ok]
         self._update(idx, res.X[ok], res.cov[ok] + cfg.calib_sigma_mm**2 * np.eye(3))
         cls[idx] = np.where(self.since[idx] <= 1, MarkerClass.SUBSYSTEM, MarkerClass.NEW)
@@ -436,6 +452,20 @@ class NViewFusion:
         measured[idx] = True
         self._stats["rejected_views"] = int((assign >= 0).sum() - res.used.sum())
         return measured
+
+    def _adapt_sigma(self, res: _Views, ok: BoolArray, w: FloatArray) -> None:
+        """Blob noise from the residuals: E[Σ r²] = σ² (2N − 3) for N views; pooled over the points without a
+        merged view, smoothed over frames."""
+        if not self.config.adapt_sigma:
+            return
+        ok = ok & np.all(~res.used | (w >= self.sigma_px**-2 * 0.999), axis=1)
+        dof = 2 * res.n_views[ok] - 3
+        if dof.sum() < 4:
+            return
+        sq = np.nansum(np.where(res.used[ok], res.err[ok], 0.0) ** 2)
+        est = float(sq / dof.sum())
+        self.sigma_px = float(np.sqrt(max(0.95 * self.sigma_px**2 + 0.05 * est, self.config.min_sigma_px**2)))
+        self._stats["sigma_px"] = round(self.sigma_px, 4)
 
     # -- acquisition ------------------------------------------------------------------------------------
     def _free_blobs(self, fr: _Frame) -> BoolArray:
@@ -467,7 +497,8 @@ class NViewFusion:
         ok = (np.take_along_axis(dist, near[..., None], 2)[..., 0] <= cfg.reproj_px) & (z > cfg.min_depth_mm)
         blob = np.where(ok, near, -1).T  # (K, C)
         uv = fr.uv[self._cam_index, np.maximum(blob, 0)]  # (K, C, 2)
-        res = triangulate_views(self.cams, uv, blob >= 0, cfg.blob_sigma_px, cfg.reproj_px, 2)
+        w = fr.weights(blob, self.sigma_px, cfg.merged_sigma_px)
+        res = triangulate_views(self.cams, uv, blob >= 0, w, cfg.reproj_px, 2)
         good = consistent(res, cfg.reproj_px, 2)
         worst = np.nanmax(np.where(res.used, res.err, -1.0), axis=1)
         good &= (res.n_views >= 3) | (worst <= cfg.pair2_reproj_px)

@@ -44,17 +44,22 @@ RIGHT, NEW = int(TrackState.RIGHT), int(TrackState.NEW)
 
 @dataclass(frozen=True)
 class PaperConfig:
-    """Gates and filter constants of the paper mode (mm, frames)."""
+    """Gates and filter constants of the paper mode (mm, frames, s)."""
 
     eps1_mm: float = 30.0  # Step 5 gate to fused markers (the paper: 30 mm)
     eps2_k: float = 3.0  # Step 6: ε2 = r_marker + k·|Δp̂|
-    eps2_max_mm: float = 150.0
+    eps2_max_mm: float = 150.0  # bound on ε2 for a new track not yet confirmed
+    reid_max_mm: float = 1000.0  # bound on ε2 for a confirmed new track (a long-lost marker coming back)
     alpha: float = 0.6
     beta: float = 0.3
     predict_acceleration: bool = True
-    max_predict_s: float = 0.1  # a marker predicted longer than this is lost (output gap, ID free again)
+    coast_v_tau_s: float = 0.1  # while predicted, v̂ decays with this time constant (damped Eq. 2)
+    coast_a_tau_s: float = 0.02  # and â with this one
+    max_predict_s: float = 0.1  # a marker predicted longer is output as a gap; its ID stays reserved
     min_support: int = 2
     confirm_frames: int = 5
+    ambiguity_mm: float = 20.0  # Step 6 waits while the second-nearest candidate is within this margin
+    wait_frames: int = 3  # but at most this many frames
     max_pair_gap_mm: float = 12.0  # class 2: largest ray gap of a temporary pair
     min_pair_angle_deg: float = 5.0
 
@@ -111,8 +116,17 @@ class PaperFusion:
         self.radius_mm = marker_diameter_mm / 2
         self.config = config or PaperConfig()
         c = self.config
+        dt = 1.0 / self.rate_hz
         self.filter = AlphaBetaFilter(
-            self.n, FilterConfig(c.alpha, c.beta, self.rate_hz, c.predict_acceleration)
+            self.n,
+            FilterConfig(
+                c.alpha,
+                c.beta,
+                self.rate_hz,
+                c.predict_acceleration,
+                coast_v_decay=float(np.exp(-dt / c.coast_v_tau_s)) if c.coast_v_tau_s > 0 else 1.0,
+                coast_a_decay=float(np.exp(-dt / c.coast_a_tau_s)) if c.coast_a_tau_s > 0 else 1.0,
+            ),
         )
         self._max_predict = max(1, round(c.max_predict_s * self.rate_hz))
         self._centers = np.stack([cam.center_mm for cam in rig.cameras])
@@ -120,10 +134,6 @@ class PaperFusion:
 
     def reset(self) -> None:
         self.filter.reset()
-        self._ever = np.zeros(self.n, dtype=bool)  # ID ever held
-        self._last_p = np.full((self.n, 3), np.nan)  # last position of lost markers
-        self._last_v = np.zeros((self.n, 3))  # and their velocity, mm/s
-        self._lost_frame = np.zeros(self.n, dtype=np.int64)
         self._frame_index = 0
         self._cleared = np.zeros(0, dtype=np.int64)
         self._new_age: dict[tuple[int, int], int] = {}
@@ -133,12 +143,16 @@ class PaperFusion:
         return dict(self._stats)
 
     # -- gates ------------------------------------------------------------------------------------------
-    def eps2_mm(self) -> FloatArray:
-        """Step 6's adaptive gate (n,): ε2 = r_marker + k·|Δp̂|, capped at `eps2_max_mm`."""
+    def eps2_mm(self, cap_mm: float | None = None) -> FloatArray:
+        """Step 6's adaptive gate (n,): ε2 = r_marker + k·|Δp̂|, bounded by `cap_mm` (default `eps2_max_mm`).
+
+        Δp̂ grows by Eq. (3) while a marker is only predicted, so the gate opens with the occlusion's length.
+        """
+        cap = self.config.eps2_max_mm if cap_mm is None else cap_mm
         err = np.linalg.norm(self.filter.dp_hat, axis=1)
-        eps2 = np.minimum(self.radius_mm + self.config.eps2_k * err, self.config.eps2_max_mm)
+        eps2 = np.minimum(self.radius_mm + self.config.eps2_k * err, cap)
         # Until three measurements give a velocity and an error, the prediction is only a position.
-        return np.asarray(np.where(self.filter.n_measured < 3, self.config.eps2_max_mm, eps2))
+        return np.asarray(np.where(self.filter.n_measured < 3, max(cap, self.config.eps2_max_mm), eps2))
 
     # -- the procedure ----------------------------------------------------------------------------------
     def fuse(
@@ -157,11 +171,9 @@ class PaperFusion:
         cls[acquired & (cls == 0)] = MarkerClass.PREDICTED  # Step 4 (may still be claimed in Step 6)
         um = self._new_rows(rows)
         self._step5_associate_fused(rows, um, total, count)
-        self._step6_associate_unresolved(rows, um, cls, cross, p_hat, eps2, total, count)
-        self._acquire_free(rows, um, cls, total, count, frame_index)
+        self._step6_identify(rows, um, cls, cross, p_hat, total, count)
         fused, measured = self._step7_mean(cls, total, count, cross)
-        self.filter.update(fused, measured)  # Step 8
-        self._lose_stale(cls)
+        self.filter.update(fused, measured, self._common_velocity(cls))  # Step 8
         frame = self._frame(frame_index, cls, count, t_ns)
         feedback = self._step9_feedback(rows, local, frame_index)
         return frame, feedback
@@ -179,10 +191,6 @@ class PaperFusion:
         gate = np.maximum(eps2[g], self.config.eps1_mm)
         rows.gid[idx[d > gate]] = -1
         self._cleared = idx[d > gate]  # may join a marker in Steps 5–6 but not take a free ID
-        # An ID held for a marker that is not acquired any more is stale.
-        stale = has & (rows.gid >= 0)
-        stale_idx = np.flatnonzero(stale)
-        rows.gid[stale_idx[~acquired[rows.gid[stale_idx]] & self._ever[rows.gid[stale_idx]]]] = -1
 
     def _step2_subsystem_tracks(self, rows: _Rows, cls: NDArray[np.int8]) -> tuple[FloatArray, IntArray]:
         """Step 2 (class 1): markers with a subsystem track in the right state in both cameras."""
@@ -271,78 +279,105 @@ class PaperFusion:
         np.add.at(total, t, rows.p[r])
         np.add.at(count, t, 1)
 
-    def _step6_associate_unresolved(
+    def _step6_identify(
         self,
         rows: _Rows,
         um: IntArray,
         cls: NDArray[np.int8],
         cross: FloatArray,
         p_hat: FloatArray,
-        eps2: FloatArray,
         total: FloatArray,
         count: IntArray,
     ) -> None:
-        """Step 6, Eq. (10): a new track claims an unresolved marker (class 2 or 3) within ε2 of its prediction."""
-        targets = np.flatnonzero(np.isin(cls, (MarkerClass.TEMPORARY_PAIR, MarkerClass.PREDICTED)))
-        ref = np.where(np.isfinite(cross), cross, p_hat)
-        r, t = self._associate(rows, um, targets, ref, eps2)
-        if r.size == 0:
-            return
-        rows.gid[r] = t
-        rows.used[r] = True
-        np.add.at(total, t, rows.p[r])
-        np.add.at(count, t, 1)
-        cls[t] = MarkerClass.NEW
-        cross[t] = np.nan
+        """Step 6, Eqs. (8) and (10): the new tracks no fused marker took are identified among the unresolved
+        markers (class 2 or 3, IDs kept reserved however long they are lost) or take a never-used ID.
 
-    def _acquire_free(
-        self, rows: _Rows, um: IntArray, cls: NDArray[np.int8], total: FloatArray, count: IntArray, frame: int
-    ) -> None:
-        """New tracks nobody claimed: confirmed ones take a free ID; the rest are invalid markers (ghosts)."""
+        Choices the paper leaves open: the new tracks of all subsystems are first grouped (one per subsystem,
+        within ε1) so that one physical marker is decided once; the groups are matched one-to-one to the
+        unresolved markers by increasing distance (Hungarian, i.e. mutual nearest neighbours, not the order the
+        tracks come in); a group whose nearest and second-nearest candidates are within `ambiguity_mm` of each
+        other waits up to `wait_frames`; a group not yet confirmed (fewer than `min_support` subsystems and
+        younger than `confirm_frames`) may take an unresolved marker within ε2 ≤ `eps2_max_mm` only, a confirmed
+        one within ε2 ≤ `reid_max_mm` (the Eq. 3 error of a long-lost marker). What is left takes a never-used
+        ID when confirmed; once every ID has a state, a group no unresolved marker is near is an invalid marker.
+        """
         left = um[rows.gid[um] < 0]
         keys = [(int(rows.sub[r]), int(rows.local_id[r])) for r in left]
         self._new_age = {k: self._new_age.get(k, 0) + 1 for k in keys}
         if left.size == 0:
             return
         measured = np.flatnonzero(count > 0)
-        mean = np.divide(total, np.maximum(count, 1)[:, None])
+        dup = np.zeros(left.size, dtype=bool)
         if measured.size:
-            d = np.linalg.norm(rows.p[left][:, None] - mean[measured][None], axis=2).min(axis=1)
-            dup = d < self.config.eps1_mm
-        else:
-            dup = np.zeros(left.size, dtype=bool)
-        free_ids = np.flatnonzero(~self.filter.acquired & (cls == 0))
-        cand = left[~dup & ~np.isin(left, self._cleared)]
-        for cluster in _clusters(rows.p[cand], rows.sub[cand], self.config.eps1_mm):
-            members = cand[cluster]
-            support = np.unique(rows.sub[members]).size
-            age = max(self._new_age.get((int(rows.sub[r]), int(rows.local_id[r])), 0) for r in members)
-            if free_ids.size == 0 or (support < self.config.min_support and age < self.config.confirm_frames):
+            mean = total[measured] / count[measured, None]
+            dup = np.linalg.norm(rows.p[left][:, None] - mean[None], axis=2).min(axis=1) < self.config.eps1_mm
+        cand = left[~dup]
+        groups = _clusters(rows.p[cand], rows.sub[cand], self.config.eps1_mm)
+        members = [cand[g] for g in groups]
+        confirmed = np.array(
+            [
+                np.unique(rows.sub[m]).size >= self.config.min_support
+                or max(self._new_age[(int(rows.sub[r]), int(rows.local_id[r]))] for r in m)
+                >= self.config.confirm_frames
+                for m in members
+            ],
+            dtype=bool,
+        )
+        ages = np.array(
+            [max(self._new_age[(int(rows.sub[r]), int(rows.local_id[r]))] for r in m) for m in members]
+        )
+        cleared = np.array([bool(np.isin(m, self._cleared).any()) for m in members], dtype=bool)
+        centres = np.array([rows.p[m].mean(axis=0) for m in members]).reshape(-1, 3)
+        targets = np.flatnonzero(np.isin(cls, (MarkerClass.TEMPORARY_PAIR, MarkerClass.PREDICTED)))
+        ref = np.where(np.isfinite(cross), cross, p_hat)[targets]
+        dist = np.linalg.norm(centres[:, None] - ref[None], axis=2)
+        far = self.eps2_mm(self.config.reid_max_mm)[targets][None]
+        gate = np.where(confirmed[:, None], far, self.eps2_mm()[targets][None])
+        d = np.where(dist <= gate, dist, np.inf)
+        gi, ti = gated_assignment(d, float(np.max(gate, initial=0.0)))
+        taken = np.zeros(len(members), dtype=bool)
+        for g, t in zip(gi, ti, strict=True):
+            if ages[g] < self.config.wait_frames and self._ambiguous(d, g, t):
+                taken[g] = True  # wait: not a ghost, not identified yet
                 continue
-            j = self._pick_free_id(free_ids, rows.p[members].mean(axis=0))
-            free_ids = free_ids[free_ids != j]
-            rows.gid[members] = j
-            rows.used[members] = True
-            np.add.at(total, np.full(members.size, j), rows.p[members])
-            count[j] += members.size
-            cls[j] = MarkerClass.NEW
-            self._ever[j] = True
-        if free_ids.size == 0:
-            ghosts = left[rows.gid[left] < 0]
-            rows.gid[ghosts] = GHOST_ID
+            self._claim(rows, members[g], int(targets[t]), cls, total, count)
+            cross[targets[t]] = np.nan
+            taken[g] = True
+        never = np.flatnonzero(~self.filter.acquired & (cls == 0))
+        for g in np.flatnonzero(~taken & confirmed & ~cleared):
+            if never.size == 0:
+                break
+            self._claim(rows, members[g], int(never[0]), cls, total, count)
+            never = never[1:]
+            taken[g] = True
+        if never.size == 0:
+            near_any = (dist <= far).any(axis=1)
+            for g in np.flatnonzero(~taken & ~near_any):
+                rows.gid[members[g]] = GHOST_ID
+            rows.gid[left[dup]] = GHOST_ID
 
-    def _pick_free_id(self, free_ids: IntArray, p: FloatArray) -> int:
-        """A lost ID whose last position is near `p`, else a never-used ID, else the nearest lost ID."""
-        elapsed_s = (self._frame_index - self._lost_frame[free_ids])[:, None] / self.rate_hz
-        last = self._last_p[free_ids] + self._last_v[free_ids] * elapsed_s  # extrapolated from the loss
-        d = np.linalg.norm(last - p, axis=1)
-        d = np.where(np.isfinite(d), d, np.inf)
-        if d.size and d.min() <= self.config.eps2_max_mm:
-            return int(free_ids[np.argmin(d)])
-        never = free_ids[~self._ever[free_ids]]
-        if never.size:
-            return int(never[0])
-        return int(free_ids[np.argmin(d)])
+    def _ambiguous(self, d: FloatArray, g: int, t: int) -> bool:
+        """True when group g's second-nearest marker, or marker t's second-nearest group, is within the margin."""
+        row = np.delete(d[g], t)
+        col = np.delete(d[:, t], g)
+        second = min(np.min(row, initial=np.inf), np.min(col, initial=np.inf))
+        return bool(second - d[g, t] < self.config.ambiguity_mm)
+
+    def _claim(
+        self,
+        rows: _Rows,
+        members: IntArray,
+        j: int,
+        cls: NDArray[np.int8],
+        total: FloatArray,
+        count: IntArray,
+    ) -> None:
+        """Give marker j the new tracks `members` (class 4: fused with them this frame)."""
+        rows.gid[members] = j
+        rows.used[members] = True
+        np.add.at(total, np.full(members.size, j), rows.p[members])
+        count[j] += members.size
+        cls[j] = MarkerClass.NEW
 
     def _step7_mean(
         self, cls: NDArray[np.int8], total: FloatArray, count: IntArray, cross: FloatArray
@@ -355,27 +390,31 @@ class PaperFusion:
         fused[pair] = cross[pair]
         return fused, has | pair
 
-    def _lose_stale(self, cls: NDArray[np.int8]) -> None:
-        stale = self.filter.acquired & (self.filter.frames_since > self._max_predict)
-        if stale.any():
-            self._last_p[stale] = self.filter.p_last[stale]
-            self._last_v[stale] = self.filter.v_hat[stale]
-            self._lost_frame[stale] = self._frame_index - self.filter.frames_since[stale]
-            self.filter.drop(stale)
-            cls[stale] = 0
+    def _common_velocity(self, cls: NDArray[np.int8]) -> FloatArray | None:
+        """The markers' shared motion (3,) mm/s: median v̂ of the class-1 markers with a velocity, or None.
+
+        A choice beyond the paper's Eq. (2) for class 3: the n markers are on one performer, so a hidden marker
+        coasts towards the velocity of the body rather than extrapolating its own swing.
+        """
+        ok = (cls == MarkerClass.SUBSYSTEM) & (self.filter.n_measured >= 3)
+        if ok.sum() < 3:
+            return None
+        return np.asarray(np.median(self.filter.v_hat[ok], axis=0), dtype=np.float64)
 
     def _frame(self, frame_index: int, cls: NDArray[np.int8], count: IntArray, t_ns: int) -> FusedFrame:
         f = self.filter
+        lost = f.acquired & (f.frames_since > self._max_predict)  # output gap; the ID stays reserved
         self._stats = {
             "frame_index": frame_index,
             "classes": {str(int(c)): int((cls == c).sum()) for c in MarkerClass},
             "acquired": int(f.acquired.sum()),
+            "lost": int(lost.sum()),
         }
         return FusedFrame(
             frame_index=frame_index,
             ids=np.arange(self.n, dtype=np.int64),
             labels=self.labels,
-            p_mm=f.p.copy(),
+            p_mm=np.where(lost[:, None], np.nan, f.p),
             v_mm_s=np.where(f.acquired[:, None], f.v_hat, np.nan),
             a_mm_s2=np.where(f.acquired[:, None], f.a_hat, np.nan),
             err_p_mm=np.where(f.acquired[:, None], f.dp, np.nan),

@@ -76,6 +76,13 @@ def gated_assignment(cost: FloatArray, gate: float) -> tuple[IntArray, IntArray]
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
 
 
+def _free_indices(n: int, taken: IntArray) -> IntArray:
+    """Indices 0..n-1 not in `taken` (−1 = none), ascending: `np.setdiff1d` by a mask, ~10× cheaper here."""
+    free = np.ones(n, dtype=bool)
+    free[taken[taken >= 0]] = False
+    return np.flatnonzero(free)
+
+
 def _rays_world(cam: Camera, xy_norm: FloatArray) -> FloatArray:
     d = np.column_stack([xy_norm, np.ones(len(xy_norm))]) @ cam.R
     return np.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), dtype=np.float64)
@@ -231,7 +238,7 @@ class Subsystem:
         for s in (0, 1):
             o = 1 - s
             rows = np.flatnonzero((idx[s] >= 0) & (idx[o] < 0) & np.isfinite(uv_pred[:, o, 0]))
-            free = np.setdiff1d(np.arange(len(px[o])), idx[o][idx[o] >= 0])
+            free = _free_indices(len(px[o]), idx[o])
             if rows.size == 0 or free.size == 0:
                 continue
             seen_norm = norm[s][idx[s][rows]]
@@ -268,8 +275,8 @@ class Subsystem:
         frame_index: int,
     ) -> int:
         """Stereo-match the blobs no track took (epipolar constraint, Hungarian) and open new local tracks."""
-        free_l = np.setdiff1d(np.arange(len(px[0])), idx[0][idx[0] >= 0])
-        free_r = np.setdiff1d(np.arange(len(px[1])), idx[1][idx[1] >= 0])
+        free_l = _free_indices(len(px[0]), idx[0])
+        free_r = _free_indices(len(px[1]), idx[1])
         if free_l.size == 0 or free_r.size == 0:
             return 0
         cost = epipolar_distance_px(self.E, norm[0][free_l], norm[1][free_r], self.focal_px)

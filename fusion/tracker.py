@@ -11,12 +11,12 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.modes import FusionMode, get_mode
+from fusion.modes import BlobFusionMode, FusionMode, get_mode
 from fusion.subsystem import Subsystem, SubsystemConfig
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig
@@ -148,7 +148,15 @@ class Tracker:
             for s, (a, b) in zip(self.subsystems, self.rig.pairs, strict=True)
         ]
         t1 = time.monotonic_ns()
-        fused, feedback = self.mode.fuse(local, frame_index, t_ns)
+        if getattr(self.mode, "uses_blobs", False):  # e.g. nview: every camera's blobs, not only the pairs'
+            for i, cam in enumerate(self.rig.cameras):
+                if i not in norm:
+                    norm[i] = cam.undistort(per_cam[i].xy_px.reshape(-1, 2))
+            norm_all = [norm[i] for i in range(len(self.rig.cameras))]
+            blob_mode = cast(BlobFusionMode, self.mode)
+            fused, feedback = blob_mode.fuse(local, frame_index, t_ns, blobs=per_cam, norm=norm_all)
+        else:
+            fused, feedback = self.mode.fuse(local, frame_index, t_ns)
         for s, fb in zip(self.subsystems, feedback, strict=True):
             s.apply_feedback(fb)
         t2 = time.monotonic_ns()

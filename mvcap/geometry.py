@@ -273,28 +273,53 @@ def midpoint_two_rays(
     return (p1 + p2) / 2, np.linalg.norm(p1 - p2, axis=1)
 
 
+def _camera_centres(P: FloatArray) -> FloatArray:
+    """Centres (V, 3) of projection matrices (V, 3, 4): the null vector of each."""
+    _, _, vt = np.linalg.svd(P)
+    c = vt[:, -1, :]
+    return np.asarray(c[:, :3] / c[:, 3:4], dtype=np.float64)
+
+
 def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatArray:
     """Linear (DLT) triangulation of many points over many views in one batched SVD.
 
     `projections` (V, 3, 4) ideal-pixel projection matrices; `uv_ideal_px` (N, V, 2) undistorted pixels with
     NaN for views that do not see the point. Points seen by fewer than two views come back NaN. Returns (N, 3).
+
+    Conditioned as Hartley & Zisserman advise: the world is moved to the cameras' centroid and scaled to unit
+    spread, and each view's pixels to its principal point and focal length, so the algebraic error the SVD
+    minimises is close to the geometric one (raw mm and px bias the result by millimetres near the origin).
     """
     uv = np.asarray(uv_ideal_px, dtype=np.float64)
     n = uv.shape[0]
-    seen = np.all(np.isfinite(uv), axis=2)  # (N, V)
-    uvz = np.where(seen[..., None], uv, 0.0)
     P = np.asarray(projections, dtype=np.float64)
+    centres = _camera_centres(P)
+    c = centres.mean(axis=0)
+    spread = float(np.median(np.linalg.norm(centres - c, axis=1))) or 1.0
+    H = np.eye(4)
+    H[:3, :3] *= spread
+    H[:3, 3] = c
+    Pn = P @ H  # maps conditioned world points X' (X = c + spread X') to pixels
+    # Per view: pixels relative to where the volume centre projects, in units of the focal length.
+    ref = Pn[:, :, 3]
+    u0 = ref[:, :2] / ref[:, 2:3]
+    focal = np.linalg.norm(P[:, 0, :3], axis=1) / np.linalg.norm(P[:, 2, :3], axis=1)
+    N = np.zeros((P.shape[0], 3, 3))
+    N[:, 0, 0] = N[:, 1, 1] = 1.0 / focal
+    N[:, :2, 2] = -u0 / focal[:, None]
+    N[:, 2, 2] = 1.0
+    Pn = N @ Pn
+    uvn = (uv - u0[None]) / focal[None, :, None]
+    seen = np.all(np.isfinite(uvn), axis=2)  # (N, V)
+    uvz = np.where(seen[..., None], uvn, 0.0)
     # rows: u * P3 - P1, v * P3 - P2, per view; unseen views get zero rows.
-    rows_u = uvz[:, :, 0, None] * P[None, :, 2, :] - P[None, :, 0, :]
-    rows_v = uvz[:, :, 1, None] * P[None, :, 2, :] - P[None, :, 1, :]
+    rows_u = uvz[:, :, 0, None] * Pn[None, :, 2, :] - Pn[None, :, 0, :]
+    rows_v = uvz[:, :, 1, None] * Pn[None, :, 2, :] - Pn[None, :, 1, :]
     A = np.concatenate([rows_u, rows_v], axis=1) * np.concatenate([seen, seen], axis=1)[..., None]
-    # Normalise rows so that views weigh equally regardless of depth scale.
-    norms = np.linalg.norm(A, axis=2, keepdims=True)
-    A = np.divide(A, norms, out=np.zeros_like(A), where=norms > 0)
     _, _, vt = np.linalg.svd(A)
     X = vt[:, -1, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        pts = X[:, :3] / X[:, 3:4]
+        pts = c + spread * (X[:, :3] / X[:, 3:4])
     pts[seen.sum(axis=1) < 2] = np.nan
     return np.asarray(pts.reshape(n, 3), dtype=np.float64)
 

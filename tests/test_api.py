@@ -196,7 +196,7 @@ def test_disk_filling_up_stops_the_take_cleanly_and_status_says_so(tmp_path: Pat
     config = make_config(tmp_path)
     services = Services(config)
     real = default_writer_factory(services.world)
-    services._writer_factory = lambda path, meta: FillingWriter(real(path, meta), 10)  # type: ignore[assignment]
+    services._writer_factory = lambda path, meta: FillingWriter(real(path, meta), 10)
     with TestClient(create_app(services)) as c:
         take_id = c.post("/api/v1/recordings", json={"name": "fills"}).json()["id"]
         wait_for(lambda: not c.get("/api/v1/status").json()["recording"]["active"])
@@ -207,7 +207,9 @@ def test_disk_filling_up_stops_the_take_cleanly_and_status_says_so(tmp_path: Pat
         assert t["state"] == "stopped: disk full" and t["frames"] == 10
         from appliance.recording import RecordingReader
 
-        assert RecordingReader(tmp_path / "takes" / f"{take_id}.mcap").channel_counts()["/fusion/tracks"] == 10
+        assert (
+            RecordingReader(tmp_path / "takes" / f"{take_id}.mcap").channel_counts()["/fusion/tracks"] == 10
+        )
 
 
 def test_every_openapi_model_and_field_is_described(client: TestClient) -> None:

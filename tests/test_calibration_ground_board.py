@@ -47,25 +47,41 @@ def test_ground_from_lframe_blobs_restores_floor_and_origin() -> None:
     pts = lframe_points(_shifted(truth), framesets)
     assert pts.shape == (4, 3)
     grounded, summary = set_ground(_shifted(truth), pts, LFrameSpec())
-    assert summary["lframe_fit_mm"] < 2.0
+    assert float(summary["lframe_fit_mm"]) < 2.0  # type: ignore[arg-type]
     _assert_same_world(grounded, truth, mm=3.0, deg=0.1)
 
 
 def test_ground_command_with_a_points_file(tmp_path: Path) -> None:
     truth = make_preset("paper")
     save_rig(transform_rig(truth, np.eye(3), np.array([10.0, 20.0, 30.0])), tmp_path / "rig.json")
-    shifted_pts = np.array([[10.0, 20.0, 38.0], [610.0, 20.0, 38.0], [10.0, 420.0, 38.0]])  # corner, long, short
+    shifted_pts = np.array(
+        [[10.0, 20.0, 38.0], [610.0, 20.0, 38.0], [10.0, 420.0, 38.0]]
+    )  # corner, long, short
     np.savetxt(tmp_path / "pts.csv", shifted_pts[::-1], delimiter=",")
     out = tmp_path / "grounded.json"
-    code = main(["calibrate", "ground", "--points", str(tmp_path / "pts.csv"), "--rig", str(tmp_path / "rig.json"),
-                 "--lframe", "long=600,short=400,mid=0,height=8", "--out", str(out)])
+    code = main(
+        [
+            "calibrate",
+            "ground",
+            "--points",
+            str(tmp_path / "pts.csv"),
+            "--rig",
+            str(tmp_path / "rig.json"),
+            "--lframe",
+            "long=600,short=400,mid=0,height=8",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     _assert_same_world(load_rig(out), truth, mm=1e-6, deg=1e-4)
 
 
 def test_lframe_that_does_not_fit_is_refused() -> None:
     with pytest.raises(CalibrationError, match="do not match the L-frame"):
-        set_ground(make_preset("paper"), np.array([[0.0, 0, 0], [900, 0, 0], [0, 100, 0]]), LFrameSpec(mid_mm=0))
+        set_ground(
+            make_preset("paper"), np.array([[0.0, 0, 0], [900, 0, 0], [0, 100, 0]]), LFrameSpec(mid_mm=0)
+        )
 
 
 def _board_csv(path: Path, rig: Rig, drop_camera: int | None = None) -> None:
@@ -105,8 +121,20 @@ def test_board_calibration_recovers_the_ring(tmp_path: Path) -> None:
     assert cmp.angle_err_deg.max() < 0.1
     # The command writes the rig and a report with overall and per-camera RMS.
     save_rig(truth, tmp_path / "intr.json")
-    code = main(["calibrate", "board", "--observations", str(tmp_path / "obs.csv"), "--intrinsics",
-                 str(tmp_path / "intr.json"), "--out", str(tmp_path / "rig.json"), "--report", str(tmp_path / "r.json")])
+    code = main(
+        [
+            "calibrate",
+            "board",
+            "--observations",
+            str(tmp_path / "obs.csv"),
+            "--intrinsics",
+            str(tmp_path / "intr.json"),
+            "--out",
+            str(tmp_path / "rig.json"),
+            "--report",
+            str(tmp_path / "r.json"),
+        ]
+    )
     assert code in (0, 1)
     assert load_rig(tmp_path / "rig.json").meta["calibration"]["method"] == "board"  # type: ignore[index]
 
@@ -121,8 +149,11 @@ def test_board_camera_with_no_shared_frame_is_named(tmp_path: Path) -> None:
 
     extra = obs.camera == 3
     moved = BoardObservations(
-        np.r_[obs.frame[keep], obs.frame[extra] + 1000], np.r_[obs.camera[keep], obs.camera[extra]],
-        np.r_[obs.point[keep], obs.point[extra]], np.r_[obs.uv_px[keep], obs.uv_px[extra]], obs.board_points,
+        np.r_[obs.frame[keep], obs.frame[extra] + 1000],
+        np.r_[obs.camera[keep], obs.camera[extra]],
+        np.r_[obs.point[keep], obs.point[extra]],
+        np.r_[obs.uv_px[keep], obs.uv_px[extra]],
+        obs.board_points,
     )
     with pytest.raises(CalibrationError, match="camera\\(s\\) d share no board frame"):
         calibrate_board(truth, moved)

@@ -18,17 +18,39 @@ LEFT = sorted(str(p) for p in DATA.glob("left*.jpg"))
 RIGHT = sorted(str(p) for p in DATA.glob("right*.jpg"))
 
 
-def test_intrinsics_command_reproduces_opencv_reference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_intrinsics_command_reproduces_opencv_reference(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "left.json"
-    code = main(["calibrate", "intrinsics", "--pattern", "chessboard", "--board", "9x6", "--square", "1",
-                 *LEFT, "--out", str(out), "--name", "left"])
+    code = main(
+        [
+            "calibrate",
+            "intrinsics",
+            "--pattern",
+            "chessboard",
+            "--board",
+            "9x6",
+            "--square",
+            "1",
+            *LEFT,
+            "--out",
+            str(out),
+            "--name",
+            "left",
+        ]
+    )
     assert code == 0
     assert "RMS 0.19" in capsys.readouterr().out
     cam = json.loads(out.read_text())["cameras"][0]
     assert cam["image_size"] == [640, 480]
     assert abs(cam["rms_px"] - 0.196334638034) <= 0.01
     K = np.asarray(cam["K"])
-    for got, want in ((K[0, 0], 532.80992189), (K[1, 1], 532.93346422), (K[0, 2], 342.4952186), (K[1, 2], 233.8879292)):
+    for got, want in (
+        (K[0, 0], 532.80992189),
+        (K[1, 1], 532.93346422),
+        (K[0, 2], 342.4952186),
+        (K[1, 2], 233.8879292),
+    ):
         assert abs(got - want) < 1.0
     # The file is a rig file: `--intrinsics` reads it back.
     assert load_rig(out).cameras[0].name == "left"
@@ -36,10 +58,40 @@ def test_intrinsics_command_reproduces_opencv_reference(tmp_path: Path, capsys: 
 
 def test_stereo_command_with_fixed_intrinsics(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for side, images in (("left", LEFT), ("right", RIGHT)):
-        assert main(["calibrate", "intrinsics", "--board", "9x6", *images, "--out", str(tmp_path / f"{side}.json")]) == 0
+        assert (
+            main(
+                [
+                    "calibrate",
+                    "intrinsics",
+                    "--board",
+                    "9x6",
+                    *images,
+                    "--out",
+                    str(tmp_path / f"{side}.json"),
+                ]
+            )
+            == 0
+        )
     out = tmp_path / "pair.json"
-    code = main(["calibrate", "stereo", "--board", "9x6", "--square", "1", "--left", *LEFT, "--right", *RIGHT,
-                 "--intrinsics", str(tmp_path / "left.json"), str(tmp_path / "right.json"), "--out", str(out)])
+    code = main(
+        [
+            "calibrate",
+            "stereo",
+            "--board",
+            "9x6",
+            "--square",
+            "1",
+            "--left",
+            *LEFT,
+            "--right",
+            *RIGHT,
+            "--intrinsics",
+            str(tmp_path / "left.json"),
+            str(tmp_path / "right.json"),
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     rig = load_rig(out)
     summary = rig.meta["calibration"]["stereo"]  # type: ignore[index]

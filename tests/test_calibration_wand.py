@@ -172,3 +172,20 @@ def test_report_has_per_camera_pair_wand_and_coverage(from_perturbed: WandCalibr
     assert 0 < r["coverage"]["share"] <= 1
     assert r["status"] in ("pass", "warn")
     assert abs(r["wand"]["length_mean_mm"] - 500) < 0.5
+
+
+def test_wand_from_rendered_mock_images_and_blob_detection(truth: Rig) -> None:
+    mock = pytest.importorskip("drivers.mock")
+    detection = pytest.importorskip("mvcap.detection")
+    scene = get_scene("wand:frames=3000", seed=0)
+    renderer = mock.MockRenderer(truth, scene, seed=0)
+    framesets = [
+        [detection.detect_blobs(renderer.render(ci, f), cam.id, f, 0) for ci, cam in enumerate(truth.cameras)]
+        for f in range(0, 3000, 10)
+    ]
+    uv, _ = wand_observations(framesets, truth, SPEC)
+    cal = calibrate_wand(perturb_rig(truth, 50.0, 2.0, seed=2), uv, SPEC)
+    cmp = compare_rigs(cal.rig, truth)
+    assert cal.report["reprojection_rms_px"] < 0.15
+    assert cmp.position_err_mm.max() < 1.0
+    assert cmp.angle_err_deg.max() < 0.05

@@ -3,27 +3,37 @@
 from __future__ import annotations
 
 import gc
+import itertools
+import os
 import time
 from typing import Any
 
 import numpy as np
 import pytest
 
+from drivers.aravis import AravisCamera, list_aravis_devices, load_aravis
 from drivers.base import CameraDevice, open_camera
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError
 from mvcap.messages import Frame
 
 try:
-    from drivers.aravis import AravisCamera, list_aravis_devices, load_aravis
-
     ARV: Any = load_aravis()
     _WHY = ""
-except Exception as err:  # noqa: BLE001 - any import failure means: skip with the reason
-    ARV, _WHY = None, f"Aravis GObject bindings not importable: {err}"
+except DeviceNotFoundError as err:  # gi or the Aravis typelib is missing on this machine
+    ARV, _WHY = None, str(err)
 
-pytestmark = [pytest.mark.aravis, pytest.mark.skipif(ARV is None, reason=_WHY or "Aravis missing")]
+# CI sets MVCAP_REQUIRE_ARAVIS=1 so that a broken install fails instead of skipping.
+_SKIP = ARV is None and not os.environ.get("MVCAP_REQUIRE_ARAVIS")
+pytestmark = [pytest.mark.aravis, pytest.mark.skipif(_SKIP, reason=f"Aravis not importable: {_WHY}")]
 
-SETTINGS = {"width": 752, "height": 480, "pixel_format": "Mono8", "fps": 240.0, "exposure_us": 2000.0, "gain_db": 3.0}
+SETTINGS = {
+    "width": 752,
+    "height": 480,
+    "pixel_format": "Mono8",
+    "fps": 240.0,
+    "exposure_us": 2000.0,
+    "gain_db": 3.0,
+}
 
 
 def _grab(cam: CameraDevice, n: int) -> list[Frame]:
@@ -35,7 +45,7 @@ def _check_stream(frames: list[Frame]) -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(frames)))
     for key in ("t_sensor_ns", "t_host_ns"):
         t = [getattr(f, key) for f in frames]
-        assert all(b > a for a, b in zip(t, t[1:], strict=False)), key
+        assert all(b > a for a, b in itertools.pairwise(t)), key
 
 
 def test_fake_camera_settings_and_frames() -> None:
@@ -66,6 +76,7 @@ def test_fake_camera_settings_and_frames() -> None:
 def test_frame_ids_keep_counting_across_the_16_bit_wrap() -> None:
     # The fake camera's frame ids start near 65535 and wrap to 1; the driver sequence must not jump.
     cam = open_camera("aravis://Fake_1", {"width": 64, "height": 48, "fps": 1000.0, "buffer_count": 4})
+    assert isinstance(cam, AravisCamera)
     try:
         frames = _grab(cam, 200)
     finally:
@@ -96,13 +107,9 @@ def test_live_settings_and_trigger_mode() -> None:
         got = cam.apply_settings({"trigger_mode": "on", "trigger_source": "Software"})
         assert got["trigger_mode"] == "on"
         assert got["trigger_source"] == "Software"
-        # Nothing triggers the camera now: the grab times out, clearly.
-        while True:  # drain frames already in flight
-            try:
-                cam.grab(timeout_s=0.2)
-            except DeviceTimeoutError as err:
-                assert "trigger" in str(err)
-                break
+        # Aravis 0.8's Fake camera records TriggerMode/TriggerSource but keeps streaming (it does not gate
+        # frames on a trigger), so only the GenICam node values can be checked here.
+        assert cam.apply_settings({"trigger_mode": "off"})["trigger_mode"] == "off"
         with pytest.raises(ConfigError, match="width"):
             cam.apply_settings({"width": 32})
     finally:
@@ -120,6 +127,7 @@ def test_fake_camera_closed_and_recreated() -> None:
     cam.close()
 
 
+@pytest.mark.slow  # closing an unplugged GigE camera waits ~12 s for Aravis's GVCP retries of AcquisitionStop
 def test_gige_camera_that_disappears_times_out_and_can_be_reopened() -> None:
     fake = ARV.GvFakeCamera.new("127.0.0.1", "MVCAPTEST")
     time.sleep(0.2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import pty
 from pathlib import Path
@@ -50,7 +51,7 @@ def _grab_all(cam: CameraDevice, limit: int = 1000) -> list[Frame]:
 
 def _bright_centroids(img: np.ndarray) -> np.ndarray:
     _, binary = cv2.threshold(img, 128, 255, cv2.THRESH_BINARY)
-    n, _, stats, centroids = cv2.connectedComponentsWithStats(binary)
+    _n, _, stats, centroids = cv2.connectedComponentsWithStats(binary)
     return centroids[1:][stats[1:, cv2.CC_STAT_AREA] >= 20]
 
 
@@ -66,9 +67,9 @@ def test_file_reads_back_every_frame_in_order_with_monotonic_times(video: Path) 
     assert all(f.camera_id == 3 and f.trigger_seq == -1 for f in frames)
     sensor = [f.t_sensor_ns for f in frames]
     assert sensor[0] == 0
-    assert all(b - a == pytest.approx(1e9 / FPS, abs=1e3) for a, b in zip(sensor, sensor[1:], strict=False))
+    assert all(b - a == pytest.approx(1e9 / FPS, abs=1e3) for a, b in itertools.pairwise(sensor))
     host = [f.t_host_ns for f in frames]
-    assert all(b > a for a, b in zip(host, host[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(host))
     assert cam.stats()["time_backwards"] == 0
 
 
@@ -89,12 +90,13 @@ def test_marker_content_survives_the_codec(video: Path) -> None:
 
 def test_realtime_playback_paces_and_loop_keeps_time_increasing(video: Path) -> None:
     cam = open_camera(f"file://{video}", {"realtime": True, "loop": True, "fps": 240.0})
+    assert isinstance(cam, V4L2Camera)
     frames = [cam.grab() for _ in range(N_FRAMES + 10)]
     cam.close()
     assert cam.stats()["loops"] == 1
     assert [f.driver_seq for f in frames] == list(range(N_FRAMES + 10))
     sensor = [f.t_sensor_ns for f in frames]
-    assert all(b > a for a, b in zip(sensor, sensor[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(sensor))
     assert cam.info.settings["fps"] == pytest.approx(240.0)
 
 
@@ -158,7 +160,9 @@ def test_bad_options_name_the_field(video: Path) -> None:
 
 
 def test_path_and_control_names() -> None:
-    assert path_from_url("v4l2:///dev/v4l/by-id/usb-X%20Y-video-index0") == "/dev/v4l/by-id/usb-X Y-video-index0"
+    assert (
+        path_from_url("v4l2:///dev/v4l/by-id/usb-X%20Y-video-index0") == "/dev/v4l/by-id/usb-X Y-video-index0"
+    )
     assert control_var_name("Exposure, Auto") == "exposure_auto"
     assert control_var_name("Trigger Mode") == "trigger_mode"
 
@@ -171,3 +175,13 @@ def test_control_ioctl_on_a_non_v4l2_device_fails_clearly() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_camera_settings_on_a_file_are_reported_unsupported(video: Path) -> None:
+    cam = open_camera(f"file://{video}", {"realtime": False})
+    got = cam.apply_settings({"exposure_us": 2000.0, "gain_db": 3.0})
+    assert got["unsupported"] == ["exposure_us", "gain"]
+    with pytest.raises(ConfigError, match="fourcc"):
+        cam.apply_settings({"fourcc": "GREY"})
+    assert cam.grab().driver_seq == 0
+    cam.close()

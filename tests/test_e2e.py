@@ -71,7 +71,9 @@ def mvcap_run(config: Path, env: dict[str, str] | None = None) -> Iterator[tuple
         deadline = time.monotonic() + 60
         while True:
             if proc.poll() is not None:
-                raise AssertionError(f"mvcap run exited {proc.returncode}: {proc.stdout.read() if proc.stdout else ''}")
+                raise AssertionError(
+                    f"mvcap run exited {proc.returncode}: {proc.stdout.read() if proc.stdout else ''}"
+                )
             try:
                 if httpx.get(f"{base}/api/v1/health", timeout=2).status_code == 200:
                     break
@@ -105,7 +107,7 @@ def wait_frames(base: str, take_id: str, n: int, timeout_s: float = 30.0) -> dic
 
 def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -> None:
     config = write_config(tmp_path, token=TOKEN)
-    with mvcap_run(config) as (proc, base):
+    with mvcap_run(config) as (_proc, base):
         h = auth(TOKEN)
         # the token guards every mutation
         assert httpx.post(f"{base}/api/v1/recordings", json={"name": "x"}, timeout=5).status_code == 401
@@ -116,7 +118,7 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         take_id = r.json()["id"]
 
         ws_url = base.replace("http://", "ws://") + "/api/v1/live"
-        msgs = []
+        msgs: list[dict[str, Any]] = []
         with connect(ws_url, open_timeout=10) as ws:
             end = time.monotonic() + 30
             while len(msgs) < 120 and time.monotonic() < end:
@@ -156,7 +158,9 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         assert reader.labels and reader.rig() is not None
 
 
-def test_sigterm_during_a_take_leaves_a_finalised_file_and_systemd_heard_ready_and_watchdog(tmp_path: Path) -> None:
+def test_sigterm_during_a_take_leaves_a_finalised_file_and_systemd_heard_ready_and_watchdog(
+    tmp_path: Path,
+) -> None:
     name = f"mvcap-test-{os.getpid()}-{time.monotonic_ns()}"
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind("\0" + name)  # abstract socket, given to the child as '@name' like systemd does
@@ -206,7 +210,11 @@ def test_sigkill_during_a_take_then_mvcap_recover_gives_a_readable_file(tmp_path
     broken = tmp_path / "takes" / f"{take_id}.mcap"
     fixed = tmp_path / "fixed.mcap"
     r = subprocess.run(
-        [*MVCAP, "recover", str(broken), "--out", str(fixed)], capture_output=True, text=True, timeout=60
+        [*MVCAP, "recover", str(broken), "--out", str(fixed)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert r.returncode == 0, r.stderr
     assert "messages recovered" in r.stdout

@@ -67,9 +67,10 @@ def test_triangulation_midpoint_and_dlt_recover_points() -> None:
 def test_presets_see_the_volume(kind: str) -> None:
     rig = make_preset(kind)
     assert len(rig) == 8 and rig.pairs == ((0, 1), (2, 3), (4, 5), (6, 7))
-    vol = np.random.default_rng(5).uniform([-1000, -1000, 0], [1000, 1000, 1800], size=(500, 3))
+    vol = np.random.default_rng(5).uniform([-900, -900, 0], [900, 900, 1750], size=(500, 3))
     for cam in rig.cameras:
         assert np.all(cam.depth_mm(vol) > 500)
+        assert np.linalg.norm(cam.center_mm[:2]) <= 2500.0 + 1e-6  # on the walls of the paper's 5 m room
         assert cam.in_image(cam.project(vol)).mean() > 0.97, cam.name
 
 

@@ -8,6 +8,7 @@ this venv's `mvcap` (the shipped unit points at /opt/mvcap/.venv/bin/mvcap, the 
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import socket
 import subprocess
@@ -20,7 +21,9 @@ from appliance import sdnotify
 
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "mvcap.service"
 INSTALL_EXEC = "/opt/mvcap/.venv/bin/mvcap"
-needs_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
+needs_analyze = pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed"
+)
 
 
 def unit_for_here(tmp_path: Path, text: str | None = None) -> Path:
@@ -34,7 +37,12 @@ def unit_for_here(tmp_path: Path, text: str | None = None) -> Path:
 
 def verify(path: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        ["systemd-analyze", "verify", str(path)], capture_output=True, text=True, timeout=60, cwd=path.parent
+        ["systemd-analyze", "verify", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=path.parent,
+        check=False,
     )
 
 
@@ -54,7 +62,11 @@ def test_verify_check_would_catch_a_broken_unit(tmp_path: Path) -> None:
 
 def test_unit_has_the_appliance_settings() -> None:
     text = UNIT.read_text()
-    lines = {line.split("=", 1)[0]: line.split("=", 1)[1] for line in text.splitlines() if "=" in line and not line.startswith("#")}
+    lines = {
+        line.split("=", 1)[0]: line.split("=", 1)[1]
+        for line in text.splitlines()
+        if "=" in line and not line.startswith("#")
+    }
     assert lines["Type"] == "notify"
     assert lines["Restart"] == "on-failure"
     assert int(lines["WatchdogSec"]) > 0
@@ -67,7 +79,9 @@ def test_unit_has_the_appliance_settings() -> None:
 
 
 @pytest.mark.parametrize("abstract", [True, False])
-def test_notify_reaches_the_socket_and_never_blocks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, abstract: bool) -> None:
+def test_notify_reaches_the_socket_and_never_blocks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, abstract: bool
+) -> None:
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     if abstract:
         name = f"mvcap-notify-{tmp_path.name}"
@@ -145,10 +159,8 @@ def test_stalled_pipeline_stops_pinging_the_watchdog(tmp_path: Path, monkeypatch
     def pings(window_s: float) -> int:
         n, end = 0, time.monotonic() + window_s
         while time.monotonic() < end:
-            try:
+            with contextlib.suppress(TimeoutError):
                 n += sock.recv(100) == b"WATCHDOG=1"
-            except TimeoutError:
-                pass
         return n
 
     try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -72,11 +73,11 @@ def test_240_hz_for_one_second_gives_contiguous_monotonic_pulses(box: SerialTrig
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     assert seqs[0] == 0
     t_box = [p.t_box_us for p in pulses]
-    assert all(b > a for a, b in zip(t_box, t_box[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(t_box))
     # The box clock advances by the pulse period (the emulator stamps the scheduled time).
-    assert all(abs((b - a) - 1e6 / 240) <= 1 for a, b in zip(t_box, t_box[1:], strict=False))
+    assert all(abs((b - a) - 1e6 / 240) <= 1 for a, b in itertools.pairwise(t_box))
     t_host = [p.t_host_ns for p in pulses]
-    assert all(b >= a for a, b in zip(t_host, t_host[1:], strict=False))
+    assert all(b >= a for a, b in itertools.pairwise(t_host))
     st = box.status()
     assert st["missed_pulses"] == 0
     assert st["garbage_lines"] == 0
@@ -236,7 +237,7 @@ def test_free_run_says_it_is_not_synchronised() -> None:
     pulses = _collect(trig, 0.1)
     trig.close()
     assert [p.seq for p in pulses] == list(range(len(pulses)))
-    assert all(b.t_box_us > a.t_box_us for a, b in zip(pulses, pulses[1:], strict=False))
+    assert all(b.t_box_us > a.t_box_us for a, b in itertools.pairwise(pulses))
     st = trig.status()
     assert st["synchronised"] is False
     assert "not hardware-synchronised" in st["reason"]

@@ -38,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="M",
         help="length of the live RSS run at 120 fps (default 10, --quick 0.1; 0 skips it)",
     )
-    p.add_argument("--live-seconds", type=float, metavar="S", help="latency window per frame rate (default 60)")
+    p.add_argument(
+        "--live-seconds", type=float, metavar="S", help="latency window per frame rate (default 60)"
+    )
     p.add_argument("--no-live", action="store_true", help="skip the live runs (and the memory run)")
     p.add_argument("--modes", help="comma-separated fusion modes (default: every registered mode)")
 
@@ -71,7 +73,9 @@ def _modes(args: argparse.Namespace) -> list[str]:
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     unknown = [m for m in modes if m not in known]
     if unknown:
-        raise ConfigError(f"--modes: unknown fusion mode(s) {', '.join(unknown)}; choose from {', '.join(known)}")
+        raise ConfigError(
+            f"--modes: unknown fusion mode(s) {', '.join(unknown)}; choose from {', '.join(known)}"
+        )
     return modes
 
 
@@ -86,11 +90,14 @@ def _live(level: Any, work: Path) -> tuple[dict[str, Any], dict[str, Any] | None
     memory = None
     for fps in (120.0, 240.0):
         minutes = level.memory_minutes if fps == 120.0 else 0.0
-        _say(f"live {fps:g} fps: {level.live_s:g} s window" + (f", then {minutes:g} min memory run" if minutes else ""))
+        _say(
+            f"live {fps:g} fps: {level.live_s:g} s window"
+            + (f", then {minutes:g} min memory run" if minutes else "")
+        )
         try:
             res = live_session(fps, level.live_s, level.live_warmup_s, work, minutes, level.memory_sample_s)
-        except LiveBenchError as err:
-            live[f"{fps:g}"] = {"error": str(err)}
+        except (LiveBenchError, OSError) as err:  # the server under test failed: a result, not a crash
+            live[f"{fps:g}"] = {"error": f"{type(err).__name__}: {err}"}
             continue
         live[f"{fps:g}"] = res["live"]
         memory = res["memory"] or memory
@@ -104,7 +111,11 @@ def run(args: argparse.Namespace) -> int:
     modes = _modes(args)
     out_dir = Path(args.out)
     started = time.strftime("%Y-%m-%d %H:%M:%S %Z")  # report header only; never used for timing
-    command = "mvcap bench " + ("--smoke " if args.smoke else "--quick " if args.quick else "") + f"--out {args.out}"
+    command = (
+        "mvcap bench "
+        + ("--smoke " if args.smoke else "--quick " if args.quick else "")
+        + f"--out {args.out}"
+    )
     machine = b.machine_info()
     _say(b.describe_machine(machine))
     _say(f"offline: rendering and detecting the walk scene (modes: {', '.join(modes)})")

@@ -1,0 +1,58 @@
+"""`mvcap bench --smoke` through the real console script: it runs, starts `mvcap run`, and writes the report.
+
+Speed is never asserted here (a shared CI machine says nothing about the appliance); only that every part ran
+and the files a user reads are there with their keys.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+MVCAP = Path(sys.executable).with_name("mvcap")
+
+
+@pytest.mark.slow
+def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
+    out = tmp_path / "bench"
+    proc = subprocess.run(
+        [str(MVCAP), "bench", "--smoke", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    result = json.loads((out / "bench.json").read_text())
+    for key in (
+        "offline_framesets_per_s",
+        "fusion_only_framesets_per_s",
+        "live",
+        "scaling",
+        "peers",
+        "machine",
+        "memory",
+        "targets",
+    ):
+        assert key in result, key
+    assert "paper" in result["offline_framesets_per_s"]
+    assert result["offline_framesets_per_s"]["paper"]["median"] > 0
+    for fps in ("120", "240"):
+        live = result["live"][fps]
+        assert "error" not in live, live
+        assert {"p50_ms", "p99_ms", "dropped"} <= set(live)
+        assert live["messages"] > 0
+    assert set(result["scaling"]["markers_8_cameras"]) == {"25", "100", "200"}
+    assert set(result["scaling"]["cameras_25_markers"]) == {"8", "16", "32"}
+    ani = result["peers"]["aniposelib"]
+    assert "one_frame_set" in ani
+    assert "skipped" in ani or "speedup" in ani["one_frame_set"]
+    assert result["memory"]["samples"] >= 2
+    assert result["machine"]["cores"] >= 1
+    md = (out / "bench.md").read_text()
+    assert "| figure | target | measured | verdict |" in md
+    assert "load average" in proc.stdout

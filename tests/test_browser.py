@@ -1,0 +1,104 @@
+"""The page at / in a real headless Chromium against a real `mvcap run`: it loads, markers move, the camera
+tiles show health, and the record button starts and stops a take that then appears in the list."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.test_e2e import mvcap_run, write_config
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(
+        CHROMIUM is None or CHROMEDRIVER is None, reason="chromium / chromedriver not installed"
+    ),
+]
+
+
+@pytest.fixture
+def browser(tmp_path: Path) -> Iterator[Any]:
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for flag in (
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        f"--user-data-dir={tmp_path / 'chromium-profile'}", "--window-size=1280,900",
+    ):  # fmt: skip
+        opts.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
+    driver.set_page_load_timeout(30)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float = 20.0, what: str = "condition") -> Any:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            value = pred()
+        except Exception:  # the DOM may be mid-update
+            value = None
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"{what} not met within {timeout_s} s")
+
+
+def test_page_shows_moving_markers_camera_health_and_records_a_take(browser: Any, tmp_path: Path) -> None:
+    from selenium.webdriver.common.by import By
+
+    with mvcap_run(write_config(tmp_path, cameras=4, fps=30.0)) as (_proc, base):
+        browser.get(base + "/")
+        assert "mvcap" in browser.title
+        live = browser.find_element(By.ID, "live")
+        wait_until(lambda: int(live.get_attribute("data-frames")) >= 20, what="20 frames received")
+        p1 = json.loads(wait_until(lambda: live.get_attribute("data-first-p"), what="a marker"))
+        wait_until(lambda: int(live.get_attribute("data-frames")) >= 40, what="40 frames received")
+        p2 = json.loads(live.get_attribute("data-first-p"))
+        assert p1 != p2, "markers move"
+        assert int(live.get_attribute("data-markers")) > 0
+
+        tiles = wait_until(
+            lambda: browser.find_elements(By.CSS_SELECTOR, ".camera-tile"), what="camera tiles"
+        )
+        assert len(tiles) == 4
+        wait_until(
+            lambda: all(t.get_attribute("data-connected") == "true" for t in browser.find_elements(By.CSS_SELECTOR, ".camera-tile")),
+            what="all cameras connected",
+        )  # fmt: skip
+        assert "fps" in browser.find_element(By.CSS_SELECTOR, ".camera-tile .fig").text
+        assert "not hardware-synchronised" in browser.find_element(By.ID, "sync").text
+
+        name = browser.find_element(By.ID, "take-name")
+        name.clear()
+        name.send_keys("browser take")
+        button = browser.find_element(By.ID, "record")
+        button.click()
+        wait_until(lambda: button.get_attribute("data-recording") == "true", what="recording")
+        time.sleep(1.0)
+        button.click()
+        wait_until(lambda: button.get_attribute("data-recording") == "false", what="stopped")
+        item = wait_until(
+            lambda: browser.find_elements(By.CSS_SELECTOR, "#takes li"), what="take in the list"
+        )[0]
+        assert item.get_attribute("data-state") == "finished"
+        link = item.find_element(By.TAG_NAME, "a")
+        assert link.text == "browser take"
+        assert link.get_attribute("href").endswith(
+            f"/api/v1/recordings/{item.get_attribute('data-take-id')}/file"
+        )
