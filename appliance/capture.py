@@ -131,8 +131,10 @@ class FrameSetAssembler:
         """A disconnected camera is not waited for (its sets complete without it)."""
         with self._cond:
             self._expected[camera_index] = expected
-            for key in [k for k, p in self._pending.items() if self._is_full(p)]:
-                self._emit(key)
+            full = [k for k, p in self._pending.items() if self._is_full(p)]
+            if full:
+                for key in sorted(k for k in self._pending if k <= max(full)):
+                    self._emit(key)
             self._cond.notify_all()
 
     def _key_for(self, cf: CapturedFrame) -> int | None:
@@ -180,6 +182,9 @@ class FrameSetAssembler:
 
     def _emit(self, key: int) -> None:
         p = self._pending.pop(key)
+        if key <= self._last_key:  # never emit out of order: fusion needs time to go forward
+            self.metrics.late_frames += p.n
+            return
         present = [cf for cf in p.frames if cf is not None]
         exposures = [_exposure_ns(cf.frame) for cf in present]
         first_arrival = min(a for cf, a in zip(p.frames, p.arrivals_ns, strict=True) if cf is not None)

@@ -292,11 +292,15 @@ class ProcessCapture:
         log.warning("capture node exited unexpectedly (code %s); restarting", getattr(self._proc, "exitcode", None))
         self.node_restarts += 1
         self._reconnect_base = [m.reconnects + 1 for m in self._metrics]
-        threading.Timer(self._restart_backoff_s, self._respawn).start()
+        delay = min(self._restart_backoff_s * 2 ** min(self.node_restarts - 1, 5), 30.0)
+        timer = threading.Timer(delay, self._respawn)
+        timer.daemon = True
+        timer.start()
 
     def _respawn(self) -> None:
         with self._lock:
             if self._running:
+                self.assembler.clear()  # a new node starts new sequences
                 self._spawn()
 
     def wait_first_attempts(self, timeout_s: float) -> bool:

@@ -108,19 +108,11 @@ def triangulate_frames(rig: Rig, uv_px: FloatArray) -> FloatArray:
 
 
 def conditioned_dlt(rig: Rig, uv_ideal_px: FloatArray) -> FloatArray:
-    """`mvcap.geometry.triangulate_dlt` in a conditioned world (origin at the cameras' centroid, metres).
+    """`mvcap.geometry.triangulate_dlt` over every rig camera: `uv_ideal_px` (N, C, 2) undistorted px → (N, 3) mm.
 
-    The algebraic DLT in raw mm is biased near the world origin (2.4 mm at 0.1 px noise on the paper rig); in
-    Hartley-style conditioned coordinates it is not. `uv_ideal_px` (N, C, 2) undistorted px → (N, 3) mm.
+    (The core DLT conditions the world and the pixels itself, so there is no bias near the origin.)
     """
-    centre = np.mean([cam.center_mm for cam in rig.cameras], axis=0)
-    scale = 1000.0
-    T_inv = np.eye(4)  # conditioned → world: X = scale * Xc + centre
-    T_inv[:3, :3] *= scale
-    T_inv[:3, 3] = centre
-    P = np.stack([cam.P @ T_inv for cam in rig.cameras])
-    pts = triangulate_dlt(P, uv_ideal_px)
-    return np.asarray(pts * scale + centre, dtype=np.float64)
+    return triangulate_dlt(np.stack([cam.P for cam in rig.cameras]), uv_ideal_px)
 
 
 def _tangent_basis(d: FloatArray) -> tuple[FloatArray, FloatArray]:

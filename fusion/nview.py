@@ -10,7 +10,8 @@ every camera instead of averaging binocular 3D points (Eq. 11). Per frame set:
 3. Per camera, assign blobs to markers by the Hungarian method on the negative log-likelihood d² + ln|S|,
    gated by the Mahalanobis distance d² (the principled ε1 of Step 5).
 4. Triangulate each marker from all its assigned views at once (batched DLT, one Gauss–Newton step), then drop
-   the worst view while its reprojection error exceeds `reproj_px`; a marker left with < `min_views` views
+   the worst view while its reprojection error exceeds its threshold (k·σ of the blob, within
+   [`reproj_min_px`, `reproj_px`]); a marker left with < `min_views` views
    consistent is not measured this frame (the "wrong position" of §V is eliminated, not averaged in).
 5. Update the filter with the triangulated point and its covariance from the viewing geometry,
    R = σ² (Σ_c J_cᵀ J_c)⁻¹ (§V's viewpoint factor: two cameras at a narrow angle weigh less along the depth).
@@ -64,11 +65,14 @@ class NViewConfig:
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius
-    reproj_px: float = 3.0  # a view reprojecting farther than this from its blob is an outlier
+    reproj_px: float = 3.0  # a view reprojecting farther than this from its blob is an outlier, whatever σ
+    reproj_min_px: float = 0.5  # ... and one within this never is
+    reproj_k_sigma: float = 5.0  # between the two: an outlier beyond k·σ of its blob
     min_views: int = 2  # consistent views a tracked marker needs to be measured
     acquire_views: int = 3  # consistent views a new identity needs (ghost rejection)
     pair_gap_mm: float = 8.0  # acquisition: largest gap between the rays of two blobs
-    pair2_reproj_px: float = 1.5  # a two-view candidate (it may only take back a coasting marker) must meet this
+    pair2_ratio: float = 0.5  # a two-view candidate (it may only take back a coasting marker) must reproject
+    # within this share of its threshold
     min_ray_angle_deg: float = 3.0  # acquisition: rays closer to parallel triangulate badly
     accel_sigma_mm_s2: float = 20000.0  # process noise: white acceleration of the constant-velocity model
     init_vel_sigma_mm_s: float = 1500.0  # velocity uncertainty of a newly acquired marker
@@ -76,8 +80,11 @@ class NViewConfig:
     max_predict_s: float = 0.1  # a marker not measured is output as its prediction this long, then lost
     reacquire_chi2: float = 16.0  # 3D Mahalanobis gate (3 dof) to take a coasting or lost marker back
     max_lost_sigma_mm: float = 250.0  # cap of a lost marker's position σ
-    min_separation_mm: float = 10.0  # a candidate this close to a measured marker is a duplicate of it
+    min_separation_mm: float = 0.0  # two markers' centres are never closer (0 = the marker diameter)
     min_depth_mm: float = 50.0  # points must be in front of a camera to count in it
+    confirm_frames: int = 2  # frames in a row a candidate seen in ≥ `acquire_views` cameras needs for a new ID
+    confirm_frames_2view: int = 10  # ... and one seen in only two (0 = two views never make a new ID)
+    max_speed_mm_s: float = 10000.0  # a tentative marker moves at most this fast between frames
 
 
 @dataclass(frozen=True)
@@ -190,35 +197,42 @@ def _solve_points(cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray) -
 
 
 def triangulate_views(
-    cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray, reproj_px: float, min_keep: int
+    cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray, thr_px: FloatArray, min_keep: int
 ) -> _Views:
     """N-view triangulation with outlier rejection of points (K) seen in views uv (K, C, 2), `used` (K, C),
     weighted by the views' inverse variances `w` (K, C), 1/px².
 
-    Drops the worst view of a point while its reprojection error exceeds `reproj_px` and more than `min_keep`
+    Drops the worst view of a point while its reprojection error exceeds its threshold `thr_px` (K, C) and more
+    than `min_keep`
     views remain (§V: the wrong position is eliminated). A point whose views still disagree keeps them; the
     caller rejects it by `consistent`.
     """
     used = used & np.all(np.isfinite(uv), axis=2)
     res = _solve_points(cams, uv, used, w)
     for _ in range(uv.shape[1]):
-        worst_err = np.nanmax(np.where(res.used, res.err, -1.0), axis=1)
-        redo = (worst_err > reproj_px) & (res.n_views > min_keep)
+        ratio = np.where(res.used, res.err / thr_px, -1.0)
+        redo = (np.nanmax(ratio, axis=1) > 1.0) & (res.n_views > min_keep)
         if not redo.any():
             break
         rows = np.flatnonzero(redo)
-        worst = np.nanargmax(np.where(res.used[rows], res.err[rows], -1.0), axis=1)
+        worst = np.nanargmax(ratio[rows], axis=1)
         res.used[rows, worst] = False
         sub = _solve_points(cams, uv[rows], res.used[rows], w[rows])
         res.X[rows], res.used[rows], res.err[rows], res.cov[rows] = sub.X, sub.used, sub.err, sub.cov
     return res
 
 
-def consistent(res: _Views, reproj_px: float, min_views: int) -> BoolArray:
-    """Points (K,) with ≥ `min_views` views that all reproject within `reproj_px`."""
-    worst = np.nanmax(np.where(res.used, res.err, -1.0), axis=1)
+def worst_ratio(res: _Views, thr_px: FloatArray) -> FloatArray:
+    """Largest reprojection error / threshold over each point's used views (K,); NaN error counts as bad."""
+    ratio = np.where(res.used, np.nan_to_num(res.err / thr_px, nan=_BIG), -1.0)
+    return np.asarray(ratio.max(axis=1), dtype=np.float64)
+
+
+def consistent(res: _Views, thr_px: FloatArray, min_views: int) -> BoolArray:
+    """Points (K,) with ≥ `min_views` views that all reproject within their thresholds `thr_px` (K, C)."""
     return np.asarray(
-        (res.n_views >= min_views) & (worst <= reproj_px) & np.isfinite(res.X[:, 0]), dtype=np.bool_
+        (res.n_views >= min_views) & (worst_ratio(res, thr_px) <= 1.0) & np.isfinite(res.X[:, 0]),
+        dtype=np.bool_,
     )
 
 
@@ -320,6 +334,7 @@ class NViewFusion:
         self.cams = _Cams.of(rig)
         self._max_predict = max(1, round(self.config.max_predict_s * self.rate_hz))
         self._cam_index = np.arange(len(rig.cameras))[None, :]
+        self.min_sep_mm = self.config.min_separation_mm or marker_diameter_mm
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------------
@@ -334,6 +349,9 @@ class NViewFusion:
         self.blob_of = np.full((n, len(self.rig.cameras)), -1, dtype=np.int64)
         self._last_frame: int | None = None
         self.sigma_px = self.config.blob_sigma_px  # current blob noise estimate (1σ)
+        self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
+        self._tent_age = np.zeros(0, dtype=np.int64)
+        self._dt_s = 1.0 / self.rate_hz
         self._stats: dict[str, Any] = {}
 
     def stats(self) -> dict[str, Any]:
@@ -404,7 +422,8 @@ class NViewFusion:
             raise ConfigError("nview fusion needs every camera's blobs: run it through fusion.tracker.Tracker")
         steps = 1 if self._last_frame is None else max(1, frame_index - self._last_frame)
         self._last_frame = frame_index
-        self._predict(steps / self.rate_hz)
+        self._dt_s = steps / self.rate_hz
+        self._predict(self._dt_s)
         self.since[self.alive] += steps
         fr = _Frame.build(self.cams, blobs, norm)
         cls = np.zeros(self.n, dtype=np.int8)
@@ -440,8 +459,9 @@ class NViewFusion:
         assign = _assign_blocks(np.where(gate, cost, _BIG), gate)  # (T, C)
         uv = np.where((assign >= 0)[..., None], fr.uv[self._cam_index, np.maximum(assign, 0)], np.nan)
         w = fr.weights(assign, self.sigma_px, cfg.merged_sigma_px)
-        res = triangulate_views(self.cams, uv, assign >= 0, w, cfg.reproj_px, cfg.min_views)
-        ok = consistent(res, cfg.reproj_px, cfg.min_views)
+        thr = self._thresholds(w)
+        res = triangulate_views(self.cams, uv, assign >= 0, w, thr, cfg.min_views)
+        ok = consistent(res, thr, cfg.min_views)
         self._adapt_sigma(res, ok & True, w)
         idx = tracked[ok]
         self._update(idx, res.X[ok], res.cov[ok] + cfg.calib_sigma_mm**2 * np.eye(3))
@@ -452,6 +472,13 @@ class NViewFusion:
         measured[idx] = True
         self._stats["rejected_views"] = int((assign >= 0).sum() - res.used.sum())
         return measured
+
+    def _thresholds(self, w: FloatArray) -> FloatArray:
+        """Per-view outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]."""
+        cfg = self.config
+        with np.errstate(divide="ignore"):
+            sigma = 1.0 / np.sqrt(w)
+        return np.asarray(np.clip(cfg.reproj_k_sigma * sigma, cfg.reproj_min_px, cfg.reproj_px), dtype=np.float64)
 
     def _adapt_sigma(self, res: _Views, ok: BoolArray, w: FloatArray) -> None:
         """Blob noise from the residuals: E[Σ r²] = σ² (2N − 3) for N views; pooled over the points without a
@@ -498,10 +525,10 @@ class NViewFusion:
         blob = np.where(ok, near, -1).T  # (K, C)
         uv = fr.uv[self._cam_index, np.maximum(blob, 0)]  # (K, C, 2)
         w = fr.weights(blob, self.sigma_px, cfg.merged_sigma_px)
-        res = triangulate_views(self.cams, uv, blob >= 0, w, cfg.reproj_px, 2)
-        good = consistent(res, cfg.reproj_px, 2)
-        worst = np.nanmax(np.where(res.used, res.err, -1.0), axis=1)
-        good &= (res.n_views >= 3) | (worst <= cfg.pair2_reproj_px)
+        thr = self._thresholds(w)
+        res = triangulate_views(self.cams, uv, blob >= 0, w, thr, 2)
+        good = consistent(res, thr, 2)
+        good &= (res.n_views >= 3) | (worst_ratio(res, thr) <= cfg.pair2_ratio)
         blob = np.where(res.used, blob, -1)
         mean_err = np.nanmean(np.where(res.used, res.err, np.nan), axis=1)
         score = np.where(good, res.n_views * 100.0 - np.nan_to_num(mean_err, nan=99.0), -_INF)
@@ -509,7 +536,7 @@ class NViewFusion:
         sel = np.flatnonzero(good)[keep]  # in descending score
         if sel.size > 1:  # one marker split over disjoint blobs: keep its best-supported point only
             d = np.linalg.norm(res.X[sel][:, None] - res.X[sel][None], axis=2)
-            dup = np.any(np.tril(d < cfg.min_separation_mm, -1), axis=1)
+            dup = np.any(np.tril(d < self.min_sep_mm, -1), axis=1)
             sel = sel[~dup]
         return _Views(res.X[sel], res.used[sel], res.err[sel], res.cov[sel]), blob[sel]
 
@@ -522,7 +549,7 @@ class NViewFusion:
             return
         if measured.any():
             d = np.linalg.norm(cand.X[:, None] - self.x[measured, :3][None], axis=2).min(axis=1)
-            fresh = d > cfg.min_separation_mm
+            fresh = d > self.min_sep_mm
             cand, blob = _take(cand, fresh), blob[fresh]
         R = cand.cov + cfg.calib_sigma_mm**2 * np.eye(3)
         slots = np.flatnonzero(self.alive & ~measured)
@@ -535,8 +562,31 @@ class NViewFusion:
             self._update(idx[~far], cand.X[r[~far]], R[r[~far]])
             self._mark(idx, cand, blob, r, cls)
             got[r] = True
-        strong = np.flatnonzero(~got & (cand.n_views >= cfg.acquire_views))
-        self._new_identities(strong, cand, blob, R, cls)
+        left = np.flatnonzero(~got)
+        age = self._confirm(cand.X[left])
+        need = np.where(cand.n_views[left] >= cfg.acquire_views, cfg.confirm_frames, cfg.confirm_frames_2view)
+        if cfg.confirm_frames_2view <= 0:
+            need = np.where(cand.n_views[left] >= cfg.acquire_views, need, np.iinfo(np.int64).max)
+        ready = left[age >= need]
+        placed = self._new_identities(ready, cand, blob, R, cls)
+        keep = ~np.isin(left, placed)
+        self._tent_p, self._tent_age = cand.X[left[keep]], age[keep]
+
+    def _confirm(self, X: FloatArray) -> IntArray:
+        """Ages (K,) of unclaimed candidates X (K, 3): frames in a row a candidate was found near the last one.
+
+        A ghost from a wrong match rarely persists; a marker does. Candidates of the previous frame within
+        `max_speed_mm_s`·Δt + the marker diameter pass their age on (Hungarian on the distance)."""
+        age = np.ones(len(X), dtype=np.int64)
+        if len(X) == 0 or len(self._tent_p) == 0:
+            return age
+        d = np.linalg.norm(X[:, None] - self._tent_p[None], axis=2)
+        gate = self.config.max_speed_mm_s * self._dt_s + self.min_sep_mm
+        c = np.where(d <= gate, d, _BIG)
+        r, t = linear_sum_assignment(c)
+        ok = c[r, t] < _BIG
+        age[r[ok]] = self._tent_age[t[ok]] + 1
+        return age
 
     def _match_slots(self, cand: _Views, R: FloatArray, slots: IntArray) -> tuple[IntArray, IntArray]:
         """Hungarian on d² + ln|S| between candidates (K) and unmeasured markers (S), gated by `reacquire_chi2`.
@@ -559,10 +609,10 @@ class NViewFusion:
 
     def _new_identities(
         self, rows: IntArray, cand: _Views, blob: IntArray, R: FloatArray, cls: NDArray[np.int8]
-    ) -> None:
-        """Unclaimed strong candidates take a never-used ID, then a lost one (nearest last position)."""
+    ) -> IntArray:
+        """Confirmed candidates take a never-used ID, then a lost one (nearest last position). → rows placed."""
         if rows.size == 0:
-            return
+            return rows
         never = np.flatnonzero(~self.alive)
         k = min(rows.size, never.size)
         self._init(never[:k], cand.X[rows[:k]], R[rows[:k]])
@@ -570,11 +620,12 @@ class NViewFusion:
         rest = rows[k:]
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
         if rest.size == 0 or lost.size == 0:
-            return
+            return rows[:k]
         d = np.linalg.norm(cand.X[rest][:, None] - self.x[lost, :3][None], axis=2)
         r, s = linear_sum_assignment(d)
         self._init(lost[s], cand.X[rest[r]], R[rest[r]])
         self._mark(lost[s], cand, blob, rest[r], cls)
+        return np.concatenate([rows[:k], rest[r]])
 
     def _mark(self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]) -> None:
         cls[idx] = MarkerClass.NEW

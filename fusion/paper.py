@@ -191,6 +191,25 @@ class PaperFusion:
         gate = np.maximum(eps2[g], self.config.eps1_mm)
         rows.gid[idx[d > gate]] = -1
         self._cleared = idx[d > gate]  # may join a marker in Steps 5–6 but not take a free ID
+        self._one_marker_one_id(rows, p_hat)
+
+    def _one_marker_one_id(self, rows: _Rows, p_hat: FloatArray) -> None:
+        """Space-time constraint between subsystems: tracks of two IDs at one place (within ε1) are one marker.
+
+        The ID whose prediction is nearer keeps it; the other ID's tracks there lose it (they become new and
+        join the winner in Step 5). Without this, a subsystem that took a wrong ID keeps a duplicate alive.
+        """
+        good = np.flatnonzero((rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0]))
+        if good.size < 2:
+            return
+        ids = np.unique(rows.gid[good])
+        mean = np.stack([rows.p[good[rows.gid[good] == j]].mean(axis=0) for j in ids])
+        d = np.linalg.norm(mean[:, None] - mean[None], axis=2)
+        for a, b in zip(*np.nonzero(np.triu(d < self.config.eps1_mm, k=1)), strict=True):
+            ja, jb = int(ids[a]), int(ids[b])
+            err = np.linalg.norm(p_hat[[ja, jb]] - mean[a], axis=1)
+            loser = jb if np.nan_to_num(err[0], nan=np.inf) <= np.nan_to_num(err[1], nan=np.inf) else ja
+            rows.gid[good[rows.gid[good] == loser]] = -1
 
     def _step2_subsystem_tracks(self, rows: _Rows, cls: NDArray[np.int8]) -> tuple[FloatArray, IntArray]:
         """Step 2 (class 1): markers with a subsystem track in the right state in both cameras."""

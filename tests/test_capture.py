@@ -284,3 +284,38 @@ def test_bus_close_releases_a_waiting_reader(closed_first: bool) -> None:
     else:
         threading.Timer(0.05, sub.close).start()
         assert sub.get_blocking(5) is None
+
+
+def test_capture_node_process_delivers_blobs_previews_settings_and_survives_being_killed() -> None:
+    from appliance.nodes import ProcessCapture
+
+    specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(2)]
+    pc = ProcessCapture(specs, 30.0, [0, 1], {}, deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2)
+    pc.start()
+    try:
+        assert pc.wait_first_attempts(60)
+        sets = [s for s in (pc.assembler.get(5.0) for _ in range(10)) if s is not None]
+        assert len(sets) == 10
+        done = [s for s in sets if s.complete]
+        assert done and all(cf is not None and cf.blobs is not None and len(cf.blobs) > 0 for cf in done[-1].frames)
+        jpeg = pc.jpeg(1, 70)
+        assert jpeg is not None and jpeg[:2] == b"\xff\xd8"
+        assert pc.apply_settings(0, {"exposure_us": 700.0})["exposure_us"] == 700.0
+        wait_until = time.monotonic() + 5
+        while pc.metrics(0).fps_hz == 0 and time.monotonic() < wait_until:
+            time.sleep(0.1)
+        assert pc.metrics(0).connected and pc.metrics(0).fps_hz > 0
+
+        pc._proc.kill()  # the node dies: the supervisor restarts it, sets flow again
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(0).connected):
+            time.sleep(0.1)
+        assert pc.node_restarts == 1
+        pc.assembler.clear()
+        after = [s for s in (pc.assembler.get(5.0) for _ in range(5)) if s is not None]
+        assert len(after) == 5
+        assert pc.metrics(0).reconnects >= 1
+        assert pc.settings(0)["exposure_us"] == 700.0  # settings survive the restart
+    finally:
+        pc.stop()
+    assert not pc.running and not pc.metrics(0).connected

@@ -129,7 +129,7 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         assert all({"id", "p"} <= set(mk) for m in with_markers for mk in m["markers"])
         assert all(set(m["timestamps_ns"]) >= {"exposure", "grab", "detected", "fused", "sent"} for m in msgs)
         frames = [m["frame"] for m in msgs]
-        assert frames == sorted(frames)
+        assert frames == sorted(frames), [(m["frame"], m["set"]) for m in msgs]
         first, last = with_markers[0]["markers"][0]["p"], with_markers[-1]["markers"][0]["p"]
         assert first != last  # the actor walks
 
@@ -152,7 +152,9 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         assert counts["/timing/frameset"] == stopped["frames"]
         blob_channels = [c for c in counts if c.startswith("/cameras/")]
         assert len(blob_channels) == 4
-        assert sum(counts[c] for c in blob_channels) >= 4 * stopped["frames"] - 8
+        framesets = list(reader.framesets())
+        assert sum(counts[c] for c in blob_channels) == sum(s["cameras"] for s in framesets)
+        assert sum(s["complete"] for s in framesets) > 0
         fused = list(reader.fused())
         assert len(fused) == stopped["frames"] and set(fused[0].timestamps_ns) >= {"exposure", "fused"}
         assert reader.labels and reader.rig() is not None

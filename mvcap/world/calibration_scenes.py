@@ -2,7 +2,7 @@
 (`lframe`). Registered with `mvcap.world.register_scene`; `get_scene` imports this module lazily.
 
 `wand[:frames=N,rate=HZ,spacing=0/120/500]`: three (or more) collinear markers, centre on a smooth seeded
-path through the paper's capture volume (±1100 mm around the origin, 250–1750 mm high, Z up) and the wand
+path through the paper's capture volume (±900 mm around the origin, 300–1600 mm high, Z up) and the wand
 turning through all directions, so every camera of the `paper` and `ring` presets sees it from many angles.
 Default 7200 frames at 120 Hz (one minute).
 
@@ -65,7 +65,7 @@ def wand_scene(arg: str, seed: int) -> Scene:
         ],
         axis=1,
     )
-    centre = np.clip(centre, [-1100.0, -1100.0, 250.0], [1100.0, 1100.0, 1750.0])
+    centre = np.clip(centre, [-900.0, -900.0, 300.0], [900.0, 900.0, 1600.0])
     azimuth = 2 * np.pi * 0.11 * t + rng.uniform(0, 2 * np.pi)
     elevation = 1.2 * _smooth_path(rng, t)  # about ±70°
     direction = np.stack(
