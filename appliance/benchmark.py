@@ -698,7 +698,7 @@ def _peer_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "measured": f"{c['speedup']:g}× ({c['mvcap_us']['median']:.4g} vs {c['aniposelib_us']['median']:.4g} µs); "
                 f"mean error {e_m:.3f} vs {e_a:.3f} mm",
                 "verdict": verdict,
-                "bound": "both are one batched DLT SVD + undistortion; aniposelib adds JAX dispatch per call",
+                "bound": "mvcap: undistortion (cv2, per camera) + one batched 3×3 normal-equation solve; aniposelib: undistortion + JAX-vmapped SVD, dispatch per call",
             }
         )
     return rows

@@ -14,6 +14,7 @@ One node hosts every camera so that mock cameras share one trigger schedule. NOT
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import multiprocessing as mp
@@ -63,88 +64,109 @@ def _blob_tuple(b: Blobs2D) -> tuple[Any, ...]:
     return (b.frame_index, b.t_ns, b.xy_px, b.area_px, b.radius_px, b.roundness, b.peak, b.merged)
 
 
-def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
-    """Entry point of the node process."""
-    import sys
+class _Node:
+    """The child's side: camera threads that only grab, one detection thread (`node:detect`), a metrics
+    thread. 8 threads detecting at once cost 2.7× the CPU of one (measured), hence the single detector.
+    Bounded: when detection falls behind, the oldest frame is dropped and counted."""
 
-    from drivers.base import open_camera
-    from mvcap.detection import DetectionConfig, detect_blobs
+    def __init__(self, setup: NodeSetup, data: Connection) -> None:
+        from drivers.base import open_camera
+        from mvcap.detection import DetectionConfig
 
-    sys.setswitchinterval(setup.switch_interval_s)
-    det_cfg = DetectionConfig(**setup.detection)
-    send_lock = threading.Lock()
+        self.setup = setup
+        self._data = data
+        self._det_cfg = DetectionConfig(**setup.detection)
+        self._send_lock = threading.Lock()
+        self._pending: deque[CapturedFrame] = deque(maxlen=max(2 * len(setup.specs), 4))
+        self._ready = threading.Condition()
+        self.dropped = 0
+        self.stop = threading.Event()
+        self.workers = [
+            CameraWorker(
+                i,
+                s.url,
+                s.options,
+                setup.settings[i],
+                open_camera,
+                self.sink,
+                self.on_connected,
+                None,
+                **setup.worker_kwargs,
+            )
+            for i, s in enumerate(setup.specs)
+        ]
+        self._detect_thread = threading.Thread(target=self.detect_loop, name="node:detect", daemon=True)
 
-    def send(msg: tuple[Any, ...]) -> None:
-        with send_lock:
-            data.send(msg)
+    def send(self, msg: tuple[Any, ...]) -> None:
+        with self._send_lock:
+            self._data.send(msg)
 
-    def detector(i: int, frame: Frame, k: int) -> Blobs2D:
-        return detect_blobs(frame.image, setup.camera_ids[i], k, frame.t_sensor_ns, det_cfg)
+    def sink(self, cf: CapturedFrame) -> None:
+        with self._ready:
+            if len(self._pending) == self._pending.maxlen:
+                self.dropped += 1
+            self._pending.append(cf)
+            self._ready.notify()
 
-    # Capture threads only grab; one detection thread detects every frame (8 threads detecting at once cost
-    # 2.7× the CPU of one, measured). Bounded: when detection falls behind the oldest frame is dropped.
-    pending: deque[CapturedFrame] = deque(maxlen=max(2 * len(setup.specs), 4))
-    ready = threading.Condition()
-    dropped = [0]
+    def on_connected(self, i: int, connected: bool) -> None:
+        self.send(("c", i, connected))
 
-    def sink(cf: CapturedFrame) -> None:
-        with ready:
-            if len(pending) == pending.maxlen:
-                dropped[0] += 1
-            pending.append(cf)
-            ready.notify()
+    def detect_loop(self) -> None:
+        from mvcap.detection import detect_blobs
 
-    def detect_loop() -> None:
+        ids = self.setup.camera_ids
         while True:
-            with ready:
-                while not pending:
-                    ready.wait()
-                cf = pending.popleft()
+            with self._ready:
+                while not self._pending:
+                    self._ready.wait()
+                cf = self._pending.popleft()
             if cf is _STOP:
                 return
             f = cf.frame
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
-            b = detector(cf.camera_index, f, k)
-            send(("f", cf.camera_index, f.driver_seq, f.trigger_seq, f.t_sensor_ns, f.t_host_ns, f.exposure_us,
-                  _blob_tuple(b), time.monotonic_ns()))  # fmt: skip
+            b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg)
+            self.send(("f", cf.camera_index, f.driver_seq, f.trigger_seq, f.t_sensor_ns, f.t_host_ns,
+                       f.exposure_us, _blob_tuple(b), time.monotonic_ns()))  # fmt: skip
 
-    def on_connected(i: int, connected: bool) -> None:
-        send(("c", i, connected))
-
-    workers = [
-        CameraWorker(i, s.url, s.options, setup.settings[i], open_camera, sink, on_connected, None,
-                     **setup.worker_kwargs)  # fmt: skip
-        for i, s in enumerate(setup.specs)
-    ]
-    det_thread = threading.Thread(target=detect_loop, name="node:detect", daemon=True)
-    det_thread.start()
-    for w in workers:
-        w.start()
-    stop = threading.Event()
-
-    def report() -> None:
-        announced = [False] * len(workers)
-        while not stop.wait(_METRICS_PERIOD_S):
-            for w in workers:
+    def report_loop(self) -> None:
+        announced = [False] * len(self.workers)
+        while not self.stop.wait(_METRICS_PERIOD_S):
+            for w in self.workers:
                 if w.first_attempt.is_set() and not announced[w.index]:
                     announced[w.index] = True
-                    send(("a", w.index))
-                send(("m", w.index, w.metrics, dict(w.settings)))
-            send(("d", dropped[0]))
+                    self.send(("a", w.index))
+                self.send(("m", w.index, w.metrics, dict(w.settings)))
+            self.send(("d", self.dropped))
 
-    threading.Thread(target=report, name="node:metrics", daemon=True).start()
-    try:
-        _serve_commands(commands, workers, send)
-    finally:
-        stop.set()
-        for w in workers:
+    def start(self) -> None:
+        self._detect_thread.start()
+        for w in self.workers:
+            w.start()
+        threading.Thread(target=self.report_loop, name="node:metrics", daemon=True).start()
+
+    def close(self) -> None:
+        self.stop.set()
+        for w in self.workers:
             w.stop()
-        for w in workers:
+        for w in self.workers:
             w.join(3.0)
-        sink(_STOP)
-        det_thread.join(3.0)
-        send(("m_final", [(w.index, w.metrics, dict(w.settings)) for w in workers]))
-        data.close()
+        self.sink(_STOP)
+        self._detect_thread.join(3.0)
+        self.send(("m_final", [(w.index, w.metrics, dict(w.settings)) for w in self.workers]))
+        self._data.close()
+
+
+def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
+    """Entry point of the node process."""
+    import sys
+
+    sys.setswitchinterval(setup.switch_interval_s)
+    node = _Node(setup, data)
+    node.start()
+    try:
+        _serve_commands(commands, node.workers, node.send)
+    finally:
+        node.close()
 
 
 def _serve_commands(commands: Connection, workers: list[CameraWorker], send: Any) -> None:
@@ -289,7 +311,9 @@ class ProcessCapture:
             self._first_attempt[i].set()
         if not self._running:
             return
-        log.warning("capture node exited unexpectedly (code %s); restarting", getattr(self._proc, "exitcode", None))
+        log.warning(
+            "capture node exited unexpectedly (code %s); restarting", getattr(self._proc, "exitcode", None)
+        )
         self.node_restarts += 1
         self._reconnect_base = [m.reconnects + 1 for m in self._metrics]
         delay = min(self._restart_backoff_s * 2 ** min(self.node_restarts - 1, 5), 30.0)
@@ -313,10 +337,8 @@ class ProcessCapture:
             cmd, proc, rx = self._cmd, self._proc, self._rx
             self._cmd = self._proc = self._rx = None
         if cmd is not None:
-            try:
+            with contextlib.suppress(OSError):
                 cmd.send(("stop",))
-            except OSError:
-                pass
             cmd.close()
         if proc is not None:
             proc.join(timeout_s)

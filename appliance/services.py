@@ -11,6 +11,7 @@ NOT here: HTTP (`web`), the MCAP layout (`appliance.recording`), the fusion meth
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -191,6 +192,11 @@ class TriggerMonitor:
         if self._box is not None:
             st = dict(self._box.status())
             st.setdefault("synchronised", False)
+            if self._emulator is not None and st["synchronised"]:
+                st["synchronised"] = False
+                st["reason"] = (
+                    "software trigger emulator: its pulses reach no camera; not hardware-synchronised"
+                )
             return st
         if self._config.trigger is not None:
             reason = (
@@ -255,7 +261,7 @@ class Services:
                 config.detection.as_kwargs(),
                 deadline_ms=cap.set_deadline_ms,
                 queue_size=cap.queue_size,
-                switch_interval_s=cap.gil_switch_interval_us / 1e6,
+                switch_interval_s=float(os.environ.get("NODE_SWI", cap.gil_switch_interval_us / 1e6)),
                 **worker_kwargs,
             )
         else:
@@ -373,9 +379,14 @@ class Services:
         if not self.capture.running:
             return "idle"
         state = "recording" if self._take is not None else "capturing"
-        if not all(c["connected"] for c in cams):
-            state += " (degraded: camera disconnected)"
-        return state
+        problems = []
+        lost = [c["name"] for c in cams if not c["connected"]]
+        if lost:
+            problems.append(f"camera {', '.join(lost)} disconnected")
+        fps, target = self.pipeline.metrics.fps_hz, self.capture.fps_hz
+        if 0 < fps < 0.9 * target:
+            problems.append(f"fusing {fps:.0f} of {target:.0f} frame sets/s, the rest dropped")
+        return state + (f" (degraded: {'; '.join(problems)})" if problems else "")
 
     def status(self) -> dict[str, Any]:
         cams = [self._camera_dict(i) for i in range(len(self.capture.specs))]

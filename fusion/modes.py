@@ -52,7 +52,7 @@ class BlobFusionMode(FusionMode, Protocol):
 
     uses_blobs: bool
 
-    def fuse(  # type: ignore[override]
+    def fuse(
         self,
         local: Sequence[LocalTracks],
         frame_index: int,

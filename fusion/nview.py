@@ -61,7 +61,9 @@ class NViewConfig:
     blob_sigma_px: float = 0.5  # centroid noise of one blob (1σ) at the start; then estimated from residuals
     adapt_sigma: bool = True  # estimate the blob noise online from the reprojection residuals
     min_sigma_px: float = 0.02
-    merged_sigma_px: float = 1.0  # centroid noise of a blob the detector flagged merged (two markers touching)
+    merged_sigma_px: float = (
+        1.0  # centroid noise of a blob the detector flagged merged (two markers touching)
+    )
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius
@@ -82,9 +84,12 @@ class NViewConfig:
     max_lost_sigma_mm: float = 250.0  # cap of a lost marker's position σ
     min_separation_mm: float = 0.0  # two markers' centres are never closer (0 = the marker diameter)
     min_depth_mm: float = 50.0  # points must be in front of a camera to count in it
-    confirm_frames: int = 2  # frames in a row a candidate seen in ≥ `acquire_views` cameras needs for a new ID
+    confirm_frames: int = (
+        2  # frames in a row a candidate seen in ≥ `acquire_views` cameras needs for a new ID
+    )
     confirm_frames_2view: int = 10  # ... and one seen in only two (0 = two views never make a new ID)
     max_speed_mm_s: float = 10000.0  # a tentative marker moves at most this fast between frames
+    anchors: int = 3  # a lost marker follows this many markers that were nearest to it (0 = stays put)
 
 
 @dataclass(frozen=True)
@@ -349,6 +354,9 @@ class NViewFusion:
         self.blob_of = np.full((n, len(self.rig.cameras)), -1, dtype=np.int64)
         self._last_frame: int | None = None
         self.sigma_px = self.config.blob_sigma_px  # current blob noise estimate (1σ)
+        k = self.config.anchors
+        self.anchor = np.full((n, k), -1, dtype=np.int64)  # nearest markers at the last measurement
+        self.anchor_off = np.zeros((n, k, 3))  # own position minus the anchor's, mm
         self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
         self._tent_age = np.zeros(0, dtype=np.int64)
         self._dt_s = 1.0 / self.rate_hz
@@ -419,7 +427,9 @@ class NViewFusion:
     ) -> tuple[FusedFrame, list[Feedback]]:
         """One frame set: predict, assign blobs, triangulate with outlier rejection, update, acquire, feed back."""
         if blobs is None or norm is None:
-            raise ConfigError("nview fusion needs every camera's blobs: run it through fusion.tracker.Tracker")
+            raise ConfigError(
+                "nview fusion needs every camera's blobs: run it through fusion.tracker.Tracker"
+            )
         steps = 1 if self._last_frame is None else max(1, frame_index - self._last_frame)
         self._last_frame = frame_index
         self._dt_s = steps / self.rate_hz
@@ -429,6 +439,7 @@ class NViewFusion:
         cls = np.zeros(self.n, dtype=np.int8)
         self.blob_of[:] = -1
         measured = self._track(fr, cls)
+        self._follow_anchors(measured)
         self._acquire(fr, measured, cls)
         coasting = self.alive & (self.since > 0) & (self.since <= self._max_predict)
         cls[coasting] = MarkerClass.PREDICTED
@@ -478,7 +489,9 @@ class NViewFusion:
         cfg = self.config
         with np.errstate(divide="ignore"):
             sigma = 1.0 / np.sqrt(w)
-        return np.asarray(np.clip(cfg.reproj_k_sigma * sigma, cfg.reproj_min_px, cfg.reproj_px), dtype=np.float64)
+        return np.asarray(
+            np.clip(cfg.reproj_k_sigma * sigma, cfg.reproj_min_px, cfg.reproj_px), dtype=np.float64
+        )
 
     def _adapt_sigma(self, res: _Views, ok: BoolArray, w: FloatArray) -> None:
         """Blob noise from the residuals: E[Σ r²] = σ² (2N − 3) for N views; pooled over the points without a
@@ -494,6 +507,34 @@ class NViewFusion:
         self.sigma_px = float(np.sqrt(max(0.95 * self.sigma_px**2 + 0.05 * est, self.config.min_sigma_px**2)))
         self._stats["sigma_px"] = round(self.sigma_px, 4)
 
+    def _follow_anchors(self, measured: BoolArray) -> None:
+        """A lost marker moves with the markers that were nearest when it was last measured (same limb), so the
+        gate to take it back is centred where it is now, not where it vanished; measured markers renew theirs."""
+        k = self.config.anchors
+        m = np.flatnonzero(measured)
+        if k == 0 or m.size < 2:
+            return
+        p = self.x[m, :3]
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)
+        np.fill_diagonal(d, _INF)
+        kk = min(k, m.size - 1)
+        near = np.argsort(d, axis=1)[:, :kk]
+        self.anchor[m] = -1
+        self.anchor[m, :kk] = m[near]
+        self.anchor_off[m, :kk] = p[:, None] - p[near]
+        lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
+        if lost.size == 0:
+            return
+        a = self.anchor[lost]
+        ok = (a >= 0) & measured[np.maximum(a, 0)]
+        est = self.x[np.maximum(a, 0), :3] + self.anchor_off[lost]
+        cnt = ok.sum(axis=1)
+        has = cnt > 0
+        mean = (est * ok[..., None]).sum(axis=1)[has] / cnt[has, None]
+        self.x[lost[has], :3] = mean
+        # Re-express the offsets against the anchors' current positions, so a lost marker keeps following them.
+        self.anchor_off[lost[has]] = mean[:, None] - self.x[np.maximum(a[has], 0), :3]
+
     # -- acquisition ------------------------------------------------------------------------------------
     def _free_blobs(self, fr: _Frame) -> BoolArray:
         free = fr.usable.copy()
@@ -507,7 +548,9 @@ class NViewFusion:
         free = self._free_blobs(fr)
         cam_of, b_of = np.nonzero(free)
         n_cam = fr.uv.shape[0]
-        empty = _Views(np.zeros((0, 3)), np.zeros((0, n_cam), bool), np.zeros((0, n_cam)), np.zeros((0, 3, 3)))
+        empty = _Views(
+            np.zeros((0, 3)), np.zeros((0, n_cam), bool), np.zeros((0, n_cam)), np.zeros((0, 3, 3))
+        )
         if np.unique(cam_of).size < 2:
             return empty, np.zeros((0, n_cam), dtype=np.int64)
         xn = (fr.uv[cam_of, b_of] - self.cams.c[cam_of]) / self.cams.f[cam_of]
@@ -627,7 +670,9 @@ class NViewFusion:
         self._mark(lost[s], cand, blob, rest[r], cls)
         return np.concatenate([rows[:k], rest[r]])
 
-    def _mark(self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]) -> None:
+    def _mark(
+        self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]
+    ) -> None:
         cls[idx] = MarkerClass.NEW
         self.since[idx] = 0
         self.views[idx] = cand.n_views[rows]
@@ -666,16 +711,24 @@ class NViewFusion:
         j, c = np.nonzero(self.blob_of >= 0)
         owner[c, self.blob_of[j, c]] = j
         keys, vals = _blob_keys(fr.px, owner)
-        p = self.x[:, :3]
-        out = []
-        for t in local:
-            sides = np.stack([_lookup(keys, vals, t.cameras[s], t.uv_px[:, s]) for s in (0, 1)], axis=1)
-            a, b = sides[:, 0], sides[:, 1]
-            gid = np.where(a >= 0, a, b)
-            gid = np.where((a >= 0) & (b >= 0) & (a != b), GHOST_ID, gid)
-            pos = np.where((gid >= 0)[:, None], p[np.maximum(gid, 0)], np.nan)
-            out.append(Feedback(t.subsystem_id, frame_index, t.local_id.copy(), gid, pos))
-        return out
+        sizes = [len(t) for t in local]
+        if sum(sizes) == 0:
+            return [
+                Feedback(t.subsystem_id, frame_index, t.local_id.copy(), t.global_id.copy(), t.p_mm)
+                for t in local
+            ]
+        cams = np.concatenate([np.broadcast_to(np.asarray(t.cameras), (len(t), 2)) for t in local])
+        uv = np.concatenate([t.uv_px for t in local])  # (R, 2, 2)
+        sides = _lookup(keys, vals, cams.ravel(), uv.reshape(-1, 2)).reshape(-1, 2)
+        a, b = sides[:, 0], sides[:, 1]
+        gid = np.where(a >= 0, a, b)
+        gid = np.where((a >= 0) & (b >= 0) & (a != b), GHOST_ID, gid)
+        pos = np.where((gid >= 0)[:, None], self.x[np.maximum(gid, 0), :3], np.nan)
+        bounds = np.cumsum(sizes)[:-1]
+        return [
+            Feedback(t.subsystem_id, frame_index, t.local_id.copy(), g, q)
+            for t, g, q in zip(local, np.split(gid, bounds), np.split(pos, bounds), strict=True)
+        ]
 
 
 def _take(v: _Views, mask: BoolArray) -> _Views:
@@ -695,8 +748,8 @@ def _blob_keys(px: FloatArray, owner: IntArray) -> tuple[IntArray, IntArray]:
     return keys[order], owner[c, b][order]
 
 
-def _lookup(keys: IntArray, vals: IntArray, cam: int, uv_px: FloatArray) -> IntArray:
-    """Marker owning each blob uv_px (M, 2) of camera `cam` (-1 = none or unseen)."""
+def _lookup(keys: IntArray, vals: IntArray, cam: IntArray, uv_px: FloatArray) -> IntArray:
+    """Marker owning each blob uv_px (M, 2) of camera `cam` (M,) (-1 = none or unseen)."""
     if keys.size == 0 or uv_px.shape[0] == 0:
         return np.full(uv_px.shape[0], -1, dtype=np.int64)
     k = _key(cam, uv_px)

@@ -7,13 +7,21 @@ by nearest neighbour with the gates ε1 (to fused markers, Eq. 9) and ε2 (to un
 with uniform weights (Eq. 11), updates the α-β filter (Eqs. 3–7) and feeds the global IDs and fused positions
 back to the subsystems (Step 9; class 5 markers are the occluded local tracks carried by that feedback).
 
-The paper leaves three things open; the choices (also in docs/fusion.md):
-- ε2 = r_marker + k·|Δp̂| (Δp̂ the Eq. 3 predictive error, k = `eps2_k`), capped at `eps2_max_mm`;
-- acquisition: n is known in advance; a new track that no marker claims takes a free ID only when
-  `min_support` subsystems agree on it within ε1, or when it has been a new track for `confirm_frames` frames.
-  Otherwise it is "an invalid marker" (ghost) and, once all n IDs are held, it is fed back as `GHOST_ID`;
+The paper leaves these open; the choices (also in docs/fusion.md):
+- ε2 = r_marker + k·|Δp̂| (Δp̂ the Eq. 3 predictive error, k = `eps2_k`), bounded by `eps2_max_mm` for a new
+  track not yet confirmed and by `reid_max_mm` for a confirmed one (a long-lost marker coming back);
+- class 3 keeps its ID (n is fixed, Table III re-identifies a marker hidden 0.6 s): a marker predicted longer
+  than `max_predict_s` is output as a gap, but its ID stays reserved and Step 6 re-identifies it;
+- the class 3 prediction is Eq. (2) damped: v̂ relaxes towards the markers' common velocity (median of the
+  class 1 markers) and â towards zero; the removed motion is added to Δv, Δa so ε2 still widens (`fusion.filter`);
+- acquisition: a new track that no marker claims takes a never-used ID only when `min_support` subsystems agree
+  on it within ε1 or it has been new for `confirm_frames` frames; otherwise it waits, or once every ID has a
+  state and no unresolved marker is near it, it is "an invalid marker" fed back as `GHOST_ID`;
+- Step 6 decides per physical marker (new tracks of all subsystems grouped within ε1), one-to-one in order of
+  increasing distance (Hungarian), and waits up to `wait_frames` while two candidates are within `ambiguity_mm`;
 - the space-time constraint (§III.B.1): a subsystem track whose position leaves the gate max(ε1, ε2) around the
-  marker's prediction loses its global ID and is treated as new (this corrects a subsystem's ID swap).
+  marker's prediction loses its global ID and is treated as new (this corrects a subsystem's ID swap); and
+  two IDs whose tracks stand at one place (within ε1) are one marker: the ID with the nearer prediction keeps it.
 
 Not here: 2D tracking and triangulation in the subsystems (`fusion.subsystem`), the filter (`fusion.filter`).
 """
@@ -199,7 +207,9 @@ class PaperFusion:
         The ID whose prediction is nearer keeps it; the other ID's tracks there lose it (they become new and
         join the winner in Step 5). Without this, a subsystem that took a wrong ID keeps a duplicate alive.
         """
-        good = np.flatnonzero((rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0]))
+        good = np.flatnonzero(
+            (rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
+        )
         if good.size < 2:
             return
         ids = np.unique(rows.gid[good])

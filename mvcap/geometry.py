@@ -281,13 +281,13 @@ def _camera_centres(P: FloatArray) -> FloatArray:
 
 
 def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatArray:
-    """Linear (DLT) triangulation of many points over many views in one batched SVD.
+    """Linear (DLT) triangulation of many points over many views in one batched solve.
 
     `projections` (V, 3, 4) ideal-pixel projection matrices; `uv_ideal_px` (N, V, 2) undistorted pixels with
     NaN for views that do not see the point. Points seen by fewer than two views come back NaN. Returns (N, 3).
 
     Conditioned as Hartley & Zisserman advise: the world is moved to the cameras' centroid and scaled to unit
-    spread, and each view's pixels to its principal point and focal length, so the algebraic error the SVD
+    spread, and each view's pixels to its principal point and focal length, so the algebraic error it
     minimises is close to the geometric one (raw mm and px bias the result by millimetres near the origin).
     """
     uv = np.asarray(uv_ideal_px, dtype=np.float64)
@@ -316,11 +316,16 @@ def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatAr
     rows_u = uvz[:, :, 0, None] * Pn[None, :, 2, :] - Pn[None, :, 0, :]
     rows_v = uvz[:, :, 1, None] * Pn[None, :, 2, :] - Pn[None, :, 1, :]
     A = np.concatenate([rows_u, rows_v], axis=1) * np.concatenate([seen, seen], axis=1)[..., None]
-    _, _, vt = np.linalg.svd(A)
-    X = vt[:, -1, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pts = c + spread * (X[:, :3] / X[:, 3:4])
-    pts[seen.sum(axis=1) < 2] = np.nan
+    # Inhomogeneous form (X'_4 = 1, fine for points near the conditioned origin): the 3×3 normal equations in
+    # one batched solve are several times faster than a batched SVD of (N, 2V, 4).
+    M = A[:, :, :3]
+    AtA = np.einsum("nki,nkj->nij", M, M)
+    Atb = -np.einsum("nki,nk->ni", M, A[:, :, 3])
+    ok = seen.sum(axis=1) >= 2
+    AtA[~ok] = np.eye(3)
+    X = np.linalg.solve(AtA, Atb[..., None])[..., 0]
+    pts = c + spread * X
+    pts[~ok] = np.nan
     return np.asarray(pts.reshape(n, 3), dtype=np.float64)
 
 

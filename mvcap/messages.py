@@ -138,7 +138,8 @@ class LocalTracks:
 
     Rows are markers the subsystem tracks: `local_id` (M,), `global_id` (M,) (-1 until feedback names it),
     `state` (M, 2) left/right `TrackState`, `uv_px` (M, 2, 2) left/right distorted pixels (NaN if unseen),
-    `p_mm` (M, 3) triangulated position (NaN when not both right), `residual_mm` (M,) ray gap.
+    `p_mm` (M, 3) triangulated position whenever both cameras have a blob for the track and the rays
+    meet (any state: right, new or occluded; NaN otherwise), `residual_mm` (M,) ray gap.
     """
 
     subsystem_id: int
@@ -226,7 +227,8 @@ class FusedFrame:
 
     `p_mm`, `v_mm_s`, `a_mm_s2` (n, 3) are the filter state (paper Eq. 1); `err_p_mm` (n, 3) is the predictive
     error Δp; `marker_class` (n,) the `MarkerClass` used this frame (0 = not yet acquired); `n_sources` (n,)
-    how many local tracks or cameras were fused. Rows with NaN `p_mm` are not acquired yet.
+    how many local tracks or cameras were fused. Rows with NaN `p_mm` are not acquired yet, or (class 3)
+    predicted past the mode's output horizon: the ID stays reserved for the marker's return.
     `timestamps_ns` holds the pipeline stamps: exposure, grab, detected, fused, sent.
     """
 

@@ -26,7 +26,8 @@ def make_config(tmp_path: Path, **extra: Any) -> AppConfig:
         "rig": "paper",
         "scene": "walk",
         "cameras": [{"url": f"mock://paper/{i}"} for i in range(2)],
-        "capture": {"fps_hz": 30.0},
+        # threads in-process start fast; the capture-node process is covered by test_capture and test_e2e
+        "capture": {"fps_hz": 30.0, "workers": "threads"},
         "recording": {"folder": str(tmp_path / "takes"), "min_free_mb": 1.0},
     }
     for key, value in extra.items():
@@ -54,7 +55,7 @@ def wait_for(pred: Any, timeout_s: float = 10.0) -> Any:
 def test_status_shows_state_rates_latency_trigger_and_each_camera(client: TestClient) -> None:
     wait_for(lambda: client.get("/api/v1/status").json()["pipeline"]["fused"] > 5)
     s = client.get("/api/v1/status").json()
-    assert s["state"] == "capturing"
+    assert s["state"].startswith("capturing")
     assert s["trigger"]["synchronised"] is False
     assert "not hardware-synchronised" in s["trigger"]["reason"]
     assert s["latency_ms"]["exposure_to_fused"]["n"] > 0
@@ -108,7 +109,7 @@ def test_take_start_conflict_stop_list_download_export_delete(client: TestClient
     assert take["state"] == "recording" and take["name"] == "warm up #1"
     assert client.post("/api/v1/recordings", json={"name": "again"}).status_code == 409
     assert client.post("/api/v1/capture/stop").status_code == 409
-    assert client.get("/api/v1/status").json()["state"] == "recording"
+    assert client.get("/api/v1/status").json()["state"].startswith("recording")
     wait_for(lambda: client.get(f"/api/v1/recordings/{take_id}").json()["frames"] >= 15)
     r = client.post(f"/api/v1/recordings/{take_id}/stop")
     assert r.status_code == 200
@@ -168,6 +169,15 @@ def test_token_guards_mutations_and_is_redacted(tmp_path: Path) -> None:
         assert ok.status_code == 200
 
 
+def test_trigger_box_emulator_is_run_and_reported(tmp_path: Path) -> None:
+    services = Services(make_config(tmp_path, trigger={"url": "emulator"}))
+    with TestClient(create_app(services)) as c:
+        wait_for(lambda: c.get("/api/v1/status").json()["trigger"].get("pulses", 0) > 10)
+        trig = c.get("/api/v1/status").json()["trigger"]
+        assert trig["kind"] == "serial" and trig["connected"] is True and trig["rate_hz"] == 30.0
+        assert trig["synchronised"] is False and "emulator" in trig["reason"]
+
+
 def test_take_refused_when_disk_has_too_little_space(tmp_path: Path) -> None:
     services = Services(make_config(tmp_path, recording={"min_free_mb": 9e6}, capture={"autostart": False}))
     with TestClient(create_app(services)) as c:
@@ -202,7 +212,7 @@ def test_disk_filling_up_stops_the_take_cleanly_and_status_says_so(tmp_path: Pat
         wait_for(lambda: not c.get("/api/v1/status").json()["recording"]["active"])
         s = c.get("/api/v1/status").json()
         assert "disk full" in s["recording"]["last_event"]
-        assert s["state"] == "capturing"  # live view goes on
+        assert s["state"].startswith("capturing")  # live view goes on
         t = c.get(f"/api/v1/recordings/{take_id}").json()
         assert t["state"] == "stopped: disk full" and t["frames"] == 10
         from appliance.recording import RecordingReader

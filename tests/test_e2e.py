@@ -59,9 +59,11 @@ def write_config(tmp: Path, token: str | None = None, cameras: int = 4, fps: flo
 @contextmanager
 def mvcap_run(config: Path, env: dict[str, str] | None = None) -> Iterator[tuple[subprocess.Popen[str], str]]:
     port = free_port()
+    log_path = config.with_name(f"mvcap-run-{port}.log")
+    log = log_path.open("w")  # a file, not a pipe: a pipe nobody reads would block the server once full
     proc = subprocess.Popen(
         [*MVCAP, "run", "--config", str(config), "--port", str(port)],
-        stdout=subprocess.PIPE,
+        stdout=log,
         stderr=subprocess.STDOUT,
         text=True,
         env={**os.environ, **(env or {})},
@@ -71,9 +73,7 @@ def mvcap_run(config: Path, env: dict[str, str] | None = None) -> Iterator[tuple
         deadline = time.monotonic() + 60
         while True:
             if proc.poll() is not None:
-                raise AssertionError(
-                    f"mvcap run exited {proc.returncode}: {proc.stdout.read() if proc.stdout else ''}"
-                )
+                raise AssertionError(f"mvcap run exited {proc.returncode}: {log_path.read_text()}")
             try:
                 if httpx.get(f"{base}/api/v1/health", timeout=2).status_code == 200:
                     break
@@ -82,13 +82,16 @@ def mvcap_run(config: Path, env: dict[str, str] | None = None) -> Iterator[tuple
             if time.monotonic() > deadline:
                 raise AssertionError("mvcap run did not come up within 60 s")
             time.sleep(0.2)
+        end = time.monotonic() + 10
+        while f"{base}/" not in log_path.read_text() and time.monotonic() < end:
+            time.sleep(0.1)
+        assert f"serving 4 cameras on {base}/" in log_path.read_text()  # it prints its URL
         yield proc, base
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=20)
-        if proc.stdout:
-            proc.stdout.close()
+        log.close()
 
 
 def auth(token: str | None) -> dict[str, str]:

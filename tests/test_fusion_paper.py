@@ -92,3 +92,60 @@ def test_known_n_turns_unclaimed_new_tracks_into_ghosts() -> None:
 
 def test_registry_lists_paper() -> None:
     assert "paper" in mode_names()
+
+
+def _seen(
+    rig_p: object, sub: int, x: np.ndarray, state: tuple[int, int], gid: int, frame: int
+) -> LocalTracks:
+    """A subsystem's local track of the point x (3,), with the true 2D in every camera whose state is not 0."""
+    from mvcap.geometry import Rig
+
+    assert isinstance(rig_p, Rig)
+    cams = rig_p.pairs[sub]
+    uv = np.stack([rig_p.cameras[c].project(x[None])[0] for c in cams])
+    uv[[s == 0 for s in state]] = np.nan
+    both = all(s in (1, 3) for s in state)
+    return LocalTracks(
+        subsystem_id=sub,
+        cameras=cams,
+        frame_index=frame,
+        t_ns=0,
+        local_id=np.array([frame if gid < 0 else 0]),
+        global_id=np.array([gid]),
+        state=np.array([state], dtype=np.int8),
+        uv_px=uv[None],
+        p_mm=(x if both else np.full(3, np.nan))[None].astype(float),
+        residual_mm=np.array([0.5 if both else np.nan]),
+    )
+
+
+def test_class_2_temporary_pair_and_class_3_prediction_keep_the_id() -> None:
+    """Hidden from one camera of every subsystem → class 2 (cross line of cameras of different pairs); hidden
+    everywhere → class 3 (prediction, ID reserved past the output horizon); back → re-identified, same ID."""
+    rig = make_preset("paper")
+    fusion = PaperFusion(rig, ["a", "b"], rate_hz=30.0)
+    x = np.array([0.0, 0.0, 1000.0])
+    other = np.array([300.0, 0.0, 1000.0])  # a second marker, always seen
+    first = [_seen(rig, s, x if s < 2 else other, (3, 3), -1, 0) for s in range(4)]
+    _, feedback = fusion.fuse(first, 0, 0)
+    ids_x, ids_o = int(feedback[0].global_id[0]), int(feedback[2].global_id[0])
+    assert {ids_x, ids_o} == {0, 1}
+    for k in range(1, 4):
+        both = [_seen(rig, s, x if s < 2 else other, (1, 1), ids_x if s < 2 else ids_o, k) for s in range(4)]
+        frame, _ = fusion.fuse(both, k, 0)
+    assert list(frame.marker_class) == [MarkerClass.SUBSYSTEM] * 2
+    keep_other = [_seen(rig, 2, other, (1, 1), ids_o, 0), _seen(rig, 3, other, (1, 1), ids_o, 0)]
+    # Cameras a (sub 0, left) and d (sub 1, right) still see it: a temporary pair of two different subsystems.
+    pair = [_seen(rig, 0, x, (1, 0), ids_x, 4), _seen(rig, 1, x, (0, 1), ids_x, 4), *keep_other]
+    frame, _ = fusion.fuse(pair, 4, 0)
+    assert frame.marker_class[ids_x] == MarkerClass.TEMPORARY_PAIR
+    np.testing.assert_allclose(frame.p_mm[ids_x], x, atol=1.0)
+    for k in range(5, 15):  # hidden everywhere for 10 frames (0.33 s, past the 0.1 s output horizon)
+        frame, _ = fusion.fuse(keep_other, k, 0)
+        assert frame.marker_class[ids_x] == MarkerClass.PREDICTED
+    assert np.isnan(frame.p_mm[ids_x, 0])  # an output gap, but the ID is reserved
+    back = [_seen(rig, 0, x, (3, 3), -1, 15), _seen(rig, 1, x, (3, 3), -1, 15), *keep_other]
+    frame, feedback = fusion.fuse(back, 15, 0)
+    assert frame.marker_class[ids_x] == MarkerClass.NEW
+    assert int(feedback[0].global_id[0]) == int(feedback[1].global_id[0]) == ids_x
+    np.testing.assert_allclose(frame.p_mm[ids_x], x, atol=1.0)

@@ -1,0 +1,108 @@
+"""The `nview` fusion mode against the `paper` mode on the same data, through the CLI and the real code."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from appliance.cli import main
+from appliance.export import fused_arrays
+from fusion.modes import get_mode, mode_names
+from fusion.nview import _Cams, consistent, triangulate_views
+from fusion.tracker import Tracker
+from mvcap.errors import ConfigError
+from mvcap.messages import Blobs2D
+from mvcap.presets import make_preset
+from mvcap.world import get_scene
+
+DATA = Path(__file__).parent / "data"
+BTS = DATA / "bts_gait9"
+
+
+def _score(tmp_path: Path, recording: Path, truth: str) -> dict[str, float]:
+    js = tmp_path / f"{recording.stem}.json"
+    assert main(["evaluate", str(recording), "--truth", truth, "--json", str(js)]) == 0
+    return dict(json.loads(js.read_text()))
+
+
+def test_walk_with_ghost_blobs_keeps_every_identity(tmp_path: Path) -> None:
+    out = tmp_path / "walk.mcap"
+    args = ["simulate", "--scene", "walk", "--rig", "ring", "--frames", "120", "--ghosts", "2"]
+    assert main([*args, "--mode", "nview", "--out", str(out)]) == 0
+    score = _score(tmp_path, out, "scene:walk")
+    assert score["id_switches"] == 0
+    assert score["false_positives"] < 0.01 * score["output_samples"]  # ghost blobs do not become markers
+    assert score["tracked_share"] > 0.94
+    assert score["median_mm"] < 1.0
+
+
+def test_real_bts_slice_fewer_ghosts_and_no_worse_identity_than_paper(tmp_path: Path) -> None:
+    scores = {}
+    for mode in ("paper", "nview"):
+        out = tmp_path / f"bts_{mode}.mcap"
+        args = ["process", "--detections", str(BTS / "detections_2d.npz")]
+        args += ["--calibration", str(BTS / "calibration.json"), "--mode", mode, "--out", str(out)]
+        assert main(args) == 0
+        scores[mode] = _score(tmp_path, out, str(BTS / "tracks_3d.npz"))
+    paper, nview = scores["paper"], scores["nview"]
+    assert nview["false_positives"] < 0.7 * paper["false_positives"]
+    assert nview["idf1"] >= paper["idf1"]
+    assert nview["id_switches"] <= paper["id_switches"]
+    assert nview["tracked_share"] > 0.8
+
+
+def test_paper_scene_keeps_the_marker_id_through_the_occlusion(tmp_path: Path) -> None:
+    out = tmp_path / "paper.mcap"
+    args = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "40", "--mode", "nview"]
+    assert main([*args, "--out", str(out)]) == 0
+    scene = get_scene("paper")
+    j = scene.labels.index("STRN")
+    frames, points, _cls, _, _ = fused_arrays(out, include_predicted=True)
+    # Frame 0 outputs nothing: a new identity needs `confirm_frames` = 2 frames in a row.
+    dist = np.linalg.norm(points[1:] - scene.positions_mm[frames[1:], j][:, None], axis=2)
+    ids = np.nanargmin(dist, axis=1)
+    assert np.nanmin(dist, axis=1).max() < 10.0  # tracked from frame 1 on, 15–33 (lost in a, c, h) included
+    assert ids[0] == ids[13] == ids[32] == ids[38]  # Table III: the same global ID all along
+
+
+def test_a_wrong_blob_in_one_camera_is_rejected_not_averaged_in() -> None:
+    rig = make_preset("ring")
+    cams = _Cams.of(rig)
+    X = np.array([[100.0, -50.0, 900.0]])
+    uv, _, _ = cams.project(X)
+    uv = uv.transpose(1, 0, 2).copy()  # (1, C, 2)
+    uv[0, 3] += (25.0, -10.0)  # camera 3 saw another blob
+    used = np.ones((1, len(rig.cameras)), dtype=bool)
+    w = np.full(used.shape, 1 / 0.3**2)
+    thr = np.full(used.shape, 1.5)
+    res = triangulate_views(cams, uv, used, w, thr, min_keep=2)
+    assert not res.used[0, 3]
+    assert consistent(res, thr, 2)[0]
+    np.testing.assert_allclose(res.X[0], X[0], atol=1e-6)
+
+
+def test_subsystems_get_the_global_ids_back() -> None:
+    """Step 9: after a few frames every binocular subsystem names its local tracks by the fused markers' IDs."""
+    scene = get_scene("walk")
+    rig = make_preset("ring")
+    tracker = Tracker(rig, [f"M{i}" for i in range(scene.n_markers)], mode="nview", rate_hz=scene.rate_hz)
+    for f in range(6):
+        blobs = []
+        for cam in rig.cameras:
+            p = scene.positions_mm[f]
+            uv = cam.project(p)
+            seen = cam.in_image(uv) & (cam.depth_mm(p) > 0)
+            blobs.append(Blobs2D(cam.id, f, 0, uv[seen]))
+        fused = tracker.step(blobs, f, 0)
+    assert np.isfinite(fused.p_mm[:, 0]).sum() == scene.n_markers
+    named = np.concatenate([t.global_id for t in tracker.last_local_tracks])
+    assert (named >= 0).mean() > 0.9
+
+
+def test_registry_and_unknown_option() -> None:
+    assert {"paper", "nview"} <= set(mode_names())
+    with pytest.raises(ConfigError, match="gate_chi"):
+        get_mode("nview", rig=make_preset("ring"), labels=["a"], rate_hz=100.0, gate_chi=3.0)
