@@ -11,7 +11,6 @@ NOT here: HTTP (`web`), the MCAP layout (`appliance.recording`), the fusion meth
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -261,7 +260,7 @@ class Services:
                 config.detection.as_kwargs(),
                 deadline_ms=cap.set_deadline_ms,
                 queue_size=cap.queue_size,
-                switch_interval_s=float(os.environ.get("NODE_SWI", cap.gil_switch_interval_us / 1e6)),
+                switch_interval_s=cap.gil_switch_interval_us / 1e6,
                 **worker_kwargs,
             )
         else:
