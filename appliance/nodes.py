@@ -158,8 +158,13 @@ class _Node:
 
 def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
     """Entry point of the node process."""
+    import signal
     import sys
 
+    # systemd (and a terminal's Ctrl-C) signal the whole process group; the parent decides when the node
+    # stops (command pipe), and a dead parent closes the pipe, which stops the node too.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(setup.switch_interval_s)
     node = _Node(setup, data)
     node.start()

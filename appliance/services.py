@@ -248,6 +248,7 @@ class Services:
             "backoff_max_s": cap.reconnect_backoff_max_s,
         }
         use_node = cap.workers == "process" and opener is None and detector is None
+        self._uses_node = use_node
         self.capture: Capture
         if use_node:
             from appliance.nodes import ProcessCapture
@@ -350,6 +351,9 @@ class Services:
             "dropped_sets": a.dropped,
             "late_frames": a.late_frames,
             "last_spread_ms": round(a.last_spread_ns / 1e6, 3),
+            "workers": self.config.capture.workers if self._uses_node else "threads",
+            "detect_dropped_frames": int(getattr(self.capture, "detect_dropped", 0)),
+            "node_restarts": int(getattr(self.capture, "node_restarts", 0)),
         }
 
     # -- status ------------------------------------------------------------------------------------------

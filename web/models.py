@@ -62,6 +62,11 @@ class CaptureOut(_Out):
     dropped_sets: int = Field(description="Sets dropped because fusion fell behind (oldest first).")
     late_frames: int = Field(description="Frames that arrived after their set was emitted (dropped).")
     last_spread_ms: float = Field(description="Exposure-time spread of the last set, ms.")
+    workers: str = Field(description="'process' (capture-node child process) or 'threads' (in this process).")
+    detect_dropped_frames: int = Field(
+        description="Frames the capture node dropped because detection fell behind (oldest first)."
+    )
+    node_restarts: int = Field(description="Times the capture-node process died and was restarted.")
 
 
 class PipelineOut(_Out):
