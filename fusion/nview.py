@@ -89,7 +89,10 @@ class NViewConfig:
     )
     confirm_frames_2view: int = 10  # ... and one seen in only two (0 = two views never make a new ID)
     max_speed_mm_s: float = 10000.0  # a tentative marker moves at most this fast between frames
-    anchors: int = 3  # a lost marker follows this many markers that were nearest to it (0 = stays put)
+    anchors: int = 3  # a lost marker follows this many rigid partners (or nearest markers) (0 = stays put)
+    rigid_min_frames: int = 20  # frames both measured before a pair's distance statistics count
+    rigid_std_mm: float = 12.0  # a pair whose distance varies less than this is rigid (same body segment)
+    rigid_floor_mm: float = 6.0  # added to a rigid pair's distance σ (noise, skin motion)
 
 
 @dataclass(frozen=True)
@@ -354,9 +357,13 @@ class NViewFusion:
         self.blob_of = np.full((n, len(self.rig.cameras)), -1, dtype=np.int64)
         self._last_frame: int | None = None
         self.sigma_px = self.config.blob_sigma_px  # current blob noise estimate (1σ)
-        k = self.config.anchors
-        self.anchor = np.full((n, k), -1, dtype=np.int64)  # nearest markers at the last measurement
-        self.anchor_off = np.zeros((n, k, 3))  # own position minus the anchor's, mm
+        self.snap = np.zeros((n, n, 3))  # all markers' positions when each was last measured, mm
+        self.snap_ok = np.zeros((n, n), dtype=bool)  # ... and which of them were measured then
+        self.last_p = np.zeros((n, 3))  # each marker's position when last measured, mm
+        # Running statistics of every pair's distance while both are measured (the rigid marker set).
+        self.pair_n = np.zeros((n, n))
+        self.pair_mean = np.zeros((n, n))
+        self.pair_m2 = np.zeros((n, n))
         self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
         self._tent_age = np.zeros(0, dtype=np.int64)
         self._dt_s = 1.0 / self.rate_hz
@@ -508,32 +515,76 @@ class NViewFusion:
         self._stats["sigma_px"] = round(self.sigma_px, 4)
 
     def _follow_anchors(self, measured: BoolArray) -> None:
-        """A lost marker moves with the markers that were nearest when it was last measured (same limb), so the
-        gate to take it back is centred where it is now, not where it vanished; measured markers renew theirs."""
+        """A lost marker moves rigidly with its neighbours (a marker-set constraint), so the gate to take it back
+        is centred where it is now, not where it vanished.
+
+        When a marker is measured, the positions of all markers measured with it are kept (a snapshot, (n, n, 3)).
+        While it is lost, its `anchors` nearest neighbours of that snapshot that are measured now give the rigid
+        motion since then (weighted Kabsch on ≥ 3 of them, a translation on fewer), applied to its last position:
+        markers on the same body segment keep their offset in the segment's frame as the actor turns."""
         k = self.config.anchors
         m = np.flatnonzero(measured)
-        if k == 0 or m.size < 2:
+        self._remember(m, measured)
+        self._pair_stats(m)
+        lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
+        if k == 0 or lost.size == 0 or m.size == 0:
+            return
+        ok = self.snap_ok[lost] & measured[None, :]  # (L, n) neighbours then and now
+        d = np.linalg.norm(self.snap[lost] - self.last_p[lost, None], axis=2)
+        # Rigid partners first (least varying distance), then the nearest markers of the snapshot.
+        std = self.pair_std()[lost]
+        key = np.where(std <= self.config.rigid_std_mm, std, 1e6 + d)
+        key = np.where(ok, key, _INF)
+        order = np.argsort(key, axis=1)[:, :k]
+        sel = np.zeros_like(ok)
+        np.put_along_axis(sel, order, True, axis=1)
+        sel &= ok
+        cnt = sel.sum(axis=1)
+        has = cnt > 0
+        if not has.any():
+            return
+        lost, sel, cnt = lost[has], sel[has], cnt[has]
+        w = sel / cnt[:, None]
+        a = self.snap[lost]  # (L, n, 3) then
+        b = np.broadcast_to(self.x[None, :, :3], a.shape)  # now
+        ca, cb = np.einsum("ln,lni->li", w, a), np.einsum("ln,lni->li", w, b)
+        H = np.einsum("ln,lni,lnj->lij", w, a - ca[:, None], b - cb[:, None])
+        U, sv, Vt = np.linalg.svd(H)
+        D = np.ones((len(lost), 3))
+        D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+        R = np.einsum("lji,lj,lkj->lik", Vt, D, U)  # V diag(D) Uᵀ: maps then → now
+        # Fewer than three neighbours, or nearly collinear ones, fix no rotation: translate only.
+        rigid = (cnt >= 3) & (sv[:, 1] > 1e-3 * np.maximum(sv[:, 0], 1e-9)) & (sv[:, 1] > 100.0)
+        R[~rigid] = np.eye(3)
+        self.x[lost, :3] = cb + np.einsum("lij,lj->li", R, self.last_p[lost] - ca)
+
+    def _pair_stats(self, m: IntArray) -> None:
+        """Welford update of the distances between the markers `m` measured this frame (n, n) statistics."""
+        if m.size < 2:
             return
         p = self.x[m, :3]
         d = np.linalg.norm(p[:, None] - p[None], axis=2)
-        np.fill_diagonal(d, _INF)
-        kk = min(k, m.size - 1)
-        near = np.argsort(d, axis=1)[:, :kk]
-        self.anchor[m] = -1
-        self.anchor[m, :kk] = m[near]
-        self.anchor_off[m, :kk] = p[:, None] - p[near]
-        lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
-        if lost.size == 0:
-            return
-        a = self.anchor[lost]
-        ok = (a >= 0) & measured[np.maximum(a, 0)]
-        est = self.x[np.maximum(a, 0), :3] + self.anchor_off[lost]
-        cnt = ok.sum(axis=1)
-        has = cnt > 0
-        mean = (est * ok[..., None]).sum(axis=1)[has] / cnt[has, None]
-        self.x[lost[has], :3] = mean
-        # Re-express the offsets against the anchors' current positions, so a lost marker keeps following them.
-        self.anchor_off[lost[has]] = mean[:, None] - self.x[np.maximum(a[has], 0), :3]
+        ix = np.ix_(m, m)
+        cnt = self.pair_n[ix] + 1.0
+        delta = d - self.pair_mean[ix]
+        mean = self.pair_mean[ix] + delta / cnt
+        self.pair_m2[ix] += delta * (d - mean)
+        self.pair_mean[ix], self.pair_n[ix] = mean, cnt
+
+    def pair_std(self) -> FloatArray:
+        """σ of each pair's distance (n, n), mm; +inf for pairs seen together fewer than `rigid_min_frames`."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            std = np.sqrt(self.pair_m2 / np.maximum(self.pair_n - 1.0, 1.0))
+        std = np.where(self.pair_n >= self.config.rigid_min_frames, std, _INF)
+        np.fill_diagonal(std, _INF)
+        return np.asarray(std, dtype=np.float64)
+
+    def _remember(self, idx: IntArray, measured: BoolArray) -> None:
+        """Markers `idx` were measured: keep their position and the snapshot of their measured neighbours."""
+        self.last_p[idx] = self.x[idx, :3]
+        self.snap[idx] = self.x[None, :, :3]
+        self.snap_ok[idx] = measured[None, :]
+        self.snap_ok[idx, idx] = False
 
     # -- acquisition ------------------------------------------------------------------------------------
     def _free_blobs(self, fr: _Frame) -> BoolArray:
@@ -632,17 +683,20 @@ class NViewFusion:
         return age
 
     def _match_slots(self, cand: _Views, R: FloatArray, slots: IntArray) -> tuple[IntArray, IntArray]:
-        """Hungarian on d² + ln|S| between candidates (K) and unmeasured markers (S), gated by `reacquire_chi2`.
+        """Hungarian on d² + ln|S| + the rigid-partner cost between candidates (K) and unmeasured markers (S),
+        gated by `reacquire_chi2` and the rigid-partner test.
 
         A two-view candidate may only take back a coasting marker, never a lost one (its prediction is too
         vague to tell a ghost from the marker)."""
         S = self.P[slots, None, :3, :3] + R[None]  # (S, K, 3, 3)
         diff = cand.X[None] - self.x[slots, None, :3]
         d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
-        cost = d2 + np.log(np.linalg.det(S))
+        rig, n_rig = self._rigid_cost(slots, cand.X)
+        cost = d2 + np.log(np.linalg.det(S)) + rig
         coasting = self.since[slots] <= self._max_predict
         strong = cand.n_views >= self.config.acquire_views
         gate = (d2 <= self.config.reacquire_chi2) & (coasting[:, None] | strong[None, :])
+        gate &= rig <= self.config.reacquire_chi2 / 3 * np.maximum(n_rig, 1)[:, None]
         if not gate.any():
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         c = np.where(gate, cost, _BIG).T  # (K, S)
@@ -650,31 +704,69 @@ class NViewFusion:
         ok = c[r, s] < _BIG
         return r[ok].astype(np.int64), s[ok].astype(np.int64)
 
+    def _rigid_cost(self, slots: IntArray, X: FloatArray) -> tuple[FloatArray, IntArray]:
+        """Marker-set constraint: Σ over each slot's measured rigid partners of ((|X − partner| − d̄)/σ)² (S, K),
+        and how many partners each slot has (S,). A candidate on the wrong body segment fails it."""
+        std = self.pair_std()[slots]  # (S, n)
+        part = (std <= self.config.rigid_std_mm) & (self.alive & (self.since == 0))[None, :]
+        d = np.linalg.norm(X[None, :, None] - self.x[None, None, :, :3], axis=3)  # (1, K, n)
+        var = std**2 + self.config.rigid_floor_mm**2
+        z2 = (d - self.pair_mean[slots][:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
+        cost = np.where(part[:, None, :], z2, 0.0).sum(axis=2)
+        return np.asarray(cost, dtype=np.float64), np.asarray(part.sum(axis=1), dtype=np.int64)
+
     def _new_identities(
         self, rows: IntArray, cand: _Views, blob: IntArray, R: FloatArray, cls: NDArray[np.int8]
     ) -> IntArray:
-        """Confirmed candidates take a never-used ID, then a lost one (nearest last position). → rows placed."""
+        """Confirmed candidates (n known, IDs reserved): a lost ID whose marker-set constraint they satisfy, then
+        a never-used ID, then the lost ID of least cost (Hungarian on d² + ln|S| + rigid cost). → rows placed."""
         if rows.size == 0:
             return rows
+        placed = self._to_lost(rows, cand, blob, R, cls, plausible_only=True)
+        rest = rows[~np.isin(rows, placed)]
         never = np.flatnonzero(~self.alive)
-        k = min(rows.size, never.size)
-        self._init(never[:k], cand.X[rows[:k]], R[rows[:k]])
-        self._mark(never[:k], cand, blob, rows[:k], cls)
-        rest = rows[k:]
+        k = min(rest.size, never.size)
+        self._init(never[:k], cand.X[rest[:k]], R[rest[:k]])
+        self._mark(never[:k], cand, blob, rest[:k], cls)
+        more = self._to_lost(rest[k:], cand, blob, R, cls, plausible_only=False)
+        return np.concatenate([placed, rest[:k], more])
+
+    def _to_lost(
+        self,
+        rows: IntArray,
+        cand: _Views,
+        blob: IntArray,
+        R: FloatArray,
+        cls: NDArray[np.int8],
+        *,
+        plausible_only: bool,
+    ) -> IntArray:
+        """Give candidates `rows` lost IDs by the Hungarian method; `plausible_only`: only where the rigid
+        partners (≥ 2 measured) agree. → rows placed."""
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
-        if rest.size == 0 or lost.size == 0:
-            return rows[:k]
-        d = np.linalg.norm(cand.X[rest][:, None] - self.x[lost, :3][None], axis=2)
-        r, s = linear_sum_assignment(d)
-        self._init(lost[s], cand.X[rest[r]], R[rest[r]])
-        self._mark(lost[s], cand, blob, rest[r], cls)
-        return np.concatenate([rows[:k], rest[r]])
+        if rows.size == 0 or lost.size == 0:
+            return rows[:0]
+        S = self.P[lost, None, :3, :3] + R[rows][None]
+        diff = cand.X[rows][None] - self.x[lost, None, :3]
+        d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
+        rig, n_rig = self._rigid_cost(lost, cand.X[rows])
+        cost = np.minimum(d2, 100.0) + rig
+        if plausible_only:
+            ok = (n_rig[:, None] >= 2) & (rig <= self.config.reacquire_chi2 / 3 * n_rig[:, None])
+            cost = np.where(ok, cost, _BIG)
+        r, s = linear_sum_assignment(cost.T)
+        good = cost.T[r, s] < _BIG
+        r, s = r[good], s[good]
+        self._init(lost[s], cand.X[rows[r]], R[rows[r]])
+        self._mark(lost[s], cand, blob, rows[r], cls)
+        return rows[r]
 
     def _mark(
         self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]
     ) -> None:
         cls[idx] = MarkerClass.NEW
         self.since[idx] = 0
+        self._remember(idx, self.alive & (self.since == 0))
         self.views[idx] = cand.n_views[rows]
         self.blob_of[idx] = blob[rows]
 

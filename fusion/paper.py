@@ -192,7 +192,7 @@ class PaperFusion:
         """§III.B.1: a subsystem track far from its marker's prediction loses the ID (it becomes new)."""
         has = (rows.gid >= 0) & (rows.gid < self.n)
         rows.gid[(rows.gid >= self.n) | (rows.gid == GHOST_ID)] = -1
-        idx = np.flatnonzero(has & np.isfinite(rows.p[:, 0]))
+        idx = (has & np.isfinite(rows.p[:, 0])).nonzero()[0]
         g = rows.gid[idx]
         ok_pred = acquired[g] & np.isfinite(p_hat[g, 0])
         d = np.linalg.norm(rows.p[idx] - np.where(ok_pred[:, None], p_hat[g], rows.p[idx]), axis=1)
@@ -207,9 +207,9 @@ class PaperFusion:
         The ID whose prediction is nearer keeps it; the other ID's tracks there lose it (they become new and
         join the winner in Step 5). Without this, a subsystem that took a wrong ID keeps a duplicate alive.
         """
-        good = np.flatnonzero(
+        good = (
             (rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
-        )
+        ).nonzero()[0]
         if good.size < 2:
             return
         ids = np.unique(rows.gid[good])
@@ -237,12 +237,12 @@ class PaperFusion:
     ) -> FloatArray:
         """Step 3 (class 2): two cameras in the right state, in no common subsystem, joined by the cross line."""
         cross = np.full((self.n, 3), np.nan)
-        todo = np.flatnonzero(acquired & (cls == 0))
+        todo = (acquired & (cls == 0)).nonzero()[0]
         if todo.size == 0:
             return cross
         ids = rows.gid
         for j in todo:
-            sel = np.flatnonzero(ids == j)
+            sel = (ids == j).nonzero()[0]
             obs = [
                 (int(rows.cams[r, s]), rows.uv[r, s])
                 for r in sel
@@ -274,8 +274,8 @@ class PaperFusion:
 
     def _new_rows(self, rows: _Rows) -> IntArray:
         """The new local tracks UM_i: no global ID, a 3D position, both cameras right or new."""
-        ok = np.isin(rows.state, (RIGHT, NEW)).all(axis=1)
-        return np.flatnonzero((rows.gid < 0) & ok & np.isfinite(rows.p[:, 0]))
+        ok = ((rows.state == RIGHT) | (rows.state == NEW)).all(axis=1)
+        return ((rows.gid < 0) & ok & np.isfinite(rows.p[:, 0])).nonzero()[0]
 
     def _associate(
         self, rows: _Rows, um: IntArray, targets: IntArray, ref: FloatArray, gate: FloatArray
@@ -291,7 +291,8 @@ class PaperFusion:
             r_idx = free[rows.sub[free] == sub]
             held = rows.gid[(rows.sub == sub) & (rows.gid >= 0)]
             d = np.linalg.norm(rows.p[r_idx][:, None, :] - ref[targets][None, :, :], axis=2)
-            d = np.where(np.isin(targets, held)[None, :] | (d > gate[targets][None, :]), np.inf, d)
+            is_held = (targets[:, None] == held[None, :]).any(axis=1)
+            d = np.where(is_held[None, :] | (d > gate[targets][None, :]), np.inf, d)
             r, c = gated_assignment(d, float(np.max(gate[targets])))
             out_r.append(r_idx[r])
             out_t.append(targets[c])
@@ -299,7 +300,7 @@ class PaperFusion:
 
     def _step5_associate_fused(self, rows: _Rows, um: IntArray, total: FloatArray, count: IntArray) -> None:
         """Step 5, Eq. (9): a new track joins a fused marker when within ε1 of the mean of its local tracks."""
-        targets = np.flatnonzero(count > 0)
+        targets = (count > 0).nonzero()[0]
         mean = np.divide(total, np.maximum(count, 1)[:, None])
         gate = np.full(self.n, self.config.eps1_mm)
         r, t = self._associate(rows, um, targets, mean, gate)
@@ -331,11 +332,12 @@ class PaperFusion:
         ID when confirmed; once every ID has a state, a group no unresolved marker is near is an invalid marker.
         """
         left = um[rows.gid[um] < 0]
-        keys = [(int(rows.sub[r]), int(rows.local_id[r])) for r in left]
+        subs, lids = rows.sub.tolist(), rows.local_id.tolist()
+        keys = [(subs[r], lids[r]) for r in left.tolist()]
         self._new_age = {k: self._new_age.get(k, 0) + 1 for k in keys}
         if left.size == 0:
             return
-        measured = np.flatnonzero(count > 0)
+        measured = (count > 0).nonzero()[0]
         dup = np.zeros(left.size, dtype=bool)
         if measured.size:
             mean = total[measured] / count[measured, None]
@@ -343,21 +345,20 @@ class PaperFusion:
         cand = left[~dup]
         groups = _clusters(rows.p[cand], rows.sub[cand], self.config.eps1_mm)
         members = [cand[g] for g in groups]
+        member_rows = [m.tolist() for m in members]
+        age_list = [max(self._new_age[(subs[r], lids[r])] for r in m) for m in member_rows]
         confirmed = np.array(
             [
-                np.unique(rows.sub[m]).size >= self.config.min_support
-                or max(self._new_age[(int(rows.sub[r]), int(rows.local_id[r]))] for r in m)
-                >= self.config.confirm_frames
-                for m in members
+                len({subs[r] for r in m}) >= self.config.min_support or age >= self.config.confirm_frames
+                for m, age in zip(member_rows, age_list, strict=True)
             ],
             dtype=bool,
         )
-        ages = np.array(
-            [max(self._new_age[(int(rows.sub[r]), int(rows.local_id[r]))] for r in m) for m in members]
-        )
-        cleared = np.array([bool(np.isin(m, self._cleared).any()) for m in members], dtype=bool)
+        ages = np.array(age_list)
+        cleared_set = set(self._cleared.tolist())
+        cleared = np.array([not cleared_set.isdisjoint(m) for m in member_rows], dtype=bool)
         centres = np.array([rows.p[m].mean(axis=0) for m in members]).reshape(-1, 3)
-        targets = np.flatnonzero(np.isin(cls, (MarkerClass.TEMPORARY_PAIR, MarkerClass.PREDICTED)))
+        targets = ((cls == MarkerClass.TEMPORARY_PAIR) | (cls == MarkerClass.PREDICTED)).nonzero()[0]
         ref = np.where(np.isfinite(cross), cross, p_hat)[targets]
         dist = np.linalg.norm(centres[:, None] - ref[None], axis=2)
         far = self.eps2_mm(self.config.reid_max_mm)[targets][None]
@@ -372,8 +373,8 @@ class PaperFusion:
             self._claim(rows, members[g], int(targets[t]), cls, total, count)
             cross[targets[t]] = np.nan
             taken[g] = True
-        never = np.flatnonzero(~self.filter.acquired & (cls == 0))
-        for g in np.flatnonzero(~taken & confirmed & ~cleared):
+        never = (~self.filter.acquired & (cls == 0)).nonzero()[0]
+        for g in (~taken & confirmed & ~cleared).nonzero()[0]:
             if never.size == 0:
                 break
             self._claim(rows, members[g], int(never[0]), cls, total, count)
@@ -381,7 +382,7 @@ class PaperFusion:
             taken[g] = True
         if never.size == 0:
             near_any = (dist <= far).any(axis=1)
-            for g in np.flatnonzero(~taken & ~near_any):
+            for g in (~taken & ~near_any).nonzero()[0]:
                 rows.gid[members[g]] = GHOST_ID
             rows.gid[left[dup]] = GHOST_ID
 
@@ -482,7 +483,7 @@ def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
     for i in np.argsort(-(d < radius_mm).sum(axis=1)):
         if label[i] >= 0:
             continue
-        near = np.flatnonzero((d[i] < radius_mm) & (label < 0))
+        near = ((d[i] < radius_mm) & (label < 0)).nonzero()[0]
         _, first = np.unique(sub[near], return_index=True)
         members = near[first]
         label[members] = len(out)

@@ -54,23 +54,36 @@ def epipolar_distance_px(E: FloatArray, xl: FloatArray, xr: FloatArray, focal_px
 
     `E` (3, 3) is the essential matrix with x_rᵀ E x_l = 0.
     """
-    hl = np.column_stack([xl, np.ones(len(xl))])
-    hr = np.column_stack([xr, np.ones(len(xr))])
-    num = np.abs(hl @ E.T @ hr.T)  # (NL, NR)
+    hl = _homogeneous(xl)
+    hr = _homogeneous(xr)
     lines_r = hl @ E.T  # E x_l, lines in the right image
+    num = np.abs(lines_r @ hr.T)  # (NL, NR)
     lines_l = hr @ E  # Eᵀ x_r, lines in the left image
-    nr = np.linalg.norm(lines_r[:, :2], axis=1)[:, None]
-    nl = np.linalg.norm(lines_l[:, :2], axis=1)[None, :]
+    nr = np.sqrt(np.add.reduce(lines_r[:, :2] * lines_r[:, :2], axis=1))[:, None]
+    nl = np.sqrt(np.add.reduce(lines_l[:, :2] * lines_l[:, :2], axis=1))[None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         d = 0.5 * (num / nr + num / nl) * focal_px
-    return np.asarray(np.nan_to_num(d, nan=_BIG), dtype=np.float64)
+    d[~np.isfinite(d)] = _BIG  # degenerate lines: never a match
+    return d
+
+
+def _homogeneous(xy: FloatArray) -> FloatArray:
+    """(N, 2) → (N, 3) with a column of ones."""
+    h = np.ones((len(xy), 3))
+    h[:, :2] = xy
+    return h
 
 
 def gated_assignment(cost: FloatArray, gate: float) -> tuple[IntArray, IntArray]:
     """Hungarian assignment on `cost` (R, C) keeping only pairs with cost ≤ gate. Returns row and col indices."""
-    if cost.size == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    c = np.where(np.isfinite(cost) & (cost <= gate), cost, _BIG)
+    valid = np.isfinite(cost) & (cost <= gate)
+    r, c_idx = np.nonzero(valid)  # row-major: ascending rows, as linear_sum_assignment returns them
+    if r.size <= 1 or (
+        np.all(r[1:] != r[:-1]) and np.bincount(c_idx, minlength=cost.shape[1]).max(initial=0) <= 1
+    ):
+        # No two candidates compete for a row or a column: the assignment is every candidate pair.
+        return r.astype(np.int64), c_idx.astype(np.int64)
+    c = np.where(valid, cost, _BIG)
     rows, cols = linear_sum_assignment(c)
     keep = c[rows, cols] <= gate
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
@@ -80,12 +93,13 @@ def _free_indices(n: int, taken: IntArray) -> IntArray:
     """Indices 0..n-1 not in `taken` (−1 = none), ascending: `np.setdiff1d` by a mask, ~10× cheaper here."""
     free = np.ones(n, dtype=bool)
     free[taken[taken >= 0]] = False
-    return np.flatnonzero(free)
+    return free.nonzero()[0]
 
 
-def _rays_world(cam: Camera, xy_norm: FloatArray) -> FloatArray:
-    d = np.column_stack([xy_norm, np.ones(len(xy_norm))]) @ cam.R
-    return np.asarray(d / np.linalg.norm(d, axis=1, keepdims=True), dtype=np.float64)
+def _rays_world(R: FloatArray, xy_norm: FloatArray) -> FloatArray:
+    """Unit world directions (N, 3) of normalised image points (N, 2) for a camera of rotation `R`."""
+    d = _homogeneous(xy_norm) @ R
+    return np.asarray(d / np.sqrt(np.add.reduce(d * d, axis=1))[:, None], dtype=np.float64)
 
 
 class Subsystem:
@@ -104,6 +118,11 @@ class Subsystem:
         tx = np.array([[0, -t_rel[2], t_rel[1]], [t_rel[2], 0, -t_rel[0]], [-t_rel[1], t_rel[0], 0]])
         self.E = tx @ r_rel
         self.focal_px = float(np.mean([cl.K[0, 0], cl.K[1, 1], cr.K[0, 0], cr.K[1, 1]]))
+        # Per-pair constants of the hot path (the Camera properties recompute them on every call).
+        self._R = (cl.R, cr.R)
+        self._center_mm = (cl.center_mm, cr.center_mm)
+        self._depth_row = (cl.R[2].copy(), cr.R[2].copy())
+        self._depth_t = (float(cl.t_mm[2]), float(cr.t_mm[2]))
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------------
@@ -165,14 +184,15 @@ class Subsystem:
         rows = order[pos]
         found = self.local_id[rows] == fb.local_id
         rows, gids, p_fb = rows[found], fb.global_id[found], fb.p_mm[found]
-        named = gids >= 0
-        moved = np.isin(self.global_id, gids[named]) & ~np.isin(np.arange(len(self)), rows)
+        named = gids[gids >= 0]
+        moved = (self.global_id[:, None] == named[None, :]).any(axis=1)
+        moved[rows] = False
         self.global_id[moved] = -1
         self.global_id[rows] = np.where(gids == GHOST_ID, -1, gids)
         fresh = self.fb_frame[rows] == fb.frame_index - 1
-        has = np.all(np.isfinite(p_fb), axis=1)
-        new_v = np.where((fresh & has)[:, None], p_fb - self.fb_p[rows], 0.0)
-        self.fb_v[rows] = np.where(has[:, None], np.nan_to_num(new_v), 0.0)
+        has = np.isfinite(p_fb).all(axis=1)
+        new_v = p_fb - self.fb_p[rows]
+        self.fb_v[rows] = np.where((fresh & has)[:, None] & np.isfinite(new_v), new_v, 0.0)
         self.fb_p[rows] = p_fb
         self.fb_frame[rows] = np.where(has, fb.frame_index, self.fb_frame[rows])
         ghost = np.zeros(len(self), dtype=bool)
@@ -187,16 +207,20 @@ class Subsystem:
         steps = (frame_index - self.p_frame).astype(np.float64)[:, None]
         own = self.p + self.v * steps
         p_pred = np.where(use_fb[:, None], self.fb_p + self.fb_v, own)
-        uv_pred = np.full((len(self), 2, 2), np.nan)
+        seen = self.side_age > 0  # (M, 2)
+        uv_pred = np.where(seen[:, :, None], self.uv + self.uv_vel, np.nan)
+        rest = ~seen & np.isfinite(p_pred[:, 0])[:, None]
+        if not rest.any():
+            return p_pred, uv_pred
         for s in (0, 1):
-            seen = self.side_age[:, s] > 0
-            uv_pred[seen, s] = self.uv[seen, s] + self.uv_vel[seen, s]
-            rest = ~seen & np.isfinite(p_pred[:, 0])
-            if rest.any():
-                cam = self.cam[s]
-                ok = rest & (cam.depth_mm(np.nan_to_num(p_pred)) > self.config.min_depth_mm)
-                if ok.any():
-                    uv_pred[ok, s] = cam.project(p_pred[ok])
+            rows = rest[:, s].nonzero()[0]
+            if rows.size == 0:
+                continue
+            p_rows = p_pred[rows]
+            depth = p_rows @ self._depth_row[s] + self._depth_t[s]
+            ok = depth > self.config.min_depth_mm
+            if ok.any():
+                uv_pred[rows[ok], s] = self.cam[s].project(p_rows[ok])
         return p_pred, uv_pred
 
     def _track_side(
@@ -213,8 +237,8 @@ class Subsystem:
         gate = self.config.gate_px
         free = np.ones(b, dtype=bool)
         for group in (self.global_id >= 0, self.global_id < 0):
-            rows_all = np.flatnonzero(group)
-            cols_all = np.flatnonzero(free)
+            rows_all = group.nonzero()[0]
+            cols_all = free.nonzero()[0]
             if rows_all.size == 0 or cols_all.size == 0:
                 continue
             r, c = gated_assignment(d[np.ix_(rows_all, cols_all)], gate)
@@ -222,7 +246,7 @@ class Subsystem:
             free[cols_all[c]] = False
         claims = (d <= self.config.ambiguity_px).sum(axis=0)  # tracks whose prediction is close to each blob
         got = idx >= 0
-        mine = d[np.flatnonzero(got), idx[got]] <= self.config.ambiguity_px
+        mine = d[got.nonzero()[0], idx[got]] <= self.config.ambiguity_px
         ambiguous[got] = (claims[idx[got]] > mine.astype(np.int64)) | merged[idx[got]]
         return idx, ambiguous
 
@@ -237,7 +261,7 @@ class Subsystem:
         reacquired = np.zeros(len(self), dtype=bool)
         for s in (0, 1):
             o = 1 - s
-            rows = np.flatnonzero((idx[s] >= 0) & (idx[o] < 0) & np.isfinite(uv_pred[:, o, 0]))
+            rows = ((idx[s] >= 0) & (idx[o] < 0) & np.isfinite(uv_pred[:, o, 0])).nonzero()[0]
             free = _free_indices(len(px[o]), idx[o])
             if rows.size == 0 or free.size == 0:
                 continue
@@ -255,14 +279,14 @@ class Subsystem:
 
     def _triangulate(self, norm_l: FloatArray, norm_r: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Cross-line triangulation of matched normalised points (K, 2) each → points (K, 3), gap (K,) mm."""
-        cl, cr = self.cam
         if len(norm_l) == 0:
             return np.zeros((0, 3)), np.zeros(0)
-        p, gap = midpoint_two_rays(
-            cl.center_mm, _rays_world(cl, norm_l), cr.center_mm, _rays_world(cr, norm_r)
-        )
-        ok = (cl.depth_mm(np.nan_to_num(p)) > self.config.min_depth_mm) & (
-            cr.depth_mm(np.nan_to_num(p)) > self.config.min_depth_mm
+        (rl, rr), (ol, orr) = self._R, self._center_mm
+        p, gap = midpoint_two_rays(ol, _rays_world(rl, norm_l), orr, _rays_world(rr, norm_r))
+        # A NaN point has a NaN gap too, so its NaN depth (compares False) changes nothing.
+        min_depth = self.config.min_depth_mm
+        ok = (p @ self._depth_row[0] + self._depth_t[0] > min_depth) & (
+            p @ self._depth_row[1] + self._depth_t[1] > min_depth
         )
         gap = np.where(ok & np.isfinite(gap), gap, np.inf)
         return p, gap
@@ -346,40 +370,40 @@ class Subsystem:
     ) -> tuple[NDArray[np.int8], FloatArray, FloatArray]:
         """Set states, 2D and 3D of every track from this frame's assignment. Returns state, p, gap."""
         m = len(self)
-        assigned = np.stack([idx[0] >= 0, idx[1] >= 0], axis=1)  # (M, 2)
-        both = assigned.all(axis=1)
+        a_l, a_r = idx[0] >= 0, idx[1] >= 0
+        assigned = np.stack([a_l, a_r], axis=1)  # (M, 2)
         p_out = np.full((m, 3), np.nan)
         gap_out = np.full(m, np.nan)
-        rows = np.flatnonzero(both)
-        p, gap = self._triangulate(norm[0][idx[0][rows]], norm[1][idx[1][rows]])
-        bad = gap > self.config.max_gap_mm
-        # An inconsistent pair (rays too far apart): both sides are ambiguous (occluded), no 3D this frame.
-        amb[rows[bad]] = True
-        good_rows = rows[~bad]
-        p_out[good_rows], gap_out[good_rows] = p[~bad], gap[~bad]
+        rows = (a_l & a_r).nonzero()[0]
+        if rows.size:
+            p, gap = self._triangulate(norm[0][idx[0][rows]], norm[1][idx[1][rows]])
+            bad = gap > self.config.max_gap_mm
+            # An inconsistent pair (rays too far apart): both sides are ambiguous (occluded), no 3D this frame.
+            amb[rows[bad]] = True
+            good = ~bad
+            p_out[rows[good]], gap_out[rows[good]] = p[good], gap[good]
 
-        state = np.full((m, 2), int(TrackState.INVISIBLE), dtype=np.int8)
-        for s in (0, 1):
-            a = assigned[:, s]
-            state[a, s] = np.where(self.side_age[a, s] > 0, int(TrackState.RIGHT), int(TrackState.NEW))
-            state[a & amb[:, s], s] = int(TrackState.OCCLUDED)
-            new_uv = np.full((m, 2), np.nan)
-            new_uv[a] = px[s][idx[s][a]]
-            cont = a & (self.side_age[:, s] > 0)
-            self.uv_vel[:, s] = np.where(cont[:, None], new_uv - self.uv[:, s], 0.0)
-            self.uv[:, s] = new_uv
-            self.side_age[:, s] = np.where(a, self.side_age[:, s] + 1, 0)
+        cont = assigned & (self.side_age > 0)  # (M, 2): the side continues a seen blob
+        state = np.where(cont, np.int8(TrackState.RIGHT), np.int8(TrackState.NEW))
+        state[~assigned] = int(TrackState.INVISIBLE)
+        state[assigned & amb] = int(TrackState.OCCLUDED)
+        new_uv = np.full((m, 2, 2), np.nan)
+        new_uv[a_l, 0] = px[0][idx[0][a_l]]
+        new_uv[a_r, 1] = px[1][idx[1][a_r]]
+        self.uv_vel = np.where(cont[:, :, None], new_uv - self.uv, 0.0)
+        self.uv = new_uv
+        self.side_age = np.where(assigned, self.side_age + 1, 0)
 
         # Own 3D track: velocity from consecutive triangulations, else coast on the prediction.
         tri = np.isfinite(p_out[:, 0])
-        steps = np.maximum(frame_index - self.p_frame, 1).astype(np.float64)[:, None]
-        recent = (frame_index - self.p_frame <= 3)[:, None] & np.isfinite(self.p)
+        since = frame_index - self.p_frame
+        steps = np.maximum(since, 1).astype(np.float64)[:, None]
+        recent = (since <= 3)[:, None] & np.isfinite(self.p)
         v_new = np.where(recent, (p_out - self.p) / steps, 0.0)
-        self.v = np.where(tri[:, None], np.nan_to_num(v_new), self.v)
+        self.v = np.where(tri[:, None] & np.isfinite(v_new), v_new, np.where(tri[:, None], 0.0, self.v))
         self.p = np.where(tri[:, None], p_out, np.where(np.isfinite(p_pred), p_pred, self.p))
-        self.p_frame = np.where(tri, frame_index, self.p_frame)
-        self.p_frame = np.where(~tri & np.isfinite(p_pred[:, 0]), frame_index, self.p_frame)
-        self.coast = np.where(assigned.any(axis=1), 0, self.coast + 1)
+        self.p_frame = np.where(tri | np.isfinite(p_pred[:, 0]), frame_index, self.p_frame)
+        self.coast = np.where(a_l | a_r, 0, self.coast + 1)
         return state, p_out, gap_out
 
     def _drop_dead(self) -> None:

@@ -4,7 +4,7 @@
 
 const API = "/api/v1";
 const $ = (id) => document.getElementById(id);
-const view = { yaw: -0.6, pitch: 0.35, dist: 7000, center: null, up: "z" };
+const view = { yaw: -0.6, pitch: 0.3, dist: 4500, center: null, up: "z" };
 let markers = [];
 let framesReceived = 0;
 let activeTake = null;
@@ -67,7 +67,7 @@ function draw() {
   }
   const pts = markers.map((m) => [project(m.p, w, h), m]).filter((x) => x[0]).sort((a, b) => b[0][2] - a[0][2]);
   for (const [s, m] of pts) {
-    const r = Math.max(2, 9000 / s[2]);
+    const r = Math.max(2.5, 16000 / s[2]);
     ctx.fillStyle = m.class === 3 ? "#d29922" : "#58d6ff";
     ctx.beginPath(); ctx.arc(s[0], s[1], r, 0, 2 * Math.PI); ctx.fill();
   }
