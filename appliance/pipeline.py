@@ -159,6 +159,9 @@ class Pipeline(threading.Thread):
         self._n_cameras = n_cameras
         self._detector = detector
         self.sink: Callable[[LiveFrame], None] | None = None
+        # Called with every frame set's blobs in the fusion thread (e.g. the wand capture of calibration).
+        self.frameset_observers: list[Callable[[Sequence[Blobs2D]], None]] = []
+        self._next_tracker: Fuser | None = None
         self.metrics = PipelineMetrics()
         self.latest: LiveFrame | None = None
         self.latency_fused = LatencyWindow()  # exposure → fused
@@ -177,10 +180,16 @@ class Pipeline(threading.Thread):
         """Forget tracks (capture restarted); done in the fusion thread before the next set."""
         self._reset_event.set()
 
+    def replace_tracker(self, tracker: Fuser) -> None:
+        """Swap in a tracker (a newly applied rig); done in the fusion thread before the next set."""
+        self._next_tracker = tracker
+
     def run(self) -> None:
         while not self._stop_event.is_set():
             self._heartbeat()
             fs = self.assembler.get(0.2)
+            if self._next_tracker is not None:
+                self.tracker, self._next_tracker = self._next_tracker, None
             if self._reset_event.is_set():
                 self._reset_event.clear()
                 self.tracker.reset()
@@ -218,6 +227,8 @@ class Pipeline(threading.Thread):
     def _process(self, fs: FrameSet) -> None:
         self.metrics.sets += 1
         blobs = self._blobs(fs)
+        for observe in self.frameset_observers:
+            observe(blobs)
         t_detected = fs.t_detected_ns if self._detector is None else time.monotonic_ns()
         fused = self.tracker.step(blobs, fs.index, fs.t_exposure_ns)
         t_fused = time.monotonic_ns()

@@ -14,7 +14,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -284,7 +284,13 @@ class Services:
         )
         self.store = TakeStore(config.recording.resolved_folder())
         self.trigger = TriggerMonitor(config)
+        self._custom_writer = writer_factory is not None
         self._writer_factory = writer_factory or default_writer_factory(self.world)
+        self._custom_tracker = tracker is not None
+        from appliance.calibration_service import CalibrationService
+
+        self.calibration = CalibrationService(self.world.rig, on_apply=self.apply_rig)
+        self.pipeline.frameset_observers.append(self.calibration.add_frameset)
         self._lock = threading.RLock()
         self._take: TakeRecorder | None = None
         self._last_take_event: str | None = None
@@ -483,6 +489,22 @@ class Services:
 
     def config_dict(self) -> dict[str, Any]:
         return self.config.redacted()
+
+    # -- calibration -------------------------------------------------------------------------------------
+    def apply_rig(self, rig: Rig) -> None:
+        """Make `rig` the live rig: saved beside the takes as `rig-applied.json`, fused from the next frame
+        set on, and written into the takes that start after this."""
+        from mvcap.rigfile import save_rig
+
+        self.store.ensure()
+        save_rig(rig, self.store.folder / "rig-applied.json")
+        with self._lock:
+            self.world = replace(self.world, rig=rig)
+            if not self._custom_writer:
+                self._writer_factory = default_writer_factory(self.world)
+            if not self._custom_tracker:
+                self.pipeline.replace_tracker(default_tracker(self.config, self.world))
+        log.info("rig %s applied live (saved to %s)", rig.name, self.store.folder / "rig-applied.json")
 
     @property
     def token(self) -> str | None:

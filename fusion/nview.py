@@ -93,6 +93,7 @@ class NViewConfig:
     rigid_min_frames: int = 20  # frames both measured before a pair's distance statistics count
     rigid_std_mm: float = 12.0  # a pair whose distance varies less than this is rigid (same body segment)
     rigid_floor_mm: float = 6.0  # added to a rigid pair's distance σ (noise, skin motion)
+    rigid_missing_cost: float = 9.0  # re-identification cost of each of the `anchors` partners not measured
 
 
 @dataclass(frozen=True)
@@ -691,12 +692,19 @@ class NViewFusion:
         S = self.P[slots, None, :3, :3] + R[None]  # (S, K, 3, 3)
         diff = cand.X[None] - self.x[slots, None, :3]
         d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
+        cfg = self.config
         rig, n_rig = self._rigid_cost(slots, cand.X)
-        cost = d2 + np.log(np.linalg.det(S)) + rig
+        # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
+        # prediction is poor), and a slot without them pays for the missing evidence (`rigid_missing_cost`).
+        missing = cfg.rigid_missing_cost * np.maximum(cfg.anchors - n_rig, 0)[:, None]
+        cost = np.minimum(d2, cfg.reacquire_chi2) + np.log(np.linalg.det(S)) + rig + missing
+        rig_ok = rig <= cfg.reacquire_chi2 / 3 * np.maximum(n_rig, 1)[:, None]
+        near = (d2 <= cfg.reacquire_chi2) | ((n_rig >= 1)[:, None] & (d2 <= 4 * cfg.reacquire_chi2))
         coasting = self.since[slots] <= self._max_predict
-        strong = cand.n_views >= self.config.acquire_views
-        gate = (d2 <= self.config.reacquire_chi2) & (coasting[:, None] | strong[None, :])
-        gate &= rig <= self.config.reacquire_chi2 / 3 * np.maximum(n_rig, 1)[:, None]
+        strong = cand.n_views >= cfg.acquire_views
+        # A two-view candidate takes a lost marker only when ≥ 2 rigid partners vouch for it.
+        vouched = (n_rig >= 2)[:, None] & rig_ok
+        gate = near & rig_ok & (coasting[:, None] | strong[None, :] | vouched)
         if not gate.any():
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         c = np.where(gate, cost, _BIG).T  # (K, S)
@@ -750,7 +758,7 @@ class NViewFusion:
         diff = cand.X[rows][None] - self.x[lost, None, :3]
         d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
         rig, n_rig = self._rigid_cost(lost, cand.X[rows])
-        cost = np.minimum(d2, 100.0) + rig
+        cost = np.minimum(d2, 4 * self.config.reacquire_chi2) + rig
         if plausible_only:
             ok = (n_rig[:, None] >= 2) & (rig <= self.config.reacquire_chi2 / 3 * n_rig[:, None])
             cost = np.where(ok, cost, _BIG)
@@ -759,7 +767,7 @@ class NViewFusion:
         r, s = r[good], s[good]
         self._init(lost[s], cand.X[rows[r]], R[rows[r]])
         self._mark(lost[s], cand, blob, rows[r], cls)
-        return rows[r]
+        return np.asarray(rows[r], dtype=np.int64)
 
     def _mark(
         self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]

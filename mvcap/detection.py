@@ -112,25 +112,14 @@ def _split(weights: FloatArray, cx: float, cy: float, angle: float) -> list[tupl
 
 
 class _Rows:
-    """Column accumulator for Blobs2D."""
+    """Column accumulator for Blobs2D: array chunks from the batched path, then single rows, in that order."""
 
     def __init__(self) -> None:
-        self.x: list[float] = []
-        self.y: list[float] = []
-        self.area: list[float] = []
-        self.radius: list[float] = []
-        self.roundness: list[float] = []
-        self.peak: list[float] = []
-        self.merged: list[bool] = []
+        self.chunks: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]] = []
+        self.singles: list[tuple[float, float, float, float, float, bool]] = []
 
     def add(self, x: float, y: float, area: float, roundness: float, peak: float, merged: bool) -> None:
-        self.x.append(x)
-        self.y.append(y)
-        self.area.append(area)
-        self.radius.append(math.sqrt(area / math.pi))
-        self.roundness.append(roundness)
-        self.peak.append(peak)
-        self.merged.append(merged)
+        self.singles.append((x, y, area, roundness, peak, merged))
 
     def extend(
         self,
@@ -141,27 +130,31 @@ class _Rows:
         peak: FloatArray,
         merged: BoolArray,
     ) -> None:
-        self.x += x.tolist()
-        self.y += y.tolist()
-        self.area += area.tolist()
-        self.radius += np.sqrt(area / math.pi).tolist()
-        self.roundness += roundness.tolist()
-        self.peak += peak.tolist()
-        self.merged += merged.tolist()
+        self.chunks.append((x, y, area, roundness, peak, merged))
 
     def blobs(self, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
-        xy = np.column_stack([self.x, self.y]) if self.x else np.zeros((0, 2))
-        order = np.lexsort((xy[:, 0], xy[:, 1])) if self.x else np.zeros(0, dtype=np.int64)
+        chunks = list(self.chunks)
+        if self.singles:
+            x, y, area, roundness, peak, merged = zip(*self.singles, strict=True)
+            chunks.append(
+                (np.array(x), np.array(y), np.array(area), np.array(roundness), np.array(peak), np.array(merged))
+            )
+        if not chunks:
+            return Blobs2D(camera_id, frame_index, t_ns, np.zeros((0, 2)))
+        cols = chunks[0] if len(chunks) == 1 else tuple(np.concatenate(c) for c in zip(*chunks, strict=True))
+        x, y, area, roundness, peak, merged = cols
+        order = np.lexsort((x, y))
+        area_px = np.asarray(area, dtype=np.float64)[order]
         return Blobs2D(
             camera_id=camera_id,
             frame_index=frame_index,
             t_ns=t_ns,
-            xy_px=xy[order],
-            area_px=np.asarray(self.area, dtype=np.float64)[order],
-            radius_px=np.asarray(self.radius, dtype=np.float64)[order],
-            roundness=np.asarray(self.roundness, dtype=np.float64)[order],
-            peak=np.asarray(self.peak, dtype=np.float64)[order],
-            merged=np.asarray(self.merged, dtype=bool)[order],
+            xy_px=np.stack([np.asarray(x, dtype=np.float64)[order], np.asarray(y, dtype=np.float64)[order]], axis=1),
+            area_px=area_px,
+            radius_px=np.sqrt(area_px / math.pi),
+            roundness=np.asarray(roundness, dtype=np.float64)[order],
+            peak=np.asarray(peak, dtype=np.float64)[order],
+            merged=np.asarray(merged, dtype=bool)[order],
         )
 
 
@@ -225,17 +218,32 @@ def _one_blob(f: _Frame, i: int, crowded: bool, rows: _Rows) -> None:
             rows.add(x0 + px, y0 + py, area / 2, roundness, peak, True)
 
 
+_OFFSETS: dict[int, IntArray] = {}
+
+
+def _window_offsets(width: int) -> IntArray:
+    """Flat offsets (S·S,) of an (S, S) window's pixels in a C-contiguous image `width` px wide (cached)."""
+    offs = _OFFSETS.get(width)
+    if offs is None:
+        grid = np.arange(_WINDOW)
+        offs = (grid[:, None] * width + grid[None, :]).ravel()
+        _OFFSETS[width] = offs
+    return offs
+
+
 def _window_moments(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray) -> dict[str, FloatArray]:
     """Grey moments of many blobs at once over fixed (S, S) windows at (x0, y0), each masked to its own
     padded bounding box (so a neighbour further away never counts): arrays (K,)."""
     grid = np.arange(_WINDOW)
     pad = f.cfg.roi_pad_px
     x, y, w, h = f.rects[idx].T
-    ys, xs = y0[:, None] + grid, x0[:, None] + grid  # (K, S)
-    in_x = (xs >= (x - pad)[:, None]) & (xs < (x + w + pad)[:, None])
-    in_y = (ys >= (y - pad)[:, None]) & (ys < (y + h + pad)[:, None])
-    win = f.img[ys[:, :, None], xs[:, None, :]]  # (K, S, S)
-    area = np.count_nonzero(f.binary[ys[:, :, None], xs[:, None, :]], axis=(1, 2)).astype(np.float64)
+    width = f.img.shape[1]
+    start = y0 * width + x0  # (K,) flat index of each window's corner: one 1-D gather for every pixel
+    win = f.img.ravel()[start[:, None] + _window_offsets(width)].reshape(len(idx), _WINDOW, _WINDOW)
+    area = np.count_nonzero(win > f.cfg.threshold, axis=(1, 2)).astype(np.float64)  # the threshold mask
+    lx, ly = x - pad - x0, y - pad - y0  # the padded box, in window coordinates
+    in_x = (grid >= lx[:, None]) & (grid < (lx + w + 2 * pad)[:, None])  # (K, S)
+    in_y = (grid >= ly[:, None]) & (grid < (ly + h + 2 * pad)[:, None])
     wt = np.maximum(win.astype(np.float32) - f.floor, 0.0) * (in_y[:, :, None] & in_x[:, None, :])
     col, row = wt.sum(axis=1, dtype=np.float64), wt.sum(axis=2, dtype=np.float64)  # (K, S) over y, over x
     m00 = col.sum(axis=1)
@@ -288,7 +296,7 @@ def detect_blobs(
     large, crowded or merged ones one by one on their own ROI.
     """
     cfg = config or DetectionConfig()
-    img = np.asarray(image)
+    img = np.ascontiguousarray(image)
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ConfigError(f"detect_blobs needs an (H, W) uint8 mono image, got {img.dtype} {img.shape}")
     _, binary = cv2.threshold(img, cfg.threshold, 255, cv2.THRESH_BINARY)
@@ -310,3 +318,4 @@ def detect_blobs(
     for i in sorted(slow + np.flatnonzero(big & ~fast).tolist()):
         _one_blob(f, i, bool(crowded[i]), rows)
     return rows.blobs(camera_id, frame_index, t_ns)
+

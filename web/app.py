@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from appliance.services import ConflictError, DiskFullError, Services
 from mvcap import __version__
 from mvcap.errors import ConfigError, DriverError, MvcapError
-from web.routers import cameras, capture, config, health, live, markers, recordings
+from web.routers import calibration, cameras, capture, config, health, live, markers, recordings
 
 API_PREFIX = "/api/v1"
 
@@ -71,7 +71,7 @@ def create_app(services: Services, *, manage_lifecycle: bool = True) -> FastAPI:
     )
     app.state.services = services
     app.add_exception_handler(MvcapError, _mvcap_error)
-    for router in (health, cameras, capture, recordings, markers, config, live):
+    for router in (health, cameras, capture, recordings, markers, config, calibration, live):
         app.include_router(router.router, prefix=API_PREFIX)
     app.mount("/", StaticFiles(directory=static_dir(), html=True), name="static")
     return app

@@ -205,3 +205,43 @@ class ConfigOut(_Out):
 
     model_config = ConfigDict(extra="allow")
     schema_version: int = Field(description="Config schema version.")
+
+
+class CalibrationStatusOut(_Out):
+    """State of the wand calibration: idle → capturing → captured → solving → solved | failed."""
+
+    state: Literal["idle", "capturing", "captured", "solving", "solved", "failed"] = Field(
+        description="Where the calibration is in its workflow."
+    )
+    fraction: float = Field(description="Progress of the current step, 0–1.")
+    message: str = Field(description="What is happening, or what to do next.")
+    framesets: int = Field(description="Frame sets seen during the wand capture.")
+    wand_frames: int = Field(description="Frame sets in which at least two cameras found the wand.")
+    per_camera_wand_frames: dict[str, int] = Field(
+        description="Per camera name: frames in which that camera found the wand (wave more where this is low)."
+    )
+    error: str | None = Field(None, description="Why the last solve failed, with what to do.")
+
+
+class CalibrationSolveIn(_In):
+    """How to solve the captured wand wave."""
+
+    use_initial_poses: bool = Field(
+        True, description="Start from the current rig's poses (else from pairwise essential matrices)."
+    )
+    refine_intrinsics: bool = Field(
+        False, description="Also refine each camera's focal length and distortion."
+    )
+
+
+class CalibrationReportOut(_Out):
+    """The quality report of the last solve (per camera, per pair, wand length, coverage, verdict)."""
+
+    report: dict[str, Any] | None = Field(description="The report JSON, or null before a solve.")
+
+
+class CalibrationAppliedOut(_Out):
+    """The rig now in use, as summarised by its calibration report."""
+
+    applied: bool = Field(description="The solved rig is now the live rig.")
+    summary: dict[str, Any] = Field(description="The calibration figures stored in the rig file's meta.")
