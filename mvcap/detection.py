@@ -244,9 +244,7 @@ def _window_moments(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray) -> dic
     lx, ly = x - pad - x0, y - pad - y0  # the padded box, in window coordinates
     in_x = (grid >= lx[:, None]) & (grid < (lx + w + 2 * pad)[:, None])  # (K, S)
     in_y = (grid >= ly[:, None]) & (grid < (ly + h + 2 * pad)[:, None])
-    # Saturating uint8 subtract = max(grey − floor, 0), exact; the sums below accumulate in float64.
-    above = cv2.subtract(win.reshape(-1, _WINDOW), f.floor).reshape(win.shape)  # type: ignore[call-overload]
-    wt = above * (in_y[:, :, None] & in_x[:, None, :])  # (K, S, S) uint8
+    wt = np.maximum(win.astype(np.float32) - f.floor, 0.0) * (in_y[:, :, None] & in_x[:, None, :])
     col, row = wt.sum(axis=1, dtype=np.float64), wt.sum(axis=2, dtype=np.float64)  # (K, S) over y, over x
     m00 = col.sum(axis=1)
     safe = np.maximum(m00, 1e-12)

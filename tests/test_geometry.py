@@ -110,3 +110,25 @@ def test_bad_rig_files_name_the_problem(tmp_path: Path) -> None:
         load_rig(p)
     with pytest.raises(GeometryError, match="not a rotation"):
         Camera("x", 0, (10, 10), np.eye(3), np.zeros(5), np.diag([1.0, 1.0, -1.0]), np.zeros(3))
+
+
+BTS = Path(__file__).parent / "data" / "bts_gait9"
+
+
+def test_imported_bts_calibration_reprojects_vendor_3d_onto_the_real_blobs() -> None:
+    """The vendor's labelled 3D, projected through the imported calibration, lands on the raw 2D blobs."""
+    rig = load_rig(BTS / "calibration.json")
+    assert rig.up_axis == "y" and len(rig) == 7
+    det = np.load(BTS / "detections_2d.npz")
+    xyz_mm = np.load(BTS / "tracks_3d.npz")["xyz"].astype(np.float64) * 1000.0  # file is metres
+    lab = det["label_idx"] >= 0
+    frame, cam, xy, label = det["frame"][lab], det["cam"][lab], det["xy"][lab], det["label_idx"][lab]
+    errors = []
+    for c, camera in enumerate(rig.cameras):
+        sel = cam == c
+        pts = xyz_mm[frame[sel], label[sel]]
+        ok = np.all(np.isfinite(pts), axis=1)
+        errors.append(np.linalg.norm(camera.project(pts[ok]) - xy[sel][ok], axis=1))
+    err = np.concatenate(errors)
+    assert err.size > 5_000
+    assert np.median(err) <= 0.2
