@@ -92,7 +92,7 @@ class AlphaBetaFilter:
         `coast_v_mm_s` (3,) (default zero) and â towards zero by the coast decays. Returns Δp (n, 3).
         """
         cfg, dt = self.config, self.dt_s
-        m = np.asarray(is_measured, dtype=bool) & np.all(np.isfinite(measured_mm), axis=1)
+        m = np.asarray(is_measured, dtype=bool) & np.logical_and.reduce(np.isfinite(measured_mm), axis=1)
         first = m & (self.n_measured == 0)
         cont = m & ~first
         pred_only = ~m & self.acquired
@@ -120,7 +120,9 @@ class AlphaBetaFilter:
         # Predicted only (class 3): the prediction stands in for the track; the error grows by Eq. (3).
         self.p[pred_only] = self.p_hat[pred_only]
         self.dp[pred_only] = self.dp_hat[pred_only]
-        target = np.zeros(3) if coast_v_mm_s is None else np.nan_to_num(np.asarray(coast_v_mm_s, dtype=float))
+        target = np.zeros(3) if coast_v_mm_s is None else np.asarray(coast_v_mm_s, dtype=float)
+        if not np.isfinite(target).all():  # (np.nan_to_num is slow; the median velocity is finite)
+            target = np.nan_to_num(target)
         v_new = target + (self.v_hat[pred_only] - target) * cfg.coast_v_decay
         a_new = self.a_hat[pred_only] * cfg.coast_a_decay
         self.dv[pred_only] += np.abs(v_new - self.v_hat[pred_only])

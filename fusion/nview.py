@@ -93,6 +93,13 @@ class NViewConfig:
     rigid_min_frames: int = 20  # frames both measured before a pair's distance statistics count
     rigid_std_mm: float = 12.0  # a pair whose distance varies less than this is rigid (same body segment)
     rigid_floor_mm: float = 6.0  # added to a rigid pair's distance σ (noise, skin motion)
+    rigid_z2_cap: float = 25.0  # a partner's share of the re-identification cost is at most this (robust)
+    ambiguity_margin: float = 0.0  # a re-identification whose runner-up costs less more than this waits ...
+    defer_frames: int = 6  # ... for at most this many frames in a row (the point is not output meanwhile)
+    rigid_vouch: int = 2  # rigid partners a two-view candidate needs to take a lost marker back (0 = never)
+    vouch_frames: int = 3  # ... after this many frames in a row
+    rigid_widen: float = 4.0  # a measured rigid partner widens the re-identification gate by this factor
+    rigid_check_track: bool = True  # a coasting marker's measurement must pass the marker-set test too
     rigid_missing_cost: float = 9.0  # re-identification cost of each of the `anchors` partners not measured
 
 
@@ -482,6 +489,7 @@ class NViewFusion:
         res = triangulate_views(self.cams, uv, assign >= 0, w, thr, cfg.min_views)
         ok = consistent(res, thr, cfg.min_views)
         self._adapt_sigma(res, ok & True, w)
+        ok &= self._rigid_agrees(tracked, res.X)
         idx = tracked[ok]
         self._update(idx, res.X[ok], res.cov[ok] + cfg.calib_sigma_mm**2 * np.eye(3))
         cls[idx] = np.where(self.since[idx] <= 1, MarkerClass.SUBSYSTEM, MarkerClass.NEW)
@@ -491,6 +499,21 @@ class NViewFusion:
         measured[idx] = True
         self._stats["rejected_views"] = int((assign >= 0).sum() - res.used.sum())
         return measured
+
+    def _rigid_agrees(self, tracked: IntArray, X: FloatArray) -> BoolArray:
+        """A coasting marker taking a measurement back must agree with its rigid partners (the marker-set test of
+        `_rigid_cost`): its prediction drifts, and a neighbour's blobs (the ankle for the heel) may fall in its gate.
+        → (T,) False where it disagrees."""
+        out = np.ones(tracked.size, dtype=bool)
+        if not self.config.rigid_check_track:
+            return out
+        back = np.flatnonzero((self.since[tracked] > 1) & np.isfinite(X[:, 0]))
+        if back.size == 0:
+            return out
+        _cost, _n, rig_ok = self._rigid_cost(tracked[back], X[back], since=1)  # partners: predicted from the
+        # last frame
+        out[back] = np.diagonal(rig_ok)
+        return out
 
     def _thresholds(self, w: FloatArray) -> FloatArray:
         """Per-view outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]."""
@@ -648,24 +671,29 @@ class NViewFusion:
             cand, blob = _take(cand, fresh), blob[fresh]
         R = cand.cov + cfg.calib_sigma_mm**2 * np.eye(3)
         slots = np.flatnonzero(self.alive & ~measured)
+        age = self._confirm(cand.X)
         got = np.zeros(len(cand.X), dtype=bool)
+        hold = np.zeros(len(cand.X), dtype=bool)  # ambiguous: neither claimed nor a new identity yet
         if slots.size and len(cand.X):
-            r, s = self._match_slots(cand, R, slots)
+            r, s, ambiguous = self._match_slots(cand, R, slots, age)
+            wait = ambiguous & (age[r] < cfg.defer_frames)
+            hold[r[wait]] = True
+            r, s = r[~wait], s[~wait]
             idx = slots[s]
             far = self.since[idx] > self._max_predict
             self._init(idx[far], cand.X[r[far]], R[r[far]])
             self._update(idx[~far], cand.X[r[~far]], R[r[~far]])
             self._mark(idx, cand, blob, r, cls)
             got[r] = True
+        self._stats["deferred"] = int(hold.sum())
         left = np.flatnonzero(~got)
-        age = self._confirm(cand.X[left])
         need = np.where(cand.n_views[left] >= cfg.acquire_views, cfg.confirm_frames, cfg.confirm_frames_2view)
         if cfg.confirm_frames_2view <= 0:
             need = np.where(cand.n_views[left] >= cfg.acquire_views, need, np.iinfo(np.int64).max)
-        ready = left[age >= need]
+        ready = left[(age[left] >= need) & ~hold[left]]
         placed = self._new_identities(ready, cand, blob, R, cls)
-        keep = ~np.isin(left, placed)
-        self._tent_p, self._tent_age = cand.X[left[keep]], age[keep]
+        keep = left[~np.isin(left, placed)]
+        self._tent_p, self._tent_age = cand.X[keep], age[keep]
 
     def _confirm(self, X: FloatArray) -> IntArray:
         """Ages (K,) of unclaimed candidates X (K, 3): frames in a row a candidate was found near the last one.
@@ -683,7 +711,9 @@ class NViewFusion:
         age[r[ok]] = self._tent_age[t[ok]] + 1
         return age
 
-    def _match_slots(self, cand: _Views, R: FloatArray, slots: IntArray) -> tuple[IntArray, IntArray]:
+    def _match_slots(
+        self, cand: _Views, R: FloatArray, slots: IntArray, age: IntArray
+    ) -> tuple[IntArray, IntArray, BoolArray]:
         """Hungarian on d² + ln|S| + the rigid-partner cost between candidates (K) and unmeasured markers (S),
         gated by `reacquire_chi2` and the rigid-partner test.
 
@@ -693,40 +723,59 @@ class NViewFusion:
         diff = cand.X[None] - self.x[slots, None, :3]
         d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
         cfg = self.config
-        rig, n_rig = self._rigid_cost(slots, cand.X)
+        rig, n_rig, rig_ok = self._rigid_cost(slots, cand.X)
         # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
         # prediction is poor), and a slot without them pays for the missing evidence (`rigid_missing_cost`).
         missing = cfg.rigid_missing_cost * np.maximum(cfg.anchors - n_rig, 0)[:, None]
         cost = np.minimum(d2, cfg.reacquire_chi2) + np.log(np.linalg.det(S)) + rig + missing
-        rig_ok = rig <= cfg.reacquire_chi2 / 3 * np.maximum(n_rig, 1)[:, None]
-        near = (d2 <= cfg.reacquire_chi2) | ((n_rig >= 1)[:, None] & (d2 <= 4 * cfg.reacquire_chi2))
         coasting = self.since[slots] <= self._max_predict
         strong = cand.n_views >= cfg.acquire_views
-        # A two-view candidate takes a lost marker only when ≥ 2 rigid partners vouch for it.
-        vouched = (n_rig >= 2)[:, None] & rig_ok
-        gate = near & rig_ok & (coasting[:, None] | strong[None, :] | vouched)
+        # Within the kinematic gate a coasting marker needs no partners' consent (its prediction is sharp);
+        # a lost one, or one beyond the gate (up to `rigid_widen` times it), needs them.
+        near = (d2 <= cfg.reacquire_chi2) & (coasting[:, None] | rig_ok)
+        near |= (n_rig >= 1)[:, None] & rig_ok & (d2 <= cfg.rigid_widen * cfg.reacquire_chi2)
+        # A two-view candidate takes a lost marker only when ≥ `rigid_vouch` rigid partners vouch for it.
+        vouched = (n_rig >= max(cfg.rigid_vouch, 1))[:, None] & rig_ok & (cfg.rigid_vouch > 0)
+        vouched &= vouched.sum(axis=0, keepdims=True) == 1  # ... and for no other slot: no guess between two
+        vouched &= (age >= cfg.vouch_frames)[None, :]  # ... and it persisted (a ghost pair rarely does)
+        gate = near & (coasting[:, None] | strong[None, :] | vouched)
         if not gate.any():
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.bool_)
         c = np.where(gate, cost, _BIG).T  # (K, S)
         r, s = linear_sum_assignment(c)
         ok = c[r, s] < _BIG
-        return r[ok].astype(np.int64), s[ok].astype(np.int64)
+        r, s = r[ok].astype(np.int64), s[ok].astype(np.int64)
+        # Ambiguous: another gated slot costs nearly as much for the same candidate (defer, do not guess).
+        rival = c[r].copy()
+        rival[np.arange(r.size), s] = _BIG
+        ambiguous = rival.min(axis=1, initial=_BIG) - c[r, s] < cfg.ambiguity_margin
+        return r, s, np.asarray(ambiguous, dtype=np.bool_)
 
-    def _rigid_cost(self, slots: IntArray, X: FloatArray) -> tuple[FloatArray, IntArray]:
-        """Marker-set constraint: Σ over each slot's measured rigid partners of ((|X − partner| − d̄)/σ)² (S, K),
-        and how many partners each slot has (S,). A candidate on the wrong body segment fails it."""
+    def _rigid_cost(
+        self, slots: IntArray, X: FloatArray, since: int = 0
+    ) -> tuple[FloatArray, IntArray, BoolArray]:
+        """Marker-set constraint of candidates X (K, 3) for slots (S): the cost Σ min(z², `rigid_z2_cap`) over each
+        slot's measured rigid partners, z = (|X − partner| − d̄)/σ, (S, K); the partner count (S,); and the test
+        (S, K) that most partners agree (median z² ≤ 9: one partner that only looked rigid may disagree).
+        Partners count when measured `since` frames ago (0: this frame). A candidate on the wrong segment fails.
+        """
+        cfg = self.config
         std = self.pair_std()[slots]  # (S, n)
-        part = (std <= self.config.rigid_std_mm) & (self.alive & (self.since == 0))[None, :]
+        part = (std <= cfg.rigid_std_mm) & (self.alive & (self.since == since))[None, :]
+        n_rig = np.asarray(part.sum(axis=1), dtype=np.int64)
         d = np.linalg.norm(X[None, :, None] - self.x[None, None, :, :3], axis=3)  # (1, K, n)
-        var = std**2 + self.config.rigid_floor_mm**2
+        var = std**2 + cfg.rigid_floor_mm**2
         z2 = (d - self.pair_mean[slots][:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
-        cost = np.where(part[:, None, :], z2, 0.0).sum(axis=2)
-        return np.asarray(cost, dtype=np.float64), np.asarray(part.sum(axis=1), dtype=np.int64)
+        z2 = np.where(part[:, None, :], np.minimum(z2, cfg.rigid_z2_cap), np.nan)
+        z2 = np.where((n_rig == 0)[:, None, None], 0.0, z2)  # no partner: no cost, no objection
+        cost = np.nansum(z2, axis=2)
+        ok = np.nanmedian(z2, axis=2) <= 9.0
+        return np.asarray(cost, dtype=np.float64), n_rig, np.asarray(ok, dtype=np.bool_)
 
     def _new_identities(
         self, rows: IntArray, cand: _Views, blob: IntArray, R: FloatArray, cls: NDArray[np.int8]
     ) -> IntArray:
-        """Confirmed candidates (n known, IDs reserved): a lost ID whose marker-set constraint they satisfy, then
+        """Confirmed candidates (n known, IDs reserved): a plausible lost ID (marker-set constraint), then
         a never-used ID, then the lost ID of least cost (Hungarian on d² + ln|S| + rigid cost). → rows placed."""
         if rows.size == 0:
             return rows
@@ -750,17 +799,18 @@ class NViewFusion:
         plausible_only: bool,
     ) -> IntArray:
         """Give candidates `rows` lost IDs by the Hungarian method; `plausible_only`: only where the rigid
-        partners (≥ 2 measured) agree. → rows placed."""
+        partners (≥ 2 measured) agree, or the candidate is within the kinematic gate. → rows placed."""
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
         if rows.size == 0 or lost.size == 0:
             return rows[:0]
         S = self.P[lost, None, :3, :3] + R[rows][None]
         diff = cand.X[rows][None] - self.x[lost, None, :3]
         d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
-        rig, n_rig = self._rigid_cost(lost, cand.X[rows])
+        rig, n_rig, rig_ok = self._rigid_cost(lost, cand.X[rows])
         cost = np.minimum(d2, 4 * self.config.reacquire_chi2) + rig
         if plausible_only:
-            ok = (n_rig[:, None] >= 2) & (rig <= self.config.reacquire_chi2 / 3 * n_rig[:, None])
+            chi2 = self.config.reacquire_chi2
+            ok = rig_ok & ((n_rig >= 2)[:, None] | (d2 <= chi2))
             cost = np.where(ok, cost, _BIG)
         r, s = linear_sum_assignment(cost.T)
         good = cost.T[r, s] < _BIG

@@ -90,15 +90,18 @@ class _Rows:
         def cat(arrays: list[Any], tail: tuple[int, ...], dtype: Any) -> Any:
             return np.concatenate(arrays) if arrays else np.zeros((0, *tail), dtype=dtype)
 
+        lengths = [len(t) for t in local]
         return cls(
-            sub=cat([np.full(len(t), t.subsystem_id, dtype=np.int64) for t in local], (), np.int64),
+            sub=np.repeat(np.array([t.subsystem_id for t in local], dtype=np.int64), lengths),
             local_id=cat([t.local_id for t in local], (), np.int64),
-            gid=cat([t.global_id.copy() for t in local], (), np.int64),
+            gid=cat([t.global_id for t in local], (), np.int64),  # a copy: concatenate never aliases
             state=cat([t.state for t in local], (2,), np.int8),
-            cams=cat([np.tile(np.asarray(t.cameras), (len(t), 1)) for t in local], (2,), np.int64),
+            cams=np.repeat(
+                np.array([t.cameras for t in local], dtype=np.int64).reshape(-1, 2), lengths, axis=0
+            ),
             uv=cat([t.uv_px for t in local], (2, 2), np.float64),
             p=cat([t.p_mm for t in local], (3,), np.float64),
-            used=np.zeros(sum(len(t) for t in local), dtype=bool),
+            used=np.zeros(sum(lengths), dtype=bool),
         )
 
 
@@ -208,12 +211,16 @@ class PaperFusion:
         join the winner in Step 5). Without this, a subsystem that took a wrong ID keeps a duplicate alive.
         """
         good = (
-            (rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
+            (rows.gid >= 0) & np.logical_and.reduce(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
         ).nonzero()[0]
         if good.size < 2:
             return
-        ids = np.unique(rows.gid[good])
-        mean = np.stack([rows.p[good[rows.gid[good] == j]].mean(axis=0) for j in ids])
+        ids, which = np.unique(rows.gid[good], return_inverse=True)
+        if ids.size < 2:
+            return
+        total = np.zeros((ids.size, 3))
+        np.add.at(total, which, rows.p[good])  # in row order, as a per-ID `mean` would add them
+        mean = total / np.bincount(which, minlength=ids.size)[:, None]
         d = np.linalg.norm(mean[:, None] - mean[None], axis=2)
         for a, b in zip(*np.nonzero(np.triu(d < self.config.eps1_mm, k=1)), strict=True):
             ja, jb = int(ids[a]), int(ids[b])
@@ -223,7 +230,9 @@ class PaperFusion:
 
     def _step2_subsystem_tracks(self, rows: _Rows, cls: NDArray[np.int8]) -> tuple[FloatArray, IntArray]:
         """Step 2 (class 1): markers with a subsystem track in the right state in both cameras."""
-        good = (rows.gid >= 0) & np.all(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
+        good = (
+            (rows.gid >= 0) & np.logical_and.reduce(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
+        )
         total = np.zeros((self.n, 3))
         count = np.zeros(self.n, dtype=np.int64)
         np.add.at(total, rows.gid[good], rows.p[good])
@@ -274,8 +283,9 @@ class PaperFusion:
 
     def _new_rows(self, rows: _Rows) -> IntArray:
         """The new local tracks UM_i: no global ID, a 3D position, both cameras right or new."""
-        ok = ((rows.state == RIGHT) | (rows.state == NEW)).all(axis=1)
-        return ((rows.gid < 0) & ok & np.isfinite(rows.p[:, 0])).nonzero()[0]
+        ok = np.logical_and.reduce((rows.state == RIGHT) | (rows.state == NEW), axis=1)
+        new: IntArray = ((rows.gid < 0) & ok & np.isfinite(rows.p[:, 0])).nonzero()[0]
+        return new
 
     def _associate(
         self, rows: _Rows, um: IntArray, targets: IntArray, ref: FloatArray, gate: FloatArray
@@ -291,7 +301,7 @@ class PaperFusion:
             r_idx = free[rows.sub[free] == sub]
             held = rows.gid[(rows.sub == sub) & (rows.gid >= 0)]
             d = np.linalg.norm(rows.p[r_idx][:, None, :] - ref[targets][None, :, :], axis=2)
-            is_held = (targets[:, None] == held[None, :]).any(axis=1)
+            is_held = np.logical_or.reduce(targets[:, None] == held[None, :], axis=1)
             d = np.where(is_held[None, :] | (d > gate[targets][None, :]), np.inf, d)
             r, c = gated_assignment(d, float(np.max(gate[targets])))
             out_r.append(r_idx[r])
@@ -357,7 +367,7 @@ class PaperFusion:
         ages = np.array(age_list)
         cleared_set = set(self._cleared.tolist())
         cleared = np.array([not cleared_set.isdisjoint(m) for m in member_rows], dtype=bool)
-        centres = np.array([rows.p[m].mean(axis=0) for m in members]).reshape(-1, 3)
+        centres = _group_means(rows.p, members)
         targets = ((cls == MarkerClass.TEMPORARY_PAIR) | (cls == MarkerClass.PREDICTED)).nonzero()[0]
         ref = np.where(np.isfinite(cross), cross, p_hat)[targets]
         dist = np.linalg.norm(centres[:, None] - ref[None], axis=2)
@@ -427,16 +437,21 @@ class PaperFusion:
         coasts towards the velocity of the body rather than extrapolating its own swing.
         """
         ok = (cls == MarkerClass.SUBSYSTEM) & (self.filter.n_measured >= 3)
-        if ok.sum() < 3:
+        if np.count_nonzero(ok) < 3:
             return None
-        return np.asarray(np.median(self.filter.v_hat[ok], axis=0), dtype=np.float64)
+        v = np.sort(self.filter.v_hat[ok], axis=0)  # np.median's result, without its overhead
+        if np.isnan(v).any():
+            return np.asarray(np.median(v, axis=0), dtype=np.float64)
+        half = len(v) // 2
+        return np.asarray(v[half] if len(v) % 2 else (v[half - 1] + v[half]) / 2.0, dtype=np.float64)
 
     def _frame(self, frame_index: int, cls: NDArray[np.int8], count: IntArray, t_ns: int) -> FusedFrame:
         f = self.filter
         lost = f.acquired & (f.frames_since > self._max_predict)  # output gap; the ID stays reserved
+        n_class = np.bincount(cls, minlength=max(MarkerClass) + 1).tolist()
         self._stats = {
             "frame_index": frame_index,
-            "classes": {str(int(c)): int((cls == c).sum()) for c in MarkerClass},
+            "classes": {str(int(c)): int(n_class[int(c)]) for c in MarkerClass},
             "acquired": int(f.acquired.sum()),
             "lost": int(lost.sum()),
         }
@@ -472,6 +487,16 @@ class PaperFusion:
         return out
 
 
+def _group_means(p: FloatArray, groups: Sequence[IntArray]) -> FloatArray:
+    """Mean (G, 3) of the points `p` of each group of row indices; the sums run in row order, as `mean` does."""
+    if not groups:
+        return np.zeros((0, 3))
+    which = np.repeat(np.arange(len(groups)), [len(g) for g in groups])
+    total = np.zeros((len(groups), 3))
+    np.add.at(total, which, p[np.concatenate(groups)])
+    return np.asarray(total / np.bincount(which, minlength=len(groups))[:, None], dtype=np.float64)
+
+
 def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
     """Group points (K, 3) closer than `radius_mm` (single link), at most one per subsystem `sub` (K,)."""
     k = len(p)
@@ -480,12 +505,14 @@ def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
     d = np.linalg.norm(p[:, None] - p[None], axis=2)
     label = np.full(k, -1)
     out: list[IntArray] = []
-    for i in np.argsort(-(d < radius_mm).sum(axis=1)):
+    subs = sub.tolist()
+    for i in np.argsort(-(d < radius_mm).sum(axis=1)).tolist():
         if label[i] >= 0:
             continue
-        near = ((d[i] < radius_mm) & (label < 0)).nonzero()[0]
-        _, first = np.unique(sub[near], return_index=True)
-        members = near[first]
+        first: dict[int, int] = {}  # subsystem → its first point near i, as np.unique(return_index) picks
+        for j in ((d[i] < radius_mm) & (label < 0)).nonzero()[0].tolist():
+            first.setdefault(subs[j], j)
+        members = np.array([first[s] for s in sorted(first)], dtype=np.int64)
         label[members] = len(out)
         out.append(members)
     return out

@@ -20,12 +20,13 @@ Everything is vectorised over the tracks (struct-of-arrays), with `linear_sum_as
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from mvcap.geometry import Camera, Rig, midpoint_two_rays
+from mvcap.geometry import Rig, midpoint_two_rays
 from mvcap.messages import Blobs2D, Feedback, LocalTracks, TrackState
 
 FloatArray = NDArray[np.float64]
@@ -62,25 +63,31 @@ def epipolar_distance_px(E: FloatArray, xl: FloatArray, xr: FloatArray, focal_px
     nr = np.sqrt(np.add.reduce(lines_r[:, :2] * lines_r[:, :2], axis=1))[:, None]
     nl = np.sqrt(np.add.reduce(lines_l[:, :2] * lines_l[:, :2], axis=1))[None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        d = 0.5 * (num / nr + num / nl) * focal_px
+        d: FloatArray = 0.5 * (num / nr + num / nl) * focal_px
     d[~np.isfinite(d)] = _BIG  # degenerate lines: never a match
     return d
 
 
 def _homogeneous(xy: FloatArray) -> FloatArray:
     """(N, 2) → (N, 3) with a column of ones."""
-    h = np.ones((len(xy), 3))
+    h = np.empty((len(xy), 3))
     h[:, :2] = xy
+    h[:, 2] = 1.0
     return h
+
+
+def _filled(shape: int | tuple[int, ...], value: float, dtype: type = np.float64) -> NDArray[Any]:
+    """`np.full` without its Python-level overhead (it is called dozens of times per frame set)."""
+    a: NDArray[Any] = np.empty(shape, dtype=dtype)
+    a.fill(value)
+    return a
 
 
 def gated_assignment(cost: FloatArray, gate: float) -> tuple[IntArray, IntArray]:
     """Hungarian assignment on `cost` (R, C) keeping only pairs with cost ≤ gate. Returns row and col indices."""
     valid = np.isfinite(cost) & (cost <= gate)
     r, c_idx = np.nonzero(valid)  # row-major: ascending rows, as linear_sum_assignment returns them
-    if r.size <= 1 or (
-        np.all(r[1:] != r[:-1]) and np.bincount(c_idx, minlength=cost.shape[1]).max(initial=0) <= 1
-    ):
+    if r.size <= 1 or (np.add.reduce(valid, axis=0).max() <= 1 and np.add.reduce(valid, axis=1).max() <= 1):
         # No two candidates compete for a row or a column: the assignment is every candidate pair.
         return r.astype(np.int64), c_idx.astype(np.int64)
     c = np.where(valid, cost, _BIG)
@@ -91,7 +98,7 @@ def gated_assignment(cost: FloatArray, gate: float) -> tuple[IntArray, IntArray]
 
 def _free_indices(n: int, taken: IntArray) -> IntArray:
     """Indices 0..n-1 not in `taken` (−1 = none), ascending: `np.setdiff1d` by a mask, ~10× cheaper here."""
-    free = np.ones(n, dtype=bool)
+    free = _filled(n, True, np.bool_)
     free[taken[taken >= 0]] = False
     return free.nonzero()[0]
 
@@ -157,17 +164,17 @@ class Subsystem:
             return
         self.local_id = np.concatenate([self.local_id, np.arange(self._next_id, self._next_id + k)])
         self._next_id += k
-        self.global_id = np.concatenate([self.global_id, np.full(k, -1)])
+        self.global_id = np.concatenate([self.global_id, _filled(k, -1, np.int64)])
         self.uv = np.concatenate([self.uv, uv])
         self.uv_vel = np.concatenate([self.uv_vel, np.zeros((k, 2, 2))])
         self.side_age = np.concatenate([self.side_age, np.zeros((k, 2), dtype=np.int64)])
         self.coast = np.concatenate([self.coast, np.zeros(k, dtype=np.int64)])
         self.p = np.concatenate([self.p, p])
         self.v = np.concatenate([self.v, np.zeros((k, 3))])
-        self.p_frame = np.concatenate([self.p_frame, np.full(k, frame_index)])
-        self.fb_p = np.concatenate([self.fb_p, np.full((k, 3), np.nan)])
+        self.p_frame = np.concatenate([self.p_frame, _filled(k, frame_index, np.int64)])
+        self.fb_p = np.concatenate([self.fb_p, _filled((k, 3), np.nan)])
         self.fb_v = np.concatenate([self.fb_v, np.zeros((k, 3))])
-        self.fb_frame = np.concatenate([self.fb_frame, np.full(k, -(10**9))])
+        self.fb_frame = np.concatenate([self.fb_frame, _filled(k, -(10**9), np.int64)])
 
     # -- feedback (Step 9) ------------------------------------------------------------------------------
     def apply_feedback(self, fb: Feedback) -> None:
@@ -178,27 +185,30 @@ class Subsystem:
         """
         if len(self) == 0 or fb.local_id.size == 0:
             return
-        order = np.argsort(self.local_id)
-        pos = np.searchsorted(self.local_id, fb.local_id, sorter=order)
-        pos = np.clip(pos, 0, len(self) - 1)
-        rows = order[pos]
-        found = self.local_id[rows] == fb.local_id
-        rows, gids, p_fb = rows[found], fb.global_id[found], fb.p_mm[found]
+        if fb.local_id.shape == self.local_id.shape and np.array_equal(fb.local_id, self.local_id):
+            rows, gids, p_fb = np.arange(len(self)), fb.global_id, fb.p_mm  # the usual case: the same tracks
+        else:
+            order = np.argsort(self.local_id)
+            pos = np.minimum(np.searchsorted(self.local_id, fb.local_id, sorter=order), len(self) - 1)
+            rows = order[pos]
+            found = self.local_id[rows] == fb.local_id
+            rows, gids, p_fb = rows[found], fb.global_id[found], fb.p_mm[found]
         named = gids[gids >= 0]
-        moved = (self.global_id[:, None] == named[None, :]).any(axis=1)
+        moved = np.logical_or.reduce(self.global_id[:, None] == named[None, :], axis=1)
         moved[rows] = False
         self.global_id[moved] = -1
         self.global_id[rows] = np.where(gids == GHOST_ID, -1, gids)
         fresh = self.fb_frame[rows] == fb.frame_index - 1
-        has = np.isfinite(p_fb).all(axis=1)
+        has = np.logical_and.reduce(np.isfinite(p_fb), axis=1)
         new_v = p_fb - self.fb_p[rows]
         self.fb_v[rows] = np.where((fresh & has)[:, None] & np.isfinite(new_v), new_v, 0.0)
         self.fb_p[rows] = p_fb
         self.fb_frame[rows] = np.where(has, fb.frame_index, self.fb_frame[rows])
-        ghost = np.zeros(len(self), dtype=bool)
-        ghost[rows[gids == GHOST_ID]] = True
-        if ghost.any():
-            self._keep(~ghost)
+        is_ghost = gids == GHOST_ID
+        if is_ghost.any():
+            keep = np.ones(len(self), dtype=bool)
+            keep[rows[is_ghost]] = False
+            self._keep(keep)
 
     # -- one frame --------------------------------------------------------------------------------------
     def _predict(self, frame_index: int) -> tuple[FloatArray, FloatArray]:
@@ -228,26 +238,33 @@ class Subsystem:
     ) -> tuple[IntArray, BoolArray]:
         """Assign blobs (B, 2) to the tracks' predictions (M, 2): identified tracks first. → blob per track, ambiguous."""
         m, b = len(uv_pred), len(blobs_px)
-        idx = np.full(m, -1, dtype=np.int64)
+        idx = _filled(m, -1, np.int64)
         ambiguous = np.zeros(m, dtype=bool)
         if m == 0 or b == 0:
             return idx, ambiguous
-        d = np.linalg.norm(uv_pred[:, None, :] - blobs_px[None, :, :], axis=2)
-        d = np.where(np.isfinite(d), d, _BIG)
+        diff = uv_pred[:, None, :] - blobs_px[None, :, :]
+        d = np.sqrt(np.add.reduce(diff * diff, axis=2))  # (M, B) px; NaN for a track with no prediction
         gate = self.config.gate_px
-        free = np.ones(b, dtype=bool)
-        for group in (self.global_id >= 0, self.global_id < 0):
-            rows_all = group.nonzero()[0]
-            cols_all = free.nonzero()[0]
-            if rows_all.size == 0 or cols_all.size == 0:
-                continue
-            r, c = gated_assignment(d[np.ix_(rows_all, cols_all)], gate)
-            idx[rows_all[r]] = cols_all[c]
-            free[cols_all[c]] = False
-        claims = (d <= self.config.ambiguity_px).sum(axis=0)  # tracks whose prediction is close to each blob
-        got = idx >= 0
-        mine = d[got.nonzero()[0], idx[got]] <= self.config.ambiguity_px
-        ambiguous[got] = (claims[idx[got]] > mine.astype(np.int64)) | merged[idx[got]]
+        named = self.global_id >= 0
+        n_named = int(np.count_nonzero(named))
+        if n_named in (0, m):  # one group: every track against every blob
+            r, c = gated_assignment(d, gate)
+            idx[r] = c
+        else:
+            free = _filled(b, True, np.bool_)
+            for group in (named, ~named):
+                rows_all = group.nonzero()[0]
+                cols_all = free.nonzero()[0]
+                if cols_all.size == 0:
+                    continue
+                r, c = gated_assignment(d[rows_all][:, cols_all], gate)
+                idx[rows_all[r]] = cols_all[c]
+                free[cols_all[c]] = False
+        close = d <= self.config.ambiguity_px
+        claims = close.sum(axis=0)  # tracks whose prediction is close to each blob
+        rows = (idx >= 0).nonzero()[0]
+        blob = idx[rows]
+        ambiguous[rows] = (claims[blob] > close[rows, blob]) | merged[blob]
         return idx, ambiguous
 
     def _reacquire(
@@ -259,11 +276,15 @@ class Subsystem:
     ) -> BoolArray:
         """Take back a lost side along the epipolar line of the seen side, near the projected prediction."""
         reacquired = np.zeros(len(self), dtype=bool)
+        if not ((idx[0] >= 0) != (idx[1] >= 0)).any():  # every track is seen in both cameras or in neither
+            return reacquired
         for s in (0, 1):
             o = 1 - s
             rows = ((idx[s] >= 0) & (idx[o] < 0) & np.isfinite(uv_pred[:, o, 0])).nonzero()[0]
+            if rows.size == 0:
+                continue
             free = _free_indices(len(px[o]), idx[o])
-            if rows.size == 0 or free.size == 0:
+            if free.size == 0:
                 continue
             seen_norm = norm[s][idx[s][rows]]
             if s == 0:
@@ -329,7 +350,9 @@ class Subsystem:
         if norm is None:
             norm = (self.cam[0].undistort(px[0]), self.cam[1].undistort(px[1]))
         merged = tuple(
-            b.merged.astype(bool) if b.merged.size == len(b) else np.zeros(len(b), dtype=bool)
+            (b.merged if b.merged.dtype == np.bool_ else b.merged.astype(bool))
+            if b.merged.size == len(b)
+            else np.zeros(len(b), dtype=bool)
             for b in (left, right)
         )
         p_pred, uv_pred = self._predict(frame_index)
@@ -339,9 +362,10 @@ class Subsystem:
         self._reacquire(idx, uv_pred, norm, px)
         n_before = len(self)
         self._new_tracks(idx, norm, px, frame_index)
-        amb = np.stack([np.concatenate([amb_l, np.zeros(len(self) - n_before, bool)]),
-                        np.concatenate([amb_r, np.zeros(len(self) - n_before, bool)])], axis=1)  # fmt: skip
-        p_pred = np.concatenate([p_pred, self.p[n_before:]])
+        amb = np.zeros((len(self), 2), dtype=bool)
+        amb[:n_before, 0], amb[:n_before, 1] = amb_l, amb_r
+        if len(self) > n_before:
+            p_pred = np.concatenate([p_pred, self.p[n_before:]])
         state, p_out, gap_out = self._update(idx, amb, norm, px, p_pred, frame_index)
         out = LocalTracks(
             subsystem_id=self.subsystem_id,
@@ -372,8 +396,8 @@ class Subsystem:
         m = len(self)
         a_l, a_r = idx[0] >= 0, idx[1] >= 0
         assigned = np.stack([a_l, a_r], axis=1)  # (M, 2)
-        p_out = np.full((m, 3), np.nan)
-        gap_out = np.full(m, np.nan)
+        p_out = _filled((m, 3), np.nan)
+        gap_out = _filled(m, np.nan)
         rows = (a_l & a_r).nonzero()[0]
         if rows.size:
             p, gap = self._triangulate(norm[0][idx[0][rows]], norm[1][idx[1][rows]])
@@ -387,7 +411,7 @@ class Subsystem:
         state = np.where(cont, np.int8(TrackState.RIGHT), np.int8(TrackState.NEW))
         state[~assigned] = int(TrackState.INVISIBLE)
         state[assigned & amb] = int(TrackState.OCCLUDED)
-        new_uv = np.full((m, 2, 2), np.nan)
+        new_uv = _filled((m, 2, 2), np.nan)
         new_uv[a_l, 0] = px[0][idx[0][a_l]]
         new_uv[a_r, 1] = px[1][idx[1][a_r]]
         self.uv_vel = np.where(cont[:, :, None], new_uv - self.uv, 0.0)

@@ -8,7 +8,6 @@ runs each `fusion.subsystem.Subsystem` on its pair, hands the `LocalTracks` to t
 
 from __future__ import annotations
 
-import itertools
 import time
 from collections.abc import Sequence
 from typing import Any, cast
@@ -112,6 +111,7 @@ class Tracker:
             mode, rig=rig, labels=self.labels, rate_hz=rate_hz, marker_diameter_mm=marker_diameter_mm, **cfg
         )
         self._index_of_id = {cam.id: i for i, cam in enumerate(rig.cameras)}
+        self._used = sorted({c for pair in rig.pairs for c in pair})  # cameras in some subsystem
         self.last_local_tracks: list[LocalTracks] = []
         self.last_step_ns: dict[str, int] = {}
 
@@ -123,7 +123,7 @@ class Tracker:
 
     def _by_camera(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> list[Blobs2D]:
         """One `Blobs2D` per rig camera (empty where none came), keyed by `camera_id` = `Camera.id`."""
-        out = [Blobs2D(cam.id, frame_index, t_ns, np.zeros((0, 2))) for cam in self.rig.cameras]
+        out: list[Blobs2D | None] = [None] * len(self.rig.cameras)
         for b in blobs:
             i = self._index_of_id.get(b.camera_id)
             if i is None:
@@ -132,17 +132,16 @@ class Tracker:
                     f"(ids {sorted(self._index_of_id)})"
                 )
             out[i] = b
-        return out
+        return [
+            b if b is not None else Blobs2D(cam.id, frame_index, t_ns, np.zeros((0, 2)))
+            for b, cam in zip(out, self.rig.cameras, strict=True)
+        ]
 
     def step(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> FusedFrame:
         """Run one frame set through every subsystem, the fusion centre and the feedback."""
         t0 = time.monotonic_ns()
         per_cam = self._by_camera(blobs, frame_index, t_ns)
-        used = {c for pair in self.rig.pairs for c in pair}
-        norm = {
-            i: self.rig.cameras[i].undistort(per_cam[i].xy_px.reshape(-1, 2))
-            for i in itertools.chain(sorted(used))
-        }
+        norm = {i: self.rig.cameras[i].undistort(per_cam[i].xy_px.reshape(-1, 2)) for i in self._used}
         local = [
             s.step(per_cam[a], per_cam[b], frame_index, t_ns, (norm[a], norm[b]))
             for s, (a, b) in zip(self.subsystems, self.rig.pairs, strict=True)

@@ -33,6 +33,7 @@ ImageU8 = NDArray[np.uint8]
 _DILATE = np.ones((3, 3), np.uint8)
 _HALF = 6
 _WINDOW = 2 * _HALF + 1  # fixed window of the batched path: blobs up to 9 px across with a 2 px margin
+_GRID = np.arange(_WINDOW, dtype=np.float64)  # window pixel coordinates
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,9 @@ class DetectionConfig:
             raise ConfigError(f"detection roi_pad_px must be ≥ 0, got {self.roi_pad_px}")
 
 
+_DEFAULT_CONFIG = DetectionConfig()  # frozen: one shared instance spares a validation per frame
+
+
 def _floor(image: ImageU8, config: DetectionConfig) -> int:
     """Grey level below which pixels carry no weight: background + floor_sigmas · noise, below threshold."""
     if config.background is None or config.noise_sigma is None:
@@ -115,7 +119,7 @@ class _Rows:
     """Column accumulator for Blobs2D: array chunks from the batched path, then single rows, in that order."""
 
     def __init__(self) -> None:
-        self.chunks: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]] = []
+        self.chunks: list[tuple[NDArray[Any], ...]] = []  # (x, y, area, roundness, peak, merged)
         self.singles: list[tuple[float, float, float, float, float, bool]] = []
 
     def add(self, x: float, y: float, area: float, roundness: float, peak: float, merged: bool) -> None:
@@ -135,13 +139,12 @@ class _Rows:
     def blobs(self, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
         chunks = list(self.chunks)
         if self.singles:
-            x, y, area, roundness, peak, merged = zip(*self.singles, strict=True)
-            chunks.append(
-                (np.array(x), np.array(y), np.array(area), np.array(roundness), np.array(peak), np.array(merged))
-            )
+            chunks.append(tuple(np.array(column) for column in zip(*self.singles, strict=True)))
         if not chunks:
             return Blobs2D(camera_id, frame_index, t_ns, np.zeros((0, 2)))
-        cols = chunks[0] if len(chunks) == 1 else tuple(np.concatenate(c) for c in zip(*chunks, strict=True))
+        cols: list[NDArray[Any]] = (
+            list(chunks[0]) if len(chunks) == 1 else [np.concatenate(c) for c in zip(*chunks, strict=True)]
+        )
         x, y, area, roundness, peak, merged = cols
         order = np.lexsort((x, y))
         area_px = np.asarray(area, dtype=np.float64)[order]
@@ -149,7 +152,9 @@ class _Rows:
             camera_id=camera_id,
             frame_index=frame_index,
             t_ns=t_ns,
-            xy_px=np.stack([np.asarray(x, dtype=np.float64)[order], np.asarray(y, dtype=np.float64)[order]], axis=1),
+            xy_px=np.stack(
+                [np.asarray(x, dtype=np.float64)[order], np.asarray(y, dtype=np.float64)[order]], axis=1
+            ),
             area_px=area_px,
             radius_px=np.sqrt(area_px / math.pi),
             roundness=np.asarray(roundness, dtype=np.float64)[order],
@@ -234,27 +239,30 @@ def _window_offsets(width: int) -> IntArray:
 def _window_moments(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray) -> dict[str, FloatArray]:
     """Grey moments of many blobs at once over fixed (S, S) windows at (x0, y0), each masked to its own
     padded bounding box (so a neighbour further away never counts): arrays (K,)."""
-    grid = np.arange(_WINDOW)
+    grid = _GRID
     pad = f.cfg.roi_pad_px
-    x, y, w, h = f.rects[idx].T
+    r = f.rects[idx]
     width = f.img.shape[1]
     start = y0 * width + x0  # (K,) flat index of each window's corner: one 1-D gather for every pixel
-    win = f.img.ravel()[start[:, None] + _window_offsets(width)].reshape(len(idx), _WINDOW, _WINDOW)
-    area = np.count_nonzero(win > f.cfg.threshold, axis=(1, 2)).astype(np.float64)  # the threshold mask
-    lx, ly = x - pad - x0, y - pad - y0  # the padded box, in window coordinates
-    in_x = (grid >= lx[:, None]) & (grid < (lx + w + 2 * pad)[:, None])  # (K, S)
-    in_y = (grid >= ly[:, None]) & (grid < (ly + h + 2 * pad)[:, None])
-    wt = np.maximum(win.astype(np.float32) - f.floor, 0.0) * (in_y[:, :, None] & in_x[:, None, :])
+    flat = f.img.ravel()[start[:, None] + _window_offsets(width)]  # (K, S·S)
+    win = flat.reshape(len(idx), _WINDOW, _WINDOW)
+    area = np.count_nonzero(flat > f.cfg.threshold, axis=1).astype(np.float64)  # the threshold mask
+    lx, ly = r[:, 0] - pad - x0, r[:, 1] - pad - y0  # the padded box, in window coordinates
+    in_x = (grid >= lx[:, None]) & (grid < (lx + r[:, 2] + 2 * pad)[:, None])  # (K, S)
+    in_y = (grid >= ly[:, None]) & (grid < (ly + r[:, 3] + 2 * pad)[:, None])
+    wt = np.subtract(win, np.float32(f.floor), dtype=np.float32)  # exact: small integers
+    np.maximum(wt, 0.0, out=wt)
+    np.multiply(wt, in_y[:, :, None] & in_x[:, None, :], out=wt)
     col, row = wt.sum(axis=1, dtype=np.float64), wt.sum(axis=2, dtype=np.float64)  # (K, S) over y, over x
     m00 = col.sum(axis=1)
     safe = np.maximum(m00, 1e-12)
     cx, cy = col @ grid / safe, row @ grid / safe
-    dx, dy = grid[None, :] - cx[:, None], grid[None, :] - cy[:, None]  # (K, S)
+    dx, dy = grid - cx[:, None], grid - cy[:, None]  # (K, S)
     return {
         "x": x0 + cx, "y": y0 + cy, "area": area, "m00": m00,
         "mu20": np.einsum("ks,ks->k", col, dx * dx), "mu02": np.einsum("ks,ks->k", row, dy * dy),
         "mu11": ((wt * dy[:, :, None]).sum(axis=1, dtype=np.float64) * dx).sum(axis=1),
-        "peak": win.max(axis=(1, 2)).astype(np.float64),
+        "peak": flat.max(axis=1).astype(np.float64),
     }  # fmt: skip
 
 
@@ -263,23 +271,27 @@ def _roundness(mu20: FloatArray, mu11: FloatArray, mu02: FloatArray) -> FloatArr
     half_diff = np.hypot((mu20 - mu02) / 2, mu11)
     mean = (mu20 + mu02) / 2
     lam1, lam2 = mean + half_diff, np.maximum(mean - half_diff, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.asarray(np.where(lam1 > 0, np.sqrt(lam2 / lam1), 1.0), dtype=np.float64)
+    out = np.ones_like(lam1)
+    np.sqrt(np.divide(lam2, lam1, out=out, where=lam1 > 0), out=out, where=lam1 > 0)
+    return out
 
 
-def _fast_blobs(f: _Frame, idx: IntArray, rows: _Rows) -> list[int]:
-    """Measure small, uncrowded blobs together; return those that need the one-by-one path (splits)."""
-    x0 = f.rects[idx, 0] + f.rects[idx, 2] // 2 - _HALF
-    y0 = f.rects[idx, 1] + f.rects[idx, 3] // 2 - _HALF
+def _fast_blobs(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray, rows: _Rows) -> list[int]:
+    """Measure small, uncrowded blobs together (windows at x0, y0); return those that need the one-by-one
+    path (splits)."""
     m = _window_moments(f, idx, x0, y0)
     cfg = f.cfg
     roundness = _roundness(m["mu20"], m["mu11"], m["mu02"])
-    ok = (m["area"] >= cfg.min_area_px) & (m["area"] <= cfg.max_area_px) & (m["m00"] > 0)
+    area = m["area"]
+    ok = (area >= cfg.min_area_px) & (area <= cfg.max_area_px) & (m["m00"] > 0)
     ok &= roundness * cfg.max_elongation >= 1.0
     merged = roundness * cfg.merge_elongation < 1.0
     split = merged & (roundness * cfg.split_elongation <= 1.0) & (roundness * cfg.max_split_elongation >= 1.0)
     keep = ok & ~split
-    rows.extend(m["x"][keep], m["y"][keep], m["area"][keep], roundness[keep], m["peak"][keep], merged[keep])
+    if keep.all():
+        rows.extend(m["x"], m["y"], area, roundness, m["peak"], merged)
+        return []
+    rows.extend(m["x"][keep], m["y"][keep], area[keep], roundness[keep], m["peak"][keep], merged[keep])
     return [int(i) for i in idx[ok & split].tolist()]
 
 
@@ -295,7 +307,7 @@ def detect_blobs(
     Small blobs whose window touches no other blob are measured together in numpy over fixed 13×13 windows;
     large, crowded or merged ones one by one on their own ROI.
     """
-    cfg = config or DetectionConfig()
+    cfg = config or _DEFAULT_CONFIG
     img = np.ascontiguousarray(image)
     if img.dtype != np.uint8 or img.ndim != 2:
         raise ConfigError(f"detect_blobs needs an (H, W) uint8 mono image, got {img.dtype} {img.shape}")
@@ -314,8 +326,11 @@ def detect_blobs(
     small = (w + 2 * pad <= _WINDOW) & (h + 2 * pad <= _WINDOW) & inside
     crowded = _crowded(x - pad, y - pad, x + w + pad, y + h + pad, rects)
     fast = big & small & ~crowded
-    slow = _fast_blobs(f, np.flatnonzero(fast), rows) if fast.any() else []
-    for i in sorted(slow + np.flatnonzero(big & ~fast).tolist()):
+    fast_idx = fast.nonzero()[0]
+    slow = _fast_blobs(f, fast_idx, wx0[fast_idx], wy0[fast_idx], rows) if fast_idx.size else []
+    rest = big & ~fast
+    if rest.any():
+        slow += rest.nonzero()[0].tolist()
+    for i in sorted(slow):
         _one_blob(f, i, bool(crowded[i]), rows)
     return rows.blobs(camera_id, frame_index, t_ns)
-

@@ -55,6 +55,7 @@ class Camera:
     dist: FloatArray
     R: FloatArray
     t_mm: FloatArray
+    _no_dist: bool = field(init=False, repr=False, compare=False, default=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "K", _as_matrix(self.K, (3, 3), f"camera {self.name}: K"))
@@ -66,6 +67,7 @@ class Camera:
                 f"camera {self.name}: dist must have 0, 4, 5, 8, 12 or 14 values, got {dist.size}"
             )
         object.__setattr__(self, "dist", dist)
+        object.__setattr__(self, "_no_dist", bool(dist.size == 0 or not np.any(dist)))  # hot-path shortcut
         w, h = self.image_size
         if w <= 0 or h <= 0:
             raise GeometryError(f"camera {self.name}: image_size must be positive, got {self.image_size}")
@@ -111,7 +113,7 @@ class Camera:
     def distort_normalized(self, xy: FloatArray) -> FloatArray:
         """Apply OpenCV's distortion to normalised coordinates (N, 2)."""
         d = self.dist
-        if d.size == 0 or not np.any(d):
+        if self._no_dist:
             return np.asarray(xy, dtype=np.float64)
         x, y = xy[:, 0], xy[:, 1]
         dd = np.zeros(8)
@@ -136,9 +138,10 @@ class Camera:
         xy = pc[:, :2] / pc[:, 2:3]
         xy = self.distort_normalized(xy)
         K = self.K
-        u = K[0, 0] * xy[:, 0] + K[0, 2]
-        v = K[1, 1] * xy[:, 1] + K[1, 2]
-        return np.stack([u, v], axis=1)
+        uv = np.empty((len(xy), 2))
+        uv[:, 0] = K[0, 0] * xy[:, 0] + K[0, 2]
+        uv[:, 1] = K[1, 1] * xy[:, 1] + K[1, 2]
+        return uv
 
     def depth_mm(self, points_mm: FloatArray) -> FloatArray:
         """Depth along the optical axis (N,), mm; negative = behind the camera."""
@@ -158,10 +161,13 @@ class Camera:
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
         if uv.shape[0] == 0:
             return np.zeros((0, 2))
-        if self.dist.size == 0 or not np.any(self.dist):
+        if self._no_dist:
             K = self.K
             flat = uv.reshape(-1, 2)
-            return np.stack([(flat[:, 0] - K[0, 2]) / K[0, 0], (flat[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+            xy = np.empty_like(flat)
+            xy[:, 0] = (flat[:, 0] - K[0, 2]) / K[0, 0]
+            xy[:, 1] = (flat[:, 1] - K[1, 2]) / K[1, 1]
+            return xy
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         out = cv2.undistortPoints(uv, self.K, self.dist, None, np.eye(3), np.eye(3), criteria)
         return np.asarray(out.reshape(-1, 2), dtype=np.float64)
@@ -265,12 +271,15 @@ def midpoint_two_rays(
     d = d1 @ w0
     e = d2 @ w0
     den = a * c - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(den > 1e-12, (b * e - c * d) / den, np.nan)
-        t = np.where(den > 1e-12, (a * e - b * d) / den, np.nan)
+    ok = den > 1e-12
+    s = np.full(den.shape, np.nan)
+    t = np.full(den.shape, np.nan)
+    np.divide(b * e - c * d, den, out=s, where=ok)  # divides only where the rays are not parallel
+    np.divide(a * e - b * d, den, out=t, where=ok)
     p1 = o1 + s[:, None] * d1
     p2 = o2 + t[:, None] * d2
-    return (p1 + p2) / 2, np.linalg.norm(p1 - p2, axis=1)
+    gap = p1 - p2
+    return (p1 + p2) / 2, np.sqrt(np.add.reduce(gap * gap, axis=1))
 
 
 def _camera_centres(P: FloatArray) -> FloatArray:

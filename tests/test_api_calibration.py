@@ -41,7 +41,9 @@ def test_wand_capture_solve_report_and_apply_live(tmp_path: Path) -> None:
         assert captured["state"] == "captured"
         assert set(captured["per_camera_wand_frames"]) == set("abcdefgh")
 
-        assert client.post("/api/v1/calibration/wand/solve", json={"use_initial_poses": True}).status_code == 200
+        assert (
+            client.post("/api/v1/calibration/wand/solve", json={"use_initial_poses": True}).status_code == 200
+        )
         done = _poll(client, lambda s: s["state"] in ("solved", "failed"), 180.0)
         assert done["state"] == "solved", done
         report = client.get("/api/v1/calibration/report").json()["report"]

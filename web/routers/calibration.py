@@ -16,7 +16,9 @@ from web.models import (
 )
 
 router = APIRouter(prefix="/calibration", tags=["calibration"])
-_CONFLICT: dict[int | str, dict[str, Any]] = {409: {"model": ErrorOut, "description": "Not possible in the current calibration state."}}
+_CONFLICT: dict[int | str, dict[str, Any]] = {
+    409: {"model": ErrorOut, "description": "Not possible in the current calibration state."}
+}
 
 
 @router.get("/status", summary="Calibration state and progress", response_model=CalibrationStatusOut)
