@@ -1,5 +1,6 @@
 """The studio wand workflow end to end through the console command: record a wand wave with the mock
-cameras (`mvcap simulate`, real rendering + detection + MCAP), then `mvcap calibrate wand --recording`."""
+cameras (`mvcap simulate`, real rendering + detection + MCAP), `mvcap calibrate wand --recording`, then fuse
+a walk with the calibrated rig."""
 
 from __future__ import annotations
 
@@ -7,53 +8,80 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 
-from calibration.synthetic import compare_rigs, perturb_rig
+from calibration.solve import transform_rig
+from calibration.synthetic import compare_rigs, perturb_rig, umeyama
 from mvcap.presets import make_preset
 from mvcap.rigfile import load_rig, save_rig
 
 MVCAP = str(Path(sys.executable).with_name("mvcap"))
 
 
-def test_wand_recording_calibrates_the_paper_rig(tmp_path: Path) -> None:
+def _mvcap(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([MVCAP, *args], capture_output=True, text=True, timeout=300, check=False)
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess[str]]:
+    d = tmp_path_factory.mktemp("wand")
     truth = make_preset("paper")
-    save_rig(truth, tmp_path / "intrinsics.json")
-    save_rig(perturb_rig(truth, 50.0, 2.0, seed=3), tmp_path / "init.json")
-    rec = tmp_path / "wand.mcap"
-    subprocess.run(
-        [MVCAP, "simulate", "--scene", "wand", "--rig", "paper", "--frames", "300", "--out", str(rec)],
-        check=True,
-        capture_output=True,
-        timeout=300,
+    save_rig(truth, d / "intrinsics.json")
+    save_rig(perturb_rig(truth, 50.0, 2.0, seed=3), d / "init.json")
+    sim = _mvcap(
+        "simulate", "--scene", "wand", "--rig", "paper", "--frames", "300", "--out", str(d / "wand.mcap")
     )
-    done = subprocess.run(
-        [
-            MVCAP,
-            "calibrate",
-            "wand",
-            "--recording",
-            str(rec),
-            "--intrinsics",
-            str(tmp_path / "intrinsics.json"),
-            "--init",
-            str(tmp_path / "init.json"),
-            "--out",
-            str(tmp_path / "rig.json"),
-            "--report",
-            str(tmp_path / "report.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    assert sim.returncode == 0, sim.stderr
+    done = _mvcap(
+        "calibrate", "wand", "--recording", str(d / "wand.mcap"), "--intrinsics", str(d / "intrinsics.json"),
+        "--init", str(d / "init.json"), "--out", str(d / "rig.json"), "--report", str(d / "report.json"),
+    )  # fmt: skip
     assert done.returncode in (0, 1), done.stderr  # 1 = the report says "fail"; the rig is still written
-    report = json.loads((tmp_path / "report.json").read_text())
+    return d, done
+
+
+def test_wand_recording_calibrates_the_paper_rig(calibrated: tuple[Path, Any]) -> None:
+    d, done = calibrated
+    report = json.loads((d / "report.json").read_text())
     assert report["reprojection_rms_px"] <= 0.15
     assert report["wand"]["length_sd_mm"] <= 0.3
     assert abs(report["wand"]["length_mean_mm"] - 500.0) < 0.5
-    cmp = compare_rigs(load_rig(tmp_path / "rig.json"), truth)
+    cmp = compare_rigs(load_rig(d / "rig.json"), make_preset("paper"))
     assert np.max(cmp.position_err_mm) < 1.0
     assert np.max(cmp.angle_err_deg) < 0.05
     assert "camera a" in done.stdout + done.stderr  # the per-camera report is printed
+
+
+def test_fusion_with_the_calibrated_rig_is_within_10_percent_of_the_true_rig(
+    calibrated: tuple[Path, Any],
+) -> None:
+    d, _ = calibrated
+    truth = make_preset("paper")
+    solved = load_rig(d / "rig.json")
+    # Put the solved rig in the truth's world frame, as the ground-plane step would in a studio.
+    _, R, t = umeyama(
+        np.stack([c.center_mm for c in solved.cameras]), np.stack([c.center_mm for c in truth.cameras]), False
+    )
+    save_rig(transform_rig(solved, R, t), d / "aligned.json")
+    save_rig(truth, d / "truth.json")
+    walk = d / "walk.mcap"
+    assert (
+        _mvcap(
+            "simulate", "--scene", "walk", "--rig", "paper", "--frames", "200", "--out", str(walk)
+        ).returncode
+        == 0
+    )
+    rmse = {}
+    for name in ("truth", "aligned"):
+        out = d / f"walk_{name}.mcap"
+        proc = _mvcap(
+            "process", "--detections", str(walk), "--calibration", str(d / f"{name}.json"), "--out", str(out)
+        )
+        assert proc.returncode == 0, proc.stderr
+        ev = _mvcap("evaluate", str(out), "--truth", "scene:walk", "--json", str(d / f"{name}.json.eval"))
+        assert ev.returncode == 0, ev.stderr
+        rmse[name] = json.loads((d / f"{name}.json.eval").read_text())["rmse_mm"]
+    assert rmse["aligned"] <= 1.10 * rmse["truth"], rmse
