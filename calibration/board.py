@@ -22,7 +22,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
 from calibration.bundle import Progress, project_many, rodrigues
-from calibration.init import _spanning_tree
+from calibration.init import _spanning_tree, tree_edges_from
 from calibration.report import QualityThresholds, quality_report
 from mvcap.errors import CalibrationError, DataFileError
 from mvcap.geometry import FloatArray, Rig
@@ -133,23 +133,13 @@ def _chain(rig: Rig, views: dict[tuple[int, int], FloatArray], n_frames: int) ->
     tree = _spanning_tree(shared, 1)
     root = int(np.argmax(seen.sum(axis=0)))
     placed = {root: np.eye(4)}  # camera-from-world
-    adjacency: dict[int, list[int]] = {}
-    for a, b in tree:
-        adjacency.setdefault(a, []).append(b)
-        adjacency.setdefault(b, []).append(a)
-    queue = [root]
-    while queue:
-        a = queue.pop(0)
-        for b in sorted(adjacency.get(a, [])):
-            if b in placed:
-                continue
-            rel = [
-                views[(f, b)] @ np.linalg.inv(views[(f, a)])
-                for f in range(n_frames)
-                if (f, a) in views and (f, b) in views
-            ]
-            placed[b] = _medoid(rel) @ placed[a]
-            queue.append(b)
+    for a, b in tree_edges_from(tree, root):
+        rel = [
+            views[(f, b)] @ np.linalg.inv(views[(f, a)])
+            for f in range(n_frames)
+            if (f, a) in views and (f, b) in views
+        ]
+        placed[b] = _medoid(rel) @ placed[a]
     missing = [rig.cameras[i].name for i in range(n) if i not in placed]
     if missing:
         raise CalibrationError(

@@ -144,6 +144,25 @@ def _spanning_tree(shared: NDArray[np.int64], min_shared: int) -> list[tuple[int
     return tree
 
 
+def tree_edges_from(tree: list[tuple[int, int]], root: int) -> list[tuple[int, int]]:
+    """The edges of a spanning tree as (placed, next) pairs in breadth-first order from `root`, so that each
+    camera is placed from one already placed (deterministic: neighbours in index order)."""
+    adjacency: dict[int, list[int]] = {}
+    for a, b in tree:
+        adjacency.setdefault(a, []).append(b)
+        adjacency.setdefault(b, []).append(a)
+    order: list[tuple[int, int]] = []
+    seen, queue = {root}, [root]
+    while queue:
+        a = queue.pop(0)
+        for b in sorted(adjacency.get(a, [])):
+            if b not in seen:
+                seen.add(b)
+                order.append((a, b))
+                queue.append(b)
+    return order
+
+
 def initial_rig(rig: Rig, uv_px: FloatArray, spec: WandSpec, min_shared: int = MIN_SHARED_FRAMES) -> Rig:
     """Poses for every camera of `rig` (its intrinsics are used, its poses ignored), in the root camera's frame.
 
@@ -155,20 +174,10 @@ def initial_rig(rig: Rig, uv_px: FloatArray, spec: WandSpec, min_shared: int = M
     tree = _spanning_tree(shared, min_shared)
     root = int(np.argmax(seen.sum(axis=0)))
     poses: dict[int, tuple[FloatArray, FloatArray]] = {root: (np.eye(3), np.zeros(3))}
-    adjacency: dict[int, list[int]] = {}
-    for a, b in tree:
-        adjacency.setdefault(a, []).append(b)
-        adjacency.setdefault(b, []).append(a)
-    queue = [root]
-    while queue:
-        a = queue.pop(0)
-        for b in sorted(adjacency.get(a, [])):
-            if b in poses:
-                continue
-            both = seen[:, a] & seen[:, b]
-            rel = relative_pose(rig.cameras[a], rig.cameras[b], uv_px[both, a], uv_px[both, b], spec)
-            Ra, ta = poses[a]
-            poses[b] = (rel.R @ Ra, rel.R @ ta + rel.t_mm)  # world→a then a→b
-            queue.append(b)
+    for a, b in tree_edges_from(tree, root):
+        both = seen[:, a] & seen[:, b]
+        rel = relative_pose(rig.cameras[a], rig.cameras[b], uv_px[both, a], uv_px[both, b], spec)
+        Ra, ta = poses[a]
+        poses[b] = (rel.R @ Ra, rel.R @ ta + rel.t_mm)  # world→a then a→b
     cams = [c.with_pose(*poses[i]) for i, c in enumerate(rig.cameras)]
     return rig.with_cameras(cams)

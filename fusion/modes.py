@@ -11,6 +11,7 @@ Not here: 2D tracking and stereo matching (`fusion.subsystem`), running a frame 
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
@@ -72,6 +73,24 @@ _BUILTIN = {"paper": "fusion.paper", "nview": "fusion.nview"}
 
 def register_mode(name: str, factory: ModeFactory) -> None:
     _REGISTRY[name] = factory
+
+
+def register_configured_mode(name: str, mode_cls: Callable[..., FusionMode], config_cls: type[Any]) -> None:
+    """Register `mode_cls(rig, labels, rate_hz, marker_diameter_mm, config_cls(**options))` as mode `name`.
+
+    `config_cls` is the mode's options dataclass; an option it does not know is a `ConfigError` naming it.
+    """
+    known = {f.name for f in dataclasses.fields(config_cls)}
+
+    def factory(
+        *, rig: Rig, labels: Sequence[str], rate_hz: float, marker_diameter_mm: float = 25.0, **config: Any
+    ) -> FusionMode:
+        unknown = sorted(set(config) - known)
+        if unknown:
+            raise ConfigError(f"{name} fusion: unknown option(s) {unknown}; known: {sorted(known)}")
+        return mode_cls(rig, labels, rate_hz, marker_diameter_mm, config_cls(**config))
+
+    register_mode(name, factory)
 
 
 def mode_names() -> list[str]:

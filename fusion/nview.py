@@ -94,10 +94,10 @@ class NViewConfig:
     rigid_std_mm: float = 12.0  # a pair whose distance varies less than this is rigid (same body segment)
     rigid_floor_mm: float = 6.0  # added to a rigid pair's distance σ (noise, skin motion)
     rigid_z2_cap: float = 25.0  # a partner's share of the re-identification cost is at most this (robust)
-    ambiguity_margin: float = 0.0  # a re-identification whose runner-up costs less more than this waits ...
+    ambiguity_margin: float = 0.0  # a re-identification whose runner-up costs < this more waits (0 = off) ...
     defer_frames: int = 6  # ... for at most this many frames in a row (the point is not output meanwhile)
     rigid_vouch: int = 2  # rigid partners a two-view candidate needs to take a lost marker back (0 = never)
-    vouch_frames: int = 3  # ... after this many frames in a row
+    vouch_frames: int = 1  # ... seen this many frames in a row (a ghost pair rarely persists)
     rigid_widen: float = 4.0  # a measured rigid partner widens the re-identification gate by this factor
     rigid_check_track: bool = True  # a coasting marker's measurement must pass the marker-set test too
     rigid_missing_cost: float = 9.0  # re-identification cost of each of the `anchors` partners not measured

@@ -30,14 +30,14 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fusion.filter import AlphaBetaFilter, FilterConfig
-from fusion.modes import register_mode
+from fusion.modes import register_configured_mode
 from fusion.subsystem import GHOST_ID, gated_assignment
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig, midpoint_two_rays
@@ -518,14 +518,4 @@ def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
     return out
 
 
-def _factory(
-    *, rig: Rig, labels: Sequence[str], rate_hz: float, marker_diameter_mm: float = 25.0, **config: Any
-) -> PaperFusion:
-    known = {f.name for f in fields(PaperConfig)}
-    unknown = sorted(set(config) - known)
-    if unknown:
-        raise ConfigError(f"paper fusion: unknown option(s) {unknown}; known: {sorted(known)}")
-    return PaperFusion(rig, labels, rate_hz, marker_diameter_mm, PaperConfig(**config))
-
-
-register_mode("paper", _factory)
+register_configured_mode("paper", PaperFusion, PaperConfig)

@@ -39,6 +39,41 @@ def test_walk_with_ghost_blobs_keeps_every_identity(tmp_path: Path) -> None:
     assert score["median_mm"] < 1.0
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("rig", ["paper", "ring"])
+def test_walk_600_frames_with_ghosts_no_id_switch(tmp_path: Path, rig: str) -> None:
+    """Issue 3: on the paper rig (8 cameras on a 150° arc) the back markers vanish for up to 2 s while the actor
+    walks his circle; each must come back under its own ID (its rigid partners vouch for it)."""
+    out = tmp_path / f"walk_{rig}.mcap"
+    args = [
+        "simulate",
+        "--scene",
+        "walk",
+        "--rig",
+        rig,
+        "--frames",
+        "600",
+        "--ghosts",
+        "2",
+        "--mode",
+        "nview",
+    ]
+    assert main([*args, "--out", str(out)]) == 0
+    score = _score(tmp_path, out, "scene:walk")
+    assert score["id_switches"] == 0
+    assert score["idf1"] > 0.9
+
+
+def test_back_markers_come_back_under_their_own_ids(tmp_path: Path) -> None:
+    """The paper rig, frames 180–420 of walk: markers lost for 1–2 s behind the actor are re-identified."""
+    out = tmp_path / "walk_paper.mcap"
+    args = ["simulate", "--scene", "walk", "--rig", "paper", "--start", "180", "--frames", "240"]
+    assert main([*args, "--ghosts", "2", "--mode", "nview", "--out", str(out)]) == 0
+    score = _score(tmp_path, out, "scene:walk")
+    assert score["id_switches"] == 0
+    assert score["idf1"] > 0.9  # 4 switches and 0.888 before the marker-set re-identification
+
+
 def test_real_bts_slice_fewer_ghosts_and_no_worse_identity_than_paper(tmp_path: Path) -> None:
     scores = {}
     for mode in ("paper", "nview"):
