@@ -8,8 +8,9 @@ cd "$(dirname "$0")/.."
 OUT=${1:-/tmp/mvcap-fusion}; shift || true
 MODES=${*:-paper nview}
 M=.venv/bin/mvcap
-BTS=/work/shared/data/multiview/bts_gait9_7cam
-C3D=/work/shared/data/c3d
+SHARED=${MVCAP_SHARED:-../shared}
+BTS=$SHARED/data/multiview/bts_gait9_7cam
+C3D=$SHARED/data/c3d
 mkdir -p "$OUT"
 sim() { [ -f "$OUT/$1.mcap" ] || $M simulate "${@:2}" --out "$OUT/$1.mcap"; }
 sim walk_paper --scene walk --rig paper --frames 600 --ghosts 2

@@ -19,7 +19,11 @@ every camera instead of averaging binocular 3D points (Eq. 11). Per frame set:
    only when blobs in ≥ `acquire_views` cameras support them (a wrong epipolar match rarely reprojects onto a
    blob in a third camera), de-duplicated by blob (each blob in one candidate), then assigned to the coasting
    or lost markers by the Hungarian method on the 3D Mahalanobis distance to their prediction, whose covariance
-   grew while coasting (the principled ε2 of Step 6), else to a free ID. n is known: never more than n tracks.
+   grew while coasting (the principled ε2 of Step 6), plus the marker-set cost: a lost marker's *rigid
+   partners* (pairs whose distance hardly varies, learnt online) must be at their usual distances from the
+   candidate. A lost marker is predicted by the rigid motion (Kabsch) of its partners since it was last seen.
+   IDs are reserved (n known, never more than n tracks): a confirmed new candidate takes a plausible lost ID
+   before a never-used one.
 7. Feed back (Step 9) to each subsystem the global ID of every local track whose blobs a marker used, and
    `GHOST_ID` for a local track whose two blobs belong to two different markers (a wrong stereo match).
 
