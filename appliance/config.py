@@ -180,9 +180,9 @@ class FusionConfig(_Section):
     """The tracker (binocular subsystems + fusion centre)."""
 
     mode: str = Field(
-        default="paper",
+        default="nview",
         title="Fusion mode",
-        description="Fusion mode name from fusion.modes (e.g. 'paper').",
+        description="Fusion mode from fusion.modes: 'nview' (N-view triangulation, outlier rejection, covariance Kalman filter, global assignment; the default) or 'paper' (Zheng et al. as published).",
         min_length=1,
         max_length=64,
     )

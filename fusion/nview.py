@@ -37,14 +37,14 @@ Not here: the binocular subsystems (`fusion.subsystem`), the paper's α-β filte
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from fusion.modes import register_mode
+from fusion.modes import register_configured_mode
 from fusion.subsystem import GHOST_ID
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig, triangulate_dlt
@@ -912,14 +912,4 @@ def _lookup(keys: IntArray, vals: IntArray, cam: IntArray, uv_px: FloatArray) ->
     return np.asarray(np.where(hit, vals[pos], -1), dtype=np.int64)
 
 
-def _factory(
-    *, rig: Rig, labels: Sequence[str], rate_hz: float, marker_diameter_mm: float = 25.0, **config: Any
-) -> NViewFusion:
-    known = {f.name for f in fields(NViewConfig)}
-    unknown = sorted(set(config) - known)
-    if unknown:
-        raise ConfigError(f"nview fusion: unknown option(s) {unknown}; known: {sorted(known)}")
-    return NViewFusion(rig, labels, rate_hz, marker_diameter_mm, NViewConfig(**config))
-
-
-register_mode("nview", _factory)
+register_configured_mode("nview", NViewFusion, NViewConfig)

@@ -17,7 +17,8 @@ DATA = Path(__file__).parent / "data"
 
 def test_paper_scene_keeps_the_tracked_marker_id_through_the_occlusion(tmp_path: Path) -> None:
     out = tmp_path / "paper.mcap"
-    assert main(["simulate", "--scene", "paper", "--rig", "paper", "--frames", "40", "--out", str(out)]) == 0
+    argv = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "40", "--mode", "paper", "--out", str(out)]
+    assert main(argv) == 0
     scene = get_scene("paper")
     j = scene.labels.index("STRN")
     frames, points, _cls, _, _ = fused_arrays(out, include_predicted=True)

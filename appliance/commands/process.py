@@ -25,7 +25,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", help="rig JSON or multiview calibration.json (optional for .mcap)")
     p.add_argument("--fps", type=float, help="frame rate, Hz (default: from the file)")
     p.add_argument("--markers", type=int, help="number n of markers (default: the file's labels)")
-    p.add_argument("--mode", default="paper", help="fusion mode (default: paper)")
+    p.add_argument(
+        "--mode",
+        default="nview",
+        help="fusion mode: nview (N-view, the default) or paper (Zheng et al. as published)",
+    )
     p.add_argument(
         "--partners", type=int, default=0, help="auto pairs: best partners per camera (0 = all pairs)"
     )

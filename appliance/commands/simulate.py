@@ -23,7 +23,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", type=int, default=0, help="first scene frame (default 0)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--ghosts", type=float, default=0.0, help="ghost blobs per camera frame (default 0)")
-    p.add_argument("--mode", default="paper", help="fusion mode (default: paper)")
+    p.add_argument(
+        "--mode",
+        default="nview",
+        help="fusion mode: nview (N-view, the default) or paper (Zheng et al. as published)",
+    )
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="tracker/fusion option")
     p.add_argument("--out", required=True, help="output .mcap")
 
