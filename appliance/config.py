@@ -228,6 +228,82 @@ class RecordingConfig(_Section):
         return Path("recordings")
 
 
+class CalibrationThresholds(_Section):
+    """Pass / warn / fail limits of the calibration quality report (a value past `*_warn` warns, past `*_fail`
+    fails; for counts and coverage: below). Qualisys accepts an average residual of 1–2 mm and a wand-length SD
+    of 1–2 mm, and warns at 3 mm; these defaults are tighter."""
+
+    rms_px_warn: float = Field(
+        default=0.5, title="RMS warn", description="Reprojection RMS that warns, px.", gt=0, le=50
+    )
+    rms_px_fail: float = Field(
+        default=1.0, title="RMS fail", description="Reprojection RMS that fails, px.", gt=0, le=50
+    )
+    residual_mm_warn: float = Field(
+        default=1.0, title="Residual warn", description="Mean 3D residual that warns, mm.", gt=0, le=100
+    )
+    residual_mm_fail: float = Field(
+        default=2.0, title="Residual fail", description="Mean 3D residual that fails, mm.", gt=0, le=100
+    )
+    wand_sd_mm_warn: float = Field(
+        default=1.0,
+        title="Wand SD warn",
+        description="Wand-length standard deviation that warns, mm.",
+        gt=0,
+        le=100,
+    )
+    wand_sd_mm_fail: float = Field(
+        default=3.0,
+        title="Wand SD fail",
+        description="Wand-length standard deviation that fails, mm.",
+        gt=0,
+        le=100,
+    )
+    points_warn: int = Field(
+        default=300,
+        title="Points warn",
+        description="Fewer observations per camera than this warns.",
+        ge=0,
+        le=10**7,
+    )
+    points_fail: int = Field(
+        default=50,
+        title="Points fail",
+        description="Fewer observations per camera than this fails.",
+        ge=0,
+        le=10**7,
+    )
+    image_coverage_warn: float = Field(
+        default=0.3,
+        title="Image coverage warn",
+        description="Share of a camera's image cells covered, below which it warns.",
+        ge=0,
+        le=1,
+    )
+    image_coverage_fail: float = Field(
+        default=0.1,
+        title="Image coverage fail",
+        description="Share of a camera's image cells covered, below which it fails.",
+        ge=0,
+        le=1,
+    )
+    volume_coverage_warn: float = Field(
+        default=0.3,
+        title="Volume coverage warn",
+        description="Share of the volume's voxels with wand points, below which it warns.",
+        ge=0,
+        le=1,
+    )
+
+
+class CalibrationConfig(_Section):
+    """Calibration settings."""
+
+    thresholds: CalibrationThresholds = Field(
+        default_factory=CalibrationThresholds, title="Thresholds", description="Quality report limits."
+    )
+
+
 class ServerConfig(_Section):
     """The REST/WebSocket server."""
 
@@ -297,6 +373,9 @@ class AppConfig(_Section):
         default_factory=RecordingConfig, title="Recording", description="Takes."
     )
     server: ServerConfig = Field(default_factory=ServerConfig, title="Server", description="REST/WebSocket.")
+    calibration: CalibrationConfig = Field(
+        default_factory=CalibrationConfig, title="Calibration", description="Calibration quality thresholds."
+    )
 
     @field_validator("labels")
     @classmethod
@@ -345,18 +424,31 @@ def parse_config(data: dict[str, Any], source: str = "config") -> AppConfig:
         raise ConfigError(_format_errors(source, err)) from err
 
 
-def load_config(path: str | Path) -> AppConfig:
-    """Read and validate a TOML config file."""
-    p = Path(path)
+def _read_toml(p: Path) -> dict[str, Any]:
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"{p}: cannot read the config file ({err.strerror or err})") from err
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from err
-    return parse_config(data, str(p))
+
+
+def load_config(path: str | Path) -> AppConfig:
+    """Read and validate a TOML config file."""
+    p = Path(path)
+    return parse_config(_read_toml(p), str(p))
+
+
+def load_calibration_config(path: str | Path) -> CalibrationConfig:
+    """The `[calibration]` table of a TOML file (the appliance config, or a file holding only that table)."""
+    p = Path(path)
+    data = _read_toml(p).get("calibration", {})
+    try:
+        return CalibrationConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(f"{p}: calibration", err)) from err
 
 
 def default_config_text() -> str:

@@ -288,8 +288,13 @@ class Services:
         self._writer_factory = writer_factory or default_writer_factory(self.world)
         self._custom_tracker = tracker is not None
         from appliance.calibration_service import CalibrationService
+        from calibration.report import QualityThresholds
 
-        self.calibration = CalibrationService(self.world.rig, on_apply=self.apply_rig)
+        self.calibration = CalibrationService(
+            self.world.rig,
+            on_apply=self.apply_rig,
+            thresholds=QualityThresholds(**config.calibration.thresholds.model_dump()),
+        )
         self.pipeline.frameset_observers.append(self.calibration.add_frameset)
         self._lock = threading.RLock()
         self._take: TakeRecorder | None = None

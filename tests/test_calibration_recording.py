@@ -85,3 +85,25 @@ def test_fusion_with_the_calibrated_rig_is_within_10_percent_of_the_true_rig(
         assert ev.returncode == 0, ev.stderr
         rmse[name] = json.loads((d / f"{name}.json.eval").read_text())["rmse_mm"]
     assert rmse["aligned"] <= 1.10 * rmse["truth"], rmse
+
+
+def test_thresholds_from_the_config_decide_pass_or_fail(calibrated: tuple[Path, Any]) -> None:
+    d, _ = calibrated
+    strict = d / "strict.toml"
+    strict.write_text(
+        "schema_version = 1\n[calibration.thresholds]\nrms_px_warn = 0.001\nrms_px_fail = 0.002\n"
+    )
+    done = _mvcap(
+        "calibrate", "wand", "--recording", str(d / "wand.mcap"), "--intrinsics", str(d / "intrinsics.json"),
+        "--init", str(d / "init.json"), "--out", str(d / "strict.json"), "--report", str(d / "strict-report.json"),
+        "--config", str(strict),
+    )  # fmt: skip
+    assert done.returncode == 1, done.stderr  # the report fails: exit 1, the rig is still written
+    assert json.loads((d / "strict-report.json").read_text())["status"] == "fail"
+    assert (d / "strict.json").exists()
+    bad = d / "bad.toml"
+    bad.write_text("schema_version = 1\n[calibration.thresholds]\nrms_px_fail = -1\n")
+    refused = _mvcap("calibrate", "wand", "--recording", str(d / "wand.mcap"), "--intrinsics",
+                     str(d / "intrinsics.json"), "--out", str(d / "x.json"), "--config", str(bad))  # fmt: skip
+    assert refused.returncode == 2
+    assert "bad.toml" in refused.stderr and "rms_px_fail" in refused.stderr

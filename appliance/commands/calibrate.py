@@ -28,6 +28,22 @@ def _board_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dict", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
 
 
+def _config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--config",
+        help="TOML file (the appliance config, or just its [calibration] table) whose [calibration.thresholds] set the report's pass/warn/fail limits",
+    )
+
+
+def _thresholds(args: argparse.Namespace) -> Any:
+    """The report limits: the config's `[calibration.thresholds]`, else the defaults."""
+    from appliance.config import CalibrationThresholds, load_calibration_config
+    from calibration.report import QualityThresholds
+
+    limits = load_calibration_config(args.config).thresholds if args.config else CalibrationThresholds()
+    return QualityThresholds(**limits.model_dump())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="calibrate_command", metavar="WHAT", required=True)
     p = sub.add_parser("intrinsics", help="one camera's K and distortion from board images")
@@ -55,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--min-shared", type=int, default=15, help="wand frames a camera must share with another")
     p.add_argument("--out", required=True)
     p.add_argument("--report", help="write the quality report JSON here")
+    _config_arg(p)
 
     p = sub.add_parser("board", help="the whole rig from board corners seen by several cameras")
     p.add_argument(
@@ -66,6 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--intrinsics", required=True, help="rig file with the cameras and intrinsics")
     p.add_argument("--out", required=True)
     p.add_argument("--report")
+    _config_arg(p)
 
     p = sub.add_parser("ground", help="set floor and origin from an L-frame")
     src = p.add_mutually_exclusive_group(required=True)
@@ -201,6 +219,7 @@ def _run_wand(args: argparse.Namespace) -> int:
         options=BundleOptions(refine_intrinsics=args.refine_intrinsics),
         min_shared=args.min_shared,
         progress=_progress,
+        thresholds=_thresholds(args),
     )
     save_rig(cal.rig, args.out)
     if args.report:
@@ -216,7 +235,9 @@ def _run_board(args: argparse.Namespace) -> int:
     from mvcap.rigfile import load_rig, save_rig
 
     rig = load_rig(args.intrinsics)
-    cal = calibrate_board(rig, read_board_csv(args.observations, rig), progress=_progress)
+    cal = calibrate_board(
+        rig, read_board_csv(args.observations, rig), progress=_progress, thresholds=_thresholds(args)
+    )
     save_rig(cal.rig, args.out)
     if args.report:
         _write_json(args.report, cal.report)
