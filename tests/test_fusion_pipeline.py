@@ -17,7 +17,19 @@ DATA = Path(__file__).parent / "data"
 
 def test_paper_scene_keeps_the_tracked_marker_id_through_the_occlusion(tmp_path: Path) -> None:
     out = tmp_path / "paper.mcap"
-    argv = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "40", "--mode", "paper", "--out", str(out)]
+    argv = [
+        "simulate",
+        "--scene",
+        "paper",
+        "--rig",
+        "paper",
+        "--frames",
+        "40",
+        "--mode",
+        "paper",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 0
     scene = get_scene("paper")
     j = scene.labels.index("STRN")
