@@ -81,8 +81,13 @@ def test_page_shows_moving_markers_camera_health_and_records_a_take(browser: Any
             lambda: all(t.get_attribute("data-connected") == "true" for t in browser.find_elements(By.CSS_SELECTOR, ".camera-tile")),
             what="all cameras connected",
         )  # fmt: skip
-        assert "fps" in browser.find_element(By.CSS_SELECTOR, ".camera-tile .fig").text
-        assert "not hardware-synchronised" in browser.find_element(By.ID, "sync").text
+        # The page re-renders tiles and lists as status arrives: read them through wait_until (stale-safe).
+        wait_until(
+            lambda: "fps" in browser.find_element(By.CSS_SELECTOR, ".camera-tile .fig").text, what="tile fps"
+        )
+        wait_until(
+            lambda: "not hardware-synchronised" in browser.find_element(By.ID, "sync").text, what="sync"
+        )
 
         name = browser.find_element(By.ID, "take-name")
         name.clear()
@@ -93,12 +98,22 @@ def test_page_shows_moving_markers_camera_health_and_records_a_take(browser: Any
         time.sleep(1.0)
         button.click()
         wait_until(lambda: button.get_attribute("data-recording") == "false", what="stopped")
-        item = wait_until(
-            lambda: browser.find_elements(By.CSS_SELECTOR, "#takes li"), what="take in the list"
-        )[0]
-        assert item.get_attribute("data-state") == "finished"
-        link = item.find_element(By.TAG_NAME, "a")
-        assert link.text == "browser take"
-        assert link.get_attribute("href").endswith(
-            f"/api/v1/recordings/{item.get_attribute('data-take-id')}/file"
+
+        def take_row() -> tuple[str, str, str, str] | None:
+            items = browser.find_elements(By.CSS_SELECTOR, "#takes li")
+            if not items:
+                return None
+            link = items[0].find_element(By.TAG_NAME, "a")
+            return (
+                items[0].get_attribute("data-state"),
+                link.text,
+                link.get_attribute("href"),
+                items[0].get_attribute("data-take-id"),
+            )
+
+        _state, text, href, take_id = wait_until(
+            lambda: (row := take_row()) is not None and row[0] == "finished" and row,
+            what="finished take in the list",
         )
+        assert text == "browser take"
+        assert href.endswith(f"/api/v1/recordings/{take_id}/file")
