@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,12 +16,7 @@ from calibration.solve import transform_rig
 from calibration.synthetic import compare_rigs, perturb_rig, umeyama
 from mvcap.presets import make_preset
 from mvcap.rigfile import load_rig, save_rig
-
-MVCAP = str(Path(sys.executable).with_name("mvcap"))
-
-
-def _mvcap(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([MVCAP, *args], capture_output=True, text=True, timeout=300, check=False)
+from tests.cli import run_mvcap as _mvcap
 
 
 @pytest.fixture(scope="module")

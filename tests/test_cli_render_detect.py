@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import csv
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-MVCAP = Path(sys.executable).parent / "mvcap"
+from tests.cli import run_mvcap
+
 C3D = Path(__file__).parent / "data" / "c3d" / "Walking_Hybrid_1_1.c3d"
 
 
 def _mvcap(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(MVCAP), *args], capture_output=True, text=True, timeout=120, check=False)
+    return run_mvcap(*args, timeout_s=120)
 
 
 def test_render_with_overlay_then_detect(tmp_path: Path) -> None:
