@@ -103,15 +103,12 @@ def triangulate_frames(rig: Rig, uv_px: FloatArray) -> FloatArray:
         out = np.full_like(flat, np.nan)
         out[ok] = cam.undistort_px(flat[ok])
         ideal[:, ci] = out.reshape(f, k, 2)
-    pts = conditioned_dlt(rig, ideal.transpose(0, 2, 1, 3).reshape(f * k, c, 2))
+    pts = triangulate_rig(rig, ideal.transpose(0, 2, 1, 3).reshape(f * k, c, 2))
     return pts.reshape(f, k, 3)
 
 
-def conditioned_dlt(rig: Rig, uv_ideal_px: FloatArray) -> FloatArray:
-    """`mvcap.geometry.triangulate_dlt` over every rig camera: `uv_ideal_px` (N, C, 2) undistorted px → (N, 3) mm.
-
-    (The core DLT conditions the world and the pixels itself, so there is no bias near the origin.)
-    """
+def triangulate_rig(rig: Rig, uv_ideal_px: FloatArray) -> FloatArray:
+    """`mvcap.geometry.triangulate_dlt` over every rig camera: `uv_ideal_px` (N, C, 2) undistorted px → (N, 3) mm."""
     return triangulate_dlt(np.stack([cam.P for cam in rig.cameras]), uv_ideal_px)
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calibration.bundle import conditioned_dlt
+from calibration.bundle import triangulate_rig
 from calibration.solve import transform_rig
 from mvcap.errors import CalibrationError
 from mvcap.geometry import FloatArray, Rig
@@ -168,14 +168,14 @@ def _frame_points(rig: Rig, frameset: Sequence[Blobs2D], tol_px: float = 2.0) ->
             for j in np.flatnonzero(d[0] < 3.0):
                 pair = np.full((1, len(rig), 2), np.nan)
                 pair[0, ref], pair[0, other] = ideal[ref][r], ideal[other][j]
-                X = conditioned_dlt(rig, pair)[0]
+                X = triangulate_rig(rig, pair)[0]
                 if not np.all(np.isfinite(X)):
                     continue
                 cand = _support(P, ideal, X, tol_px)
                 if best is None or (cand[0], -cand[1]) > (best[0], -best[1]):
                     best = cand
         if best is not None and best[0] >= 3:
-            out.append(conditioned_dlt(rig, best[2][None])[0])
+            out.append(triangulate_rig(rig, best[2][None])[0])
     return np.asarray(out).reshape(-1, 3)
 
 

@@ -283,10 +283,8 @@ def midpoint_two_rays(
 
 
 def _camera_centres(P: FloatArray) -> FloatArray:
-    """Centres (V, 3) of projection matrices (V, 3, 4): the null vector of each."""
-    _, _, vt = np.linalg.svd(P)
-    c = vt[:, -1, :]
-    return np.asarray(c[:, :3] / c[:, 3:4], dtype=np.float64)
+    """Centres (V, 3) of projection matrices (V, 3, 4) = [M | p]: C = −M⁻¹ p, one batched 3×3 solve."""
+    return np.asarray(-np.linalg.solve(P[:, :, :3], P[:, :, 3:])[..., 0], dtype=np.float64)
 
 
 def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatArray:
