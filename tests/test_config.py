@@ -125,3 +125,14 @@ def test_check_config_command(tmp_path: Path) -> None:
     )  # fmt: skip
     assert bad.returncode == 2
     assert "capture.fps_hz" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_calibration_threshold_defaults_match_the_reports_own() -> None:
+    """The config repeats the report's limits (so reading a config never imports scipy); they must agree."""
+    import dataclasses
+
+    from appliance.config import CalibrationThresholds
+    from calibration.report import QualityThresholds
+
+    report = dataclasses.asdict(QualityThresholds())
+    assert {k: report[k] for k in CalibrationThresholds.model_fields} == CalibrationThresholds().model_dump()
