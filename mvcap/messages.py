@@ -11,6 +11,7 @@ NaN marks an unobserved value. Timestamps are monotonic nanoseconds (`time.monot
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -130,6 +131,39 @@ class Blobs2D:
             peak=col("peak"),
             merged=_arr(d.get("merged") or np.zeros(n, dtype=bool), np.bool_, ()),
         )
+
+    def to_bytes(self) -> bytes:
+        """Compact binary form for the hot path between processes or hosts (`from_bytes` reads it back).
+
+        Little-endian: header `<iqqI` (camera_id, frame_index, t_ns, N), then float64 (6, N) columns x, y,
+        area, radius, roundness, peak, then N bytes of `merged`. Exact (no rounding), unlike `to_dict`."""
+        n = len(self)
+        cols = np.empty((6, n), dtype="<f8")
+        cols[0:2] = self.xy_px.reshape(n, 2).T
+        for row, col in enumerate((self.area_px, self.radius_px, self.roundness, self.peak), start=2):
+            cols[row] = col if col.size == n else np.nan
+        merged = self.merged if self.merged.size == n else np.zeros(n, dtype=bool)
+        head = _BLOBS_HEAD.pack(self.camera_id, self.frame_index, self.t_ns, n)
+        return head + cols.tobytes() + merged.astype(np.uint8).tobytes()
+
+    @classmethod
+    def from_bytes(cls, data: bytes | memoryview, offset: int = 0) -> Blobs2D:
+        """Read `to_bytes` output starting at `offset`; `ValueError` names what is short or wrong."""
+        if len(data) - offset < _BLOBS_HEAD.size:
+            raise ValueError(f"Blobs2D bytes: {len(data) - offset} bytes, shorter than the header")
+        camera_id, frame_index, t_ns, n = _BLOBS_HEAD.unpack_from(data, offset)
+        body = offset + _BLOBS_HEAD.size
+        if len(data) - body != 49 * n:
+            raise ValueError(
+                f"Blobs2D bytes: {n} blobs need {49 * n} bytes after the header, got {len(data) - body}"
+            )
+        cols = np.frombuffer(data, dtype="<f8", count=6 * n, offset=body).reshape(6, n).astype(np.float64)
+        merged = np.frombuffer(data, dtype=np.uint8, count=n, offset=body + 48 * n).astype(bool)
+        return cls(camera_id, frame_index, t_ns, np.ascontiguousarray(cols[0:2].T), cols[2], cols[3], cols[4],
+                   cols[5], merged)  # fmt: skip
+
+
+_BLOBS_HEAD = struct.Struct("<iqqI")
 
 
 @dataclass(frozen=True, eq=False)
