@@ -3,8 +3,9 @@
 A mode turns the local tracks of every binocular subsystem (one `LocalTracks` message each) into one
 `FusedFrame` of the n known markers, plus one `Feedback` per subsystem (paper Step 9). The interface is the
 plain serialisable messages, so a mode can run apart from the subsystems. Modes register a factory by name;
-`paper` (faithful to Zheng et al., `fusion.paper`) is built in. Later modes (N-view triangulation, outlier
-rejection, covariance Kalman filter, global assignment) register the same way and reuse `fusion.subsystem`.
+`paper` (faithful to Zheng et al., `fusion.paper`) and `nview` (N-view triangulation from every camera's blobs,
+`fusion.nview`) are built in. A `BlobFusionMode` takes every camera's `Blobs2D` instead, and one that sets
+`uses_local_tracks = False` (nview) needs no subsystems at all.
 
 Not here: 2D tracking and stereo matching (`fusion.subsystem`), running a frame end to end (`fusion.tracker`).
 """
@@ -49,9 +50,12 @@ class BlobFusionMode(FusionMode, Protocol):
 
     `fusion.tracker.Tracker` passes `blobs` (one `Blobs2D` per rig camera, in rig order) and `norm` (their
     undistorted normalised coordinates, (N_c, 2) each) as keywords; modes without the flag never see them.
+    A mode that fuses from the blobs alone sets `uses_local_tracks = False`: the tracker then runs no binocular
+    subsystem, passes `local=[]` and applies no feedback. A mode without the attribute counts as True.
     """
 
     uses_blobs: bool
+    uses_local_tracks: bool
 
     def fuse(
         self,

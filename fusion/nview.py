@@ -25,7 +25,9 @@ every camera instead of averaging binocular 3D points (Eq. 11). Per frame set:
    IDs are reserved (n known, never more than n tracks): a confirmed new candidate takes a plausible lost ID
    before a never-used one.
 7. Feed back (Step 9) to each subsystem the global ID of every local track whose blobs a marker used, and
-   `GHOST_ID` for a local track whose two blobs belong to two different markers (a wrong stereo match).
+   `GHOST_ID` for a local track whose two blobs belong to two different markers (a wrong stereo match). Only
+   for a caller that passes local tracks: nothing of the result depends on them, so the mode declares
+   `uses_local_tracks = False` and `fusion.tracker.Tracker` runs no subsystems for it (`local=[]`, no feedback).
 
 Pixels here are ideal (undistorted) pixels of each camera's K; `fusion.tracker` hands the mode every camera's
 blobs and their undistorted normalised coordinates (`uses_blobs = True`). Everything is vectorised over markers,
@@ -38,6 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -56,6 +59,7 @@ BoolArray = NDArray[np.bool_]
 
 _INF = np.inf
 _BIG = 1e12
+_SUBSYSTEM, _NEW, _PREDICTED = int(MarkerClass.SUBSYSTEM), int(MarkerClass.NEW), int(MarkerClass.PREDICTED)
 
 
 @dataclass(frozen=True)
@@ -109,7 +113,11 @@ class NViewConfig:
 
 @dataclass(frozen=True)
 class _Cams:
-    """Camera constants stacked for broadcasting: R (C, 3, 3), t (C, 3), f and c (C, 2), P (C, 3, 4), centres."""
+    """Camera constants stacked for broadcasting: R (C, 3, 3), t (C, 3), f and c (C, 2), P (C, 3, 4), centres.
+
+    For the projections, in the flat layout of the 2C image rows (camera c, then u or v): `A01` (3, 2C) the
+    first two rows of every R as columns, `R2` (3, 2C) the third row for each of them, `A2` (3, C) the third
+    rows, `t01` (2C,) and `t2` (C,) the translations, `f2` and `c2` (2C,) the focal lengths and centres."""
 
     R: FloatArray
     t: FloatArray
@@ -117,66 +125,96 @@ class _Cams:
     c: FloatArray
     P: FloatArray
     centers: FloatArray
+    A01: FloatArray
+    R2: FloatArray
+    A2: FloatArray
+    t01: FloatArray
+    t2: FloatArray
+    f2: FloatArray
+    c2: FloatArray
 
     @classmethod
     def of(cls, rig: Rig) -> _Cams:
         cams = rig.cameras
+        R = np.stack([c.R for c in cams])
+        t = np.stack([c.t_mm for c in cams])
+        f = np.array([[c.K[0, 0], c.K[1, 1]] for c in cams])
+        c = np.array([[c.K[0, 2], c.K[1, 2]] for c in cams])
         return cls(
-            R=np.stack([c.R for c in cams]),
-            t=np.stack([c.t_mm for c in cams]),
-            f=np.array([[c.K[0, 0], c.K[1, 1]] for c in cams]),
-            c=np.array([[c.K[0, 2], c.K[1, 2]] for c in cams]),
+            R=R,
+            t=t,
+            f=f,
+            c=c,
             P=np.stack([c.P for c in cams]),
             centers=np.stack([c.center_mm for c in cams]),
+            A01=np.ascontiguousarray(R[:, :2, :].reshape(-1, 3).T),
+            R2=np.ascontiguousarray(np.repeat(R[:, 2, :], 2, axis=0).T),
+            A2=np.ascontiguousarray(R[:, 2, :].T),
+            t01=t[:, :2].ravel(),
+            t2=t[:, 2].copy(),
+            f2=f.ravel(),
+            c2=c.ravel(),
         )
 
     def project(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Points (K, 3) → ideal pixels (C, K, 2), Jacobians d uv / d X (C, K, 2, 3), depths (C, K) mm."""
-        pc = np.einsum("cij,kj->cki", self.R, X) + self.t[:, None, :]
-        z = pc[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = 1.0 / z
-            xy = pc[..., :2] * inv_z[..., None]
-        uv = xy * self.f[:, None, :] + self.c[:, None, :]
-        # d(x/z, y/z)/d pc = [[1/z, 0, -x/z], [0, 1/z, -y/z]] / ... then chain through R and the focal lengths.
-        jn = np.zeros((*z.shape, 2, 3))
-        jn[..., 0, 0] = inv_z
-        jn[..., 1, 1] = inv_z
-        jn[..., 0, 2] = -xy[..., 0] * inv_z
-        jn[..., 1, 2] = -xy[..., 1] * inv_z
-        J = self.f[:, None, :, None] * np.einsum("ckij,cjl->ckil", jn, self.R)
-        return uv, J, z
+        uv, JT, z = self.project_kc(X, jacobian=True)
+        J = JT.transpose(0, 2, 1).reshape(len(X), -1, 2, 3)
+        return uv.transpose(1, 0, 2), J.transpose(1, 0, 2, 3), z.T
+
+    def project_kc(self, X: FloatArray, *, jacobian: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Points (K, 3) → ideal pixels (K, C, 2), depths (K, C) mm, and (if `jacobian`, else empty) the
+        transposed Jacobians Jᵀ (K, 3, 2C), column 2c + i = d uv_i / d X in camera c.
+
+        d uv / d X = f / z (R₀₁ − (x/z, y/z) R₂): the pinhole's derivative chained through R and the focal
+        lengths; laid out with the 2C image rows innermost so that every product runs over long rows."""
+        k = len(X)
+        z = X @ self.A2 + self.t2  # (K, C)
+        inv_z = np.repeat(1.0 / z, 2, axis=1)  # (K, 2C)
+        xy = (X @ self.A01 + self.t01) * inv_z  # (K, 2C) normalised image coordinates
+        uv = (xy * self.f2 + self.c2).reshape(k, -1, 2)
+        if not jacobian:
+            return uv, _NO_JACOBIAN, z
+        JT = (self.f2 * inv_z)[:, None, :] * (self.A01 - xy[:, None, :] * self.R2)
+        return uv, JT, z
 
 
-def _inv2(S: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Inverse and determinant of 2×2 matrices (..., 2, 2)."""
-    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
-    det = a * d - b * c
-    inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
-    return inv, det
+_NO_JACOBIAN = np.zeros((0, 3, 0))
 
 
-def _assign_blocks(cost: FloatArray, gate: BoolArray) -> IntArray:
-    """Gated assignment per camera. `cost`, `gate` (C, T, B) → blob index per (T, C), -1 = none.
+def _assign_sparse(
+    cam: IntArray, row: IntArray, col: IntArray, cost: FloatArray, n_cam: int, n_row: int, n_col: int
+) -> IntArray:
+    """Gated assignment per camera of the gated pairs (E,) (camera, marker row, blob col, cost), in (row,
+    camera, col) order. → blob index per (row, camera) (n_row, n_cam), -1 = none.
 
     A marker with one gated blob that no other marker gates takes it directly; only the conflicting rows of a
     camera go through the Hungarian method (an exact decomposition: those rows share no blob with the others).
     """
-    n_cam, n_t, _ = cost.shape
-    out = np.full((n_t, n_cam), -1, dtype=np.int64)
-    row_deg = gate.sum(axis=2)
-    col_deg = gate.sum(axis=1)
-    first = np.argmax(gate, axis=2)  # (C, T) the gated blob when row_deg == 1
-    simple = (row_deg == 1) & (np.take_along_axis(col_deg, first, axis=1) == 1)
-    c_idx, t_idx = np.nonzero(simple)
-    out[t_idx, c_idx] = first[c_idx, t_idx]
-    for cam in np.flatnonzero(np.any((row_deg > 0) & ~simple, axis=1)):
-        rows = np.flatnonzero((row_deg[cam] > 0) & ~simple[cam])
-        cols = np.flatnonzero(gate[cam, rows].any(axis=0))
-        sub = np.where(gate[cam][np.ix_(rows, cols)], cost[cam][np.ix_(rows, cols)], _BIG)
+    out = np.full((n_row, n_cam), -1, dtype=np.int64)
+    if cam.size == 0:
+        return out
+    row_key, col_key = row * n_cam + cam, cam * n_col + col
+    row_deg = np.bincount(row_key, minlength=n_cam * n_row)
+    col_deg = np.bincount(col_key, minlength=n_cam * n_col)
+    simple = (row_deg[row_key] == 1) & (col_deg[col_key] == 1)
+    out[row[simple], cam[simple]] = col[simple]
+    hard = np.flatnonzero(~simple)
+    if hard.size == 0:
+        return out
+    hard = hard[np.argsort(cam[hard], kind="stable")]  # by camera, each in (row, col) order
+    for e in np.split(hard, np.flatnonzero(np.diff(cam[hard])) + 1):  # one camera's conflicting rows
+        re, ce = row[e], col[e]  # rows ascending
+        if re[0] == re[-1] or (ce == ce[0]).all():  # one row or one blob (the usual: 2 markers, 1 blob)
+            best = e[np.argmin(cost[e])]  # what the Hungarian method picks, ties to the first
+            out[row[best], cam[best]] = col[best]
+            continue
+        rows, cols = np.unique(re), np.unique(ce)
+        sub = np.full((rows.size, cols.size), _BIG)
+        sub[np.searchsorted(rows, re), np.searchsorted(cols, ce)] = cost[e]
         r, c = linear_sum_assignment(sub)
         ok = sub[r, c] < _BIG
-        out[rows[r[ok]], cam] = cols[c[ok]]
+        out[rows[r[ok]], cam[e[0]]] = cols[c[ok]]
     return out
 
 
@@ -198,22 +236,40 @@ def _solve_points(cams: _Cams, uv: FloatArray, used: BoolArray, w: FloatArray) -
     """DLT on the used views of each point, then one weighted Gauss–Newton step; covariance (Σ w Jᵀ J)⁻¹.
 
     `w` (K, C) are the views' inverse variances, 1/px² (a merged blob's centroid weighs less)."""
+    k, n_cam = used.shape
     obs = np.where(used[..., None], uv, np.nan)
     X = triangulate_dlt(cams.P, obs)
     ok = np.isfinite(X[:, 0])
     Xz = np.where(ok[:, None], X, 0.0)
-    proj, J, _ = cams.project(Xz)  # (C, K, 2), (C, K, 2, 3)
-    r = np.where(used.T[..., None], np.transpose(uv, (1, 0, 2)) - proj, 0.0)
-    Jm = np.where(used.T[..., None, None], J, 0.0)
-    Jw = Jm * w.T[..., None, None]
-    H = np.einsum("ckia,ckib->kab", Jw, Jm) + 1e-9 * np.eye(3)
-    g = np.einsum("ckia,cki->ka", Jw, r)
-    X = Xz + np.linalg.solve(H, g[..., None])[..., 0]
-    proj, _, _ = cams.project(X)
-    err = np.linalg.norm(np.transpose(proj, (1, 0, 2)) - uv, axis=2)
-    err = np.where(used, err, np.nan)
+    proj, JT, _ = cams.project_kc(Xz, jacobian=True)  # (K, C, 2), (K, 3, 2C)
+    used2 = np.repeat(used, 2, axis=1)  # (K, 2C) per image row
+    r = np.where(used2, (uv - proj).reshape(k, 2 * n_cam), 0.0)[..., None]  # (K, 2C, 1)
+    Jm = np.where(used2[:, None, :], JT, 0.0)  # (K, 3, 2C)
+    JwT = Jm * np.repeat(w, 2, axis=1)[:, None, :]
+    cov = _inv3(JwT @ Jm.transpose(0, 2, 1) + _EPS_H)  # (Σ w Jᵀ J)⁻¹ (K, 3, 3)
+    X = Xz + (cov @ (JwT @ r))[..., 0]
+    proj, _, _ = cams.project_kc(X, jacobian=False)
+    d = proj - uv
+    err = np.where(used, np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2), np.nan)
     X[~ok] = np.nan
-    return _Views(X, used.copy(), err, np.linalg.inv(H))
+    return _Views(X, used.copy(), err, cov)
+
+
+_EYE3 = np.eye(3)
+# The adjugate of a row-major 3×3 matrix h (9,): adj[k] = h[_A1[k]] h[_A2[k]] − h[_A3[k]] h[_A4[k]].
+_A1, _A2 = np.array([4, 2, 1, 5, 0, 2, 3, 1, 0]), np.array([8, 7, 5, 6, 8, 3, 7, 6, 4])
+_A3, _A4 = np.array([5, 1, 2, 3, 2, 0, 4, 0, 1]), np.array([7, 8, 4, 8, 6, 5, 6, 7, 3])
+
+
+def _inv3(M: FloatArray) -> FloatArray:
+    """Inverses of invertible 3×3 matrices (K, 3, 3) by the adjugate (faster than LAPACK at these sizes)."""
+    h = M.reshape(-1, 9)
+    adj = h[:, _A1] * h[:, _A2] - h[:, _A3] * h[:, _A4]
+    det = h[:, 0] * adj[:, 0] + h[:, 1] * adj[:, 3] + h[:, 2] * adj[:, 6]
+    return np.asarray((adj / det[:, None]).reshape(-1, 3, 3), dtype=np.float64)
+
+
+_EPS_H = 1e-9 * _EYE3
 
 
 def triangulate_views(
@@ -227,11 +283,11 @@ def triangulate_views(
     views remain (§V: the wrong position is eliminated). A point whose views still disagree keeps them; the
     caller rejects it by `consistent`.
     """
-    used = used & np.all(np.isfinite(uv), axis=2)
+    used = used & np.isfinite(uv[..., 0]) & np.isfinite(uv[..., 1])
     res = _solve_points(cams, uv, used, w)
     for _ in range(uv.shape[1]):
         ratio = np.where(res.used, res.err / thr_px, -1.0)
-        redo = (np.nanmax(ratio, axis=1) > 1.0) & (res.n_views > min_keep)
+        redo = (np.fmax.reduce(ratio, axis=1) > 1.0) & (res.n_views > min_keep)
         if not redo.any():
             break
         rows = np.flatnonzero(redo)
@@ -244,8 +300,9 @@ def triangulate_views(
 
 def worst_ratio(res: _Views, thr_px: FloatArray) -> FloatArray:
     """Largest reprojection error / threshold over each point's used views (K,); NaN error counts as bad."""
-    ratio = np.where(res.used, np.nan_to_num(res.err / thr_px, nan=_BIG), -1.0)
-    return np.asarray(ratio.max(axis=1), dtype=np.float64)
+    worst = np.where(res.used, res.err / thr_px, -1.0).max(axis=1)  # NaN where a used view's error is NaN
+    worst[np.isnan(worst)] = _BIG
+    return np.asarray(worst, dtype=np.float64)
 
 
 def consistent(res: _Views, thr_px: FloatArray, min_views: int) -> BoolArray:
@@ -256,75 +313,99 @@ def consistent(res: _Views, thr_px: FloatArray, min_views: int) -> BoolArray:
     )
 
 
+def _norm3(v: FloatArray) -> FloatArray:
+    """Euclidean length over the last axis of (..., 3) vectors (no reduction over a 3-long axis)."""
+    return np.asarray(np.sqrt(v[..., 0] ** 2 + v[..., 1] ** 2 + v[..., 2] ** 2), dtype=np.float64)
+
+
 def _pair_candidates(
     cams: _Cams, cam_of: IntArray, xn: FloatArray, max_gap_mm: float, min_sin: float, min_depth_mm: float
 ) -> tuple[FloatArray, FloatArray, IntArray, IntArray]:
     """Ray intersections of every pair of free blobs (G) in different cameras: points, gaps, blob pairs."""
-    d = np.column_stack([xn, np.ones(len(xn))])
-    d = np.einsum("gi,gij->gj", d, cams.R[cam_of])  # Rᵀ applied to rows: world directions
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    i, j = np.triu_indices(len(xn), 1)
+    d = (np.column_stack([xn, np.ones(len(xn))])[:, None, :] @ cams.R[cam_of])[:, 0]  # Rᵀ on rows: world
+    d /= _norm3(d)[:, None]
+    i, j = _pairs_of(len(xn))
     keep = cam_of[i] != cam_of[j]
     i, j = i[keep], j[keep]
     o1, o2, d1, d2 = cams.centers[cam_of[i]], cams.centers[cam_of[j]], d[i], d[j]
-    b = np.einsum("ij,ij->i", d1, d2)
     w0 = o1 - o2
-    dd, ee = np.einsum("ij,ij->i", d1, w0), np.einsum("ij,ij->i", d2, w0)
+    b, dd, ee = _dot3(d1, d2), _dot3(d1, w0), _dot3(d2, w0)
     den = 1.0 - b * b
     ok = den > min_sin**2
     den = np.where(ok, den, 1.0)
     s, t = (b * ee - dd) / den, (ee - b * dd) / den
     p1, p2 = o1 + s[:, None] * d1, o2 + t[:, None] * d2
-    gap = np.linalg.norm(p1 - p2, axis=1)
+    gap = _norm3(p1 - p2)
     ok &= (gap <= max_gap_mm) & (s > min_depth_mm) & (t > min_depth_mm)
     return (p1[ok] + p2[ok]) / 2, gap[ok], i[ok], j[ok]
 
 
+def _dot3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Row-wise dot products of (G, 3) vectors."""
+    return np.asarray(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2], dtype=np.float64)
+
+
 def _select_disjoint(blob_of: IntArray, score: FloatArray) -> IntArray:
     """Greedy set packing: candidates (K) by descending score, each blob (K, C) index, -1 = none, used once."""
-    order = np.argsort(-score, kind="stable")
     taken: set[tuple[int, int]] = set()
     keep: list[int] = []
-    for k in order:
-        cams = np.flatnonzero(blob_of[k] >= 0)
-        keys = [(int(c), int(blob_of[k, c])) for c in cams]
-        if any(key in taken for key in keys):
-            continue
-        taken.update(keys)
-        keep.append(int(k))
+    rows = blob_of.tolist()  # plain ints: the loop runs over candidates, not numpy scalars
+    for k in np.argsort(-score, kind="stable").tolist():
+        keys = [(c, b) for c, b in enumerate(rows[k]) if b >= 0]
+        if taken.isdisjoint(keys):
+            taken.update(keys)
+            keep.append(k)
     return np.asarray(keep, dtype=np.int64)
+
+
+@lru_cache(maxsize=64)
+def _pairs_of(n: int) -> tuple[IntArray, IntArray]:
+    """Index pairs i < j of n items (read-only; `np.triu_indices(n, 1)` once per n)."""
+    i, j = np.triu_indices(n, 1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
 
 
 @dataclass
 class _Frame:
-    """One frame set's blobs in ideal pixels: uv (C, B, 2) padded with NaN, usable (C, B), px (C, B, 2) raw."""
+    """One frame set's blobs in ideal pixels: uv (C, B, 2) padded with NaN, usable (C, B), merged (C, B).
+
+    `blobs` are the messages themselves (their raw pixels key the feedback of Step 9)."""
 
     uv: FloatArray
     usable: BoolArray
-    px: FloatArray
     merged: BoolArray
+    blobs: Sequence[Blobs2D]
+    any_merged: bool
 
     @classmethod
     def build(cls, cams: _Cams, blobs: Sequence[Blobs2D], norm: Sequence[FloatArray]) -> _Frame:
         n_cam = len(norm)
-        b_max = max((len(x) for x in norm), default=0)
+        counts = np.array([len(x) for x in norm], dtype=np.int64)
+        b_max = int(counts.max(initial=0))
         uv = np.full((n_cam, b_max, 2), np.nan)
-        px = np.full((n_cam, b_max, 2), np.nan)
         merged = np.zeros((n_cam, b_max), dtype=bool)
-        for c, (xn, b) in enumerate(zip(norm, blobs, strict=True)):
-            k = len(xn)
-            uv[c, :k] = xn * cams.f[c] + cams.c[c]
-            px[c, :k] = b.xy_px.reshape(-1, 2)
-            if b.merged.size == k:
-                merged[c, :k] = b.merged
-        # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
-        return cls(uv, np.isfinite(uv[..., 0]), px, merged)
+        if b_max:
+            cam = np.repeat(np.arange(n_cam), counts)
+            slot = np.arange(cam.size) - np.repeat(np.cumsum(counts) - counts, counts)
+            uv[cam, slot] = np.concatenate(norm) * cams.f[cam] + cams.c[cam]
+            # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
+            flags = [b.merged for b in blobs]
+            if [f.size for f in flags] == counts.tolist():
+                merged[cam, slot] = np.concatenate(flags)
+            else:  # some camera sent no flags (or the wrong number): use those that fit
+                for c, (f, k) in enumerate(zip(flags, counts.tolist(), strict=True)):
+                    if k and f.size == k:
+                        merged[c, :k] = f
+        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()))
 
-    def weights(self, blob: IntArray, sigma_px: float, merged_sigma_px: float) -> FloatArray:
-        """Inverse variances (K, C), 1/px², of the blobs `blob` (K, C) (-1 = none: weight 0)."""
-        cam = np.arange(self.uv.shape[0])[None, :]
-        m = self.merged[cam, np.maximum(blob, 0)]
-        return np.where(blob >= 0, np.where(m, merged_sigma_px**-2, sigma_px**-2), 0.0)
+    def raw_px(self) -> FloatArray:
+        """The blobs' raw (distorted) centroids (C, B, 2), NaN-padded like `uv`."""
+        px = np.full(self.uv.shape, np.nan)
+        for c, b in enumerate(self.blobs):
+            xy = b.xy_px.reshape(-1, 2)
+            px[c, : len(xy)] = xy
+        return px
 
 
 class NViewFusion:
@@ -332,6 +413,7 @@ class NViewFusion:
 
     name = "nview"
     uses_blobs = True
+    uses_local_tracks = False  # fuses from the blobs alone; the local tracks only get feedback (Step 9)
 
     def __init__(
         self,
@@ -355,6 +437,8 @@ class NViewFusion:
         self._max_predict = max(1, round(self.config.max_predict_s * self.rate_hz))
         self._cam_index = np.arange(len(rig.cameras))[None, :]
         self.min_sep_mm = self.config.min_separation_mm or marker_diameter_mm
+        self._calib_cov = self.config.calib_sigma_mm**2 * np.eye(3)  # floor of every measurement covariance
+        self._min_sin = float(np.sin(np.radians(self.config.min_ray_angle_deg)))  # acquisition's ray angle
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------------
@@ -376,10 +460,12 @@ class NViewFusion:
         self.pair_n = np.zeros((n, n))
         self.pair_mean = np.zeros((n, n))
         self.pair_m2 = np.zeros((n, n))
+        self._std: FloatArray | None = None  # pair_std() of the current statistics, once computed
         self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
         self._tent_age = np.zeros(0, dtype=np.int64)
         self._dt_s = 1.0 / self.rate_hz
         self._stats: dict[str, Any] = {}
+        self._fq: dict[float, tuple[FloatArray, FloatArray, FloatArray]] = {}  # F, Fᵀ, Q by Δt (s)
 
     def stats(self) -> dict[str, Any]:
         return dict(self._stats)
@@ -387,16 +473,14 @@ class NViewFusion:
     # -- filter -----------------------------------------------------------------------------------------
     def _predict(self, dt_s: float) -> None:
         """Step 1 with a covariance: x ← F x, P ← F P Fᵀ + Q (white-acceleration constant velocity)."""
-        F = np.eye(6)
-        F[:3, 3:] = dt_s * np.eye(3)
-        q = self.config.accel_sigma_mm_s2**2
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = q * dt_s**4 / 4 * np.eye(3)
-        Q[:3, 3:] = Q[3:, :3] = q * dt_s**3 / 2 * np.eye(3)
-        Q[3:, 3:] = q * dt_s**2 * np.eye(3)
+        F, FT, Q = self._transition(dt_s)
         a = self.alive
-        self.x[a] = self.x[a] @ F.T
-        self.P[a] = F @ self.P[a] @ F.T + Q
+        if a.all():
+            self.x = self.x @ FT
+            self.P = F @ self.P @ FT + Q
+        else:
+            self.x[a] = self.x[a] @ FT
+            self.P[a] = F @ self.P[a] @ FT + Q
         lost = a & (self.since > self._max_predict)
         if lost.any():
             # A lost marker stops moving; its uncertainty grows to a cap (the gate to take it back).
@@ -405,15 +489,29 @@ class NViewFusion:
             big = lost & (self.P[:, 0, 0] > cap)
             self.P[big] = np.diag([cap] * 3 + [self.config.init_vel_sigma_mm_s**2] * 3)
 
+    def _transition(self, dt_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """F (6, 6), Fᵀ and Q (6, 6) of the constant-velocity model over dt_s, built once per distinct dt."""
+        got = self._fq.get(dt_s)
+        if got is None:
+            F = np.eye(6)
+            F[:3, 3:] = dt_s * np.eye(3)
+            q = self.config.accel_sigma_mm_s2**2
+            Q = np.zeros((6, 6))
+            Q[:3, :3] = q * dt_s**4 / 4 * np.eye(3)
+            Q[:3, 3:] = Q[3:, :3] = q * dt_s**3 / 2 * np.eye(3)
+            Q[3:, 3:] = q * dt_s**2 * np.eye(3)
+            got = self._fq[dt_s] = (F, np.ascontiguousarray(F.T), Q)
+        return got
+
     def _update(self, idx: IntArray, z: FloatArray, R: FloatArray) -> None:
         """Step 8 with a covariance: Kalman update of markers `idx` with 3D measurements z (K, 3), R (K, 3, 3)."""
         if idx.size == 0:
             return
         P = self.P[idx]
         S = P[:, :3, :3] + R
-        K = np.linalg.solve(S, P[:, :3, :]).transpose(0, 2, 1)  # P Hᵀ S⁻¹ (S symmetric)
+        K = (_inv3(S) @ P[:, :3, :]).transpose(0, 2, 1)  # P Hᵀ S⁻¹ (S symmetric)
         v_old = self.x[idx, 3:].copy()
-        self.x[idx] += np.einsum("kij,kj->ki", K, z - self.x[idx, :3])
+        self.x[idx] += (K @ (z - self.x[idx, :3])[..., None])[..., 0]
         P = P - K @ P[:, :3, :]
         self.P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
         dt = 1.0 / self.rate_hz
@@ -429,7 +527,7 @@ class NViewFusion:
         self.x[idx, :3], self.x[idx, 3:] = z, 0.0
         P = np.zeros((idx.size, 6, 6))
         P[:, :3, :3] = R
-        P[:, 3:, 3:] = self.config.init_vel_sigma_mm_s**2 * np.eye(3)
+        P[:, 3:, 3:] = self.config.init_vel_sigma_mm_s**2 * _EYE3
         self.P[idx] = P
         self.alive[idx] = True
         self.accel[idx] = 0.0
@@ -461,7 +559,7 @@ class NViewFusion:
         self._follow_anchors(measured)
         self._acquire(fr, measured, cls)
         coasting = self.alive & (self.since > 0) & (self.since <= self._max_predict)
-        cls[coasting] = MarkerClass.PREDICTED
+        cls[coasting] = _PREDICTED
         frame = self._frame(frame_index, t_ns, cls)
         feedback = self._feedback(local, fr, frame_index)
         return frame, feedback
@@ -473,36 +571,59 @@ class NViewFusion:
         measured = np.zeros(self.n, dtype=bool)
         if tracked.size == 0 or fr.uv.shape[1] == 0:
             return measured
-        uv_pred, J, z = self.cams.project(self.x[tracked, :3])
-        S = J @ self.P[None, tracked, :3, :3] @ J.transpose(0, 1, 3, 2)
-        S = S + (self.sigma_px**2 + cfg.gate_floor_px**2) * np.eye(2)
-        S_inv, det = _inv2(S)
-        r = fr.uv[:, None, :, :] - uv_pred[:, :, None, :]  # (C, T, B, 2)
-        d2 = np.einsum("ctbi,ctij,ctbj->ctb", r, S_inv, r)
-        gate = (
-            fr.usable[:, None, :]
-            & (z > cfg.min_depth_mm)[:, :, None]
-            & (d2 <= cfg.gate_chi2)
-            & (np.einsum("ctbi,ctbi->ctb", r, r) <= cfg.max_gate_px**2)
-        )
-        cost = d2 + np.log(det)[:, :, None]
-        assign = _assign_blocks(np.where(gate, cost, _BIG), gate)  # (T, C)
-        uv = np.where((assign >= 0)[..., None], fr.uv[self._cam_index, np.maximum(assign, 0)], np.nan)
-        w = fr.weights(assign, self.sigma_px, cfg.merged_sigma_px)
-        thr = self._thresholds(w)
-        res = triangulate_views(self.cams, uv, assign >= 0, w, thr, cfg.min_views)
+        assign = self._assign_2d(fr, tracked)  # (T, C)
+        has = assign >= 0
+        uv = np.where(has[..., None], fr.uv[self._cam_index, np.maximum(assign, 0)], np.nan)
+        w, thr = self._weights(fr, assign)
+        res = triangulate_views(self.cams, uv, has, w, thr, cfg.min_views)
         ok = consistent(res, thr, cfg.min_views)
-        self._adapt_sigma(res, ok & True, w)
+        self._adapt_sigma(res, ok, w, fr.any_merged)
         ok &= self._rigid_agrees(tracked, res.X)
         idx = tracked[ok]
-        self._update(idx, res.X[ok], res.cov[ok] + cfg.calib_sigma_mm**2 * np.eye(3))
-        cls[idx] = np.where(self.since[idx] <= 1, MarkerClass.SUBSYSTEM, MarkerClass.NEW)
+        self._update(idx, res.X[ok], res.cov[ok] + self._calib_cov)
+        cls[idx] = np.where(self.since[idx] <= 1, _SUBSYSTEM, _NEW)
         self.since[idx] = 0
         self.views[idx] = res.n_views[ok]
         self.blob_of[idx] = np.where(res.used[ok], assign[ok], -1)
         measured[idx] = True
-        self._stats["rejected_views"] = int((assign >= 0).sum() - res.used.sum())
+        self._stats["rejected_views"] = int(has.sum() - res.used.sum())
         return measured
+
+    def _assign_2d(self, fr: _Frame, tracked: IntArray) -> IntArray:
+        """Steps 2–3: blob of every tracked marker (T) in every camera, (T, C), -1 = none.
+
+        Projects each marker with its image covariance S = J P Jᵀ + σ² + floor² and gates blobs by the
+        Mahalanobis distance d² ≤ `gate_chi2` and |r| ≤ `max_gate_px`. Only the squared pixel distance is
+        computed for every (camera, marker, blob); since d² ≥ |r|² / λmax(S), blobs beyond chi2·λmax are out
+        without a Mahalanobis distance, which is evaluated on the few pairs left."""
+        cfg = self.config
+        n_cam, n_blob = fr.usable.shape
+        n_t = tracked.size
+        uv_pred, JT, z = self.cams.project_kc(self.x[tracked, :3], jacobian=True)  # (T, C, 2), (T, 3, 2C)
+        # S (T, C, 2, 2) = J P Jᵀ + var·I by its entries: (J P)ᵀ = P Jᵀ per marker in one matmul, then the
+        # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
+        MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
+        var = self.sigma_px**2 + cfg.gate_floor_px**2
+        p = MT * JT
+        ad = (p[:, 0] + p[:, 1] + p[:, 2] + var).reshape(n_t, n_cam, 2)
+        q = MT[:, :, 0::2] * JT[:, :, 1::2]  # (T, 3, C)
+        a, b, d = ad[..., 0], q[:, 0] + q[:, 1] + q[:, 2], ad[..., 1]
+        det = a * d - b * b
+        half = 0.5 * (a + d)
+        lam = half + np.sqrt(np.maximum(half * half - det, 0.0))  # λmax(S)
+        lim = np.minimum(cfg.gate_chi2 * lam * (1.0 + 1e-9), cfg.max_gate_px**2)
+        lim = np.where(z > cfg.min_depth_mm, lim, -1.0)  # (T, C); NaN blobs and points behind fail too
+        rx = fr.uv[None, :, :, 0] - uv_pred[:, :, 0, None]  # (T, C, B)
+        ry = fr.uv[None, :, :, 1] - uv_pred[:, :, 1, None]
+        e = np.flatnonzero(rx * rx + ry * ry <= lim[:, :, None])
+        ex, ey = rx.ravel()[e], ry.ravel()[e]
+        tc = e // n_blob  # flat (T, C) index
+        row, cam = np.divmod(tc, n_cam)
+        ae, be, de, dete = a.ravel()[tc], b.ravel()[tc], d.ravel()[tc], det.ravel()[tc]
+        d2 = (de * ex * ex - 2.0 * be * ex * ey + ae * ey * ey) / dete  # rᵀ S⁻¹ r
+        g = d2 <= cfg.gate_chi2
+        cost = d2[g] + np.log(dete[g])
+        return _assign_sparse(cam[g], row[g], (e % n_blob)[g], cost, n_cam, n_t, n_blob)
 
     def _rigid_agrees(self, tracked: IntArray, X: FloatArray) -> BoolArray:
         """A coasting marker taking a measurement back must agree with its rigid partners (the marker-set test of
@@ -519,26 +640,38 @@ class NViewFusion:
         out[back] = np.diagonal(rig_ok)
         return out
 
-    def _thresholds(self, w: FloatArray) -> FloatArray:
-        """Per-view outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]."""
+    def _weights(self, fr: _Frame, blob: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Inverse variances w (K, C), 1/px², of the blobs `blob` (K, C) (-1 = none: weight 0), and the views'
+        outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]."""
         cfg = self.config
-        with np.errstate(divide="ignore"):
-            sigma = 1.0 / np.sqrt(w)
-        return np.asarray(
-            np.clip(cfg.reproj_k_sigma * sigma, cfg.reproj_min_px, cfg.reproj_px), dtype=np.float64
-        )
+        has = blob >= 0
+        w_one, t_one = self._weight_of(self.sigma_px)
+        if not fr.any_merged:
+            return np.where(has, w_one, 0.0), np.where(has, t_one, cfg.reproj_px)
+        merged = fr.merged[self._cam_index, np.maximum(blob, 0)]
+        w_m, t_m = self._weight_of(cfg.merged_sigma_px)
+        w = np.where(has, np.where(merged, w_m, w_one), 0.0)
+        return w, np.where(has, np.where(merged, t_m, t_one), cfg.reproj_px)
 
-    def _adapt_sigma(self, res: _Views, ok: BoolArray, w: FloatArray) -> None:
+    def _weight_of(self, sigma_px: float) -> tuple[float, float]:
+        """Inverse variance, 1/px², and outlier threshold, px, of a blob of noise σ = `sigma_px`."""
+        cfg = self.config
+        w = sigma_px**-2
+        thr = np.clip(cfg.reproj_k_sigma * (1.0 / np.sqrt(w)), cfg.reproj_min_px, cfg.reproj_px)
+        return w, float(thr)
+
+    def _adapt_sigma(self, res: _Views, ok: BoolArray, w: FloatArray, any_merged: bool) -> None:
         """Blob noise from the residuals: E[Σ r²] = σ² (2N − 3) for N views; pooled over the points without a
-        merged view, smoothed over frames."""
+        merged view (`any_merged`: the frame has some), smoothed over frames."""
         if not self.config.adapt_sigma:
             return
-        ok = ok & np.all(~res.used | (w >= self.sigma_px**-2 * 0.999), axis=1)
-        dof = 2 * res.n_views[ok] - 3
-        if dof.sum() < 4:
+        if any_merged:
+            ok = ok & np.all(~res.used | (w >= self.sigma_px**-2 * 0.999), axis=1)
+        dof = int((2 * res.n_views[ok] - 3).sum())
+        if dof < 4:
             return
         sq = np.nansum(np.where(res.used[ok], res.err[ok], 0.0) ** 2)
-        est = float(sq / dof.sum())
+        est = float(sq / dof)
         self.sigma_px = float(np.sqrt(max(0.95 * self.sigma_px**2 + 0.05 * est, self.config.min_sigma_px**2)))
         self._stats["sigma_px"] = round(self.sigma_px, 4)
 
@@ -553,59 +686,71 @@ class NViewFusion:
         k = self.config.anchors
         m = np.flatnonzero(measured)
         self._remember(m, measured)
-        self._pair_stats(m)
+        self._pair_stats(measured)
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
         if k == 0 or lost.size == 0 or m.size == 0:
             return
         ok = self.snap_ok[lost] & measured[None, :]  # (L, n) neighbours then and now
-        d = np.linalg.norm(self.snap[lost] - self.last_p[lost, None], axis=2)
+        d = _norm3(self.snap[lost] - self.last_p[lost, None])
         # Rigid partners first (least varying distance), then the nearest markers of the snapshot.
         std = self.pair_std()[lost]
         key = np.where(std <= self.config.rigid_std_mm, std, 1e6 + d)
         key = np.where(ok, key, _INF)
         order = np.argsort(key, axis=1)[:, :k]
         sel = np.zeros_like(ok)
-        np.put_along_axis(sel, order, True, axis=1)
+        sel[np.arange(lost.size)[:, None], order] = True
         sel &= ok
         cnt = sel.sum(axis=1)
         has = cnt > 0
         if not has.any():
             return
         lost, sel, cnt = lost[has], sel[has], cnt[has]
-        w = sel / cnt[:, None]
+        w = sel / cnt[:, None]  # (L, n)
         a = self.snap[lost]  # (L, n, 3) then
-        b = np.broadcast_to(self.x[None, :, :3], a.shape)  # now
-        ca, cb = np.einsum("ln,lni->li", w, a), np.einsum("ln,lni->li", w, b)
-        H = np.einsum("ln,lni,lnj->lij", w, a - ca[:, None], b - cb[:, None])
-        U, sv, Vt = np.linalg.svd(H)
-        D = np.ones((len(lost), 3))
-        D[:, 2] = np.sign(np.linalg.det(U @ Vt))
-        R = np.einsum("lji,lj,lkj->lik", Vt, D, U)  # V diag(D) Uᵀ: maps then → now
+        ca, cb = (w[:, None, :] @ a)[:, 0], w @ self.x[:, :3]  # weighted centroids then and now (L, 3)
+        off = self.last_p[lost] - ca  # (L, 3)
         # Fewer than three neighbours, or nearly collinear ones, fix no rotation: translate only.
-        rigid = (cnt >= 3) & (sv[:, 1] > 1e-3 * np.maximum(sv[:, 0], 1e-9)) & (sv[:, 1] > 100.0)
-        R[~rigid] = np.eye(3)
-        self.x[lost, :3] = cb + np.einsum("lij,lj->li", R, self.last_p[lost] - ca)
+        turn = np.flatnonzero(cnt >= 3)
+        if turn.size:
+            wl = w[turn, :, None]
+            H = ((a[turn] - ca[turn, None]) * wl).transpose(0, 2, 1) @ (self.x[None, :, :3] - cb[turn, None])
+            U, sv, Vt = np.linalg.svd(H)
+            D = np.ones((turn.size, 3))
+            D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+            R = (Vt.transpose(0, 2, 1) * D[:, None, :]) @ U.transpose(0, 2, 1)  # V diag(D) Uᵀ: then → now
+            rigid = (sv[:, 1] > 1e-3 * np.maximum(sv[:, 0], 1e-9)) & (sv[:, 1] > 100.0)
+            turn = turn[rigid]
+            off[turn] = (R[rigid] @ off[turn, :, None])[..., 0]
+        self.x[lost, :3] = cb + off
 
-    def _pair_stats(self, m: IntArray) -> None:
-        """Welford update of the distances between the markers `m` measured this frame (n, n) statistics."""
-        if m.size < 2:
+    def _pair_stats(self, measured: BoolArray) -> None:
+        """Welford update of the (n, n) distance statistics of the pairs both `measured` (n,) this frame.
+
+        Dense over all n × n pairs with a mask (no fancy indexing): entries of other pairs stay exactly as
+        they were."""
+        if np.count_nonzero(measured) < 2:
             return
-        p = self.x[m, :3]
-        d = np.linalg.norm(p[:, None] - p[None], axis=2)
-        ix = np.ix_(m, m)
-        cnt = self.pair_n[ix] + 1.0
-        delta = d - self.pair_mean[ix]
-        mean = self.pair_mean[ix] + delta / cnt
-        self.pair_m2[ix] += delta * (d - mean)
-        self.pair_mean[ix], self.pair_n[ix] = mean, cnt
+        both = measured[:, None] & measured[None, :]
+        p = self.x[:, :3]
+        d = _norm3(p[:, None] - p[None])
+        cnt = self.pair_n + both
+        delta = d - self.pair_mean
+        mean = self.pair_mean + np.where(both, delta / np.maximum(cnt, 1.0), 0.0)  # cnt ≥ 1 where both
+        self.pair_m2 += np.where(both, delta * (d - mean), 0.0)
+        self.pair_mean, self.pair_n = mean, cnt
+        self._std = None
 
     def pair_std(self) -> FloatArray:
-        """σ of each pair's distance (n, n), mm; +inf for pairs seen together fewer than `rigid_min_frames`."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            std = np.sqrt(self.pair_m2 / np.maximum(self.pair_n - 1.0, 1.0))
-        std = np.where(self.pair_n >= self.config.rigid_min_frames, std, _INF)
-        np.fill_diagonal(std, _INF)
-        return np.asarray(std, dtype=np.float64)
+        """σ of each pair's distance (n, n), mm; +inf for pairs seen together fewer than `rigid_min_frames`.
+
+        Computed once after each update of the statistics (read-only: callers index it, never write)."""
+        if self._std is None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                std = np.sqrt(self.pair_m2 / np.maximum(self.pair_n - 1.0, 1.0))
+            std = np.where(self.pair_n >= self.config.rigid_min_frames, std, _INF)
+            np.fill_diagonal(std, _INF)
+            self._std = np.asarray(std, dtype=np.float64)
+        return self._std
 
     def _remember(self, idx: IntArray, measured: BoolArray) -> None:
         """Markers `idx` were measured: keep their position and the snapshot of their measured neighbours."""
@@ -616,48 +761,54 @@ class NViewFusion:
 
     # -- acquisition ------------------------------------------------------------------------------------
     def _free_blobs(self, fr: _Frame) -> BoolArray:
+        """Usable blobs (C, B) that no marker took this frame."""
         free = fr.usable.copy()
-        j, c = np.nonzero(self.blob_of >= 0)
-        free[c, self.blob_of[j, c]] = False
+        taken = self.blob_of.ravel()
+        k = np.flatnonzero(taken >= 0)
+        free[k % free.shape[0], taken[k]] = False
         return free
 
     def _candidates(self, fr: _Frame) -> tuple[_Views, IntArray]:
         """Step 6a: N-view points built from free blobs, each blob in one point. → views, blob index (K, C)."""
         cfg = self.config
+        n_cam, n_blob = fr.usable.shape
         free = self._free_blobs(fr)
-        cam_of, b_of = np.nonzero(free)
-        n_cam = fr.uv.shape[0]
-        empty = _Views(
-            np.zeros((0, 3)), np.zeros((0, n_cam), bool), np.zeros((0, n_cam)), np.zeros((0, 3, 3))
-        )
-        if np.unique(cam_of).size < 2:
-            return empty, np.zeros((0, n_cam), dtype=np.int64)
+        flat = np.flatnonzero(free)
+        cam_of, b_of = np.divmod(flat, n_blob)  # in camera order
+        if cam_of.size == 0 or cam_of[0] == cam_of[-1]:  # free blobs in fewer than two cameras: no ray pairs
+            return _no_views(n_cam), np.zeros((0, n_cam), dtype=np.int64)
         xn = (fr.uv[cam_of, b_of] - self.cams.c[cam_of]) / self.cams.f[cam_of]
-        min_sin = float(np.sin(np.radians(cfg.min_ray_angle_deg)))
-        X, _gap, _i, _j = _pair_candidates(self.cams, cam_of, xn, cfg.pair_gap_mm, min_sin, cfg.min_depth_mm)
+        X, _gap, _i, _j = _pair_candidates(
+            self.cams, cam_of, xn, cfg.pair_gap_mm, self._min_sin, cfg.min_depth_mm
+        )
         if len(X) == 0:
-            return empty, np.zeros((0, n_cam), dtype=np.int64)
+            return _no_views(n_cam), np.zeros((0, n_cam), dtype=np.int64)
         # Support: the nearest free blob of every camera within `reproj_px` of the point's projection.
-        proj, _, z = self.cams.project(X)
+        proj, _, z = self.cams.project_kc(X, jacobian=False)  # (K, C, 2), (K, C)
         fuv = np.where(free[..., None], fr.uv, np.nan)  # (C, B, 2)
-        dist = np.linalg.norm(proj[:, :, None, :] - fuv[:, None, :, :], axis=3)  # (C, K, B)
-        dist = np.where(np.isfinite(dist), dist, _INF)
-        near = np.argmin(dist, axis=2)
-        ok = (np.take_along_axis(dist, near[..., None], 2)[..., 0] <= cfg.reproj_px) & (z > cfg.min_depth_mm)
-        blob = np.where(ok, near, -1).T  # (K, C)
+        dx = proj[:, :, None, 0] - fuv[None, :, :, 0]  # (K, C, B)
+        dy = proj[:, :, None, 1] - fuv[None, :, :, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        dist[~np.isfinite(dist)] = _INF
+        near = np.argmin(dist, axis=2)  # (K, C)
+        ok = (dist.min(axis=2) <= cfg.reproj_px) & (z > cfg.min_depth_mm)
+        blob = np.where(ok, near, -1)  # (K, C)
         uv = fr.uv[self._cam_index, np.maximum(blob, 0)]  # (K, C, 2)
-        w = fr.weights(blob, self.sigma_px, cfg.merged_sigma_px)
-        thr = self._thresholds(w)
+        w, thr = self._weights(fr, blob)
         res = triangulate_views(self.cams, uv, blob >= 0, w, thr, 2)
         good = consistent(res, thr, 2)
         good &= (res.n_views >= 3) | (worst_ratio(res, thr) <= cfg.pair2_ratio)
         blob = np.where(res.used, blob, -1)
-        mean_err = np.nanmean(np.where(res.used, res.err, np.nan), axis=1)
-        score = np.where(good, res.n_views * 100.0 - np.nan_to_num(mean_err, nan=99.0), -_INF)
+        seen = res.used & np.isfinite(res.err)
+        n_seen = seen.sum(axis=1)  # mean error of the used views (99 px where none is finite)
+        mean_err = np.where(
+            n_seen > 0, np.where(seen, res.err, 0.0).sum(axis=1) / np.maximum(n_seen, 1), 99.0
+        )
+        score = np.where(good, res.n_views * 100.0 - mean_err, -_INF)
         keep = _select_disjoint(blob[good], score[good])
         sel = np.flatnonzero(good)[keep]  # in descending score
         if sel.size > 1:  # one marker split over disjoint blobs: keep its best-supported point only
-            d = np.linalg.norm(res.X[sel][:, None] - res.X[sel][None], axis=2)
+            d = _norm3(res.X[sel][:, None] - res.X[sel][None])
             dup = np.any(np.tril(d < self.min_sep_mm, -1), axis=1)
             sel = sel[~dup]
         return _Views(res.X[sel], res.used[sel], res.err[sel], res.cov[sel]), blob[sel]
@@ -670,10 +821,10 @@ class NViewFusion:
         if len(cand.X) == 0:
             return
         if measured.any():
-            d = np.linalg.norm(cand.X[:, None] - self.x[measured, :3][None], axis=2).min(axis=1)
+            d = _norm3(cand.X[:, None] - self.x[measured, :3][None]).min(axis=1)
             fresh = d > self.min_sep_mm
             cand, blob = _take(cand, fresh), blob[fresh]
-        R = cand.cov + cfg.calib_sigma_mm**2 * np.eye(3)
+        R = cand.cov + self._calib_cov
         slots = np.flatnonzero(self.alive & ~measured)
         age = self._confirm(cand.X)
         got = np.zeros(len(cand.X), dtype=bool)
@@ -707,7 +858,7 @@ class NViewFusion:
         age = np.ones(len(X), dtype=np.int64)
         if len(X) == 0 or len(self._tent_p) == 0:
             return age
-        d = np.linalg.norm(X[:, None] - self._tent_p[None], axis=2)
+        d = _norm3(X[:, None] - self._tent_p[None])
         gate = self.config.max_speed_mm_s * self._dt_s + self.min_sep_mm
         c = np.where(d <= gate, d, _BIG)
         r, t = linear_sum_assignment(c)
@@ -725,7 +876,7 @@ class NViewFusion:
         vague to tell a ghost from the marker)."""
         S = self.P[slots, None, :3, :3] + R[None]  # (S, K, 3, 3)
         diff = cand.X[None] - self.x[slots, None, :3]
-        d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
+        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
         cfg = self.config
         rig, n_rig, rig_ok = self._rigid_cost(slots, cand.X)
         # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
@@ -767,13 +918,13 @@ class NViewFusion:
         std = self.pair_std()[slots]  # (S, n)
         part = (std <= cfg.rigid_std_mm) & (self.alive & (self.since == since))[None, :]
         n_rig = np.asarray(part.sum(axis=1), dtype=np.int64)
-        d = np.linalg.norm(X[None, :, None] - self.x[None, None, :, :3], axis=3)  # (1, K, n)
+        d = _norm3(X[None, :, None] - self.x[None, None, :, :3])  # (1, K, n)
         var = std**2 + cfg.rigid_floor_mm**2
         z2 = (d - self.pair_mean[slots][:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
         z2 = np.where(part[:, None, :], np.minimum(z2, cfg.rigid_z2_cap), np.nan)
         z2 = np.where((n_rig == 0)[:, None, None], 0.0, z2)  # no partner: no cost, no objection
         cost = np.nansum(z2, axis=2)
-        ok = np.nanmedian(z2, axis=2) <= 9.0
+        ok = _nanmedian_last(z2) <= 9.0  # NaN (no value) fails
         return np.asarray(cost, dtype=np.float64), n_rig, np.asarray(ok, dtype=np.bool_)
 
     def _new_identities(
@@ -809,7 +960,7 @@ class NViewFusion:
             return rows[:0]
         S = self.P[lost, None, :3, :3] + R[rows][None]
         diff = cand.X[rows][None] - self.x[lost, None, :3]
-        d2 = np.einsum("ski,skij,skj->sk", diff, np.linalg.inv(S), diff)
+        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
         rig, n_rig, rig_ok = self._rigid_cost(lost, cand.X[rows])
         cost = np.minimum(d2, 4 * self.config.reacquire_chi2) + rig
         if plausible_only:
@@ -826,7 +977,7 @@ class NViewFusion:
     def _mark(
         self, idx: IntArray, cand: _Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]
     ) -> None:
-        cls[idx] = MarkerClass.NEW
+        cls[idx] = _NEW
         self.since[idx] = 0
         self._remember(idx, self.alive & (self.since == 0))
         self.views[idx] = cand.n_views[rows]
@@ -837,13 +988,14 @@ class NViewFusion:
         out = cls > 0
         p = np.where(out[:, None], self.x[:, :3], np.nan)
         sigma = np.sqrt(np.diagonal(self.P[:, :3, :3], axis1=1, axis2=2))
-        measured = out & (cls != MarkerClass.PREDICTED)
+        measured = out & (cls != _PREDICTED)
+        n_meas = int(np.count_nonzero(measured))
         self._stats.update(
             {
-                "measured": int(measured.sum()),
-                "predicted": int((cls == MarkerClass.PREDICTED).sum()),
+                "measured": n_meas,
+                "predicted": int((cls == _PREDICTED).sum()),
                 "lost": int((self.alive & ~out).sum()),
-                "views_mean": float(self.views[measured].mean()) if measured.any() else 0.0,
+                "views_mean": int(self.views[measured].sum()) / n_meas if n_meas else 0.0,
             }
         )
         return FusedFrame(
@@ -861,10 +1013,12 @@ class NViewFusion:
 
     def _feedback(self, local: Sequence[LocalTracks], fr: _Frame, frame_index: int) -> list[Feedback]:
         """Step 9: global ID of each local track whose blobs a marker used; `GHOST_ID` for a split match."""
+        if not local:
+            return []
         owner = np.full(fr.uv.shape[:2], -1, dtype=np.int64)  # (C, B) marker using each blob
         j, c = np.nonzero(self.blob_of >= 0)
         owner[c, self.blob_of[j, c]] = j
-        keys, vals = _blob_keys(fr.px, owner)
+        keys, vals = _blob_keys(fr.raw_px(), owner)
         sizes = [len(t) for t in local]
         if sum(sizes) == 0:
             return [
@@ -883,6 +1037,20 @@ class NViewFusion:
             Feedback(t.subsystem_id, frame_index, t.local_id.copy(), g, q)
             for t, g, q in zip(local, np.split(gid, bounds), np.split(pos, bounds), strict=True)
         ]
+
+
+def _nanmedian_last(a: FloatArray) -> FloatArray:
+    """`np.nanmedian(a, axis=-1)` (the mean of the two middle values of the non-NaN ones; NaN where none) by one
+    sort: numpy's own is slow on small arrays."""
+    s = np.sort(a, axis=-1)  # NaN last
+    c = np.count_nonzero(~np.isnan(a), axis=-1)
+    lo = np.take_along_axis(s, np.maximum((c - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(s, (c // 2)[..., None], -1)[..., 0]
+    return np.asarray(np.where(c > 0, (lo + hi) / 2, np.nan), dtype=np.float64)
+
+
+def _no_views(n_cam: int) -> _Views:
+    return _Views(np.zeros((0, 3)), np.zeros((0, n_cam), bool), np.zeros((0, n_cam)), np.zeros((0, 3, 3)))
 
 
 def _take(v: _Views, mask: BoolArray) -> _Views:

@@ -2,8 +2,10 @@
 
 Owns `Tracker` and `auto_pairs`. `Tracker.step(blobs, frame_index, t_ns)` undistorts each camera's blobs once,
 runs each `fusion.subsystem.Subsystem` on its pair, hands the `LocalTracks` to the fusion mode (registry in
-`fusion.modes`) and applies the mode's `Feedback` (paper Step 9) before the next frame. Used by `mvcap simulate`,
-`mvcap process` and the live appliance alike. Not here: detection, recording, threads.
+`fusion.modes`) and applies the mode's `Feedback` (paper Step 9) before the next frame. A mode that fuses from
+the blobs alone (`uses_local_tracks = False`, e.g. `nview`) gets every camera's blobs and no subsystem runs: no
+local tracks, no feedback. Used by `mvcap simulate`, `mvcap process` and the live appliance alike. Not here:
+detection, recording, threads.
 """
 
 from __future__ import annotations
@@ -90,6 +92,10 @@ class Tracker:
 
     `config` keys: the `SubsystemConfig` fields (e.g. `gate_px`, `epipolar_px`) and the mode's options
     (e.g. `eps1_mm`, `alpha` for `paper`).
+
+    A mode with `uses_local_tracks = False` (`nview`) runs without subsystems: `subsystems` and
+    `last_local_tracks` stay empty (the `SubsystemConfig` keys are accepted and unused), and `step` undistorts
+    every camera's blobs for the mode.
     """
 
     def __init__(
@@ -106,12 +112,18 @@ class Tracker:
         self.rig = rig
         self.labels = tuple(labels)
         self.rate_hz = rate_hz
-        self.subsystems = [Subsystem(i, rig, pair, sub_cfg) for i, pair in enumerate(rig.pairs)]
         self.mode: FusionMode = get_mode(
             mode, rig=rig, labels=self.labels, rate_hz=rate_hz, marker_diameter_mm=marker_diameter_mm, **cfg
         )
+        self._uses_blobs = bool(getattr(self.mode, "uses_blobs", False))  # nview: every camera's blobs
+        self._uses_local = bool(getattr(self.mode, "uses_local_tracks", True))
+        pairs = rig.pairs if self._uses_local else ()
+        self._pairs = pairs
+        self.subsystems = [Subsystem(i, rig, pair, sub_cfg) for i, pair in enumerate(pairs)]
         self._index_of_id = {cam.id: i for i, cam in enumerate(rig.cameras)}
-        self._used = sorted({c for pair in rig.pairs for c in pair})  # cameras in some subsystem
+        # Cameras whose blobs are undistorted: those of some subsystem, or all of them for a blob mode.
+        every = list(range(len(rig.cameras)))
+        self._used = every if self._uses_blobs else sorted({c for pair in pairs for c in pair})
         self.last_local_tracks: list[LocalTracks] = []
         self.last_step_ns: dict[str, int] = {}
 
@@ -138,21 +150,19 @@ class Tracker:
         ]
 
     def step(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> FusedFrame:
-        """Run one frame set through every subsystem, the fusion centre and the feedback."""
+        """Run one frame set through every subsystem (if the mode uses them), the fusion centre and the feedback."""
         t0 = time.monotonic_ns()
         per_cam = self._by_camera(blobs, frame_index, t_ns)
-        norm = {i: self.rig.cameras[i].undistort(per_cam[i].xy_px.reshape(-1, 2)) for i in self._used}
+        cams = self.rig.cameras
+        norm = {i: cams[i].undistort(per_cam[i].xy_px.reshape(-1, 2)) for i in self._used}
         local = [
             s.step(per_cam[a], per_cam[b], frame_index, t_ns, (norm[a], norm[b]))
-            for s, (a, b) in zip(self.subsystems, self.rig.pairs, strict=True)
+            for s, (a, b) in zip(self.subsystems, self._pairs, strict=True)
         ]
         t1 = time.monotonic_ns()
-        if getattr(self.mode, "uses_blobs", False):  # e.g. nview: every camera's blobs, not only the pairs'
-            for i, cam in enumerate(self.rig.cameras):
-                if i not in norm:
-                    norm[i] = cam.undistort(per_cam[i].xy_px.reshape(-1, 2))
-            norm_all = [norm[i] for i in range(len(self.rig.cameras))]
+        if self._uses_blobs:
             blob_mode = cast(BlobFusionMode, self.mode)
+            norm_all = [norm[i] for i in range(len(cams))]
             fused, feedback = blob_mode.fuse(local, frame_index, t_ns, blobs=per_cam, norm=norm_all)
         else:
             fused, feedback = self.mode.fuse(local, frame_index, t_ns)

@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pytest
 
 from appliance.cli import main
 from appliance.export import fused_arrays
-from fusion.modes import get_mode, mode_names
+from appliance.recording import TOPIC_FUSED, RecordingReader
+from fusion.modes import BlobFusionMode, get_mode, mode_names
 from fusion.nview import _Cams, consistent, triangulate_views
+from fusion.subsystem import Subsystem
 from fusion.tracker import Tracker
 from mvcap.errors import ConfigError
+from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D
 from mvcap.presets import make_preset
 from mvcap.world import get_scene
@@ -119,21 +123,47 @@ def test_a_wrong_blob_in_one_camera_is_rejected_not_averaged_in() -> None:
     np.testing.assert_allclose(res.X[0], X[0], atol=1e-6)
 
 
+def _walk_blobs(rig: Rig, frame: int) -> list[Blobs2D]:
+    p = get_scene("walk").positions_mm[frame]
+    out = []
+    for cam in rig.cameras:
+        uv = cam.project(p)
+        out.append(Blobs2D(cam.id, frame, 0, uv[(cam.in_image(uv) & (cam.depth_mm(p) > 0))]))
+    return out
+
+
+def test_nview_runs_no_subsystems_and_records_no_local_tracks(tmp_path: Path) -> None:
+    """nview fuses from every camera's blobs (`uses_local_tracks = False`): a take has blobs and fused markers,
+    no local tracks; `paper` still records its subsystems' local tracks."""
+    counts = {}
+    for mode in ("nview", "paper"):
+        out = tmp_path / f"{mode}.mcap"
+        args = ["simulate", "--scene", "walk", "--rig", "ring", "--frames", "5", "--mode", mode]
+        assert main([*args, "--out", str(out)]) == 0
+        counts[mode] = RecordingReader(out).channel_counts()
+    local = {m: sum(n for t, n in c.items() if t.startswith("/subsystems/")) for m, c in counts.items()}
+    assert local["nview"] == 0 < local["paper"]
+    assert counts["nview"][TOPIC_FUSED] == 5
+    tracker = Tracker(make_preset("ring"), ["M0"], mode="nview", rate_hz=100.0)
+    assert tracker.subsystems == [] and tracker.last_local_tracks == []
+
+
 def test_subsystems_get_the_global_ids_back() -> None:
-    """Step 9: after a few frames every binocular subsystem names its local tracks by the fused markers' IDs."""
+    """Step 9, for a caller that passes local tracks: after a few frames every binocular subsystem names its
+    local tracks by the fused markers' IDs."""
     scene = get_scene("walk")
     rig = make_preset("ring")
-    tracker = Tracker(rig, [f"M{i}" for i in range(scene.n_markers)], mode="nview", rate_hz=scene.rate_hz)
+    mode = get_mode("nview", rig=rig, labels=[f"M{i}" for i in range(scene.n_markers)], rate_hz=scene.rate_hz)
+    subsystems = [Subsystem(i, rig, pair) for i, pair in enumerate(rig.pairs)]
     for f in range(6):
-        blobs = []
-        for cam in rig.cameras:
-            p = scene.positions_mm[f]
-            uv = cam.project(p)
-            seen = cam.in_image(uv) & (cam.depth_mm(p) > 0)
-            blobs.append(Blobs2D(cam.id, f, 0, uv[seen]))
-        fused = tracker.step(blobs, f, 0)
+        blobs = _walk_blobs(rig, f)
+        norm = [cam.undistort(b.xy_px) for cam, b in zip(rig.cameras, blobs, strict=True)]
+        local = [s.step(blobs[a], blobs[b], f, 0) for s, (a, b) in zip(subsystems, rig.pairs, strict=True)]
+        fused, feedback = cast(BlobFusionMode, mode).fuse(local, f, 0, blobs=blobs, norm=norm)
+        for s, fb in zip(subsystems, feedback, strict=True):
+            s.apply_feedback(fb)
     assert np.isfinite(fused.p_mm[:, 0]).sum() == scene.n_markers
-    named = np.concatenate([t.global_id for t in tracker.last_local_tracks])
+    named = np.concatenate([t.global_id for t in local])  # the IDs fed back in the frames before
     assert (named >= 0).mean() > 0.9
 
 
