@@ -3,7 +3,7 @@
 Owns the offline measurements (mock frames pre-rendered, so rendering is excluded and reported apart:
 detection, subsystems + fusion from 2D blobs, the whole path, for every fusion mode in `fusion.modes`),
 the scaling sweep (synthetic markers on N-camera ring rigs straight into `fusion.tracker.Tracker`, with the
-fitted cost exponent), the peers (aniposelib's `CameraGroup.triangulate` against `mvcap.geometry.triangulate_dlt`
+fitted cost exponent), the peers (aniposelib's `CameraGroup.triangulate` against `mvcap.geometry.RigTriangulator`
 on the same 2D observations; a plain copy of the frames as the memory floor), the targets table and the
 report files. Every figure is the median of repeated runs, with min and max.
 
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mvcap.geometry import Camera, Rig, look_at, neighbour_pairs
+from mvcap.geometry import Camera, Rig, RigTriangulator, look_at, neighbour_pairs
 from mvcap.messages import Blobs2D
 
 FloatArray = NDArray[np.float64]
@@ -451,16 +451,14 @@ def peer_observations(rig: Rig, n_frames: int, noise_px: float = 0.3) -> tuple[F
     return np.asarray(pts, dtype=np.float64), uv
 
 
-def mvcap_triangulate(rig: Rig, uv: FloatArray) -> FloatArray:
-    """Undistort each camera's (N, 2) pixels, then one batched N-view DLT (`triangulate_dlt`)."""
-    from mvcap.geometry import triangulate_dlt
+def mvcap_triangulate(tri: RigTriangulator, uv: FloatArray, refine: bool = True) -> FloatArray:
+    """The timed mvcap call, the same work as aniposelib's `CameraGroup.triangulate(uv)`: (C, N, 2) distorted
+    pixels (NaN = unseen) → (N, 3) mm by one vectorised Newton undistortion of every camera's pixels, the
+    conditioned DLT and, with `refine`, one Gauss–Newton step on the reprojection error.
 
-    ideal = np.full((uv.shape[1], uv.shape[0], 2), np.nan)
-    for i, cam in enumerate(rig.cameras):
-        seen = np.isfinite(uv[i, :, 0])  # like the tracker, undistort only what was observed
-        ideal[seen, i] = cam.undistort_px(uv[i, seen])
-    P = np.stack([cam.P for cam in rig.cameras])
-    return triangulate_dlt(P, ideal)
+    `tri` holds the per-rig constants (conditioning, the DLT's per-view row products, distortion terms), built
+    once outside the timed call, as a tracker holds them and as aniposelib's `CameraGroup` is built once."""
+    return tri.triangulate(uv, refine=refine)
 
 
 def _errors_mm(truth: FloatArray, est: FloatArray, seen2: NDArray[np.bool_]) -> dict[str, Any]:
@@ -477,19 +475,28 @@ def _errors_mm(truth: FloatArray, est: FloatArray, seen2: NDArray[np.bool_]) -> 
     }
 
 
-def _time_calls(fn: Callable[[], object], repeats: int, min_s: float = 0.2) -> list[float]:
-    """Per-call µs: `repeats` runs, each the mean over as many calls as fit in `min_s`."""
-    fn()  # warm-up (JIT, caches)
-    out = []
+def _time_run(fn: Callable[[], object], min_s: float) -> float:
+    """Mean µs per call over as many calls as fit in `min_s`."""
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        dt = time.perf_counter() - t0
+        if dt >= min_s:
+            return dt / n * 1e6
+
+
+def _time_interleaved(
+    fns: dict[str, Callable[[], object]], repeats: int, min_s: float
+) -> dict[str, list[float]]:
+    """Per-call µs of several functions, `repeats` runs each (`_time_run`), interleaved (A, B, A, B, ...), so
+    that a change of the machine's load during the measurement affects them alike."""
+    for fn in fns.values():
+        fn()  # warm-up (JIT, caches)
+    out: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
-        while True:
-            fn()
-            n += 1
-            dt = time.perf_counter() - t0
-            if dt >= min_s:
-                break
-        out.append(dt / n * 1e6)
+        for name, fn in fns.items():
+            out[name].append(_time_run(fn, min_s))
     return out
 
 
@@ -505,9 +512,14 @@ def _aniposelib_group(rig: Rig) -> Any:
 
 
 def bench_triangulation(level: BenchLevel) -> dict[str, Any]:
-    """aniposelib `CameraGroup.triangulate` vs mvcap's undistort + `triangulate_dlt`, same observations."""
+    """aniposelib `CameraGroup.triangulate` vs mvcap's `RigTriangulator` (Newton undistortion + DLT + one
+    Gauss–Newton step; also without the step), same observations, the runs interleaved."""
     rig = distorted_paper_rig()
     out: dict[str, Any] = {"rig": "paper preset, 8 cameras, k1=-0.08 k2=0.02", "noise_px": 0.3}
+    RigTriangulator(rig.cameras)  # the first build also pays numpy's one-off lazy initialisation
+    t0 = time.perf_counter()
+    tri = RigTriangulator(rig.cameras)
+    out["mvcap_build_us"] = round((time.perf_counter() - t0) * 1e6, 1)  # once per rig, not in the timed call
     try:
         group = _aniposelib_group(rig)
         import aniposelib
@@ -521,23 +533,33 @@ def bench_triangulation(level: BenchLevel) -> dict[str, Any]:
         truth, uv = peer_observations(rig, frames)
         seen2 = np.isfinite(uv[..., 0]).sum(axis=0) >= 2
         case: dict[str, Any] = {"points": len(truth), "points_seen_by_2": int(seen2.sum())}
-        case["mvcap_us"] = stat(_time_calls(partial(mvcap_triangulate, rig, uv), repeats, level.peer_min_s))
-        case["mvcap_error"] = _errors_mm(truth, mvcap_triangulate(rig, uv), seen2)
+        fns: dict[str, Callable[[], object]] = {
+            "mvcap": partial(mvcap_triangulate, tri, uv),
+            "mvcap_dlt": partial(mvcap_triangulate, tri, uv, refine=False),
+        }
+        case["mvcap_error"] = _errors_mm(truth, mvcap_triangulate(tri, uv), seen2)
+        case["mvcap_dlt_error"] = _errors_mm(truth, mvcap_triangulate(tri, uv, refine=False), seen2)
         if group is not None:
             try:
-                case["aniposelib_us"] = stat(
-                    _time_calls(partial(group.triangulate, uv), repeats, level.peer_min_s)
-                )
                 case["aniposelib_error"] = _errors_mm(truth, np.asarray(group.triangulate(uv)), seen2)
-                case["aniposelib_fast_us"] = stat(
-                    _time_calls(partial(group.triangulate, uv, fast=True), repeats, level.peer_min_s)
-                )
                 case["aniposelib_fast_error"] = _errors_mm(
                     truth, np.asarray(group.triangulate(uv, fast=True)), seen2
                 )
-                case["speedup"] = round(case["aniposelib_us"]["median"] / case["mvcap_us"]["median"], 1)
+                fns["aniposelib"] = partial(group.triangulate, uv)
+                fns["aniposelib_fast"] = partial(group.triangulate, uv, fast=True)
             except Exception as err:  # the peer failing at run time is a result, not a crash
                 case["skipped"] = f"peer skipped: {type(err).__name__}: {err}"
+        try:
+            times = _time_interleaved(fns, repeats, level.peer_min_s)
+        except Exception as err:  # as above, a peer failing while timed
+            case["skipped"] = f"peer skipped: {type(err).__name__}: {err}"
+            times = _time_interleaved({k: fns[k] for k in ("mvcap", "mvcap_dlt")}, repeats, level.peer_min_s)
+        for key, values in times.items():
+            case[f"{key}_us"] = stat(values)
+        if "aniposelib_us" in case:
+            ani_us = case["aniposelib_us"]["median"]
+            case["speedup"] = round(ani_us / case["mvcap_us"]["median"], 1)
+            case["speedup_dlt"] = round(ani_us / case["mvcap_dlt_us"]["median"], 1)
         out[name] = case
     return out
 
@@ -698,7 +720,13 @@ def _peer_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "measured": f"{c['speedup']:g}× ({c['mvcap_us']['median']:.4g} vs {c['aniposelib_us']['median']:.4g} µs); "
                 f"mean error {e_m:.3f} vs {e_a:.3f} mm",
                 "verdict": verdict,
-                "bound": "mvcap: undistortion (cv2, per camera) + one batched 3×3 normal-equation solve; aniposelib: undistortion + JAX-vmapped SVD, dispatch per call",
+                "bound": "mvcap: per-rig constants (conditioning, the DLT's per-view row products, distortion "
+                "terms) built once outside the timed call, as a tracker holds them and as aniposelib's CameraGroup "
+                "is built once; per call a vectorised Newton undistortion of all C×N pixels, every point's DLT "
+                "normal equations as one (10, 5C) @ (5C, N) product, closed-form 3×3 solves and one Gauss–Newton "
+                f"step (DLT alone {c['mvcap_dlt_us']['median']:.4g} µs): about 100 numpy calls, so their "
+                "per-call overhead bounds it at 25 points and passes over the C×N arrays at 2500; aniposelib: cv2 "
+                "undistortion per camera + JAX-vmapped SVD, dispatch per call",
             }
         )
     return rows
@@ -842,17 +870,9 @@ def _peers_md(peers: dict[str, Any]) -> list[str]:
         c = ani.get(case)
         if not c:
             continue
-        rows.append(
-            [
-                case,
-                c["points"],
-                "mvcap undistort + triangulate_dlt",
-                _fmt(c["mvcap_us"], " µs"),
-                c["mvcap_error"].get("mean_mm"),
-                c["mvcap_error"].get("max_mm"),
-            ]
-        )
         for key, label in (
+            ("mvcap", "mvcap RigTriangulator: Newton undistortion + DLT + 1 Gauss–Newton step"),
+            ("mvcap_dlt", "mvcap RigTriangulator(refine=False): Newton undistortion + DLT"),
             ("aniposelib", "aniposelib triangulate (JAX DLT)"),
             ("aniposelib_fast", "aniposelib triangulate(fast=True)"),
         ):

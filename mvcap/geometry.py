@@ -3,6 +3,9 @@
 Owns: `Camera` (intrinsics K, distortion, world→camera pose R, t in mm), `Rig` (cameras, binocular pairs,
 units, up axis), projection, undistortion to normalised coordinates, world rays, and the two triangulations the
 fusion method uses: the midpoint of two rays (the paper's "public cross line") and linear DLT over any views.
+The batched hot paths hold their per-rig constants: `Undistorter` (every camera's pixels in one vectorised
+Newton pass; `undistort_many`), `Triangulator` (the conditioned DLT of `triangulate_dlt`, optionally one
+Gauss–Newton step) and `RigTriangulator` (both, from distorted pixels).
 
 Not here: reading or writing rig files (`mvcap.rigfile`), presets (`mvcap.presets`), solving a calibration
 (`calibration`).
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal
 
 import cv2
@@ -287,53 +291,557 @@ def _camera_centres(P: FloatArray) -> FloatArray:
     return np.asarray(-np.linalg.solve(P[:, :, :3], P[:, :, 3:])[..., 0], dtype=np.float64)
 
 
+# Cofactors of symmetric 3×3 matrices stored as rows (m00, m01, m02, m11, m12, m22): cofactor j is
+# S[_COF[0, j]] S[_COF[1, j]] − S[_COF[2, j]] S[_COF[3, j]], in the same order; `_ADJ` lays them out as 3×3.
+_COF = np.array([[3, 2, 1, 0, 1, 0], [5, 4, 4, 5, 2, 3], [4, 1, 2, 2, 0, 1], [4, 5, 3, 2, 4, 1]])
+_ADJ = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+# The 3×3 block and the last column of a symmetric 4×4 matrix, as (row, column) indices.
+_SYM_I = np.array([0, 0, 0, 1, 1, 2, 0, 1, 2])
+_SYM_J = np.array([0, 1, 2, 1, 2, 2, 3, 3, 3])
+
+
+def _solve_sym3(S: FloatArray, rhs: FloatArray, bad: NDArray[np.bool_] | None = None) -> FloatArray:
+    """Solve many symmetric 3×3 systems by the adjugate (Cramer's rule): `S` (6, N) rows m00 m01 m02 m11 m12
+    m22, `rhs` (3, N). Returns (3, N); the columns flagged in `bad` (N,) come back NaN.
+
+    A few whole-array operations: ~5× faster than `np.linalg.solve` on (N, 3, 3) for N = 2500."""
+    cof = S[_COF[0]]
+    cof *= S[_COF[1]]
+    cof -= S[_COF[2]] * S[_COF[3]]  # (6, N) the cofactors
+    det = S[0] * cof[0]
+    det += S[1] * cof[1]
+    det += S[2] * cof[2]
+    if bad is not None:
+        np.copyto(det, np.nan, where=bad)
+    adj = cof[_ADJ]  # (3, 3, N)
+    adj *= rhs[None]
+    x = adj.sum(axis=1)
+    x /= det
+    return np.asarray(x, dtype=np.float64)
+
+
+def _row_products(Pc: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
+    """(5, V, 9): per view, the products of the rows p₁, p₂, p₃ of `Pc` (V, 3, 4) that, combined with an
+    observation's coefficients (x², y², x, y, 1), give the view's share of the normal equations of its DLT rows
+    wx (x p₃ − p₁), wy (y p₃ − p₂) (`wx`, `wy` (V,)): the 3×3 block of AᵀA (6 entries) and Aᵀa₄ (3)."""
+    p1, p2, p3 = Pc[:, 0, :, None], Pc[:, 1, :, None], Pc[:, 2, :, None]  # (V, 4, 1)
+
+    def outer(a: FloatArray, b: FloatArray) -> FloatArray:
+        return np.asarray(a * np.swapaxes(b, 1, 2), dtype=np.float64)  # (V, 4, 4)
+
+    a2, b2 = (wx**2)[:, None, None], (wy**2)[:, None, None]
+    T = np.stack(
+        [
+            a2 * outer(p3, p3),
+            b2 * outer(p3, p3),
+            -a2 * (outer(p1, p3) + outer(p3, p1)),
+            -b2 * (outer(p2, p3) + outer(p3, p2)),
+            a2 * outer(p1, p1) + b2 * outer(p2, p2),
+        ]
+    )  # (5, V, 4, 4)
+    return np.asarray(T[:, :, _SYM_I, _SYM_J], dtype=np.float64)
+
+
+class Triangulator:
+    """The conditioned N-view DLT of `triangulate_dlt`, with what depends only on the projections built once,
+    and an optional Gauss–Newton step on the reprojection error.
+
+    `projections` (V, 3, 4) ideal-pixel projection matrices. Conditioned as Hartley & Zisserman advise: the
+    world is moved to the cameras' centroid and scaled to unit spread (X = c + spread X'), each view's rows
+    divided by its focal length, so the algebraic error the DLT minimises is close to the geometric one. With
+    `intrinsics` (V, 3, 3), the cameras' K, it takes normalised coordinates (x, y) = K⁻¹(u, v), as
+    `Camera.undistort` gives them, instead of ideal pixels, and returns the same points.
+
+    Per point, the inhomogeneous normal equations Σ AᵀA X' = −Σ Aᵀa₄ of the rows (x p₃ − p₁, y p₃ − p₂) of the
+    views that see it are a linear combination of constant per-view products of the projection rows with the
+    coefficients (x², y², x, y, 1) of its observations: one (10, 5V) @ (5V, N) product gives every point's
+    system (and its number of views), solved in closed form.
+    """
+
+    def __init__(self, projections: FloatArray, intrinsics: FloatArray | None = None) -> None:
+        P = np.asarray(projections, dtype=np.float64)
+        if P.ndim != 3 or P.shape[1:] != (3, 4):
+            raise GeometryError(f"projections must have shape (V, 3, 4), got {P.shape}")
+        n_views = self.n_views = P.shape[0]
+        centres = _camera_centres(P)
+        self.centre_mm = np.asarray(centres.mean(axis=0), dtype=np.float64)
+        self.spread_mm = float(np.median(np.linalg.norm(centres - self.centre_mm, axis=1))) or 1.0
+        H = np.eye(4)
+        H[:3, :3] *= self.spread_mm
+        H[:3, 3] = self.centre_mm
+        Pc = P @ H  # conditioned world X' → ideal pixels
+        focal = np.linalg.norm(P[:, 0, :3], axis=1) / np.linalg.norm(P[:, 2, :3], axis=1)
+        if intrinsics is None:
+            # pixels relative to where the volume centre projects (keeps the products' terms small)
+            self._offset = Pc[:, :2, 3] / Pc[:, 2:3, 3]  # (V, 2)
+            Pc[:, :2] -= self._offset[:, :, None] * Pc[:, 2:3]
+            wx = wy = 1.0 / focal
+            px_x = px_y = np.ones(n_views)
+        else:
+            K = np.asarray(intrinsics, dtype=np.float64).reshape(n_views, 3, 3)
+            self._offset = np.zeros((n_views, 2))
+            px_x, px_y = K[:, 0, 0], K[:, 1, 1]  # px per normalised unit
+            Pc[:, :2] -= K[:, :2, 2, None] * Pc[:, 2:3]
+            Pc[:, 0] /= px_x[:, None]
+            Pc[:, 1] /= px_y[:, None]
+            wx, wy = px_x / focal, px_y / focal
+        E = _row_products(Pc, wx, wy)  # the DLT's rows, weighted 1/focal px (the image conditioning)
+        E[..., 6:] *= -1.0  # right-hand side −Σ Aᵀa₄
+        dlt = np.zeros((10, 5 * n_views))
+        dlt[:9] = E.transpose(2, 0, 1).reshape(9, 5 * n_views)
+        dlt[9, 4 * n_views :] = 1.0  # the number of views that see the point
+        self._dlt = dlt
+        self._Pc, self._px = Pc, (px_x, px_y)
+        self._gn: tuple[FloatArray, FloatArray, FloatArray] | None = None  # built on the first refine
+
+    def _gn_constants(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Gauss–Newton on the pixel reprojection error: Σ JᵀJ is the DLT's combination, weighted px², of the
+        projections (x̂, ŷ) instead of the observations, over w²: `hess` (6, 5V); Σ Jᵀr is linear in the rows
+        p₁, p₂, p₃: `grad` (3, 4V); `proj` (3V, 4) the rows, view-minor."""
+        if self._gn is None:
+            Pc, (px_x, px_y), n_views = self._Pc, self._px, self.n_views
+            hess = _row_products(Pc, px_x, px_y)[..., :6].transpose(2, 0, 1).reshape(6, 5 * n_views)
+            w2x, w2y = (px_x**2)[:, None], (px_y**2)[:, None]
+            grad = np.concatenate(
+                [w2x * Pc[:, 0, :3], w2y * Pc[:, 1, :3], -w2x * Pc[:, 2, :3], -w2y * Pc[:, 2, :3]]
+            )
+            proj = Pc.transpose(1, 0, 2).reshape(3 * n_views, 4)
+            self._gn = (np.ascontiguousarray(hess), np.ascontiguousarray(grad.T), np.ascontiguousarray(proj))
+        return self._gn
+
+    def coefficients(self, uv: FloatArray) -> FloatArray:
+        """Observations (N, V, 2), NaN = unseen, in this triangulator's image coordinates → the coefficients
+        (5, V, N) of `solve`: x², y², x, y, 1 per view, zero where unseen."""
+        arr = np.asarray(uv, dtype=np.float64)
+        if arr.ndim != 3 or arr.shape[1:] != (self.n_views, 2):
+            raise GeometryError(f"observations must have shape (N, {self.n_views}, 2), got {arr.shape}")
+        coef = np.zeros((5, self.n_views, arr.shape[0]))
+        xy = np.transpose(arr, (2, 1, 0)) - self._offset.T[:, :, None]  # (2, V, N)
+        seen = np.isfinite(xy[0] + xy[1])
+        np.copyto(coef[2:4], xy, where=seen)
+        coef[4] = seen
+        np.multiply(coef[2], coef[2], out=coef[0])
+        np.multiply(coef[3], coef[3], out=coef[1])
+        return coef
+
+    def solve(self, coef: FloatArray, refine: bool = False) -> FloatArray:
+        """Points (N, 3) mm from the coefficients (5, V, N) (x², y², x, y, seen; zero where unseen); NaN where
+        fewer than two views see a point.
+
+        `refine`: then one Gauss–Newton step on the pixel reprojection error (to first order the geometric
+        optimum, which the algebraic DLT only approximates)."""
+        n = coef.shape[2]
+        S = self._dlt @ coef.reshape(5 * self.n_views, n)  # (10, N)
+        X = _solve_sym3(S[:6], S[6:9], S[9] < 1.5)  # (3, N) conditioned
+        if refine:
+            X += self._gauss_newton_step(X, coef)
+        out = np.empty((n, 3))
+        np.multiply(X.T, self.spread_mm, out=out)
+        out += self.centre_mm
+        return out
+
+    def _gauss_newton_step(self, X: FloatArray, coef: FloatArray) -> FloatArray:
+        """δX' (3, N) of one Gauss–Newton step on Σ_v px² |(x, y) − (a, b)/w|², (a, b, w) = Pc X'."""
+        n_views, n = self.n_views, X.shape[1]
+        hess, grad, rows = self._gn_constants()
+        X1 = np.ones((4, n))  # homogeneous X'
+        X1[:3] = X
+        proj = (rows @ X1).reshape(3, n_views, n)
+        iw = coef[4] / proj[2]  # 1/w where seen, 0 where not
+        xh, yh = proj[0] * iw, proj[1] * iw  # the point's projections (x̂, ŷ)
+        hc = np.empty((5, n_views, n))  # Σ JᵀJ: the products with coefficients (x̂², ŷ², x̂, ŷ, 1)/w²
+        np.multiply(iw, iw, out=hc[4])
+        np.multiply(xh, hc[4], out=hc[2])
+        np.multiply(yh, hc[4], out=hc[3])
+        np.multiply(xh, hc[2], out=hc[0])
+        np.multiply(yh, hc[3], out=hc[1])
+        gc = np.empty((4, n_views, n))  # Σ Jᵀr = Σ (r_x (p₁ − x̂ p₃) + r_y (p₂ − ŷ p₃))/w, weighted px²
+        np.subtract(coef[2], xh, out=gc[0])
+        gc[0] *= iw
+        np.subtract(coef[3], yh, out=gc[1])
+        gc[1] *= iw
+        np.multiply(xh, gc[0], out=gc[2])
+        np.multiply(yh, gc[1], out=gc[3])
+        return _solve_sym3(hess @ hc.reshape(5 * n_views, n), grad @ gc.reshape(4 * n_views, n))
+
+    def triangulate(self, uv: FloatArray, refine: bool = False) -> FloatArray:
+        """Observations (N, V, 2) in this triangulator's image coordinates (ideal pixels, or normalised if it
+        was given intrinsics), NaN where unseen → points (N, 3) mm, NaN where fewer than two views see one."""
+        return self.solve(self.coefficients(uv), refine)
+
+
+@lru_cache(maxsize=16)
+def _triangulator(key: bytes, n_views: int) -> Triangulator:
+    return Triangulator(np.frombuffer(key, dtype=np.float64).reshape(n_views, 3, 4))
+
+
 def triangulate_dlt(projections: FloatArray, uv_ideal_px: FloatArray) -> FloatArray:
     """Linear (DLT) triangulation of many points over many views in one batched solve.
 
     `projections` (V, 3, 4) ideal-pixel projection matrices; `uv_ideal_px` (N, V, 2) undistorted pixels with
     NaN for views that do not see the point. Points seen by fewer than two views come back NaN. Returns (N, 3).
 
-    Conditioned as Hartley & Zisserman advise: the world is moved to the cameras' centroid and scaled to unit
-    spread, and each view's pixels to its principal point and focal length, so the algebraic error it
-    minimises is close to the geometric one (raw mm and px bias the result by millimetres near the origin).
+    A thin wrapper of `Triangulator` (conditioned as Hartley & Zisserman advise), whose constants are cached for
+    the last few projection sets; hold a `Triangulator` to keep them explicitly.
     """
-    uv = np.asarray(uv_ideal_px, dtype=np.float64)
-    n = uv.shape[0]
-    P = np.asarray(projections, dtype=np.float64)
-    centres = _camera_centres(P)
-    c = centres.mean(axis=0)
-    spread = float(np.median(np.linalg.norm(centres - c, axis=1))) or 1.0
-    H = np.eye(4)
-    H[:3, :3] *= spread
-    H[:3, 3] = c
-    Pn = P @ H  # maps conditioned world points X' (X = c + spread X') to pixels
-    # Per view: pixels relative to where the volume centre projects, in units of the focal length.
-    ref = Pn[:, :, 3]
-    u0 = ref[:, :2] / ref[:, 2:3]
-    focal = np.linalg.norm(P[:, 0, :3], axis=1) / np.linalg.norm(P[:, 2, :3], axis=1)
-    N = np.zeros((P.shape[0], 3, 3))
-    N[:, 0, 0] = N[:, 1, 1] = 1.0 / focal
-    N[:, :2, 2] = -u0 / focal[:, None]
-    N[:, 2, 2] = 1.0
-    Pn = N @ Pn
-    uvn = (uv - u0[None]) / focal[None, :, None]
-    seen = np.all(np.isfinite(uvn), axis=2)  # (N, V)
-    uvz = np.where(seen[..., None], uvn, 0.0)
-    # rows: u * P3 - P1, v * P3 - P2, per view; unseen views get zero rows.
-    rows_u = uvz[:, :, 0, None] * Pn[None, :, 2, :] - Pn[None, :, 0, :]
-    rows_v = uvz[:, :, 1, None] * Pn[None, :, 2, :] - Pn[None, :, 1, :]
-    A = np.concatenate([rows_u, rows_v], axis=1) * np.concatenate([seen, seen], axis=1)[..., None]
-    # Inhomogeneous form (X'_4 = 1, fine for points near the conditioned origin): the 3×3 normal equations in
-    # one batched solve are several times faster than a batched SVD of (N, 2V, 4).
-    M = A[:, :, :3]
-    AtA = np.einsum("nki,nkj->nij", M, M)
-    Atb = -np.einsum("nki,nk->ni", M, A[:, :, 3])
-    ok = seen.sum(axis=1) >= 2
-    AtA[~ok] = np.eye(3)
-    X = np.linalg.solve(AtA, Atb[..., None])[..., 0]
-    pts = c + spread * X
-    pts[~ok] = np.nan
-    return np.asarray(pts.reshape(n, 3), dtype=np.float64)
+    P = np.ascontiguousarray(projections, dtype=np.float64)
+    if P.ndim != 3 or P.shape[1:] != (3, 4):
+        raise GeometryError(f"projections must have shape (V, 3, 4), got {P.shape}")
+    return _triangulator(P.tobytes(), P.shape[0]).triangulate(uv_ideal_px)
+
+
+# -- batched undistortion -----------------------------------------------------------------------------------
+# Newton converges quadratically: after a step δ the error is ≈ c δ² with c = |φ''/2φ'| ≲ 1 for lens models
+# inside their image, so a step ≤ 1e-6 (normalised units) leaves ≲ 1e-12, ≈ 1e-9 px.
+_NEWTON_STEP_TOL = 1e-6
+_NEWTON_MAX_ITER = 30
+# Per-call cost models (µs) measured on the 2-core dev machine (numpy 2.4, OpenCV 5.1), used only to choose
+# the faster of two ways that agree within 1e-6 px: `Camera.undistort` per camera (cv2, up to 50 iterations)
+# ≈ 7 per camera + 0.15 per point; the numpy Newton ≈ 35 + 0.015 per point for a radial model and
+# 100 + 0.075 per point for one with tangential or rational terms.
+_CV2_US = (7.0, 0.15)
+_NEWTON_US = {False: (35.0, 0.015), True: (100.0, 0.075)}
+
+Coef = FloatArray | float  # a per-camera coefficient column, or one value shared by every camera
+
+
+def _shared(column: FloatArray) -> Coef:
+    """`column` as one float if every camera has the same value: numpy's array-with-scalar loops run about
+    twice as fast as broadcasting a (C, 1) column."""
+    flat = column.ravel()
+    return float(flat[0]) if flat.size and bool(np.all(flat == flat[0])) else column
+
+
+def _poly(q: FloatArray, coefs: Sequence[Coef]) -> FloatArray | float:
+    """c₀ + q (c₁ + q (c₂ + …)) by Horner; each cₖ broadcasts against `q`."""
+    if len(coefs) == 1:
+        return coefs[0]
+    acc = coefs[-1] * q
+    for c in coefs[-2:0:-1]:
+        acc += c
+        acc *= q
+    acc += coefs[0]
+    return acc
+
+
+def _trimmed(coefs: Sequence[Coef], keep: Sequence[bool]) -> tuple[Coef, ...]:
+    """`coefs` without its trailing terms whose `keep` is False (zero for every camera); at least one term."""
+    n = len(coefs)
+    while n > 1 and not keep[n - 1]:
+        n -= 1
+    return tuple(coefs[:n])
+
+
+def _converged(step: FloatArray) -> bool:
+    """Largest |step| ≤ the tolerance; False if any is NaN (diverged)."""
+    return float(np.max(np.abs(step), initial=0.0)) <= _NEWTON_STEP_TOL
+
+
+@dataclass(frozen=True)
+class _DistortionTerms:
+    """OpenCV's distortion model as polynomials in q = r², each coefficient broadcastable against the points:
+    (C, 1) for a (C, N) grid, (M,) for points gathered from many cameras, a float if all cameras share it.
+    Terms zero for every camera are dropped, so an undistorted rig costs nothing and a k1, k2 rig two terms."""
+
+    num: tuple[Coef, ...]  # 1, k1, k2, k3: the radial numerator n(q)
+    dnum2: tuple[Coef, ...]  # 2 k1, 4 k2, 6 k3: 2 n'(q)
+    den: tuple[Coef, ...]  # 1, k4, k5, k6: the rational denominator d(q)
+    dden2: tuple[Coef, ...]  # 2 k4, 4 k5, 6 k6: 2 d'(q)
+    radial_slope: tuple[Coef, ...]  # 1, 3 k1, 5 k2, 7 k3: d/ds s n(s² ρ)
+    p1: Coef
+    p2: Coef
+    tangential: bool
+    rational: bool
+    any: bool
+
+    @staticmethod
+    def build(d: Sequence[Coef], used: Sequence[bool]) -> _DistortionTerms:
+        """`d`: k1, k2, p1, p2, k3, k4, k5, k6, each a float or an array shaped like the points; `used`: which
+        are non-zero for some camera."""
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        radial = [True, used[0], used[1], used[4]]
+        rational = [True, used[5], used[6], used[7]]
+        return _DistortionTerms(
+            num=_trimmed((1.0, k1, k2, k3), radial),
+            dnum2=_trimmed((2 * k1, 4 * k2, 6 * k3), radial[1:]),
+            den=_trimmed((1.0, k4, k5, k6), rational),
+            dden2=_trimmed((2 * k4, 4 * k5, 6 * k6), rational[1:]),
+            radial_slope=_trimmed((1.0, 3 * k1, 5 * k2, 7 * k3), radial),
+            p1=p1,
+            p2=p2,
+            tangential=used[2] or used[3],
+            rational=any(rational[1:]),
+            any=any(used),
+        )
+
+    def radial(self, q: FloatArray) -> tuple[FloatArray | float, FloatArray | float]:
+        """The radial factor g = n/d at q = r² and 2 g'(q)."""
+        g, dg2 = _poly(q, self.num), _poly(q, self.dnum2)
+        if self.rational:
+            den = _poly(q, self.den)
+            g = g / den
+            dg2 = (dg2 - g * _poly(q, self.dden2)) / den
+        return g, dg2
+
+    def tangential_shift(
+        self, x2: FloatArray, y2: FloatArray, xy: FloatArray
+    ) -> tuple[FloatArray | float, FloatArray | float]:
+        """The tangential terms (2 p1 xy + p2 (r² + 2x²), p1 (r² + 2y²) + 2 p2 xy) from x², y², xy."""
+        p1, p2 = self.p1, self.p2
+        return (3.0 * x2 + y2) * p2 + 2.0 * xy * p1, (x2 + 3.0 * y2) * p1 + 2.0 * xy * p2
+
+
+def _undistort_radial(
+    xd: FloatArray, yd: FloatArray, t: _DistortionTerms, min_iter: int, out: FloatArray
+) -> int | None:
+    """Polynomial radial model: (x, y) = s (x_d, y_d) into `out` (2, ...), by Newton on φ(s) = s g(s² ρ) − 1,
+    ρ = x_d² + y_d², from the first fixed-point iterate s = 1/g(ρ); convergence tested from iteration `min_iter`
+    on. Returns the iterations taken, None if Newton did not converge."""
+    rho = xd * xd
+    rho += yd * yd
+    s = 1.0 / _poly(rho, t.num)
+    for it in range(1, _NEWTON_MAX_ITER + 1):
+        q = s * s
+        q *= rho
+        step = _poly(q, t.num) * s
+        step -= 1.0
+        step /= _poly(q, t.radial_slope)  # φ'(s) = g + 2 q g'(q) = 1 + 3 k1 q + 5 k2 q² + 7 k3 q³
+        s -= step
+        if it >= min_iter and _converged(np.asarray(step)):
+            np.multiply(xd, s, out=out[0])
+            np.multiply(yd, s, out=out[1])
+            return it
+    return None
+
+
+def _undistort_general(
+    xd: FloatArray, yd: FloatArray, t: _DistortionTerms, min_iter: int, out: FloatArray
+) -> int | None:
+    """Full 8-term model: (x, y) with distort(x, y) = (x_d, y_d) into `out` (2, ...) by 2-D Newton, from the
+    first fixed-point iterate (cv2's first step: error ~ (k1 r²)² r instead of k1 r³). The model's Jacobian
+    is symmetric (it is a gradient field). Returns the iterations taken, or None if Newton did not converge."""
+    x, y = out[0], out[1]
+    g, _ = t.radial(xd * xd + yd * yd)
+    tx, ty = t.tangential_shift(xd * xd, yd * yd, xd * yd) if t.tangential else (0.0, 0.0)
+    np.divide(xd - tx, g, out=x)
+    np.divide(yd - ty, g, out=y)
+    p1_2, p2_2, p1_6, p2_6 = 2.0 * t.p1, 2.0 * t.p2, 6.0 * t.p1, 6.0 * t.p2
+    for it in range(1, _NEWTON_MAX_ITER + 1):
+        x2, y2, xy = x * x, y * y, x * y
+        g, dg2 = t.radial(x2 + y2)
+        ex, ey = xd - x * g, yd - y * g
+        j11, j22, j12 = x2 * dg2 + g, y2 * dg2 + g, xy * dg2
+        if t.tangential:
+            tx, ty = t.tangential_shift(x2, y2, xy)
+            ex -= tx
+            ey -= ty
+            j11 += p1_2 * y + p2_6 * x
+            j22 += p1_6 * y + p2_2 * x
+            j12 += p1_2 * x + p2_2 * y
+        det = j11 * j22
+        det -= j12 * j12
+        dx = j22 * ex
+        dx -= j12 * ey
+        dx /= det
+        dy = j11 * ey
+        dy -= j12 * ex
+        dy /= det
+        x += dx
+        y += dy
+        if it >= min_iter and _converged(dx) and _converged(dy):
+            return it
+    return None
+
+
+class Undistorter:
+    """Undistortion of many cameras' pixels in one vectorised pass, the cameras' constants built once.
+
+    Solves OpenCV's model (k1, k2, p1, p2, k3, k4, k5, k6) for the ideal normalised point by Newton's method —
+    a radial-only rig by a 1-D Newton on the scale along the ray — for every camera's points at once, with their
+    camera's coefficients broadcast. It reaches the point that `Camera.undistort` (cv2's fixed-point iteration,
+    50 iterations) converges to, within 1e-6 px. Convergence is first tested one iteration before the border
+    of the cameras' images needs (found once here), then at every iteration. Cameras with thin-prism or tilt
+    terms (12 or 14 coefficients) go through cv2 one by one, and so does every camera if Newton does not
+    converge (a distortion too strong for the pixels given, where cv2's own iteration is unreliable too).
+    """
+
+    def __init__(self, cameras: Sequence[Camera]) -> None:
+        self.cameras = tuple(cameras)
+        if not self.cameras:
+            raise GeometryError("Undistorter needs at least one camera")
+        d = np.zeros((len(self.cameras), 8))
+        for i, cam in enumerate(self.cameras):
+            if cam.dist.size <= 8:  # longer models (thin prism, tilt) stay zero here and go through cv2
+                d[i, : cam.dist.size] = cam.dist
+        self._via_cv2 = tuple(i for i, cam in enumerate(self.cameras) if cam.dist.size > 8)
+        K = np.stack([cam.K for cam in self.cameras])
+        k = np.stack([K[:, 0, 2], K[:, 1, 2], 1.0 / K[:, 0, 0], 1.0 / K[:, 1, 1]])  # (4, C)
+        # Per camera (C,), or one float where every camera shares it: cx, cy, 1/fx, 1/fy and the 8 distortion terms
+        self._k = [_shared(row) for row in k]
+        self._dist = [_shared(row) for row in d.T]
+        self._used = [bool(np.any(row)) for row in d.T]
+        self._grid_k = self._gathered(self._k, None)
+        self._grid_terms = self._terms(None)
+        self._min_iter = max(1, self._iterations_at_border() - 1)
+
+    def _iterations_at_border(self) -> int:
+        """Newton iterations that the border of every camera's image needs (where distortion is largest)."""
+        edge = np.linspace(0.0, 1.0, 17)
+        zero, one = np.zeros(17), np.ones(17)
+        border = np.concatenate([np.c_[edge, zero], np.c_[edge, one], np.c_[zero, edge], np.c_[one, edge]])
+        size = np.array([cam.image_size for cam in self.cameras], dtype=np.float64) - 1.0  # (C, 2)
+        uv = border[None] * size[:, None]  # (C, 68, 2)
+        cx, cy, ifx, ify = self._grid_k
+        xd = (uv[..., 0] - cx) * ifx
+        yd = (uv[..., 1] - cy) * ify
+        its = self._solve(xd, yd, self._grid_terms, 1, np.empty((2, *xd.shape)))
+        return 1 if its is None else its
+
+    @staticmethod
+    def _gathered(values: Sequence[Coef], cam: NDArray[np.int64] | None) -> list[Coef]:
+        """Per-camera `values` shaped for a (C, N) grid (`cam` None) or gathered per point of camera `cam` (M,)."""
+        if cam is None:
+            return [v if isinstance(v, float) else v[:, None] for v in values]
+        return [v if isinstance(v, float) else v[cam] for v in values]
+
+    def _terms(self, cam: NDArray[np.int64] | None) -> _DistortionTerms:
+        return _DistortionTerms.build(self._gathered(self._dist, cam), self._used)
+
+    def _newton_pays(self, n_points: int) -> bool:
+        """Whether the vectorised Newton beats one cv2 call per camera for `n_points` in all (cost models)."""
+        t = self._grid_terms
+        base, per_point = _NEWTON_US[t.tangential or t.rational]
+        cv2_base, cv2_per_point = _CV2_US
+        return (
+            not t.any
+            or base + per_point * n_points <= cv2_base * len(self.cameras) + cv2_per_point * n_points
+        )
+
+    def _solve(
+        self, xd: FloatArray, yd: FloatArray, terms: _DistortionTerms, min_iter: int, out: FloatArray
+    ) -> int | None:
+        """Ideal normalised (x, y) of finite x_d, y_d into `out` (2, ...), testing convergence from iteration
+        `min_iter` on. Returns the iterations taken, None if Newton did not converge."""
+        if not terms.any:
+            out[0], out[1] = xd, yd
+            return 0
+        if terms.tangential or terms.rational:
+            return _undistort_general(xd, yd, terms, min_iter, out)
+        return _undistort_radial(xd, yd, terms, min_iter, out)
+
+    def distorted_normalized(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """(C, N, 2) distorted pixels → x_d, y_d (C, N) normalised, zero where unseen, and `seen` (C, N)."""
+        cx, cy, ifx, ify = self._grid_k
+        u, v = uv_px[..., 0], uv_px[..., 1]
+        seen = np.isfinite(u + v)
+        xd = u - cx
+        xd *= ifx
+        yd = v - cy
+        yd *= ify
+        if not seen.all():
+            unseen = ~seen
+            np.copyto(xd, 0.0, where=unseen)
+            np.copyto(yd, 0.0, where=unseen)
+        return xd, yd, seen
+
+    def grid_normalized(
+        self, uv_px: FloatArray, xd: FloatArray, yd: FloatArray, seen: NDArray[np.bool_], out: FloatArray
+    ) -> None:
+        """Ideal normalised x, y into `out` (2, C, N), zero where unseen, of the distorted pixels `uv_px`
+        (C, N, 2) given their `distorted_normalized` x_d, y_d and `seen`."""
+        its = (
+            self._solve(xd, yd, self._grid_terms, self._min_iter, out) if self._newton_pays(xd.size) else None
+        )
+        for i in range(len(self.cameras)) if its is None else self._via_cv2:
+            out[:, i] = self.cameras[i].undistort(uv_px[i]).T  # cv2 keeps NaN rows NaN
+            np.copyto(out[:, i], 0.0, where=~seen[i])
+
+    def grid(self, uv_px: FloatArray) -> FloatArray:
+        """(C, N, 2) distorted pixels of the C cameras (NaN = unseen) → ideal normalised coordinates (C, N, 2),
+        NaN where unseen."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        if uv.ndim != 3 or uv.shape[0] != len(self.cameras) or uv.shape[2] != 2:
+            raise GeometryError(f"uv_px must have shape ({len(self.cameras)}, N, 2), got {uv.shape}")
+        xd, yd, seen = self.distorted_normalized(uv)
+        xy = np.empty((2, *xd.shape))
+        self.grid_normalized(uv, xd, yd, seen, xy)
+        out = np.stack([xy[0], xy[1]], axis=-1)
+        out[~seen] = np.nan
+        return out
+
+    def normalized(self, uv_px: Sequence[FloatArray]) -> list[FloatArray]:
+        """One (N_i, 2) array of distorted pixels per camera → their ideal normalised coordinates (N_i, 2): what
+        `[cam.undistort(p) for cam, p in zip(cameras, uv_px)]` gives, in one pass. NaN rows stay NaN."""
+        if len(uv_px) != len(self.cameras):
+            raise GeometryError(
+                f"expected {len(self.cameras)} point arrays (one per camera), got {len(uv_px)}"
+            )
+        parts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in uv_px]
+        counts = [len(p) for p in parts]
+        if not self._newton_pays(sum(counts)):
+            return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
+        flat = np.concatenate(parts)  # (M, 2)
+        cam = np.repeat(np.arange(len(parts)), counts)
+        cx, cy, ifx, ify = self._gathered(self._k, cam)
+        xd = flat[:, 0] - cx
+        xd *= ifx
+        yd = flat[:, 1] - cy
+        yd *= ify
+        seen = np.isfinite(xd + yd)
+        all_seen = bool(seen.all())
+        if not all_seen:
+            np.copyto(xd, 0.0, where=~seen)
+            np.copyto(yd, 0.0, where=~seen)
+        out = np.empty_like(flat)
+        if self._solve(xd, yd, self._terms(cam), self._min_iter, out.T) is None:
+            return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
+        if not all_seen:
+            out[~seen] = np.nan
+        pieces = np.split(out, np.cumsum(counts)[:-1])
+        for i in self._via_cv2:
+            pieces[i] = self.cameras[i].undistort(parts[i])
+        return pieces
+
+
+@lru_cache(maxsize=8)
+def _undistorter(cameras: tuple[Camera, ...]) -> Undistorter:
+    return Undistorter(cameras)
+
+
+def undistort_many(cameras: Sequence[Camera], uv_px: Sequence[FloatArray]) -> list[FloatArray]:
+    """Undistort every camera's distorted pixels (N_i, 2) to ideal normalised coordinates (N_i, 2) in one
+    vectorised pass; equals `[cam.undistort(p) for ...]` within 1e-6 px. The cameras' constants are cached for
+    the last few camera tuples; hold an `Undistorter` to keep them explicitly."""
+    return _undistorter(tuple(cameras)).normalized(uv_px)
+
+
+class RigTriangulator:
+    """Distorted pixels of a rig's cameras → world points: `Undistorter`, then `Triangulator` on the normalised
+    coordinates (conditioned DLT, optionally one Gauss–Newton step); both built once, as a tracker holds them."""
+
+    def __init__(self, cameras: Sequence[Camera]) -> None:
+        self.undistorter = Undistorter(cameras)
+        self.cameras = self.undistorter.cameras
+        self.dlt = Triangulator(
+            np.stack([cam.P for cam in self.cameras]), np.stack([cam.K for cam in self.cameras])
+        )
+        self.dlt._gn_constants()  # built now, not in the first call with refine=True
+
+    def triangulate(self, uv_px: FloatArray, refine: bool = False) -> FloatArray:
+        """`uv_px` (C, N, 2) distorted pixels, NaN where unseen (the layout of aniposelib's
+        `CameraGroup.triangulate`) → points (N, 3) mm, NaN where fewer than two cameras see one. `refine`: one
+        Gauss–Newton step on the reprojection error after the DLT."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        n_cams = len(self.cameras)
+        if uv.ndim != 3 or uv.shape[0] != n_cams or uv.shape[2] != 2:
+            raise GeometryError(f"uv_px must have shape ({n_cams}, N, 2), got {uv.shape}")
+        xd, yd, seen = self.undistorter.distorted_normalized(uv)
+        coef = np.empty((5, n_cams, uv.shape[1]))  # x², y², x, y, seen (x = y = 0 where unseen)
+        self.undistorter.grid_normalized(uv, xd, yd, seen, coef[2:4])
+        np.multiply(coef[2], coef[2], out=coef[0])
+        np.multiply(coef[3], coef[3], out=coef[1])
+        coef[4] = seen
+        return self.dlt.solve(coef, refine)
 
 
 def reprojection_error_px(camera: Camera, points_mm: FloatArray, uv_px: FloatArray) -> FloatArray:
