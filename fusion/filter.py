@@ -91,45 +91,67 @@ class AlphaBetaFilter:
         First measurement: p = measurement, v = a = 0. Others: p = p̂ and Δp = Δp̂ (Eq. 3); v̂ relaxes towards
         `coast_v_mm_s` (3,) (default zero) and â towards zero by the coast decays. Returns Δp (n, 3).
         """
-        cfg, dt = self.config, self.dt_s
         m = np.asarray(is_measured, dtype=bool) & np.logical_and.reduce(np.isfinite(measured_mm), axis=1)
         first = m & (self.n_measured == 0)
         cont = m & ~first
         pred_only = ~m & self.acquired
+        if np.count_nonzero(cont):
+            self._update_continuing(measured_mm, cont)
+        if np.count_nonzero(first):
+            for arr in (self.v, self.v_hat, self.a, self.a_hat, self.dp, self.dv, self.da):
+                arr[first] = 0.0
+        m_col = m[:, None]
+        np.copyto(self.p, measured_mm, where=m_col)
+        np.copyto(self.p_last, measured_mm, where=m_col)
+        np.copyto(self.frames_since, 0, where=m)
+        self.n_measured += m
+        if np.count_nonzero(pred_only):
+            self._update_predicted(pred_only, coast_v_mm_s)
+        return self.dp
 
+    def _update_continuing(self, measured_mm: FloatArray, cont: BoolArray) -> None:
+        """Eqs. (4)–(7) and Table II's Δp for the markers `cont` (n,) measured again.
+
+        Computed for all n rows at once (n is small, the numpy calls are what costs) and copied in where `cont`.
+        """
+        cfg = self.config
+        c = cont[:, None]
+        measured = np.where(c, measured_mm, self.p_last)  # other rows: finite or NaN, never ±inf
+        elapsed_s = (self.frames_since + 1).astype(np.float64)[:, None] * self.dt_s
         # Continuing markers: finite-difference velocity over the frames since the last measurement.
-        steps = (self.frames_since[cont] + 1).astype(np.float64)[:, None]
-        v_new = (measured_mm[cont] - self.p_last[cont]) / (steps * dt)
-        v_hat_new = cfg.alpha * v_new + (1 - cfg.alpha) * self.v_hat[cont]  # Eq. (4)
-        dv_new = cfg.alpha * np.abs(v_hat_new - v_new) + (1 - cfg.alpha) * self.dv[cont]  # Eq. (5)
-        a_new = np.where(self.n_measured[cont, None] >= 2, (v_hat_new - self.v_hat[cont]) / (steps * dt), 0.0)
-        a_hat_new = cfg.beta * a_new + (1 - cfg.beta) * self.a_hat[cont]  # Eq. (6)
-        da_new = cfg.beta * np.abs(a_hat_new - a_new) + (1 - cfg.beta) * self.da[cont]  # Eq. (7)
-        has_pred = np.isfinite(self.p_hat[cont, 0])[:, None]
-        self.dp[cont] = np.where(has_pred, np.abs(measured_mm[cont] - self.p_hat[cont]), self.dp[cont])
-        self.v[cont], self.v_hat[cont], self.dv[cont] = v_new, v_hat_new, dv_new
-        self.a[cont], self.a_hat[cont], self.da[cont] = a_new, a_hat_new, da_new
+        v_new = (measured - self.p_last) / elapsed_s
+        v_hat_new = cfg.alpha * v_new + (1 - cfg.alpha) * self.v_hat  # Eq. (4)
+        dv_new = cfg.alpha * np.abs(v_hat_new - v_new) + (1 - cfg.alpha) * self.dv  # Eq. (5)
+        a_new = np.where(self.n_measured[:, None] >= 2, (v_hat_new - self.v_hat) / elapsed_s, 0.0)
+        a_hat_new = cfg.beta * a_new + (1 - cfg.beta) * self.a_hat  # Eq. (6)
+        da_new = cfg.beta * np.abs(a_hat_new - a_new) + (1 - cfg.beta) * self.da  # Eq. (7)
+        np.copyto(self.dp, np.abs(measured - self.p_hat), where=c & np.isfinite(self.p_hat[:, :1]))
+        for arr, new in (
+            (self.v, v_new),
+            (self.v_hat, v_hat_new),
+            (self.dv, dv_new),
+            (self.a, a_new),
+            (self.a_hat, a_hat_new),
+            (self.da, da_new),
+        ):
+            np.copyto(arr, new, where=c)
 
-        for arr in (self.v, self.v_hat, self.a, self.a_hat, self.dp, self.dv, self.da):
-            arr[first] = 0.0
-        self.p[m] = measured_mm[m]
-        self.p_last[m] = measured_mm[m]
-        self.frames_since[m] = 0
-        self.n_measured[m] += 1
-
-        # Predicted only (class 3): the prediction stands in for the track; the error grows by Eq. (3).
-        self.p[pred_only] = self.p_hat[pred_only]
-        self.dp[pred_only] = self.dp_hat[pred_only]
+    def _update_predicted(self, pred_only: BoolArray, coast_v_mm_s: FloatArray | None) -> None:
+        """Predicted only (class 3): the prediction stands in for the track; the error grows by Eq. (3)."""
+        cfg = self.config
+        c = pred_only[:, None]
+        np.copyto(self.p, self.p_hat, where=c)
+        np.copyto(self.dp, self.dp_hat, where=c)
         target = np.zeros(3) if coast_v_mm_s is None else np.asarray(coast_v_mm_s, dtype=float)
         if not np.isfinite(target).all():  # (np.nan_to_num is slow; the median velocity is finite)
             target = np.nan_to_num(target)
-        v_new = target + (self.v_hat[pred_only] - target) * cfg.coast_v_decay
-        a_new = self.a_hat[pred_only] * cfg.coast_a_decay
-        self.dv[pred_only] += np.abs(v_new - self.v_hat[pred_only])
-        self.da[pred_only] += np.abs(a_new - self.a_hat[pred_only])
-        self.v_hat[pred_only], self.a_hat[pred_only] = v_new, a_new
-        self.frames_since[pred_only] += 1
-        return self.dp
+        v_new = target + (self.v_hat - target) * cfg.coast_v_decay
+        a_new = self.a_hat * cfg.coast_a_decay
+        np.copyto(self.dv, self.dv + np.abs(v_new - self.v_hat), where=c)
+        np.copyto(self.da, self.da + np.abs(a_new - self.a_hat), where=c)
+        np.copyto(self.v_hat, v_new, where=c)
+        np.copyto(self.a_hat, a_new, where=c)
+        self.frames_since += pred_only
 
     def drop(self, lost: BoolArray) -> None:
         """Forget the state of markers (n,) bool, e.g. after a prediction ran too long to be trusted."""

@@ -28,6 +28,7 @@ Not here: 2D tracking and triangulation in the subsystems (`fusion.subsystem`), 
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ from numpy.typing import NDArray
 
 from fusion.filter import AlphaBetaFilter, FilterConfig
 from fusion.modes import register_configured_mode
-from fusion.subsystem import GHOST_ID, gated_assignment
+from fusion.subsystem import GHOST_ID, gated_assignment, pairwise_distance
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig, midpoint_two_rays
 from mvcap.messages import Feedback, FusedFrame, LocalTracks, MarkerClass, TrackState
@@ -48,6 +49,13 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
 RIGHT, NEW = int(TrackState.RIGHT), int(TrackState.NEW)
+# The classes as plain numpy scalars: comparing an array with an IntEnum member costs several times more.
+_SUBSYSTEM, _TEMPORARY_PAIR, _PREDICTED, _NEW_CLASS = (
+    np.int8(c)
+    for c in (MarkerClass.SUBSYSTEM, MarkerClass.TEMPORARY_PAIR, MarkerClass.PREDICTED, MarkerClass.NEW)
+)
+_CLASS_KEYS = tuple((str(int(c)), int(c)) for c in MarkerClass)
+_N_CLASSES = max(MarkerClass) + 1
 
 
 @dataclass(frozen=True)
@@ -76,14 +84,15 @@ class PaperConfig:
 class _Rows:
     """All local-track rows of one frame set, concatenated over subsystems. R rows."""
 
+    local: Sequence[LocalTracks]
     sub: IntArray  # (R,) subsystem id
     local_id: IntArray  # (R,)
     gid: IntArray  # (R,) global id after this frame's decisions (-1 = none, GHOST_ID = invalid)
     state: NDArray[np.int8]  # (R, 2)
-    cams: IntArray  # (R, 2) rig camera indices
-    uv: FloatArray  # (R, 2, 2)
     p: FloatArray  # (R, 3)
     used: BoolArray  # (R,) fused into its marker this frame
+    bounds: list[int]  # rows bounds[i]:bounds[i + 1] are those of local[i]
+    right: BoolArray  # (R,) both cameras in the right state and a 3D position (class 1 material)
 
     @classmethod
     def build(cls, local: Sequence[LocalTracks]) -> _Rows:
@@ -91,18 +100,33 @@ class _Rows:
             return np.concatenate(arrays) if arrays else np.zeros((0, *tail), dtype=dtype)
 
         lengths = [len(t) for t in local]
+        state = cat([t.state for t in local], (2,), np.int8)
+        p = cat([t.p_mm for t in local], (3,), np.float64)
         return cls(
+            local=local,
             sub=np.repeat(np.array([t.subsystem_id for t in local], dtype=np.int64), lengths),
             local_id=cat([t.local_id for t in local], (), np.int64),
             gid=cat([t.global_id for t in local], (), np.int64),  # a copy: concatenate never aliases
-            state=cat([t.state for t in local], (2,), np.int8),
-            cams=np.repeat(
-                np.array([t.cameras for t in local], dtype=np.int64).reshape(-1, 2), lengths, axis=0
-            ),
-            uv=cat([t.uv_px for t in local], (2, 2), np.float64),
-            p=cat([t.p_mm for t in local], (3,), np.float64),
+            state=state,
+            p=p,
             used=np.zeros(sum(lengths), dtype=bool),
+            bounds=[0, *itertools.accumulate(lengths)],
+            right=(state[:, 0] == RIGHT) & (state[:, 1] == RIGHT) & np.isfinite(p[:, 0]),
         )
+
+    @functools.cached_property
+    def cams(self) -> IntArray:
+        """(R, 2) rig camera indices (only Step 3 needs them)."""
+        lengths = [len(t) for t in self.local]
+        pairs = np.array([t.cameras for t in self.local], dtype=np.int64).reshape(-1, 2)
+        return np.repeat(pairs, lengths, axis=0)
+
+    @functools.cached_property
+    def uv(self) -> FloatArray:
+        """(R, 2, 2) distorted pixels (only Step 3 needs them)."""
+        if not self.local:
+            return np.zeros((0, 2, 2))
+        return np.concatenate([t.uv_px for t in self.local])
 
 
 class PaperFusion:
@@ -160,7 +184,8 @@ class PaperFusion:
         Δp̂ grows by Eq. (3) while a marker is only predicted, so the gate opens with the occlusion's length.
         """
         cap = self.config.eps2_max_mm if cap_mm is None else cap_mm
-        err = np.linalg.norm(self.filter.dp_hat, axis=1)
+        dp_hat = self.filter.dp_hat
+        err = np.sqrt(np.add.reduce(dp_hat * dp_hat, axis=1))  # |Δp̂|, as np.linalg.norm computes it
         eps2 = np.minimum(self.radius_mm + self.config.eps2_k * err, cap)
         # Until three measurements give a velocity and an error, the prediction is only a position.
         return np.asarray(np.where(self.filter.n_measured < 3, max(cap, self.config.eps2_max_mm), eps2))
@@ -179,7 +204,7 @@ class PaperFusion:
         self._space_time_constraint(rows, p_hat, eps2, acquired)
         total, count = self._step2_subsystem_tracks(rows, cls)
         cross = self._step3_temporary_pairs(rows, cls, acquired, p_hat, eps2)
-        cls[acquired & (cls == 0)] = MarkerClass.PREDICTED  # Step 4 (may still be claimed in Step 6)
+        cls[acquired & (cls == 0)] = _PREDICTED  # Step 4 (may still be claimed in Step 6)
         um = self._new_rows(rows)
         self._step5_associate_fused(rows, um, total, count)
         self._step6_identify(rows, um, cls, cross, p_hat, total, count)
@@ -196,12 +221,13 @@ class PaperFusion:
         has = (rows.gid >= 0) & (rows.gid < self.n)
         rows.gid[(rows.gid >= self.n) | (rows.gid == GHOST_ID)] = -1
         idx = (has & np.isfinite(rows.p[:, 0])).nonzero()[0]
-        g = rows.gid[idx]
-        ok_pred = acquired[g] & np.isfinite(p_hat[g, 0])
-        d = np.linalg.norm(rows.p[idx] - np.where(ok_pred[:, None], p_hat[g], rows.p[idx]), axis=1)
-        gate = np.maximum(eps2[g], self.config.eps1_mm)
-        rows.gid[idx[d > gate]] = -1
-        self._cleared = idx[d > gate]  # may join a marker in Steps 5–6 but not take a free ID
+        g = rows.gid.take(idx)
+        diff = rows.p.take(idx, axis=0) - p_hat.take(g, axis=0)
+        d = np.sqrt(np.add.reduce(diff * diff, axis=1))  # NaN where the marker has no prediction: kept
+        far = (d > np.maximum(eps2.take(g), self.config.eps1_mm)) & acquired.take(g)
+        cleared = idx[far]
+        rows.gid[cleared] = -1
+        self._cleared = cleared  # may join a marker in Steps 5–6 but not take a free ID
         self._one_marker_one_id(rows, p_hat)
 
     def _one_marker_one_id(self, rows: _Rows, p_hat: FloatArray) -> None:
@@ -210,19 +236,19 @@ class PaperFusion:
         The ID whose prediction is nearer keeps it; the other ID's tracks there lose it (they become new and
         join the winner in Step 5). Without this, a subsystem that took a wrong ID keeps a duplicate alive.
         """
-        good = (
-            (rows.gid >= 0) & np.logical_and.reduce(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
-        ).nonzero()[0]
+        good = ((rows.gid >= 0) & rows.right).nonzero()[0]
         if good.size < 2:
             return
-        ids, which = np.unique(rows.gid[good], return_inverse=True)
+        which = rows.gid.take(good)  # IDs are < n here (the space-time constraint cleared the others)
+        count = np.bincount(which, minlength=self.n)
+        ids = count.nonzero()[0]  # ascending, as np.unique
         if ids.size < 2:
             return
-        total = np.zeros((ids.size, 3))
-        np.add.at(total, which, rows.p[good])  # in row order, as a per-ID `mean` would add them
-        mean = total / np.bincount(which, minlength=ids.size)[:, None]
-        d = np.linalg.norm(mean[:, None] - mean[None], axis=2)
-        for a, b in zip(*np.nonzero(np.triu(d < self.config.eps1_mm, k=1)), strict=True):
+        mean = _sums_by_id(which, rows.p.take(good, axis=0), self.n)[ids] / count.take(ids)[:, None]
+        close = pairwise_distance(mean, mean) < self.config.eps1_mm
+        if np.count_nonzero(close) == ids.size:  # each ID near itself only
+            return
+        for a, b in zip(*np.nonzero(np.triu(close, k=1)), strict=True):
             ja, jb = int(ids[a]), int(ids[b])
             err = np.linalg.norm(p_hat[[ja, jb]] - mean[a], axis=1)
             loser = jb if np.nan_to_num(err[0], nan=np.inf) <= np.nan_to_num(err[1], nan=np.inf) else ja
@@ -230,15 +256,13 @@ class PaperFusion:
 
     def _step2_subsystem_tracks(self, rows: _Rows, cls: NDArray[np.int8]) -> tuple[FloatArray, IntArray]:
         """Step 2 (class 1): markers with a subsystem track in the right state in both cameras."""
-        good = (
-            (rows.gid >= 0) & np.logical_and.reduce(rows.state == RIGHT, axis=1) & np.isfinite(rows.p[:, 0])
-        )
-        total = np.zeros((self.n, 3))
-        count = np.zeros(self.n, dtype=np.int64)
-        np.add.at(total, rows.gid[good], rows.p[good])
-        np.add.at(count, rows.gid[good], 1)
+        good = (rows.gid >= 0) & rows.right
         rows.used |= good
-        cls[count > 0] = MarkerClass.SUBSYSTEM
+        sel = good.nonzero()[0]
+        gid = rows.gid.take(sel)
+        total = _sums_by_id(gid, rows.p.take(sel, axis=0), self.n)
+        count = np.bincount(gid, minlength=self.n)
+        cls[count > 0] = _SUBSYSTEM
         return total, count
 
     def _step3_temporary_pairs(
@@ -246,11 +270,17 @@ class PaperFusion:
     ) -> FloatArray:
         """Step 3 (class 2): two cameras in the right state, in no common subsystem, joined by the cross line."""
         cross = np.full((self.n, 3), np.nan)
-        todo = (acquired & (cls == 0)).nonzero()[0]
-        if todo.size == 0:
+        todo = acquired & (cls == 0)
+        if not np.count_nonzero(todo):
             return cross
         ids = rows.gid
-        for j in todo:
+        # Only markers with two or more camera sides in the right state can have two cameras: count them first.
+        named = ids >= 0
+        sides = (rows.state == RIGHT) & (named & todo.take(np.where(named, ids, 0)))[:, None]  # (R, 2)
+        if np.count_nonzero(sides) < 2:
+            return cross
+        n_sides = np.bincount(ids.repeat(2)[sides.ravel()], minlength=self.n)
+        for j in (todo & (n_sides >= 2)).nonzero()[0]:
             sel = (ids == j).nonzero()[0]
             obs = [
                 (int(rows.cams[r, s]), rows.uv[r, s])
@@ -264,7 +294,7 @@ class PaperFusion:
             point = self._best_cross_line(by_cam, p_hat[j])
             if point is not None and np.linalg.norm(point - p_hat[j]) <= max(eps2[j], self.config.eps1_mm):
                 cross[j] = point
-                cls[j] = MarkerClass.TEMPORARY_PAIR
+                cls[j] = _TEMPORARY_PAIR
         return cross
 
     def _best_cross_line(self, by_cam: dict[int, FloatArray], p_hat: FloatArray) -> FloatArray | None:
@@ -293,16 +323,22 @@ class PaperFusion:
         """Nearest neighbour within `gate` (per target), one-to-one inside each subsystem (a subsystem cannot
         see one marker twice) and never onto a marker the subsystem already holds. → (row, marker) pairs."""
         free = um[rows.gid[um] < 0]
-        out_r: list[IntArray] = []
-        out_t: list[IntArray] = []
+        none = np.zeros(0, dtype=np.int64)
         if free.size == 0 or targets.size == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        for sub in np.unique(rows.sub[free]):
-            r_idx = free[rows.sub[free] == sub]
+            return none, none
+        d_all = pairwise_distance(rows.p[free], ref[targets])  # (F, T)
+        near = d_all <= gate[targets][None, :]
+        if not np.count_nonzero(near):  # no new track near any target: nothing to decide
+            return none, none
+        out_r: list[IntArray] = [none]
+        out_t: list[IntArray] = [none]
+        subs = rows.sub[free]
+        for sub in np.unique(subs[np.logical_or.reduce(near, axis=1)]):  # the others would assign nothing
+            in_sub = subs == sub
+            r_idx = free[in_sub]
             held = rows.gid[(rows.sub == sub) & (rows.gid >= 0)]
-            d = np.linalg.norm(rows.p[r_idx][:, None, :] - ref[targets][None, :, :], axis=2)
             is_held = np.logical_or.reduce(targets[:, None] == held[None, :], axis=1)
-            d = np.where(is_held[None, :] | (d > gate[targets][None, :]), np.inf, d)
+            d = np.where(is_held[None, :] | ~near[in_sub], np.inf, d_all[in_sub])
             r, c = gated_assignment(d, float(np.max(gate[targets])))
             out_r.append(r_idx[r])
             out_t.append(targets[c])
@@ -310,10 +346,14 @@ class PaperFusion:
 
     def _step5_associate_fused(self, rows: _Rows, um: IntArray, total: FloatArray, count: IntArray) -> None:
         """Step 5, Eq. (9): a new track joins a fused marker when within ε1 of the mean of its local tracks."""
+        if um.size == 0:
+            return
         targets = (count > 0).nonzero()[0]
         mean = np.divide(total, np.maximum(count, 1)[:, None])
         gate = np.full(self.n, self.config.eps1_mm)
         r, t = self._associate(rows, um, targets, mean, gate)
+        if r.size == 0:
+            return
         rows.gid[r] = t
         rows.used[r] = True
         np.add.at(total, t, rows.p[r])
@@ -342,16 +382,17 @@ class PaperFusion:
         ID when confirmed; once every ID has a state, a group no unresolved marker is near is an invalid marker.
         """
         left = um[rows.gid[um] < 0]
+        if left.size == 0:
+            self._new_age = {}  # no new track waits
+            return
         subs, lids = rows.sub.tolist(), rows.local_id.tolist()
         keys = [(subs[r], lids[r]) for r in left.tolist()]
         self._new_age = {k: self._new_age.get(k, 0) + 1 for k in keys}
-        if left.size == 0:
-            return
         measured = (count > 0).nonzero()[0]
         dup = np.zeros(left.size, dtype=bool)
         if measured.size:
             mean = total[measured] / count[measured, None]
-            dup = np.linalg.norm(rows.p[left][:, None] - mean[None], axis=2).min(axis=1) < self.config.eps1_mm
+            dup = pairwise_distance(rows.p[left], mean).min(axis=1) < self.config.eps1_mm
         cand = left[~dup]
         groups = _clusters(rows.p[cand], rows.sub[cand], self.config.eps1_mm)
         members = [cand[g] for g in groups]
@@ -368,9 +409,9 @@ class PaperFusion:
         cleared_set = set(self._cleared.tolist())
         cleared = np.array([not cleared_set.isdisjoint(m) for m in member_rows], dtype=bool)
         centres = _group_means(rows.p, members)
-        targets = ((cls == MarkerClass.TEMPORARY_PAIR) | (cls == MarkerClass.PREDICTED)).nonzero()[0]
+        targets = ((cls == _TEMPORARY_PAIR) | (cls == _PREDICTED)).nonzero()[0]
         ref = np.where(np.isfinite(cross), cross, p_hat)[targets]
-        dist = np.linalg.norm(centres[:, None] - ref[None], axis=2)
+        dist = pairwise_distance(centres, ref)
         far = self.eps2_mm(self.config.reid_max_mm)[targets][None]
         gate = np.where(confirmed[:, None], far, self.eps2_mm()[targets][None])
         d = np.where(dist <= gate, dist, np.inf)
@@ -417,17 +458,16 @@ class PaperFusion:
         rows.used[members] = True
         np.add.at(total, np.full(members.size, j), rows.p[members])
         count[j] += members.size
-        cls[j] = MarkerClass.NEW
+        cls[j] = _NEW_CLASS
 
     def _step7_mean(
         self, cls: NDArray[np.int8], total: FloatArray, count: IntArray, cross: FloatArray
     ) -> tuple[FloatArray, BoolArray]:
         """Step 7, Eq. (11): uniform mean of the local tracks of each marker; class 2 takes its cross line."""
-        fused = np.full((self.n, 3), np.nan)
         has = count > 0
-        fused[has] = total[has] / count[has, None]
-        pair = cls == MarkerClass.TEMPORARY_PAIR
-        fused[pair] = cross[pair]
+        with_count = np.where(has, count, 1)[:, None]
+        pair = cls == _TEMPORARY_PAIR
+        fused = np.where(pair[:, None], cross, np.where(has[:, None], total / with_count, np.nan))
         return fused, has | pair
 
     def _common_velocity(self, cls: NDArray[np.int8]) -> FloatArray | None:
@@ -436,7 +476,7 @@ class PaperFusion:
         A choice beyond the paper's Eq. (2) for class 3: the n markers are on one performer, so a hidden marker
         coasts towards the velocity of the body rather than extrapolating its own swing.
         """
-        ok = (cls == MarkerClass.SUBSYSTEM) & (self.filter.n_measured >= 3)
+        ok = (cls == _SUBSYSTEM) & (self.filter.n_measured >= 3)
         if np.count_nonzero(ok) < 3:
             return None
         v = np.sort(self.filter.v_hat[ok], axis=0)  # np.median's result, without its overhead
@@ -447,24 +487,26 @@ class PaperFusion:
 
     def _frame(self, frame_index: int, cls: NDArray[np.int8], count: IntArray, t_ns: int) -> FusedFrame:
         f = self.filter
-        lost = f.acquired & (f.frames_since > self._max_predict)  # output gap; the ID stays reserved
-        n_class = np.bincount(cls, minlength=max(MarkerClass) + 1).tolist()
+        acquired = f.acquired
+        lost = acquired & (f.frames_since > self._max_predict)  # output gap; the ID stays reserved
+        n_class = np.bincount(cls, minlength=_N_CLASSES).tolist()
         self._stats = {
             "frame_index": frame_index,
-            "classes": {str(int(c)): int(n_class[int(c)]) for c in MarkerClass},
-            "acquired": int(f.acquired.sum()),
-            "lost": int(lost.sum()),
+            "classes": {key: n_class[c] for key, c in _CLASS_KEYS},
+            "acquired": int(np.count_nonzero(acquired)),
+            "lost": int(np.count_nonzero(lost)),
         }
+        acq = acquired[:, None]
         return FusedFrame(
             frame_index=frame_index,
             ids=np.arange(self.n, dtype=np.int64),
             labels=self.labels,
             p_mm=np.where(lost[:, None], np.nan, f.p),
-            v_mm_s=np.where(f.acquired[:, None], f.v_hat, np.nan),
-            a_mm_s2=np.where(f.acquired[:, None], f.a_hat, np.nan),
-            err_p_mm=np.where(f.acquired[:, None], f.dp, np.nan),
+            v_mm_s=np.where(acq, f.v_hat, np.nan),
+            a_mm_s2=np.where(acq, f.a_hat, np.nan),
+            err_p_mm=np.where(acq, f.dp, np.nan),
             marker_class=cls.copy(),
-            n_sources=np.where(cls == MarkerClass.TEMPORARY_PAIR, 2, count).astype(np.int16),
+            n_sources=np.where(cls == _TEMPORARY_PAIR, 2, count).astype(np.int16),
             timestamps_ns={"fused": t_ns},
         )
 
@@ -472,19 +514,35 @@ class PaperFusion:
         """Step 9: feed the global IDs and fused positions back to every subsystem (classes 4 and 5 are the
         ones that change anything there: new tracks get their ID, occluded tracks the position to carry on).
         Tracks that lost their ID get -1, invalid ones `GHOST_ID`."""
-        p = self.filter.p
+        gid_all = rows.gid
+        named = gid_all >= 0
+        # Fused (or predicted) position of every row's marker, NaN for rows without an ID.
+        pos_all = np.where(named[:, None], self.filter.p.take(np.where(named, gid_all, 0), axis=0), np.nan)
+        ids = [t.subsystem_id for t in local]
+        blocks = len(set(ids)) == len(ids)  # the usual case: each subsystem's rows are one block
         out = []
-        for t in local:
-            sel = rows.sub == t.subsystem_id
-            gid = rows.gid[sel]
-            pos = np.full((gid.size, 3), np.nan)
-            named = gid >= 0
-            pos[named] = p[gid[named]]
-            out.append(Feedback(t.subsystem_id, frame_index, rows.local_id[sel].copy(), gid.copy(), pos))
-        self._stats["ghost_tracks"] = int((rows.gid == GHOST_ID).sum())
-        self._stats["local_rows"] = int(rows.gid.size)
-        self._stats["used_rows"] = int(rows.used.sum())
+        for i, t in enumerate(local):
+            if blocks:
+                sel: slice | BoolArray = slice(rows.bounds[i], rows.bounds[i + 1])
+            else:
+                sel = rows.sub == t.subsystem_id
+            out.append(
+                Feedback(
+                    t.subsystem_id, frame_index, rows.local_id[sel].copy(), gid_all[sel].copy(), pos_all[sel]
+                )
+            )
+        self._stats["ghost_tracks"] = int(np.count_nonzero(gid_all == GHOST_ID))
+        self._stats["local_rows"] = int(gid_all.size)
+        self._stats["used_rows"] = int(np.count_nonzero(rows.used))
         return out
+
+
+def _sums_by_id(ids: IntArray, p: FloatArray, n: int) -> FloatArray:
+    """Sums (n, 3) of the points `p` (K, 3) per ID `ids` (K,) in 0..n-1, added in row order (as `np.add.at`)."""
+    total = np.empty((n, 3))
+    for k in range(3):
+        total[:, k] = np.bincount(ids, weights=p[:, k], minlength=n)
+    return total
 
 
 def _group_means(p: FloatArray, groups: Sequence[IntArray]) -> FloatArray:
@@ -502,7 +560,7 @@ def _clusters(p: FloatArray, sub: IntArray, radius_mm: float) -> list[IntArray]:
     k = len(p)
     if k == 0:
         return []
-    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    d = pairwise_distance(p, p)
     label = np.full(k, -1)
     out: list[IntArray] = []
     subs = sub.tolist()

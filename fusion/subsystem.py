@@ -14,7 +14,8 @@ States, as this implementation assigns them per camera:
 - 0 INVISIBLE: no blob for the track in that camera.
 
 Not here: deciding global identity or fusing subsystems (`fusion.paper`), detecting blobs (`mvcap.detection`).
-Everything is vectorised over the tracks (struct-of-arrays), with `linear_sum_assignment` for the matching.
+Everything is vectorised over the tracks (struct-of-arrays), with `linear_sum_assignment` for the matching where two
+candidates compete for a blob (otherwise every candidate pair is the assignment).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from mvcap.geometry import Rig, midpoint_two_rays
+from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D, Feedback, LocalTracks, TrackState
 
 FloatArray = NDArray[np.float64]
@@ -35,6 +36,10 @@ BoolArray = NDArray[np.bool_]
 
 GHOST_ID = -2  # Feedback global_id meaning "this local track is invalid; drop it"
 _BIG = 1e9
+_OCCLUDED = np.int8(TrackState.OCCLUDED)
+# State of a side by "assigned" + "continues a seen blob" (0, 1 or 2; continuing implies assigned).
+_STATE_OF = np.array([TrackState.INVISIBLE, TrackState.NEW, TrackState.RIGHT], dtype=np.int8)
+_NAN_PX = np.full((1, 2), np.nan)  # the "no blob" row after a camera's blobs (index −1)
 
 
 @dataclass(frozen=True)
@@ -55,25 +60,23 @@ def epipolar_distance_px(E: FloatArray, xl: FloatArray, xr: FloatArray, focal_px
 
     `E` (3, 3) is the essential matrix with x_rᵀ E x_l = 0.
     """
-    hl = _homogeneous(xl)
-    hr = _homogeneous(xr)
-    lines_r = hl @ E.T  # E x_l, lines in the right image
-    num = np.abs(lines_r @ hr.T)  # (NL, NR)
-    lines_l = hr @ E  # Eᵀ x_r, lines in the left image
-    nr = np.sqrt(np.add.reduce(lines_r[:, :2] * lines_r[:, :2], axis=1))[:, None]
-    nl = np.sqrt(np.add.reduce(lines_l[:, :2] * lines_l[:, :2], axis=1))[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d: FloatArray = 0.5 * (num / nr + num / nl) * focal_px
+    lines_r = xl @ E[:, :2].T + E[:, 2]  # E x_l (NL, 3), lines in the right image
+    num = np.abs(lines_r[:, :2] @ xr.T + lines_r[:, 2:])  # (NL, NR)
+    lines_l = xr @ E[:2] + E[2]  # Eᵀ x_r (NR, 3), lines in the left image
+    nr = np.sqrt(np.add.reduce(lines_r[:, :2] * lines_r[:, :2], axis=1))
+    nl = np.sqrt(np.add.reduce(lines_l[:, :2] * lines_l[:, :2], axis=1))
+    if (
+        nr.size
+        and nl.size
+        and np.minimum.reduce(nr) > 0.0
+        and np.minimum.reduce(nl) > 0.0
+        and np.isfinite(num).all()
+    ):
+        return np.asarray(0.5 * (num / nr[:, None] + num / nl[None, :]) * focal_px, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate line (a point at the epipole), or NaN
+        d: FloatArray = 0.5 * (num / nr[:, None] + num / nl[None, :]) * focal_px
     d[~np.isfinite(d)] = _BIG  # degenerate lines: never a match
     return d
-
-
-def _homogeneous(xy: FloatArray) -> FloatArray:
-    """(N, 2) → (N, 3) with a column of ones."""
-    h = np.empty((len(xy), 3))
-    h[:, :2] = xy
-    h[:, 2] = 1.0
-    return h
 
 
 def _filled(shape: int | tuple[int, ...], value: float, dtype: type = np.float64) -> NDArray[Any]:
@@ -83,34 +86,95 @@ def _filled(shape: int | tuple[int, ...], value: float, dtype: type = np.float64
     return a
 
 
+def pairwise_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Euclidean distances (A, B) between the rows of `a` (A, K) and `b` (B, K).
+
+    The same arithmetic as `np.linalg.norm(a[:, None] - b[None], axis=2)` (squares added column by column, in
+    order), without reducing over a length-K last axis, which numpy does slowly.
+    """
+    d = a[:, :1] - b[:, 0]
+    total = d * d
+    for k in range(1, a.shape[1]):
+        d = a[:, k : k + 1] - b[:, k]
+        total += d * d
+    return np.asarray(np.sqrt(total), dtype=np.float64)
+
+
+def _uncontested(valid: BoolArray) -> tuple[IntArray, IntArray] | None:
+    """Every candidate pair of `valid` (R, C) when no two compete for a row or a column, else None."""
+    r, c = valid.nonzero()  # row-major: ascending rows, as linear_sum_assignment returns them
+    k = r.size
+    if k <= 1 or (
+        np.count_nonzero(np.logical_or.reduce(valid, axis=0)) == k
+        and np.count_nonzero(np.logical_or.reduce(valid, axis=1)) == k
+    ):
+        return r, c
+    return None
+
+
 def gated_assignment(cost: FloatArray, gate: float) -> tuple[IntArray, IntArray]:
-    """Hungarian assignment on `cost` (R, C) keeping only pairs with cost ≤ gate. Returns row and col indices."""
-    valid = np.isfinite(cost) & (cost <= gate)
-    r, c_idx = np.nonzero(valid)  # row-major: ascending rows, as linear_sum_assignment returns them
-    if r.size <= 1 or (np.add.reduce(valid, axis=0).max() <= 1 and np.add.reduce(valid, axis=1).max() <= 1):
-        # No two candidates compete for a row or a column: the assignment is every candidate pair.
-        return r.astype(np.int64), c_idx.astype(np.int64)
+    """Hungarian assignment on `cost` (R, C) ≥ 0 (NaN, inf = never) keeping only pairs with cost ≤ gate.
+
+    Returns row and col indices. Without competition (no row or column with two candidates) every candidate
+    pair is the assignment, found without `linear_sum_assignment`.
+    """
+    valid = cost <= gate  # NaN and inf compare False
+    free = _uncontested(valid)
+    if free is not None:
+        return free
     c = np.where(valid, cost, _BIG)
     rows, cols = linear_sum_assignment(c)
     keep = c[rows, cols] <= gate
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
 
 
+def _merged_flags(merged: NDArray[Any], n: int) -> BoolArray:
+    """A camera's `Blobs2D.merged` as bools (n,), all False when the detector gave none."""
+    if merged.size != n:
+        return np.zeros(n, dtype=bool)
+    return merged if merged.dtype == np.bool_ else merged.astype(bool)
+
+
 def _free_indices(n: int, taken: IntArray) -> IntArray:
     """Indices 0..n-1 not in `taken` (−1 = none), ascending: `np.setdiff1d` by a mask, ~10× cheaper here."""
-    free = _filled(n, True, np.bool_)
-    free[taken[taken >= 0]] = False
-    return free.nonzero()[0]
+    used = np.zeros(n + 1, dtype=bool)
+    used[taken] = True  # −1 lands on the extra last slot
+    return (~used[:n]).nonzero()[0]
 
 
-def _rays_world(R: FloatArray, xy_norm: FloatArray) -> FloatArray:
-    """Unit world directions (N, 3) of normalised image points (N, 2) for a camera of rotation `R`."""
-    d = _homogeneous(xy_norm) @ R
-    return np.asarray(d / np.sqrt(np.add.reduce(d * d, axis=1))[:, None], dtype=np.float64)
+def _midpoints(
+    w0_mm: FloatArray, o_l: FloatArray, d_l: FloatArray, o_r: FloatArray, d_r: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The paper's cross line for rays o_l + s·d_l, o_r + t·d_r (directions (K, 3), not necessarily unit):
+    midpoints (K, 3) and ray gaps (K,), mm; NaN for near-parallel rays. `w0_mm` = o_l − o_r.
+
+    `mvcap.geometry.midpoint_two_rays`'s construction in fewer numpy calls, with a scale-free test for parallel
+    rays, so that the directions need not be normalised.
+    """
+    a = np.add.reduce(d_l * d_l, axis=1)
+    b = np.add.reduce(d_l * d_r, axis=1)
+    c = np.add.reduce(d_r * d_r, axis=1)
+    d = d_l @ w0_mm
+    e = d_r @ w0_mm
+    ac = a * c
+    den = ac - b * b
+    ok = den > ac * 1e-12  # sin² of the angle between the rays > 1e-12
+    if np.count_nonzero(ok) < len(ok):
+        den = np.where(ok, den, np.nan)
+    s = (b * e - c * d) / den
+    t = (a * e - b * d) / den
+    p_l = o_l + s[:, None] * d_l
+    p_r = o_r + t[:, None] * d_r
+    gap = p_l - p_r
+    return (p_l + p_r) * 0.5, np.sqrt(np.add.reduce(gap * gap, axis=1))
 
 
 class Subsystem:
-    """A binocular pair of cameras `cameras = (left, right)` (rig indices) tracking markers on its own."""
+    """A binocular pair of cameras `cameras = (left, right)` (rig indices) tracking markers on its own.
+
+    Per track (M rows, struct-of-arrays): `uv` (M, 2, 2) is NaN exactly where `side_age` (M, 2) is 0 (a side not
+    seen in the last frame); the hot path relies on it.
+    """
 
     def __init__(
         self, subsystem_id: int, rig: Rig, cameras: tuple[int, int], config: SubsystemConfig | None = None
@@ -127,9 +191,17 @@ class Subsystem:
         self.focal_px = float(np.mean([cl.K[0, 0], cl.K[1, 1], cr.K[0, 0], cr.K[1, 1]]))
         # Per-pair constants of the hot path (the Camera properties recompute them on every call).
         self._R = (cl.R, cr.R)
+        self._RT = (cl.R.T, cr.R.T)  # the views `Camera.to_camera` multiplies by
+        self._t_mm = (cl.t_mm, cr.t_mm)
         self._center_mm = (cl.center_mm, cr.center_mm)
-        self._depth_row = (cl.R[2].copy(), cr.R[2].copy())
-        self._depth_t = (float(cl.t_mm[2]), float(cr.t_mm[2]))
+        self._w0_mm = self._center_mm[0] - self._center_mm[1]
+        # Depth (K, 2) of points p (K, 3) in both cameras: p @ _depth_rows + _depth_t_mm.
+        self._depth_rows = np.stack([cl.R[2], cr.R[2]], axis=1)
+        self._depth_t_mm = np.array([cl.t_mm[2], cr.t_mm[2]])
+        # Cameras without distortion are projected here, with `Camera.project`'s arithmetic; others by it.
+        self._pinhole = tuple(c.dist.size in (0, 4, 5, 8) and not np.any(c.dist) for c in self.cam)
+        self._f_px = tuple(np.array([c.K[0, 0], c.K[1, 1]]) for c in self.cam)
+        self._c_px = tuple(np.array([c.K[0, 2], c.K[1, 2]]) for c in self.cam)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------------------
@@ -185,14 +257,35 @@ class Subsystem:
         """
         if len(self) == 0 or fb.local_id.size == 0:
             return
-        if fb.local_id.shape == self.local_id.shape and np.array_equal(fb.local_id, self.local_id):
-            rows, gids, p_fb = np.arange(len(self)), fb.global_id, fb.p_mm  # the usual case: the same tracks
-        else:
-            order = np.argsort(self.local_id)
-            pos = np.minimum(np.searchsorted(self.local_id, fb.local_id, sorter=order), len(self) - 1)
-            rows = order[pos]
-            found = self.local_id[rows] == fb.local_id
-            rows, gids, p_fb = rows[found], fb.global_id[found], fb.p_mm[found]
+        m = len(self)
+        if fb.local_id.shape == (m,) and np.count_nonzero(fb.local_id == self.local_id) == m:
+            # The usual case: the feedback names every track, in order, so no ID can be left on another one.
+            gids, p_fb = fb.global_id, fb.p_mm
+            is_ghost = gids == GHOST_ID
+            n_ghost = np.count_nonzero(is_ghost)
+            self.global_id = (
+                np.where(is_ghost, -1, gids).astype(np.int64, copy=False)
+                if n_ghost
+                else np.array(gids, dtype=np.int64)
+            )
+            fresh = self.fb_frame == fb.frame_index - 1
+            has = np.logical_and.reduce(np.isfinite(p_fb), axis=1)
+            new_v = p_fb - self.fb_p
+            self.fb_v = np.where((fresh & has)[:, None] & np.isfinite(new_v), new_v, 0.0)
+            self.fb_p = np.array(p_fb, dtype=np.float64)
+            self.fb_frame = np.where(has, fb.frame_index, self.fb_frame)
+            if n_ghost:
+                self._keep(~is_ghost)
+            return
+        self._apply_partial_feedback(fb)
+
+    def _apply_partial_feedback(self, fb: Feedback) -> None:
+        """`apply_feedback` for a feedback naming some of the tracks, in any order."""
+        order = np.argsort(self.local_id)
+        pos = np.minimum(np.searchsorted(self.local_id, fb.local_id, sorter=order), len(self) - 1)
+        rows = order[pos]
+        found = self.local_id[rows] == fb.local_id
+        rows, gids, p_fb = rows[found], fb.global_id[found], fb.p_mm[found]
         named = gids[gids >= 0]
         moved = np.logical_or.reduce(self.global_id[:, None] == named[None, :], axis=1)
         moved[rows] = False
@@ -213,129 +306,177 @@ class Subsystem:
     # -- one frame --------------------------------------------------------------------------------------
     def _predict(self, frame_index: int) -> tuple[FloatArray, FloatArray]:
         """Predicted 3D position (M, 3) and predicted blob per side (M, 2, 2) for this frame."""
-        use_fb = self.fb_frame == frame_index - 1
-        steps = (frame_index - self.p_frame).astype(np.float64)[:, None]
-        own = self.p + self.v * steps
-        p_pred = np.where(use_fb[:, None], self.fb_p + self.fb_v, own)
-        seen = self.side_age > 0  # (M, 2)
-        uv_pred = np.where(seen[:, :, None], self.uv + self.uv_vel, np.nan)
-        rest = ~seen & np.isfinite(p_pred[:, 0])[:, None]
-        if not rest.any():
+        use_fb = self.fb_frame == frame_index - 1  # the centre's position of the last frame, + its velocity
+        n_fb = np.count_nonzero(use_fb)
+        if n_fb == len(use_fb):
+            p_pred = self.fb_p + self.fb_v
+        else:
+            own = self.p + self.v * (frame_index - self.p_frame).astype(np.float64)[:, None]
+            p_pred = own if n_fb == 0 else np.where(use_fb[:, None], self.fb_p + self.fb_v, own)
+        uv_pred = self.uv + self.uv_vel  # NaN where a side was not seen (`uv` is NaN there)
+        unseen = self.side_age == 0
+        if not np.count_nonzero(unseen):
             return p_pred, uv_pred
+        rest = unseen & np.isfinite(p_pred[:, :1])  # unseen sides: project the 3D prediction
         for s in (0, 1):
             rows = rest[:, s].nonzero()[0]
-            if rows.size == 0:
-                continue
-            p_rows = p_pred[rows]
-            depth = p_rows @ self._depth_row[s] + self._depth_t[s]
-            ok = depth > self.config.min_depth_mm
-            if ok.any():
-                uv_pred[rows[ok], s] = self.cam[s].project(p_rows[ok])
+            if rows.size:
+                self._project_rows(s, p_pred.take(rows, axis=0), rows, uv_pred)
         return p_pred, uv_pred
 
+    def _project_rows(self, s: int, p_mm: FloatArray, rows: IntArray, uv_out: FloatArray) -> None:
+        """Project points (K, 3) in front of camera side `s` into `uv_out[rows, s]` (M, 2, 2), distorted px."""
+        if self._pinhole[s]:
+            p_cam_mm = p_mm @ self._RT[s] + self._t_mm[s]  # `Camera.to_camera`, then its pinhole projection
+            ok = p_cam_mm[:, 2] > self.config.min_depth_mm
+            if ok.all():
+                uv_out[rows, s] = p_cam_mm[:, :2] / p_cam_mm[:, 2:] * self._f_px[s] + self._c_px[s]
+            elif ok.any():
+                uv_out[rows[ok], s] = p_cam_mm[ok, :2] / p_cam_mm[ok, 2:] * self._f_px[s] + self._c_px[s]
+            return
+        ok = p_mm @ self._depth_rows[:, s] + self._depth_t_mm[s] > self.config.min_depth_mm
+        if ok.any():
+            uv_out[rows[ok], s] = self.cam[s].project(p_mm[ok])
+
     def _track_side(
-        self, uv_pred: FloatArray, blobs_px: FloatArray, merged: BoolArray
-    ) -> tuple[IntArray, BoolArray]:
-        """Assign blobs (B, 2) to the tracks' predictions (M, 2): identified tracks first. → blob per track, ambiguous."""
+        self,
+        s: int,
+        uv_pred: FloatArray,
+        blobs_px: FloatArray,
+        merged: BoolArray,
+        idx: IntArray,
+        amb: BoolArray,
+    ) -> None:
+        """Assign blobs (B, 2) to the tracks' predictions (M, 2) of side `s`: identified tracks first.
+
+        Writes the blob per track into `idx[:, s]` (M, 2) and whether it is ambiguous into `amb[:, s]`.
+        """
         m, b = len(uv_pred), len(blobs_px)
-        idx = _filled(m, -1, np.int64)
-        ambiguous = np.zeros(m, dtype=bool)
         if m == 0 or b == 0:
-            return idx, ambiguous
-        diff = uv_pred[:, None, :] - blobs_px[None, :, :]
-        d = np.sqrt(np.add.reduce(diff * diff, axis=2))  # (M, B) px; NaN for a track with no prediction
+            return
+        d = pairwise_distance(uv_pred, blobs_px)  # (M, B) px; NaN for a track with no prediction
+        gate = self.config.gate_px
+        pairs = _uncontested(d <= gate)
+        if pairs is not None:
+            # No blob is within the gate of two predictions (nor a track of two blobs): every candidate is
+            # taken, whatever the groups; and since ambiguity_px ≤ gate_px no other prediction claims the blob.
+            r, c = pairs
+            idx[r, s] = c
+            if self.config.ambiguity_px <= gate:
+                if np.count_nonzero(merged):
+                    amb[r, s] = merged.take(c)
+                return
+        else:
+            self._assign_contested(s, d, idx)
+        close = d <= self.config.ambiguity_px
+        claims = np.add.reduce(close, axis=0)  # tracks whose prediction is close to each blob
+        rows = (idx[:, s] >= 0).nonzero()[0]
+        blob = idx[rows, s]
+        amb[rows, s] = (claims[blob] > close[rows, blob]) | merged[blob]
+
+    def _assign_contested(self, s: int, d: FloatArray, idx: IntArray) -> None:
+        """Hungarian assignment of tracks to blobs by distance `d` (M, B): identified tracks first."""
         gate = self.config.gate_px
         named = self.global_id >= 0
         n_named = int(np.count_nonzero(named))
-        if n_named in (0, m):  # one group: every track against every blob
+        if n_named in (0, len(d)):  # one group: every track against every blob
             r, c = gated_assignment(d, gate)
-            idx[r] = c
-        else:
-            free = _filled(b, True, np.bool_)
-            for group in (named, ~named):
-                rows_all = group.nonzero()[0]
-                cols_all = free.nonzero()[0]
-                if cols_all.size == 0:
-                    continue
-                r, c = gated_assignment(d[rows_all][:, cols_all], gate)
-                idx[rows_all[r]] = cols_all[c]
-                free[cols_all[c]] = False
-        close = d <= self.config.ambiguity_px
-        claims = close.sum(axis=0)  # tracks whose prediction is close to each blob
-        rows = (idx >= 0).nonzero()[0]
-        blob = idx[rows]
-        ambiguous[rows] = (claims[blob] > close[rows, blob]) | merged[blob]
-        return idx, ambiguous
+            idx[r, s] = c
+            return
+        free = _filled(d.shape[1], True, np.bool_)
+        for group in (named, ~named):
+            rows_all = group.nonzero()[0]
+            cols_all = free.nonzero()[0]
+            if cols_all.size == 0:
+                continue
+            r, c = gated_assignment(d[rows_all][:, cols_all], gate)
+            idx[rows_all[r], s] = cols_all[c]
+            free[cols_all[c]] = False
 
     def _reacquire(
         self,
-        idx: list[IntArray],
+        idx: IntArray,
         uv_pred: FloatArray,
         norm: tuple[FloatArray, FloatArray],
         px: tuple[FloatArray, FloatArray],
-    ) -> BoolArray:
-        """Take back a lost side along the epipolar line of the seen side, near the projected prediction."""
-        reacquired = np.zeros(len(self), dtype=bool)
-        if not ((idx[0] >= 0) != (idx[1] >= 0)).any():  # every track is seen in both cameras or in neither
-            return reacquired
+    ) -> None:
+        """Take back a lost side along the epipolar line of the seen side, near the projected prediction.
+
+        `idx` (M, 2) is the blob per track and side (−1 = none); updated in place.
+        """
+        seen = idx >= 0
+        one = seen[:, 0] != seen[:, 1]
+        if not np.count_nonzero(one):  # every track is seen in both cameras or in neither
+            return
         for s in (0, 1):
             o = 1 - s
-            rows = ((idx[s] >= 0) & (idx[o] < 0) & np.isfinite(uv_pred[:, o, 0])).nonzero()[0]
+            # Seen on side s only (side o is not changed by the loop for the other side), with a prediction on o.
+            rows = (one & seen[:, s] & np.isfinite(uv_pred[:, o, 0])).nonzero()[0]
             if rows.size == 0:
                 continue
-            free = _free_indices(len(px[o]), idx[o])
+            free = _free_indices(len(px[o]), idx[:, o])
             if free.size == 0:
                 continue
-            seen_norm = norm[s][idx[s][rows]]
+            near = pairwise_distance(uv_pred[rows, o], px[o].take(free, axis=0)) <= self.config.reacquire_px
+            if not np.count_nonzero(near):  # no free blob near any projected prediction
+                continue
+            seen_norm = norm[s].take(idx[rows, s], axis=0)
             if s == 0:
-                cost = epipolar_distance_px(self.E, seen_norm, norm[o][free], self.focal_px)
+                cost = epipolar_distance_px(self.E, seen_norm, norm[o].take(free, axis=0), self.focal_px)
             else:
-                cost = epipolar_distance_px(self.E, norm[o][free], seen_norm, self.focal_px).T
-            near = np.linalg.norm(uv_pred[rows, o][:, None, :] - px[o][free][None, :, :], axis=2)
-            cost = np.where(near <= self.config.reacquire_px, cost, _BIG)
+                cost = epipolar_distance_px(self.E, norm[o].take(free, axis=0), seen_norm, self.focal_px).T
+            cost = np.where(near, cost, _BIG)
             r, c = gated_assignment(cost, self.config.epipolar_px)
-            idx[o][rows[r]] = free[c]
-            reacquired[rows[r]] = True
-        return reacquired
+            idx[rows[r], o] = free[c]
 
     def _triangulate(self, norm_l: FloatArray, norm_r: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Cross-line triangulation of matched normalised points (K, 2) each → points (K, 3), gap (K,) mm."""
+        """Cross-line triangulation of matched normalised points (K, 2) each → points (K, 3), gap (K,) mm.
+
+        The gap is inf where the rays are near-parallel or the point is not in front of both cameras.
+        """
         if len(norm_l) == 0:
             return np.zeros((0, 3)), np.zeros(0)
         (rl, rr), (ol, orr) = self._R, self._center_mm
-        p, gap = midpoint_two_rays(ol, _rays_world(rl, norm_l), orr, _rays_world(rr, norm_r))
+        # World directions of the rays through (x, y, 1) in each camera: (x, y, 1) @ R, not normalised.
+        p, gap = _midpoints(self._w0_mm, ol, norm_l @ rl[:2] + rl[2], orr, norm_r @ rr[:2] + rr[2])
         # A NaN point has a NaN gap too, so its NaN depth (compares False) changes nothing.
-        min_depth = self.config.min_depth_mm
-        ok = (p @ self._depth_row[0] + self._depth_t[0] > min_depth) & (
-            p @ self._depth_row[1] + self._depth_t[1] > min_depth
-        )
-        gap = np.where(ok & np.isfinite(gap), gap, np.inf)
+        ok = np.logical_and.reduce(p @ self._depth_rows + self._depth_t_mm > self.config.min_depth_mm, axis=1)
+        if np.count_nonzero(ok) < len(ok):  # (a NaN gap has a NaN point, so `ok` is False there too)
+            gap = np.where(ok, gap, np.inf)
         return p, gap
 
     def _new_tracks(
         self,
-        idx: list[IntArray],
+        idx: IntArray,
         norm: tuple[FloatArray, FloatArray],
         px: tuple[FloatArray, FloatArray],
         frame_index: int,
-    ) -> int:
-        """Stereo-match the blobs no track took (epipolar constraint, Hungarian) and open new local tracks."""
-        free_l = _free_indices(len(px[0]), idx[0])
-        free_r = _free_indices(len(px[1]), idx[1])
+    ) -> IntArray:
+        """Stereo-match the blobs no track took (epipolar constraint, Hungarian) and open new local tracks.
+
+        Returns `idx` (M', 2) with the new tracks' rows appended.
+        """
+        free_l = _free_indices(len(px[0]), idx[:, 0])
+        free_r = _free_indices(len(px[1]), idx[:, 1])
         if free_l.size == 0 or free_r.size == 0:
-            return 0
+            return idx
         cost = epipolar_distance_px(self.E, norm[0][free_l], norm[1][free_r], self.focal_px)
         r, c = gated_assignment(cost, self.config.epipolar_px)
+        if r.size == 0:
+            return idx
         bl, br = free_l[r], free_r[c]
         p, gap = self._triangulate(norm[0][bl], norm[1][br])
         ok = gap <= self.config.max_gap_mm
-        bl, br, p = bl[ok], br[ok], p[ok]
-        n_old = len(self)
-        self._append(np.stack([px[0][bl], px[1][br]], axis=1), p, frame_index)
-        for s, b in ((0, bl), (1, br)):
-            idx[s] = np.concatenate([idx[s], b])
-        self.side_age[n_old:] = 0
-        return int(ok.sum())
+        if not ok.all():
+            bl, br, p = bl[ok], br[ok], p[ok]
+            if bl.size == 0:
+                return idx
+        uv = np.empty((bl.size, 2, 2))
+        uv[:, 0], uv[:, 1] = px[0][bl], px[1][br]
+        self._append(uv, p, frame_index)
+        new = np.empty((bl.size, 2), dtype=np.int64)
+        new[:, 0], new[:, 1] = bl, br
+        return np.concatenate([idx, new])
 
     def step(
         self,
@@ -349,22 +490,17 @@ class Subsystem:
         px = (left.xy_px.reshape(-1, 2), right.xy_px.reshape(-1, 2))
         if norm is None:
             norm = (self.cam[0].undistort(px[0]), self.cam[1].undistort(px[1]))
-        merged = tuple(
-            (b.merged if b.merged.dtype == np.bool_ else b.merged.astype(bool))
-            if b.merged.size == len(b)
-            else np.zeros(len(b), dtype=bool)
-            for b in (left, right)
-        )
-        p_pred, uv_pred = self._predict(frame_index)
-        idx_l, amb_l = self._track_side(uv_pred[:, 0], px[0], merged[0])
-        idx_r, amb_r = self._track_side(uv_pred[:, 1], px[1], merged[1])
-        idx = [idx_l, idx_r]
-        self._reacquire(idx, uv_pred, norm, px)
+        merged = (_merged_flags(left.merged, len(px[0])), _merged_flags(right.merged, len(px[1])))
         n_before = len(self)
-        self._new_tracks(idx, norm, px, frame_index)
-        amb = np.zeros((len(self), 2), dtype=bool)
-        amb[:n_before, 0], amb[:n_before, 1] = amb_l, amb_r
+        p_pred, uv_pred = self._predict(frame_index)
+        idx = _filled((n_before, 2), -1, np.int64)  # blob per track and side, −1 = none
+        amb = np.zeros((n_before, 2), dtype=bool)  # the side's blob is ambiguous
+        self._track_side(0, uv_pred[:, 0], px[0], merged[0], idx, amb)
+        self._track_side(1, uv_pred[:, 1], px[1], merged[1], idx, amb)
+        self._reacquire(idx, uv_pred, norm, px)
+        idx = self._new_tracks(idx, norm, px, frame_index)
         if len(self) > n_before:
+            amb = np.concatenate([amb, np.zeros((len(self) - n_before, 2), dtype=bool)])
             p_pred = np.concatenate([p_pred, self.p[n_before:]])
         state, p_out, gap_out = self._update(idx, amb, norm, px, p_pred, frame_index)
         out = LocalTracks(
@@ -375,7 +511,7 @@ class Subsystem:
             local_id=self.local_id.copy(),
             global_id=self.global_id.copy(),
             state=state,
-            uv_px=self.uv.copy(),
+            uv_px=self.uv,  # a new array every frame (`_update`), never written in place
             p_mm=p_out,
             residual_mm=gap_out,
         )
@@ -385,52 +521,72 @@ class Subsystem:
 
     def _update(
         self,
-        idx: list[IntArray],
+        idx: IntArray,
         amb: BoolArray,
         norm: tuple[FloatArray, FloatArray],
         px: tuple[FloatArray, FloatArray],
         p_pred: FloatArray,
         frame_index: int,
     ) -> tuple[NDArray[np.int8], FloatArray, FloatArray]:
-        """Set states, 2D and 3D of every track from this frame's assignment. Returns state, p, gap."""
+        """Set states, 2D and 3D of every track from this frame's assignment `idx` (M, 2). → state, p, gap."""
         m = len(self)
-        a_l, a_r = idx[0] >= 0, idx[1] >= 0
-        assigned = np.stack([a_l, a_r], axis=1)  # (M, 2)
-        p_out = _filled((m, 3), np.nan)
-        gap_out = _filled(m, np.nan)
-        rows = (a_l & a_r).nonzero()[0]
-        if rows.size:
-            p, gap = self._triangulate(norm[0][idx[0][rows]], norm[1][idx[1][rows]])
-            bad = gap > self.config.max_gap_mm
-            # An inconsistent pair (rays too far apart): both sides are ambiguous (occluded), no 3D this frame.
-            amb[rows[bad]] = True
-            good = ~bad
-            p_out[rows[good]], gap_out[rows[good]] = p[good], gap[good]
+        assigned = idx >= 0  # (M, 2)
+        rows = (assigned[:, 0] & assigned[:, 1]).nonzero()[0]
+        p_out, gap_out = self._triangulate_rows(rows, idx, amb, norm)
 
         cont = assigned & (self.side_age > 0)  # (M, 2): the side continues a seen blob
-        state = np.where(cont, np.int8(TrackState.RIGHT), np.int8(TrackState.NEW))
-        state[~assigned] = int(TrackState.INVISIBLE)
-        state[assigned & amb] = int(TrackState.OCCLUDED)
-        new_uv = _filled((m, 2, 2), np.nan)
-        new_uv[a_l, 0] = px[0][idx[0][a_l]]
-        new_uv[a_r, 1] = px[1][idx[1][a_r]]
+        state = _STATE_OF.take(assigned.view(np.int8) + cont.view(np.int8))
+        if np.count_nonzero(amb):
+            state[amb] = _OCCLUDED  # `amb` is only ever set on assigned sides
+        new_uv = np.empty((m, 2, 2))
+        for s in (0, 1):  # a NaN row after the blobs stands for "no blob" (idx −1)
+            new_uv[:, s] = np.concatenate((px[s], _NAN_PX)).take(idx[:, s], axis=0)
         self.uv_vel = np.where(cont[:, :, None], new_uv - self.uv, 0.0)
         self.uv = new_uv
-        self.side_age = np.where(assigned, self.side_age + 1, 0)
-
-        # Own 3D track: velocity from consecutive triangulations, else coast on the prediction.
-        tri = np.isfinite(p_out[:, 0])
-        since = frame_index - self.p_frame
-        steps = np.maximum(since, 1).astype(np.float64)[:, None]
-        recent = (since <= 3)[:, None] & np.isfinite(self.p)
-        v_new = np.where(recent, (p_out - self.p) / steps, 0.0)
-        self.v = np.where(tri[:, None] & np.isfinite(v_new), v_new, np.where(tri[:, None], 0.0, self.v))
-        self.p = np.where(tri[:, None], p_out, np.where(np.isfinite(p_pred), p_pred, self.p))
-        self.p_frame = np.where(tri | np.isfinite(p_pred[:, 0]), frame_index, self.p_frame)
-        self.coast = np.where(a_l | a_r, 0, self.coast + 1)
+        self.side_age = (self.side_age + 1) * assigned
+        self._update_3d(np.isfinite(p_out[:, 0]), p_out, p_pred, assigned, frame_index)
         return state, p_out, gap_out
+
+    def _triangulate_rows(
+        self, rows: IntArray, idx: IntArray, amb: BoolArray, norm: tuple[FloatArray, FloatArray]
+    ) -> tuple[FloatArray, FloatArray]:
+        """3D point (M, 3) and ray gap (M,) of the tracks `rows` seen in both cameras (NaN for the others).
+
+        An inconsistent pair (rays too far apart) gets no 3D point this frame and both its sides are marked
+        ambiguous in `amb` (M, 2), so they are occluded.
+        """
+        m = len(idx)
+        if rows.size == 0:
+            return _filled((m, 3), np.nan), _filled(m, np.nan)
+        pair = idx.take(rows, axis=0)
+        p, gap = self._triangulate(norm[0].take(pair[:, 0], axis=0), norm[1].take(pair[:, 1], axis=0))
+        bad = gap > self.config.max_gap_mm
+        if np.count_nonzero(bad):
+            amb[rows[bad]] = True
+            good = ~bad
+            rows, p, gap = rows[good], p[good], gap[good]
+        elif rows.size == m:
+            return p, gap
+        p_out, gap_out = _filled((m, 3), np.nan), _filled(m, np.nan)
+        p_out[rows], gap_out[rows] = p, gap
+        return p_out, gap_out
+
+    def _update_3d(
+        self, tri: BoolArray, p_out: FloatArray, p_pred: FloatArray, assigned: BoolArray, frame_index: int
+    ) -> None:
+        """Own 3D track: velocity from consecutive triangulations (`tri` (M,)), else coast on the prediction."""
+        tri_c = tri[:, None]
+        since = frame_index - self.p_frame
+        recent = ((since <= 3) & np.isfinite(self.p[:, 0]))[:, None]  # (a row of `p` is all NaN or finite)
+        # v for a triangulated track: (p − p_last) / frames when the last is recent, else 0 (finite either way).
+        v_new = np.where(recent, (p_out - self.p) / np.maximum(since, 1).astype(np.float64)[:, None], 0.0)
+        self.v = np.where(tri_c, v_new, self.v)
+        pred_ok = np.isfinite(p_pred)
+        self.p = np.where(tri_c, p_out, np.where(pred_ok, p_pred, self.p))
+        self.p_frame = np.where(tri | pred_ok[:, 0], frame_index, self.p_frame)
+        self.coast = np.where(assigned[:, 0] | assigned[:, 1], 0, self.coast + 1)
 
     def _drop_dead(self) -> None:
         dead = self.coast > self.config.max_coast_frames
-        if dead.any():
+        if np.count_nonzero(dead):
             self._keep(~dead)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from fusion.filter import AlphaBetaFilter, FilterConfig
 from fusion.modes import get_mode, mode_names
 from fusion.paper import PaperFusion
-from fusion.subsystem import GHOST_ID
-from mvcap.messages import LocalTracks, MarkerClass
+from fusion.subsystem import GHOST_ID, Subsystem, epipolar_distance_px
+from mvcap.messages import Blobs2D, Feedback, LocalTracks, MarkerClass, TrackState
 from mvcap.presets import make_preset
 
 TABLE_I = [
@@ -149,3 +151,47 @@ def test_class_2_temporary_pair_and_class_3_prediction_keep_the_id() -> None:
     assert frame.marker_class[ids_x] == MarkerClass.NEW
     assert int(feedback[0].global_id[0]) == int(feedback[1].global_id[0]) == ids_x
     np.testing.assert_allclose(frame.p_mm[ids_x], x, atol=1.0)
+
+
+def _blobs(sub: Subsystem, x: np.ndarray, frame: int) -> tuple[Blobs2D, Blobs2D]:
+    """The blobs of the points x (K, 3) in both cameras of `sub`."""
+    left, right = sub.cam
+    return tuple(Blobs2D(c.id, frame, 0, c.project(x)) for c in (left, right))  # type: ignore[return-value]
+
+
+def test_subsystem_keeps_two_markers_apart_when_closer_than_the_2d_gate() -> None:
+    """Two markers ~6 px apart in both images (within each other's 8 px gate): every track keeps its marker."""
+    sub = Subsystem(0, make_preset("paper"), (0, 1))
+    x = np.array([[0.0, 0.0, 1000.0], [0.0, 40.0, 1000.0]])
+    for k in range(6):
+        x_k = x + np.array([2.0 * k, 0.0, 0.0])
+        out = sub.step(*_blobs(sub, x_k, k), k, 0)
+        assert out.local_id.tolist() == [0, 1]
+        np.testing.assert_allclose(out.p_mm, x_k, atol=0.5)
+        assert (out.state == (TrackState.NEW if k == 0 else TrackState.RIGHT)).all()
+
+
+def test_subsystem_takes_the_ids_fed_back_and_drops_ghosts() -> None:
+    """Step 9 in a subsystem: a feedback naming some tracks sets their IDs; a GHOST_ID track is dropped."""
+    sub = Subsystem(0, make_preset("paper"), (0, 1))
+    x = np.array([[0.0, 0.0, 1000.0], [200.0, 0.0, 1000.0], [0.0, 200.0, 1000.0]])
+    out = sub.step(*_blobs(sub, x, 0), 0, 0)
+    assert out.local_id.tolist() == [0, 1, 2]
+    sub.apply_feedback(Feedback(0, 0, np.array([2, 0]), np.array([5, GHOST_ID]), np.full((2, 3), np.nan)))
+    out = sub.step(*_blobs(sub, x, 1), 1, 0)
+    # Track 0 is gone; its blobs come back as a new track 3. Track 1 was not named, track 2 is marker 5.
+    assert dict(zip(out.local_id.tolist(), out.global_id.tolist(), strict=True)) == {1: -1, 2: 5, 3: -1}
+    sub.apply_feedback(Feedback(0, 1, out.local_id, np.array([7, 5, 0]), x[[1, 2, 0]]))
+    out = sub.step(*_blobs(sub, x, 2), 2, 0)
+    assert out.global_id.tolist() == [7, 5, 0]
+
+
+def test_epipolar_distance_without_a_line_is_never_a_match() -> None:
+    """A point with no epipolar line (here: an undefined one) is never a stereo match, and warns nothing."""
+    sub = Subsystem(0, make_preset("paper"), (0, 1))
+    xl = np.array([[np.nan, 0.0], [0.01, 0.02]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        d = epipolar_distance_px(sub.E, xl, np.zeros((2, 2)), sub.focal_px)
+    assert (d[0] > 1e6).all()
+    assert np.isfinite(d[1]).all() and (d[1] < 1e6).all()
