@@ -1,15 +1,21 @@
 """Benchmark: mock frame rendering and marker detection speed, and centroid accuracy against the mock's truth.
 
-    .venv/bin/python bench/detect_render.py [--frames 300] [--threads 1] [--figure docs/img/mock_frame.png]
+    .venv/bin/python bench/detect_render.py [--frames 300] [--threads 1] [--sets 40] [--set-threads 1,2]
+        [--figure docs/img/mock_frame.png]
 
 Prints render ms/frame, detect ms/frame (752×480, paper rig, walk scene, one core by default) and the centroid
-error of isolated markers (not touching another marker in the image). `--figure` also writes the README picture:
-a rendered frame with the detections drawn and a 3× inset of the actor.
+error of isolated markers (not touching another marker in the image); then frame sets of the 8 cameras per
+second through `FrameSetDetector` for each `--set-threads` count, measured interleaved (1, 2, 2, 1, ...), with
+the CPU time per set and, for scale, how much faster GIL-free work (sha256) runs on 2 threads than on 1 at the
+same moments: on a shared machine that is the spare core actually there. `--figure` also writes the README
+picture: a rendered frame with the detections drawn and a 3× inset of the actor.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import threading
 import time
 
 import cv2
@@ -18,7 +24,7 @@ from scipy.optimize import linear_sum_assignment
 
 from appliance.commands.render import overlay_image
 from drivers.mock import MockRenderer
-from mvcap.detection import detect_blobs
+from mvcap.detection import FrameSetDetector, detect_blobs
 from mvcap.presets import make_preset
 from mvcap.world import get_scene
 
@@ -83,10 +89,62 @@ def figure(renderer: MockRenderer, path: str, camera: int = 3, frame: int = 100)
     cv2.imwrite(path, np.hstack([full, gap, zoomed[: full.shape[0]]]))
 
 
+def _gil_free_speedup(data: bytes = b"x" * (1 << 18), n: int = 40) -> float:
+    """How much faster two threads hash than one right now (≈ 2 on two idle cores)."""
+
+    def work() -> None:
+        for _ in range(n):
+            hashlib.sha256(data).digest()
+
+    t0 = time.perf_counter()
+    work()
+    work()
+    t1 = time.perf_counter()
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return (t1 - t0) / (time.perf_counter() - t1)
+
+
+def frame_sets(renderer: MockRenderer, keys: range, thread_counts: list[int], repeats: int = 12) -> None:
+    """Sets/s of FrameSetDetector over the 8 cameras' frames of scene frames `keys`, per thread count."""
+    sets = [[renderer.render(c, k) for c in range(8)] for k in keys]
+    rates: dict[int, list[float]] = {n: [] for n in thread_counts}
+    cpu_ms: dict[int, list[float]] = {n: [] for n in thread_counts}
+    spare = []
+    detectors = {n: FrameSetDetector(n) for n in thread_counts}
+    try:
+        for rep in range(repeats):
+            for n in thread_counts if rep % 2 == 0 else thread_counts[::-1]:
+                c0, t0 = time.process_time(), time.perf_counter()
+                for k, images in zip(keys, sets, strict=True):
+                    detectors[n].detect(images, range(8), k, 0)
+                t1, c1 = time.perf_counter(), time.process_time()
+                rates[n].append(len(sets) / (t1 - t0))
+                cpu_ms[n].append((c1 - c0) / len(sets) * 1e3)
+            spare.append(_gil_free_speedup())
+    finally:
+        for d in detectors.values():
+            d.close()
+    base = np.array(rates[thread_counts[0]])
+    print(f"frame sets (8 x 752x480), {len(sets)} sets x {repeats} interleaved runs; "
+          f"GIL-free work ran {np.median(spare):.2f}x faster on 2 threads meanwhile")  # fmt: skip
+    for n in thread_counts:
+        r = np.array(rates[n])
+        print(f"  FrameSetDetector({n}): median {np.median(r):.0f} sets/s (best {r.max():.0f}), "
+              f"CPU {np.median(cpu_ms[n]):.2f} ms/set, x{np.median(r / base):.2f} vs {thread_counts[0]} thread(s)")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300, help="scene frames (× 8 cameras)")
     parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (1 = one core)")
+    parser.add_argument(
+        "--sets", type=int, default=40, help="frame sets for the FrameSetDetector runs (0: skip)"
+    )
+    parser.add_argument("--set-threads", default="1,2", help="FrameSetDetector thread counts to compare")
     parser.add_argument("--figure", default="", help="also write the README picture here")
     args = parser.parse_args()
     cv2.setNumThreads(args.threads)
@@ -116,6 +174,12 @@ def main() -> None:
     print(f"detect: median {np.median(d):.3f} ms/frame, p99 {np.percentile(d, 99):.3f} ms")
     print(f"centroid error (isolated markers): mean {err.mean():.4f} px, p99 {np.percentile(err, 99):.4f} px, "
           f"max {err.max():.4f} px; found {found}/{isolated}")  # fmt: skip
+    if args.sets > 0:
+        frame_sets(
+            renderer,
+            range(0, scene.n_frames, step)[: args.sets],
+            [int(n) for n in args.set_threads.split(",")],
+        )
     if args.figure:
         figure(renderer, args.figure)
         print(f"figure written to {args.figure}")

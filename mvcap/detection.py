@@ -1,20 +1,25 @@
 """Marker detection: bright blobs in one 8-bit mono frame → sub-pixel centroids (`Blobs2D`).
 
-Owns the per-frame 2D stage: threshold, external contours (cv2.findContours), then for each blob the
-grey-level, background-subtracted moments of its region of interest: intensity-weighted centroid, area,
-radius, roundness and peak. Blobs too small (noise, hot pixels), too large (lamps, reflections of the floor)
-or too elongated (streaks) are rejected. Two touching markers make one blob with a large area and low
-roundness: it is flagged `merged` and, when it is clearly two (elongation ≥ `split_elongation`), split into
-two centroids along its major axis.
+Owns the per-frame 2D stage: threshold and external contours (cv2.findContours), both over only the band
+of columns holding a bright pixel, then for each blob the grey-level, background-subtracted moments of its
+region of interest: intensity-weighted centroid, area, radius, roundness and peak. Blobs too small (noise,
+hot pixels), too large (lamps, reflections of the floor) or too elongated (streaks) are rejected. Two
+touching markers make one blob with a large area and low roundness: it is flagged `merged` and, when it is
+clearly two (elongation ≥ `split_elongation`), split into two centroids along its major axis.
+`FrameSetDetector` detects a set of frames (one per camera) on a small thread pool.
 
 Not here: undistortion (`mvcap.geometry.Camera.undistort_px`), matching blobs to markers (`fusion`).
-Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid error at the default noise.
+Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid error at the default noise,
+≈ 0.18 ms per 752×480 frame on one core.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -115,77 +120,23 @@ def _split(weights: FloatArray, cx: float, cy: float, angle: float) -> list[tupl
     return out
 
 
-class _Rows:
-    """Column accumulator for Blobs2D: array chunks from the batched path, then single rows, in that order."""
-
-    def __init__(self) -> None:
-        self.chunks: list[tuple[NDArray[Any], ...]] = []  # (x, y, area, roundness, peak, merged)
-        self.singles: list[tuple[float, float, float, float, float, bool]] = []
-
-    def add(self, x: float, y: float, area: float, roundness: float, peak: float, merged: bool) -> None:
-        self.singles.append((x, y, area, roundness, peak, merged))
-
-    def extend(
-        self,
-        x: FloatArray,
-        y: FloatArray,
-        area: FloatArray,
-        roundness: FloatArray,
-        peak: FloatArray,
-        merged: BoolArray,
-    ) -> None:
-        self.chunks.append((x, y, area, roundness, peak, merged))
-
-    def blobs(self, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
-        chunks = list(self.chunks)
-        if self.singles:
-            chunks.append(tuple(np.array(column) for column in zip(*self.singles, strict=True)))
-        if not chunks:
-            return Blobs2D(camera_id, frame_index, t_ns, np.zeros((0, 2)))
-        cols: list[NDArray[Any]] = (
-            list(chunks[0]) if len(chunks) == 1 else [np.concatenate(c) for c in zip(*chunks, strict=True)]
-        )
-        x, y, area, roundness, peak, merged = cols
-        order = np.lexsort((x, y))
-        area_px = np.asarray(area, dtype=np.float64)[order]
-        return Blobs2D(
-            camera_id=camera_id,
-            frame_index=frame_index,
-            t_ns=t_ns,
-            xy_px=np.stack(
-                [np.asarray(x, dtype=np.float64)[order], np.asarray(y, dtype=np.float64)[order]], axis=1
-            ),
-            area_px=area_px,
-            radius_px=np.sqrt(area_px / math.pi),
-            roundness=np.asarray(roundness, dtype=np.float64)[order],
-            peak=np.asarray(peak, dtype=np.float64)[order],
-            merged=np.asarray(merged, dtype=bool)[order],
-        )
-
-
-def _crowded(x0: IntArray, y0: IntArray, x1: IntArray, y1: IntArray, rects: IntArray) -> BoolArray:
-    """(N,): does another blob's bounding box reach into blob i's window [x0, x1) × [y0, y1)?"""
-    r = rects
-    hit = (r[None, :, 0] < x1[:, None]) & (r[None, :, 0] + r[None, :, 2] > x0[:, None])
-    hit &= (r[None, :, 1] < y1[:, None]) & (r[None, :, 1] + r[None, :, 3] > y0[:, None])
-    np.fill_diagonal(hit, False)
-    return np.asarray(hit.any(axis=1), dtype=np.bool_)
-
-
 @dataclass
 class _Frame:
-    """One frame being detected: image, threshold mask, contours and their bounding boxes (N, 4)."""
+    """One frame being detected: image, contours and their `_select_tables` rows (13, N) (rows 2, 3, 4, 5:
+    each bounding box's w, h, x, y)."""
 
     img: ImageU8
-    binary: ImageU8
     contours: Sequence[Any]
-    rects: IntArray
+    box_rows: IntArray
     floor: int
     cfg: DetectionConfig
 
 
+_Row = tuple[float, float, float, float, float, bool]  # x, y, area, roundness, peak, merged of one blob
+
+
 def _classify(
-    f: _Frame, rows: _Rows, centre: tuple[float, float], area: float, m: dict[str, float], peak: float
+    f: _Frame, rows: list[_Row], centre: tuple[float, float], area: float, m: dict[str, float], peak: float
 ) -> bool:
     """Apply the shape rules to one measured blob and add it; False when it needs the split (slow) path."""
     roundness, _ = _shape(m)
@@ -194,14 +145,14 @@ def _classify(
     merged = roundness * f.cfg.merge_elongation < 1.0
     if merged and roundness * f.cfg.split_elongation <= 1.0 <= roundness * f.cfg.max_split_elongation:
         return False
-    rows.add(centre[0], centre[1], area, roundness, peak, merged)
+    rows.append((centre[0], centre[1], area, roundness, peak, merged))
     return True
 
 
-def _one_blob(f: _Frame, i: int, crowded: bool, rows: _Rows) -> None:
+def _one_blob(f: _Frame, i: int, crowded: bool, rows: list[_Row]) -> None:
     """Measure blob i on its own padded ROI (masked by its contour if crowded); split it if it is two."""
-    x, y, w, h = (int(v) for v in f.rects[i])
-    area = float(cv2.countNonZero(f.binary[y : y + h, x : x + w]))
+    w, h, x, y = (int(v) for v in f.box_rows[2:6, i])
+    area = float(np.count_nonzero(f.img[y : y + h, x : x + w] > f.cfg.threshold))
     if not f.cfg.min_area_px <= area <= f.cfg.max_area_px:
         return
     pad = f.cfg.roi_pad_px
@@ -220,7 +171,7 @@ def _one_blob(f: _Frame, i: int, crowded: bool, rows: _Rows) -> None:
     if not _classify(f, rows, (x0 + cx, y0 + cy), area, m, peak):
         roundness, angle = _shape(m)
         for px, py in _split(weights.astype(np.float64), cx, cy, angle):
-            rows.add(x0 + px, y0 + py, area / 2, roundness, peak, True)
+            rows.append((x0 + px, y0 + py, area / 2, roundness, peak, True))
 
 
 _OFFSETS: dict[int, IntArray] = {}
@@ -236,63 +187,230 @@ def _window_offsets(width: int) -> IntArray:
     return offs
 
 
-def _window_moments(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray) -> dict[str, FloatArray]:
-    """Grey moments of many blobs at once over fixed (S, S) windows at (x0, y0), each masked to its own
-    padded bounding box (so a neighbour further away never counts): arrays (K,)."""
-    grid = _GRID
-    pad = f.cfg.roi_pad_px
-    r = f.rects[idx]
-    width = f.img.shape[1]
-    start = y0 * width + x0  # (K,) flat index of each window's corner: one 1-D gather for every pixel
-    flat = f.img.ravel()[start[:, None] + _window_offsets(width)]  # (K, S·S)
-    win = flat.reshape(len(idx), _WINDOW, _WINDOW)
-    area = np.count_nonzero(flat > f.cfg.threshold, axis=1).astype(np.float64)  # the threshold mask
-    lx, ly = r[:, 0] - pad - x0, r[:, 1] - pad - y0  # the padded box, in window coordinates
-    in_x = (grid >= lx[:, None]) & (grid < (lx + r[:, 2] + 2 * pad)[:, None])  # (K, S)
-    in_y = (grid >= ly[:, None]) & (grid < (ly + r[:, 3] + 2 * pad)[:, None])
-    wt = np.subtract(win, np.float32(f.floor), dtype=np.float32)  # exact: small integers
-    np.maximum(wt, 0.0, out=wt)
-    np.multiply(wt, in_y[:, :, None] & in_x[:, None, :], out=wt)
-    col, row = wt.sum(axis=1, dtype=np.float64), wt.sum(axis=2, dtype=np.float64)  # (K, S) over y, over x
-    m00 = col.sum(axis=1)
-    safe = np.maximum(m00, 1e-12)
-    cx, cy = col @ grid / safe, row @ grid / safe
-    dx, dy = grid - cx[:, None], grid - cy[:, None]  # (K, S)
-    return {
-        "x": x0 + cx, "y": y0 + cy, "area": area, "m00": m00,
-        "mu20": np.einsum("ks,ks->k", col, dx * dx), "mu02": np.einsum("ks,ks->k", row, dy * dy),
-        "mu11": ((wt * dy[:, :, None]).sum(axis=1, dtype=np.float64) * dx).sum(axis=1),
-        "peak": flat.max(axis=1).astype(np.float64),
-    }  # fmt: skip
+def _moment_basis() -> FloatArray:
+    """(6, S·S): 1, x, y, x², x·y, y² of each window pixel (row-major), so that basis @ weights.T (K, S·S)
+    are the raw moments m00, m10, m01, m20, m11, m02 (6, K); exact, being sums of small integers."""
+    ys, xs = np.divmod(np.arange(_WINDOW * _WINDOW, dtype=np.float64), _WINDOW)
+    return np.stack([np.ones_like(xs), xs, ys, xs * xs, xs * ys, ys * ys])
 
 
-def _roundness(mu20: FloatArray, mu11: FloatArray, mu02: FloatArray) -> FloatArray:
-    """Vectorised `_shape` roundness (minor/major axis) of many blobs."""
-    half_diff = np.hypot((mu20 - mu02) / 2, mu11)
-    mean = (mu20 + mu02) / 2
-    lam1, lam2 = mean + half_diff, np.maximum(mean - half_diff, 0.0)
-    out = np.ones_like(lam1)
-    np.sqrt(np.divide(lam2, lam1, out=out, where=lam1 > 0), out=out, where=lam1 > 0)
-    return out
+_BASIS = _moment_basis()
+_PAIR_A, _PAIR_B = np.array([1, 1, 2]), np.array([1, 2, 2])  # m10·m10, m10·m01, m01·m01
+# (3, 3): the moment matrix's trace, μ20 − μ02 and 2 μ11 from (μ20, μ11, μ02)
+_SHAPE = np.array([[1.0, 0.0, 1.0], [1.0, 0.0, -1.0], [0.0, 2.0, 0.0]])
+_ONES = np.ones(_WINDOW * _WINDOW)
+_TINY = 1e-300  # far below 1, the least non-zero trace (an integer) in `_roundness`
+_MASKS: dict[int, FloatArray] = {}
 
 
-def _fast_blobs(f: _Frame, idx: IntArray, x0: IntArray, y0: IntArray, rows: _Rows) -> list[int]:
-    """Measure small, uncrowded blobs together (windows at x0, y0); return those that need the one-by-one
-    path (splits)."""
-    m = _window_moments(f, idx, x0, y0)
+def _box_masks(pad: int) -> FloatArray:
+    """((S+1)², S·S) by w + (S+1)·h: 1 on the window pixels inside the padded box of a w × h blob centred in
+    its window as `_select` centres it, else 0 (cached per pad)."""
+    masks = _MASKS.get(pad)
+    if masks is None:
+        grid, size = _GRID, np.arange(_WINDOW + 1)
+        lo = _HALF - pad - size // 2  # (S+1,) first window column (row) of the padded box
+        inside = (grid >= lo[:, None]) & (grid < (lo + size + 2 * pad)[:, None])  # (S+1, S)
+        both = inside[:, None, :, None] & inside[None, :, None, :]  # (S+1, S+1, S, S) by [h, w, y, x]
+        masks = both.reshape((_WINDOW + 1) ** 2, _WINDOW * _WINDOW).astype(np.float64)
+        _MASKS[pad] = masks
+    return masks
+
+
+def _roundness(m: FloatArray) -> FloatArray:
+    """(K,) roundness √(λ2/λ1) (minor/major axis, 1 = round) from raw moments (6, K) m00, m10, m01, m20,
+    m11, m02, via m00 · (μ20, μ11, μ02): exact integers here, so no cancellation. Weight all in one pixel
+    (λ1 = 0) is round (1)."""
+    central = m[0] * m[3:] - m.take(_PAIR_A, axis=0) * m.take(_PAIR_B, axis=0)  # (3, K) m00 · (μ20, μ11, μ02)
+    q = _SHAPE @ central  # (3, K) trace, μ20 − μ02, 2 μ11: λ1,2 ∝ trace ± |(μ20 − μ02, 2 μ11)|
+    diff = np.hypot(q[1], q[2])
+    ratio: FloatArray = np.maximum(q[0] - diff, 0.0)
+    ratio += _TINY  # 0/0 → 1; no change otherwise
+    ratio /= q[0] + diff + _TINY
+    np.sqrt(ratio, out=ratio)
+    return ratio
+
+
+def _fast_blobs(f: _Frame, corner: IntArray, mask_row: IntArray) -> tuple[FloatArray, BoolArray | None]:
+    """Measure small, uncrowded blobs together on fixed (S, S) windows with top-left `corner` (2, K), each
+    weighted within its own padded box (`_box_masks` rows `mask_row` (K,)) so a neighbour further away never
+    moves its centroid. Returns the kept blobs' columns (6, K') x, y, area, roundness, peak, merged and
+    which blobs (K,) need the split path (None: none)."""
     cfg = f.cfg
-    roundness = _roundness(m["mu20"], m["mu11"], m["mu02"])
-    area = m["area"]
-    ok = (area >= cfg.min_area_px) & (area <= cfg.max_area_px) & (m["m00"] > 0)
-    ok &= roundness * cfg.max_elongation >= 1.0
-    merged = roundness * cfg.merge_elongation < 1.0
+    width = f.img.shape[1]
+    start = corner[0] + width * corner[1]  # (K,) flat index of each window's top-left pixel
+    flat = f.img.ravel()[start[:, None] + _window_offsets(width)]  # (K, S·S) one gather
+    weights = cv2.subtract(flat, f.floor) * _box_masks(cfg.roi_pad_px)[mask_row]  # type: ignore[call-overload]
+    m = _BASIS @ weights.T  # (6, K) raw moments m00, m10, m01, m20, m11, m02
+    cols = np.empty((6, len(flat)))  # x, y, area, roundness, peak, merged
+    np.divide(m[1:3], m[0], out=cols[:2])  # m00 > 0: the blob's own pixels exceed threshold > floor
+    cols[:2] += corner
+    np.matmul(flat > cfg.threshold, _ONES, out=cols[2])  # area: the window's threshold mask
+    cols[3] = _roundness(m)
+    cols[4] = flat.max(axis=1)
+    area_min, r_min = cols[2:4].min(axis=1).tolist()
+    if (
+        r_min * min(cfg.merge_elongation, cfg.max_elongation) >= 1.0
+        and area_min >= cfg.min_area_px
+        and (cfg.max_area_px >= _WINDOW * _WINDOW or cols[2].max() <= cfg.max_area_px)
+    ):
+        cols[5] = 0.0  # the usual case: every blob round enough, none merged, all kept
+        return cols, None
+    area, roundness = cols[2], cols[3]
+    ok = (area >= cfg.min_area_px) & (area <= cfg.max_area_px) & (roundness * cfg.max_elongation >= 1.0)
+    merged = cols[5] = roundness * cfg.merge_elongation < 1.0
     split = merged & (roundness * cfg.split_elongation <= 1.0) & (roundness * cfg.max_split_elongation >= 1.0)
-    keep = ok & ~split
-    if keep.all():
-        rows.extend(m["x"], m["y"], area, roundness, m["peak"], merged)
-        return []
-    rows.extend(m["x"][keep], m["y"][keep], area[keep], roundness[keep], m["peak"][keep], merged[keep])
-    return [int(i) for i in idx[ok & split].tolist()]
+    return cols[:, ok & ~split], ok & split
+
+
+def _blobs(cols: FloatArray, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
+    """Blobs2D from columns (6, N) x, y, area, roundness, peak, merged, sorted by y then x."""
+    if cols.shape[1] == 0:
+        return Blobs2D(camera_id, frame_index, t_ns, np.zeros((0, 2)))
+    s = cols[:, np.lexsort(cols[:2])]  # (6, N), rows contiguous
+    return Blobs2D(
+        camera_id=camera_id,
+        frame_index=frame_index,
+        t_ns=t_ns,
+        xy_px=np.ascontiguousarray(s[:2].T),
+        area_px=s[2],
+        radius_px=np.sqrt(s[2] / math.pi),
+        roundness=s[3],
+        peak=s[4],
+        merged=s[5] > 0.5,
+    )
+
+
+_ONE_COLUMN = np.ones((1024, 1), np.int32)
+
+
+def _boxes(contours: Sequence[Any]) -> NDArray[np.int32]:
+    """(N, 5) x0, y0, x1, y1 (inclusive), 1 of each contour's bounding box, in numpy on all points at once
+    (N cv2.boundingRect calls would each release and retake the GIL: a convoy when threads detect)."""
+    n = len(contours)
+    counts = np.fromiter(map(len, contours), np.intp, n)
+    points = np.concatenate(contours).reshape(-1, 2)  # (M, 2) x, y
+    starts = np.cumsum(counts) - counts
+    ones = _ONE_COLUMN[:n] if n <= len(_ONE_COLUMN) else np.ones((n, 1), np.int32)
+    lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
+    return np.concatenate((lo, hi, ones), axis=1)
+
+
+_SELECT: dict[tuple[int, int, int], tuple[IntArray, NDArray[np.uint64]]] = {}
+
+
+def _select_tables(width: int, height: int, pad: int) -> tuple[IntArray, NDArray[np.uint64]]:
+    """(13, 5) rows mapping a `_boxes` row x0, y0, x1, y1, 1 to: twice its window's corner (2x + w − 2·half,
+    same in y); w, h; the box's low corner and minus its high corner (x, y, −x−w, −y−h); the bounds those
+    four must stay below for another box to reach into this one padded by `pad` (x+w+pad, y+h+pad, pad−x,
+    pad−y); its `_box_masks` row (w + (S+1)·h). Then (4, 1) the upper limits of the first four for a window
+    inside the image and a padded box inside the window (cached)."""
+    key = (width, height, pad)
+    tables = _SELECT.get(key)
+    if tables is None:
+        s1 = _WINDOW + 1
+        rows = np.array(
+            [[1, 0, 1, 0, 1 - 2 * _HALF], [0, 1, 0, 1, 1 - 2 * _HALF], [-1, 0, 1, 0, 1], [0, -1, 0, 1, 1],
+             [1, 0, 0, 0, 0], [0, 1, 0, 0, 0], [0, 0, -1, 0, -1], [0, 0, 0, -1, -1],
+             [0, 0, 1, 0, 1 + pad], [0, 0, 0, 1, 1 + pad], [-1, 0, 0, 0, pad], [0, -1, 0, 0, pad],
+             [-1, -s1, 1, s1, 1 + s1]], dtype=np.int64,
+        )  # fmt: skip
+        fit = max(_WINDOW - 2 * pad, 0) if min(width, height) >= _WINDOW else 0  # w ≥ 1: 0 fits nothing
+        inside_x, inside_y = max(2 * (width - _WINDOW) + 1, 0), max(2 * (height - _WINDOW) + 1, 0)
+        limit = np.array([[inside_x], [inside_y], [fit], [fit]], np.uint64)
+        tables = _SELECT[key] = (rows, limit)
+    return tables
+
+
+def _select(
+    boxes: NDArray[np.int32], shape: tuple[int, ...], cfg: DetectionConfig
+) -> tuple[IntArray, BoolArray, BoolArray, BoolArray]:
+    """From `_boxes` (N, 5): the `_select_tables` rows (13, N); which blobs are big enough to measure (box ≥
+    min_area_px), which of those go the batched path (their window inside the image, their padded box
+    inside the window, no other box reaching into it) and which are crowded (another box reaches into
+    theirs padded by roi_pad_px), (N,) each."""
+    rows, limit = _select_tables(shape[1], shape[0], cfg.roi_pad_px)
+    q = rows @ boxes.T  # (13, N)
+    fits = (q[:4].view(np.uint64) <= limit).all(axis=0)  # 0 ≤ each ≤ limit: negatives wrap to huge
+    crowded = (q[4:8, None, :] < q[8:12, :, None]).all(axis=0).sum(axis=1) > 1  # [i, j]: j reaches i; i ∋ i
+    big = q[2] * q[3] >= cfg.min_area_px
+    return q, big, big & fits & ~crowded, crowded
+
+
+class _Scratch(threading.local):
+    """Per-thread threshold mask, reused frame to frame: a fresh 360 kB array per frame costs page faults."""
+
+    def __init__(self) -> None:
+        self.binary: ImageU8 = np.zeros(0, np.uint8)
+
+
+_SCRATCH = _Scratch()
+
+
+def _checked(image: ImageU8, camera_id: int) -> ImageU8:
+    img = np.ascontiguousarray(image)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ConfigError(
+            f"detect_blobs: camera {camera_id} needs an (H, W) uint8 mono image, got {img.dtype} {img.shape}"
+        )
+    return img
+
+
+_BRIGHT: dict[int, bytes] = {}
+
+
+def _bright_table(threshold: int) -> bytes:
+    """bytes.translate table: grey level → b"1" above threshold, b"0" at or below (cached)."""
+    table = _BRIGHT.get(threshold)
+    if table is None:
+        table = _BRIGHT[threshold] = bytes(ord("1") if v > threshold else ord("0") for v in range(256))
+    return table
+
+
+_Prepared = tuple[Sequence[Any], int]  # a frame's external contours (image coordinates) and weight floor
+
+
+def _prepare(img: ImageU8, cfg: DetectionConfig) -> _Prepared | None:
+    """The frame's cv2 stage, mostly GIL-free: external contours of the pixels above threshold and the
+    weight floor; None without contours. Only the band of columns holding every such pixel is thresholded
+    (into this thread's scratch) and traced: contours never cross the empty columns either side."""
+    if img.size == 0:
+        return None
+    bright = img.max(axis=0).tobytes().translate(_bright_table(cfg.threshold))  # one pass, GIL-free
+    x0, x1 = bright.find(b"1"), bright.rfind(b"1") + 1  # bytes, not numpy ops that drop and retake the GIL
+    if x0 < 0:
+        return None
+    if _SCRATCH.binary.size < img.size:
+        _SCRATCH.binary = np.empty(img.size, np.uint8)
+    binary = _SCRATCH.binary[: img.shape[0] * (x1 - x0)].reshape(img.shape[0], x1 - x0)
+    cv2.compare(img[:, x0:x1], cfg.threshold, cv2.CMP_GT, dst=binary)  # type: ignore[call-overload]
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, 0))
+    return (contours, _floor(img, cfg)) if contours else None
+
+
+def _measure(f: _Frame, big: BoolArray, fast: BoolArray, crowded: BoolArray) -> FloatArray:
+    """Columns (6, N') x, y, area, roundness, peak, merged of the frame's blobs: the batched ones first, then
+    the slow path's (crowded, large or split) in contour order."""
+    parts: list[FloatArray] = []
+    slow: list[int] = []
+    idx = None if fast.all() else fast.nonzero()[0]
+    if idx is None or idx.size:
+        sel = f.box_rows if idx is None else f.box_rows[:, idx]
+        cols, split = _fast_blobs(f, sel[:2] >> 1, sel[12])
+        parts.append(cols)
+        if split is not None:
+            slow = (split.nonzero()[0] if idx is None else idx[split]).tolist()
+    if idx is not None:
+        slow += (big & ~fast).nonzero()[0].tolist()
+    singles: list[_Row] = []
+    for i in sorted(slow):
+        _one_blob(f, i, bool(crowded[i]), singles)
+    if singles:
+        parts.append(np.array(singles, dtype=np.float64).T)
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1) if parts else _NONE
+
+
+_NONE = np.zeros((6, 0))
 
 
 def detect_blobs(
@@ -305,32 +423,109 @@ def detect_blobs(
     """Blobs of one (H, W) uint8 frame, in distorted pixel coordinates (pixel centres at integers).
 
     Small blobs whose window touches no other blob are measured together in numpy over fixed 13×13 windows;
-    large, crowded or merged ones one by one on their own ROI.
+    large, crowded or merged ones one by one on their own ROI. Thread-safe (each thread has its own scratch).
     """
     cfg = config or _DEFAULT_CONFIG
-    img = np.ascontiguousarray(image)
-    if img.dtype != np.uint8 or img.ndim != 2:
-        raise ConfigError(f"detect_blobs needs an (H, W) uint8 mono image, got {img.dtype} {img.shape}")
-    _, binary = cv2.threshold(img, cfg.threshold, 255, cv2.THRESH_BINARY)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    rows = _Rows()
-    if not contours:
-        return rows.blobs(camera_id, frame_index, t_ns)
-    rects = np.array([cv2.boundingRect(c) for c in contours], dtype=np.int64)
-    f = _Frame(img, np.asarray(binary, dtype=np.uint8), contours, rects, _floor(img, cfg), cfg)
-    x, y, w, h = rects.T
-    pad = cfg.roi_pad_px
-    big = w * h >= cfg.min_area_px
-    wx0, wy0 = x + w // 2 - _HALF, y + h // 2 - _HALF
-    inside = (wx0 >= 0) & (wy0 >= 0) & (wx0 + _WINDOW <= img.shape[1]) & (wy0 + _WINDOW <= img.shape[0])
-    small = (w + 2 * pad <= _WINDOW) & (h + 2 * pad <= _WINDOW) & inside
-    crowded = _crowded(x - pad, y - pad, x + w + pad, y + h + pad, rects)
-    fast = big & small & ~crowded
-    fast_idx = fast.nonzero()[0]
-    slow = _fast_blobs(f, fast_idx, wx0[fast_idx], wy0[fast_idx], rows) if fast_idx.size else []
-    rest = big & ~fast
-    if rest.any():
-        slow += rest.nonzero()[0].tolist()
-    for i in sorted(slow):
-        _one_blob(f, i, bool(crowded[i]), rows)
-    return rows.blobs(camera_id, frame_index, t_ns)
+    img = _checked(image, camera_id)
+    return _finish(img, _prepare(img, cfg), cfg, camera_id, frame_index, t_ns)
+
+
+def _finish(
+    img: ImageU8,
+    prepared: _Prepared | None,
+    cfg: DetectionConfig,
+    camera_id: int,
+    frame_index: int,
+    t_ns: int,
+) -> Blobs2D:
+    """The frame's numpy stage (holds the GIL): measure the prepared contours' blobs."""
+    if prepared is None:
+        return _blobs(_NONE, camera_id, frame_index, t_ns)
+    contours, floor = prepared
+    q, big, fast, crowded = _select(_boxes(contours), img.shape, cfg)
+    f = _Frame(img, contours, q, floor, cfg)
+    return _blobs(_measure(f, big, fast, crowded), camera_id, frame_index, t_ns)
+
+
+def _per_frame(value: int | Sequence[int], n: int, name: str) -> list[int]:
+    """One int per image from one int for all or a sequence of n."""
+    if isinstance(value, int | np.integer):
+        return [int(value)] * n
+    out = [int(v) for v in value]
+    if len(out) != n:
+        raise ConfigError(
+            f"FrameSetDetector.detect: {len(out)} {name} for {n} images; give one each or one int"
+        )
+    return out
+
+
+class FrameSetDetector:
+    """`detect_blobs` over a set of frames (one per camera, say), results in order, on a small thread pool.
+
+    `n_threads` (default os.cpu_count()): 1 detects inline with no pool. With n > 1 a set goes in two
+    phases: the cv2 stage of every frame (column band, threshold, contours, floor: GIL-free but for a little
+    glue) is shared out in n runs of consecutive frames, one in the calling thread and one on each of n − 1
+    pool threads; then the calling thread alone measures every frame's blobs (small numpy work that holds the
+    GIL). Two threads in the numpy stage at once would thrash: CPython wakes a thread queueing for the GIL at
+    every drop, and numpy drops it around each op on more than 500 elements. Even so the threads hand the
+    GIL back and forth in the cv2 stage, and on a 2-vCPU VM each wake-up costs tens of µs: there 2 threads
+    measured 0.8–0.95× the sets/s of 1 (bench/detect_render.py). A context manager; `close()` stops the
+    threads.
+    """
+
+    def __init__(self, n_threads: int | None = None, config: DetectionConfig | None = None) -> None:
+        n = (os.cpu_count() or 1) if n_threads is None else n_threads
+        if n < 1:
+            raise ConfigError(f"FrameSetDetector: n_threads must be ≥ 1, got {n_threads}")
+        self.n_threads = n
+        self.config = config or _DEFAULT_CONFIG
+        self._pool = ThreadPoolExecutor(n - 1, thread_name_prefix="mvcap-detect") if n > 1 else None
+        self._closed = False
+
+    def _prepare_run(self, images: list[ImageU8], run: range) -> list[_Prepared | None]:
+        return [_prepare(images[i], self.config) for i in run]
+
+    def detect(
+        self,
+        images: Sequence[ImageU8],
+        camera_ids: Sequence[int],
+        frame_index: int | Sequence[int],
+        t_ns: int | Sequence[int],
+    ) -> list[Blobs2D]:
+        """`detect_blobs(images[i], camera_ids[i], frame_index, t_ns)` for each image, in the given order;
+        `frame_index` and `t_ns` are one int for the set or one per image. A bad image raises
+        `detect_blobs`' ConfigError (naming the first such camera) before any detection."""
+        if self._closed:
+            raise ConfigError("FrameSetDetector.detect: the detector is closed; make a new one")
+        n = len(images)
+        ids = [int(c) for c in camera_ids]
+        if len(ids) != n:
+            raise ConfigError(f"FrameSetDetector.detect: {len(ids)} camera ids for {n} images")
+        frames, times = _per_frame(frame_index, n, "frame indices"), _per_frame(t_ns, n, "times")
+        imgs = [_checked(img, cid) for img, cid in zip(images, ids, strict=True)]
+        cfg = self.config
+        k = self.n_threads
+        runs = [run for run in (range(n * i // k, n * (i + 1) // k) for i in range(k)) if run]  # consecutive
+        if self._pool is None or len(runs) < 2:
+            prepared = self._prepare_run(imgs, range(n))
+        else:
+            futures = [self._pool.submit(self._prepare_run, imgs, r) for r in runs[1:]]
+            try:
+                prepared = self._prepare_run(imgs, runs[0])
+            finally:
+                wait(futures)  # every run ends before we go on, even if ours failed
+            for fut in futures:
+                prepared += fut.result()
+        return [_finish(imgs[i], prepared[i], cfg, ids[i], frames[i], times[i]) for i in range(n)]
+
+    def close(self) -> None:
+        """Stop the pool's threads (after the work in hand). Idempotent."""
+        self._closed = True
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> FrameSetDetector:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -98,6 +98,18 @@ def test_rejects_too_small_too_large_and_elongated_blobs() -> None:
     assert len(loose) == 3  # the size and shape rules, not the threshold, rejected them
 
 
+def test_markers_by_the_frame_edges_are_measured_like_any_other() -> None:
+    """Blobs whose 13 px window leaves the frame, or that sit alone at its first or last column."""
+    img = _canvas()
+    centres = [(4.3, 100.6), (295.2, 40.4), (150.5, 3.7), (150.4, 196.2), (80.2, 120.7)]
+    for x, y in centres:
+        cv2.circle(img, (round(x * 16), round(y * 16)), 3 * 16, 230, -1, cv2.LINE_AA, 4)
+    blobs = detect_blobs(img, 0, 0, 0)
+    assert len(blobs) == len(centres)
+    _, _, dist = _match(np.array(centres), blobs.xy_px)
+    assert dist.max() < 0.1 and not blobs.merged.any()  # cv2.circle draws to ≈ 0.05 px
+
+
 def test_flags_and_splits_two_touching_markers() -> None:
     img = _canvas()
     left, right = (120.3, 90.6), (127.7, 91.4)
