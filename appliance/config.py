@@ -140,6 +140,15 @@ class CaptureConfig(_Section):
         ge=50.0,
         le=100_000.0,
     )
+    detect_threads: int = Field(
+        default=1,
+        title="Detection threads",
+        description="Threads detecting blobs in the capture node (workers = 'process'). More than one only pays "
+        "on a node with spare cores and mostly GIL-free detection: on a 2-core PC two threads measured 0.83–0.93× "
+        "the rate of one (they wake each other at every GIL hand-off).",
+        ge=1,
+        le=64,
+    )
     detect_in_capture_threads: bool = Field(
         default=False,
         title="Detect in capture threads",

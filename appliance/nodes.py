@@ -59,6 +59,7 @@ class NodeSetup:
     worker_kwargs: dict[str, Any]
     settings: tuple[dict[str, Any], ...]
     switch_interval_s: float
+    detect_threads: int = 1
 
 
 # -- the wire: frames as packed bytes (`Blobs2D.to_bytes`), everything else pickled -----------------------------
@@ -83,9 +84,10 @@ def unpack_frame(data: bytes, camera_ids: tuple[int, ...]) -> CapturedFrame:
 
 
 class _Node:
-    """The child's side: camera threads that only grab, one detection thread (`node:detect`), a metrics
-    thread. 8 threads detecting at once cost 2.7× the CPU of one (measured), hence the single detector.
-    Bounded: when detection falls behind, the oldest frame is dropped and counted."""
+    """The child's side: camera threads that only grab, `detect_threads` detection threads (`node:detect-k`,
+    pulling frames in arrival order), a metrics thread. One detector per core, not per camera: 8 threads
+    detecting at once cost 2.7× the CPU of one (measured). Bounded: when detection falls behind, the oldest
+    frame is dropped and counted."""
 
     def __init__(self, setup: NodeSetup, data: Connection) -> None:
         from drivers.base import open_camera
@@ -113,7 +115,10 @@ class _Node:
             )
             for i, s in enumerate(setup.specs)
         ]
-        self._detect_thread = threading.Thread(target=self.detect_loop, name="node:detect", daemon=True)
+        self._detect_threads = [
+            threading.Thread(target=self.detect_loop, name=f"node:detect-{k}", daemon=True)
+            for k in range(max(setup.detect_threads, 1))
+        ]
 
     def send(self, msg: tuple[Any, ...]) -> None:
         self.send_bytes(_PICKLE_TAG + pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
@@ -142,6 +147,9 @@ class _Node:
                     self._ready.wait()
                 cf = self._pending.popleft()
             if cf is _STOP:
+                with self._ready:
+                    self._pending.appendleft(_STOP)  # for the next detector thread
+                    self._ready.notify()
                 return
             f = cf.frame
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
@@ -159,7 +167,8 @@ class _Node:
             self.send(("d", self.dropped))
 
     def start(self) -> None:
-        self._detect_thread.start()
+        for t in self._detect_threads:
+            t.start()
         for w in self.workers:
             w.start()
         threading.Thread(target=self.report_loop, name="node:metrics", daemon=True).start()
@@ -171,7 +180,8 @@ class _Node:
         for w in self.workers:
             w.join(3.0)
         self.sink(_STOP)
-        self._detect_thread.join(3.0)
+        for t in self._detect_threads:
+            t.join(3.0)
         self.send(("m_final", [(w.index, w.metrics, dict(w.settings)) for w in self.workers]))
         self._data.close()
 
@@ -228,6 +238,7 @@ class ProcessCapture:
         queue_size: int = 4,
         switch_interval_s: float = 0.0002,
         restart_backoff_s: float = 1.0,
+        detect_threads: int = 1,
         **worker_kwargs: Any,
     ) -> None:
         self.specs = list(cameras)
@@ -236,6 +247,7 @@ class ProcessCapture:
         self._detection = dict(detection)
         self._worker_kwargs = worker_kwargs
         self._switch_s = switch_interval_s
+        self._detect_threads = detect_threads
         self._restart_backoff_s = restart_backoff_s
         self.assembler = FrameSetAssembler(
             len(self.specs), int(1e9 / fps_hz), int(deadline_ms * 1e6), queue_size=queue_size
@@ -270,7 +282,7 @@ class ProcessCapture:
         data_rx, data_tx = ctx.Pipe(duplex=False)
         cmd_rx, cmd_tx = ctx.Pipe(duplex=False)
         setup = NodeSetup(tuple(self.specs), self._camera_ids, self._detection, self._worker_kwargs,
-                          tuple(self._settings), self._switch_s)  # fmt: skip
+                          tuple(self._settings), self._switch_s, self._detect_threads)  # fmt: skip
         proc = ctx.Process(target=node_main, args=(setup, data_tx, cmd_rx), name="mvcap-node", daemon=True)
         proc.start()
         data_tx.close()

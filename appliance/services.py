@@ -262,6 +262,7 @@ class Services:
                 deadline_ms=cap.set_deadline_ms,
                 queue_size=cap.queue_size,
                 switch_interval_s=cap.gil_switch_interval_us / 1e6,
+                detect_threads=cap.detect_threads,
                 **worker_kwargs,
             )
         else:

@@ -240,14 +240,15 @@ def _fast_blobs(f: _Frame, corner: IntArray, mask_row: IntArray) -> tuple[FloatA
     width = f.img.shape[1]
     start = corner[0] + width * corner[1]  # (K,) flat index of each window's top-left pixel
     flat = f.img.ravel()[start[:, None] + _window_offsets(width)]  # (K, S·S) one gather
-    weights = cv2.subtract(flat, f.floor) * _box_masks(cfg.roi_pad_px)[mask_row]  # type: ignore[call-overload]
+    box = _box_masks(cfg.roi_pad_px)[mask_row]  # (K, S·S) 1 inside each blob's padded box
+    weights = cv2.subtract(flat, f.floor) * box  # type: ignore[call-overload]
     m = _BASIS @ weights.T  # (6, K) raw moments m00, m10, m01, m20, m11, m02
     cols = np.empty((6, len(flat)))  # x, y, area, roundness, peak, merged
     np.divide(m[1:3], m[0], out=cols[:2])  # m00 > 0: the blob's own pixels exceed threshold > floor
     cols[:2] += corner
-    np.matmul(flat > cfg.threshold, _ONES, out=cols[2])  # area: the window's threshold mask
+    np.matmul((flat > cfg.threshold) * box, _ONES, out=cols[2])  # area: the threshold mask in the box
     cols[3] = _roundness(m)
-    cols[4] = flat.max(axis=1)
+    cols[4] = (flat * box).max(axis=1)  # peak: a brighter neighbour outside the box does not count
     area_min, r_min = cols[2:4].min(axis=1).tolist()
     if (
         r_min * min(cfg.merge_elongation, cfg.max_elongation) >= 1.0

@@ -110,6 +110,23 @@ def test_markers_by_the_frame_edges_are_measured_like_any_other() -> None:
     assert dist.max() < 0.1 and not blobs.merged.any()  # cv2.circle draws to ≈ 0.05 px
 
 
+def test_a_blob_s_area_and_peak_are_its_own_not_a_close_neighbour_s() -> None:
+    """A brighter dot inside a marker's 13 px window but outside its padded box is a separate blob and adds
+    nothing to the marker's area or peak."""
+    alone, pair = _canvas(), _canvas()
+    for img in (alone, pair):
+        cv2.circle(img, (100, 100), 2, 150, -1)
+    pair[99:102, 106:108] = 250  # 6 px right of the marker: in its window, beyond its 2 px padding
+    a, b = (
+        detect_blobs(alone, 0, 0, 0, DetectionConfig(min_area_px=1)),
+        detect_blobs(pair, 0, 0, 0, DetectionConfig(min_area_px=1)),
+    )
+    assert len(a) == 1 and len(b) == 2
+    marker = int(np.argmin(np.abs(b.xy_px[:, 0] - 100)))
+    assert b.area_px[marker] == a.area_px[0] and b.peak[marker] == a.peak[0] == 150
+    assert b.xy_px[marker] == pytest.approx(a.xy_px[0], abs=1e-9)
+
+
 def test_flags_and_splits_two_touching_markers() -> None:
     img = _canvas()
     left, right = (120.3, 90.6), (127.7, 91.4)
