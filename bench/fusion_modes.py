@@ -4,7 +4,8 @@
 
 Replays the blobs of a recording (e.g. from `mvcap simulate --scene walk --rig ring --ghosts 2`) through
 `fusion.tracker.Tracker` and prints, per mode, frame sets per second of the fusion centre alone
-(`Tracker.last_step_ns["fusion_ns"]`), of the binocular subsystems, and of the whole step. One core.
+(`Tracker.last_step_ns["fusion_ns"]`), of what comes before it (undistortion and the binocular subsystems;
+for `nview`, which runs no subsystems, the undistortion only), and of the whole step. One core.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def main() -> None:
         fu, su, to = (np.median(x[skip:]) for x in (fusion_ns, sub_ns, total_ns))
         print(
             f"{mode:>6}: fusion {1e9 / fu:8.0f} sets/s ({fu / 1e3:6.0f} µs median), "
-            f"subsystems {1e9 / su:6.0f} sets/s, whole step {1e9 / to:6.0f} sets/s"
+            f"undistort+subsystems {1e9 / su:6.0f} sets/s, whole step {1e9 / to:6.0f} sets/s"
         )
 
 
