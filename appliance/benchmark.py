@@ -377,22 +377,27 @@ def synthetic_blobs(rig: Rig, points_mm: FloatArray, rate_hz: float, noise_px: f
     return out
 
 
-def _time_per_set_ms(rig: Rig, n_markers: int, level: BenchLevel, mode: str) -> list[float]:
+def _time_per_set_ms(
+    rig: Rig, n_markers: int, level: BenchLevel, modes: Sequence[str]
+) -> dict[str, list[float]]:
+    """ms per frame set of a `Tracker` of each mode on the same synthetic blobs, after `warm` untimed sets; the
+    modes take turns run by run (A, B, A, B), so that a change of load on the machine hits them alike."""
     from fusion.tracker import Tracker
 
     rate = 120.0
     warm = min(level.warm_sets, 10)
     sets = synthetic_blobs(rig, moving_markers(n_markers, warm + level.scaling_sets, rate), rate)
     labels = [f"M{i:03d}" for i in range(n_markers)]
-    runs = []
+    runs: dict[str, list[float]] = {mode: [] for mode in modes}
     for _ in range(level.scaling_repeats):
-        tracker = Tracker(rig, labels, mode=mode, rate_hz=rate)
-        for f in range(warm):
-            tracker.step(sets[f], f, _t_ns(f, rate))
-        t0 = time.perf_counter()
-        for f in range(warm, len(sets)):
-            tracker.step(sets[f], f, _t_ns(f, rate))
-        runs.append((time.perf_counter() - t0) / level.scaling_sets * 1e3)
+        for mode in modes:
+            tracker = Tracker(rig, labels, mode=mode, rate_hz=rate)
+            for f in range(warm):
+                tracker.step(sets[f], f, _t_ns(f, rate))
+            t0 = time.perf_counter()
+            for f in range(warm, len(sets)):
+                tracker.step(sets[f], f, _t_ns(f, rate))
+            runs[mode].append((time.perf_counter() - t0) / level.scaling_sets * 1e3)
     return runs
 
 
@@ -409,19 +414,32 @@ def _exponent(sizes: Sequence[int], ms: Sequence[float]) -> dict[str, Any]:
     return {"exponent_fit": round(b_all, 2), "exponent_largest": round(b_last, 2), "growth": verdict}
 
 
-def bench_scaling(level: BenchLevel, mode: str = "paper") -> dict[str, Any]:
-    """Time per frame set for 25/100/200 markers (8 cameras) and 8/16/32 cameras (25 markers)."""
-    markers = [25, 100, 200]
-    cameras = [8, 16, 32]
-    by_markers = {m: stat(_time_per_set_ms(ring_rig(8), m, level, mode)) for m in markers}
-    by_cameras = {c: stat(_time_per_set_ms(ring_rig(c), 25, level, mode)) for c in cameras}
+SCALING_MODES = ("nview", "paper")  # the default fusion mode, and the paper's as published
+SCALING_MARKERS = (25, 100, 200)  # on 8 cameras
+SCALING_CAMERAS = (8, 16, 32)  # with 25 markers
+
+
+def bench_scaling(level: BenchLevel, modes: Sequence[str] = SCALING_MODES) -> dict[str, Any]:
+    """Time per frame set of each mode for 25/100/200 markers (8 cameras) and 8/16/32 cameras (25 markers), and
+    the fitted growth exponents: {"unit", "markers", "cameras", "modes": {mode: {"markers_8_cameras",
+    "cameras_25_markers" (size → stat), "markers_fit", "cameras_fit"}}}."""
+    by_markers = {m: _time_per_set_ms(ring_rig(8), m, level, modes) for m in SCALING_MARKERS}
+    by_cameras = {c: _time_per_set_ms(ring_rig(c), 25, level, modes) for c in SCALING_CAMERAS}
+    per_mode: dict[str, dict[str, Any]] = {}
+    for mode in modes:
+        mk = {str(k): stat(v[mode]) for k, v in by_markers.items()}
+        cm = {str(k): stat(v[mode]) for k, v in by_cameras.items()}
+        per_mode[mode] = {
+            "markers_8_cameras": mk,
+            "cameras_25_markers": cm,
+            "markers_fit": _exponent(SCALING_MARKERS, [mk[str(m)]["median"] for m in SCALING_MARKERS]),
+            "cameras_fit": _exponent(SCALING_CAMERAS, [cm[str(c)]["median"] for c in SCALING_CAMERAS]),
+        }
     return {
-        "mode": mode,
         "unit": "ms per frame set",
-        "markers_8_cameras": {str(k): v for k, v in by_markers.items()},
-        "cameras_25_markers": {str(k): v for k, v in by_cameras.items()},
-        "markers_fit": _exponent(markers, [by_markers[m]["median"] for m in markers]),
-        "cameras_fit": _exponent(cameras, [by_cameras[c]["median"] for c in cameras]),
+        "markers": list(SCALING_MARKERS),
+        "cameras": list(SCALING_CAMERAS),
+        "modes": per_mode,
     }
 
 
@@ -847,16 +865,29 @@ def _live_md(result: dict[str, Any]) -> list[str]:
 
 
 def _scaling_md(sc: dict[str, Any]) -> list[str]:
-    lines = [f"## Scaling (synthetic ring rigs, mode {sc['mode']}, {sc['unit']})", ""]
-    rows = [[f"{k} markers, 8 cameras", _fmt(v, " ms")] for k, v in sc["markers_8_cameras"].items()]
-    rows += [[f"{k} cameras, 25 markers", _fmt(v, " ms")] for k, v in sc["cameras_25_markers"].items()]
-    lines += _md_table(["case", "time per frame set"], rows)
-    mf, cf = sc["markers_fit"], sc["cameras_fit"]
-    lines += [
+    modes = list(sc["modes"])
+    lines = [
+        f"## Scaling (synthetic ring rigs straight into the tracker, {sc['unit']}, modes {', '.join(modes)})",
         "",
-        f"Cost ∝ markers^{mf['exponent_fit']} (100→200: ^{mf['exponent_largest']}): {mf['growth']}. "
-        f"Cost ∝ cameras^{cf['exponent_fit']} (16→32: ^{cf['exponent_largest']}): {cf['growth']}.",
     ]
+    per = [sc["modes"][m] for m in modes]
+    rows = [
+        [f"{k} markers, 8 cameras", *(_fmt(v["markers_8_cameras"][k], " ms") for v in per)]
+        for k in per[0]["markers_8_cameras"]
+    ]
+    rows += [
+        [f"{k} cameras, 25 markers", *(_fmt(v["cameras_25_markers"][k], " ms") for v in per)]
+        for k in per[0]["cameras_25_markers"]
+    ]
+    for what, key, last in (("markers", "markers_fit", "100→200"), ("cameras", "cameras_fit", "16→32")):
+        fits = [v[key] for v in per]
+        rows.append(
+            [
+                f"cost ∝ {what}^b: b fitted ({last})",
+                *(f"{f['exponent_fit']} ({f['exponent_largest']}): {f['growth']}" for f in fits),
+            ]
+        )
+    lines += _md_table(["case", *(f"mode {m}" for m in modes)], rows)
     return lines
 
 

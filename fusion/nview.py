@@ -33,6 +33,12 @@ Pixels here are ideal (undistorted) pixels of each camera's K; `fusion.tracker` 
 blobs and their undistorted normalised coordinates (`uses_blobs = True`). Everything is vectorised over markers,
 cameras and blobs; only the de-duplication of new candidates loops, over candidates, when markers appear.
 
+The cost of a frame set grows about linearly with the markers n and the cameras C: beyond a few markers, blobs
+are gated by a sorted search instead of against every marker (`_gate_px`, `_nearest_blob`), acquisition's ray
+pairs are pruned by the epipolar constraint (`_epipolar_pairs`), markers measured together share one snapshot;
+the results are the same as by the all-pairs way. The one O(n²) part left is the Welford update of the rigid-pair
+statistics, n(n − 1)/2 pairs in a few passes over packed arrays.
+
 Not here: the binocular subsystems (`fusion.subsystem`), the paper's α-β filter (`fusion.filter`), scoring.
 """
 
@@ -40,7 +46,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -155,6 +161,22 @@ class _Cams:
             f2=f.ravel(),
             c2=c.ravel(),
         )
+
+    @cached_property
+    def baselines(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Per camera pair a < b (in `_pairs_of(C)` order): unit vectors u and v (P, 3) that make an orthonormal
+        frame with the baseline from a to b, and 1 / the baseline's length (P,), 1/mm (inf where 0)."""
+        a, b = _pairs_of(len(self.centers))
+        e = self.centers[b] - self.centers[a]
+        length = _norm3(e)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_len = 1.0 / length
+            e = e * inv_len[:, None]
+        e = np.where(np.isfinite(e), e, 0.0)
+        helper = _EYE3[np.argmin(np.abs(e), axis=1)]  # the axis least along the baseline
+        u = np.cross(e, helper)
+        u /= np.maximum(_norm3(u), 1e-300)[:, None]
+        return u, np.cross(e, u), inv_len
 
     def project(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Points (K, 3) → ideal pixels (C, K, 2), Jacobians d uv / d X (C, K, 2, 3), depths (C, K) mm."""
@@ -321,12 +343,18 @@ def _norm3(v: FloatArray) -> FloatArray:
 def _pair_candidates(
     cams: _Cams, cam_of: IntArray, xn: FloatArray, max_gap_mm: float, min_sin: float, min_depth_mm: float
 ) -> tuple[FloatArray, FloatArray, IntArray, IntArray]:
-    """Ray intersections of every pair of free blobs (G) in different cameras: points, gaps, blob pairs."""
+    """Ray intersections of every pair of free blobs (G) in different cameras (`cam_of` (G,) ascending), the
+    pairs far from the epipolar plane skipped unless there are few (`_epipolar_pairs`): points, gaps, blob
+    pairs, in (i, j) order."""
     d = (np.column_stack([xn, np.ones(len(xn))])[:, None, :] @ cams.R[cam_of])[:, 0]  # Rᵀ on rows: world
     d /= _norm3(d)[:, None]
-    i, j = _pairs_of(len(xn))
-    keep = cam_of[i] != cam_of[j]
-    i, j = i[keep], j[keep]
+    per_cam = np.bincount(cam_of)
+    if (len(xn) ** 2 - int((per_cam**2).sum())) // 2 > _PAIR_LIMIT:
+        i, j = _epipolar_pairs(cams, cam_of, d, per_cam, max_gap_mm)
+    else:
+        i, j = _pairs_of(len(xn))
+        keep = cam_of[i] != cam_of[j]
+        i, j = i[keep], j[keep]
     o1, o2, d1, d2 = cams.centers[cam_of[i]], cams.centers[cam_of[j]], d[i], d[j]
     w0 = o1 - o2
     b, dd, ee = _dot3(d1, d2), _dot3(d1, w0), _dot3(d2, w0)
@@ -338,6 +366,83 @@ def _pair_candidates(
     gap = _norm3(p1 - p2)
     ok &= (gap <= max_gap_mm) & (s > min_depth_mm) & (t > min_depth_mm)
     return (p1[ok] + p2[ok]) / 2, gap[ok], i[ok], j[ok]
+
+
+# Beyond this many ray pairs in different cameras, acquisition prunes them by the epipolar constraint.
+_PAIR_LIMIT = 3_000
+_S_MIN = 0.25  # rays within asin(0.25) ≈ 14° of a baseline are paired with every ray of the other camera
+_WIDE = 0.7  # ... and so is a ray whose epipolar window would exceed |sin Δφ| ≤ 0.7
+
+
+def _epipolar_pairs(
+    cams: _Cams, cam_of: IntArray, d: FloatArray, per_cam: IntArray, max_gap_mm: float
+) -> tuple[IntArray, IntArray]:
+    """Pairs i < j (E,) of rays of unit directions d (G, 3) from cameras `cam_of` (G,) ascending (`per_cam`
+    rays each) that may pass within `max_gap_mm` of each other: all of them, fewer than all pairs.
+
+    Rays i, j of cameras a, b (baseline L e): gap = L |e·(dᵢ × dⱼ)| / |dᵢ × dⱼ| ≥ L sᵢ sⱼ |sin(φⱼ − φᵢ)|, with s
+    and φ the length and angle of a ray's component ⊥ e (φ, mod π, names the ray's epipolar plane). So a ray i
+    only meets rays j with |sin Δφ| ≤ κ / (sᵢ s_min), κ = gap / L, among those with sⱼ ≥ s_min: a window of
+    φ read by binary search in the rays of b sorted by (camera pair, φ). Rays with sⱼ < s_min, and rays i
+    whose window is wide, are paired with every ray of the other camera."""
+    n_cam = len(cams.centers)
+    count = np.zeros(n_cam, dtype=np.int64)
+    count[: per_cam.size] = per_cam
+    off = np.cumsum(count) - count
+    ca, cb = _pairs_of(n_cam)
+    pair = np.flatnonzero((count[ca] > 0) & (count[cb] > 0))  # camera pairs with rays on both sides
+    ca, cb = ca[pair], cb[pair]
+    ea, ra = _expand(off[ca], count[ca])  # side a: (entry → pair, ray)
+    eb, rb = _expand(off[cb], count[cb])
+    u, v, inv_len = cams.baselines
+    sa, fa = _epipolar_angle(d[ra], u[pair[ea]], v[pair[ea]])
+    sb, fb = _epipolar_angle(d[rb], u[pair[eb]], v[pair[eb]])
+    kappa = (max_gap_mm * (1.0 + 1e-6) + 1e-6) * inv_len[pair[ea]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = kappa / (sa * _S_MIN)
+    wide = ~(bound < _WIDE)  # NaN and inf too
+    # Windows: the narrow rays of a in the rays of b with s ≥ s_min, each of those at φ − π, φ and φ + π.
+    span = 4.0 * np.pi + 4.0
+    hay = np.flatnonzero(sb >= _S_MIN)
+    keys = (eb[hay] * span + fb[hay] + (np.pi + 1.0))[None, :] + np.array([[-np.pi], [0.0], [np.pi]])
+    order = np.argsort(keys, axis=None)
+    keys = keys.ravel()[order]
+    hay_ray = np.tile(rb[hay], 3)[order]
+    q = np.flatnonzero(~wide)
+    kq = ea[q] * span + fa[q] + (np.pi + 1.0)
+    w = np.arcsin(bound[q]) * (1.0 + 1e-9) + 1e-9
+    qo = np.argsort(kq)  # sorted needles search faster
+    q, kq, w = q[qo], kq[qo], w[qo]
+    start = np.searchsorted(keys, kq - w, side="left")
+    n_hit = np.searchsorted(keys, kq + w, side="right") - start
+    own, pos = _expand(start, n_hit)
+    i_win, j_win = ra[q[own]], hay_ray[pos]
+    # Wide rays of a with every ray of b; the rays of b near the baseline with every other ray of a.
+    qw = np.flatnonzero(wide)
+    own, j_wide = _expand(off[cb[ea[qw]]], count[cb[ea[qw]]])
+    i_wide = ra[qw[own]]
+    near = np.flatnonzero(sb < _S_MIN)
+    first_a = np.cumsum(count[ca]) - count[ca]  # each pair's first entry on side a
+    own, ent = _expand(first_a[eb[near]], count[ca[eb[near]]])
+    keep = ~wide[ent]
+    i_near, j_near = ra[ent[keep]], rb[near[own[keep]]]
+    i = np.concatenate([i_win, i_wide, i_near])
+    j = np.concatenate([j_win, j_wide, j_near])
+    order = np.argsort(i * len(d) + j)
+    return i[order], j[order]
+
+
+def _epipolar_angle(d: FloatArray, u: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Length s (E,) and angle φ (E,) in [0, π] of the components of directions d (E, 3) in the planes (u, v)."""
+    x, y = _dot3(d, u), _dot3(d, v)
+    return np.sqrt(x * x + y * y), np.mod(np.arctan2(y, x), np.pi)
+
+
+def _expand(start: IntArray, count: IntArray) -> tuple[IntArray, IntArray]:
+    """Runs [start, start + count) (R,) laid end to end: owner run (E,) and position start + k (E,) of each."""
+    total = int(count.sum())
+    owner = np.repeat(np.arange(count.size), count)
+    return owner, np.arange(total) + np.repeat(start - (np.cumsum(count) - count), count)
 
 
 def _dot3(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -364,6 +469,121 @@ def _pairs_of(n: int) -> tuple[IntArray, IntArray]:
     i, j = np.triu_indices(n, 1)
     i.flags.writeable = j.flags.writeable = False
     return i, j
+
+
+@lru_cache(maxsize=8)
+def _pair_index(n: int) -> IntArray:
+    """(n, n) position of pair (i, j) in the packed i < j order of `_pairs_of(n)`, symmetric; the diagonal
+    points at the extra entry P = n(n−1)/2 (read-only)."""
+    i, j = _pairs_of(n)
+    idx = np.full((n, n), i.size, dtype=np.int64)
+    idx[i, j] = idx[j, i] = np.arange(i.size)
+    idx.flags.writeable = False
+    return idx
+
+
+# Beyond this many (query, camera, blob) distances a frame's gating sorts the blobs instead (`_near_pairs`).
+_DENSE_LIMIT = 24_000
+
+
+def _gate_px(uv: FloatArray, pred: FloatArray, lim: FloatArray) -> tuple[IntArray, FloatArray, FloatArray]:
+    """Blobs uv (C, B, 2) within the squared pixel radius lim (T, C) (< 0: none) of predictions pred (T, C, 2):
+    flat (T, C, B) indices (E,) ascending, and the offsets blob − prediction (E,), (E,) px.
+
+    Every distance when T·C·B is small; else only blobs within each radius along u (`_near_pairs`): the same
+    triples, found in O((T·C + B) log B + E)."""
+    n_t, n_cam = lim.shape
+    n_blob = uv.shape[1]
+    if n_t * n_cam * n_blob <= _DENSE_LIMIT:
+        rx = uv[None, :, :, 0] - pred[:, :, 0, None]  # (T, C, B)
+        ry = uv[None, :, :, 1] - pred[:, :, 1, None]
+        e = np.flatnonzero(rx * rx + ry * ry <= lim[:, :, None])
+        return e, rx.ravel()[e], ry.ravel()[e]
+    blob, bu, bv = _finite_blobs(uv, np.ones(uv.shape[:2], dtype=bool))
+    pu, pv, lim_f = pred[..., 0].ravel(), pred[..., 1].ravel(), lim.ravel()
+    tc = np.flatnonzero((lim_f >= 0.0) & np.isfinite(pu) & np.isfinite(pv))  # flat (T, C) of each query
+    lim_q, pu, pv = lim_f[tc], pu[tc], pv[tc]
+    q, k = _near_pairs(bu, blob // n_blob, tc % n_cam, pu, np.sqrt(lim_q))
+    rx, ry = bu[k] - pu[q], bv[k] - pv[q]
+    hit = rx * rx + ry * ry <= lim_q[q]
+    e = tc[q[hit]] * n_blob + blob[k[hit]] % n_blob
+    order = np.argsort(e)
+    return e[order], rx[hit][order], ry[hit][order]
+
+
+def _finite_blobs(uv: FloatArray, ok: BoolArray) -> tuple[IntArray, FloatArray, FloatArray]:
+    """The blobs of uv (C, B, 2) where `ok` (C, B) and both coordinates are finite: flat (C, B) index (N,)
+    ascending, u (N,) and v (N,) px."""
+    u, v = uv[..., 0].ravel(), uv[..., 1].ravel()
+    blob = np.flatnonzero(ok.ravel() & np.isfinite(u) & np.isfinite(v))
+    return blob, u[blob], v[blob]
+
+
+def _nearest_blob(
+    uv: FloatArray, free: BoolArray, proj: FloatArray, valid: BoolArray, radius_px: float
+) -> IntArray:
+    """Nearest blob of uv (C, B, 2) where `free` (C, B) to each point's projection proj (K, C, 2) where `valid`
+    (K, C), within `radius_px`: blob index (K, C), -1 = none; ties go to the lower index (as `np.argmin`).
+
+    Every distance when K·C·B is small, else only the blobs `_near_pairs` finds within the radius along u."""
+    k, n_cam = valid.shape
+    n_blob = uv.shape[1]
+    if k * n_cam * n_blob <= _DENSE_LIMIT:
+        fuv = np.where(free[..., None], uv, np.nan)  # (C, B, 2)
+        dx = proj[:, :, None, 0] - fuv[None, :, :, 0]  # (K, C, B)
+        dy = proj[:, :, None, 1] - fuv[None, :, :, 1]
+        dist = np.sqrt(dx * dx + dy * dy)
+        dist[~np.isfinite(dist)] = _INF
+        near = np.argmin(dist, axis=2)
+        return np.asarray(np.where((dist.min(axis=2) <= radius_px) & valid, near, -1), dtype=np.int64)
+    blob, bu, bv = _finite_blobs(uv, free)
+    pu, pv = proj[..., 0].ravel(), proj[..., 1].ravel()
+    kc = np.flatnonzero(valid.ravel() & np.isfinite(pu) & np.isfinite(pv))  # flat (K, C) of each query
+    pu, pv = pu[kc], pv[kc]
+    q, j = _near_pairs(bu, blob // n_blob, kc % n_cam, pu, np.full(kc.size, radius_px))
+    dx, dy = pu[q] - bu[j], pv[q] - bv[j]
+    dist = np.sqrt(dx * dx + dy * dy)
+    hit = np.flatnonzero(dist <= radius_px)
+    out = np.full(k * n_cam, -1, dtype=np.int64)
+    if hit.size == 0:
+        return out.reshape(k, n_cam)
+    # By query, then blob (ascending with j): the first of a query's nearest is the lowest index among ties.
+    hit = hit[np.argsort(q[hit] * blob.size + j[hit])]
+    q, j, dist = q[hit], j[hit], dist[hit]
+    start = np.flatnonzero(np.r_[True, q[1:] != q[:-1]])
+    at_min = np.flatnonzero(
+        dist == np.repeat(np.minimum.reduceat(dist, start), np.diff(np.r_[start, q.size]))
+    )
+    first = at_min[np.r_[True, q[at_min[1:]] != q[at_min[:-1]]]]
+    out[kc[q[first]]] = blob[j[first]] % n_blob
+    return out.reshape(k, n_cam)
+
+
+def _near_pairs(
+    bu: FloatArray, b_cam: IntArray, q_cam: IntArray, q_u: FloatArray, q_r: FloatArray
+) -> tuple[IntArray, IntArray]:
+    """Blobs of abscissae bu (N,) px in cameras b_cam (N,) within |Δu| ≤ q_r (Q,) of the queries q_u (Q,) in
+    cameras q_cam (Q,) (all finite): pairs (query, blob) (E,), (E,), a few beyond the radius included.
+
+    A sweep along u: the blobs sorted by (camera, u) once, the queries too, and each query's window read as one
+    contiguous run by a binary search of sorted keys: O((N + Q) log N + E) instead of O(Q·N)."""
+    if bu.size == 0 or q_cam.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    r = q_r * (1.0 + 1e-9) + 1e-6  # a margin for the rounding of the keys: the caller tests exactly
+    r_max = float(r.max())
+    lo, hi = float(bu.min()) - r_max - 1.0, float(bu.max()) + r_max + 1.0
+    # Key = camera · width + u − origin; queries clipped to [lo, hi] (a clipped window still misses every blob,
+    # as the query did) keep every window inside its own camera's span of keys.
+    width, origin = hi - lo + 2.0 * r_max + 2.0, lo - r_max - 1.0
+    kb = b_cam * width + (bu - origin)
+    order = np.argsort(kb)
+    kb = kb[order]
+    kq = q_cam * width + (np.clip(q_u, lo, hi) - origin)
+    qo = np.argsort(kq)  # sorted needles: the binary searches are much faster
+    kq, r = kq[qo], r[qo]
+    start = np.searchsorted(kb, kq - r, side="left")
+    own, pos = _expand(start, np.searchsorted(kb, kq + r, side="right") - start)
+    return qo[own], order[pos]
 
 
 @dataclass
@@ -453,14 +673,20 @@ class NViewFusion:
         self.blob_of = np.full((n, len(self.rig.cameras)), -1, dtype=np.int64)
         self._last_frame: int | None = None
         self.sigma_px = self.config.blob_sigma_px  # current blob noise estimate (1σ)
-        self.snap = np.zeros((n, n, 3))  # all markers' positions when each was last measured, mm
-        self.snap_ok = np.zeros((n, n), dtype=bool)  # ... and which of them were measured then
+        # Snapshots: all markers' positions (R, n, 3) mm and which were measured (R, n) when some were last
+        # measured; `snap_of` (n,) is each marker's own snapshot (0: none, all unmeasured). Markers measured
+        # together share one, so a frame writes O(n), not n × n; records no marker uses are dropped.
+        self.snap_p = np.zeros((2 * n + 2, n, 3))
+        self.snap_ok = np.zeros((2 * n + 2, n), dtype=bool)
+        self.snap_of = np.zeros(n, dtype=np.int64)
+        self._n_snap = 1
         self.last_p = np.zeros((n, 3))  # each marker's position when last measured, mm
-        # Running statistics of every pair's distance while both are measured (the rigid marker set).
-        self.pair_n = np.zeros((n, n))
-        self.pair_mean = np.zeros((n, n))
-        self.pair_m2 = np.zeros((n, n))
-        self._std: FloatArray | None = None  # pair_std() of the current statistics, once computed
+        # Running statistics of every pair's distance while both are measured (the rigid marker set), packed:
+        # pair (i, j), i < j, at `_pair_index(n)[i, j]` of (P + 1,), P = n(n − 1)/2; entry P (the diagonal)
+        # stays 0.
+        self.pair_n = np.zeros(n * (n - 1) // 2 + 1)
+        self.pair_mean = np.zeros_like(self.pair_n)
+        self.pair_m2 = np.zeros_like(self.pair_n)
         self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
         self._tent_age = np.zeros(0, dtype=np.int64)
         self._dt_s = 1.0 / self.rate_hz
@@ -594,8 +820,9 @@ class NViewFusion:
 
         Projects each marker with its image covariance S = J P Jᵀ + σ² + floor² and gates blobs by the
         Mahalanobis distance d² ≤ `gate_chi2` and |r| ≤ `max_gate_px`. Only the squared pixel distance is
-        computed for every (camera, marker, blob); since d² ≥ |r|² / λmax(S), blobs beyond chi2·λmax are out
-        without a Mahalanobis distance, which is evaluated on the few pairs left."""
+        computed for the (camera, marker, blob) triples `_gate_px` finds near each other; since
+        d² ≥ |r|² / λmax(S), blobs beyond chi2·λmax are out without a Mahalanobis distance, which is evaluated
+        on the few pairs left."""
         cfg = self.config
         n_cam, n_blob = fr.usable.shape
         n_t = tracked.size
@@ -613,10 +840,7 @@ class NViewFusion:
         lam = half + np.sqrt(np.maximum(half * half - det, 0.0))  # λmax(S)
         lim = np.minimum(cfg.gate_chi2 * lam * (1.0 + 1e-9), cfg.max_gate_px**2)
         lim = np.where(z > cfg.min_depth_mm, lim, -1.0)  # (T, C); NaN blobs and points behind fail too
-        rx = fr.uv[None, :, :, 0] - uv_pred[:, :, 0, None]  # (T, C, B)
-        ry = fr.uv[None, :, :, 1] - uv_pred[:, :, 1, None]
-        e = np.flatnonzero(rx * rx + ry * ry <= lim[:, :, None])
-        ex, ey = rx.ravel()[e], ry.ravel()[e]
+        e, ex, ey = _gate_px(fr.uv, uv_pred, lim)
         tc = e // n_blob  # flat (T, C) index
         row, cam = np.divmod(tc, n_cam)
         ae, be, de, dete = a.ravel()[tc], b.ravel()[tc], d.ravel()[tc], det.ravel()[tc]
@@ -635,9 +859,9 @@ class NViewFusion:
         back = np.flatnonzero((self.since[tracked] > 1) & np.isfinite(X[:, 0]))
         if back.size == 0:
             return out
-        _cost, _n, rig_ok = self._rigid_cost(tracked[back], X[back], since=1)  # partners: predicted from the
-        # last frame
-        out[back] = np.diagonal(rig_ok)
+        # Partners: predicted from the last frame.
+        _cost, _n, rig_ok = self._rigid_cost(tracked[back], X[back], since=1, paired=True)
+        out[back] = rig_ok[:, 0]
         return out
 
     def _weights(self, fr: _Frame, blob: IntArray) -> tuple[FloatArray, FloatArray]:
@@ -690,10 +914,13 @@ class NViewFusion:
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
         if k == 0 or lost.size == 0 or m.size == 0:
             return
-        ok = self.snap_ok[lost] & measured[None, :]  # (L, n) neighbours then and now
-        d = _norm3(self.snap[lost] - self.last_p[lost, None])
+        rec = self.snap_of[lost]
+        ok = self.snap_ok[rec] & measured[None, :]  # (L, n) neighbours then and now (never itself)
+        ok[np.arange(lost.size), lost] = False
+        snap = self.snap_p[rec]  # (L, n, 3) then
+        d = _norm3(snap - self.last_p[lost, None])
         # Rigid partners first (least varying distance), then the nearest markers of the snapshot.
-        std = self.pair_std()[lost]
+        std, _mean = self._pair_rows(lost)
         key = np.where(std <= self.config.rigid_std_mm, std, 1e6 + d)
         key = np.where(ok, key, _INF)
         order = np.argsort(key, axis=1)[:, :k]
@@ -706,7 +933,7 @@ class NViewFusion:
             return
         lost, sel, cnt = lost[has], sel[has], cnt[has]
         w = sel / cnt[:, None]  # (L, n)
-        a = self.snap[lost]  # (L, n, 3) then
+        a = snap[has]  # (L, n, 3) then
         ca, cb = (w[:, None, :] @ a)[:, 0], w @ self.x[:, :3]  # weighted centroids then and now (L, 3)
         off = self.last_p[lost] - ca  # (L, 3)
         # Fewer than three neighbours, or nearly collinear ones, fix no rotation: translate only.
@@ -724,40 +951,64 @@ class NViewFusion:
         self.x[lost, :3] = cb + off
 
     def _pair_stats(self, measured: BoolArray) -> None:
-        """Welford update of the (n, n) distance statistics of the pairs both `measured` (n,) this frame.
-
-        Dense over all n × n pairs with a mask (no fancy indexing): entries of other pairs stay exactly as
-        they were."""
-        if np.count_nonzero(measured) < 2:
+        """Welford update of the distance statistics of the pairs both `measured` (n,) this frame: O(k²) for k
+        measured (every pair of them is evidence of the marker set); the other pairs' entries stay as they were."""
+        m = np.flatnonzero(measured)
+        if m.size < 2:
             return
-        both = measured[:, None] & measured[None, :]
-        p = self.x[:, :3]
-        d = _norm3(p[:, None] - p[None])
-        cnt = self.pair_n + both
-        delta = d - self.pair_mean
-        mean = self.pair_mean + np.where(both, delta / np.maximum(cnt, 1.0), 0.0)  # cnt ≥ 1 where both
-        self.pair_m2 += np.where(both, delta * (d - mean), 0.0)
-        self.pair_mean, self.pair_n = mean, cnt
-        self._std = None
+        if m.size < self.n:
+            a, b = _pairs_of(m.size)
+            i, j = m[a], m[b]
+        else:
+            i, j = _pairs_of(self.n)
+        x, y, z = self.x[:, 0], self.x[:, 1], self.x[:, 2]  # gathered one coordinate at a time (faster)
+        dx, dy, dz = x[i] - x[j], y[i] - y[j], z[i] - z[j]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if m.size < self.n:
+            at = _pair_index(self.n)[i, j]
+            cnt = self.pair_n[at] + 1.0
+            delta = d - self.pair_mean[at]
+            mean = self.pair_mean[at] + delta / cnt
+            self.pair_m2[at] += delta * (d - mean)
+            self.pair_mean[at], self.pair_n[at] = mean, cnt
+            return
+        # The usual: every pair, in place on the packed arrays in order (the same arithmetic).
+        cnt, mean = self.pair_n[: i.size], self.pair_mean[: i.size]
+        cnt += 1.0
+        delta = d - mean
+        mean += delta / cnt
+        d -= mean
+        d *= delta
+        self.pair_m2[: i.size] += d
+
+    def _pair_rows(self, rows: IntArray) -> tuple[FloatArray, FloatArray]:
+        """σ (R, n) and mean (R, n) of the distances of markers `rows` (R,) to every marker, mm; σ = +inf for a
+        pair seen together fewer than `rigid_min_frames` and for a marker with itself."""
+        at = _pair_index(self.n)[rows]
+        cnt = self.pair_n[at]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            std = np.sqrt(self.pair_m2[at] / np.maximum(cnt - 1.0, 1.0))
+        std = np.where((cnt >= self.config.rigid_min_frames) & (at < self.pair_n.size - 1), std, _INF)
+        return np.asarray(std, dtype=np.float64), self.pair_mean[at]
 
     def pair_std(self) -> FloatArray:
-        """σ of each pair's distance (n, n), mm; +inf for pairs seen together fewer than `rigid_min_frames`.
-
-        Computed once after each update of the statistics (read-only: callers index it, never write)."""
-        if self._std is None:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                std = np.sqrt(self.pair_m2 / np.maximum(self.pair_n - 1.0, 1.0))
-            std = np.where(self.pair_n >= self.config.rigid_min_frames, std, _INF)
-            np.fill_diagonal(std, _INF)
-            self._std = np.asarray(std, dtype=np.float64)
-        return self._std
+        """σ of each pair's distance (n, n), mm; +inf for pairs seen together fewer than `rigid_min_frames`."""
+        return self._pair_rows(np.arange(self.n))[0]
 
     def _remember(self, idx: IntArray, measured: BoolArray) -> None:
-        """Markers `idx` were measured: keep their position and the snapshot of their measured neighbours."""
+        """Markers `idx` were measured: keep their position and a snapshot of the markers measured with them."""
+        if idx.size == 0:
+            return
         self.last_p[idx] = self.x[idx, :3]
-        self.snap[idx] = self.x[None, :, :3]
-        self.snap_ok[idx] = measured[None, :]
-        self.snap_ok[idx, idx] = False
+        if self._n_snap == len(self.snap_p):  # full: keep the snapshots in use (≤ n + 1), renumbered
+            live = np.unique(np.concatenate([[0], self.snap_of]))
+            self.snap_of = np.searchsorted(live, self.snap_of)
+            self.snap_p[: live.size], self.snap_ok[: live.size] = self.snap_p[live], self.snap_ok[live]
+            self._n_snap = live.size
+        r = self._n_snap
+        self._n_snap += 1
+        self.snap_p[r], self.snap_ok[r] = self.x[:, :3], measured
+        self.snap_of[idx] = r
 
     # -- acquisition ------------------------------------------------------------------------------------
     def _free_blobs(self, fr: _Frame) -> BoolArray:
@@ -785,14 +1036,7 @@ class NViewFusion:
             return _no_views(n_cam), np.zeros((0, n_cam), dtype=np.int64)
         # Support: the nearest free blob of every camera within `reproj_px` of the point's projection.
         proj, _, z = self.cams.project_kc(X, jacobian=False)  # (K, C, 2), (K, C)
-        fuv = np.where(free[..., None], fr.uv, np.nan)  # (C, B, 2)
-        dx = proj[:, :, None, 0] - fuv[None, :, :, 0]  # (K, C, B)
-        dy = proj[:, :, None, 1] - fuv[None, :, :, 1]
-        dist = np.sqrt(dx * dx + dy * dy)
-        dist[~np.isfinite(dist)] = _INF
-        near = np.argmin(dist, axis=2)  # (K, C)
-        ok = (dist.min(axis=2) <= cfg.reproj_px) & (z > cfg.min_depth_mm)
-        blob = np.where(ok, near, -1)  # (K, C)
+        blob = _nearest_blob(fr.uv, free, proj, z > cfg.min_depth_mm, cfg.reproj_px)  # (K, C)
         uv = fr.uv[self._cam_index, np.maximum(blob, 0)]  # (K, C, 2)
         w, thr = self._weights(fr, blob)
         res = triangulate_views(self.cams, uv, blob >= 0, w, thr, 2)
@@ -907,20 +1151,23 @@ class NViewFusion:
         return r, s, np.asarray(ambiguous, dtype=np.bool_)
 
     def _rigid_cost(
-        self, slots: IntArray, X: FloatArray, since: int = 0
+        self, slots: IntArray, X: FloatArray, since: int = 0, *, paired: bool = False
     ) -> tuple[FloatArray, IntArray, BoolArray]:
         """Marker-set constraint of candidates X (K, 3) for slots (S): the cost Σ min(z², `rigid_z2_cap`) over each
         slot's measured rigid partners, z = (|X − partner| − d̄)/σ, (S, K); the partner count (S,); and the test
         (S, K) that most partners agree (median z² ≤ 9: one partner that only looked rigid may disagree).
         Partners count when measured `since` frames ago (0: this frame). A candidate on the wrong segment fails.
+        `paired`: X (S, 3) holds one candidate per slot, and the cost and test are (S, 1).
         """
         cfg = self.config
-        std = self.pair_std()[slots]  # (S, n)
+        std, mean = self._pair_rows(slots)  # (S, n)
         part = (std <= cfg.rigid_std_mm) & (self.alive & (self.since == since))[None, :]
         n_rig = np.asarray(part.sum(axis=1), dtype=np.int64)
-        d = _norm3(X[None, :, None] - self.x[None, None, :, :3])  # (1, K, n)
+        d = _norm3(
+            (X[:, None, None] if paired else X[None, :, None]) - self.x[None, None, :, :3]
+        )  # (1|S, K|1, n)
         var = std**2 + cfg.rigid_floor_mm**2
-        z2 = (d - self.pair_mean[slots][:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
+        z2 = (d - mean[:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
         z2 = np.where(part[:, None, :], np.minimum(z2, cfg.rigid_z2_cap), np.nan)
         z2 = np.where((n_rig == 0)[:, None, None], 0.0, z2)  # no partner: no cost, no objection
         cost = np.nansum(z2, axis=2)

@@ -46,8 +46,13 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
         assert "error" not in live, live
         assert {"p50_ms", "p99_ms", "dropped"} <= set(live)
         assert live["messages"] > 0
-    assert set(result["scaling"]["markers_8_cameras"]) == {"25", "100", "200"}
-    assert set(result["scaling"]["cameras_25_markers"]) == {"8", "16", "32"}
+    scaling = result["scaling"]["modes"]
+    assert set(scaling) == {"nview", "paper"}  # the default mode and the paper's
+    for mode in scaling.values():
+        assert set(mode["markers_8_cameras"]) == {"25", "100", "200"}
+        assert set(mode["cameras_25_markers"]) == {"8", "16", "32"}
+        assert all(v["median"] > 0 for v in mode["markers_8_cameras"].values())
+        assert {"exponent_fit", "exponent_largest", "growth"} <= set(mode["markers_fit"])
     ani = result["peers"]["aniposelib"]
     assert "one_frame_set" in ani
     assert "skipped" in ani or "speedup" in ani["one_frame_set"]
@@ -55,4 +60,6 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     assert result["machine"]["cores"] >= 1
     md = (out / "bench.md").read_text()
     assert "| figure | target | measured | verdict |" in md
+    assert "| case | mode nview | mode paper |" in md  # the scaling table, both modes side by side
+    assert "200 markers, 8 cameras" in md
     assert "load average" in proc.stdout

@@ -9,11 +9,13 @@ from typing import cast
 import numpy as np
 import pytest
 
+import fusion.nview
+from appliance.benchmark import moving_markers, ring_rig, synthetic_blobs
 from appliance.cli import main
 from appliance.export import fused_arrays
 from appliance.recording import TOPIC_FUSED, RecordingReader
 from fusion.modes import BlobFusionMode, get_mode, mode_names
-from fusion.nview import _Cams, consistent, triangulate_views
+from fusion.nview import _Cams, _pair_candidates, consistent, triangulate_views
 from fusion.subsystem import Subsystem
 from fusion.tracker import Tracker
 from mvcap.errors import ConfigError
@@ -171,3 +173,85 @@ def test_registry_and_unknown_option() -> None:
     assert {"paper", "nview"} <= set(mode_names())
     with pytest.raises(ConfigError, match="gate_chi"):
         get_mode("nview", rig=make_preset("ring"), labels=["a"], rate_hz=100.0, gate_chi=3.0)
+
+
+def test_200_markers_on_8_cameras_are_all_tracked_under_their_own_ids() -> None:
+    """Many markers (the bench's scaling case): dense images where gates overlap, every blob free at the start
+    (the ray pairs pruned by the epipolar constraint, blobs found by sorted search); all 200 come out from the
+    second frame set on, each near its marker and under the same ID all along."""
+    rate = 120.0
+    truth = moving_markers(200, 24, rate)
+    rig = ring_rig(8)
+    tracker = Tracker(rig, [f"M{i:03d}" for i in range(200)], mode="nview", rate_hz=rate)
+    owner = []
+    for f, blobs in enumerate(synthetic_blobs(rig, truth, rate)):
+        p = tracker.step(blobs, f, round(f * 1e9 / rate)).p_mm
+        if f == 0:
+            continue  # a new identity needs `confirm_frames` = 2 frame sets in a row
+        assert np.isfinite(p[:, 0]).all()
+        dist = np.linalg.norm(p[:, None] - truth[f][None], axis=2)  # (ID, true marker)
+        assert dist.min(axis=1).max() < 3.0
+        owner.append(dist.argmin(axis=1))
+    assert len(set(owner[0])) == 200  # one marker per ID ...
+    assert (np.array(owner) == owner[0]).all()  # ... and no ID switch
+
+
+def test_sorted_search_fuses_a_take_exactly_as_the_all_pairs_search(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Few markers are gated by comparing every blob with every marker; many, by a sorted search (and the ray
+    pairs of acquisition pruned by the epipolar constraint). Forced on a take of 25 markers with ghost blobs,
+    the sorted paths give the very same tracks."""
+    args = [
+        "simulate",
+        "--scene",
+        "walk",
+        "--rig",
+        "paper",
+        "--frames",
+        "60",
+        "--ghosts",
+        "2",
+        "--mode",
+        "nview",
+    ]
+    assert main([*args, "--out", str(tmp_path / "all.mcap")]) == 0
+    monkeypatch.setattr(fusion.nview, "_DENSE_LIMIT", -1)
+    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", -1)
+    assert main([*args, "--out", str(tmp_path / "sorted.mcap")]) == 0
+    a = fused_arrays(tmp_path / "all.mcap", include_predicted=True)
+    b = fused_arrays(tmp_path / "sorted.mcap", include_predicted=True)
+    np.testing.assert_array_equal(a[0], b[0])  # frames
+    np.testing.assert_array_equal(a[2], b[2])  # marker classes
+    np.testing.assert_array_equal(a[1], b[1])  # positions, NaN where not output
+
+
+@pytest.mark.parametrize("n_cameras", [4, 8, 16])
+def test_epipolar_pruning_keeps_every_ray_intersection(
+    monkeypatch: pytest.MonkeyPatch, n_cameras: int
+) -> None:
+    """Acquisition intersects the rays of free blobs in pairs of cameras; with many blobs it skips the pairs far
+    from each other's epipolar plane first. Markers, ghost blobs and points on a baseline (rays along it): the
+    same intersections, in the same order, as every pair."""
+    rng = np.random.default_rng(n_cameras)
+    rig = ring_rig(n_cameras)
+    cams = _Cams.of(rig)
+    X = rng.uniform([-800.0, -800.0, 100.0], [800.0, 800.0, 1700.0], size=(150, 3))
+    X = np.vstack(
+        [X, cams.centers[0] + np.linspace(0.2, 0.8, 4)[:, None] * (cams.centers[1] - cams.centers[0])]
+    )
+    uv, _, z = cams.project(X)
+    cam_of, xn = [], []
+    for c in range(n_cameras):
+        pts = uv[c][z[c] > 0] + rng.normal(0.0, 0.3, size=(int((z[c] > 0).sum()), 2))
+        pts = np.vstack([pts, rng.uniform([0.0, 0.0], [752.0, 480.0], size=(10, 2))])  # ghosts
+        cam_of.append(np.full(len(pts), c))
+        xn.append((pts - cams.c[c]) / cams.f[c])
+    args = (cams, np.concatenate(cam_of), np.concatenate(xn), 8.0, np.sin(np.radians(3.0)), 50.0)
+    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", 10**12)
+    every = _pair_candidates(*args)
+    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", -1)
+    pruned = _pair_candidates(*args)
+    assert len(every[0]) > 1000
+    for a, b in zip(every, pruned, strict=True):
+        np.testing.assert_array_equal(a, b)
