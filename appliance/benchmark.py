@@ -642,8 +642,9 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "target": f"≥ {TARGETS['offline_framesets_per_s']:.0f}",
                 "measured": _fmt(v["whole"]),
                 "verdict": _miss(whole, TARGETS["offline_framesets_per_s"], True),
-                "bound": f"detection alone {1e3 / det:.2f} ms/set, subsystems+fusion {1e3 / fus:.2f} ms/set "
-                f"(one Python thread; the GIL keeps the 8 detections sequential)",
+                "bound": f"detection alone {1e3 / det:.2f} ms/set, subsystems+fusion {1e3 / fus:.2f} ms/set, in "
+                "one thread: a second detection thread in the same process measured 0.83–0.93× the rate (GIL "
+                "hand-offs cost more than the GIL-free OpenCV work gains)",
             }
         )
         rows.append(
@@ -652,8 +653,10 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "target": f"≥ {TARGETS['fusion_only_framesets_per_s']:.0f}",
                 "measured": _fmt(v["subsystems_fusion_from_2d"]),
                 "verdict": _miss(fus, TARGETS["fusion_only_framesets_per_s"], True),
-                "bound": f"{v['subsystems_share']:.0%} in the 4 subsystems; per-call Python/numpy overhead on "
-                "arrays of ~25 rows (see the profile below)",
+                "bound": f"{v['subsystems_share']:.0%} before the fusion centre (undistortion"
+                f"{'' if mode == 'nview' else ' and the 4 subsystems'}); the rest is Python calling numpy a few "
+                "hundred times per set at 1–3 µs a call on arrays of 25–3,000 elements (profile below): closing "
+                "the gap needs a compiled kernel for the assignment, triangulation and filter",
             }
         )
     rows.extend(_live_rows(result))
@@ -696,8 +699,9 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "target": f"≤ {target:g}" if target else "(report)",
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g}, p99.9 {lat['p999']:.3g}, max {lat['max']:.3g}",
                 "verdict": _miss(lat["p99"], target, False) if target else "—",
-                "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; server CPU "
-                f"{v['server_cpu_percent']:.0f} % of one core (detection + fusion in one thread)",
+                "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; capture node (8 mock "
+                f"cameras rendering + detection) {v.get('node_cpu_percent', float('nan')):.0f} % of a core, main "
+                f"process (fusion, web) {v['server_cpu_percent']:.0f} %",
             }
         )
     return rows
@@ -778,7 +782,10 @@ def render_markdown(result: dict[str, Any]) -> str:
     lines += ["", *_peers_md(result["peers"]), ""]
     prof = result.get("profile_fusion") or []
     if prof:
-        lines += ["## Where subsystems + fusion spend their time (cProfile, paper mode, own time)", ""]
+        lines += [
+            f"## Where subsystems + fusion spend their time (cProfile, mode {result.get('profile_mode', 'paper')}, own time)",
+            "",
+        ]
         lines += _md_table(
             ["function", "calls/set", "own µs/set", "cum µs/set"],
             [[p["function"], p["calls_per_set"], p["own_us_per_set"], p["cum_us_per_set"]] for p in prof],
@@ -822,7 +829,7 @@ def _live_md(result: dict[str, Any]) -> list[str]:
     rows = []
     for fps, v in (result.get("live") or {}).items():
         if "error" in v:
-            rows.append([fps, v["error"], "", "", "", "", "", "", ""])
+            rows.append([fps, v["error"], "", "", "", "", "", "", ""])  # one cell per column
             continue
         lat = v["latency_ms"]
         c, e, r = lat["set_complete_to_sent"], lat["exposure_to_sent"], lat["sent_to_received"]
@@ -834,7 +841,7 @@ def _live_md(result: dict[str, Any]) -> list[str]:
                 f"{r['p50']:.3g} / {r['p99']:.3g}",
                 f"{v['fused_per_s']:.1f}",
                 f"{v['dropped']} ({v['dropped_percent']:.1f} %)",
-                f"{v['server_cpu_percent']:.0f} %",
+                f"{v['server_cpu_percent']:.0f} % / {v.get('node_cpu_percent', float('nan')):.0f} %",
                 f"{v['rss_start_mb']:.0f} → {v['rss_end_mb']:.0f}",
                 f"{v['seconds']:g}",
             ]
@@ -847,7 +854,7 @@ def _live_md(result: dict[str, Any]) -> list[str]:
             "sent → client p50/p99",
             "fused sets/s",
             "dropped sets",
-            "server CPU (1 core = 100 %)",
+            "CPU main / capture node (1 core = 100 %)",
             "RSS MB",
             "s",
         ],

@@ -12,6 +12,7 @@ Optionally keeps running to sample RSS for the memory check. NOT here: offline f
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -70,6 +71,27 @@ def cpu_ticks(pid: int) -> int:
     text = Path(f"/proc/{pid}/stat").read_text()
     fields = text[text.rindex(")") + 2 :].split()
     return int(fields[11]) + int(fields[12])
+
+
+def child_pids(pid: int) -> list[int]:
+    """Direct children of a process (the capture node of `mvcap run`), from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # the process ended meanwhile
+            continue
+        if int(text[text.rindex(")") + 2 :].split()[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _children_ticks(pids: Sequence[int]) -> int:
+    total = 0
+    for p in pids:
+        with contextlib.suppress(OSError):
+            total += cpu_ticks(p)
+    return total
 
 
 def rss_mb(pid: int) -> float:
@@ -247,11 +269,14 @@ def _latency(stamps: list[tuple[int, int, int, int, int, int]]) -> dict[str, dic
 def _window(server: Server, client: LiveClient, seconds: float, fps: float) -> dict[str, Any]:
     """Measure for `seconds` with the client recording; deltas of the status counters over the window."""
     pid = server.proc.pid
+    nodes = child_pids(pid)
+    node0 = _children_ticks(nodes)
     st0, ticks0, t0, rss0 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
     client.got.recording = True
     time.sleep(seconds)
     client.got.recording = False
     st1, ticks1, t1, rss1 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
+    node1 = _children_ticks(nodes)
     d0, d1 = _drops(st0), _drops(st1)
     delta = {k: d1[k] - d0[k] for k in d0}
     wall = t1 - t0
@@ -276,6 +301,7 @@ def _window(server: Server, client: LiveClient, seconds: float, fps: float) -> d
         "counters": delta,
         "frames_not_received_by_client": unseen,
         "server_cpu_percent": round(100.0 * (ticks1 - ticks0) / CLK_TCK / wall, 1),
+        "node_cpu_percent": round(100.0 * (node1 - node0) / CLK_TCK / wall, 1),
         "rss_window_start_mb": round(rss0, 1),
         "rss_window_end_mb": round(rss1, 1),
         "status_latency_ms": st1.get("latency_ms"),

@@ -121,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     _say(f"offline: rendering and detecting the walk scene (modes: {', '.join(modes)})")
     data = b.prepare_offline(level)
     offline = b.bench_offline(data, level, modes)
-    profile = b.profile_fusion(data, "paper" if "paper" in modes else modes[0])
+    profile_mode = "nview" if "nview" in modes else modes[0]  # the default mode: the one that matters most
+    profile = b.profile_fusion(data, profile_mode)
     fusion_only = {m: v["subsystems_fusion_from_2d"] for m, v in offline["modes"].items()}
     del data
     _say("scaling: 25/100/200 markers, 8/16/32 cameras")
@@ -149,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         "scaling": scaling,
         "peers": peers,
         "profile_fusion": profile,
+        "profile_mode": profile_mode,
         "load_average_end": b.load_average(),
     }
     result["targets"] = b.targets(result)
