@@ -693,6 +693,7 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         lat = v["latency_ms"]["set_complete_to_sent"]
         target = TARGETS["live_p99_ms_240"] if fps == "240" else None
         fused = v.get("fused_per_s", 0.0)
+        node = float(v.get("node_cpu_percent", float("nan")))
         rows.append(
             {
                 "figure": f"live {fps} fps: frame set complete → WebSocket sent, p99 (ms)",
@@ -700,8 +701,9 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g}, p99.9 {lat['p999']:.3g}, max {lat['max']:.3g}",
                 "verdict": _miss(lat["p99"], target, False) if target else "—",
                 "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; capture node (8 mock "
-                f"cameras rendering + detection) {v.get('node_cpu_percent', float('nan')):.0f} % of a core, main "
-                f"process (fusion, web) {v['server_cpu_percent']:.0f} %",
+                f"cameras rendering + detection) {node:.0f} % of a core"
+                f"{' — saturated: one GIL renders and detects all 8 cameras, so frames queue and drop' if node >= 90 else ''}"
+                f", main process (fusion, web) {v['server_cpu_percent']:.0f} %",
             }
         )
     return rows
