@@ -140,6 +140,14 @@ class CaptureConfig(_Section):
         ge=50.0,
         le=100_000.0,
     )
+    nodes: int = Field(
+        default=2,
+        title="Capture nodes",
+        description="Capture-node processes (workers = 'process'), each hosting a contiguous share of the cameras "
+        "with its own GIL, so grabbing and detection use every core. More nodes than cores only add hand-offs.",
+        ge=1,
+        le=64,
+    )
     detect_threads: int = Field(
         default=1,
         title="Detection threads",

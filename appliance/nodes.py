@@ -24,7 +24,7 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -63,7 +63,8 @@ class NodeSetup:
 
 
 # -- the wire: frames as packed bytes (`Blobs2D.to_bytes`), everything else pickled -----------------------------
-_FRAME_TAG, _PICKLE_TAG = b"F", b"P"
+_FRAME_TAG, _BATCH_TAG, _PICKLE_TAG = b"F", b"B", b"P"
+_LENGTH = struct.Struct("<I")
 _FRAME_HEAD = struct.Struct(
     "<iqqqqdq"
 )  # camera index, driver seq, trigger seq, t_sensor, t_host, exposure µs, t_det
@@ -76,7 +77,17 @@ def pack_frame(index: int, frame: Frame, blobs: Blobs2D, t_detected_ns: int) -> 
     return _FRAME_TAG + head + blobs.to_bytes()
 
 
-def unpack_frame(data: bytes, camera_ids: tuple[int, ...]) -> CapturedFrame:
+def unpack_batch(data: bytes, camera_ids: tuple[int, ...]) -> list[CapturedFrame]:
+    """The frames of one `_BATCH_TAG` message: each a 4-byte length, then `pack_frame` bytes."""
+    out, pos, view = [], 1, memoryview(data)
+    while pos < len(data):
+        (n,) = _LENGTH.unpack_from(data, pos)
+        out.append(unpack_frame(view[pos + _LENGTH.size : pos + _LENGTH.size + n], camera_ids))
+        pos += _LENGTH.size + n
+    return out
+
+
+def unpack_frame(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> CapturedFrame:
     i, dseq, tseq, t_sensor, t_host, exp_us, t_det = _FRAME_HEAD.unpack_from(data, 1)
     blobs = Blobs2D.from_bytes(data, 1 + _FRAME_HEAD.size)
     frame = Frame(camera_ids[i], dseq, tseq, t_sensor, t_host, _NO_IMAGE, exp_us)
@@ -141,6 +152,7 @@ class _Node:
         from mvcap.detection import detect_blobs
 
         ids = self.setup.camera_ids
+        batch: list[bytes] = []
         while True:
             with self._ready:
                 while not self._pending:
@@ -154,7 +166,13 @@ class _Node:
             f = cf.frame
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
             b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg)
-            self.send_bytes(pack_frame(cf.camera_index, f, b, time.monotonic_ns()))
+            packed = pack_frame(cf.camera_index, f, b, time.monotonic_ns())
+            batch.append(_LENGTH.pack(len(packed)) + packed)
+            with self._ready:  # more of this frame set already waiting: send them together (one wake-up)
+                more = bool(self._pending) and self._pending[0].frame.trigger_seq == f.trigger_seq >= 0
+            if not more:
+                self.send_bytes(_BATCH_TAG + b"".join(batch))
+                batch = []
 
     def report_loop(self) -> None:
         announced = [False] * len(self.workers)
@@ -225,8 +243,30 @@ def _serve_commands(commands: Connection, workers: list[CameraWorker], send: Any
 
 
 # -- the main-process side ------------------------------------------------------------------------------------
+@dataclass
+class _Link:
+    """One node process hosting the cameras `lo` to `hi` − 1 (global indices), and its pipes."""
+
+    lo: int
+    hi: int
+    proc: Any = None
+    cmd: Connection | None = None
+    rx: threading.Thread | None = None
+    restarts: int = 0
+    dropped: int = 0
+
+
+def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
+    """Contiguous camera ranges [lo, hi) of `n_nodes` nodes (at least one camera each)."""
+    n = max(1, min(n_nodes, n_cameras))
+    return [(n_cameras * k // n, n_cameras * (k + 1) // n) for k in range(n)]
+
+
 class ProcessCapture:
-    """`Capture` backed by one capture-node process."""
+    """`Capture` backed by `nodes` capture-node processes, each hosting a contiguous share of the cameras.
+
+    Each node has its own GIL, so rendering/grabbing and detection spread over the cores. Mock cameras in
+    different nodes share one trigger schedule (`trigger_epoch_ns`), as cameras on one sync box do."""
 
     def __init__(
         self,
@@ -239,6 +279,7 @@ class ProcessCapture:
         switch_interval_s: float = 0.0002,
         restart_backoff_s: float = 1.0,
         detect_threads: int = 1,
+        nodes: int = 1,
         **worker_kwargs: Any,
     ) -> None:
         self.specs = list(cameras)
@@ -259,69 +300,97 @@ class ProcessCapture:
         self._replies: dict[int, tuple[Future[Any], str]] = {}
         self._req_ids = itertools.count()
         self._lock = threading.Lock()
-        self._proc: Any = None
-        self._cmd: Connection | None = None
-        self._rx: threading.Thread | None = None
+        self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), nodes)]
+        self._epoch_ns = 0
         self._running = False
-        self.node_restarts = 0
-        self.detect_dropped = 0  # frames the node dropped because detection fell behind
 
     @property
     def running(self) -> bool:
         return self._running
+
+    @property
+    def node_restarts(self) -> int:
+        return sum(link.restarts for link in self._links)
+
+    @property
+    def detect_dropped(self) -> int:
+        """Frames the nodes dropped because detection fell behind."""
+        return sum(link.dropped for link in self._links)
 
     def start(self) -> None:
         if self._running:
             return
         self.assembler.clear()
         self._running = True
-        self._spawn()
+        self._epoch_ns = time.monotonic_ns()
+        for link in self._links:
+            self._spawn(link)
 
-    def _spawn(self) -> None:
+    def _node_specs(self, link: _Link) -> tuple[CameraSpec, ...]:
+        """The link's camera specs; mock cameras get the shared trigger epoch unless their options set one."""
+        specs = self.specs[link.lo : link.hi]
+        if len(self._links) == 1:
+            return tuple(specs)
+        return tuple(
+            replace(s, options={"trigger_epoch_ns": self._epoch_ns, **s.options})
+            if s.url.startswith("mock://")
+            else s
+            for s in specs
+        )
+
+    def _spawn(self, link: _Link) -> None:
         ctx = mp.get_context("spawn")
         data_rx, data_tx = ctx.Pipe(duplex=False)
         cmd_rx, cmd_tx = ctx.Pipe(duplex=False)
-        setup = NodeSetup(tuple(self.specs), self._camera_ids, self._detection, self._worker_kwargs,
-                          tuple(self._settings), self._switch_s, self._detect_threads)  # fmt: skip
-        proc = ctx.Process(target=node_main, args=(setup, data_tx, cmd_rx), name="mvcap-node", daemon=True)
+        setup = NodeSetup(self._node_specs(link), self._camera_ids[link.lo : link.hi], self._detection,
+                          self._worker_kwargs, tuple(self._settings[link.lo : link.hi]), self._switch_s,
+                          self._detect_threads)  # fmt: skip
+        name = "mvcap-node" if len(self._links) == 1 else f"mvcap-node-{link.lo}"
+        proc = ctx.Process(target=node_main, args=(setup, data_tx, cmd_rx), name=name, daemon=True)
         proc.start()
         data_tx.close()
         cmd_rx.close()
-        for e in self._first_attempt:
+        for e in self._first_attempt[link.lo : link.hi]:
             e.clear()
-        self._proc, self._cmd = proc, cmd_tx
-        self._rx = threading.Thread(target=self._receive, args=(data_rx,), name="node:rx", daemon=True)
-        self._rx.start()
+        link.proc, link.cmd = proc, cmd_tx
+        link.rx = threading.Thread(
+            target=self._receive, args=(link, data_rx), name=f"node:rx-{link.lo}", daemon=True
+        )
+        link.rx.start()
 
-    def _receive(self, conn: Connection) -> None:
+    def _receive(self, link: _Link, conn: Connection) -> None:
+        ids = self._camera_ids[link.lo : link.hi]
         try:
             while True:
                 try:
                     data = conn.recv_bytes()
                 except (EOFError, OSError):
                     break
-                if data[:1] == _FRAME_TAG:
-                    self.assembler.add(unpack_frame(data, self._camera_ids))
+                tag = data[:1]
+                if tag in (_BATCH_TAG, _FRAME_TAG):
+                    frames = unpack_batch(data, ids) if tag == _BATCH_TAG else [unpack_frame(data, ids)]
+                    for cf in frames:
+                        self.assembler.add(replace(cf, camera_index=cf.camera_index + link.lo))
                 else:
-                    self._handle(pickle.loads(data[1:]))
+                    self._handle(link, pickle.loads(data[1:]))
         finally:
             conn.close()
-            self._node_ended()
+            self._node_ended(link)
 
-    def _handle(self, msg: tuple[Any, ...]) -> None:
-        kind = msg[0]
+    def _handle(self, link: _Link, msg: tuple[Any, ...]) -> None:
+        kind, lo = msg[0], link.lo
         if kind == "c":
-            self._metrics[msg[1]].connected = msg[2]
-            self.assembler.set_expected(msg[1], msg[2])
+            self._metrics[lo + msg[1]].connected = msg[2]
+            self.assembler.set_expected(lo + msg[1], msg[2])
         elif kind == "d":
-            self.detect_dropped = msg[1]
+            link.dropped = msg[1]
         elif kind == "a":
-            self._first_attempt[msg[1]].set()
+            self._first_attempt[lo + msg[1]].set()
         elif kind == "m":
-            self._mirror(msg[1], msg[2], msg[3])
+            self._mirror(lo + msg[1], msg[2], msg[3])
         elif kind == "m_final":
             for i, m, settings in msg[1]:
-                self._mirror(i, m, settings)
+                self._mirror(lo + i, m, settings)
         elif kind == "r":
             entry = self._replies.pop(msg[1], None)
             if entry is not None:
@@ -336,31 +405,35 @@ class ProcessCapture:
         self._metrics[i] = m
         self._settings[i] = settings
 
-    def _node_ended(self) -> None:
-        for fut, _url in self._replies.values():
-            fut.set_exception(DriverError("capture node", "the capture node stopped"))
-        self._replies.clear()
-        for i, m in enumerate(self._metrics):
-            m.connected = False
-            m.fps_hz = 0.0
+    def _node_ended(self, link: _Link) -> None:
+        for req_id, (fut, url) in list(self._replies.items()):
+            if url in {s.url for s in self.specs[link.lo : link.hi]}:
+                self._replies.pop(req_id, None)
+                fut.set_exception(DriverError("capture node", "the capture node stopped"))
+        for i in range(link.lo, link.hi):
+            self._metrics[i].connected = False
+            self._metrics[i].fps_hz = 0.0
             self._first_attempt[i].set()
         if not self._running:
             return
         log.warning(
-            "capture node exited unexpectedly (code %s); restarting", getattr(self._proc, "exitcode", None)
-        )
-        self.node_restarts += 1
-        self._reconnect_base = [m.reconnects + 1 for m in self._metrics]
-        delay = min(self._restart_backoff_s * 2 ** min(self.node_restarts - 1, 5), 30.0)
-        timer = threading.Timer(delay, self._respawn)
+            "capture node (cameras %d–%d) exited unexpectedly (code %s); restarting",
+            link.lo, link.hi - 1, getattr(link.proc, "exitcode", None),
+        )  # fmt: skip
+        link.restarts += 1
+        for i in range(link.lo, link.hi):
+            self._reconnect_base[i] = self._metrics[i].reconnects + 1
+        delay = min(self._restart_backoff_s * 2 ** min(link.restarts - 1, 5), 30.0)
+        timer = threading.Timer(delay, self._respawn, args=(link,))
         timer.daemon = True
         timer.start()
 
-    def _respawn(self) -> None:
+    def _respawn(self, link: _Link) -> None:
         with self._lock:
             if self._running:
-                self.assembler.clear()  # a new node starts new sequences
-                self._spawn()
+                if len(self._links) == 1:
+                    self.assembler.clear()  # a new node starts new sequences
+                self._spawn(link)
 
     def wait_first_attempts(self, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
@@ -369,33 +442,37 @@ class ProcessCapture:
     def stop(self, timeout_s: float = 5.0) -> None:
         with self._lock:
             self._running = False
-            cmd, proc, rx = self._cmd, self._proc, self._rx
-            self._cmd = self._proc = self._rx = None
-        if cmd is not None:
-            with contextlib.suppress(OSError):
-                cmd.send(("stop",))
-            cmd.close()
-        if proc is not None:
-            proc.join(timeout_s)
-            if proc.is_alive():
-                log.warning("capture node did not stop within %.0f s; terminating it", timeout_s)
-                proc.terminate()
-                proc.join(2.0)
-        if rx is not None:
-            rx.join(timeout_s)
+            taken = [(link.cmd, link.proc, link.rx) for link in self._links]
+            for link in self._links:
+                link.cmd = link.proc = link.rx = None
+        for cmd, _proc, _rx in taken:
+            if cmd is not None:
+                with contextlib.suppress(OSError):
+                    cmd.send(("stop",))
+                cmd.close()
+        for _cmd, proc, rx in taken:
+            if proc is not None:
+                proc.join(timeout_s)
+                if proc.is_alive():
+                    log.warning("capture node did not stop within %.0f s; terminating it", timeout_s)
+                    proc.terminate()
+                    proc.join(2.0)
+            if rx is not None:
+                rx.join(timeout_s)
         for m in self._metrics:
             m.connected = False
             m.fps_hz = 0.0
 
     def _request(self, kind: str, index: int, arg: Any, timeout_s: float = 3.0) -> Any:
-        cmd = self._cmd
+        link = next(k for k in self._links if k.lo <= index < k.hi)
+        cmd = link.cmd
         if cmd is None:
             raise DriverError(self.specs[index].url, "capture is not running")
         req_id = next(self._req_ids)
         fut: Future[Any] = Future()
         self._replies[req_id] = (fut, self.specs[index].url)
         with self._lock:
-            cmd.send((kind, req_id, index, arg))
+            cmd.send((kind, req_id, index - link.lo, arg))
         return fut.result(timeout=timeout_s)
 
     def metrics(self, index: int) -> CameraMetrics:

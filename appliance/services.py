@@ -263,6 +263,7 @@ class Services:
                 queue_size=cap.queue_size,
                 switch_interval_s=cap.gil_switch_interval_us / 1e6,
                 detect_threads=cap.detect_threads,
+                nodes=cap.nodes,
                 **worker_kwargs,
             )
         else:

@@ -83,6 +83,13 @@ class MockCameraConfig(BaseModel):
         title="Real-time pacing",
         description="Pace grab() to the schedule; false runs as fast as possible.",
     )
+    trigger_epoch_ns: int | None = Field(
+        None,
+        title="Trigger epoch (monotonic ns)",
+        description="time.monotonic_ns() of trigger 0, so that cameras opened in different processes share one "
+        "schedule (as one sync box triggers them); unset = when the first camera of this rate opens here.",
+        ge=0,
+    )
     start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
     loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
     noise_sigma: float = Field(
@@ -392,19 +399,20 @@ class _Schedule:
     """One trigger schedule per frame rate: frame k is exposed at t0 + k · period (monotonic ns)."""
 
     _lock: ClassVar[threading.Lock] = threading.Lock()
-    _by_period: ClassVar[dict[int, _Schedule]] = {}
+    _by_period: ClassVar[dict[tuple[int, int | None], _Schedule]] = {}
 
-    def __init__(self, period_ns: int) -> None:
+    def __init__(self, period_ns: int, epoch_ns: int | None = None) -> None:
         self.period_ns = period_ns
-        self.t0_ns = time.monotonic_ns()
+        self.t0_ns = time.monotonic_ns() if epoch_ns is None else epoch_ns
 
     @classmethod
-    def for_fps(cls, fps: float) -> _Schedule:
-        period = round(1e9 / fps)
+    def for_fps(cls, fps: float, epoch_ns: int | None = None) -> _Schedule:
+        """The schedule of this rate: shared by every camera of the process, or fixed by `epoch_ns`."""
+        key = (round(1e9 / fps), epoch_ns)
         with cls._lock:
-            sched = cls._by_period.get(period)
+            sched = cls._by_period.get(key)
             if sched is None:
-                sched = cls._by_period[period] = cls(period)
+                sched = cls._by_period[key] = cls(*key)
             return sched
 
     def t_ns(self, k: int) -> int:
@@ -423,7 +431,7 @@ class MockCamera:
         self._index = camera_index
         self._camera = renderer.rig.cameras[camera_index]
         self._config = config
-        self._schedule = _Schedule.for_fps(config.fps)
+        self._schedule = _Schedule.for_fps(config.fps, config.trigger_epoch_ns)
         self._next_k: int | None = None
         self._driver_seq = 0
         self._free_run = False
@@ -524,7 +532,7 @@ class MockCamera:
         self._renderer.exposure_us = self._config.exposure_us
         self._renderer.gain_db = self._config.gain_db
         if "fps" in update:
-            self._schedule = _Schedule.for_fps(self._config.fps)
+            self._schedule = _Schedule.for_fps(self._config.fps, self._config.trigger_epoch_ns)
             self._next_k = None
         return self._settings()
 

@@ -310,7 +310,7 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
             time.sleep(0.1)
         assert pc.metrics(0).connected and pc.metrics(0).fps_hz > 0
 
-        pc._proc.kill()  # the node dies: the supervisor restarts it, sets flow again
+        pc._links[0].proc.kill()  # the node dies: the supervisor restarts it, sets flow again
         end = time.monotonic() + 60
         while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(0).connected):
             time.sleep(0.1)
@@ -323,3 +323,43 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
     finally:
         pc.stop()
     assert not pc.running and not pc.metrics(0).connected
+
+
+def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_their_cameras() -> None:
+    """4 mock cameras over 2 node processes: complete sets of one trigger index, previews and settings per camera,
+    and a killed node restarts while the other keeps delivering."""
+    from appliance.nodes import ProcessCapture, split_cameras
+
+    assert split_cameras(4, 2) == [(0, 2), (2, 4)] and split_cameras(1, 2) == [(0, 1)]
+    specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(4)]
+    pc = ProcessCapture(specs, 30.0, [0, 1, 2, 3], {}, deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2,
+                        nodes=2)  # fmt: skip
+    pc.start()
+    try:
+        assert pc.wait_first_attempts(60)
+        time.sleep(1.0)  # the second node may start its cameras a little later
+        pc.assembler.clear()
+        sets = [s for s in (pc.assembler.get(5.0) for _ in range(10)) if s is not None]
+        done = [s for s in sets if s.complete]
+        assert len(done) >= 9, f"only {len(done)} of {len(sets)} sets complete: the nodes' triggers disagree"
+        last = done[-1]
+        assert [cf.camera_index for cf in last.frames if cf is not None] == [0, 1, 2, 3]
+        assert len({cf.frame.trigger_seq for cf in last.frames if cf is not None}) == 1
+        assert all(cf is not None and cf.blobs is not None and len(cf.blobs) > 0 for cf in last.frames)
+        jpeg = pc.jpeg(3, 70)
+        assert jpeg is not None and jpeg[:2] == b"\xff\xd8"
+        assert pc.apply_settings(2, {"exposure_us": 600.0})["exposure_us"] == 600.0
+        assert pc.settings(2)["exposure_us"] == 600.0 and pc.settings(1).get("exposure_us") != 600.0
+
+        pc._links[1].proc.kill()
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(3).connected):
+            time.sleep(0.1)
+        assert pc.node_restarts == 1 and pc.metrics(0).connected
+        time.sleep(1.0)
+        pc.assembler.clear()
+        after = [s for s in (pc.assembler.get(5.0) for _ in range(5)) if s is not None]
+        assert sum(s.complete for s in after) >= 4  # the restarted node rejoins the same schedule
+    finally:
+        pc.stop()
+    assert not pc.running and not any(pc.metrics(i).connected for i in range(4))

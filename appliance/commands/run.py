@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
         uvicorn.Config(
             app, host=config.server.host, port=config.server.port, log_level="warning", access_log=False,
             lifespan="on", ws="websockets-sansio",
+            ws_per_message_deflate=False,  # compressing every frame's JSON cost the event loop ~0.1 ms a message
         )
     )  # fmt: skip
 
