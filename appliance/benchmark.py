@@ -693,17 +693,23 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         lat = v["latency_ms"]["set_complete_to_sent"]
         target = TARGETS["live_p99_ms_240"] if fps == "240" else None
         fused = v.get("fused_per_s", 0.0)
-        node = float(v.get("node_cpu_percent", float("nan")))
+        node, main = float(v.get("node_cpu_percent", float("nan"))), float(v["server_cpu_percent"])
+        cores = int((result.get("machine") or {}).get("cores") or 1)
+        busy = (
+            f" = {node + main:.0f} % of the {cores} cores' {100 * cores} %: at each frame burst the processes "
+            "wait for a core, the fusion queue fills and drops sets"
+            if node + main >= 75 * cores
+            else ""
+        )
         rows.append(
             {
                 "figure": f"live {fps} fps: frame set complete → WebSocket sent, p99 (ms)",
                 "target": f"≤ {target:g}" if target else "(report)",
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g}, p99.9 {lat['p999']:.3g}, max {lat['max']:.3g}",
                 "verdict": _miss(lat["p99"], target, False) if target else "—",
-                "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; capture node (8 mock "
-                f"cameras rendering + detection) {node:.0f} % of a core"
-                f"{' — saturated: one GIL renders and detects all 8 cameras, so frames queue and drop' if node >= 90 else ''}"
-                f", main process (fusion, web) {v['server_cpu_percent']:.0f} %",
+                "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; CPU: capture nodes (8 mock "
+                f"cameras rendering + detection) {node:.0f} % of a core in all, main process (fusion, web) "
+                f"{main:.0f} %{busy}",
             }
         )
     return rows

@@ -1,16 +1,16 @@
-"""Capture nodes: the cameras and their blob detection in a child process, so that they use a second core.
+"""Capture nodes: the cameras and their blob detection in child processes, so that they use every core.
 
 The paper's architecture puts detection on capture nodes and sends only 2D blobs to the fusion centre; here a
 node is a `multiprocessing` (spawn) child on the same machine. In one Python process, rendering and detecting
-8 cameras and fusing them share one GIL (measured: ~100 fused sets/s at most on this 2-core box); with a node,
+8 cameras and fusing them share one GIL (measured: ~100 fused sets/s at most on this 2-core box); with nodes,
 the main process only assembles frame sets and fuses.
 
-Owns `ProcessCapture` (the `appliance.capture.Capture` interface backed by one node process: starts it, feeds
-its blobs into the `FrameSetAssembler` from a receiver thread `node:rx`, mirrors its per-camera metrics,
-forwards settings and JPEG preview requests, restarts the node with backoff if it dies) and `node_main` (the
-child: one `CameraWorker` thread per camera with detection in that thread; JPEG encoded in the child).
-One node hosts every camera so that mock cameras share one trigger schedule. NOT here: assembly or fusion.
-"""
+Owns `ProcessCapture` (the `appliance.capture.Capture` interface backed by `nodes` node processes, each hosting a
+contiguous share of the cameras: starts them, feeds their blobs into one `FrameSetAssembler` from a receiver
+thread per node, mirrors the per-camera metrics, routes settings and JPEG preview requests to the camera's node,
+restarts a node with backoff if it dies), the wire format (`pack_frame`, `unpack_batch`) and `node_main` (the
+child: one `CameraWorker` thread per camera that only grabs, one detection thread, JPEG encoded in the child).
+Mock cameras in different nodes share one trigger epoch. NOT here: assembly or fusion."""
 
 from __future__ import annotations
 
