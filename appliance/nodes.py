@@ -63,18 +63,17 @@ class NodeSetup:
 
 
 # -- the wire: frames as packed bytes (`Blobs2D.to_bytes`), everything else pickled -----------------------------
-_FRAME_TAG, _BATCH_TAG, _PICKLE_TAG = b"F", b"B", b"P"
+_BATCH_TAG, _PICKLE_TAG = b"B", b"P"
 _LENGTH = struct.Struct("<I")
-_FRAME_HEAD = struct.Struct(
-    "<iqqqqdq"
-)  # camera index, driver seq, trigger seq, t_sensor, t_host, exposure µs, t_det
+# camera index, driver seq, trigger seq, t_sensor, t_host, exposure µs, t_detected
+_FRAME_HEAD = struct.Struct("<iqqqqdq")
 
 
 def pack_frame(index: int, frame: Frame, blobs: Blobs2D, t_detected_ns: int) -> bytes:
     """One detected frame as bytes: 5× faster to send and read than pickling its arrays."""
     head = _FRAME_HEAD.pack(index, frame.driver_seq, frame.trigger_seq, frame.t_sensor_ns, frame.t_host_ns,
                             frame.exposure_us, t_detected_ns)  # fmt: skip
-    return _FRAME_TAG + head + blobs.to_bytes()
+    return head + blobs.to_bytes()
 
 
 def unpack_batch(data: bytes, camera_ids: tuple[int, ...]) -> list[CapturedFrame]:
@@ -88,8 +87,8 @@ def unpack_batch(data: bytes, camera_ids: tuple[int, ...]) -> list[CapturedFrame
 
 
 def unpack_frame(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> CapturedFrame:
-    i, dseq, tseq, t_sensor, t_host, exp_us, t_det = _FRAME_HEAD.unpack_from(data, 1)
-    blobs = Blobs2D.from_bytes(data, 1 + _FRAME_HEAD.size)
+    i, dseq, tseq, t_sensor, t_host, exp_us, t_det = _FRAME_HEAD.unpack_from(data)
+    blobs = Blobs2D.from_bytes(data, _FRAME_HEAD.size)
     frame = Frame(camera_ids[i], dseq, tseq, t_sensor, t_host, _NO_IMAGE, exp_us)
     return CapturedFrame(i, frame, blobs, t_det)
 
@@ -366,10 +365,8 @@ class ProcessCapture:
                     data = conn.recv_bytes()
                 except (EOFError, OSError):
                     break
-                tag = data[:1]
-                if tag in (_BATCH_TAG, _FRAME_TAG):
-                    frames = unpack_batch(data, ids) if tag == _BATCH_TAG else [unpack_frame(data, ids)]
-                    for cf in frames:
+                if data[:1] == _BATCH_TAG:
+                    for cf in unpack_batch(data, ids):
                         self.assembler.add(replace(cf, camera_index=cf.camera_index + link.lo))
                 else:
                     self._handle(link, pickle.loads(data[1:]))
@@ -406,8 +403,9 @@ class ProcessCapture:
         self._settings[i] = settings
 
     def _node_ended(self, link: _Link) -> None:
+        urls = {s.url for s in self.specs[link.lo : link.hi]}
         for req_id, (fut, url) in list(self._replies.items()):
-            if url in {s.url for s in self.specs[link.lo : link.hi]}:
+            if url in urls:
                 self._replies.pop(req_id, None)
                 fut.set_exception(DriverError("capture node", "the capture node stopped"))
         for i in range(link.lo, link.hi):
