@@ -71,7 +71,10 @@ class Subscription(Generic[T]):
                     self._waiter = None
         return self.get_nowait()
 
-    def close(self) -> None:
+    def close(self, *, stalled: bool = False) -> None:
+        """Unsubscribe. `stalled`: the reader is being dropped for not keeping up (`Bus.stalled_disconnects`)."""
+        if stalled and not self.closed:
+            self._bus._count_stalled()
         self._bus._unsubscribe(self)
         with self._cond:
             self.closed = True
@@ -100,6 +103,11 @@ class Bus(Generic[T]):
         self._lock = threading.Lock()
         self.default_maxsize = default_maxsize
         self.published = 0
+        self.stalled_disconnects = 0  # subscribers dropped because their reader stopped reading
+
+    def _count_stalled(self) -> None:
+        with self._lock:
+            self.stalled_disconnects += 1
 
     def subscribe(self, maxsize: int | None = None) -> Subscription[T]:
         sub = Subscription(self, maxsize or self.default_maxsize)

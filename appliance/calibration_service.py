@@ -1,19 +1,20 @@
 """The calibration service the REST API calls: capture a wand wave from live frame sets, solve it in the
 background with progress, report, and apply the solved rig.
 
-Owns `CalibrationService` and `CalibrationStatus`. Thread-safe: the pipeline thread feeds frame sets with
-`add_frameset` while HTTP handlers call `start_capture`, `stop_capture`, `solve`, `status`, `report`, `apply`.
-The solve runs on one named worker thread (`calibration-solve`). Not here: HTTP (`web`), the solvers
-(`calibration`), where the applied rig goes (the `on_apply` callback given by the caller, e.g. the pipeline).
+Owns `CalibrationService` and its frozen snapshots `CalibrationStatus` and `AppliedCalibration`. Thread-safe:
+the pipeline thread feeds frame sets with `add_frameset` while HTTP handlers call `start_capture`,
+`stop_capture`, `solve`, `status`, `report`, `apply`. The solve runs on one named worker thread
+(`calibration-solve`). Not here: HTTP (`web`), the solvers (`calibration`), where the applied rig goes (the
+`on_apply` callback given by the composition root: saved beside the takes and fused from the next frame set).
 
-State machine (`status()["state"]`): idle → capturing (start_capture) → captured (stop_capture) → solving
+State machine (`status().state`): idle → capturing (start_capture) → captured (stop_capture) → solving
 (solve) → solved | failed. `apply()` is allowed in `solved`; `start_capture()` from any state but `solving`.
 
-REST mapping intended for the web helper (one call each, all return `status()` unless said):
+REST mapping (`web.routers.calibration`, one call each, all return `status()` unless said):
 - POST /calibration/wand/start → `start_capture()`; POST /calibration/wand/stop → `stop_capture()`
 - POST /calibration/wand/solve {use_initial_poses, refine_intrinsics} → `solve(...)` (returns at once)
 - GET /calibration/status → `status()` (state, fraction 0–1, message, frames captured, wand frames, error)
-- GET /calibration/report → `report()` (the `calibration.report` JSON, or None before a solve)
+- GET /calibration/report → `report()` (the `calibration.report` JSON document, or None before a solve)
 - POST /calibration/apply → `apply()` (calls `on_apply(rig)`, returns the rig's calibration summary)
 """
 
@@ -21,9 +22,9 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
-from typing import Any, Literal
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal, TypeAlias
 
 import numpy as np
 
@@ -39,19 +40,30 @@ log = logging.getLogger(__name__)
 
 State = Literal["idle", "capturing", "captured", "solving", "solved", "failed"]
 
+JsonValue: TypeAlias = "str | int | float | bool | list[JsonValue] | dict[str, JsonValue] | None"
+JsonObject: TypeAlias = "dict[str, JsonValue]"
+"""A JSON document (the calibration report, as `mvcap calibrate wand --report` also writes it)."""
+
 
 @dataclass(frozen=True)
 class CalibrationStatus:
+    """Where the calibration is: state, progress of the current step, what the capture saw."""
+
     state: State
     fraction: float
     message: str
     framesets: int
     wand_frames: int
-    per_camera_wand_frames: dict[str, int]
+    per_camera_wand_frames: Mapping[str, int]
     error: str | None = None
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+
+@dataclass(frozen=True)
+class AppliedCalibration:
+    """The rig `apply()` made live and the calibration figures stored in its meta."""
+
+    rig_name: str
+    summary: JsonObject
 
 
 class CalibrationService:
@@ -85,7 +97,7 @@ class CalibrationService:
         self._thread: threading.Thread | None = None
 
     # -- capture --------------------------------------------------------------------------------------------
-    def start_capture(self) -> dict[str, Any]:
+    def start_capture(self) -> CalibrationStatus:
         with self._lock:
             if self._state == "solving":
                 raise CalibrationError("a solve is running; wait for it to finish before capturing again")
@@ -116,7 +128,7 @@ class CalibrationService:
                 if len(self._rows) > self._max_frames:
                     self._rows = self._rows[::2]
 
-    def stop_capture(self) -> dict[str, Any]:
+    def stop_capture(self) -> CalibrationStatus:
         with self._lock:
             if self._state != "capturing":
                 raise CalibrationError(f"not capturing (state {self._state}); start a capture first")
@@ -127,7 +139,7 @@ class CalibrationService:
         return self._state == "capturing"
 
     # -- solve ----------------------------------------------------------------------------------------------
-    def solve(self, use_initial_poses: bool = True, refine_intrinsics: bool = False) -> dict[str, Any]:
+    def solve(self, use_initial_poses: bool = True, refine_intrinsics: bool = False) -> CalibrationStatus:
         """Start the solve on a worker thread and return at once; poll `status()`."""
         with self._lock:
             if self._state != "captured":
@@ -184,7 +196,7 @@ class CalibrationService:
         return True
 
     # -- results --------------------------------------------------------------------------------------------
-    def status(self) -> dict[str, Any]:
+    def status(self) -> CalibrationStatus:
         with self._lock:
             seen = np.zeros(len(self._rig), dtype=int)
             for row in self._rows:
@@ -197,17 +209,14 @@ class CalibrationService:
                 len(self._rows),
                 {cam.name: int(n) for cam, n in zip(self._rig.cameras, seen, strict=True)},
                 self._error,
-            ).to_dict()
+            )
 
-    def report(self) -> dict[str, Any] | None:
+    def report(self) -> JsonObject | None:
+        """The last solve's quality report (per camera, per pair, wand length, coverage, verdict), or None."""
         with self._lock:
             return None if self._result is None else self._result.report
 
-    def solved_rig(self) -> Rig | None:
-        with self._lock:
-            return None if self._result is None else self._result.rig
-
-    def apply(self) -> dict[str, Any]:
+    def apply(self) -> AppliedCalibration:
         """Make the solved rig the service's rig (the next solve starts from it) and hand it to `on_apply`."""
         with self._lock:
             if self._result is None or self._state != "solved":
@@ -217,5 +226,5 @@ class CalibrationService:
         if self._on_apply is not None:
             self._on_apply(rig)
         log.info("calibration applied")
-        summary: dict[str, Any] = dict(rig.meta.get("calibration", {}))  # type: ignore[call-overload]
-        return summary
+        summary = rig.meta.get("calibration", {})
+        return AppliedCalibration(rig.name, dict(summary) if isinstance(summary, Mapping) else {})

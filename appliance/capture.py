@@ -18,14 +18,23 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TypedDict
 
-from drivers.base import CameraDevice, CameraInfo
+from drivers.base import (
+    CAMERA_SETTINGS,
+    CameraDevice,
+    CameraInfo,
+    CameraOpener,
+    CaptureContext,
+    SettingRange,
+    check_settings,
+)
 from mvcap.messages import Blobs2D, Frame
 
 log = logging.getLogger(__name__)
 
-Opener = Callable[[str, dict[str, Any]], CameraDevice]
+Opener = CameraOpener
+"""opener(url, options, context) -> an open camera (`drivers.registry.open_camera`, or a test double)."""
 Detector = Callable[[int, Frame, int], Blobs2D]
 """detector(camera_index, frame, frame_index) -> the frame's blobs."""
 
@@ -40,6 +49,19 @@ class CapturedFrame:
     frame: Frame
     blobs: Blobs2D | None
     t_detected_ns: int
+
+
+class FrameSetStats(TypedDict):
+    """The JSON-safe summary of one `FrameSet` (recorded on `/timing/frameset`, shown live)."""
+
+    frame: int
+    cameras: int
+    missing: list[int]
+    late: list[int]
+    spread_ns: int
+    complete: bool
+    t_exposure_ns: int
+    t_grab_ns: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,7 +82,7 @@ class FrameSet:
     def complete(self) -> bool:
         return not self.missing
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> FrameSetStats:
         """JSON-safe summary recorded per set (MCAP `frameset` channel, live status)."""
         return {
             "frame": self.index,
@@ -261,6 +283,16 @@ class CameraMetrics:
     failures: int = 0
     last_error: str | None = None
     info: CameraInfo | None = None
+    setting_ranges: dict[str, SettingRange] | None = None  # as the device reported them when it last opened
+
+
+class WorkerOptions(TypedDict):
+    """A `CameraWorker`'s grab timeout and reconnect policy (its keyword arguments after `detector`)."""
+
+    grab_timeout_s: float
+    failures_before_reconnect: int
+    backoff_s: float
+    backoff_max_s: float
 
 
 @dataclass
@@ -286,9 +318,11 @@ class CameraWorker(threading.Thread):
         failures_before_reconnect: int = 3,
         backoff_s: float = 0.5,
         backoff_max_s: float = 10.0,
+        context: CaptureContext | None = None,
     ) -> None:
         super().__init__(name=f"cam:{index}", daemon=True)
         self.index = index
+        self.context = context or CaptureContext(camera_index=index)
         self.url = url
         self.options = options
         self.settings = {k: v for k, v in settings.items() if v is not None}
@@ -306,6 +340,7 @@ class CameraWorker(threading.Thread):
         self._stop_event = threading.Event()
         self._requests: queue.SimpleQueue[_SettingsRequest] = queue.SimpleQueue()
         self._device: CameraDevice | None = None
+        self._reported: dict[str, Any] = {}  # what the device last said it applied
         self._log = log.getChild(f"cam{index}")
         self._last_seq: int | None = None
         self._last_trigger = -1
@@ -350,13 +385,14 @@ class CameraWorker(threading.Thread):
 
     def _connect(self) -> bool:
         try:
-            device = self._opener(self.url, dict(self.options))
+            device = self._opener(self.url, dict(self.options), self.context)
         except Exception as err:  # any backend failure: report it and retry with backoff
             self._failed(f"cannot open: {err}")
             return False
         try:
-            if self.settings:
-                device.apply_settings(dict(self.settings))
+            ranges = dict(device.setting_ranges)
+            self._drop_out_of_range(ranges)
+            self._apply_stored(device)
             info = device.info
         except Exception as err:  # roll back: a half-configured camera is closed again
             device.close()
@@ -364,6 +400,8 @@ class CameraWorker(threading.Thread):
             return False
         self._device = device
         self.metrics.info = info
+        self.metrics.setting_ranges = ranges
+        self._reported = dict(info.settings)
         self.metrics.connected = True
         self.metrics.last_error = None
         if self._ever_connected:
@@ -374,6 +412,32 @@ class CameraWorker(threading.Thread):
         self._consecutive_failures = 0
         self._on_connected(self.index, True)
         return True
+
+    def _drop_out_of_range(self, ranges: dict[str, SettingRange]) -> None:
+        """Stored settings (from the config file, or checked against another backend's bounds before the device
+        first opened) that the device's own ranges refuse are dropped and logged; the camera runs without them."""
+        for key in [k for k in self.settings if k in CAMERA_SETTINGS]:
+            problems = check_settings(f"camera {self.index} ({self.url})", ranges, {key: self.settings[key]})
+            if problems:
+                del self.settings[key]
+                self._log.warning("camera %d: setting dropped: %s", self.index, problems[0])
+
+    def _apply_stored(self, device: CameraDevice) -> None:
+        """Apply the stored settings; if the device refuses them, each one it refuses alone is dropped (and
+        logged), so a value the device does not take never keeps the camera from running."""
+        if not self.settings:
+            return
+        try:
+            device.apply_settings(dict(self.settings))
+            return
+        except Exception as err:  # find which ones, below
+            self._log.warning("camera %d: stored settings %s refused (%s)", self.index, self.settings, err)
+        for key, value in list(self.settings.items()):
+            try:
+                device.apply_settings({key: value})
+            except Exception as err:  # this one: drop it
+                del self.settings[key]
+                self._log.warning("camera %d: %s=%r dropped: %s", self.index, key, value, err)
 
     def _failed(self, message: str) -> None:
         if self.metrics.last_error is None:
@@ -398,12 +462,28 @@ class CameraWorker(threading.Thread):
             except queue.Empty:
                 return
             assert self._device is not None
+            before = self._reported
             try:
                 reported = self._device.apply_settings(req.settings)
+                self._reported = dict(reported)
                 self.settings.update(req.settings)
                 req.result.set_result(reported)
-            except Exception as err:  # handed to the caller, who reports it
+            except Exception as err:  # roll back what the device may have taken; the caller reports the error
+                self._roll_back(before, req.settings)
                 req.result.set_exception(err)
+
+    def _roll_back(self, before: dict[str, Any], requested: dict[str, Any]) -> None:
+        """Put back the values the device reported before a request it refused part-way; a device that refuses
+        even that is re-opened (with the stored settings) by the supervisor."""
+        restore = {k: before[k] for k in requested if before.get(k) is not None}
+        if not restore:
+            return
+        assert self._device is not None
+        try:
+            self._device.apply_settings(restore)
+        except Exception as err:  # the device is in an unknown state: open it again
+            self._failed(f"cannot restore settings {restore} ({err}); reopening")
+            self._disconnect()
 
     def _grab_once(self) -> None:
         assert self._device is not None
@@ -475,6 +555,16 @@ class Capture(Protocol):
     @property
     def running(self) -> bool: ...
 
+    @property
+    def detect_dropped(self) -> int:
+        """Frames dropped before detection because it fell behind (oldest first); 0 where nothing queues."""
+        ...
+
+    @property
+    def node_restarts(self) -> int:
+        """Times a capture-node process died and was restarted; 0 for in-process threads."""
+        ...
+
     def start(self) -> None: ...
 
     def stop(self, timeout_s: float = 3.0) -> None: ...
@@ -492,11 +582,12 @@ class Capture(Protocol):
 
 @dataclass(frozen=True)
 class CameraSpec:
-    """How to open one camera: URL, backend options, settings."""
+    """How to open one camera: URL, backend options (those its config sets), settings, and the capture it joins."""
 
     url: str
     options: dict[str, Any]
     settings: dict[str, Any]
+    context: CaptureContext = field(default_factory=CaptureContext)
 
 
 class CaptureSystem:
@@ -519,7 +610,7 @@ class CaptureSystem:
         self.fps_hz = fps_hz
         self._opener = opener
         self._detector = detector
-        self._worker_kwargs: dict[str, Any] = {
+        self._worker_kwargs: WorkerOptions = {
             "grab_timeout_s": grab_timeout_s,
             "failures_before_reconnect": failures_before_reconnect,
             "backoff_s": backoff_s,
@@ -536,6 +627,16 @@ class CaptureSystem:
     def running(self) -> bool:
         return bool(self.workers)
 
+    @property
+    def detect_dropped(self) -> int:
+        """Always 0: no detection queue here (blobs are found in the grab thread or the fusion thread)."""
+        return 0
+
+    @property
+    def node_restarts(self) -> int:
+        """Always 0: no capture-node process."""
+        return 0
+
     def start(self) -> None:
         if self.workers:
             return
@@ -551,6 +652,7 @@ class CaptureSystem:
                 self.assembler.set_expected,
                 self._detector,
                 **self._worker_kwargs,
+                context=spec.context,
             )
             for i, spec in enumerate(self.specs)
         ]

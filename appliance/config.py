@@ -3,22 +3,39 @@
 Owns the schema (`AppConfig` and its sections, `extra="forbid"`, a description and bounds on every field),
 loading it from a file or from the embedded default (`appliance/default.toml`: 8 mock cameras on the `paper`
 rig filming the `walk` scene), and turning validation failures into one `ConfigError` that names the file, the
-field and the problem. NOT here: opening devices (`drivers`), running anything (`appliance.services`).
+field and the problem (and, for a camera, its URL). A camera's `options` are its backend's own class from
+`drivers.config`, picked by the URL scheme (`CameraOptions`, a discriminated union), so a misspelt option fails
+at load. NOT here: the option fields (`drivers.config`), opening devices (`drivers`), running anything
+(`appliance.compose`).
 
 Settings are read once in `main()` (`mvcap run`, `mvcap check-config`) and passed down as an `AppConfig`.
 """
 
 from __future__ import annotations
 
+import ipaddress
+import logging
 import os
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
+from drivers.config import CAMERA_OPTIONS, CameraOptions
 from mvcap.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 DEFAULT_CONFIG_NAME = "default.toml"
@@ -50,11 +67,12 @@ class CameraSettings(_Section):
 
 
 class CameraConfig(_Section):
-    """One camera: its URL and settings. Cameras map in order onto the rig's cameras."""
+    """One camera: its URL, settings and backend options. Cameras map in order onto the rig's cameras."""
 
     url: str = Field(
         title="Camera URL",
-        description="Device URL: mock://<rig>/<index>, v4l2:///dev/v4l/by-id/..., aravis://<device-id>.",
+        description="Device URL: mock://<rig>/<index>, v4l2:///dev/v4l/by-id/..., file:///path/video.avi, "
+        "aravis://<device-id> (`mvcap list-devices` prints them).",
         min_length=4,
         max_length=500,
         pattern=r"^[a-z0-9+]+://",
@@ -62,11 +80,37 @@ class CameraConfig(_Section):
     settings: CameraSettings = Field(
         default_factory=CameraSettings, title="Settings", description="Exposure and gain."
     )
-    options: dict[str, OptionValue] = Field(
-        default_factory=dict,
+    options: CameraOptions = Field(
         title="Backend options",
-        description="Extra open options passed to the camera backend as they are (e.g. pixel_format).",
+        description="Options of the URL's backend (`drivers.config`: MockCameraConfig for mock://, "
+        "OpenCVCameraConfig for v4l2:// and file://, AravisCameraConfig for aravis://), checked at load; may be "
+        "left out. Unset ones (frame rate, scene, seed, camera id) come from the capture.",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _options_of_the_url_scheme(cls, data: Any) -> Any:
+        """Tag `options` with the URL's scheme, which picks the backend's options class in the union."""
+        if not isinstance(data, dict) or not isinstance(data.get("url"), str) or "://" not in data["url"]:
+            return data
+        scheme = data["url"].partition("://")[0]
+        options = data.get("options", {})
+        if not isinstance(options, dict):
+            return data
+        if scheme not in CAMERA_OPTIONS:
+            raise ValueError(
+                f"url {data['url']!r}: unknown camera scheme {scheme!r}; known: "
+                + ", ".join(f"{s}://" for s in sorted(CAMERA_OPTIONS))
+            )
+        if options.get("kind", scheme) != scheme:
+            raise ValueError(
+                f"options.kind {options['kind']!r} is not the URL's scheme {scheme!r}; leave it out"
+            )
+        return {**data, "options": {**options, "kind": scheme}}
+
+    def backend_options(self) -> dict[str, Any]:
+        """The options this config sets (not their defaults), for `drivers.registry.open_camera`."""
+        return self.options.model_dump(exclude_unset=True, exclude={"kind"})
 
 
 class TriggerConfig(_Section):
@@ -74,7 +118,7 @@ class TriggerConfig(_Section):
 
     url: str = Field(
         title="Trigger URL",
-        description="Serial URL for pyserial (/dev/ttyACM0, loop://, socket://host:port) or 'emulator'.",
+        description="Serial URL for pyserial (/dev/ttyACM0, loop://, socket://host:port) or emulator:// (a software box on a pty, for demos).",
         min_length=1,
         max_length=500,
     )
@@ -236,6 +280,15 @@ class RecordingConfig(_Section):
         default=True, title="Record local tracks", description="Record every subsystem's local tracks."
     )
 
+    state_folder: str | None = Field(
+        default=None,
+        title="State folder",
+        description="Where the appliance keeps what is not a take (the rig applied by a calibration: "
+        "rig-applied.json). Unset = $STATE_DIRECTORY/state under systemd, else `state` beside the recordings "
+        "folder. Never the recordings folder itself, which holds takes only.",
+        max_length=4096,
+    )
+
     def resolved_folder(self) -> Path:
         if self.folder is not None:
             return Path(self.folder).expanduser()
@@ -243,6 +296,18 @@ class RecordingConfig(_Section):
         if state:
             return Path(state.split(":")[0]) / "recordings"
         return Path("recordings")
+
+    def resolved_state_folder(self) -> Path:
+        if self.state_folder is not None:
+            folder = Path(self.state_folder).expanduser()
+        else:  # beside the recordings folder: $STATE_DIRECTORY/state under systemd
+            folder = self.resolved_folder().absolute().parent / "state"
+        if folder.absolute() == self.resolved_folder().absolute():
+            raise ConfigError(
+                f"recording.state_folder {folder} is the recordings folder, which holds takes only; "
+                "choose another folder"
+            )
+        return folder
 
 
 class CalibrationThresholds(_Section):
@@ -322,12 +387,13 @@ class CalibrationConfig(_Section):
 
 
 class ServerConfig(_Section):
-    """The REST/WebSocket server."""
+    """The REST/WebSocket server and its defences (docs/live.md, "Security")."""
 
     host: str = Field(
         default="127.0.0.1",
         title="Bind address",
-        description="Address to listen on. 127.0.0.1 = this machine only; set 0.0.0.0 with a token.",
+        description="Address to listen on. 127.0.0.1 = this machine only; any other address needs a token (or "
+        "allow_unauthenticated_remote = true).",
         min_length=1,
         max_length=255,
     )
@@ -335,8 +401,42 @@ class ServerConfig(_Section):
     token: SecretStr | None = Field(
         default=None,
         title="API token",
-        description="When set, mutating requests need 'Authorization: Bearer <token>'.",
+        description="When set, mutating requests need 'Authorization: Bearer <token>' (reads too with "
+        "token_reads).",
         min_length=8,
+        max_length=512,
+    )
+    token_reads: bool = Field(
+        default=False,
+        title="Token for reads",
+        description="Also require the token for every read under /api and for the live WebSocket.",
+    )
+    allow_unauthenticated_remote: bool = Field(
+        default=False,
+        title="Allow remote access without a token",
+        description="Serve a non-loopback address without a token: anyone who can reach it controls the "
+        "appliance. Logged as a warning.",
+    )
+    allowed_hosts: list[str] = Field(
+        default_factory=list,
+        title="Allowed host names",
+        description="Host names or IP addresses the server answers to (the Host header, any port), besides "
+        "localhost, 127.0.0.1, [::1] and `host`; pages served under these names may also call the API. "
+        "'*' = any (only behind a proxy that checks Host).",
+        max_length=100,
+    )
+    cors_origins: list[str] = Field(
+        default_factory=list,
+        title="CORS origins",
+        description="Origins (scheme://host[:port]) of other sites whose pages may call the API; empty = no CORS.",
+        max_length=100,
+    )
+    max_body_bytes: int = Field(
+        default=1_048_576,
+        title="Request body limit",
+        description="Largest request body in bytes (413 beyond), checked before the body is read.",
+        ge=1024,
+        le=1_073_741_824,
     )
     live_queue_size: int = Field(
         default=64,
@@ -345,6 +445,152 @@ class ServerConfig(_Section):
         ge=1,
         le=10_000,
     )
+    live_stall_s: float = Field(
+        default=2.0,
+        title="Live stall limit",
+        description="A WebSocket client that leaves a frame unsent this long (it stopped reading) is "
+        "disconnected with close code 1008, in s.",
+        ge=0.1,
+        le=600.0,
+    )
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _plain_host_names(cls, v: list[str]) -> list[str]:
+        for name in v:
+            if name != "*" and (not name or any(c in name for c in "/ @") or len(name) > 255):
+                raise ValueError(f"{name!r} is not a host name or IP address (no scheme or path)")
+        return v
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        for origin in v:
+            scheme, sep, rest = origin.partition("://")
+            if scheme not in ("http", "https") or not sep or not rest or "/" in rest or len(origin) > 300:
+                raise ValueError(f"{origin!r} is not an origin like 'https://dashboard.example:8443'")
+        return v
+
+    @model_validator(mode="after")
+    def _remote_needs_token(self, info: ValidationInfo) -> ServerConfig:
+        if is_loopback_host(self.host) or self.token is not None:
+            return self
+        if not self.allow_unauthenticated_remote:
+            raise ValueError(
+                f"host {self.host!r} is reachable from other machines but no token is set: anyone on the "
+                "network could control the appliance; set [server] token, serve 127.0.0.1, or set "
+                "allow_unauthenticated_remote = true to accept that"
+            )
+        if not (info.context or {}).get("quiet", False):
+            log.warning(
+                "serving %s without a token (allow_unauthenticated_remote = true): anyone who can reach it "
+                "controls the appliance",
+                self.host,
+            )
+        return self
+
+
+class QtmRtConfig(_Section):
+    """The Qualisys real-time protocol server (docs/connect.md): on when this section is present."""
+
+    port: int = Field(
+        default=22223,
+        title="Port",
+        description="TCP port of the QTM RT server (QTM's little-endian default 22223; 0 = any free).",
+        ge=0,
+        le=65535,
+    )
+    host: str | None = Field(
+        default=None,
+        title="Bind address",
+        description="Address to listen on; unset = [server] host (whose rules about tokens apply).",
+        min_length=1,
+        max_length=255,
+    )
+    discovery: bool = Field(
+        default=True,
+        title="Discovery",
+        description="Answer QTM discovery broadcasts on UDP `discovery_port` (bound to all addresses; with a "
+        "loopback host only requests from this machine are answered).",
+    )
+    discovery_port: int = Field(
+        default=22226,
+        title="Discovery port",
+        description="UDP port of QTM discovery; clients broadcast to 22226.",
+        ge=1,
+        le=65535,
+    )
+    max_clients: int = Field(
+        default=16, title="Maximum clients", description="Connections served at once.", ge=1, le=256
+    )
+    send_buffer_bytes: int = Field(
+        default=262_144,
+        title="Send buffer per client",
+        description="Bytes queued for a TCP client that reads slowly; frames beyond it are dropped and counted.",
+        ge=4096,
+        le=64 * 1024 * 1024,
+    )
+
+
+class OscConfig(_Section):
+    """OSC output over UDP (docs/connect.md): one bundle per fused frame; on when this section is present."""
+
+    target: str = Field(
+        title="Target",
+        description="host:port the bundles are sent to, e.g. '127.0.0.1:9000'.",
+        min_length=3,
+        max_length=300,
+        pattern=r"^(\[[0-9a-fA-F:.]+\]|[^:\[\]\s]+):[0-9]{1,5}$",
+    )
+    queue_size: int = Field(
+        default=256,
+        title="Queue",
+        description="Frames waiting to be sent; when full the oldest is dropped and counted.",
+        ge=1,
+        le=100_000,
+    )
+
+    def address(self) -> tuple[str, int]:
+        host, _, port = self.target.rpartition(":")
+        return host.strip("[]"), int(port)
+
+    @field_validator("target")
+    @classmethod
+    def _port_in_range(cls, v: str) -> str:
+        port = int(v.rpartition(":")[2])
+        if not 1 <= port <= 65535:
+            raise ValueError(f"port {port} is outside 1..65535")
+        return v
+
+
+class FoxgloveConfig(_Section):
+    """The live Foxglove WebSocket endpoint (foxglove-sdk; docs/connect.md): on when this section is present."""
+
+    port: int = Field(
+        default=8765,
+        title="Port",
+        description="TCP port of the Foxglove WebSocket server (Foxglove's default 8765; 0 = any free).",
+        ge=0,
+        le=65535,
+    )
+    host: str | None = Field(
+        default=None,
+        title="Bind address",
+        description="Address to listen on; unset = [server] host. The endpoint is read-only.",
+        min_length=1,
+        max_length=255,
+    )
+
+
+def is_loopback_host(host: str) -> bool:
+    """`host` (a bind address) reaches this machine only: localhost or a loopback IP (127.0.0.0/8, ::1)."""
+    name = host.strip().lower().rstrip(".")
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
 
 
 class AppConfig(_Section):
@@ -393,6 +639,13 @@ class AppConfig(_Section):
     calibration: CalibrationConfig = Field(
         default_factory=CalibrationConfig, title="Calibration", description="Calibration quality thresholds."
     )
+    qtm_rt: QtmRtConfig | None = Field(
+        default=None, title="QTM RT server", description="Qualisys real-time protocol server; absent = off."
+    )
+    osc: OscConfig | None = Field(default=None, title="OSC output", description="OSC over UDP; absent = off.")
+    foxglove: FoxgloveConfig | None = Field(
+        default=None, title="Foxglove live", description="Foxglove WebSocket endpoint; absent = off."
+    )
 
     @field_validator("labels")
     @classmethod
@@ -404,6 +657,8 @@ class AppConfig(_Section):
     def redacted(self) -> dict[str, Any]:
         """The configuration as JSON-safe data with the token replaced by '***'."""
         data = self.model_dump(mode="json")
+        for cam, camera in zip(data["cameras"], self.cameras, strict=True):
+            cam["options"] = camera.backend_options()
         if self.server.token is not None:
             data["server"]["token"] = "***"
         return data
@@ -415,17 +670,43 @@ class AppConfig(_Section):
             server["host"] = host
         if port is not None:
             server["port"] = port
-        data = self.model_dump()
+        data = self.model_dump(exclude_unset=True)  # unset camera options stay unset (the capture fills them)
         data["server"] = server
-        return AppConfig.model_validate(data)
+        # quiet: the file's own validation already warned, unless --host changed the address
+        quiet = host is None or host == self.server.host
+        try:
+            return AppConfig.model_validate(data, context={"quiet": quiet})
+        except ValidationError as err:
+            raise ConfigError(_format_errors("command line --host/--port", err)) from err
 
 
-def _format_errors(source: str, err: ValidationError) -> str:
+def _format_errors(source: str, err: ValidationError, data: Any = None) -> str:
+    """One line: `source`, then each bad field with its problem; a camera's field also names its URL."""
+    errors = err.errors()
+    if len(errors) > 1:  # a camera URL without a scheme also leaves its options untagged: say it once
+        errors = [e for e in errors if e["type"] != "union_tag_not_found"] or errors
     problems = []
-    for e in err.errors():
-        field = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        problems.append(f"{field}: {e['msg']}")
+    for e in errors:
+        loc = list(e["loc"])
+        camera = ""
+        if len(loc) >= 2 and loc[0] == "cameras" and isinstance(loc[1], int):
+            if len(loc) >= 4 and loc[2] == "options" and loc[3] in CAMERA_OPTIONS:
+                del loc[3]  # the union's tag, i.e. the URL scheme
+            camera = f" (camera {loc[1]}{_camera_url(data, loc[1])})"
+        field = ".".join(str(p) for p in loc) or "(top level)"
+        hint = ""
+        if e["type"] == "extra_forbidden" and len(e["loc"]) >= 4 and e["loc"][3] in CAMERA_OPTIONS:
+            known = sorted(set(CAMERA_OPTIONS[str(e["loc"][3])].model_fields) - {"kind"})
+            hint = f" (the {e['loc'][3]}:// options are {', '.join(known)})"
+        problems.append(f"{field}{camera}: {e['msg']}{hint}")
     return f"{source}: " + "; ".join(problems) + " (run `mvcap check-config FILE` after fixing it)"
+
+
+def _camera_url(data: Any, index: int) -> str:
+    try:
+        return f", {data['cameras'][index]['url']}"
+    except (TypeError, KeyError, IndexError):
+        return ""
 
 
 def parse_config(data: dict[str, Any], source: str = "config") -> AppConfig:
@@ -438,7 +719,7 @@ def parse_config(data: dict[str, Any], source: str = "config") -> AppConfig:
     try:
         return AppConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_errors(source, err)) from err
+        raise ConfigError(_format_errors(source, err, data)) from err
 
 
 def _read_toml(p: Path) -> dict[str, Any]:
@@ -446,6 +727,10 @@ def _read_toml(p: Path) -> dict[str, Any]:
         text = p.read_text(encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"{p}: cannot read the config file ({err.strerror or err})") from err
+    except UnicodeDecodeError as err:  # TOML is UTF-8 by definition
+        raise ConfigError(
+            f"{p}: not UTF-8 text (byte {err.object[err.start]:#04x} at offset {err.start}); save it as UTF-8"
+        ) from err
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

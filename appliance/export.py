@@ -9,7 +9,7 @@ NaN point, residual −1; TRC/CSV: empty cells), never zero; predicted samples (
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,59 +21,104 @@ from mvcap.messages import MarkerClass
 FloatArray = NDArray[np.float64]
 ExportFormat = Literal["c3d", "trc", "csv"]
 FORMATS: tuple[str, ...] = ("c3d", "trc", "csv")
+_RESIDUAL_UNIT_PX = 0.01  # a float C3D stores a residual as a whole number of |POINT:SCALE|
 
 
 def fused_arrays(
     src: str | Path, include_predicted: bool = False
 ) -> tuple[NDArray[np.int64], FloatArray, NDArray[np.int8], list[str], float]:
     """Frames (F,), points (F, n, 3) mm with NaN gaps, classes (F, n), labels (n) and rate (Hz) of a recording."""
+    t = fused_table(src, include_predicted)
+    return t.frames, t.points, t.classes, t.labels, t.rate
+
+
+class FusedTable(NamedTuple):
+    """A recording's fused tracks as dense arrays, one column per marker ID (ids (n,), in ID order), frame
+    order: points (F, n, 3) mm, classes (F, n), residual_px (F, n) (> 0 measured, 0 predicted, NaN gap or not
+    given), camera_mask (F, n) (0 = not given)."""
+
+    frames: NDArray[np.int64]
+    points: FloatArray
+    classes: NDArray[np.int8]
+    labels: list[str]
+    rate: float
+    ids: NDArray[np.int64]
+    residual_px: FloatArray
+    camera_mask: NDArray[np.int64]
+
+
+def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
+    """Every fused frame of `src` laid out by marker ID: frames whose rows vary in number (n unknown) line up."""
     rec = RecordingReader(src)
-    frames, points, classes = [], [], []
-    labels: list[str] = list(rec.labels)
-    for f in rec.fused():
-        frames.append(f.frame_index)
+    fused = list(rec.fused())
+    if not fused:
+        raise DataFileError(rec.path, "has no fused tracks (/fusion/tracks); run `mvcap process` on it first")
+    ids = np.unique(np.concatenate([f.ids for f in fused])).astype(np.int64)
+    col = {int(i): k for k, i in enumerate(ids.tolist())}
+    n, n_f = ids.size, len(fused)
+    points = np.full((n_f, n, 3), np.nan)
+    classes = np.zeros((n_f, n), dtype=np.int8)
+    residual = np.full((n_f, n), np.nan)
+    mask = np.zeros((n_f, n), dtype=np.int64)
+    names: dict[int, str] = {}
+    for r, f in enumerate(fused):
+        c = np.array([col[int(i)] for i in f.ids.tolist()], dtype=np.int64)
         p = f.p_mm.copy()
         if not include_predicted:
             p[f.marker_class == MarkerClass.PREDICTED] = np.nan
-        points.append(p)
-        classes.append(f.marker_class)
-        if not labels:
-            labels = list(f.labels)
-    if not frames:
-        raise DataFileError(rec.path, "has no fused tracks (/fusion/tracks); run `mvcap process` on it first")
-    n = points[0].shape[0]
+        points[r, c], classes[r, c] = p, f.marker_class
+        if len(f.residual_px) == len(f):
+            residual[r, c] = f.residual_px
+            mask[r, c] = f.camera_mask
+        for i, name in zip(f.ids.tolist(), f.labels, strict=False):
+            names.setdefault(int(i), name)
+    labels: list[str] = list(rec.labels)
     if len(labels) != n:
-        labels = [f"ID{i}" for i in range(n)]
+        labels = [names.get(int(i), f"ID{i}") for i in ids.tolist()]
     rate = float(rec.meta.get("rate_hz", 0.0)) or 0.0
     if rate <= 0:
         raise DataFileError(rec.path, "metadata has no rate_hz; cannot set the export frame rate")
-    order = np.argsort(frames)
-    return (
-        np.asarray(frames, dtype=np.int64)[order],
-        np.stack(points)[order],
-        np.stack(classes)[order],
-        labels,
-        rate,
+    frames = np.array([f.frame_index for f in fused], dtype=np.int64)
+    order = np.argsort(frames, kind="stable")
+    return FusedTable(
+        frames[order], points[order], classes[order], labels, rate, ids, residual[order], mask[order]
     )
 
 
-def _write_c3d(dst: Path, points: FloatArray, labels: list[str], rate: float, first_frame: int) -> None:
+def _write_c3d(
+    dst: Path,
+    points: FloatArray,
+    labels: list[str],
+    rate: float,
+    first_frame: int,
+    classes: NDArray[np.int8] | None = None,
+    residual_px: FloatArray | None = None,
+    camera_mask: NDArray[np.int64] | None = None,
+) -> None:
+    """C3D residual per the standard: > 0 a measured point (the fusion's RMS reprojection residual, px, in units of
+    |POINT:SCALE| = 0.01 px, at least one unit), 0 a computed one (a prediction, or a mode that gives no residual), −1 a gap. Camera mask: the first
+    7 rig cameras used (the C3D field has 7 bits)."""
     import ezc3d
 
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c["parameters"]["POINT"]["LABELS"]["value"] = labels
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["parameters"]["POINT"]["SCALE"]["value"] = [-_RESIDUAL_UNIT_PX]  # float points; residuals in its units
     data = np.ones((4, points.shape[1], points.shape[0]))
     data[:3] = points.transpose(2, 1, 0)
     missing = ~np.all(np.isfinite(points), axis=2).T  # (n, F)
     data[:, missing] = np.nan
     c["data"]["points"] = data
-    residuals = np.where(missing, -1.0, 0.0)[None]
-    c["data"]["meta_points"] = {
-        "residuals": residuals,
-        "camera_masks": np.zeros((7, *missing.shape), dtype=bool),
-    }
+    res = np.zeros(missing.shape)
+    masks = np.zeros((7, *missing.shape), dtype=bool)
+    if residual_px is not None and classes is not None and camera_mask is not None:
+        measured = (classes.T != MarkerClass.PREDICTED) & np.isfinite(residual_px.T) & (residual_px.T > 0)
+        res = np.where(measured, np.maximum(np.nan_to_num(residual_px.T), _RESIDUAL_UNIT_PX), 0.0)
+        bits = np.right_shift(camera_mask.T[None], np.arange(7)[:, None, None]) & 1
+        masks = (bits > 0) & measured[None]
+    residuals = np.where(missing, -1.0, res)[None]
+    c["data"]["meta_points"] = {"residuals": residuals, "camera_masks": masks & ~missing[None]}
     c["header"]["points"]["first_frame"] = int(first_frame)
     c.write(str(dst))
 
@@ -126,17 +171,30 @@ def export_recording(src: str | Path, fmt: str, dst: str | Path, include_predict
     """
     if fmt not in FORMATS:
         raise ConfigError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
-    frames, points, classes, labels, rate = fused_arrays(src, include_predicted)
+    t = fused_table(src, include_predicted)
+    frames, points, classes, labels, rate = t.frames, t.points, t.classes, t.labels, t.rate
     full = np.arange(frames[0], frames[-1] + 1)
     dense = np.full((full.size, *points.shape[1:]), np.nan)
     dense_cls = np.zeros((full.size, points.shape[1]), dtype=np.int8)
+    dense_res = np.full((full.size, points.shape[1]), np.nan)
+    dense_mask = np.zeros((full.size, points.shape[1]), dtype=np.int64)
     dense[frames - frames[0]] = points
     dense_cls[frames - frames[0]] = classes
+    dense_res[frames - frames[0]] = t.residual_px
+    dense_mask[frames - frames[0]] = t.camera_mask
     out = Path(dst)
-    if fmt == "c3d":
-        _write_c3d(out, dense, labels, rate, int(frames[0]))
-    elif fmt == "trc":
-        _write_trc(out, full, dense, labels, rate)
-    else:
-        _write_csv(out, full, dense, dense_cls, labels, rate)
+    if out.is_dir() or not out.parent.is_dir():
+        problem = "is a folder" if out.is_dir() else f"folder {out.parent} does not exist"
+        raise DataFileError(out, f"cannot export here: {problem}; give a file path such as take.{fmt}")
+    try:
+        if fmt == "c3d":
+            _write_c3d(out, dense, labels, rate, int(frames[0]), dense_cls, dense_res, dense_mask)
+        elif fmt == "trc":
+            _write_trc(out, full, dense, labels, rate)
+        else:
+            _write_csv(out, full, dense, dense_cls, labels, rate)
+    except OSError as err:
+        raise DataFileError(out, f"cannot write the export ({err.strerror or err})") from err
+    if not out.is_file():  # ezc3d does not report a failed write
+        raise DataFileError(out, "the export could not be written; check that the folder is writable")
     return int(full.size)

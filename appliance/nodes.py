@@ -8,9 +8,11 @@ the main process only assembles frame sets and fuses.
 Owns `ProcessCapture` (the `appliance.capture.Capture` interface backed by `nodes` node processes, each hosting a
 contiguous share of the cameras: starts them, feeds their blobs into one `FrameSetAssembler` from a receiver
 thread per node, mirrors the per-camera metrics, routes settings and JPEG preview requests to the camera's node,
-restarts a node with backoff if it dies), the wire format (`pack_frame`, `unpack_batch`) and `node_main` (the
-child: one `CameraWorker` thread per camera that only grabs, one detection thread, JPEG encoded in the child).
-Mock cameras in different nodes share one trigger epoch. NOT here: assembly or fusion."""
+restarts a node with backoff if it dies), the wire (frames as packed bytes: `pack_frame`, `unpack_batch`; every
+other message a typed `NodeEvent` or `NodeCommand`) and `node_main` (the child: one `CameraWorker` thread per
+camera that only grabs, one detection thread, JPEG encoded in the child).
+Cameras in different nodes share one trigger epoch (`CaptureContext.trigger_epoch_ns`). NOT here: assembly or
+fusion."""
 
 from __future__ import annotations
 
@@ -23,10 +25,12 @@ import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
-from typing import Any
+from multiprocessing.process import BaseProcess
+from typing import Any, assert_never
 
 import numpy as np
 
@@ -36,6 +40,7 @@ from appliance.capture import (
     CameraWorker,
     CapturedFrame,
     FrameSetAssembler,
+    WorkerOptions,
     encode_jpeg,
 )
 from mvcap.errors import DriverError
@@ -56,17 +61,114 @@ class NodeSetup:
     specs: tuple[CameraSpec, ...]
     camera_ids: tuple[int, ...]
     detection: dict[str, Any]
-    worker_kwargs: dict[str, Any]
+    worker_kwargs: WorkerOptions
     settings: tuple[dict[str, Any], ...]
     switch_interval_s: float
     detect_threads: int = 1
 
 
-# -- the wire: frames as packed bytes (`Blobs2D.to_bytes`), everything else pickled -----------------------------
-_BATCH_TAG, _PICKLE_TAG = b"B", b"P"
+# -- the wire ---------------------------------------------------------------------------------------------------
+# Node → main, on the data pipe: `_BATCH_TAG` + the frames of one frame set as packed bytes (`pack_frame`: no
+# pickling on the per-frame path), or `_EVENT_TAG` + one pickled `NodeEvent` (a few per second per camera).
+# Main → node, on the command pipe: one `NodeCommand` (`Connection.send`).
+_BATCH_TAG, _EVENT_TAG = b"B", b"P"
 _LENGTH = struct.Struct("<I")
 # camera index, driver seq, trigger seq, t_sensor, t_host, exposure µs, t_detected
 _FRAME_HEAD = struct.Struct("<iqqqqdq")
+
+
+ReplyValue = dict[str, Any] | bytes | None
+"""What a request returns: the applied settings (`ApplySettings`), a JPEG or None (`EncodeJpeg`)."""
+
+
+@dataclass(frozen=True)
+class CameraConnected:
+    """A camera of the node opened (True) or lost its device (False). `camera` is the node's local index."""
+
+    camera: int
+    connected: bool
+
+
+@dataclass(frozen=True)
+class FirstAttemptDone:
+    """The camera tried to open once (READY waits for every camera's first attempt)."""
+
+    camera: int
+
+
+@dataclass(frozen=True)
+class CameraReport:
+    """A camera's metrics and applied settings, sent every `_METRICS_PERIOD_S`."""
+
+    camera: int
+    metrics: CameraMetrics
+    settings: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class FinalReport:
+    """Every camera's last `CameraReport`, sent once when the node stops."""
+
+    cameras: tuple[CameraReport, ...]
+
+
+@dataclass(frozen=True)
+class DetectDropped:
+    """Frames the node dropped so far because detection fell behind (a running total)."""
+
+    frames: int
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to the request `req_id`: its value, or `error` (the exception, as text) when it failed."""
+
+    req_id: int
+    value: ReplyValue
+    error: str | None = None
+
+
+NodeEvent = CameraConnected | FirstAttemptDone | CameraReport | FinalReport | DetectDropped | Reply
+"""What a node tells the main process, besides frames."""
+
+
+@dataclass(frozen=True)
+class ApplySettings:
+    """Apply `settings` to the node's camera `camera`; answered by a `Reply` with the applied settings."""
+
+    req_id: int
+    camera: int
+    settings: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class EncodeJpeg:
+    """The camera's latest frame as JPEG at `quality`; answered by a `Reply` (None when there is no frame)."""
+
+    req_id: int
+    camera: int
+    quality: int
+
+
+@dataclass(frozen=True)
+class StopNode:
+    """Stop the cameras, send the `FinalReport` and exit."""
+
+
+NodeCommand = ApplySettings | EncodeJpeg | StopNode
+"""What the main process asks of a node."""
+
+
+def encode_event(event: NodeEvent) -> bytes:
+    return _EVENT_TAG + pickle.dumps(event, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def decode_event(data: bytes) -> NodeEvent:
+    """The event of one `_EVENT_TAG` message; `TypeError` if the bytes hold anything else."""
+    event = pickle.loads(memoryview(data)[1:])
+    if not isinstance(event, NodeEvent):
+        raise TypeError(f"capture node sent a {type(event).__name__}, not a node event")
+    return event
 
 
 def pack_frame(index: int, frame: Frame, blobs: Blobs2D, t_detected_ns: int) -> bytes:
@@ -100,7 +202,7 @@ class _Node:
     frame is dropped and counted."""
 
     def __init__(self, setup: NodeSetup, data: Connection) -> None:
-        from drivers.base import open_camera
+        from drivers.registry import open_camera
         from mvcap.detection import DetectionConfig
 
         self.setup = setup
@@ -122,6 +224,7 @@ class _Node:
                 self.on_connected,
                 None,
                 **setup.worker_kwargs,
+                context=s.context,
             )
             for i, s in enumerate(setup.specs)
         ]
@@ -130,8 +233,8 @@ class _Node:
             for k in range(max(setup.detect_threads, 1))
         ]
 
-    def send(self, msg: tuple[Any, ...]) -> None:
-        self.send_bytes(_PICKLE_TAG + pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+    def send(self, event: NodeEvent) -> None:
+        self.send_bytes(encode_event(event))
 
     def send_bytes(self, data: bytes) -> None:
         with self._send_lock:
@@ -145,7 +248,7 @@ class _Node:
             self._ready.notify()
 
     def on_connected(self, i: int, connected: bool) -> None:
-        self.send(("c", i, connected))
+        self.send(CameraConnected(i, connected))
 
     def detect_loop(self) -> None:
         from mvcap.detection import detect_blobs
@@ -179,9 +282,13 @@ class _Node:
             for w in self.workers:
                 if w.first_attempt.is_set() and not announced[w.index]:
                     announced[w.index] = True
-                    self.send(("a", w.index))
-                self.send(("m", w.index, w.metrics, dict(w.settings)))
-            self.send(("d", self.dropped))
+                    self.send(FirstAttemptDone(w.index))
+                self.send(self.report(w))
+            self.send(DetectDropped(self.dropped))
+
+    @staticmethod
+    def report(w: CameraWorker) -> CameraReport:
+        return CameraReport(w.index, w.metrics, dict(w.settings))
 
     def start(self) -> None:
         for t in self._detect_threads:
@@ -199,7 +306,7 @@ class _Node:
         self.sink(_STOP)
         for t in self._detect_threads:
             t.join(3.0)
-        self.send(("m_final", [(w.index, w.metrics, dict(w.settings)) for w in self.workers]))
+        self.send(FinalReport(tuple(self.report(w) for w in self.workers)))
         self._data.close()
 
 
@@ -221,24 +328,29 @@ def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
         node.close()
 
 
-def _serve_commands(commands: Connection, workers: list[CameraWorker], send: Any) -> None:
+def _serve_commands(
+    commands: Connection, workers: list[CameraWorker], send: Callable[[NodeEvent], None]
+) -> None:
     while True:
         try:
-            cmd = commands.recv()
+            cmd: NodeCommand = commands.recv()
         except EOFError:
             return
-        if cmd[0] == "stop":
+        if isinstance(cmd, StopNode):
             return
-        kind, req_id, index, arg = cmd
         try:
-            if kind == "settings":
-                result: Any = workers[index].request_settings(arg)
-            else:  # "jpeg"
-                frame = workers[index].latest
-                result = None if frame is None else encode_jpeg(frame.image, arg)
-            send(("r", req_id, True, result))
+            value: ReplyValue
+            match cmd:
+                case ApplySettings(_, camera, settings):
+                    value = workers[camera].request_settings(settings)
+                case EncodeJpeg(_, camera, quality):
+                    frame = workers[camera].latest
+                    value = None if frame is None else encode_jpeg(frame.image, quality)
+                case _:
+                    assert_never(cmd)
+            send(Reply(cmd.req_id, value))
         except Exception as err:  # handed back to the caller in the main process
-            send(("r", req_id, False, f"{type(err).__name__}: {err}"))
+            send(Reply(cmd.req_id, None, f"{type(err).__name__}: {err}"))
 
 
 # -- the main-process side ------------------------------------------------------------------------------------
@@ -248,7 +360,7 @@ class _Link:
 
     lo: int
     hi: int
-    proc: Any = None
+    proc: BaseProcess | None = None
     cmd: Connection | None = None
     rx: threading.Thread | None = None
     restarts: int = 0
@@ -264,8 +376,8 @@ def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
 class ProcessCapture:
     """`Capture` backed by `nodes` capture-node processes, each hosting a contiguous share of the cameras.
 
-    Each node has its own GIL, so rendering/grabbing and detection spread over the cores. Mock cameras in
-    different nodes share one trigger schedule (`trigger_epoch_ns`), as cameras on one sync box do."""
+    Each node has its own GIL, so rendering/grabbing and detection spread over the cores. Cameras in
+    different nodes share one trigger epoch (`CaptureContext.trigger_epoch_ns`), as cameras on one sync box do."""
 
     def __init__(
         self,
@@ -279,13 +391,21 @@ class ProcessCapture:
         restart_backoff_s: float = 1.0,
         detect_threads: int = 1,
         nodes: int = 1,
-        **worker_kwargs: Any,
+        grab_timeout_s: float = 1.0,
+        failures_before_reconnect: int = 3,
+        backoff_s: float = 0.5,
+        backoff_max_s: float = 10.0,
     ) -> None:
         self.specs = list(cameras)
         self.fps_hz = fps_hz
         self._camera_ids = tuple(camera_ids)
         self._detection = dict(detection)
-        self._worker_kwargs = worker_kwargs
+        self._worker_kwargs: WorkerOptions = {
+            "grab_timeout_s": grab_timeout_s,
+            "failures_before_reconnect": failures_before_reconnect,
+            "backoff_s": backoff_s,
+            "backoff_max_s": backoff_max_s,
+        }
         self._switch_s = switch_interval_s
         self._detect_threads = detect_threads
         self._restart_backoff_s = restart_backoff_s
@@ -296,7 +416,7 @@ class ProcessCapture:
         self._settings = [dict(s.settings) for s in self.specs]
         self._first_attempt = [threading.Event() for _ in self.specs]
         self._reconnect_base = [0] * len(self.specs)
-        self._replies: dict[int, tuple[Future[Any], str]] = {}
+        self._replies: dict[int, tuple[Future[ReplyValue], str]] = {}
         self._req_ids = itertools.count()
         self._lock = threading.Lock()
         self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), nodes)]
@@ -309,6 +429,7 @@ class ProcessCapture:
 
     @property
     def node_restarts(self) -> int:
+        """Times a node process died and was restarted."""
         return sum(link.restarts for link in self._links)
 
     @property
@@ -326,16 +447,12 @@ class ProcessCapture:
             self._spawn(link)
 
     def _node_specs(self, link: _Link) -> tuple[CameraSpec, ...]:
-        """The link's camera specs; mock cameras get the shared trigger epoch unless their options set one."""
+        """The link's camera specs, each told the shared trigger epoch in its capture context (a backend that
+        keeps its own trigger schedule, the mock, uses it unless its options set one)."""
         specs = self.specs[link.lo : link.hi]
         if len(self._links) == 1:
             return tuple(specs)
-        return tuple(
-            replace(s, options={"trigger_epoch_ns": self._epoch_ns, **s.options})
-            if s.url.startswith("mock://")
-            else s
-            for s in specs
-        )
+        return tuple(replace(s, context=replace(s.context, trigger_epoch_ns=self._epoch_ns)) for s in specs)
 
     def _spawn(self, link: _Link) -> None:
         ctx = mp.get_context("spawn")
@@ -369,38 +486,42 @@ class ProcessCapture:
                     for cf in unpack_batch(data, ids):
                         self.assembler.add(replace(cf, camera_index=cf.camera_index + link.lo))
                 else:
-                    self._handle(link, pickle.loads(data[1:]))
+                    self._handle(link, decode_event(data))
         finally:
             conn.close()
             self._node_ended(link)
 
-    def _handle(self, link: _Link, msg: tuple[Any, ...]) -> None:
-        kind, lo = msg[0], link.lo
-        if kind == "c":
-            self._metrics[lo + msg[1]].connected = msg[2]
-            self.assembler.set_expected(lo + msg[1], msg[2])
-        elif kind == "d":
-            link.dropped = msg[1]
-        elif kind == "a":
-            self._first_attempt[lo + msg[1]].set()
-        elif kind == "m":
-            self._mirror(lo + msg[1], msg[2], msg[3])
-        elif kind == "m_final":
-            for i, m, settings in msg[1]:
-                self._mirror(lo + i, m, settings)
-        elif kind == "r":
-            entry = self._replies.pop(msg[1], None)
-            if entry is not None:
-                fut, url = entry
-                if msg[2]:
-                    fut.set_result(msg[3])
-                else:
-                    fut.set_exception(DriverError(url, msg[3]))
+    def _handle(self, link: _Link, event: NodeEvent) -> None:
+        lo = link.lo
+        match event:
+            case CameraConnected(camera, connected):
+                self._metrics[lo + camera].connected = connected
+                self.assembler.set_expected(lo + camera, connected)
+            case DetectDropped(frames):
+                link.dropped = frames
+            case FirstAttemptDone(camera):
+                self._first_attempt[lo + camera].set()
+            case CameraReport():
+                self._mirror(lo, event)
+            case FinalReport(reports):
+                for r in reports:
+                    self._mirror(lo, r)
+            case Reply(req_id, value, error):
+                entry = self._replies.pop(req_id, None)
+                if entry is not None:
+                    fut, url = entry
+                    if error is None:
+                        fut.set_result(value)
+                    else:
+                        fut.set_exception(DriverError(url, error))
+            case _:
+                assert_never(event)
 
-    def _mirror(self, i: int, m: CameraMetrics, settings: dict[str, Any]) -> None:
+    def _mirror(self, lo: int, report: CameraReport) -> None:
+        i, m = lo + report.camera, report.metrics
         m.reconnects += self._reconnect_base[i]
         self._metrics[i] = m
-        self._settings[i] = settings
+        self._settings[i] = report.settings
 
     def _node_ended(self, link: _Link) -> None:
         urls = {s.url for s in self.specs[link.lo : link.hi]}
@@ -446,7 +567,7 @@ class ProcessCapture:
         for cmd, _proc, _rx in taken:
             if cmd is not None:
                 with contextlib.suppress(OSError):
-                    cmd.send(("stop",))
+                    cmd.send(StopNode())
                 cmd.close()
         for _cmd, proc, rx in taken:
             if proc is not None:
@@ -461,16 +582,19 @@ class ProcessCapture:
             m.connected = False
             m.fps_hz = 0.0
 
-    def _request(self, kind: str, index: int, arg: Any, timeout_s: float = 3.0) -> Any:
+    def _request(
+        self, index: int, command: Callable[[int, int], NodeCommand], timeout_s: float = 3.0
+    ) -> ReplyValue:
+        """Send `command(req_id, the camera's index in its node)` to the camera's node; wait for the reply."""
         link = next(k for k in self._links if k.lo <= index < k.hi)
         cmd = link.cmd
         if cmd is None:
             raise DriverError(self.specs[index].url, "capture is not running")
         req_id = next(self._req_ids)
-        fut: Future[Any] = Future()
+        fut: Future[ReplyValue] = Future()
         self._replies[req_id] = (fut, self.specs[index].url)
         with self._lock:
-            cmd.send((kind, req_id, index - link.lo, arg))
+            cmd.send(command(req_id, index - link.lo))
         return fut.result(timeout=timeout_s)
 
     def metrics(self, index: int) -> CameraMetrics:
@@ -483,12 +607,18 @@ class ProcessCapture:
         if not self._running:
             self._settings[index].update(settings)
             return dict(self._settings[index])
-        result: dict[str, Any] = self._request("settings", index, settings)
+        result = self._request(index, lambda req_id, camera: ApplySettings(req_id, camera, settings))
+        if not isinstance(result, dict):
+            raise DriverError(
+                self.specs[index].url, f"capture node answered settings with {type(result).__name__}"
+            )
         self._settings[index].update(settings)
         return result
 
     def jpeg(self, index: int, quality: int = 80) -> bytes | None:
         if not self._running:
             return None
-        data: bytes | None = self._request("jpeg", index, quality)
+        data = self._request(index, lambda req_id, camera: EncodeJpeg(req_id, camera, quality))
+        if isinstance(data, dict):
+            raise DriverError(self.specs[index].url, "capture node answered a preview request with settings")
         return data

@@ -16,13 +16,14 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, TypedDict
 
 import numpy as np
+from numpy.typing import NDArray
 
 from appliance import sdnotify
-from appliance.capture import FrameSet, FrameSetAssembler
-from mvcap.messages import Blobs2D, Frame, FusedFrame, LocalTracks
+from appliance.capture import Detector, FrameSet, FrameSetAssembler, FrameSetStats
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
 
 log = logging.getLogger(__name__)
 
@@ -66,8 +67,14 @@ class LatencyWindow:
         }
 
 
-def _rows(a: np.ndarray[Any, Any], decimals: int) -> list[Any]:
+def _rows(a: NDArray[np.float64], decimals: int) -> list[Any]:
     return np.round(a, decimals).tolist()  # type: ignore[no-any-return]
+
+
+MarkerJson = TypedDict(
+    "MarkerJson", {"id": int, "label": str, "p": list[float], "v": list[float], "class": int}
+)
+"""One acquired marker as the live view sends it: id, label, p (mm), v (mm/s), `MarkerClass`."""
 
 
 @dataclass(eq=False)
@@ -77,7 +84,7 @@ class LiveFrame:
     fused: FusedFrame
     blobs: tuple[Blobs2D, ...]
     local_tracks: tuple[LocalTracks, ...]
-    stats: dict[str, Any]
+    stats: FrameSetStats
     timestamps_ns: dict[str, int]
     on_sent: Callable[[LiveFrame], None] | None = None
     _json: dict[bool, str] = field(default_factory=dict)
@@ -87,7 +94,7 @@ class LiveFrame:
     def frame_index(self) -> int:
         return self.fused.frame_index
 
-    def markers(self) -> list[dict[str, Any]]:
+    def markers(self) -> list[MarkerJson]:
         """Acquired markers: id, label, p (mm), v (mm/s), class."""
         f = self.fused
         ok = np.flatnonzero(np.all(np.isfinite(f.p_mm), axis=1))
@@ -150,7 +157,7 @@ class Pipeline(threading.Thread):
         tracker: Fuser,
         publish: Callable[[LiveFrame], None],
         n_cameras: int,
-        detector: Callable[[int, Frame, int], Blobs2D] | None = None,
+        detector: Detector | None = None,
     ) -> None:
         super().__init__(name="fusion", daemon=True)
         self.assembler = assembler

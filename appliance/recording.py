@@ -1,27 +1,34 @@
 """MCAP recordings of a take: raw 2D blobs, local tracks, fused tracks, timing, the rig and the marker set.
 
-Owns `RecordingWriter`, `RecordingReader` and `recover`. Layout (docs/recording.md): JSON messages with
-jsonschema schemas on `/cameras/<name>/blobs` (one channel per camera), `/subsystems/<i>/local_tracks`,
-`/fusion/tracks` and `/timing/frameset`; attachment `rig.json` (mvcap rig file) and `markers.json`; metadata
-`mvcap` (labels, marker diameter, rate, caller's meta). `log_time` is host time, `publish_time` sensor time.
+Owns `RecordingWriter`, `record_frame_set` (the one way a frame set is written, live and offline),
+`RecordingReader` and `recover`. Layout (docs/recording.md): JSON messages with jsonschema schemas on
+`/cameras/<name>/blobs` (one channel per camera), `/subsystems/<i>/local_tracks`, `/fusion/tracks` and
+`/timing/frameset`; attachment `rig.json` (mvcap rig file) and `markers.json`; metadata `mvcap` (labels, marker
+diameter, rate, caller's meta). One time rule: every message of a frame set is logged at the set's sensor time
+(`log_time`); `publish_time` is the message's own sensor time (a blob's camera frame, else the set's).
 
-The writer closes a chunk (zstd) every `chunk_bytes` of messages or `flush_interval_ns` of log time, and writes
-it straight to the file, so after a crash (SIGKILL) at most the open chunk is lost; `recover` copies what a
-truncated file still holds into a readable one. Not here: what produces the messages, exporting (`appliance.export`).
+The writer closes a chunk (zstd) every `chunk_bytes` of messages or `flush_interval_ns` of host (monotonic) time,
+and writes it straight to the file, so after a crash (SIGKILL) at most the open chunk is lost; `recover` copies
+what a truncated file still holds into a readable one. Not here: what produces the messages (`appliance.takes`
+live, `appliance.offline`), exporting (`appliance.export`).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+import time
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any, Protocol
 
 from mvcap.errors import DataFileError, RecordingError
 from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
 from mvcap.rigfile import rig_from_dict, rig_to_dict
+
+if TYPE_CHECKING:
+    from appliance.outputs.foxglove import FoxgloveMcap
 
 PROFILE = "mvcap"
 FORMAT_VERSION = 1
@@ -79,6 +86,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "marker_class": {"type": "array", "items": {"type": "integer"}},
             "n_sources": {"type": "array", "items": {"type": "integer"}},
             "timestamps_ns": {"type": "object", "additionalProperties": {"type": "integer"}},
+            "residual_px": {"type": "array", "items": _NUM_OR_NULL},
+            "camera_mask": {"type": "array", "items": {"type": "integer"}},
+            "uncertain": {"type": "array", "items": {"type": "boolean"}},
         },
     },
     "mvcap.FrameSet": {
@@ -127,7 +137,10 @@ class RecordingWriter:
         meta: dict[str, Any],
         chunk_bytes: int = 512 * 1024,
         flush_interval_ns: int = 1_000_000_000,
+        foxglove: bool = False,
     ) -> None:
+        """`foxglove`: also write Foxglove's well-known schemas (`appliance.outputs.foxglove.FoxgloveMcap`:
+        markers and cameras in metres, at the same sensor times), as takes and `mvcap simulate` do."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -150,7 +163,7 @@ class RecordingWriter:
         self._chunk_bytes = chunk_bytes
         self._flush_ns = flush_interval_ns
         self._pending = 0
-        self._last_flush_ns: int | None = None
+        self._last_flush_ns = time.monotonic_ns()
         self._closed = False
         self.messages = 0
         info = {
@@ -164,6 +177,11 @@ class RecordingWriter:
         markers = {"labels": list(labels), "marker_diameter_mm": float(marker_diameter_mm)}
         self._w.add_attachment(0, 0, "markers.json", "application/json", json.dumps(markers).encode())
         self._w.flush()  # type: ignore[no-untyped-call]
+        self._foxglove: FoxgloveMcap | None = None
+        if foxglove:
+            from appliance.outputs.foxglove import FoxgloveMcap
+
+            self._foxglove = FoxgloveMcap(self._w, rig)
 
     def _channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
@@ -176,29 +194,39 @@ class RecordingWriter:
         if self._closed:
             raise RecordingError(f"{self.path}: recording is closed")
         data = json.dumps(payload, separators=(",", ":")).encode()
-        self._w.add_message(self._channel(topic, schema), int(log_ns), data, int(pub_ns), self.messages)
+        self._add_bytes(self._channel(topic, schema), data, log_ns, pub_ns)
+
+    def _add_bytes(self, channel_id: int, data: bytes, log_ns: int, pub_ns: int) -> None:
+        self._w.add_message(channel_id, int(log_ns), data, int(pub_ns), self.messages)
         self.messages += 1
         self._pending += len(data)
-        if self._last_flush_ns is None:
-            self._last_flush_ns = int(log_ns)
-        if self._pending >= self._chunk_bytes or int(log_ns) - self._last_flush_ns >= self._flush_ns:
+        # the flush clock is the host's: a crash loses at most `flush_interval_ns` of wall time, whatever the
+        # sensor clock does (offline, the sensor time may stand still or run far ahead of the host)
+        now_ns = time.monotonic_ns()
+        if self._pending >= self._chunk_bytes or now_ns - self._last_flush_ns >= self._flush_ns:
             self._w.flush()  # type: ignore[no-untyped-call]  # closes the chunk, writes it
             self._pending = 0
-            self._last_flush_ns = int(log_ns)
+            self._last_flush_ns = now_ns
 
-    def write_blobs(self, b: Blobs2D, log_time_ns: int, publish_time_ns: int) -> None:
+    # Each `t_set_ns` is the sensor time of the frame set the message belongs to (its `log_time`); write
+    # through `record_frame_set`, which keeps that rule for every message of a set.
+    def write_blobs(self, b: Blobs2D, t_set_ns: int) -> None:
+        """`publish_time` is the blobs' own sensor time `b.t_ns` (their camera's frame)."""
         name = self._cam_names.get(b.camera_id, str(b.camera_id))
-        self._add(f"/cameras/{name}/blobs", "mvcap.Blobs2D", b.to_dict(), log_time_ns, publish_time_ns)
+        self._add(f"/cameras/{name}/blobs", "mvcap.Blobs2D", b.to_dict(), t_set_ns, b.t_ns)
 
-    def write_local_tracks(self, t: LocalTracks, log_time_ns: int, publish_time_ns: int) -> None:
+    def write_local_tracks(self, t: LocalTracks, t_set_ns: int) -> None:
         topic = f"/subsystems/{t.subsystem_id}/local_tracks"
-        self._add(topic, "mvcap.LocalTracks", t.to_dict(), log_time_ns, publish_time_ns)
+        self._add(topic, "mvcap.LocalTracks", t.to_dict(), t_set_ns, t_set_ns)
 
-    def write_fused(self, f: FusedFrame, log_time_ns: int, publish_time_ns: int) -> None:
-        self._add(TOPIC_FUSED, "mvcap.FusedFrame", f.to_dict(), log_time_ns, publish_time_ns)
+    def write_fused(self, f: FusedFrame, t_set_ns: int) -> None:
+        self._add(TOPIC_FUSED, "mvcap.FusedFrame", f.to_dict(), t_set_ns, t_set_ns)
+        if self._foxglove is not None:
+            for channel_id, data in self._foxglove.messages(f, t_set_ns):
+                self._add_bytes(channel_id, data, t_set_ns, t_set_ns)
 
-    def write_frameset(self, stats: dict[str, Any], log_time_ns: int) -> None:
-        self._add(TOPIC_TIMING, "mvcap.FrameSet", stats, log_time_ns, log_time_ns)
+    def write_frameset(self, stats: Mapping[str, Any], t_set_ns: int) -> None:
+        self._add(TOPIC_TIMING, "mvcap.FrameSet", dict(stats), t_set_ns, t_set_ns)
 
     def close(self) -> None:
         if self._closed:
@@ -218,6 +246,40 @@ class RecordingWriter:
         self.close()
 
 
+class FrameSetWriter(Protocol):
+    """What `record_frame_set` needs of `RecordingWriter` (a test may wrap one)."""
+
+    def write_blobs(self, b: Blobs2D, t_set_ns: int) -> None: ...
+
+    def write_local_tracks(self, t: LocalTracks, t_set_ns: int) -> None: ...
+
+    def write_fused(self, f: FusedFrame, t_set_ns: int) -> None: ...
+
+    def write_frameset(self, stats: Mapping[str, Any], t_set_ns: int) -> None: ...
+
+
+def record_frame_set(
+    writer: FrameSetWriter,
+    t_set_ns: int,
+    fused: FusedFrame,
+    blobs: Sequence[Blobs2D],
+    local_tracks: Sequence[LocalTracks],
+    stats: Mapping[str, Any],
+) -> None:
+    """Write one frame set, the live take's (`appliance.takes`) and the offline run's (`appliance.offline`) alike.
+
+    `t_set_ns` is the set's sensor time, the `t_ns` the tracker stepped with (live: the exposure instant of the
+    set, `FrameSet.t_exposure_ns`): every message of the set is logged at it, so a set's messages stay together
+    in log-time order. Order: timing (`stats`, with `frame_index` added), blobs, local tracks, fused. Pass
+    empty `blobs` or `local_tracks` to leave those channels out."""
+    writer.write_frameset({"frame_index": fused.frame_index, **stats}, t_set_ns)
+    for b in blobs:
+        writer.write_blobs(b, t_set_ns)
+    for lt in local_tracks:
+        writer.write_local_tracks(lt, t_set_ns)
+    writer.write_fused(fused, t_set_ns)
+
+
 class RecordingReader:
     """Read a recording written by `RecordingWriter` (or rebuilt by `recover`)."""
 
@@ -235,8 +297,9 @@ class RecordingReader:
                 meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self._attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
         except (McapError, OSError, ValueError, EOFError) as err:
+            problem = str(err) or ("the file is empty" if self.path.stat().st_size == 0 else type(err).__name__)
             raise DataFileError(
-                self.path, f"not a readable MCAP recording ({err}); if it was cut short run `mvcap recover`"
+                self.path, f"not a readable MCAP recording ({problem}); if it was cut short run `mvcap recover`"
             ) from err
         info = meta.get("mvcap", {})
         self.labels: tuple[str, ...] = tuple(json.loads(info.get("labels", "[]")))
@@ -254,6 +317,11 @@ class RecordingReader:
 
         with open(self.path, "rb") as f:
             reader = make_reader(f)
+            summary = reader.get_summary()
+            if topics is None and prefix is not None and summary is not None:
+                # name the topics: the reader then skips the others (the Foxglove channels, on another clock,
+                # would otherwise wait in its log-time queue until the end)
+                topics = [c.topic for c in summary.channels.values() if c.topic.startswith(prefix)]
             for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
                 if prefix is None or channel.topic.startswith(prefix):
                     yield json.loads(message.data)
@@ -302,7 +370,11 @@ def recover(src: str | Path, dst: str | Path) -> int:
     schemas, channels, messages, extras = _read_lenient(src_p)
     if not channels and not extras:
         raise DataFileError(src_p, "holds no readable MCAP records; nothing to recover")
-    with open(dst_p, "wb") as out:
+    try:
+        out = open(dst_p, "wb")  # noqa: SIM115 - closed by the with block below
+    except OSError as err:
+        raise DataFileError(dst_p, f"cannot write the recovered recording ({err.strerror or err})") from err
+    with out:
         w = Writer(out, compression=CompressionType.ZSTD)
         w.start(profile=PROFILE, library=f"mvcap recover v{FORMAT_VERSION}")
         schema_map = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in schemas.items()}

@@ -2,7 +2,7 @@
 
 Owns sending one datagram to `$NOTIFY_SOCKET` (a path, or `@name` for an abstract socket) and reading the
 watchdog interval from `$WATCHDOG_USEC`. Without `$NOTIFY_SOCKET` (not under systemd) every call is a no-op.
-NOT here: deciding when the appliance is ready or healthy (`appliance.services`, `appliance.pipeline`).
+NOT here: deciding when the appliance is ready or healthy (`appliance.compose`, `appliance.pipeline`).
 """
 
 from __future__ import annotations

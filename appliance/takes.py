@@ -1,10 +1,14 @@
 """Takes: the recordings folder and the thread that writes the take being recorded.
 
-Owns `TakeStore` (one `<id>.mcap` + `<id>.json` sidecar per take: name, id, start time (wall clock, for this
-metadata only), rig, duration, frames, drops, state; ids validated and every path resolved inside the folder,
-so no request can reach outside it) and `TakeRecorder` (the `rec` thread: a bounded drop-oldest queue from the
-pipeline into `appliance.recording.RecordingWriter`; checks free space before and during the take and stops
-cleanly when the disk fills, ENOSPC included). NOT here: the MCAP layout (`appliance.recording`).
+Owns `TakeStore` (one `<id>.mcap` + `<id>.json` sidecar per take: kind, name, id, start time (wall clock, for this
+metadata only), rig, duration, frames, drops, state, why it ended, whether the file was finalised, cameras lost and
+back during it; ids validated by pattern, every path resolved inside the folder, and a name is a take only when its
+sidecar is a take sidecar, so no request can reach another file) and `TakeRecorder` (the `rec` thread: a bounded
+drop-oldest queue from the pipeline into `appliance.recording.record_frame_set`; checks free space before and
+during the take and stops cleanly when the disk fills, ENOSPC included).
+A sidecar is padded to a fixed size when first written and rewritten atomically (temporary file + rename); when
+that fails (a full disk) it is overwritten in place inside the space it already holds, so it tells the truth even
+then, and no temporary file is left. NOT here: the MCAP layout and its time rule (`appliance.recording`).
 """
 
 from __future__ import annotations
@@ -18,13 +22,14 @@ import shutil
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
 
+from appliance.recording import FrameSetWriter, record_frame_set
 from mvcap.errors import ConfigError, RecordingError
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
 
@@ -33,6 +38,14 @@ log = logging.getLogger(__name__)
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,95}$")
 _SLUG_RE = re.compile(r"[^A-Za-z0-9_-]+")
 EXPORT_FORMATS = ("c3d", "trc", "csv")
+
+SIDECAR_KIND = "mvcap take"  # `kind` of every take sidecar (older sidecars: recognised by id and state)
+MIN_FREE_FLOOR_BYTES = (
+    1 << 20
+)  # a take never starts, and stops, below this, whatever recording.min_free_mb says
+MAX_CAMERA_EVENTS = 64  # camera lost / back events kept in a sidecar (more are counted)
+_SIDECAR_SLACK_BYTES = 16384  # room a sidecar keeps for what it gains by the end of the take
+_MAX_TEXT = 1000  # characters of an error message kept in a sidecar
 
 STATE_RECORDING = "recording"
 STATE_FINISHED = "finished"
@@ -50,7 +63,7 @@ class TakeNotFoundError(RecordingError, LookupError):
 
 
 class RecordedFrame(Protocol):
-    """What the recorder needs of a `LiveFrame`."""
+    """What the recorder needs of a `LiveFrame` (its `fused.timestamps_ns` holds the pipeline's stamps)."""
 
     @property
     def fused(self) -> FusedFrame: ...
@@ -62,19 +75,11 @@ class RecordedFrame(Protocol):
     def local_tracks(self) -> tuple[LocalTracks, ...]: ...
 
     @property
-    def stats(self) -> dict[str, Any]: ...
+    def stats(self) -> Mapping[str, object]: ...
 
 
-class Writer(Protocol):
+class Writer(FrameSetWriter, Protocol):
     """What the recorder needs of `appliance.recording.RecordingWriter`."""
-
-    def write_blobs(self, b: Blobs2D, log_time_ns: int, publish_time_ns: int) -> None: ...
-
-    def write_local_tracks(self, t: LocalTracks, log_time_ns: int, publish_time_ns: int) -> None: ...
-
-    def write_fused(self, f: FusedFrame, log_time_ns: int, publish_time_ns: int) -> None: ...
-
-    def write_frameset(self, stats: dict[str, Any], log_time_ns: int) -> None: ...
 
     def close(self) -> None: ...
 
@@ -83,8 +88,19 @@ def free_bytes(folder: Path) -> int:
     return int(shutil.disk_usage(folder).free)
 
 
+def is_take_sidecar(meta: object, take_id: str) -> bool:
+    """A take's sidecar names itself and has a state; any other JSON file (a rig, a config) is not one."""
+    if not isinstance(meta, dict) or meta.get("id") != take_id or not isinstance(meta.get("state"), str):
+        return False
+    return bool(meta.get("kind", SIDECAR_KIND) == SIDECAR_KIND)
+
+
+def _padded_size(n: int, existing: int) -> int:
+    return max(existing, -(-(n + _SIDECAR_SLACK_BYTES) // 4096) * 4096)
+
+
 class TakeStore:
-    """The recordings folder."""
+    """The recordings folder: takes only."""
 
     def __init__(self, folder: Path) -> None:
         self.folder = Path(folder)
@@ -96,6 +112,13 @@ class TakeStore:
             raise ConfigError(
                 f"recordings folder {self.folder}: cannot create it ({err.strerror}); set recording.folder"
             ) from err
+        if not os.access(self.folder, os.W_OK | os.X_OK):
+            raise ConfigError(
+                f"recordings folder {self.folder}: not writable by this user; set recording.folder"
+            )
+        for tmp in self.folder.glob("*.json.tmp"):  # left by a process killed while writing a sidecar
+            with suppress(OSError):
+                tmp.unlink()
 
     def _path(self, take_id: str, suffix: str) -> Path:
         if not _ID_RE.fullmatch(take_id):
@@ -127,19 +150,45 @@ class TakeStore:
         return take_id
 
     def write_meta(self, meta: dict[str, Any]) -> None:
+        """Write a take's sidecar: atomically, else (the disk is full) in place; raises `OSError` if neither."""
         path = self.meta_path(str(meta["id"]))
+        data = json.dumps(meta, indent=2).encode("utf-8")
+        try:
+            existing = path.stat().st_size
+        except FileNotFoundError:
+            existing = 0
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(meta, indent=2), encoding="utf-8")
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data.ljust(_padded_size(len(data), existing)))  # JSON allows trailing blanks
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+            return
+        except OSError as err:
+            with suppress(OSError):
+                tmp.unlink()
+            if len(data) > existing:
+                raise
+            log.warning("take %s: sidecar rewritten in place (%s)", meta["id"], err.strerror or err)
+        with open(path, "r+b") as f:  # no new blocks: the padded file already holds them
+            f.write(data.ljust(existing))
+            f.flush()
+            os.fsync(f.fileno())
 
     def read_meta(self, take_id: str) -> dict[str, Any]:
         path = self.meta_path(take_id)
         try:
-            meta: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+            meta: object = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError as err:
             raise TakeNotFoundError(f"no take {take_id!r} in {self.folder}") from err
         except (OSError, ValueError) as err:
             raise RecordingError(f"{path}: take metadata cannot be read ({err})") from err
+        if not is_take_sidecar(meta, take_id):
+            raise TakeNotFoundError(
+                f"no take {take_id!r} in {self.folder} ({path.name} is not a take sidecar)"
+            )
+        assert isinstance(meta, dict)
         mcap = self.mcap_path(take_id)
         meta["size_bytes"] = mcap.stat().st_size if mcap.exists() else 0
         return meta
@@ -156,13 +205,19 @@ class TakeStore:
         for take_id in self.ids():
             try:
                 out.append(self.read_meta(take_id))
+            except TakeNotFoundError as err:
+                log.debug("not a take: %s", err)
             except RecordingError as err:
                 log.warning("skipping take %s: %s", take_id, err)
         return out
 
     def delete(self, take_id: str) -> None:
-        self.read_meta(take_id)  # raises if unknown
-        for suffix in (".mcap", ".json", *(f".{f}" for f in EXPORT_FORMATS)):
+        self.read_meta(take_id)  # raises if unknown or not a take
+        self.remove_files(take_id)
+
+    def remove_files(self, take_id: str) -> None:
+        """Remove every file of a take (also one whose sidecar is missing, as after a take that never opened)."""
+        for suffix in (".mcap", ".json", ".json.tmp", *(f".{f}" for f in EXPORT_FORMATS)):
             with suppress(FileNotFoundError):
                 self._path(take_id, suffix).unlink()
 
@@ -174,8 +229,13 @@ class TakeStore:
                 meta["error"] = (
                     f"mvcap stopped during the take; run `mvcap recover {self.mcap_path(meta['id'])}`"
                 )
+                meta["reason"] = "mvcap stopped during the take (killed, crashed or lost power)"
+                meta["finalised"] = False
                 meta.pop("size_bytes", None)
-                self.write_meta(meta)
+                try:
+                    self.write_meta(meta)
+                except OSError as err:
+                    log.warning("take %s: cannot mark it interrupted: %s", meta["id"], err)
 
 
 @dataclass
@@ -193,8 +253,17 @@ class TakeStats:
         return (self.last_exposure_ns - self.first_exposure_ns) / 1e9
 
 
+CameraStates = Callable[[], Sequence[tuple[str, str, bool]]]
+"""camera_states() -> (name, url, connected) of every camera of the capture, rig order."""
+
+
 class TakeRecorder(threading.Thread):
-    """Writes one take on its own thread from a bounded queue; finalises the file on `stop()`."""
+    """Writes one take on its own thread from a bounded queue; finalises the file on `stop()`.
+
+    However the take ends (`stop()`, disk full, a write error, the appliance closing), the sidecar says so: state,
+    `reason`, frames, `finalised` (the MCAP file is complete; else `mvcap recover` repairs it) and the cameras lost
+    and back during the take (`camera_events`, seconds from the start).
+    """
 
     def __init__(
         self,
@@ -206,6 +275,7 @@ class TakeRecorder(threading.Thread):
         blobs: bool = True,
         local_tracks: bool = True,
         on_end: Callable[[TakeRecorder], None] | None = None,
+        camera_states: CameraStates | None = None,
     ) -> None:
         super().__init__(name="rec", daemon=True)
         self.store = store
@@ -215,14 +285,24 @@ class TakeRecorder(threading.Thread):
         self._queue: deque[RecordedFrame] = deque(maxlen=queue_size)
         self._cond = threading.Condition()
         self._stopping = False
+        self._stop_reason = "stopped by request"
         self._min_free = min_free_bytes
         self._blobs = blobs
         self._local_tracks = local_tracks
         self._on_end = on_end
+        self._camera_states = camera_states
+        self._connected: dict[str, bool] = {}
+        self._t0_ns = time.monotonic_ns()
         self.stats = TakeStats()
         self.state = STATE_RECORDING
         self.error: str | None = None
+        self.reason: str | None = None
+        self.finalised: bool | None = None  # None while recording
+        self.camera_events: list[dict[str, Any]] = []
+        self.camera_events_dropped = 0
         self.opened = threading.Event()
+        self.open_failed = False  # the writer could not be created: nothing was recorded
+        self._write_failed = False
 
     def submit(self, frame: RecordedFrame) -> None:
         """Called by the pipeline thread; never blocks (drops the oldest queued frame when full)."""
@@ -234,8 +314,10 @@ class TakeRecorder(threading.Thread):
             self._queue.append(frame)
             self._cond.notify()
 
-    def stop(self, timeout_s: float = 30.0) -> None:
+    def stop(self, timeout_s: float = 30.0, reason: str = "stopped by request") -> None:
         with self._cond:
+            if not self._stopping:
+                self._stop_reason = reason
             self._stopping = True
             self._cond.notify()
         if self.is_alive() and threading.current_thread() is not self:
@@ -244,62 +326,87 @@ class TakeRecorder(threading.Thread):
     def _next(self) -> RecordedFrame | None:
         with self._cond:
             while not self._queue and not self._stopping:
-                self._cond.wait(0.5)
+                self._cond.wait(0.2)
                 if not self._queue:
-                    return None  # periodic wake-up: check the disk
+                    return None  # periodic wake-up: check the disk and the cameras
             return self._queue.popleft() if self._queue else None
 
     def run(self) -> None:
         path = self.store.mcap_path(self.take_id)
         writer: Writer | None = None
         try:
-            writer = self._factory(path)
+            try:
+                writer = self._factory(path)
+            except Exception:
+                self.open_failed = True
+                raise
             self.opened.set()
             self._loop(writer)
         except OSError as err:
+            self._write_failed = writer is not None
             self._end_on_os_error(err)
         except Exception as err:  # any writer failure ends the take with a reason the status shows
-            log.exception("take %s failed", self.take_id)
-            self.state, self.error = STATE_FAILED, str(err)
+            self._write_failed = writer is not None
+            if isinstance(err.__cause__, OSError):  # an OS error the writer wrapped (RecordingError)
+                self._end_on_os_error(err.__cause__)
+            else:
+                log.exception("take %s failed", self.take_id)
+                self.state, self.error = STATE_FAILED, _clip(str(err))
+                self.reason = f"the take failed: {self.error}"
         finally:
             self.opened.set()
             self._close(writer)
             with self._cond:
                 self._stopping = True
                 self._queue.clear()
-            self.write_meta()
+            if not self.open_failed:  # a take that never opened leaves no files (its caller removes them)
+                self.write_meta()
             if self._on_end is not None:
                 self._on_end(self)
 
     def _loop(self, writer: Writer) -> None:
         last_check = time.monotonic()
+        self._watch_cameras()
         while True:
             item = self._next()
             if item is not None:
                 self._write(writer, item)
             elif self._stopping:
                 return
-            if time.monotonic() - last_check >= 0.5:
+            if time.monotonic() - last_check >= 0.2:
                 last_check = time.monotonic()
+                self._watch_cameras()
                 free = free_bytes(self.store.folder)
                 if free < self._min_free:
                     self.state = STATE_DISK_FULL
-                    self.error = f"only {free / 1e6:.0f} MB free in {self.store.folder}; the take was stopped"
+                    self.error = f"only {free / 1e6:.1f} MB free in {self.store.folder}; the take was stopped"
+                    self.reason = f"disk full: {self.error}"
                     log.warning("take %s: %s", self.take_id, self.error)
                     return
 
+    def _watch_cameras(self) -> None:
+        """Note each camera lost or back since the last look (every 0.2 s), with its time in the take."""
+        if self._camera_states is None:
+            return
+        t_s = round((time.monotonic_ns() - self._t0_ns) / 1e9, 2)
+        for name, url, connected in self._camera_states():
+            was = self._connected.get(url, True)  # a camera missing at the start is "lost" at 0 s
+            self._connected[url] = connected
+            if connected == was:
+                continue
+            event = "back" if connected else "lost"
+            if len(self.camera_events) < MAX_CAMERA_EVENTS:
+                self.camera_events.append({"camera": name, "url": url, "event": event, "t_s": t_s})
+            else:
+                self.camera_events_dropped += 1
+            log.info("take %s: camera %s (%s) %s at %.2f s", self.take_id, name, url, event, t_s)
+
     def _write(self, writer: Writer, item: RecordedFrame) -> None:
         f = item.fused
-        t_host = f.timestamps_ns.get("grab", 0)
-        t_exp = f.timestamps_ns.get("exposure", t_host)
-        writer.write_frameset(item.stats, t_host)
-        if self._blobs:
-            for b in item.blobs:
-                writer.write_blobs(b, t_host, b.t_ns)
-        if self._local_tracks:
-            for lt in item.local_tracks:
-                writer.write_local_tracks(lt, t_host, t_exp)
-        writer.write_fused(f, f.timestamps_ns.get("fused", t_host), t_exp)
+        t_exp = f.timestamps_ns["exposure"]  # the set's sensor time, as the tracker stepped with it
+        blobs = item.blobs if self._blobs else ()
+        local_tracks = item.local_tracks if self._local_tracks else ()
+        record_frame_set(writer, t_exp, f, blobs, local_tracks, item.stats)
         s = self.stats
         s.frames += 1
         if s.first_exposure_ns is None:
@@ -307,38 +414,65 @@ class TakeRecorder(threading.Thread):
         s.last_exposure_ns = t_exp
 
     def _end_on_os_error(self, err: OSError) -> None:
+        path = self.store.mcap_path(self.take_id)
         if err.errno == errno.ENOSPC:
             self.state = STATE_DISK_FULL
-            self.error = f"disk full while writing {self.store.mcap_path(self.take_id)}; the take was stopped"
+            self.error = f"disk full while writing {path}; the take was stopped"
+            self.reason = "disk full: the disk filled while writing (ENOSPC)"
         else:
             self.state = STATE_FAILED
-            self.error = f"cannot write {self.store.mcap_path(self.take_id)}: {err}"
+            self.error = _clip(f"cannot write {path}: {err}")
+            self.reason = f"write error: {err.strerror or err}"
         log.warning("take %s: %s", self.take_id, self.error)
 
     def _close(self, writer: Writer | None) -> None:
         if writer is None:
             return
+        closed = False
         try:
             writer.close()
+            closed = True
         except OSError as err:
             if self.state == STATE_RECORDING:
                 self._end_on_os_error(err)
+        except Exception as err:  # any failure to finalise: the file is left for `mvcap recover`
+            log.warning("take %s: cannot finalise the file: %s", self.take_id, err)
+            if self.state == STATE_RECORDING:
+                self.state, self.error = STATE_FAILED, _clip(f"cannot finalise the file: {err}")
+                self.reason = f"the take failed: {self.error}"
+        self.finalised = closed and not self._write_failed
         if self.state == STATE_RECORDING:
             self.state = STATE_FINISHED
+            self.reason = self._stop_reason
+        if not self.finalised:
+            hint = f"the file is not finalised; run `mvcap recover {self.store.mcap_path(self.take_id)}`"
+            self.error = f"{self.error}; {hint}" if self.error else hint
 
     def summary(self) -> dict[str, Any]:
         s = self.stats
         return {
+            "kind": SIDECAR_KIND,
             **self.meta,
             "state": self.state,
             "error": self.error,
+            "reason": self.reason,
+            "finalised": self.finalised,
             "duration_s": round(s.duration_s, 3),
             "frames": s.frames,
             "drops": s.drops,
+            "camera_events": [dict(e) for e in self.camera_events],
+            "camera_events_dropped": self.camera_events_dropped,
         }
 
-    def write_meta(self) -> None:
+    def write_meta(self) -> bool:
+        """Write the sidecar; False (logged) if even the in-place rewrite failed."""
         try:
             self.store.write_meta(self.summary())
+            return True
         except OSError as err:
             log.warning("take %s: cannot write its metadata: %s", self.take_id, err)
+            return False
+
+
+def _clip(text: str) -> str:
+    return text if len(text) <= _MAX_TEXT else text[: _MAX_TEXT - 1] + "…"

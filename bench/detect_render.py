@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from appliance.commands.render import overlay_image
 from drivers.mock import MockRenderer
 from mvcap.detection import FrameSetDetector, detect_blobs
+from mvcap.overlay import overlay_image
 from mvcap.presets import make_preset
 from mvcap.world import get_scene
 

@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 
 from calibration.wand import WandSpec
 from mvcap.errors import CalibrationError
-from mvcap.geometry import Camera, FloatArray, Rig, triangulate_dlt
+from mvcap.geometry import Camera, FloatArray, Rig, RigTriangulator, triangulate_dlt
 
 Progress = Callable[[float, str], None]
 """progress(fraction in [0, 1] of this solve, message)."""
@@ -94,16 +94,11 @@ def _dist8(cam: Camera) -> FloatArray:
 
 
 def triangulate_frames(rig: Rig, uv_px: FloatArray) -> FloatArray:
-    """DLT of every observed marker: `uv_px` (F, C, K, 2) → (F, K, 3) mm, NaN where < 2 cameras saw it."""
+    """DLT of every observed marker: `uv_px` (F, C, K, 2) → (F, K, 3) mm, NaN where < 2 cameras saw it.
+
+    `mvcap.geometry.RigTriangulator`: every camera's pixels undistorted in one batched pass, then the DLT."""
     f, c, k, _ = uv_px.shape
-    ideal = np.full_like(uv_px, np.nan)
-    for ci, cam in enumerate(rig.cameras):
-        flat = uv_px[:, ci].reshape(-1, 2)
-        ok = np.all(np.isfinite(flat), axis=1)
-        out = np.full_like(flat, np.nan)
-        out[ok] = cam.undistort_px(flat[ok])
-        ideal[:, ci] = out.reshape(f, k, 2)
-    pts = triangulate_rig(rig, ideal.transpose(0, 2, 1, 3).reshape(f * k, c, 2))
+    pts = RigTriangulator(rig.cameras).triangulate(uv_px.transpose(1, 0, 2, 3).reshape(c, f * k, 2))
     return pts.reshape(f, k, 3)
 
 

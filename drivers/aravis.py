@@ -6,7 +6,8 @@ and source, and the stream buffers; grabbing with `timeout_pop_buffer` and givin
 (explicit ownership: a frame's pixels are copied out before the buffer is pushed back); frame id (16-bit GigE
 ids unwrapped) and the camera's own timestamp from the buffer; counts of bad buffers, missing frame ids and
 timeouts (`stats()`). GLib errors are turned into `DriverError`s at this boundary.
-Binding: OpenCV's `CAP_ARAVIS` when this OpenCV build has it (PyPI wheels do not), else the GObject bindings
+Binding: OpenCV's `CAP_ARAVIS` when this OpenCV build has it (the camera is then a `drivers.opencv.OpenCVCamera`;
+PyPI wheels lack it), else the GObject bindings
 (`gi.repository.Aravis` from apt `gir1.2-aravis-0.8` with PyGObject, or the `aravis-python` wheel).
 NOT responsible for: threads, reconnection with backoff (`appliance.capture` re-opens after a `DriverError`),
 frame-set assembly, colour (8-bit single-channel only), or GenTL producers (harvesters) — not supported.
@@ -25,8 +26,8 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from drivers.base import CameraDevice, CameraInfo
-from drivers.config import AravisCameraConfig, validate_options
+from drivers.base import CameraDevice, CameraInfo, CaptureContext, SettingRange
+from drivers.config import AravisCameraConfig, camera_setting_ranges, validate_options, with_context
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError
 from mvcap.messages import Frame
 
@@ -90,12 +91,15 @@ def list_aravis_devices(enable_fake: bool = False) -> list[dict[str, str]]:
     return out
 
 
-def open_camera(url: str, options: dict[str, Any]) -> CameraDevice:
-    """Scheme opener for `drivers.base.open_camera`: validate options, pick the binding, open."""
+def open_camera(url: str, options: AravisCameraConfig, context: CaptureContext) -> CameraDevice:
+    """Opener of `drivers.registry` for `aravis://`: pick the binding, open.
+
+    From the `CaptureContext` it takes the frame rate and the camera index (`Frame.camera_id`) unless set.
+    """
     device_id = device_id_from_url(url)
-    config = validate_options(AravisCameraConfig, url, {**options, "url": url})
+    config = with_context(options, url, {"camera_id": context.camera_index, "fps": context.fps_hz})
     if config.backend == "gi":
-        return AravisCamera.create(config)
+        return AravisCamera.create(url, config)
     import cv2
 
     has_cv_aravis = bool(cv2.videoio_registry.hasBackend(cv2.CAP_ARAVIS))
@@ -104,23 +108,33 @@ def open_camera(url: str, options: dict[str, Any]) -> CameraDevice:
             url,
             'this OpenCV build has no Aravis backend (PyPI wheels never do); set backend = "gi" or "auto"',
         )
-    if has_cv_aravis:
-        from drivers.v4l2 import open_opencv_aravis
+    if not has_cv_aravis:
+        return AravisCamera.create(url, config)
+    from drivers.opencv import open_opencv_aravis
 
-        return open_opencv_aravis(config, device_id)
-    return AravisCamera.create(config)
+    return open_opencv_aravis(url, config, _device_index(url, device_id))
+
+
+def _device_index(url: str, device_id: str) -> int:
+    """Aravis's index of a device (OpenCV's CAP_ARAVIS opens by index): a number as is, an id looked up."""
+    if device_id.isdigit():
+        return int(device_id)
+    ids = [d["id"] for d in list_aravis_devices(enable_fake=device_id.startswith("Fake_"))]
+    if device_id not in ids:
+        raise DeviceNotFoundError(url, f"Aravis sees no {device_id!r} (it sees {ids}); check the cable")
+    return ids.index(device_id)
 
 
 class AravisCamera:
     """One open Aravis camera with a running stream. `create()` opens it; `__init__` takes open objects."""
 
-    def __init__(self, camera: Any, stream: Any, config: AravisCameraConfig, aravis: Any) -> None:
+    def __init__(self, camera: Any, stream: Any, url: str, config: AravisCameraConfig, aravis: Any) -> None:
         self._cam = camera
         self._stream = stream
         self._arv = aravis
         self.config = config
-        self.url = config.url
-        self._log = log.getChild(device_id_from_url(config.url))
+        self.url = url
+        self._log = log.getChild(device_id_from_url(url))
         self._closed = False
         self._final_stream_stats: dict[str, int] = {}
         self._lost = False
@@ -131,10 +145,11 @@ class AravisCamera:
             _safe(camera.get_exposure_time) or np.nan
         )  # cached: no register read per frame
         self._stats = {"frames": 0, "bad_buffers": 0, "missing_frames": 0, "timeouts": 0, "time_backwards": 0}
+        self._ranges = _device_ranges(camera)  # feature limits do not change while the camera is open
         with contextlib.suppress(Exception):  # not every device type has the signal
             camera.get_device().connect("control-lost", self._on_control_lost)
         self._info = CameraInfo(
-            url=config.url,
+            url=url,
             model=f"{_safe(camera.get_vendor_name)} {_safe(camera.get_model_name)}".strip(),
             serial=_safe(camera.get_device_serial_number) or _safe(camera.get_device_id),
             image_size=(int(camera.get_region()[2]), int(camera.get_region()[3])),
@@ -145,40 +160,45 @@ class AravisCamera:
         )
 
     @classmethod
-    def create(cls, config: AravisCameraConfig) -> AravisCamera:
+    def create(cls, url: str, config: AravisCameraConfig) -> AravisCamera:
         """Open, configure and start the camera; on any failure stop it again and raise `DriverError`."""
         arv = load_aravis()
-        device_id = device_id_from_url(config.url)
+        device_id = device_id_from_url(url)
         if device_id.startswith("Fake_"):
             arv.enable_interface("Fake")
         try:
             cam = arv.Camera.new(device_id)
         except Exception as err:  # GLib.Error
             raise DeviceNotFoundError(
-                config.url,
+                url,
                 f"no Aravis camera {device_id!r} ({err}); check power and network/USB, then run "
                 "`mvcap list-devices` for the ids Aravis sees",
             ) from err
         stream = None
         try:
-            _configure(cam, config, arv)
+            _configure(cam, url, config)
             stream = cam.create_stream(None, None)
             payload = cam.get_payload()
             for _ in range(config.buffer_count):
                 stream.push_buffer(arv.Buffer.new_allocate(payload))
             cam.start_acquisition()
-            return cls(cam, stream, config, arv)
+            return cls(cam, stream, url, config, arv)
         except Exception as err:  # GLib.Error, TypeError from bad values
             with contextlib.suppress(Exception):
                 cam.stop_acquisition()
             raise DriverError(
-                config.url,
+                url,
                 f"cannot configure and start the camera ({err}); check the settings against its limits",
             ) from err
 
     @property
     def info(self) -> CameraInfo:
         return self._info
+
+    @property
+    def setting_ranges(self) -> dict[str, SettingRange]:
+        """ExposureTime and Gain limits as the camera reports them (read once at open)."""
+        return dict(self._ranges)
 
     def stats(self) -> dict[str, int]:
         """frames, bad_buffers, missing_frames (frame-id gaps), timeouts, time_backwards, and stream counters."""
@@ -233,7 +253,7 @@ class AravisCamera:
         self._last_ts = t_sensor_ns
         self._stats["frames"] += 1
         return Frame(
-            camera_id=self.config.camera_id,
+            camera_id=self.config.camera_id or 0,
             driver_seq=self._next_seq(int(buf.get_frame_id())),
             trigger_seq=-1,
             t_sensor_ns=t_sensor_ns,
@@ -316,7 +336,28 @@ def _safe(getter: Any) -> Any:
         return None
 
 
-def _configure(cam: Any, config: AravisCameraConfig, arv: Any) -> None:
+def _device_ranges(cam: Any) -> dict[str, SettingRange]:
+    """The camera's own ExposureTime / Gain bounds; a feature it lacks is left out, one whose bounds cannot be
+    read falls back to `AravisCameraConfig`'s."""
+    static = camera_setting_ranges("aravis")
+    features = {
+        "exposure_us": (cam.is_exposure_time_available, cam.get_exposure_time_bounds),
+        "gain_db": (cam.is_gain_available, cam.get_gain_bounds),
+    }
+    out: dict[str, SettingRange] = {}
+    for name, (available, bounds) in features.items():
+        if _safe(available) is False:
+            continue
+        try:
+            low, high = bounds()
+        except Exception:  # GLib.Error: the device has no readable limits
+            out[name] = static[name]
+            continue
+        out[name] = SettingRange(float(low), float(high), static[name].unit)
+    return out
+
+
+def _configure(cam: Any, url: str, config: AravisCameraConfig) -> None:
     """Region and pixel format (only while stopped), then the live settings."""
     if config.width is not None or config.height is not None or config.offset_x or config.offset_y:
         sensor_w, sensor_h = cam.get_sensor_size()
@@ -325,7 +366,7 @@ def _configure(cam: Any, config: AravisCameraConfig, arv: Any) -> None:
         cam.set_region(config.offset_x, config.offset_y, w, h)
         region = cam.get_region()
         if (int(region[2]), int(region[3])) != (w, h):
-            raise ConfigError(f"{config.url}: camera set region {tuple(region)} instead of {w}x{h}")
+            raise ConfigError(f"{url}: camera set region {tuple(region)} instead of {w}x{h}")
     cam.set_pixel_format_from_string(config.pixel_format)
     _configure_live(cam, config)
 

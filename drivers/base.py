@@ -1,20 +1,58 @@
-"""The hardware kinds mvcap drives, as Protocols: a camera and a trigger box.
+"""The contracts of the hardware mvcap drives: a camera and a trigger box, and the types they share.
 
-Responsible for: the contract every backend module meets (`drivers.mock`, `drivers.v4l2`, `drivers.aravis`,
-`drivers.trigger`), and opening a device from its URL through a scheme registry with lazy imports.
-NOT responsible for: threads, queues, reconnection policy or frame-set assembly (that is `appliance.capture`).
+Responsible for: the `CameraDevice` and `TriggerBox` Protocols every backend meets (`drivers.mock`,
+`drivers.opencv`, `drivers.aravis`, `drivers.trigger`), what they exchange (`CameraInfo`, `TriggerPulse`), what a
+camera is told about the capture it joins (`CaptureContext`), how a backend keeps its cameras in step
+(`SyncSource`), the ranges a camera reports for its numeric settings (`SettingRange`, `check_settings`), and the
+signature of an opener (`CameraOpener`). Imports no other module of `drivers`.
+NOT responsible for: opening devices by URL (`drivers.registry`), option models (`drivers.config`), threads,
+queues, reconnection policy or frame-set assembly (`appliance.capture`).
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
-from urllib.parse import urlsplit
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 
-from mvcap.errors import ConfigError, DeviceNotFoundError
-from mvcap.messages import Frame
+if TYPE_CHECKING:  # numpy stays out of `drivers.config`, which imports this module
+    from mvcap.messages import Frame
+
+SyncSource = Literal["trigger-input", "software-schedule", "none"]
+"""How a backend's cameras expose in step with each other:
+
+- "trigger-input": on the trigger box's pulse when the camera's trigger mode is on (V4L2, Aravis); else free-run.
+- "software-schedule": on one schedule of the host's monotonic clock shared by every camera of the capture (the
+  mock); simultaneous by construction, but not hardware-synchronised.
+- "none": at the source's own pace (a video file).
+"""
+
+
+def unsynchronised_reason(sources: Collection[SyncSource]) -> str:
+    """Why cameras with these sync sources and no trigger box are not hardware-synchronised (for the status)."""
+    if sources and all(s == "software-schedule" for s in sources):
+        return "mock cameras on a shared software schedule: not hardware-synchronised"
+    return "no trigger box configured: free-run, frames matched by host time, not hardware-synchronised"
+
+
+@dataclass(frozen=True)
+class CaptureContext:
+    """What the appliance knows about the capture a camera joins. Each backend takes what it needs.
+
+    An option the camera's config sets explicitly wins over the context.
+    """
+
+    camera_index: int = 0
+    """Position of the camera in the config and the rig; `Frame.camera_id` of backends without their own."""
+    fps_hz: float | None = None
+    """The capture's frame rate; None = the backend's default."""
+    scene: str | None = None
+    """What a simulated camera films (`mvcap.world.get_scene` spec); None = the backend's default."""
+    seed: int | None = None
+    """Seed of a simulated camera's noise; None = the backend's default."""
+    trigger_epoch_ns: int | None = None
+    """`time.monotonic_ns()` of trigger 0, shared by every camera of the capture (also across processes), for
+    backends that keep their own trigger schedule; None = the backend starts one."""
 
 
 @dataclass(frozen=True)
@@ -31,6 +69,48 @@ class CameraInfo:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
+CAMERA_SETTINGS = ("exposure_us", "gain_db")
+"""The numeric camera settings the appliance changes while it runs (the API's PATCH /cameras/{id})."""
+
+
+@dataclass(frozen=True)
+class SettingRange:
+    """The values a camera accepts for one numeric setting: `min`..`max`, `max` included, `min` unless
+    `min_exclusive`. `unit` is how the value is counted (µs, dB, or the driver's own units)."""
+
+    min: float
+    max: float
+    unit: str
+    min_exclusive: bool = False
+
+    def describe(self) -> str:
+        low = f"more than {self.min:g}" if self.min_exclusive else f"{self.min:g}"
+        return f"{low} to {self.max:g} {self.unit}".rstrip()
+
+    def contains(self, value: float) -> bool:
+        above = value > self.min if self.min_exclusive else value >= self.min
+        return above and value <= self.max
+
+
+def check_settings(
+    device: str, ranges: Mapping[str, SettingRange], settings: Mapping[str, object]
+) -> list[str]:
+    """What is wrong with `settings` for a camera reporting `ranges`: one line per bad setting naming the field and
+    the range (a setting the camera has no range for, a non-number, a bool, or a value outside). Empty = all good.
+    """
+    problems = []
+    for name, value in settings.items():
+        r = ranges.get(name)
+        if r is None:
+            known = ", ".join(sorted(ranges)) or "none"
+            problems.append(f"{name}: {device} has no adjustable {name} (adjustable: {known})")
+        elif isinstance(value, bool) or not isinstance(value, int | float):
+            problems.append(f"{name}: must be a number ({r.describe()}), not {type(value).__name__}")
+        elif not r.contains(float(value)):
+            problems.append(f"{name}: {value:g} is out of range; {device} accepts {r.describe()}")
+    return problems
+
+
 @runtime_checkable
 class CameraDevice(Protocol):
     """A camera backend. `grab()` blocks for the next frame (or raises `DeviceTimeoutError`).
@@ -42,6 +122,12 @@ class CameraDevice(Protocol):
     @property
     def info(self) -> CameraInfo: ...
 
+    @property
+    def setting_ranges(self) -> Mapping[str, SettingRange]:
+        """The `CAMERA_SETTINGS` this camera takes in `apply_settings` and the range of each, as the device
+        reports them (a backend without device limits reports its options' bounds)."""
+        ...
+
     def grab(self, timeout_s: float = 1.0) -> Frame: ...
 
     def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
@@ -49,6 +135,17 @@ class CameraDevice(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+class CameraOpener(Protocol):
+    """`opener(url, options, context)` -> an open camera (`drivers.registry.open_camera` is the real one).
+
+    `options` are the backend's config fields (validated by the opener); `context` the capture it joins.
+    """
+
+    def __call__(
+        self, url: str, options: Mapping[str, Any] | None = None, context: CaptureContext | None = None
+    ) -> CameraDevice: ...
 
 
 @dataclass(frozen=True)
@@ -62,7 +159,11 @@ class TriggerPulse:
 
 @runtime_checkable
 class TriggerBox(Protocol):
-    """A serial sync box that triggers every camera and reports each pulse."""
+    """A serial sync box that triggers every camera and reports each pulse.
+
+    `status()` keys (stable): kind, url, connected, synchronised, reason, running, rate_hz, and the backend's
+    counters (see `drivers.trigger`).
+    """
 
     def start(self, rate_hz: float) -> None: ...
 
@@ -73,48 +174,3 @@ class TriggerBox(Protocol):
     def status(self) -> dict[str, Any]: ...
 
     def close(self) -> None: ...
-
-
-CameraOpener = Callable[[str, dict[str, Any]], CameraDevice]
-"""opener(url, options) -> an open camera. Options are the backend's validated config fields."""
-
-# scheme -> "module:function"; modules import their heavy libraries (gi, cv2 backends) only when opened.
-_CAMERA_SCHEMES: dict[str, str] = {
-    "mock": "drivers.mock:open_camera",
-    "v4l2": "drivers.v4l2:open_camera",
-    "aravis": "drivers.aravis:open_camera",
-    "file": "drivers.v4l2:open_camera",
-}
-
-
-def camera_schemes() -> list[str]:
-    return sorted(_CAMERA_SCHEMES)
-
-
-def open_camera(url: str, options: dict[str, Any] | None = None) -> CameraDevice:
-    """Open a camera by URL: `mock://paper/0`, `v4l2:///dev/v4l/by-id/...`, `aravis://<device-id>`."""
-    scheme = urlsplit(url).scheme
-    if not scheme:
-        raise ConfigError(f"camera URL {url!r} has no scheme; use one of {', '.join(camera_schemes())}://")
-    target = _CAMERA_SCHEMES.get(scheme)
-    if target is None:
-        raise ConfigError(
-            f"camera URL {url!r}: unknown scheme {scheme!r}; known: {', '.join(camera_schemes())}"
-        )
-    module_name, func_name = target.split(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise DeviceNotFoundError(url, f"backend {scheme!r} is not available here ({err})") from err
-    opener: CameraOpener = getattr(module, func_name)
-    return opener(url, dict(options or {}))
-
-
-def open_trigger_box(url: str | None, options: dict[str, Any] | None = None) -> TriggerBox:
-    """Open the trigger box at a serial URL (`/dev/mvcap/trigger`, `loop://`, ...), or free-run if `url` is None.
-
-    See `drivers.trigger` for the `status()` keys (`synchronised` is False in free-run).
-    """
-    from drivers.trigger import open_trigger
-
-    return open_trigger(url, options)

@@ -1,21 +1,26 @@
-"""Validated settings of every camera and trigger-box backend in `drivers` (pydantic v2).
+"""Validated options of every camera and trigger-box backend in `drivers` (pydantic v2), and their union.
 
-Responsible for: one config class per backend (`V4L2CameraConfig`, `AravisCameraConfig`, `TriggerBoxConfig`,
-`FreeRunTriggerConfig`), each with `extra="forbid"`, a `kind` discriminator and a description and bounds on
-every field, plus `validate_options()` that turns a pydantic failure into a `ConfigError` naming the device and
-the field. These classes import nothing heavy (no cv2, no gi), so the appliance can validate a TOML file on a
-machine without the camera libraries.
-NOT responsible for: reading TOML files, `schema_version`, or the appliance's own sections (that is
-`appliance.config`, which puts these classes into its discriminated unions); the mock camera's config
-(`drivers.mock`).
+Responsible for: one options class per backend (`MockCameraConfig`, `OpenCVCameraConfig` for `v4l2://` and
+`file://`, `AravisCameraConfig`, `TriggerBoxConfig`, `FreeRunTriggerConfig`), each with `extra="forbid"`, a `kind`
+discriminator equal to the URL scheme, and a title, a description and bounds on every field; `CameraOptions`,
+the union of the camera classes discriminated by `kind` (= the camera URL's scheme), which `appliance.config`
+validates a config file's `[[cameras]] options` with; `validate_options()` that turns a pydantic failure into a
+`ConfigError` naming the device and the field; `with_context()` that fills the options a config leaves unset from
+the `CaptureContext`; `camera_setting_ranges()`, the bounds a backend's options put on the camera settings the
+appliance changes live (a camera that is not open yet has no device limits to report). These classes import nothing heavy (no cv2, no gi, no numpy), so a TOML file is checked on
+a machine without the camera libraries; each backend module imports its class from here.
+NOT responsible for: reading TOML files or `schema_version` (`appliance.config`), the scheme table
+(`drivers.registry`).
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal, TypeVar
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from drivers.base import SettingRange
 from mvcap.errors import ConfigError
 
 
@@ -23,20 +28,21 @@ class _DriverConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class V4L2CameraConfig(_DriverConfig):
-    """A camera read through OpenCV's videoio: a V4L2 device (`v4l2:///dev/...`) or a video file (`file://`)."""
+class OpenCVCameraConfig(_DriverConfig):
+    """A camera read through OpenCV's videoio: a V4L2 device (`v4l2:///dev/v4l/by-id/...`, or /dev/mvcap/cam-a
+    from the udev rule) or a video file (`file:///path/video.avi`, a recording played through the same code)."""
 
-    kind: Literal["v4l2"] = Field(
-        default="v4l2", title="Backend", description="Camera backend discriminator."
+    model_config = ConfigDict(title="OpenCV camera (v4l2://, file://)")
+
+    kind: Literal["v4l2", "file"] = Field(
+        default="v4l2", title="Backend", description="Camera backend discriminator: the URL scheme."
     )
-    url: str = Field(
-        title="Device URL",
-        description="`v4l2:///dev/v4l/by-id/...` (or /dev/mvcap/cam-a from the udev rule), or "
-        "`file:///path/video.avi` to play a recording through the same code path.",
-        min_length=8,
-    )
-    camera_id: int = Field(
-        default=0, title="Camera id", description="Index of this camera in the rig.", ge=0, le=255
+    camera_id: int | None = Field(
+        default=None,
+        title="Camera id",
+        description="`Frame.camera_id` of this camera; unset = its index in the config (else 0).",
+        ge=0,
+        le=255,
     )
     width: int | None = Field(
         default=None, title="Width", description="Requested image width (px).", ge=16, le=8192
@@ -47,7 +53,7 @@ class V4L2CameraConfig(_DriverConfig):
     fps: float | None = Field(
         default=None,
         title="Frame rate",
-        description="Requested frame rate (Hz); for files, the playback rate.",
+        description="Requested frame rate (Hz); for files, the playback rate. Unset = the capture's rate.",
         gt=0,
         le=2000,
     )
@@ -118,19 +124,21 @@ AravisPixelFormat = Literal["Mono8", "BayerRG8", "BayerGR8", "BayerGB8", "BayerB
 
 
 class AravisCameraConfig(_DriverConfig):
-    """A GenICam camera (GigE Vision / USB3 Vision) through Aravis: `aravis://<device-id>`."""
+    """A GenICam camera (GigE Vision / USB3 Vision) through Aravis: `aravis://<device-id>` as `mvcap list-devices`
+    prints it (vendor-model-serial, an IP address, or `Fake_1` for Aravis's built-in fake camera; percent-encode
+    spaces)."""
+
+    model_config = ConfigDict(title="Aravis camera (aravis://)")
 
     kind: Literal["aravis"] = Field(
-        default="aravis", title="Backend", description="Camera backend discriminator."
+        default="aravis", title="Backend", description="Camera backend discriminator: the URL scheme."
     )
-    url: str = Field(
-        title="Device URL",
-        description="`aravis://<device-id>` as `mvcap list-devices` prints it (vendor-model-serial, an IP "
-        "address, or `Fake_1` for Aravis's built-in fake camera). Percent-encode spaces.",
-        min_length=10,
-    )
-    camera_id: int = Field(
-        default=0, title="Camera id", description="Index of this camera in the rig.", ge=0, le=255
+    camera_id: int | None = Field(
+        default=None,
+        title="Camera id",
+        description="`Frame.camera_id` of this camera; unset = its index in the config (else 0).",
+        ge=0,
+        le=255,
     )
     backend: Literal["auto", "gi", "opencv"] = Field(
         default="auto",
@@ -152,7 +160,7 @@ class AravisCameraConfig(_DriverConfig):
     fps: float | None = Field(
         default=None,
         title="Frame rate",
-        description="AcquisitionFrameRate (Hz) in free-run mode.",
+        description="AcquisitionFrameRate (Hz) in free-run mode. Unset = the capture's rate.",
         gt=0,
         le=10_000,
     )
@@ -179,6 +187,139 @@ class AravisCameraConfig(_DriverConfig):
         ge=2,
         le=256,
     )
+
+
+class MockCameraConfig(_DriverConfig):
+    """A mock camera (`drivers.mock`): `mock://<preset>/<camera>` or `mock:///path/rig.json/<camera>`."""
+
+    model_config = ConfigDict(title="Mock camera (mock://)")
+
+    kind: Literal["mock"] = Field(
+        "mock", title="Backend", description="Camera backend discriminator: the URL scheme."
+    )
+    scene: str | None = Field(
+        None,
+        title="Scene",
+        description="What the camera films: walk, paper, wand, lframe, c3d:PATH or trc:PATH. Unset = the "
+        "capture's scene (else walk).",
+        min_length=1,
+    )
+    fps: float | None = Field(
+        None,
+        title="Frame rate (Hz)",
+        description="Frames per second of the shared schedule; unset = the capture's rate (else 240).",
+        gt=0,
+        le=2000,
+    )
+    seed: int | None = Field(
+        None,
+        title="Seed",
+        description="Seed of noise, ghosts and drops: same seed, same frames. Unset = the capture's seed "
+        "(else 0).",
+        ge=0,
+        le=2**31 - 1,
+    )
+    realtime: bool = Field(
+        True,
+        title="Real-time pacing",
+        description="Pace grab() to the schedule; false runs as fast as possible.",
+    )
+    trigger_epoch_ns: int | None = Field(
+        None,
+        title="Trigger epoch (monotonic ns)",
+        description="time.monotonic_ns() of trigger 0, so that cameras opened in different processes share one "
+        "schedule (as one sync box triggers them); unset = the capture's epoch, else when the first camera of "
+        "this rate opens here.",
+        ge=0,
+    )
+    start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
+    loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
+    noise_sigma: float = Field(
+        2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40
+    )
+    background: float = Field(
+        12.0, title="Background (grey level)", description="Mean dark level of the image.", ge=0, le=200
+    )
+    marker_peak: float = Field(
+        235.0,
+        title="Marker brightness",
+        description="Blob peak grey level at 1000 µs and 0 dB.",
+        ge=1,
+        le=255,
+    )
+    exposure_us: float = Field(
+        1000.0, title="Exposure (µs)", description="Exposure time; scales brightness.", gt=0, le=1e6
+    )
+    gain_db: float = Field(
+        0.0, title="Gain (dB)", description="Analog gain; scales brightness.", ge=-12, le=24
+    )
+    ghosts_per_frame: float = Field(
+        0.0,
+        title="Stray reflections",
+        description="Mean number of ghost blobs per frame (Poisson).",
+        ge=0,
+        le=50,
+    )
+    drop_prob: float = Field(
+        0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1
+    )
+
+
+CameraConfigModel = MockCameraConfig | OpenCVCameraConfig | AravisCameraConfig
+CameraOptions = Annotated[CameraConfigModel, Field(discriminator="kind")]
+"""The options of any camera backend; `kind` is the camera URL's scheme."""
+CAMERA_OPTIONS: dict[str, type[CameraConfigModel]] = {
+    "mock": MockCameraConfig,
+    "v4l2": OpenCVCameraConfig,
+    "file": OpenCVCameraConfig,
+    "aravis": AravisCameraConfig,
+}
+"""URL scheme → its options class (`drivers.registry.BACKENDS` holds the same pairs; a test keeps them equal)."""
+
+_SETTING_FIELDS: dict[str, dict[str, tuple[type[BaseModel], str, str]]] = {
+    "mock": {"exposure_us": (MockCameraConfig, "exposure_us", "µs"), "gain_db": (MockCameraConfig, "gain_db", "dB")},
+    "v4l2": {
+        "exposure_us": (OpenCVCameraConfig, "exposure_us", "µs"),
+        "gain_db": (OpenCVCameraConfig, "gain", "driver units"),  # V4L2 gain has no dB
+    },
+    "file": {},  # a video file has neither exposure nor gain
+    "aravis": {
+        "exposure_us": (AravisCameraConfig, "exposure_us", "µs"),
+        "gain_db": (AravisCameraConfig, "gain_db", "dB"),
+    },
+}  # fmt: skip
+
+
+def _field_range(cls: type[BaseModel], name: str, unit: str) -> SettingRange:
+    low, high, exclusive = float("-inf"), float("inf"), False
+    for bound in cls.model_fields[name].metadata:
+        if getattr(bound, "ge", None) is not None:
+            low = float(bound.ge)
+        if getattr(bound, "gt", None) is not None:
+            low, exclusive = float(bound.gt), True
+        if getattr(bound, "le", None) is not None:
+            high = float(bound.le)
+    return SettingRange(low, high, unit, exclusive)
+
+
+def camera_setting_ranges(scheme: str) -> dict[str, SettingRange]:
+    """The bounds backend `scheme`'s options put on `drivers.base.CAMERA_SETTINGS` (unknown scheme: none)."""
+    return {k: _field_range(*spec) for k, spec in _SETTING_FIELDS.get(scheme, {}).items()}
+
+
+def all_camera_setting_ranges() -> dict[str, SettingRange]:
+    """The union of every backend's `camera_setting_ranges` per setting (the API schema's static bounds)."""
+    out: dict[str, SettingRange] = {}
+    for scheme in _SETTING_FIELDS:
+        for name, r in camera_setting_ranges(scheme).items():
+            old = out.get(name)
+            if old is None:
+                out[name] = r
+                continue
+            low, exclusive = min((old.min, old.min_exclusive), (r.min, r.min_exclusive))
+            unit = old.unit if old.unit == r.unit else "per camera"
+            out[name] = SettingRange(low, max(old.max, r.max), unit, exclusive)
+    return out
 
 
 class TriggerBoxConfig(_DriverConfig):
@@ -272,3 +413,15 @@ def validate_options(cls: type[_C], device: str, options: dict[str, Any]) -> _C:
         raise ConfigError(
             f"{device}: bad {cls.__name__} settings: {problems}; fix them in the config file"
         ) from err
+
+
+def with_context(options: _C, device: str, fallbacks: Mapping[str, Any]) -> _C:
+    """`options` with every field that is None (unset: "the capture's") taken from `fallbacks`, validated.
+
+    This is how a backend takes what it needs from the `CaptureContext`: a value the config file sets wins, and
+    None fallbacks are skipped.
+    """
+    unset = {k: v for k, v in fallbacks.items() if v is not None and getattr(options, k) is None}
+    if not unset:
+        return options
+    return validate_options(type(options), device, {**options.model_dump(exclude_unset=True), **unset})

@@ -13,7 +13,9 @@ NOT responsible for: which marker a camera can see (`mvcap.world.visibility` dec
 as if the exposure were instantaneous; exposure only scales brightness).
 
 URLs: `mock://<preset>/<camera index or name>` (`mock://paper/0`, `mock://ring/c`) or
-`mock:///path/to/rig.json/<camera>`. Options are `MockCameraConfig` fields.
+`mock:///path/to/rig.json/<camera>`, resolved around the scene by `mvcap.world.resolve_rig`. Options are
+`drivers.config.MockCameraConfig` fields; the frame rate, scene, seed and trigger epoch default to the
+`CaptureContext`'s. Its sync source is "software-schedule" (`drivers.registry`).
 """
 
 from __future__ import annotations
@@ -23,21 +25,20 @@ import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 from urllib.parse import urlsplit
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ValidationError
 
-from drivers.base import CameraInfo
+from drivers.base import CameraInfo, CaptureContext, SettingRange
+from drivers.config import MockCameraConfig, camera_setting_ranges, with_context
 from mvcap.errors import ConfigError, DeviceTimeoutError, DriverError, MvcapError
 from mvcap.geometry import Camera, Rig
 from mvcap.messages import Frame
 from mvcap.presets import PRESETS, make_preset
-from mvcap.rigfile import load_rig
-from mvcap.world import Scene, get_scene
+from mvcap.world import Scene, get_scene, resolve_rig
 from mvcap.world.visibility import VisibilityConfig, visibility
 
 FloatArray = NDArray[np.float64]
@@ -52,75 +53,8 @@ NOISE_BANK_SIZE = 8
 NOISE_PAD_PX = 32
 TRUTH_BLOCK_FRAMES = 128  # truth (visibility + projection) is computed per block of scene frames
 MAX_LAG_FRAMES = 4  # a real camera's buffer: a consumer further behind loses the oldest frames
-
-
-class MockCameraConfig(BaseModel):
-    """Options of a mock camera (the `options` dict of `open_camera("mock://...", options)`)."""
-
-    model_config = ConfigDict(extra="forbid", title="Mock camera", frozen=True)
-
-    kind: Literal["mock"] = Field(
-        "mock", title="Backend", description="Discriminator: this is the mock backend."
-    )
-    scene: str = Field(
-        "walk",
-        title="Scene",
-        description="What the camera films: walk, paper, wand, lframe, c3d:PATH or trc:PATH.",
-        min_length=1,
-    )
-    fps: float = Field(
-        240.0, title="Frame rate (Hz)", description="Frames per second of the shared schedule.", gt=0, le=2000
-    )
-    seed: int = Field(
-        0,
-        title="Seed",
-        description="Seed of noise, ghosts and drops: same seed, same frames.",
-        ge=0,
-        le=2**31 - 1,
-    )
-    realtime: bool = Field(
-        True,
-        title="Real-time pacing",
-        description="Pace grab() to the schedule; false runs as fast as possible.",
-    )
-    trigger_epoch_ns: int | None = Field(
-        None,
-        title="Trigger epoch (monotonic ns)",
-        description="time.monotonic_ns() of trigger 0, so that cameras opened in different processes share one "
-        "schedule (as one sync box triggers them); unset = when the first camera of this rate opens here.",
-        ge=0,
-    )
-    start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
-    loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
-    noise_sigma: float = Field(
-        2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40
-    )
-    background: float = Field(
-        12.0, title="Background (grey level)", description="Mean dark level of the image.", ge=0, le=200
-    )
-    marker_peak: float = Field(
-        235.0,
-        title="Marker brightness",
-        description="Blob peak grey level at 1000 µs and 0 dB.",
-        ge=1,
-        le=255,
-    )
-    exposure_us: float = Field(
-        1000.0, title="Exposure (µs)", description="Exposure time; scales brightness.", gt=0, le=1e6
-    )
-    gain_db: float = Field(
-        0.0, title="Gain (dB)", description="Analog gain; scales brightness.", ge=-12, le=24
-    )
-    ghosts_per_frame: float = Field(
-        0.0,
-        title="Stray reflections",
-        description="Mean number of ghost blobs per frame (Poisson).",
-        ge=0,
-        le=50,
-    )
-    drop_prob: float = Field(
-        0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1
-    )
+DEFAULT_FPS = 240.0  # without a capture's rate or an `fps` option
+DEFAULT_SCENE = "walk"
 
 
 # -- pixels --------------------------------------------------------------------------------------------------
@@ -343,23 +277,7 @@ def _draw(img: ImageU8, u: float, v: float, diameter_px: float, level: int) -> N
     np.maximum(roi, stamps[iy, ix, cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0], out=roi)
 
 
-# -- rig and scene from a URL ---------------------------------------------------------------------------------
-def rig_for_scene(rig_spec: str, scene: Scene) -> Rig:
-    """The rig a scene is filmed with: a preset name or a rig JSON path.
-
-    Presets are placed around the motion's bounding box for scenes from files (`c3d:`, `trc:`), whose
-    coordinates are the file's own; procedural scenes use the preset's default volume.
-    """
-    if rig_spec in PRESETS:
-        if scene.name.startswith(("c3d:", "trc:")):
-            up = scene.up_axis if scene.up_axis in ("x", "y", "z") else "z"
-            return make_preset(rig_spec, *scene.bbox_mm(), up_axis=up)  # type: ignore[arg-type]
-        return make_preset(rig_spec)
-    if not rig_spec.endswith(".json") and not Path(rig_spec).exists():
-        raise ConfigError(f"rig {rig_spec!r}: not a preset ({', '.join(PRESETS)}) nor a rig JSON file")
-    return load_rig(rig_spec)
-
-
+# -- rig and camera from a URL ---------------------------------------------------------------------------------
 def _split_url(url: str) -> tuple[str, str]:
     """`mock://paper/0` → ("paper", "0"); `mock:///x/rig.json/2` → ("/x/rig.json", "2")."""
     parts = urlsplit(url)
@@ -431,7 +349,8 @@ class MockCamera:
         self._index = camera_index
         self._camera = renderer.rig.cameras[camera_index]
         self._config = config
-        self._schedule = _Schedule.for_fps(config.fps, config.trigger_epoch_ns)
+        self._fps = config.fps or DEFAULT_FPS
+        self._schedule = _Schedule.for_fps(self._fps, config.trigger_epoch_ns)
         self._next_k: int | None = None
         self._driver_seq = 0
         self._free_run = False
@@ -451,19 +370,24 @@ class MockCamera:
             settings=self._settings(),
         )
 
+    @property
+    def setting_ranges(self) -> dict[str, SettingRange]:
+        """The bounds of `MockCameraConfig` (the mock's "device" limits)."""
+        return camera_setting_ranges("mock")
+
     def _settings(self) -> dict[str, Any]:
         r = self._renderer
         return {
             "exposure_us": r.exposure_us,
             "gain_db": r.gain_db,
-            "fps": self._config.fps,
+            "fps": self._fps,
             "trigger_mode": "free_run" if self._free_run else "hardware",
             "scene": r.scene.name,
         }
 
     def _scene_frame(self, k: int) -> int:
         scene = self._renderer.scene
-        sf = self._config.start_frame + round(k * scene.rate_hz / self._config.fps)
+        sf = self._config.start_frame + round(k * scene.rate_hz / self._fps)
         return sf % scene.n_frames if self._config.loop else min(sf, scene.n_frames - 1)
 
     def _first_index(self) -> int:
@@ -481,7 +405,7 @@ class MockCamera:
         wait_s = (ready - now) / 1e9
         if wait_s > timeout_s:
             time.sleep(max(timeout_s, 0.0))
-            raise DeviceTimeoutError(self._url, f"no frame within {timeout_s:.3f} s (fps {self._config.fps})")
+            raise DeviceTimeoutError(self._url, f"no frame within {timeout_s:.3f} s (fps {self._fps})")
         if wait_s > 0:
             time.sleep(wait_s)
         return k
@@ -519,20 +443,20 @@ class MockCamera:
         if unknown:
             raise ConfigError(f"{self._url}: unknown camera setting(s) {unknown}; known: {sorted(known)}")
         update = {k: v for k, v in settings.items() if k in ("exposure_us", "gain_db", "fps")}
-        try:
-            self._config = self._config.model_copy(update=update)
-            MockCameraConfig.model_validate(self._config.model_dump())
+        mode = settings.get("trigger_mode")
+        if mode is not None and mode not in ("hardware", "free_run"):
+            raise ConfigError(f"{self._url}: trigger_mode must be 'hardware' or 'free_run', not {mode!r}")
+        try:  # all or nothing: nothing changes unless every value is valid
+            self._config = MockCameraConfig.model_validate(self._config.model_dump() | update)
         except ValidationError as err:
             raise ConfigError(f"{self._url}: bad setting: {_first_error(err)}") from err
-        mode = settings.get("trigger_mode")
         if mode is not None:
-            if mode not in ("hardware", "free_run"):
-                raise ConfigError(f"{self._url}: trigger_mode must be 'hardware' or 'free_run', not {mode!r}")
             self._free_run = mode == "free_run"
         self._renderer.exposure_us = self._config.exposure_us
         self._renderer.gain_db = self._config.gain_db
         if "fps" in update:
-            self._schedule = _Schedule.for_fps(self._config.fps, self._config.trigger_epoch_ns)
+            self._fps = self._config.fps or DEFAULT_FPS
+            self._schedule = _Schedule.for_fps(self._fps, self._config.trigger_epoch_ns)
             self._next_k = None
         return self._settings()
 
@@ -546,27 +470,35 @@ def _first_error(err: ValidationError) -> str:
     return f"{where}: {first['msg']}"
 
 
-def parse_config(url: str, options: dict[str, Any]) -> MockCameraConfig:
-    try:
-        return MockCameraConfig.model_validate(options)
-    except ValidationError as err:
-        raise ConfigError(f"camera {url!r}: bad mock option {_first_error(err)}") from err
+def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) -> MockCamera:
+    """Opener of `drivers.registry` for `mock://<preset or rig.json>/<camera>`.
 
-
-def open_camera(url: str, options: dict[str, Any] | None = None) -> MockCamera:
-    """Open `mock://<preset or rig.json>/<camera>` with `MockCameraConfig` options."""
-    config = parse_config(url, dict(options or {}))
+    From the `CaptureContext` it takes the frame rate, the scene, the seed and the trigger epoch, unless the
+    options set them; the camera is the URL's, not the context's index.
+    """
+    config = with_context(
+        options,
+        url,
+        {
+            "fps": context.fps_hz,
+            "scene": context.scene,
+            "seed": context.seed,
+            "trigger_epoch_ns": context.trigger_epoch_ns,
+        },
+    )
+    config = with_context(config, url, {"fps": DEFAULT_FPS, "scene": DEFAULT_SCENE, "seed": 0})
+    seed = config.seed or 0
     rig_spec, camera = _split_url(url)
     try:
-        scene = _shared_scene(config.scene, config.seed)
-        rig = rig_for_scene(rig_spec, scene)
+        scene = _shared_scene(config.scene or DEFAULT_SCENE, seed)
+        rig = resolve_rig(rig_spec, scene)
     except MvcapError as err:
         raise ConfigError(f"camera URL {url!r}: {err}") from err
     index = _camera_index(url, rig, camera)
     renderer = MockRenderer(
         rig,
         scene,
-        seed=config.seed,
+        seed=seed,
         noise_sigma=config.noise_sigma,
         ghosts_per_frame=config.ghosts_per_frame,
         drop_prob=config.drop_prob,
@@ -577,3 +509,12 @@ def open_camera(url: str, options: dict[str, Any] | None = None) -> MockCamera:
     )
     renderer.prepare(index)
     return MockCamera(url, renderer, index, config)
+
+
+def list_mock_cameras() -> list[dict[str, str]]:
+    """The mock cameras of the built-in rig presets (`drivers.registry.list_devices`)."""
+    out = []
+    for preset in PRESETS:
+        for i, cam in enumerate(make_preset(preset).cameras):
+            out.append({"url": f"mock://{preset}/{i}", "name": f"{preset} camera {cam.name}"})
+    return out

@@ -1,14 +1,14 @@
 """The trigger box: the host side of the mvcap sync-box wire protocol (docs/trigger-protocol.md), and free-run.
 
-Responsible for: opening the box with `serial.serial_for_url` (real ports, `/dev/mvcap/trigger`, `loop://`,
-ptys); one reader thread per box (`trigger:<port>`) that owns all reads, parses pulse lines into a bounded
-queue (oldest dropped and counted) and replies into a reply queue; commands (`START`, `STOP`, `STATUS?`,
-`VERSION?`) written under a lock by the caller and answered through that queue; resynchronisation (garbage
-lines counted, sequence gaps and restarts reported, pulses whose time goes backwards dropped and counted);
-reconnecting with exponential backoff when the port disappears, and restarting the pulse train if it was
-running. `status()` reports all of it and never raises.
-`FreeRunTrigger` stands in when there is no box: it ticks on the host's monotonic clock and its status says
-`synchronised: False` — the capture code (`appliance.capture`) shows that to the operator as
+Responsible for: opening the box with `serial.serial_for_url` (`open_serial`, the opener `drivers.registry`
+calls for serial URLs: real ports, `/dev/mvcap/trigger`, `loop://`, ptys); one reader thread per box
+(`trigger:<port>`) that owns all reads, parses pulse lines into a bounded queue (oldest dropped and counted)
+and replies into a reply queue; commands (`START`, `STOP`, `STATUS?`, `VERSION?`) written under a lock by the
+caller and answered through that queue; resynchronisation (garbage lines counted, sequence gaps and restarts
+reported, pulses whose time goes backwards dropped and counted); reconnecting with exponential backoff when the
+port disappears, and restarting the pulse train if it was running. `status()` reports all of it and never raises.
+`FreeRunTrigger` (`open_free_run`) stands in when there is no box: it ticks on the host's monotonic clock and its
+status says `synchronised: False` — the capture code (`appliance.capture`) shows that to the operator as
 "not hardware-synchronised".
 NOT responsible for: assigning pulses to camera frames or building frame sets (`appliance.capture`), the box's
 firmware (see `drivers.trigger_emulator` for a software one), or modem-line handshakes.
@@ -40,13 +40,15 @@ PortOpener = Callable[[], Any]
 """() -> an open pyserial port (anything with read/write/close/in_waiting)."""
 
 
-def open_trigger(url: str | None, options: dict[str, Any] | None = None) -> SerialTriggerBox | FreeRunTrigger:
-    """Open the trigger box at `url`, or a `FreeRunTrigger` when `url` is None, "" or "free-run"."""
-    opts = dict(options or {})
-    if url is None or url in ("", "none", "free-run"):
-        opts.pop("url", None)
-        return FreeRunTrigger(validate_options(FreeRunTriggerConfig, "free-run trigger", opts))
-    return SerialTriggerBox.create(validate_options(TriggerBoxConfig, url, {**opts, "url": url}))
+def open_serial(url: str, options: dict[str, Any]) -> SerialTriggerBox:
+    """Opener of `drivers.registry` for a box at a serial URL: `TriggerBoxConfig` options."""
+    return SerialTriggerBox.create(validate_options(TriggerBoxConfig, url, {**options, "url": url}))
+
+
+def open_free_run(url: str | None, options: dict[str, Any]) -> FreeRunTrigger:
+    """Opener of `drivers.registry` for no box (`url` None, "", "none" or "free-run"): `FreeRunTriggerConfig`."""
+    opts = {k: v for k, v in options.items() if k != "url"}
+    return FreeRunTrigger(validate_options(FreeRunTriggerConfig, "free-run trigger", opts))
 
 
 def _serial_opener(config: TriggerBoxConfig) -> PortOpener:

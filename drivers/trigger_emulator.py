@@ -28,6 +28,11 @@ import time
 import tty
 from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from drivers.base import TriggerPulse
+    from drivers.trigger import SerialTriggerBox
 
 log = logging.getLogger(__name__)
 
@@ -283,3 +288,52 @@ class TriggerEmulator:
             self.pulses_sent += 1
             if self.garbage_every > 0 and self.pulses_sent % self.garbage_every == 0:
                 self._write(b"\x07~#garbage\xfe\n")
+
+
+class EmulatedTriggerBox:
+    """The `emulator://` trigger backend: a `TriggerEmulator` on a pty and a `SerialTriggerBox` reading it.
+
+    For demos and the live page without a sync box. Its pulses reach no camera, so `status()` always says
+    `synchronised: False` and why, whatever the firmware reports.
+    """
+
+    def __init__(self, emulator: TriggerEmulator, box: SerialTriggerBox) -> None:
+        self._emulator = emulator
+        self._box = box
+
+    def start(self, rate_hz: float) -> None:
+        self._box.start(rate_hz)
+
+    def stop(self) -> None:
+        self._box.stop()
+
+    def read_pulse(self, timeout_s: float = 1.0) -> TriggerPulse | None:
+        return self._box.read_pulse(timeout_s)
+
+    def status(self) -> dict[str, Any]:
+        st = dict(self._box.status())
+        st.update(
+            synchronised=False,
+            reason="software trigger emulator: its pulses reach no camera; not hardware-synchronised",
+        )
+        return st
+
+    def close(self) -> None:
+        try:
+            self._box.close()
+        finally:
+            self._emulator.stop()
+
+
+def open_emulated(url: str, options: dict[str, Any]) -> EmulatedTriggerBox:
+    """Opener of `drivers.registry` for `emulator://`: starts the emulator, opens a serial box on its pty."""
+    from drivers.trigger import open_serial
+
+    emulator = TriggerEmulator()
+    port = emulator.start()
+    try:
+        box = open_serial(port, options)
+    except BaseException:
+        emulator.stop()
+        raise
+    return EmulatedTriggerBox(emulator, box)

@@ -152,12 +152,3 @@ class AlphaBetaFilter:
         np.copyto(self.v_hat, v_new, where=c)
         np.copyto(self.a_hat, a_new, where=c)
         self.frames_since += pred_only
-
-    def drop(self, lost: BoolArray) -> None:
-        """Forget the state of markers (n,) bool, e.g. after a prediction ran too long to be trusted."""
-        for arr in (self.p, self.p_hat, self.p_last):
-            arr[lost] = np.nan
-        for arr in (self.v, self.v_hat, self.a, self.a_hat, self.dp, self.dv, self.da, self.dp_hat):
-            arr[lost] = 0.0
-        self.frames_since[lost] = 0
-        self.n_measured[lost] = 0

@@ -306,7 +306,9 @@ class PaperFusion:
         for a, b in itertools.combinations(sorted(by_cam), 2):
             if abs(float(rays[a] @ rays[b])) > min_cos:
                 continue
-            pt, gap = midpoint_two_rays(self._centers[a], rays[a][None], self._centers[b], rays[b][None])
+            pt, gap, _, _ = midpoint_two_rays(
+                self._centers[a], rays[a][None], self._centers[b], rays[b][None]
+            )
             if np.isfinite(gap[0]) and gap[0] <= best_gap:
                 best, best_gap = pt[0], float(gap[0])
         return best

@@ -3,11 +3,16 @@
 Owns `score_tracks` and `Score`. Inputs are dense arrays over the frames both share: hypotheses (F, H, 3) with
 NaN = no output, a (F, H) flag for predicted samples, truth (F, T, 3) with NaN = marker absent. Per frame, truth
 and hypotheses are matched by the Hungarian method within `gate_mm` (CLEAR-MOT); identities are matched once over
-the whole take (IDF1, Ristani et al. 2016). Not here: reading recordings or truth files (`appliance.commands.evaluate`).
+the whole take (IDF1, Ristani et al. 2016). ID switches are counted per truth marker (a truth marker matched to a
+hypothesis other than its last one); the tracked share is the coverage over truth samples. `cut_jumps` splits a
+truth marker wherever it jumps farther than a threshold in one frame (a vendor label moving to another physical
+marker), so that the pieces are scored as separate identities. Not here: reading recordings or truth files
+(`appliance.evaluation`).
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -63,6 +68,25 @@ class Score:
         ]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def cut_jumps(truth_mm: FloatArray, jump_mm: float) -> FloatArray:
+    """Truth (F, T, 3) with each marker cut into pieces wherever it moves > `jump_mm` between two consecutive
+    frames: (F, T', 3), one column per piece (a jumping label names two physical markers, not one)."""
+    truth = np.asarray(truth_mm, dtype=np.float64)
+    if jump_mm <= 0 or truth.shape[0] < 2:
+        return truth
+    step = np.linalg.norm(np.diff(truth, axis=0), axis=2)  # (F-1, T), NaN across gaps
+    cols: list[FloatArray] = []
+    for t in range(truth.shape[1]):
+        cuts = np.flatnonzero(step[:, t] > jump_mm) + 1
+        bounds = [0, *cuts.tolist(), truth.shape[0]]
+        for a, b in itertools.pairwise(bounds):
+            col = np.full((truth.shape[0], 3), np.nan)
+            col[a:b] = truth[a:b, t]
+            if np.isfinite(col[:, 0]).any():
+                cols.append(col)
+    return np.stack(cols, axis=1) if cols else truth[:, :0]
 
 
 def _frame_matches(

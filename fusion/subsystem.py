@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
-from mvcap.geometry import Rig
+from mvcap.geometry import Rig, midpoint_two_rays
 from mvcap.messages import Blobs2D, Feedback, LocalTracks, TrackState
 
 FloatArray = NDArray[np.float64]
@@ -142,33 +142,6 @@ def _free_indices(n: int, taken: IntArray) -> IntArray:
     return (~used[:n]).nonzero()[0]
 
 
-def _midpoints(
-    w0_mm: FloatArray, o_l: FloatArray, d_l: FloatArray, o_r: FloatArray, d_r: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """The paper's cross line for rays o_l + s·d_l, o_r + t·d_r (directions (K, 3), not necessarily unit):
-    midpoints (K, 3) and ray gaps (K,), mm; NaN for near-parallel rays. `w0_mm` = o_l − o_r.
-
-    `mvcap.geometry.midpoint_two_rays`'s construction in fewer numpy calls, with a scale-free test for parallel
-    rays, so that the directions need not be normalised.
-    """
-    a = np.add.reduce(d_l * d_l, axis=1)
-    b = np.add.reduce(d_l * d_r, axis=1)
-    c = np.add.reduce(d_r * d_r, axis=1)
-    d = d_l @ w0_mm
-    e = d_r @ w0_mm
-    ac = a * c
-    den = ac - b * b
-    ok = den > ac * 1e-12  # sin² of the angle between the rays > 1e-12
-    if np.count_nonzero(ok) < len(ok):
-        den = np.where(ok, den, np.nan)
-    s = (b * e - c * d) / den
-    t = (a * e - b * d) / den
-    p_l = o_l + s[:, None] * d_l
-    p_r = o_r + t[:, None] * d_r
-    gap = p_l - p_r
-    return (p_l + p_r) * 0.5, np.sqrt(np.add.reduce(gap * gap, axis=1))
-
-
 class Subsystem:
     """A binocular pair of cameras `cameras = (left, right)` (rig indices) tracking markers on its own.
 
@@ -194,7 +167,6 @@ class Subsystem:
         self._RT = (cl.R.T, cr.R.T)  # the views `Camera.to_camera` multiplies by
         self._t_mm = (cl.t_mm, cr.t_mm)
         self._center_mm = (cl.center_mm, cr.center_mm)
-        self._w0_mm = self._center_mm[0] - self._center_mm[1]
         # Depth (K, 2) of points p (K, 3) in both cameras: p @ _depth_rows + _depth_t_mm.
         self._depth_rows = np.stack([cl.R[2], cr.R[2]], axis=1)
         self._depth_t_mm = np.array([cl.t_mm[2], cr.t_mm[2]])
@@ -438,7 +410,7 @@ class Subsystem:
             return np.zeros((0, 3)), np.zeros(0)
         (rl, rr), (ol, orr) = self._R, self._center_mm
         # World directions of the rays through (x, y, 1) in each camera: (x, y, 1) @ R, not normalised.
-        p, gap = _midpoints(self._w0_mm, ol, norm_l @ rl[:2] + rl[2], orr, norm_r @ rr[:2] + rr[2])
+        p, gap, _, _ = midpoint_two_rays(ol, norm_l @ rl[:2] + rl[2], orr, norm_r @ rr[:2] + rr[2])
         # A NaN point has a NaN gap too, so its NaN depth (compares False) changes nothing.
         ok = np.logical_and.reduce(p @ self._depth_rows + self._depth_t_mm > self.config.min_depth_mm, axis=1)
         if np.count_nonzero(ok) < len(ok):  # (a NaN gap has a NaN point, so `ok` is False there too)

@@ -1,6 +1,6 @@
 """The whole fusion pipeline for one frame set: every binocular subsystem, the fusion centre, the feedback.
 
-Owns `Tracker` and `auto_pairs`. `Tracker.step(blobs, frame_index, t_ns)` undistorts each camera's blobs once,
+Owns `Tracker` and `auto_pairs`. `Tracker.step(blobs, frame_index, t_ns)` undistorts every camera's blobs once, in one batched pass,
 runs each `fusion.subsystem.Subsystem` on its pair, hands the `LocalTracks` to the fusion mode (registry in
 `fusion.modes`) and applies the mode's `Feedback` (paper Step 9) before the next frame. A mode that fuses from
 the blobs alone (`uses_local_tracks = False`, e.g. `nview`) gets every camera's blobs and no subsystem runs: no
@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from fusion.modes import BlobFusionMode, FusionMode, get_mode
 from fusion.subsystem import Subsystem, SubsystemConfig
 from mvcap.errors import ConfigError
-from mvcap.geometry import Rig
+from mvcap.geometry import Rig, Undistorter
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
 
 FloatArray = NDArray[np.float64]
@@ -95,7 +95,7 @@ class Tracker:
 
     A mode with `uses_local_tracks = False` (`nview`) runs without subsystems: `subsystems` and
     `last_local_tracks` stay empty (the `SubsystemConfig` keys are accepted and unused), and `step` undistorts
-    every camera's blobs for the mode.
+    every camera's blobs for the mode (all cameras in one `mvcap.geometry.Undistorter` pass).
     """
 
     def __init__(
@@ -124,6 +124,7 @@ class Tracker:
         # Cameras whose blobs are undistorted: those of some subsystem, or all of them for a blob mode.
         every = list(range(len(rig.cameras)))
         self._used = every if self._uses_blobs else sorted({c for pair in pairs for c in pair})
+        self._undistorter = Undistorter([rig.cameras[i] for i in self._used]) if self._used else None
         self.last_local_tracks: list[LocalTracks] = []
         self.last_step_ns: dict[str, int] = {}
 
@@ -154,7 +155,10 @@ class Tracker:
         t0 = time.monotonic_ns()
         per_cam = self._by_camera(blobs, frame_index, t_ns)
         cams = self.rig.cameras
-        norm = {i: cams[i].undistort(per_cam[i].xy_px.reshape(-1, 2)) for i in self._used}
+        norm: dict[int, FloatArray] = {}
+        if self._undistorter is not None:  # every used camera's blobs in one batched pass
+            px = [per_cam[i].xy_px.reshape(-1, 2) for i in self._used]
+            norm = dict(zip(self._used, self._undistorter.normalized(px), strict=True))
         local = [
             s.step(per_cam[a], per_cam[b], frame_index, t_ns, (norm[a], norm[b]))
             for s, (a, b) in zip(self.subsystems, self._pairs, strict=True)

@@ -53,3 +53,15 @@ class CalibrationError(MvcapError, RuntimeError):
 
 class RecordingError(MvcapError, RuntimeError):
     """A recording cannot be written or read."""
+
+
+class NotFoundError(MvcapError, LookupError):
+    """The thing asked for (camera, take, fused frame) does not exist (HTTP 404)."""
+
+
+class ConflictError(MvcapError):
+    """The request does not fit the current state: a take is already running, ... (HTTP 409)."""
+
+
+class SettingRangeError(ConfigError):
+    """A camera setting outside the range the camera reports, or not a number (HTTP 422)."""

@@ -1,11 +1,15 @@
-"""Camera and rig geometry: the pinhole + OpenCV distortion model every stage shares.
+"""Camera and rig geometry: the pinhole + OpenCV distortion model every stage shares, and its kernels.
 
 Owns: `Camera` (intrinsics K, distortion, world→camera pose R, t in mm), `Rig` (cameras, binocular pairs,
-units, up axis), projection, undistortion to normalised coordinates, world rays, and the two triangulations the
-fusion method uses: the midpoint of two rays (the paper's "public cross line") and linear DLT over any views.
-The batched hot paths hold their per-rig constants: `Undistorter` (every camera's pixels in one vectorised
-Newton pass; `undistort_many`), `Triangulator` (the conditioned DLT of `triangulate_dlt`, optionally one
-Gauss–Newton step) and `RigTriangulator` (both, from distorted pixels).
+units, up axis), projection, undistortion to normalised coordinates and world rays; and one kernel of each
+kind that fusion (both modes, the tracker) and calibration use:
+- the two-ray midpoint, the paper's "public cross line" (`midpoint_two_rays`, for many ray pairs at once);
+- batched undistortion (`Undistorter`: every camera's pixels in one vectorised Newton pass; `undistort_many`);
+- projection of many points into every camera with its Jacobian (`CameraStack`, ideal pixels);
+- the N-view DLT plus one Gauss–Newton step (`Triangulator`: conditioned DLT, optionally refined, or refined
+  with per-view weights and the point's covariance; `triangulate_dlt` its cached wrapper; `RigTriangulator`
+  both stages from distorted pixels);
+- batched 3×3 inverses (`inv3`).
 
 Not here: reading or writing rig files (`mvcap.rigfile`), presets (`mvcap.presets`), solving a calibration
 (`calibration`).
@@ -18,8 +22,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Literal
+from functools import cached_property, lru_cache
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -260,30 +264,142 @@ def look_at(center_mm: FloatArray, target_mm: FloatArray, up: FloatArray) -> tup
 
 
 # -- triangulation ------------------------------------------------------------------------------------------
-def midpoint_two_rays(
-    o1: FloatArray, d1: FloatArray, o2: FloatArray, d2: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """The paper's "public cross line": midpoint of the common perpendicular of two rays.
+class CrossLine(NamedTuple):
+    """The common perpendicular of two rays o₁ + s d₁, o₂ + t d₂: its midpoint (N, 3) and length, the ray gap
+    (N,), mm, and the ray parameters s, t (N,) of its feet (mm along each ray for unit directions). NaN for
+    near-parallel rays."""
 
-    `o1`, `o2` (3,) origins; `d1`, `d2` (N, 3) unit directions. Returns points (N, 3) and the ray gap (N,), mm.
-    Near-parallel rays give NaN.
+    points_mm: FloatArray
+    gap_mm: FloatArray
+    s: FloatArray
+    t: FloatArray
+
+
+def midpoint_two_rays(
+    o1: FloatArray, d1: FloatArray, o2: FloatArray, d2: FloatArray, min_sin: float = 1e-6
+) -> CrossLine:
+    """The paper's "public cross line": the midpoint of the common perpendicular of two rays, for many pairs.
+
+    `o1`, `o2` origins, (3,) or one per pair (N, 3); `d1`, `d2` (N, 3) directions of any length (the test for
+    parallel rays is scale-free). Pairs whose rays meet at an angle with sin ≤ `min_sin` give NaN. The binocular
+    subsystems, the `paper` mode's cross lines and the `nview` mode's acquisition all intersect rays here.
     """
     w0 = o1 - o2
-    a = np.einsum("ij,ij->i", d1, d1)
-    b = np.einsum("ij,ij->i", d1, d2)
-    c = np.einsum("ij,ij->i", d2, d2)
-    d = d1 @ w0
-    e = d2 @ w0
-    den = a * c - b * b
-    ok = den > 1e-12
-    s = np.full(den.shape, np.nan)
-    t = np.full(den.shape, np.nan)
-    np.divide(b * e - c * d, den, out=s, where=ok)  # divides only where the rays are not parallel
-    np.divide(a * e - b * d, den, out=t, where=ok)
+    a = np.add.reduce(d1 * d1, axis=1)
+    b = np.add.reduce(d1 * d2, axis=1)
+    c = np.add.reduce(d2 * d2, axis=1)
+    if w0.ndim == 1:
+        d = d1 @ w0
+        e = d2 @ w0
+    else:  # one origin per pair: row-wise dot products, column by column (no reduction over a 3-long axis)
+        d = d1[:, 0] * w0[:, 0] + d1[:, 1] * w0[:, 1] + d1[:, 2] * w0[:, 2]
+        e = d2[:, 0] * w0[:, 0] + d2[:, 1] * w0[:, 1] + d2[:, 2] * w0[:, 2]
+    ac = a * c
+    den = ac - b * b
+    ok = den > ac * (min_sin * min_sin)  # sin² of the angle between the rays
+    if np.count_nonzero(ok) < len(ok):
+        den = np.where(ok, den, np.nan)
+    s = (b * e - c * d) / den
+    t = (a * e - b * d) / den
     p1 = o1 + s[:, None] * d1
     p2 = o2 + t[:, None] * d2
     gap = p1 - p2
-    return (p1 + p2) / 2, np.sqrt(np.add.reduce(gap * gap, axis=1))
+    return CrossLine(
+        np.asarray((p1 + p2) * 0.5, dtype=np.float64),
+        np.asarray(np.sqrt(np.add.reduce(gap * gap, axis=1)), dtype=np.float64),
+        np.asarray(s, dtype=np.float64),
+        np.asarray(t, dtype=np.float64),
+    )
+
+
+# -- many cameras at once: projection with its Jacobian, 3×3 inverses ------------------------------------------
+@dataclass(frozen=True, eq=False)
+class CameraStack:
+    """Cameras' pinhole constants stacked for broadcasting, and the projection of many points into all of them
+    at once with its Jacobian, in ideal (undistorted) pixels of each camera's K: R (C, 3, 3), t_mm (C, 3),
+    f and c (C, 2) focal lengths and principal points, P (C, 3, 4), centers_mm (C, 3).
+
+    For the projections, in the flat layout of the 2C image rows (camera c, then u or v): `A01` (3, 2C) the
+    first two rows of every R as columns, `R2` (3, 2C) the third row for each of them, `A2` (3, C) the third
+    rows, `t01` (2C,) and `t2` (C,) the translations, `f2` and `c2` (2C,) the focal lengths and centres.
+    Distortion is not modelled: pixels are undistorted first (`Undistorter`)."""
+
+    R: FloatArray
+    t_mm: FloatArray
+    f: FloatArray
+    c: FloatArray
+    P: FloatArray
+    centers_mm: FloatArray
+    A01: FloatArray
+    R2: FloatArray
+    A2: FloatArray
+    t01: FloatArray
+    t2: FloatArray
+    f2: FloatArray
+    c2: FloatArray
+
+    @classmethod
+    def of(cls, cameras: Sequence[Camera]) -> CameraStack:
+        R = np.stack([c.R for c in cameras])
+        t = np.stack([c.t_mm for c in cameras])
+        f = np.array([[c.K[0, 0], c.K[1, 1]] for c in cameras])
+        c = np.array([[c.K[0, 2], c.K[1, 2]] for c in cameras])
+        return cls(
+            R=R,
+            t_mm=t,
+            f=f,
+            c=c,
+            P=np.stack([c.P for c in cameras]),
+            centers_mm=np.stack([c.center_mm for c in cameras]),
+            A01=np.ascontiguousarray(R[:, :2, :].reshape(-1, 3).T),
+            R2=np.ascontiguousarray(np.repeat(R[:, 2, :], 2, axis=0).T),
+            A2=np.ascontiguousarray(R[:, 2, :].T),
+            t01=t[:, :2].ravel(),
+            t2=t[:, 2].copy(),
+            f2=f.ravel(),
+            c2=c.ravel(),
+        )
+
+    @cached_property
+    def triangulator(self) -> Triangulator:
+        """The N-view DLT (and Gauss–Newton step) of these cameras' ideal pixels, built on first use."""
+        return Triangulator(self.P)
+
+    def project(self, X: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Points (K, 3) → ideal pixels (C, K, 2), Jacobians d uv / d X (C, K, 2, 3), depths (C, K) mm."""
+        uv, JT, z = self.project_kc(X, jacobian=True)
+        J = JT.transpose(0, 2, 1).reshape(len(X), -1, 2, 3)
+        return uv.transpose(1, 0, 2), J.transpose(1, 0, 2, 3), z.T
+
+    def project_kc(self, X: FloatArray, *, jacobian: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Points (K, 3) → ideal pixels (K, C, 2), depths (K, C) mm, and (if `jacobian`, else empty) the
+        transposed Jacobians Jᵀ (K, 3, 2C), column 2c + i = d uv_i / d X in camera c.
+
+        d uv / d X = f / z (R₀₁ − (x/z, y/z) R₂): the pinhole's derivative chained through R and the focal
+        lengths; laid out with the 2C image rows innermost so that every product runs over long rows."""
+        k = len(X)
+        z = X @ self.A2 + self.t2  # (K, C)
+        inv_z = np.repeat(1.0 / z, 2, axis=1)  # (K, 2C)
+        xy = (X @ self.A01 + self.t01) * inv_z  # (K, 2C) normalised image coordinates
+        uv = (xy * self.f2 + self.c2).reshape(k, -1, 2)
+        if not jacobian:
+            return uv, _NO_JACOBIAN, z
+        JT = (self.f2 * inv_z)[:, None, :] * (self.A01 - xy[:, None, :] * self.R2)
+        return uv, JT, z
+
+
+_NO_JACOBIAN = np.zeros((0, 3, 0))
+# The adjugate of a row-major 3×3 matrix h (9,): adj[k] = h[_A1[k]] h[_A2[k]] − h[_A3[k]] h[_A4[k]].
+_A1, _A2 = np.array([4, 2, 1, 5, 0, 2, 3, 1, 0]), np.array([8, 7, 5, 6, 8, 3, 7, 6, 4])
+_A3, _A4 = np.array([5, 1, 2, 3, 2, 0, 4, 0, 1]), np.array([7, 8, 4, 8, 6, 5, 6, 7, 3])
+
+
+def inv3(M: FloatArray) -> FloatArray:
+    """Inverses of invertible 3×3 matrices (K, 3, 3) by the adjugate (faster than LAPACK at these sizes)."""
+    h = M.reshape(-1, 9)
+    adj = h[:, _A1] * h[:, _A2] - h[:, _A3] * h[:, _A4]
+    det = h[:, 0] * adj[:, 0] + h[:, 1] * adj[:, 3] + h[:, 2] * adj[:, 6]
+    return np.asarray((adj / det[:, None]).reshape(-1, 3, 3), dtype=np.float64)
 
 
 def _camera_centres(P: FloatArray) -> FloatArray:
@@ -320,6 +436,20 @@ def _solve_sym3(S: FloatArray, rhs: FloatArray, bad: NDArray[np.bool_] | None = 
     return np.asarray(x, dtype=np.float64)
 
 
+def _inv_sym3(S: FloatArray) -> FloatArray:
+    """Inverses of many symmetric 3×3 matrices `S` (6, N) (rows m00 m01 m02 m11 m12 m22) by the adjugate, in the
+    same layout (6, N); NaN or inf where singular."""
+    cof = S[_COF[0]]
+    cof *= S[_COF[1]]
+    cof -= S[_COF[2]] * S[_COF[3]]  # (6, N) the cofactors: the adjugate of a symmetric matrix
+    det = S[0] * cof[0]
+    det += S[1] * cof[1]
+    det += S[2] * cof[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cof /= det
+    return np.asarray(cof, dtype=np.float64)
+
+
 def _row_products(Pc: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
     """(5, V, 9): per view, the products of the rows p₁, p₂, p₃ of `Pc` (V, 3, 4) that, combined with an
     observation's coefficients (x², y², x, y, 1), give the view's share of the normal equations of its DLT rows
@@ -344,7 +474,8 @@ def _row_products(Pc: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
 
 class Triangulator:
     """The conditioned N-view DLT of `triangulate_dlt`, with what depends only on the projections built once,
-    and an optional Gauss–Newton step on the reprojection error.
+    and an optional Gauss–Newton step on the reprojection error (`solve`), or one weighted per view that also
+    gives each point's covariance (`solve_weighted`, the `nview` mode's measurement and its R).
 
     `projections` (V, 3, 4) ideal-pixel projection matrices. Conditioned as Hartley & Zisserman advise: the
     world is moved to the cameras' centroid and scaled to unit spread (X = c + spread X'), each view's rows
@@ -440,8 +571,37 @@ class Triangulator:
         out += self.centre_mm
         return out
 
+    def solve_weighted(
+        self, coef: FloatArray, weights: FloatArray, ridge_per_mm2: float = 0.0
+    ) -> tuple[FloatArray, FloatArray]:
+        """Points (N, 3) mm and their covariances (N, 3, 3) mm² from the coefficients (5, V, N) of `solve`: the
+        DLT, then one Gauss–Newton step on the reprojection error weighted per view by `weights` (N, V), the
+        views' inverse variances, 1/px² (zero where unseen), and the covariance (Σ w Jᵀ J + ridge I)⁻¹ at the DLT
+        point (`ridge_per_mm2`, 1/mm², keeps it finite along a direction no view constrains). NaN where fewer
+        than two views see a point."""
+        n = coef.shape[2]
+        S = self._dlt @ coef.reshape(5 * self.n_views, n)  # (10, N)
+        X = _solve_sym3(S[:6], S[6:9], S[9] < 1.5)  # (3, N) conditioned
+        hess, grad = self._gauss_newton_system(X, coef, np.ascontiguousarray(weights.T))
+        if ridge_per_mm2:
+            hess[[0, 3, 5]] += ridge_per_mm2 * self.spread_mm**2  # the diagonal, in the conditioned frame
+        inv = _inv_sym3(hess)  # (6, N) in the conditioned frame X' = (X − centre) / spread
+        X += (inv[_ADJ] * grad[None]).sum(axis=1)
+        out = np.empty((n, 3))
+        np.multiply(X.T, self.spread_mm, out=out)
+        out += self.centre_mm
+        cov = inv[_ADJ].transpose(2, 0, 1) * self.spread_mm**2  # back to mm²: d X = spread d X'
+        return out, np.asarray(cov, dtype=np.float64)
+
     def _gauss_newton_step(self, X: FloatArray, coef: FloatArray) -> FloatArray:
         """δX' (3, N) of one Gauss–Newton step on Σ_v px² |(x, y) − (a, b)/w|², (a, b, w) = Pc X'."""
+        return _solve_sym3(*self._gauss_newton_system(X, coef, None))
+
+    def _gauss_newton_system(
+        self, X: FloatArray, coef: FloatArray, weights: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """The normal equations of one Gauss–Newton step at X' (3, N): Σ JᵀJ (6, N) as `_solve_sym3` reads it and
+        Σ Jᵀr (3, N), each view's share times `weights` (V, N) if given."""
         n_views, n = self.n_views, X.shape[1]
         hess, grad, rows = self._gn_constants()
         X1 = np.ones((4, n))  # homogeneous X'
@@ -451,6 +611,8 @@ class Triangulator:
         xh, yh = proj[0] * iw, proj[1] * iw  # the point's projections (x̂, ŷ)
         hc = np.empty((5, n_views, n))  # Σ JᵀJ: the products with coefficients (x̂², ŷ², x̂, ŷ, 1)/w²
         np.multiply(iw, iw, out=hc[4])
+        if weights is not None:
+            hc[4] *= weights
         np.multiply(xh, hc[4], out=hc[2])
         np.multiply(yh, hc[4], out=hc[3])
         np.multiply(xh, hc[2], out=hc[0])
@@ -460,9 +622,12 @@ class Triangulator:
         gc[0] *= iw
         np.subtract(coef[3], yh, out=gc[1])
         gc[1] *= iw
+        if weights is not None:
+            gc[0] *= weights
+            gc[1] *= weights
         np.multiply(xh, gc[0], out=gc[2])
         np.multiply(yh, gc[1], out=gc[3])
-        return _solve_sym3(hess @ hc.reshape(5 * n_views, n), grad @ gc.reshape(4 * n_views, n))
+        return hess @ hc.reshape(5 * n_views, n), grad @ gc.reshape(4 * n_views, n)
 
     def triangulate(self, uv: FloatArray, refine: bool = False) -> FloatArray:
         """Observations (N, V, 2) in this triangulator's image coordinates (ideal pixels, or normalised if it
@@ -842,8 +1007,3 @@ class RigTriangulator:
         np.multiply(coef[3], coef[3], out=coef[1])
         coef[4] = seen
         return self.dlt.solve(coef, refine)
-
-
-def reprojection_error_px(camera: Camera, points_mm: FloatArray, uv_px: FloatArray) -> FloatArray:
-    """Pixel distance (N,) between observed `uv_px` and the projection of `points_mm`."""
-    return np.asarray(np.linalg.norm(camera.project(points_mm) - uv_px, axis=1), dtype=np.float64)

@@ -257,12 +257,18 @@ class Feedback:
 
 @dataclass(frozen=True, eq=False)
 class FusedFrame:
-    """The fusion centre's output for one frame set: one row per global marker (n rows, n known in advance).
+    """The fusion centre's output for one frame set: one row per global marker ID.
 
-    `p_mm`, `v_mm_s`, `a_mm_s2` (n, 3) are the filter state (paper Eq. 1); `err_p_mm` (n, 3) is the predictive
-    error Δp; `marker_class` (n,) the `MarkerClass` used this frame (0 = not yet acquired); `n_sources` (n,)
-    how many local tracks or cameras were fused. Rows with NaN `p_mm` are not acquired yet, or (class 3)
-    predicted past the mode's output horizon: the ID stays reserved for the marker's return.
+    With a marker count known in advance there are n rows every frame (rows with NaN `p_mm` are not acquired
+    yet, or predicted past the mode's output horizon: the ID stays reserved for the marker's return); with n
+    unknown (`nview`'s default) one row per marker output this frame, so the row count varies: match rows
+    across frames by `ids`, never by position. `p_mm`, `v_mm_s`, `a_mm_s2` (n, 3) are the filter state (paper
+    Eq. 1); `err_p_mm` (n, 3) is the predictive error Δp; `marker_class` (n,) the `MarkerClass` used this frame
+    (0 = not yet acquired); `n_sources` (n,) how many local tracks or cameras were fused.
+    Confidence, empty when the mode gives none (`paper`): `residual_px` (n,) the RMS reprojection residual of
+    the views used (> 0 measured, 0 predicted, NaN not output); `camera_mask` (n,) bit c set when camera c (rig
+    order) was used; `uncertain` (n,) the tracker chose between close hypotheses (a re-identification whose
+    runner-up was nearly as good, or a marker sharing a merged blob): a moment a technician should check.
     `timestamps_ns` holds the pipeline stamps: exposure, grab, detected, fused, sent.
     """
 
@@ -276,6 +282,9 @@ class FusedFrame:
     marker_class: NDArray[np.int8]
     n_sources: NDArray[np.int16]
     timestamps_ns: dict[str, int] = field(default_factory=dict)
+    residual_px: FloatArray = field(default_factory=lambda: np.zeros(0))
+    camera_mask: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    uncertain: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -297,6 +306,9 @@ class FusedFrame:
             "marker_class": self.marker_class.tolist(),
             "n_sources": self.n_sources.tolist(),
             "timestamps_ns": dict(self.timestamps_ns),
+            "residual_px": _nan_to_none(np.round(self.residual_px, 4)),
+            "camera_mask": self.camera_mask.tolist(),
+            "uncertain": self.uncertain.astype(bool).tolist(),
         }
 
     @classmethod
@@ -312,4 +324,7 @@ class FusedFrame:
             marker_class=_arr(d["marker_class"], np.int8, ()),
             n_sources=_arr(d["n_sources"], np.int16, ()),
             timestamps_ns={str(k): int(v) for k, v in dict(d.get("timestamps_ns", {})).items()},
+            residual_px=_arr(_none_to_nan(d.get("residual_px", [])), np.float64, ()),
+            camera_mask=_arr(d.get("camera_mask", []), np.int64, ()),
+            uncertain=_arr(d.get("uncertain", []), np.bool_, ()),
         )

@@ -7,6 +7,7 @@ README.md ("Rig file"); other tools read it, so change it only with a new `schem
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any, cast
@@ -68,6 +69,8 @@ def rig_from_dict(data: dict[str, Any], source: str = "rig") -> Rig:
     cameras = []
     for i, c in enumerate(cams_raw):
         where = f"{source}: cameras[{i}]"
+        if not isinstance(c, dict):
+            raise GeometryError(f"{where}: must be an object with name, image_size, K, R, t, got {c!r:.40}")
         name = str(_require(c, "name", where))
         where = f"{source}: camera {name!r}"
         size = _require(c, "image_size", where)
@@ -89,6 +92,8 @@ def rig_from_dict(data: dict[str, Any], source: str = "rig") -> Rig:
             raise GeometryError(f"{where}: {err}") from err
     rig = Rig(tuple(cameras), name=str(data.get("name", "rig")), up_axis=cast(UpAxis, up))
     pairs_raw = data.get("pairs") or []
+    if not isinstance(pairs_raw, list) or not all(isinstance(p, list) and len(p) == 2 for p in pairs_raw):
+        raise GeometryError(f"{source}: 'pairs' must be a list of [camera, camera] name pairs")
     pairs = tuple((rig.index(str(a)), rig.index(str(b))) for a, b in pairs_raw)
     meta = data.get("meta") or {}
     return Rig(rig.cameras, pairs, rig.name, "mm", rig.up_axis, dict(meta))
@@ -115,14 +120,19 @@ def load_rig(path: str | Path) -> Rig:
             return import_multiview_calibration(data, name=p.parent.name or p.stem)
         return rig_from_dict(data, source=str(p))
     except GeometryError as err:
-        raise DataFileError(p, str(err)) from err
+        raise DataFileError(p, str(err).removeprefix(f"{p}: ")) from err
 
 
 def save_rig(rig: Rig, path: str | Path) -> None:
     p = Path(path)
     tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(rig_to_dict(rig), indent=1) + "\n")
-    tmp.replace(p)
+    try:
+        tmp.write_text(json.dumps(rig_to_dict(rig), indent=1) + "\n")
+        tmp.replace(p)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise DataFileError(p, f"cannot write the rig file ({err.strerror or err})") from err
 
 
 _UNIT_TO_MM = {"m": 1000.0, "cm": 10.0, "mm": 1.0}

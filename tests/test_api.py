@@ -6,15 +6,18 @@ from __future__ import annotations
 import errno
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
+from appliance.compose import build_appliance, default_writer_factory
 from appliance.config import AppConfig, parse_config
-from appliance.services import Services, default_writer_factory
+from appliance.takes import Writer
+from mvcap.errors import ConfigError
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
 from web.app import create_app
 
 TOKEN = "s3cret-token"
@@ -37,8 +40,7 @@ def make_config(tmp_path: Path, **extra: Any) -> AppConfig:
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
-    services = Services(make_config(tmp_path))
-    with TestClient(create_app(services)) as c:
+    with TestClient(create_app(build_appliance(make_config(tmp_path))), base_url="http://127.0.0.1") as c:
         yield c
 
 
@@ -86,7 +88,7 @@ def test_cameras_list_get_patch_and_jpeg(client: TestClient) -> None:
 
 
 def test_live_websocket_sends_markers_with_timestamps_and_honours_decimation(client: TestClient) -> None:
-    with client.websocket_connect("/api/v1/live?decimation=2&blobs=true") as ws:
+    with client.websocket_connect("ws://127.0.0.1/api/v1/live?decimation=2&blobs=true") as ws:
         msgs = [json.loads(ws.receive_text()) for _ in range(6)]
     assert all(m["frame"] % 2 == 0 for m in msgs)
     frames = [m["frame"] for m in msgs]
@@ -108,14 +110,16 @@ def test_take_start_conflict_stop_list_download_export_delete(client: TestClient
     take_id = take["id"]
     assert take["state"] == "recording" and take["name"] == "warm up #1"
     assert client.post("/api/v1/recordings", json={"name": "again"}).status_code == 409
-    assert client.post("/api/v1/capture/stop").status_code == 409
+    assert client.post("/api/v1/capture/stop", json={}).status_code == 409
     assert client.get("/api/v1/status").json()["state"].startswith("recording")
     wait_for(lambda: client.get(f"/api/v1/recordings/{take_id}").json()["frames"] >= 15)
-    r = client.post(f"/api/v1/recordings/{take_id}/stop")
+    r = client.post(f"/api/v1/recordings/{take_id}/stop", json={})
     assert r.status_code == 200
     done = r.json()
     assert done["state"] == "finished" and done["frames"] >= 15 and done["duration_s"] > 0.3
-    assert client.post(f"/api/v1/recordings/{take_id}/stop").status_code == 200  # stopping again is harmless
+    assert (
+        client.post(f"/api/v1/recordings/{take_id}/stop", json={}).status_code == 200
+    )  # stopping again is harmless
     listed = client.get("/api/v1/recordings").json()
     assert [t["id"] for t in listed] == [take_id]
     sidecar = json.loads((tmp_path / "takes" / f"{take_id}.json").read_text())
@@ -148,30 +152,33 @@ def test_download_cannot_reach_outside_the_recordings_folder(client: TestClient,
 
 
 def test_capture_stop_and_start(client: TestClient) -> None:
-    r = client.post("/api/v1/capture/stop")
+    r = client.post("/api/v1/capture/stop", json={})
     assert r.status_code == 200 and r.json()["running"] is False
     s = client.get("/api/v1/status").json()
     assert s["state"] == "idle" and not any(c["connected"] for c in s["cameras"])
-    assert client.post("/api/v1/capture/start").json()["running"] is True
+    assert client.post("/api/v1/capture/start", json={}).json()["running"] is True
     wait_for(lambda: client.get("/api/v1/status").json()["fps_hz"] > 0)
 
 
 def test_token_guards_mutations_and_is_redacted(tmp_path: Path) -> None:
-    services = Services(make_config(tmp_path, server={"token": TOKEN}, capture={"autostart": False}))
-    with TestClient(create_app(services)) as c:
+    appliance = build_appliance(make_config(tmp_path, server={"token": TOKEN}, capture={"autostart": False}))
+    with TestClient(create_app(appliance), base_url="http://127.0.0.1") as c:
         r = c.post("/api/v1/recordings", json={"name": "x"})
         assert r.status_code == 401 and "Bearer" in r.json()["detail"]
-        assert c.post("/api/v1/capture/start", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert (
+            c.post("/api/v1/capture/start", json={}, headers={"Authorization": "Bearer wrong"}).status_code
+            == 401
+        )
         assert c.get("/api/v1/status").status_code == 200  # reading needs no token
         cfg = c.get("/api/v1/config").json()
         assert cfg["server"]["token"] == "***" and TOKEN not in json.dumps(cfg)
-        ok = c.post("/api/v1/capture/start", headers={"Authorization": f"Bearer {TOKEN}"})
+        ok = c.post("/api/v1/capture/start", json={}, headers={"Authorization": f"Bearer {TOKEN}"})
         assert ok.status_code == 200
 
 
 def test_trigger_box_emulator_is_run_and_reported(tmp_path: Path) -> None:
-    services = Services(make_config(tmp_path, trigger={"url": "emulator"}))
-    with TestClient(create_app(services)) as c:
+    appliance = build_appliance(make_config(tmp_path, trigger={"url": "emulator"}))
+    with TestClient(create_app(appliance), base_url="http://127.0.0.1") as c:
         wait_for(lambda: c.get("/api/v1/status").json()["trigger"].get("pulses", 0) > 10)
         trig = c.get("/api/v1/status").json()["trigger"]
         assert trig["kind"] == "serial" and trig["connected"] is True and trig["rate_hz"] == 30.0
@@ -179,8 +186,10 @@ def test_trigger_box_emulator_is_run_and_reported(tmp_path: Path) -> None:
 
 
 def test_take_refused_when_disk_has_too_little_space(tmp_path: Path) -> None:
-    services = Services(make_config(tmp_path, recording={"min_free_mb": 9e6}, capture={"autostart": False}))
-    with TestClient(create_app(services)) as c:
+    appliance = build_appliance(
+        make_config(tmp_path, recording={"min_free_mb": 9e6}, capture={"autostart": False})
+    )
+    with TestClient(create_app(appliance), base_url="http://127.0.0.1") as c:
         r = c.post("/api/v1/recordings", json={"name": "big"})
         assert r.status_code == 507 and "free" in r.json()["detail"]
 
@@ -188,26 +197,35 @@ def test_take_refused_when_disk_has_too_little_space(tmp_path: Path) -> None:
 class FillingWriter:
     """A real RecordingWriter whose disk 'fills' after a few frame sets (ENOSPC from the OS, simulated)."""
 
-    def __init__(self, inner: Any, fail_after: int) -> None:
+    def __init__(self, inner: Writer, fail_after: int) -> None:
         self.inner = inner
         self.left = fail_after
 
-    def write_frameset(self, stats: dict[str, Any], log_time_ns: int) -> None:
+    def write_frameset(self, stats: Mapping[str, Any], t_set_ns: int) -> None:
         self.left -= 1
         if self.left < 0:
             raise OSError(errno.ENOSPC, "No space left on device")
-        self.inner.write_frameset(stats, log_time_ns)
+        self.inner.write_frameset(stats, t_set_ns)
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
+    def write_blobs(self, b: Blobs2D, t_set_ns: int) -> None:
+        self.inner.write_blobs(b, t_set_ns)
+
+    def write_local_tracks(self, t: LocalTracks, t_set_ns: int) -> None:
+        self.inner.write_local_tracks(t, t_set_ns)
+
+    def write_fused(self, f: FusedFrame, t_set_ns: int) -> None:
+        self.inner.write_fused(f, t_set_ns)
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 def test_disk_filling_up_stops_the_take_cleanly_and_status_says_so(tmp_path: Path) -> None:
-    config = make_config(tmp_path)
-    services = Services(config)
-    real = default_writer_factory(services.world)
-    services._writer_factory = lambda path, meta: FillingWriter(real(path, meta), 10)
-    with TestClient(create_app(services)) as c:
+    appliance = build_appliance(
+        make_config(tmp_path),
+        writer_factory=lambda path, meta, setup: FillingWriter(default_writer_factory(path, meta, setup), 10),
+    )
+    with TestClient(create_app(appliance), base_url="http://127.0.0.1") as c:
         take_id = c.post("/api/v1/recordings", json={"name": "fills"}).json()["id"]
         wait_for(lambda: not c.get("/api/v1/status").json()["recording"]["active"])
         s = c.get("/api/v1/status").json()
@@ -220,6 +238,34 @@ def test_disk_filling_up_stops_the_take_cleanly_and_status_says_so(tmp_path: Pat
         assert (
             RecordingReader(tmp_path / "takes" / f"{take_id}.mcap").channel_counts()["/fusion/tracks"] == 10
         )
+
+
+def test_an_injected_camera_opener_never_changes_the_capture_architecture(tmp_path: Path) -> None:
+    from drivers.registry import open_camera
+
+    opened: list[str] = []
+
+    def opener(url: str, options: Any = None, context: Any = None) -> Any:
+        opened.append(url)
+        return open_camera(url, options, context)
+
+    with pytest.raises(ConfigError, match=r"capture\.workers"):
+        build_appliance(make_config(tmp_path, capture={"workers": "process"}), opener=opener)
+    appliance = build_appliance(make_config(tmp_path), opener=opener)
+    with TestClient(create_app(appliance), base_url="http://127.0.0.1") as c:
+        wait_for(lambda: c.get("/api/v1/status").json()["pipeline"]["fused"] > 2)
+        assert c.get("/api/v1/capture").json()["workers"] == "threads"
+    assert opened == ["mock://paper/0", "mock://paper/1"]
+
+
+def test_config_is_the_typed_running_config(client: TestClient) -> None:
+    cfg = client.get("/api/v1/config").json()
+    assert cfg["schema_version"] == 1 and cfg["capture"]["workers"] == "threads"
+    assert [c["url"] for c in cfg["cameras"]] == ["mock://paper/0", "mock://paper/1"]
+    assert cfg["server"]["token"] is None
+    schema = client.get("/openapi.json").json()
+    ok = schema["paths"]["/api/v1/config"]["get"]["responses"]["200"]["content"]["application/json"]
+    assert ok["schema"]["$ref"].endswith("/ConfigOut")
 
 
 def test_every_openapi_model_and_field_is_described(client: TestClient) -> None:

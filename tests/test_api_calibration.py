@@ -10,7 +10,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from appliance.services import Services
+from appliance.compose import build_appliance
 from tests.test_api import make_config
 from web.app import create_app
 
@@ -32,12 +32,11 @@ def test_wand_capture_solve_report_and_apply_live(tmp_path: Path) -> None:
         cameras=[{"url": f"mock://paper/{i}"} for i in range(8)],
         capture={"fps_hz": 60.0, "workers": "threads"},
     )
-    services = Services(config)
-    with TestClient(create_app(services)) as client:
-        assert client.post("/api/v1/calibration/apply").status_code == 409  # nothing solved yet
-        assert client.post("/api/v1/calibration/wand/start").json()["state"] == "capturing"
+    with TestClient(create_app(build_appliance(config)), base_url="http://127.0.0.1") as client:
+        assert client.post("/api/v1/calibration/apply", json={}).status_code == 409  # nothing solved yet
+        assert client.post("/api/v1/calibration/wand/start", json={}).json()["state"] == "capturing"
         _poll(client, lambda s: s["wand_frames"] >= 120, 60.0)
-        captured = client.post("/api/v1/calibration/wand/stop").json()
+        captured = client.post("/api/v1/calibration/wand/stop", json={}).json()
         assert captured["state"] == "captured"
         assert set(captured["per_camera_wand_frames"]) == set("abcdefgh")
 
@@ -50,10 +49,15 @@ def test_wand_capture_solve_report_and_apply_live(tmp_path: Path) -> None:
         assert report["reprojection_rms_px"] < 0.5
         assert set(report["cameras"]) == set("abcdefgh")
 
-        applied = client.post("/api/v1/calibration/apply").json()
-        assert applied["applied"] is True
-        rig = json.loads((tmp_path / "takes" / "rig-applied.json").read_text())
+        applied = client.post("/api/v1/calibration/apply", json={}).json()
+        assert applied["applied"] is True and applied["summary"]["method"] == "wand"
+        rig = json.loads(
+            (tmp_path / "state" / "rig-applied.json").read_text()
+        )  # the state folder, not the takes
         assert rig["format"] == "mvcap-rig" and len(rig["cameras"]) == 8
+        assert not (tmp_path / "takes" / "rig-applied.json").exists()
+        assert client.get("/api/v1/recordings").status_code == 200
+        assert applied["rig_name"] == rig["name"]
         # Fusion goes on with the applied rig.
         before = client.get("/api/v1/status").json()["pipeline"]["fused"]
         end = time.monotonic() + 20

@@ -7,25 +7,19 @@ and the files a user reads are there with their keys.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-MVCAP = Path(sys.executable).with_name("mvcap")
+import cli.commands.bench
+from cli.main import main
+from tests.cli import run_mvcap
 
 
 @pytest.mark.slow
 def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     out = tmp_path / "bench"
-    proc = subprocess.run(
-        [str(MVCAP), "bench", "--smoke", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    proc = run_mvcap("bench", "--smoke", "--out", str(out), timeout_s=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((out / "bench.json").read_text())
     for key in (
@@ -63,3 +57,13 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     assert "| case | mode nview | mode paper |" in md  # the scaling table, both modes side by side
     assert "200 markers, 8 cameras" in md
     assert "load average" in proc.stdout
+
+
+def test_bench_outside_a_source_checkout_says_so_in_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(cli.commands.bench, "CHECKOUT", tmp_path)  # an install without bench/ beside cli/
+    assert main(["bench", "--smoke", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "needs a source checkout" in err, err
+    assert not (tmp_path / "out").exists()

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 
+from tests import waiting
 from tests.test_e2e import mvcap_run, write_config
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -19,6 +20,8 @@ CHROMEDRIVER = shutil.which("chromedriver")
 
 pytestmark = [
     pytest.mark.browser,
+    pytest.mark.slow,
+    pytest.mark.e2e,
     pytest.mark.skipif(
         CHROMIUM is None or CHROMEDRIVER is None, reason="chromium / chromedriver not installed"
     ),
@@ -47,16 +50,15 @@ def browser(tmp_path: Path) -> Iterator[Any]:
 
 
 def wait_until(pred: Callable[[], Any], timeout_s: float = 20.0, what: str = "condition") -> Any:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        try:
-            value = pred()
-        except Exception:  # the DOM may be mid-update
-            value = None
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"{what} not met within {timeout_s} s")
+    return waiting.wait_until(
+        pred, timeout_s, what, poll_s=0.1, ignore=(Exception,)
+    )  # the DOM may be mid-update
+
+
+def recording_frames(base: str) -> int:
+    """Frames of the take being recorded now (0 if none)."""
+    takes = httpx.get(f"{base}/api/v1/recordings", timeout=5).json()
+    return max((int(t["frames"]) for t in takes if t["state"] == "recording"), default=0)
 
 
 def test_page_shows_moving_markers_camera_health_and_records_a_take(browser: Any, tmp_path: Path) -> None:
@@ -95,7 +97,7 @@ def test_page_shows_moving_markers_camera_health_and_records_a_take(browser: Any
         button = browser.find_element(By.ID, "record")
         button.click()
         wait_until(lambda: button.get_attribute("data-recording") == "true", what="recording")
-        time.sleep(1.0)
+        wait_until(lambda: recording_frames(base) >= 20, what="20 frames recorded")
         button.click()
         wait_until(lambda: button.get_attribute("data-recording") == "false", what="stopped")
 

@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.cli import main
 from calibration.board import calibrate_board, read_board_csv
 from calibration.ground import LFrameSpec, lframe_points, set_ground
 from calibration.solve import transform_rig
 from calibration.synthetic import compare_rigs, project_scene
+from cli.main import main
 from mvcap.errors import CalibrationError
 from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D
@@ -110,6 +110,7 @@ def _board_csv(path: Path, rig: Rig, drop_camera: int | None = None) -> None:
                     w.writerow([f, cam.name, pid, *np.round(p, 4), *q])
 
 
+@pytest.mark.slow
 def test_board_calibration_recovers_the_ring(tmp_path: Path) -> None:
     truth = make_preset("ring")
     _board_csv(tmp_path / "obs.csv", truth)

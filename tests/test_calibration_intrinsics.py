@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.cli import main
 from calibration.boards import BoardSpec, detect_corners
+from cli.main import main
 from mvcap.rigfile import load_rig
 
 DATA = Path(__file__).parent / "data" / "calib" / "opencv_stereo_chessboard_9x6"

@@ -18,6 +18,8 @@ from mvcap.presets import make_preset
 from mvcap.rigfile import load_rig, save_rig
 from tests.cli import run_mvcap as _mvcap
 
+pytestmark = pytest.mark.slow  # one wand recording simulated and solved for the whole module
+
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, subprocess.CompletedProcess[str]]:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from appliance.calibration_service import CalibrationService
-from appliance.cli import main
 from calibration.synthetic import compare_rigs, perturb_rig, project_scene
+from cli.main import main
 from mvcap.errors import CalibrationError
 from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D
@@ -31,6 +31,7 @@ def wand_uv(truth: Rig) -> np.ndarray:
     )
 
 
+@pytest.mark.slow
 def test_service_captures_solves_reports_and_applies(truth: Rig, wand_uv: np.ndarray) -> None:
     applied: list[Rig] = []
     service = CalibrationService(perturb_rig(truth, 50.0, 2.0, seed=3), on_apply=applied.append)
@@ -45,24 +46,27 @@ def test_service_captures_solves_reports_and_applies(truth: Rig, wand_uv: np.nda
         ]
         service.add_frameset(blobs)
     status = service.stop_capture()
-    assert status["state"] == "captured"
-    assert status["framesets"] == wand_uv.shape[0]
-    assert min(status["per_camera_wand_frames"].values()) > 200
+    assert status.state == "captured"
+    assert status.framesets == wand_uv.shape[0]
+    assert min(status.per_camera_wand_frames.values()) > 200
     service.add_frameset([])  # ignored once stopped
     status = service.solve()
-    assert status["state"] in ("solving", "solved")
+    assert status.state in ("solving", "solved")
     assert service.wait(timeout_s=120)
     status = service.status()
-    assert status["state"] == "solved", status
-    assert status["fraction"] == 1.0
+    assert status.state == "solved", status
+    assert status.fraction == 1.0
     report = service.report()
-    assert report is not None and report["reprojection_rms_px"] < 0.15
-    summary = service.apply()
-    assert summary["method"] == "wand"
+    assert report is not None
+    rms = report["reprojection_rms_px"]
+    assert isinstance(rms, float) and rms < 0.15
+    applied_rig = service.apply()
+    assert applied_rig.summary["method"] == "wand"
     assert len(applied) == 1
     assert compare_rigs(applied[0], truth).position_err_mm.max() < 1.5
 
 
+@pytest.mark.slow
 def test_wand_command_from_a_blob_table(
     tmp_path: Path, truth: Rig, wand_uv: np.ndarray, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -16,9 +16,10 @@ import pytest
 
 from appliance.bus import Bus
 from appliance.capture import CameraSpec, CapturedFrame, CaptureSystem, FrameSetAssembler
-from drivers.base import CameraInfo
+from drivers.base import CameraInfo, SettingRange
 from mvcap.errors import DeviceNotFoundError, DeviceTimeoutError
 from mvcap.messages import Blobs2D, Frame
+from tests.waiting import wait_until
 
 PERIOD_NS = 10_000_000  # 100 Hz
 
@@ -46,6 +47,10 @@ class FakeCamera:
     @property
     def info(self) -> CameraInfo:
         return CameraInfo(self.url, "fake", "0", (8, 8))
+
+    @property
+    def setting_ranges(self) -> dict[str, SettingRange]:
+        return {"exposure_us": SettingRange(1.0, 1e6, "µs"), "gain_db": SettingRange(0.0, 24.0, "dB")}
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
         if self.plan.get("fail_grabs", 0) > 0:
@@ -82,7 +87,7 @@ class FakeOpener:
         self.opened: list[str] = []
         self.lock = threading.Lock()
 
-    def __call__(self, url: str, options: dict[str, Any]) -> FakeCamera:
+    def __call__(self, url: str, options: Any = None, context: Any = None) -> FakeCamera:
         plan = self.plans.setdefault(url, {})
         with self.lock:
             self.opened.append(url)
@@ -288,6 +293,7 @@ def test_bus_close_releases_a_waiting_reader(closed_first: bool) -> None:
         assert sub.get_blocking(5) is None
 
 
+@pytest.mark.slow  # node processes start and are killed and restarted
 def test_capture_node_process_delivers_blobs_previews_settings_and_survives_being_killed() -> None:
     from appliance.nodes import ProcessCapture
 
@@ -305,12 +311,12 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
         jpeg = pc.jpeg(1, 70)
         assert jpeg is not None and jpeg[:2] == b"\xff\xd8"
         assert pc.apply_settings(0, {"exposure_us": 700.0})["exposure_us"] == 700.0
-        wait_until = time.monotonic() + 5
-        while pc.metrics(0).fps_hz == 0 and time.monotonic() < wait_until:
-            time.sleep(0.1)
+        wait_until(lambda: pc.metrics(0).fps_hz > 0, 5.0, "camera 0 reporting its frame rate", poll_s=0.1)
         assert pc.metrics(0).connected and pc.metrics(0).fps_hz > 0
 
-        pc._links[0].proc.kill()  # the node dies: the supervisor restarts it, sets flow again
+        proc = pc._links[0].proc
+        assert proc is not None
+        proc.kill()  # the node dies: the supervisor restarts it, sets flow again
         end = time.monotonic() + 60
         while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(0).connected):
             time.sleep(0.1)
@@ -325,6 +331,15 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
     assert not pc.running and not pc.metrics(0).connected
 
 
+def _sets_complete(pc: Any, n: int = 5) -> bool:
+    """Whether every camera is connected and the next `n` frame sets (each waited for up to 1 s) are complete."""
+    if not all(pc.metrics(i).connected for i in range(len(pc.specs))):
+        return False
+    sets = [pc.assembler.get(1.0) for _ in range(n)]
+    return all(s is not None and s.complete for s in sets)
+
+
+@pytest.mark.slow  # node processes start and are killed and restarted
 def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_their_cameras() -> None:
     """4 mock cameras over 2 node processes: complete sets of one trigger index, previews and settings per camera,
     and a killed node restarts while the other keeps delivering."""
@@ -337,7 +352,8 @@ def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_thei
     pc.start()
     try:
         assert pc.wait_first_attempts(60)
-        time.sleep(1.0)  # the second node may start its cameras a little later
+        # the second node may start its cameras a little later: wait for a complete set before counting
+        wait_until(lambda: _sets_complete(pc), 30.0, "complete frame sets from both nodes", poll_s=0.0)
         pc.assembler.clear()
         sets = [s for s in (pc.assembler.get(5.0) for _ in range(10)) if s is not None]
         done = [s for s in sets if s.complete]
@@ -351,12 +367,14 @@ def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_thei
         assert pc.apply_settings(2, {"exposure_us": 600.0})["exposure_us"] == 600.0
         assert pc.settings(2)["exposure_us"] == 600.0 and pc.settings(1).get("exposure_us") != 600.0
 
-        pc._links[1].proc.kill()
+        proc = pc._links[1].proc
+        assert proc is not None
+        proc.kill()
         end = time.monotonic() + 60
         while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(3).connected):
             time.sleep(0.1)
         assert pc.node_restarts == 1 and pc.metrics(0).connected
-        time.sleep(1.0)
+        wait_until(lambda: _sets_complete(pc), 30.0, "complete frame sets after the restart", poll_s=0.0)
         pc.assembler.clear()
         after = [s for s in (pc.assembler.get(5.0) for _ in range(5)) if s is not None]
         assert sum(s.complete for s in after) >= 4  # the restarted node rejoins the same schedule

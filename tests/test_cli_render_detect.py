@@ -19,6 +19,7 @@ def _mvcap(*args: str) -> subprocess.CompletedProcess[str]:
     return run_mvcap(*args, timeout_s=120)
 
 
+@pytest.mark.slow
 def test_render_with_overlay_then_detect(tmp_path: Path) -> None:
     plain, drawn = tmp_path / "plain", tmp_path / "drawn"
     done = _mvcap(

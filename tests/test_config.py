@@ -13,7 +13,7 @@ import pytest
 from appliance.config import AppConfig, default_config, load_config
 from mvcap.errors import ConfigError
 
-MVCAP = [sys.executable, "-m", "appliance.cli"]
+MVCAP = [sys.executable, "-m", "cli"]
 GOOD = """
 schema_version = 1
 rig = "paper"
@@ -136,3 +136,57 @@ def test_calibration_threshold_defaults_match_the_reports_own() -> None:
 
     report = dataclasses.asdict(QualityThresholds())
     assert {k: report[k] for k in CalibrationThresholds.model_fields} == CalibrationThresholds().model_dump()
+
+
+def test_camera_options_are_the_backends_typed_options(tmp_path: Path) -> None:
+    """Each camera's options are checked by its URL scheme's class at load; unset ones stay unset."""
+    text = GOOD.replace(
+        'url = "mock://paper/1"',
+        'url = "mock://paper/1"\noptions = { noise_sigma = 3.5, ghosts_per_frame = 1.0 }',
+    )
+    c = load_config(write(tmp_path, text))
+    assert c.cameras[0].backend_options() == {}
+    assert c.cameras[1].backend_options() == {"noise_sigma": 3.5, "ghosts_per_frame": 1.0}
+    assert c.redacted()["cameras"][1]["options"] == {"noise_sigma": 3.5, "ghosts_per_frame": 1.0}
+    # --host/--port re-validate the file: the options the file leaves unset must stay unset
+    assert c.with_server(port=9100).cameras[1].backend_options() == c.cameras[1].backend_options()
+
+
+@pytest.mark.parametrize(
+    ("url", "options", "field", "problem"),
+    [
+        ("aravis://Fake_1", 'pixel_fromat = "GREY"', "cameras.1.options.pixel_fromat", "Extra inputs"),
+        ("file:///tmp/take.avi", "realtime = 3", "cameras.1.options.realtime", "valid boolean"),
+        ("mock://paper/1", "fps = 0", "cameras.1.options.fps", "greater than 0"),
+        ("rtsp://cam/1", "", "cameras.1", "unknown camera scheme 'rtsp'"),
+    ],
+)
+def test_bad_camera_options_name_the_file_the_camera_and_the_field(
+    tmp_path: Path, url: str, options: str, field: str, problem: str
+) -> None:
+    text = GOOD.replace('url = "mock://paper/1"', f'url = "{url}"\noptions = {{ {options} }}')
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert str(path) in msg and field in msg and problem in msg
+    assert url in msg
+
+
+@pytest.mark.parametrize("command", ["check-config", "run"])
+def test_misspelt_camera_option_is_refused_at_load(tmp_path: Path, command: str) -> None:
+    """`mvcap check-config` and `mvcap run` refuse a typo in a camera's options before opening anything."""
+    text = GOOD.replace(
+        'url = "mock://paper/1"', 'url = "aravis://Fake_1"\noptions = {pixel_fromat = "GREY"}'
+    )
+    path = write(tmp_path, text)
+    args = [str(path)] if command == "check-config" else ["--config", str(path), "--port", "0"]
+    bad = subprocess.run(
+        [*MVCAP, command, *args],
+        capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONWARNINGS": "ignore"}, check=False,
+    )  # fmt: skip
+    assert bad.returncode == 2, bad.stdout + bad.stderr
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1, bad.stderr
+    assert str(path) in lines[0] and "aravis://Fake_1" in lines[0] and "options.pixel_fromat" in lines[0]
+    assert "pixel_format" in lines[0]  # the options it could have meant

@@ -5,16 +5,17 @@ from __future__ import annotations
 import gc
 import itertools
 import os
-import time
 from typing import Any
 
 import numpy as np
 import pytest
 
 from drivers.aravis import AravisCamera, list_aravis_devices, load_aravis
-from drivers.base import CameraDevice, open_camera
+from drivers.base import CameraDevice
+from drivers.registry import open_camera
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError
 from mvcap.messages import Frame
+from tests.waiting import wait_until
 
 try:
     ARV: Any = load_aravis()
@@ -130,7 +131,7 @@ def test_fake_camera_closed_and_recreated() -> None:
 @pytest.mark.slow  # closing an unplugged GigE camera waits ~12 s for Aravis's GVCP retries of AcquisitionStop
 def test_gige_camera_that_disappears_times_out_and_can_be_reopened() -> None:
     fake = ARV.GvFakeCamera.new("127.0.0.1", "MVCAPTEST")
-    time.sleep(0.2)
+    wait_until(fake.is_running, 5.0, "the GigE fake camera running")
     url = "aravis://127.0.0.1"
     cam = open_camera(url, {"width": 64, "height": 48, "fps": 100.0, "buffer_count": 4})
     try:
@@ -143,7 +144,7 @@ def test_gige_camera_that_disappears_times_out_and_can_be_reopened() -> None:
     finally:
         cam.close()
     fake = ARV.GvFakeCamera.new("127.0.0.1", "MVCAPTEST")
-    time.sleep(0.2)
+    wait_until(fake.is_running, 5.0, "the GigE fake camera running")
     cam = open_camera(url, {"width": 64, "height": 48, "fps": 100.0, "buffer_count": 4})
     try:
         assert len(_grab(cam, 5)) == 5

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 import drivers.aravis
-from appliance.cli import main
+from cli.main import main
 from drivers.v4l2 import list_v4l2_devices
 from mvcap.errors import DeviceNotFoundError
 
@@ -48,3 +48,19 @@ def test_v4l2_stable_names_come_first(tmp_path: Path) -> None:
     assert [d["kind"] for d in found] == ["link", "node"]
     assert found[0]["url"].startswith("v4l2://") and found[0]["target"].endswith("video0")
     assert found[1]["path"].endswith("video1")
+
+
+def test_registry_lists_every_backend_and_explains_a_missing_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from drivers.registry import list_devices
+
+    found = list_devices(enable_fake=True)
+    assert set(found) == {"v4l2", "aravis", "serial", "mock"}
+    assert "mock://ring/7" in {d["url"] for d in found["mock"].devices}
+    assert found["serial"].available and found["mock"].title == "Mock cameras"
+
+    def missing() -> None:
+        raise DeviceNotFoundError("aravis", "Aravis is not available (No module named 'gi'); install ...")
+
+    monkeypatch.setattr(drivers.aravis, "load_aravis", missing)
+    aravis = list_devices()["aravis"]
+    assert not aravis.available and "install" in aravis.reason and aravis.devices == []

@@ -11,8 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.base import CameraDevice, open_camera
-from drivers.v4l2 import V4L2Camera, control_var_name, path_from_url, set_v4l2_control
+from drivers.base import CameraDevice
+from drivers.opencv import OpenCVCamera, path_from_url
+from drivers.registry import open_camera
+from drivers.v4l2 import control_var_name, set_v4l2_control
 from mvcap.errors import ConfigError, DeviceNotFoundError, DriverError
 from mvcap.messages import Frame
 
@@ -57,7 +59,7 @@ def _bright_centroids(img: np.ndarray) -> np.ndarray:
 
 def test_file_reads_back_every_frame_in_order_with_monotonic_times(video: Path) -> None:
     cam = open_camera(f"file://{video}", {"realtime": False, "camera_id": 3})
-    assert isinstance(cam, V4L2Camera)
+    assert isinstance(cam, OpenCVCamera)
     assert isinstance(cam, CameraDevice)
     assert cam.info.image_size == (W, H)
     frames = _grab_all(cam)
@@ -90,7 +92,7 @@ def test_marker_content_survives_the_codec(video: Path) -> None:
 
 def test_realtime_playback_paces_and_loop_keeps_time_increasing(video: Path) -> None:
     cam = open_camera(f"file://{video}", {"realtime": True, "loop": True, "fps": 240.0})
-    assert isinstance(cam, V4L2Camera)
+    assert isinstance(cam, OpenCVCamera)
     frames = [cam.grab() for _ in range(N_FRAMES + 10)]
     cam.close()
     assert cam.stats()["loops"] == 1

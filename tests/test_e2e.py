@@ -20,18 +20,15 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from appliance.recording import RecordingReader
+from appliance.recording import RecordingReader, recover
+from bench.harness import MvcapRun
+from mvcap.errors import MvcapError
+from tests.waiting import wait_until
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]
 
-MVCAP = [sys.executable, "-m", "appliance.cli"]
+MVCAP = [sys.executable, "-m", "cli"]
 TOKEN = "e2e-token-123"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_config(tmp: Path, token: str | None = None, cameras: int = 4, fps: float = 60.0) -> Path:
@@ -57,41 +54,16 @@ def write_config(tmp: Path, token: str | None = None, cameras: int = 4, fps: flo
 
 
 @contextmanager
-def mvcap_run(config: Path, env: dict[str, str] | None = None) -> Iterator[tuple[subprocess.Popen[str], str]]:
-    port = free_port()
-    log_path = config.with_name(f"mvcap-run-{port}.log")
-    log = log_path.open("w")  # a file, not a pipe: a pipe nobody reads would block the server once full
-    proc = subprocess.Popen(
-        [*MVCAP, "run", "--config", str(config), "--port", str(port)],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env={**os.environ, **(env or {})},
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None:
-                raise AssertionError(f"mvcap run exited {proc.returncode}: {log_path.read_text()}")
-            try:
-                if httpx.get(f"{base}/api/v1/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise AssertionError("mvcap run did not come up within 60 s")
-            time.sleep(0.2)
-        end = time.monotonic() + 10
-        while f"{base}/" not in log_path.read_text() and time.monotonic() < end:
-            time.sleep(0.1)
-        assert f"serving 4 cameras on {base}/" in log_path.read_text()  # it prints its URL
-        yield proc, base
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=20)
-        log.close()
+def mvcap_run(
+    config: Path, env: dict[str, str] | None = None
+) -> Iterator[tuple[subprocess.Popen[bytes], str]]:
+    """`mvcap run` on a free port (bench's harness), healthy; killed on exit if it still runs."""
+    log_path = config.with_name(f"mvcap-run-{time.monotonic_ns()}.log")
+    with MvcapRun(config, log_path, port=0, env=env, startup_timeout_s=60) as server:
+        base = server.url  # read from the line it prints once it listens
+        assert base.startswith("http://127.0.0.1:") and server.n_cameras > 0, server.log_text()
+        assert httpx.get(f"{base}/api/v1/health", timeout=5).status_code == 200
+        yield server.proc, base
 
 
 def auth(token: str | None) -> dict[str, str]:
@@ -99,13 +71,20 @@ def auth(token: str | None) -> dict[str, str]:
 
 
 def wait_frames(base: str, take_id: str, n: int, timeout_s: float = 30.0) -> dict[str, Any]:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    def take() -> dict[str, Any] | None:
         t: dict[str, Any] = httpx.get(f"{base}/api/v1/recordings/{take_id}", timeout=5).json()
-        if t["frames"] >= n:
-            return t
-        time.sleep(0.2)
-    raise AssertionError(f"take {take_id} did not reach {n} frames")
+        return t if t["frames"] >= n else None
+
+    return wait_until(take, timeout_s, f"take {take_id} reaching {n} frames", poll_s=0.2)
+
+
+def recovered_fused_frames(broken: Path, probe: Path) -> int:
+    """How many fused frames `recover` would save from the take being written now (0 while none is)."""
+    try:
+        recover(broken, probe)
+        return RecordingReader(probe).channel_counts().get("/fusion/tracks", 0)
+    except MvcapError:
+        return 0
 
 
 def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -> None:
@@ -114,8 +93,11 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         h = auth(TOKEN)
         # the token guards every mutation
         assert httpx.post(f"{base}/api/v1/recordings", json={"name": "x"}, timeout=5).status_code == 401
-        assert httpx.post(f"{base}/api/v1/capture/start", timeout=5).status_code == 401
-        assert httpx.post(f"{base}/api/v1/capture/start", headers=h, timeout=10).json()["running"] is True
+        assert httpx.post(f"{base}/api/v1/capture/start", json={}, timeout=5).status_code == 401
+        assert (
+            httpx.post(f"{base}/api/v1/capture/start", json={}, headers=h, timeout=10).json()["running"]
+            is True
+        )
         r = httpx.post(f"{base}/api/v1/recordings", json={"name": "e2e walk"}, headers=h, timeout=10)
         assert r.status_code == 201, r.text
         take_id = r.json()["id"]
@@ -140,7 +122,9 @@ def test_live_appliance_rest_websocket_take_download_and_token(tmp_path: Path) -
         assert status["state"].startswith("recording")
         assert status["latency_ms"]["exposure_to_sent"]["n"] > 0
         wait_frames(base, take_id, 60)
-        stopped = httpx.post(f"{base}/api/v1/recordings/{take_id}/stop", headers=h, timeout=30).json()
+        stopped = httpx.post(
+            f"{base}/api/v1/recordings/{take_id}/stop", json={}, headers=h, timeout=30
+        ).json()
         assert stopped["state"] == "finished"
 
         listed = httpx.get(f"{base}/api/v1/recordings", timeout=5).json()
@@ -190,7 +174,7 @@ def test_sigterm_during_a_take_leaves_a_finalised_file_and_systemd_heard_ready_a
             wait_frames(base, take_id, 30)
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=30)
-        time.sleep(0.6)
+        wait_until(lambda: "STOPPING=1" in received, 5.0, "STOPPING=1 read from the notify socket")
     finally:
         done.set()
         listener.join(5)
@@ -209,10 +193,16 @@ def test_sigkill_during_a_take_then_mvcap_recover_gives_a_readable_file(tmp_path
     with mvcap_run(config) as (proc, base):
         take_id = httpx.post(f"{base}/api/v1/recordings", json={"name": "kill"}, timeout=10).json()["id"]
         wait_frames(base, take_id, 150)
-        time.sleep(1.2)  # let the writer close at least one chunk (it closes one per second of data)
+        broken = tmp_path / "takes" / f"{take_id}.mcap"
+        # the writer closes a chunk per second of data: wait until closed chunks hold 60 fused frames
+        wait_until(
+            lambda: recovered_fused_frames(broken, tmp_path / "probe.mcap") >= 60,
+            30.0,
+            "60 fused frames in closed chunks",
+            poll_s=0.2,
+        )
         proc.kill()
         proc.wait(timeout=10)
-    broken = tmp_path / "takes" / f"{take_id}.mcap"
     fixed = tmp_path / "fixed.mcap"
     r = subprocess.run(
         [*MVCAP, "recover", str(broken), "--out", str(fixed)],

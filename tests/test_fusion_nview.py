@@ -9,17 +9,19 @@ from typing import cast
 import numpy as np
 import pytest
 
-import fusion.nview
-from appliance.benchmark import moving_markers, ring_rig, synthetic_blobs
-from appliance.cli import main
+import fusion.nview.candidates
+import fusion.nview.gating
 from appliance.export import fused_arrays
 from appliance.recording import TOPIC_FUSED, RecordingReader
+from bench.offline import moving_markers, ring_rig, synthetic_blobs
+from cli.main import main
 from fusion.modes import BlobFusionMode, get_mode, mode_names
-from fusion.nview import _Cams, _pair_candidates, consistent, triangulate_views
+from fusion.nview.candidates import pair_candidates
+from fusion.nview.views import consistent, triangulate_views
 from fusion.subsystem import Subsystem
 from fusion.tracker import Tracker
 from mvcap.errors import ConfigError
-from mvcap.geometry import Rig
+from mvcap.geometry import CameraStack, Rig
 from mvcap.messages import Blobs2D
 from mvcap.presets import make_preset
 from mvcap.world import get_scene
@@ -34,6 +36,7 @@ def _score(tmp_path: Path, recording: Path, truth: str) -> dict[str, float]:
     return dict(json.loads(js.read_text()))
 
 
+@pytest.mark.slow
 def test_walk_with_ghost_blobs_keeps_every_identity(tmp_path: Path) -> None:
     out = tmp_path / "walk.mcap"
     args = ["simulate", "--scene", "walk", "--rig", "ring", "--frames", "120", "--ghosts", "2"]
@@ -70,6 +73,7 @@ def test_walk_600_frames_with_ghosts_no_id_switch(tmp_path: Path, rig: str) -> N
     assert score["idf1"] > 0.9
 
 
+@pytest.mark.slow
 def test_back_markers_come_back_under_their_own_ids(tmp_path: Path) -> None:
     """The paper rig, frames 180–420 of walk: markers lost for 1–2 s behind the actor are re-identified."""
     out = tmp_path / "walk_paper.mcap"
@@ -80,6 +84,7 @@ def test_back_markers_come_back_under_their_own_ids(tmp_path: Path) -> None:
     assert score["idf1"] > 0.9  # 4 switches and 0.888 before the marker-set re-identification
 
 
+@pytest.mark.slow
 def test_real_bts_slice_fewer_ghosts_and_no_worse_identity_than_paper(tmp_path: Path) -> None:
     scores = {}
     for mode in ("paper", "nview"):
@@ -111,7 +116,7 @@ def test_paper_scene_keeps_the_marker_id_through_the_occlusion(tmp_path: Path) -
 
 def test_a_wrong_blob_in_one_camera_is_rejected_not_averaged_in() -> None:
     rig = make_preset("ring")
-    cams = _Cams.of(rig)
+    cams = CameraStack.of(rig.cameras)
     X = np.array([[100.0, -50.0, 900.0]])
     uv, _, _ = cams.project(X)
     uv = uv.transpose(1, 0, 2).copy()  # (1, C, 2)
@@ -196,6 +201,7 @@ def test_200_markers_on_8_cameras_are_all_tracked_under_their_own_ids() -> None:
     assert (np.array(owner) == owner[0]).all()  # ... and no ID switch
 
 
+@pytest.mark.slow
 def test_sorted_search_fuses_a_take_exactly_as_the_all_pairs_search(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -216,8 +222,8 @@ def test_sorted_search_fuses_a_take_exactly_as_the_all_pairs_search(
         "nview",
     ]
     assert main([*args, "--out", str(tmp_path / "all.mcap")]) == 0
-    monkeypatch.setattr(fusion.nview, "_DENSE_LIMIT", -1)
-    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", -1)
+    monkeypatch.setattr(fusion.nview.gating, "_DENSE_LIMIT", -1)
+    monkeypatch.setattr(fusion.nview.candidates, "_PAIR_LIMIT", -1)
     assert main([*args, "--out", str(tmp_path / "sorted.mcap")]) == 0
     a = fused_arrays(tmp_path / "all.mcap", include_predicted=True)
     b = fused_arrays(tmp_path / "sorted.mcap", include_predicted=True)
@@ -235,10 +241,14 @@ def test_epipolar_pruning_keeps_every_ray_intersection(
     same intersections, in the same order, as every pair."""
     rng = np.random.default_rng(n_cameras)
     rig = ring_rig(n_cameras)
-    cams = _Cams.of(rig)
+    cams = CameraStack.of(rig.cameras)
     X = rng.uniform([-800.0, -800.0, 100.0], [800.0, 800.0, 1700.0], size=(150, 3))
     X = np.vstack(
-        [X, cams.centers[0] + np.linspace(0.2, 0.8, 4)[:, None] * (cams.centers[1] - cams.centers[0])]
+        [
+            X,
+            cams.centers_mm[0]
+            + np.linspace(0.2, 0.8, 4)[:, None] * (cams.centers_mm[1] - cams.centers_mm[0]),
+        ]
     )
     uv, _, z = cams.project(X)
     cam_of, xn = [], []
@@ -248,10 +258,10 @@ def test_epipolar_pruning_keeps_every_ray_intersection(
         cam_of.append(np.full(len(pts), c))
         xn.append((pts - cams.c[c]) / cams.f[c])
     args = (cams, np.concatenate(cam_of), np.concatenate(xn), 8.0, np.sin(np.radians(3.0)), 50.0)
-    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", 10**12)
-    every = _pair_candidates(*args)
-    monkeypatch.setattr(fusion.nview, "_PAIR_LIMIT", -1)
-    pruned = _pair_candidates(*args)
+    monkeypatch.setattr(fusion.nview.candidates, "_PAIR_LIMIT", 10**12)
+    every = pair_candidates(*args)
+    monkeypatch.setattr(fusion.nview.candidates, "_PAIR_LIMIT", -1)
+    pruned = pair_candidates(*args)
     assert len(every[0]) > 1000
     for a, b in zip(every, pruned, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from appliance.cli import main
 from appliance.export import fused_arrays
+from cli.main import main
 from mvcap.world import get_scene
 
 DATA = Path(__file__).parent / "data"
 
 
+@pytest.mark.slow
 def test_paper_scene_keeps_the_tracked_marker_id_through_the_occlusion(tmp_path: Path) -> None:
     out = tmp_path / "paper.mcap"
     argv = [

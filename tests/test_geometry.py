@@ -55,7 +55,7 @@ def test_triangulation_midpoint_and_dlt_recover_points() -> None:
     a, b = rig.cameras[0], rig.cameras[1]
     oa, da = a.rays(a.project(pts))
     ob, db = b.rays(b.project(pts))
-    mid, gap = midpoint_two_rays(oa, da, ob, db)
+    mid, gap, _, _ = midpoint_two_rays(oa, da, ob, db)
     assert np.max(np.abs(mid - pts)) < 1e-6 and np.max(gap) < 1e-6
     P = np.stack([c.P for c in rig.cameras])
     uv = np.stack([c.undistort_px(c.project(pts)) for c in rig.cameras], axis=1)

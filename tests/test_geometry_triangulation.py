@@ -1,5 +1,6 @@
-"""The fast triangulation path (`Triangulator`, `RigTriangulator`) and the batched undistortion
-(`Undistorter`, `undistort_many`), checked against a per-point reference DLT and against OpenCV."""
+"""The fast triangulation path (`Triangulator`, `RigTriangulator`), its weighted Gauss–Newton step with the
+covariance, the stacked projection with its Jacobian (`CameraStack`), the cross line of two rays and the
+batched undistortion (`Undistorter`, `undistort_many`), checked against per-point references and OpenCV."""
 
 from __future__ import annotations
 
@@ -10,10 +11,13 @@ from scipy.optimize import least_squares
 from mvcap.errors import GeometryError
 from mvcap.geometry import (
     Camera,
+    CameraStack,
     RigTriangulator,
     Triangulator,
     Undistorter,
+    inv3,
     look_at,
+    midpoint_two_rays,
     triangulate_dlt,
     undistort_many,
 )
@@ -220,3 +224,78 @@ def test_rig_triangulator_on_a_strongly_distorted_rig_with_points_nobody_sees() 
     assert np.nanmax(np.abs(got - ref)) < 1e-6
     seen2 = np.isfinite(ref[:, 0])
     assert np.max(np.abs(got[seen2] - pts[seen2])) < 1e-6  # noise-free: the points themselves
+
+
+def test_camera_stack_projects_like_each_camera_with_the_jacobian_of_finite_differences() -> None:
+    rng = np.random.default_rng(21)
+    cams = _random_cameras(rng, 5, dist=[])
+    stack = CameraStack.of(cams)
+    X = rng.uniform(-400.0, 400.0, size=(30, 3))
+    uv, J, z = stack.project(X)  # (C, K, 2), (C, K, 2, 3), (C, K)
+    for c, cam in enumerate(cams):
+        K0 = cam.K.copy()
+        K0[0, 1] = 0.0  # the stack, like `Camera.P`, ignores skew
+        ref = Camera(cam.name, cam.id, cam.image_size, K0, cam.dist, cam.R, cam.t_mm)
+        np.testing.assert_allclose(uv[c], ref.project(X), atol=1e-9)
+        np.testing.assert_allclose(z[c], cam.depth_mm(X), atol=1e-9)
+    h = 1e-4
+    for i in range(3):
+        dX = np.zeros(3)
+        dX[i] = h
+        numeric = (stack.project(X + dX)[0] - stack.project(X - dX)[0]) / (2 * h)
+        np.testing.assert_allclose(J[..., i], numeric, atol=1e-6)
+
+
+def test_inv3_inverts_like_lapack() -> None:
+    M = np.random.default_rng(22).normal(size=(50, 3, 3)) + 3.0 * np.eye(3)
+    np.testing.assert_allclose(inv3(M), np.linalg.inv(M), atol=1e-12)
+
+
+def test_weighted_gauss_newton_step_and_covariance() -> None:
+    """Equal weights: the point of `solve(refine=True)` and the covariance (Σ w JᵀJ)⁻¹ of the stack's
+    Jacobians at the DLT point; a view weighted down pulls the point less."""
+    rng = np.random.default_rng(23)
+    cams = _random_cameras(rng, 6, dist=[])
+    stack = CameraStack.of(cams)
+    tri = stack.triangulator
+    pts = rng.uniform(-400.0, 400.0, size=(40, 3))
+    uv, _, _ = stack.project_kc(pts, jacobian=False)  # (K, C, 2)
+    uv = uv + rng.normal(0.0, 0.5, uv.shape)
+    uv[::4, :3] = np.nan  # some points seen by three views only
+    seen = np.isfinite(uv[..., 0])
+    coef = tri.coefficients(uv)
+    w = np.where(seen, 4.0, 0.0)  # σ = 0.5 px
+    X, cov = tri.solve_weighted(coef, w)
+    np.testing.assert_allclose(X, tri.solve(coef, refine=True), atol=1e-9)
+    X0 = tri.solve(coef)
+    _, JT, _ = stack.project_kc(X0, jacobian=True)  # (K, 3, 2C)
+    Jw = JT * np.repeat(w, 2, axis=1)[:, None, :]
+    np.testing.assert_allclose(cov, np.linalg.inv(Jw @ JT.transpose(0, 2, 1)), rtol=1e-6, atol=1e-12)
+    bad = uv.copy()
+    bad[:, 5] += 20.0  # camera 5 sees every point 20 px off
+    coef_bad = tri.coefficients(bad)
+    even, _ = tri.solve_weighted(coef_bad, w)
+    w_low = w.copy()
+    w_low[:, 5] = 0.01
+    low, _ = tri.solve_weighted(coef_bad, w_low)
+    assert np.median(np.linalg.norm(low - pts, axis=1)) < 0.2 * np.median(np.linalg.norm(even - pts, axis=1))
+    none, _ = tri.solve_weighted(tri.coefficients(np.full((1, 6, 2), np.nan)), np.zeros((1, 6)))
+    assert np.isnan(none).all()
+
+
+def test_cross_line_of_rays_of_any_length_and_per_pair_origins() -> None:
+    """Midpoint and gap of two skew lines; s, t are the feet's distances along unit rays; directions of any
+    length give the same point; near-parallel rays give NaN."""
+    o1, o2 = np.array([0.0, 0.0, 0.0]), np.array([100.0, 0.0, 10.0])
+    d1 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [1.0, 1e-9, 0.0]])
+    d2 = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    cross = midpoint_two_rays(o1, d1, o2, d2)
+    np.testing.assert_allclose(cross.points_mm[0], [50.0, 0.0, 10.0])
+    np.testing.assert_allclose(cross.gap_mm[0], 100.0)
+    np.testing.assert_allclose([cross.s[0], cross.t[0]], [10.0, 0.0])
+    np.testing.assert_allclose(cross.points_mm[1], [100.0, 0.0, 0.0])  # they meet
+    np.testing.assert_allclose([cross.gap_mm[1], cross.s[1], cross.t[1]], [0.0, 100.0, -10.0], atol=1e-12)
+    assert np.isnan(cross.points_mm[2]).all() and np.isnan(cross.gap_mm[2])
+    scaled = midpoint_two_rays(np.tile(o1, (3, 1)), 7.0 * d1, np.tile(o2, (3, 1)), 0.1 * d2)
+    np.testing.assert_allclose(scaled.points_mm[:2], cross.points_mm[:2])
+    np.testing.assert_allclose(scaled.gap_mm[:2], cross.gap_mm[:2])

@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.base import CameraDevice, open_camera
-from drivers.mock import MockCamera, MockCameraConfig, MockRenderer
+from drivers.base import CameraDevice
+from drivers.config import MockCameraConfig
+from drivers.mock import MockCamera, MockRenderer
+from drivers.registry import open_camera
 from mvcap.detection import detect_blobs
 from mvcap.errors import ConfigError, DriverError
 from mvcap.presets import make_preset

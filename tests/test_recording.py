@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import ezc3d
 import numpy as np
 import pytest
 
+from appliance.capture import FrameSetStats
 from appliance.export import export_recording
-from appliance.recording import RecordingReader, RecordingWriter, recover
+from appliance.offline import run_offline
+from appliance.pipeline import LiveFrame
+from appliance.recording import RecordingReader, RecordingWriter, record_frame_set, recover
+from appliance.takes import TakeRecorder, TakeStore
 from mvcap.messages import Blobs2D, FusedFrame, MarkerClass
 from mvcap.presets import make_preset
 
@@ -28,10 +34,23 @@ def _write(path: Path, n: int, chunk_bytes: int = 512 * 1024) -> RecordingWriter
     rig = make_preset("paper")
     w = RecordingWriter(path, rig, ["A", "B"], 25.0, {"rate_hz": 100.0}, chunk_bytes=chunk_bytes)
     for k in range(n):
-        w.write_blobs(Blobs2D(0, k, k * 10_000_000, np.array([[1.0, 2.0]])), k, k)
-        w.write_fused(_fused(k), k, k)
-        w.write_frameset({"frame_index": k}, k)
+        t_ns = k * 10_000_000
+        record_frame_set(w, t_ns, _fused(k), [Blobs2D(0, k, t_ns, np.array([[1.0, 2.0]]))], [], {})
     return w
+
+
+def _times(path: Path) -> dict[str, list[tuple[int, int, int]]]:
+    """(frame index, log_time, publish_time) of every message, by topic, in file order."""
+    from mcap.reader import make_reader
+
+    out: dict[str, list[tuple[int, int, int]]] = {}
+    with open(path, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            if ch.message_encoding != "json":  # the Foxglove channels (protobuf): tests/test_foxglove.py
+                continue
+            d = json.loads(m.data)
+            out.setdefault(ch.topic, []).append((d["frame_index"], m.log_time, m.publish_time))
+    return out
 
 
 def test_round_trip_keeps_rig_labels_blobs_and_fused(tmp_path: Path) -> None:
@@ -88,3 +107,51 @@ def test_trc_and_csv_exports(tmp_path: Path) -> None:
     export_recording(path, "csv", tmp_path / "t.csv")
     rows = (tmp_path / "t.csv").read_text().splitlines()
     assert rows[0].startswith("frame,time_s,A_x_mm") and rows[2].split(",")[2] == "1.000"
+
+
+def test_live_and_offline_frame_sets_share_one_time_rule(tmp_path: Path) -> None:
+    """log_time = the frame set's sensor time on every channel; publish_time = a blob's own camera time."""
+    rig = make_preset("paper")
+    store = TakeStore(tmp_path)
+    recorder = TakeRecorder(
+        store,
+        {"id": "live"},
+        lambda path: RecordingWriter(path, rig, ["A", "B"], 25.0, {"rate_hz": 100.0}),
+        local_tracks=False,
+    )
+    recorder.start()
+    for k in range(3):
+        t_set = 1_000_000_000 + k * 10_000_000
+        stamps = {
+            "exposure": t_set,
+            "grab": t_set + 900_000,
+            "detected": t_set + 1_000_000,
+            "fused": t_set + 2_000_000,
+        }
+        blobs = tuple(Blobs2D(c, k, t_set + 7 * c, np.array([[1.0, 2.0]])) for c in (0, 1))
+        fused = replace(_fused(k), timestamps_ns=stamps)
+        stats: FrameSetStats = {"frame": k, "cameras": 2, "missing": [], "late": [], "spread_ns": 7,
+                                "complete": True, "t_exposure_ns": t_set, "t_grab_ns": stamps["grab"]}  # fmt: skip
+        recorder.submit(LiveFrame(fused, blobs, (), stats, stamps))
+    recorder.stop()
+    assert recorder.state == "finished" and recorder.stats.frames == 3
+    times = _times(store.mcap_path("live"))
+    for topic in ("/timing/frameset", "/fusion/tracks", "/cameras/a/blobs", "/cameras/b/blobs"):
+        assert [(k, log) for k, log, _ in times[topic]] == [
+            (k, 1_000_000_000 + k * 10_000_000) for k in range(3)
+        ]
+    assert [pub - log for _, log, pub in times["/cameras/b/blobs"]] == [7, 7, 7]
+    assert all(pub == log for _, log, pub in times["/fusion/tracks"] + times["/timing/frameset"])
+
+    frames = [
+        (k, [Blobs2D(c.id, k, k * 10_000_000, np.zeros((0, 2))) for c in rig.cameras]) for k in range(5)
+    ]
+    offline = tmp_path / "offline.mcap"
+    assert run_offline(frames, rig, ["A", "B"], 100.0, offline, "nview", {}, {}) == 5
+    times = _times(offline)
+    assert set(times) >= {"/timing/frameset", "/fusion/tracks", "/cameras/a/blobs"}
+    for rows in times.values():
+        assert [(log, pub) for k, log, pub in rows] == [(k * 10_000_000, k * 10_000_000) for k, _, _ in rows]
+    assert [k for k, _, _ in times["/fusion/tracks"]] == list(range(5))
+    framesets = list(RecordingReader(offline).framesets())
+    assert [s["frame_index"] for s in framesets] == list(range(5)) and framesets[0]["t_sensor_ns"] == 0

@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 import serial
 
-from drivers.base import TriggerBox, TriggerPulse, open_trigger_box
+from drivers.base import TriggerBox, TriggerPulse
 from drivers.config import TriggerBoxConfig
-from drivers.trigger import FreeRunTrigger, SerialTriggerBox, open_trigger
+from drivers.registry import open_trigger_box
+from drivers.trigger import FreeRunTrigger, SerialTriggerBox
 from drivers.trigger_emulator import TriggerEmulator
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError
 
@@ -46,7 +47,7 @@ def emulator(tmp_path: Path) -> Iterator[TriggerEmulator]:
 
 @pytest.fixture
 def box(emulator: TriggerEmulator) -> Iterator[SerialTriggerBox]:
-    b = open_trigger(emulator.port, {"reconnect_initial_s": 0.05, "reconnect_max_s": 0.2})
+    b = open_trigger_box(emulator.port, {"reconnect_initial_s": 0.05, "reconnect_max_s": 0.2})
     assert isinstance(b, SerialTriggerBox)
     yield b
     b.close()
@@ -118,7 +119,7 @@ def test_garbage_is_counted_and_the_stream_resumes(box: SerialTriggerBox, emulat
 
 def test_garbage_every_n_pulses(tmp_path: Path) -> None:
     with TriggerEmulator(garbage_every=10) as emu:
-        box = open_trigger(emu.port)
+        box = open_trigger_box(emu.port)
         assert isinstance(box, SerialTriggerBox)
         box.start(500.0)
         pulses = _collect(box, 0.3)
@@ -180,20 +181,20 @@ def test_unplug_is_reported_and_the_box_reconnects(
 
 def test_missing_port_gives_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(DeviceNotFoundError, match="list-devices"):
-        open_trigger(str(tmp_path / "no-such-tty"))
+        open_trigger_box(str(tmp_path / "no-such-tty"))
 
 
 def test_silent_port_fails_to_open_and_rolls_back() -> None:
     # loop:// echoes our own command back: no OK reply, so the handshake times out and the port is closed.
     with pytest.raises(DeviceTimeoutError, match="VERSION"):
-        open_trigger("loop://", {"command_timeout_s": 0.2})
+        open_trigger_box("loop://", {"command_timeout_s": 0.2})
 
 
 def test_bad_settings_name_the_field() -> None:
     with pytest.raises(ConfigError, match="queue_size"):
-        open_trigger("loop://", {"queue_size": 0})
+        open_trigger_box("loop://", {"queue_size": 0})
     with pytest.raises(ConfigError, match="bogus"):
-        open_trigger("loop://", {"bogus": 1})
+        open_trigger_box("loop://", {"bogus": 1})
 
 
 def _loop_box(queue_size: int = 1024) -> tuple[SerialTriggerBox, object]:

@@ -10,7 +10,8 @@ import pytest
 
 from mvcap.errors import ConfigError, DataFileError
 from mvcap.presets import make_preset
-from mvcap.world import get_scene
+from mvcap.rigfile import save_rig
+from mvcap.world import get_scene, resolve_rig
 from mvcap.world.visibility import visibility, visible_mask
 
 DATA = Path(__file__).parent / "data" / "c3d"
@@ -173,3 +174,22 @@ def test_c3d_scene_gets_an_estimated_body_that_occludes() -> None:
     seen_by = vis.sum(axis=1)
     assert ((seen_by > 0) & (seen_by < len(rig))).mean() > 0.5  # ring cameras behind the body lose markers
     assert (seen_by >= 2).mean() > 0.9  # ... but nearly every marker is still seen by a pair
+
+
+def test_resolve_rig_places_presets_around_file_scenes_and_reads_rig_files(tmp_path: Path) -> None:
+    """The rig a config names, for real and mock cameras alike: a preset (around a file's motion) or JSON."""
+    walk = get_scene("walk")
+    default = make_preset("paper")
+    assert np.allclose(resolve_rig("paper", walk).cameras[3].center_mm, default.cameras[3].center_mm)
+    cmu = get_scene(f"c3d:{CMU}")
+    placed = resolve_rig("ring", cmu)
+    lo, hi = cmu.bbox_mm()
+    centre = np.mean([c.center_mm for c in placed.cameras], axis=0)
+    up = "xyz".index(placed.up_axis)
+    horizontal = [i for i in range(3) if i != up]
+    assert np.allclose(centre[horizontal], ((lo + hi) / 2)[horizontal], atol=1.0)  # ringed around the motion
+    save_rig(default, tmp_path / "studio.json")
+    from_file = resolve_rig(str(tmp_path / "studio.json"), walk)
+    assert [c.name for c in from_file.cameras] == [c.name for c in default.cameras]
+    with pytest.raises(ConfigError, match="not a preset"):
+        resolve_rig("studio", walk)

@@ -1,7 +1,7 @@
-"""Request dependencies shared by the routers: the appliance services and the token check.
+"""Request dependencies shared by the routers: the appliance and the token check.
 
-Owns reading the one `Services` object from the app (typed, in one place) and `require_token`, which guards
-every mutating endpoint when a token is configured. NOT here: any appliance logic.
+Owns reading the one `Appliance` from the app (typed, in one place) and `require_token`, which guards every
+mutating endpoint when a token is configured. NOT here: any appliance logic.
 """
 
 from __future__ import annotations
@@ -11,23 +11,24 @@ from typing import Annotated, cast
 
 from fastapi import Depends, HTTPException, Request, WebSocket, status
 
-from appliance.services import Services
+from appliance.compose import Appliance
 
 
-def get_services(request: Request) -> Services:
-    return cast(Services, request.app.state.services)
+def get_appliance(request: Request) -> Appliance:
+    return cast(Appliance, request.app.state.appliance)
 
 
-def get_ws_services(websocket: WebSocket) -> Services:
-    return cast(Services, websocket.app.state.services)
+def get_ws_appliance(websocket: WebSocket) -> Appliance:
+    return cast(Appliance, websocket.app.state.appliance)
 
 
-ServicesDep = Annotated[Services, Depends(get_services)]
+ApplianceDep = Annotated[Appliance, Depends(get_appliance)]
+WsApplianceDep = Annotated[Appliance, Depends(get_ws_appliance)]
 
 
-def require_token(request: Request, services: ServicesDep) -> None:
+def require_token(request: Request, appliance: ApplianceDep) -> None:
     """401 unless the request carries `Authorization: Bearer <token>` (when a token is configured)."""
-    token = services.token
+    token = appliance.token
     if token is None:
         return
     header = request.headers.get("authorization", "")

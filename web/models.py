@@ -1,22 +1,64 @@
 """Pydantic I/O models of the REST API (`/api/v1`): what goes in and out, each field described for OpenAPI.
 
-Owns the HTTP shapes only. The values come from `appliance.services.Services`, which returns plain dicts; the
-models validate them on the way out. NOT here: any logic.
+Owns the HTTP shapes only. A response model reads the frozen snapshot an appliance service returns
+(`Model.model_validate(snapshot)`, `from_attributes`), so a field the snapshot lacks fails loudly instead of
+drifting. `ConfigOut` is the config's own model (`appliance.config.AppConfig`) with the token redacted.
+NOT here: any logic.
 """
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    AliasChoices,
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    WithJsonSchema,
+    field_serializer,
+    model_validator,
+)
+
+from appliance.config import AppConfig, ServerConfig
+from drivers.config import all_camera_setting_ranges
+
+SettingValue = float | int | str | bool | None
+JsonDocument = Annotated[
+    Mapping[str, object], WithJsonSchema({"type": "object", "description": "A JSON document."})
+]
 
 
 class _Out(BaseModel):
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(from_attributes=True, extra="forbid", frozen=True)
 
 
 class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _valid_unicode(cls, data: object) -> object:
+        # JSON may carry a lone surrogate ("\ud83d"); no file, log or reply can encode it: refuse it here (422)
+        if _has_lone_surrogate(data):
+            raise ValueError("text must be valid Unicode: a lone surrogate such as \\ud83d is not")
+        return data
+
+
+def _has_lone_surrogate(value: object) -> bool:
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return True
+        return False
+    if isinstance(value, dict):
+        return any(_has_lone_surrogate(k) or _has_lone_surrogate(v) for k, v in value.items())
+    if isinstance(value, list | tuple):
+        return any(_has_lone_surrogate(v) for v in value)
+    return False
 
 
 class ErrorOut(_Out):
@@ -79,14 +121,48 @@ class PipelineOut(_Out):
     alive: bool = Field(description="The fusion thread is running.")
 
 
-class TriggerOut(_Out):
-    """Trigger state. `synchronised` is False in free-run and with mock cameras."""
+class TriggerGapOut(_Out):
+    """A jump in the trigger box's pulse sequence."""
 
-    model_config = ConfigDict(extra="allow")
+    expected: int = Field(description="Sequence number expected.")
+    got: int = Field(description="Sequence number received.")
+
+
+class TriggerOut(_Out):
+    """Trigger state. `synchronised` is False in free-run and with mock cameras. The box's own fields and
+    counters are null without a box."""
+
     kind: str = Field(description="'serial' for a trigger box, 'free-run' without one.")
     synchronised: bool = Field(description="Frames are hardware-synchronised by a trigger box.")
     reason: str | None = Field(None, description="Why not synchronised (e.g. 'not hardware-synchronised').")
     rate_hz: float | None = Field(None, description="Trigger or frame rate, Hz.")
+    url: str | None = Field(None, description="The box's serial URL.")
+    connected: bool | None = Field(None, description="The box's serial port is open.")
+    running: bool | None = Field(None, description="The box is sending pulses.")
+    firmware: str | None = Field(None, description="The box's firmware version.")
+    pulses: int | None = Field(None, description="Pulses received.")
+    last_seq: int | None = Field(None, description="Sequence number of the last pulse.")
+    last_pulse_age_s: float | None = Field(None, description="Seconds since the last pulse.")
+    missed_pulses: int | None = Field(None, description="Pulses missing from the sequence.")
+    seq_gaps: int | None = Field(None, description="Jumps in the pulse sequence.")
+    last_gap: TriggerGapOut | None = Field(None, description="The last jump in the pulse sequence.")
+    seq_restarts: int | None = Field(None, description="Times the box restarted its sequence.")
+    time_backwards: int | None = Field(None, description="Pulses dropped because their time went backwards.")
+    dropped_pulses: int | None = Field(None, description="Pulses dropped because the reader fell behind.")
+    garbage_lines: int | None = Field(None, description="Unparseable lines from the box.")
+    box_errors: int | None = Field(None, description="Commands the box rejected.")
+    reconnects: int | None = Field(None, description="Times the port was reopened.")
+    disconnects: int | None = Field(None, description="Times the port was lost.")
+    last_error: str | None = Field(None, description="The last port or box error.")
+
+
+class SettingRangeOut(_Out):
+    """The values one camera accepts for one setting."""
+
+    min: float = Field(description="Lowest value (included unless min_exclusive).")
+    max: float = Field(description="Highest value, included.")
+    unit: str = Field(description="µs, dB, or the driver's own units (V4L2 gain).")
+    min_exclusive: bool = Field(description="The lowest value itself is not accepted.")
 
 
 class CameraOut(_Out):
@@ -104,14 +180,63 @@ class CameraOut(_Out):
     last_error: str | None = Field(None, description="The last failure, cleared on success.")
     model: str | None = Field(None, description="Camera model once open.")
     image_size: list[int] = Field(description="[width, height] px.")
-    settings: dict[str, Any] = Field(description="Settings applied to the camera.")
+    settings: dict[str, SettingValue] = Field(description="Settings applied to the camera.")
+    setting_ranges: dict[str, SettingRangeOut] = Field(
+        description="What PATCH accepts for this camera, per setting (exposure_us, gain_db), as the device "
+        "reports it (before it first opens: its backend's bounds). A setting left out cannot be changed."
+    )
+
+
+_BOUNDS = all_camera_setting_ranges()
+
+
+def _settings_schema(schema: dict[str, Any]) -> None:
+    """As the validator below: at least one setting, each a number (null is not sent, it is left out)."""
+    schema["minProperties"] = 1
+    for prop in schema.get("properties", {}).values():
+        numeric = [s for s in prop.pop("anyOf", ()) if s.get("type") != "null"]
+        if numeric:
+            prop.update(numeric[0])
+        prop.pop("default", None)
 
 
 class CameraSettingsIn(_In):
-    """Settings to change; unset fields are left as they are."""
+    """Settings to change (at least one); those left out stay as they are."""
 
-    exposure_us: float | None = Field(None, ge=1.0, le=1e6, description="Exposure time, µs.")
-    gain_db: float | None = Field(None, ge=0.0, le=48.0, description="Analogue gain, dB.")
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_settings_schema)
+
+    # The bounds of every backend together; each camera's own (GET /cameras: setting_ranges) are checked by the
+    # capture service, which answers 422 naming the field and the camera's range.
+    exposure_us: float | None = Field(
+        None,
+        gt=_BOUNDS["exposure_us"].min,
+        le=_BOUNDS["exposure_us"].max,
+        strict=True,
+        description="Exposure time, µs (this camera's range: GET /cameras, setting_ranges).",
+    )
+    gain_db: float | None = Field(
+        None,
+        ge=_BOUNDS["gain_db"].min,
+        le=_BOUNDS["gain_db"].max,
+        strict=True,
+        description="Analogue gain, dB (V4L2: driver units; this camera's range: GET /cameras, setting_ranges).",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _some_setting(cls, data: object) -> object:
+        if isinstance(data, dict) and (not data or any(v is None for v in data.values())):
+            raise ValueError('give at least one setting, each a number, e.g. {"exposure_us": 500}')
+        return data
+
+
+class CameraEventOut(_Out):
+    """A camera lost or back during a take."""
+
+    camera: str = Field(description="Camera name in the rig.")
+    url: str = Field(description="Device URL.")
+    event: Literal["lost", "back"] = Field(description="lost or back.")
+    t_s: float = Field(description="Seconds from the start of the take (±0.2 s).")
 
 
 class TakeOut(_Out):
@@ -127,7 +252,19 @@ class TakeOut(_Out):
     frames: int = Field(description="Frame sets recorded.")
     drops: int = Field(description="Frame sets the writer dropped because it fell behind.")
     rate_hz: float | None = Field(None, description="Frame rate of the take, Hz.")
-    size_bytes: int | None = Field(None, description="MCAP file size, bytes.")
+    size_bytes: int | None = Field(None, description="MCAP file size, bytes (null while recording).")
+    cameras: list[str] = Field(description="URLs of the cameras recorded, rig order.")
+    labels: list[str] = Field(description="Marker labels of the take.")
+    mvcap_version: str | None = Field(None, description="mvcap version that recorded the take.")
+    reason: str | None = Field(
+        None, description="How the take ended: stopped by request, disk full, write error, shutdown, ..."
+    )
+    finalised: bool | None = Field(
+        None, description="The MCAP file is complete (null while recording); false: run `mvcap recover`."
+    )
+    camera_events: list[CameraEventOut] = Field(
+        description="Cameras lost and back during the take, in order (the take goes on with the others)."
+    )
 
 
 class TakeIn(_In):
@@ -152,6 +289,9 @@ class LiveOut(_Out):
     clients: int = Field(description="Connected WebSocket clients.")
     published: int = Field(description="Fused frames published to the live bus.")
     dropped: int = Field(description="Frames dropped for slow clients (current clients).")
+    stalled_disconnects: int = Field(
+        description="Clients disconnected (close code 1008) because they stopped reading ([server] live_stall_s)."
+    )
 
 
 class StatusOut(_Out):
@@ -178,9 +318,15 @@ class MarkerOut(_Out):
 
     id: int = Field(description="Global marker id.")
     label: str = Field(description="Marker label.")
-    p: list[float] = Field(description="Position [x, y, z], mm.")
-    v: list[float] = Field(description="Velocity [x, y, z], mm/s.")
-    class_: int = Field(alias="class", description="Marker class (paper §III.B.2), 1–5.")
+    p: list[float] = Field(validation_alias=AliasChoices("p_mm", "p"), description="Position [x, y, z], mm.")
+    v: list[float] = Field(
+        validation_alias=AliasChoices("v_mm_s", "v"), description="Velocity [x, y, z], mm/s."
+    )
+    class_: int = Field(
+        validation_alias=AliasChoices("marker_class", "class"),
+        serialization_alias="class",
+        description="Marker class (paper §III.B.2), 1–5.",
+    )
 
 
 class MarkersOut(_Out):
@@ -200,11 +346,24 @@ class ExportIn(_In):
     include_predicted: bool = Field(False, description="Also write predicted (not measured) positions.")
 
 
-class ConfigOut(_Out):
-    """The running configuration with the token redacted."""
+class ServerOut(ServerConfig):
+    """The `[server]` section of the running configuration, the token shown as '***'."""
 
-    model_config = ConfigDict(extra="allow")
-    schema_version: int = Field(description="Config schema version.")
+    model_config = ConfigDict(from_attributes=True)
+
+    @field_serializer("token")
+    def _redact_token(self, token: SecretStr | None) -> str | None:
+        return None if token is None else "***"
+
+
+class ConfigOut(AppConfig):
+    """The running configuration (the TOML file's content, defaults filled in), the token shown as '***'."""
+
+    model_config = ConfigDict(from_attributes=True)
+    server: ServerOut = Field(
+        title=AppConfig.model_fields["server"].title,
+        description=AppConfig.model_fields["server"].description,
+    )
 
 
 class CalibrationStatusOut(_Out):
@@ -237,11 +396,12 @@ class CalibrationSolveIn(_In):
 class CalibrationReportOut(_Out):
     """The quality report of the last solve (per camera, per pair, wand length, coverage, verdict)."""
 
-    report: dict[str, Any] | None = Field(description="The report JSON, or null before a solve.")
+    report: JsonDocument | None = Field(description="The report JSON, or null before a solve.")
 
 
 class CalibrationAppliedOut(_Out):
     """The rig now in use, as summarised by its calibration report."""
 
-    applied: bool = Field(description="The solved rig is now the live rig.")
-    summary: dict[str, Any] = Field(description="The calibration figures stored in the rig file's meta.")
+    applied: bool = Field(True, description="The solved rig is now the live rig.")
+    rig_name: str = Field(description="Name of the rig now in use.")
+    summary: JsonDocument = Field(description="The calibration figures stored in the rig file's meta.")

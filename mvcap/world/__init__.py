@@ -1,19 +1,24 @@
-"""The synthetic (and replayed) world that the mock cameras render: marker trajectories over time.
+"""The synthetic (and replayed) world that the mock cameras render: marker trajectories over time, and the rig.
 
-Owns `Scene` and the scene registry (`get_scene("walk")`, `get_scene("c3d:PATH")`). Scene generators live in
-their own modules and register a factory here. Not here: rendering pixels (`drivers.mock`), cameras
-(`mvcap.geometry`).
+Owns `Scene`, the scene registry (`get_scene("walk")`, `get_scene("c3d:PATH")`) and `resolve_rig(spec, scene)`,
+the rig a config names (a preset placed around the scene, or a rig JSON file) for every camera, real or mock.
+Scene generators live in their own modules and register a factory here. Not here: rendering pixels
+(`drivers.mock`), cameras and rigs themselves (`mvcap.geometry`), the presets (`mvcap.presets`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mvcap.errors import ConfigError
+from mvcap.geometry import Rig
+from mvcap.presets import PRESETS, make_preset
+from mvcap.rigfile import load_rig
 
 FloatArray = NDArray[np.float64]
 
@@ -71,11 +76,6 @@ def register_scene(name: str, factory: SceneFactory) -> None:
     _REGISTRY[name] = factory
 
 
-def scene_names() -> list[str]:
-    _load_builtin()
-    return sorted(_REGISTRY)
-
-
 def get_scene(spec: str, seed: int = 0) -> Scene:
     """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, ..."""
     _load_builtin()
@@ -88,11 +88,32 @@ def get_scene(spec: str, seed: int = 0) -> Scene:
     return factory(arg, seed)
 
 
+def resolve_rig(rig_spec: str, scene: Scene) -> Rig:
+    """The rig a scene is filmed with: a preset name (`mvcap.presets`) or a rig JSON path.
+
+    Presets are placed around the motion's bounding box for scenes from files (`c3d:`, `trc:`), whose
+    coordinates are the file's own; procedural scenes use the preset's default volume.
+    """
+    if rig_spec in PRESETS:
+        if scene.name.startswith(("c3d:", "trc:")):
+            up = scene.up_axis if scene.up_axis in ("x", "y", "z") else "z"
+            return make_preset(rig_spec, *scene.bbox_mm(), up_axis=up)  # type: ignore[arg-type]
+        return make_preset(rig_spec)
+    if not rig_spec.endswith(".json") and not Path(rig_spec).exists():
+        raise ConfigError(f"rig {rig_spec!r}: not a preset ({', '.join(PRESETS)}) nor a rig JSON file")
+    return load_rig(rig_spec)
+
+
 def _load_builtin() -> None:
     # Imported lazily so that `mvcap.world` stays cheap and free of import cycles.
     import importlib
 
-    for module in ("mvcap.world.actor", "mvcap.world.files", "mvcap.world.calibration_scenes"):
+    for module in (
+        "mvcap.world.actor",
+        "mvcap.world.hard",
+        "mvcap.world.files",
+        "mvcap.world.calibration_scenes",
+    ):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:

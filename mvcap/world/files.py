@@ -2,8 +2,9 @@
 
 Owns reading marker trajectories from C3D and TRC into a `Scene`, keeping the file's own coordinates (converted
 to mm from POINT:UNITS / the TRC Units field), labels, rate and up axis (C3D POINT:Y_SCREEN, else Z). Missing
-samples (NaN, exact zeros, or a negative residual) become NaN. The body for occlusion is estimated from the
-markers (`mvcap.world.visibility.estimate_body`). Not here: writing these formats (`appliance.export`).
+samples (NaN, exact zeros, or a negative residual) become NaN. A file holding fewer frames than its header
+declares (C3D header block, TRC NumFrames: cut short by a copy or a crash) is refused, not replayed in part. The
+body for occlusion is estimated from the markers (`mvcap.world.visibility.estimate_body`). Not here: writing these formats (`appliance.export`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import math
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -62,15 +63,45 @@ def _c3d_labels(params: Any, n: int) -> tuple[str, ...]:
     return tuple(names)
 
 
-def read_c3d(path_text: str) -> Scene:
-    """A C3D file as a scene: positions (F, M, 3) mm in the file's frame, NaN where the sample is missing."""
-    path = _existing(path_text, "c3d")
+def _c3d_declared_frames(path: Path) -> int | None:
+    """The frame count the C3D header block declares (words 4-5: first and last frame, 1-based), read raw:
+    ezc3d rewrites its own copy of the header to the frames it managed to read. None when saturated (65535,
+    long files keep the count elsewhere) or unreadable."""
+    with path.open("rb") as f:
+        head = f.read(512)
+        f.seek(max(head[0] - 1, 0) * 512 + 3 if head else 0)
+        processor = f.read(1)
+    if len(head) < 10:
+        return None
+    order: Literal["big", "little"] = (
+        "big" if processor == b"\x56" else "little"
+    )  # type 86 (MIPS): big-endian
+    first, last = (int.from_bytes(head[i : i + 2], order) for i in (6, 8))
+    return last - first + 1 if 0 < first <= last < 0xFFFF else None
+
+
+def open_c3d(path: Path) -> Any:
+    """Read a C3D file with ezc3d; a file holding fewer frames than its header declares (cut short by a copy or
+    a crash) is refused rather than replayed in part."""
     import ezc3d
 
     try:
         c3d = ezc3d.c3d(str(path))
+        declared = _c3d_declared_frames(path)
     except Exception as err:  # ezc3d raises plain RuntimeError/ValueError for any malformed file
         raise DataFileError(path, f"cannot be read as C3D ({err})") from err
+    read = int(np.shape(c3d["data"]["points"])[-1]) if np.ndim(c3d["data"]["points"]) == 3 else 0
+    if declared is not None and read < declared:
+        raise DataFileError(
+            path, f"is truncated: it holds {read} of the {declared} frames its header declares; copy it again"
+        )
+    return c3d
+
+
+def read_c3d(path_text: str) -> Scene:
+    """A C3D file as a scene: positions (F, M, 3) mm in the file's frame, NaN where the sample is missing."""
+    path = _existing(path_text, "c3d")
+    c3d = open_c3d(path)
     params = c3d["parameters"]
     points = np.asarray(c3d["data"]["points"], dtype=np.float64)  # (4, M, F)
     if points.ndim != 3 or points.shape[1] == 0 or points.shape[2] == 0:
@@ -118,11 +149,20 @@ def read_trc(path_text: str) -> Scene:
     n = len(names)
     xyz = np.full((len(rows), n, 3), np.nan)
     for f, cells in enumerate(rows):
-        vals = [float(c) if c.strip() else math.nan for c in cells[2 : 2 + 3 * n]]
+        try:
+            vals = [float(c) if c.strip() else math.nan for c in cells[2 : 2 + 3 * n]]
+        except ValueError as err:
+            raise DataFileError(path, f"data row {f + 1}: {err}") from err
         vals += [math.nan] * (3 * n - len(vals))
         xyz[f] = np.reshape(vals, (n, 3))
     if xyz.shape[0] == 0:
         raise DataFileError(path, "has no data rows")
+    declared = header.get("NumFrames", "")
+    if declared.isdigit() and len(rows) < int(declared):
+        raise DataFileError(
+            path,
+            f"is truncated: it holds {len(rows)} of the {declared} frames its header declares (NumFrames)",
+        )
     xyz[np.all(xyz == 0.0, axis=2)] = np.nan
     return _scene(f"trc:{path}", path, rate, xyz * scale, tuple(names), "z")
 

@@ -1,1 +1,1 @@
-"""One router per resource of the REST API; each handler calls `appliance.services.Services`."""
+"""One router per resource of the REST API; each handler calls one service of `appliance.compose.Appliance`."""

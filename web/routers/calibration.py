@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from web.deps import Authorized, ServicesDep
+from web.deps import ApplianceDep, Authorized
 from web.models import (
     CalibrationAppliedOut,
     CalibrationReportOut,
@@ -22,8 +22,8 @@ _CONFLICT: dict[int | str, dict[str, Any]] = {
 
 
 @router.get("/status", summary="Calibration state and progress", response_model=CalibrationStatusOut)
-def status(services: ServicesDep) -> CalibrationStatusOut:
-    return CalibrationStatusOut.model_validate(services.calibration.status())
+def status(appliance: ApplianceDep) -> CalibrationStatusOut:
+    return CalibrationStatusOut.model_validate(appliance.calibration.status())
 
 
 @router.post(
@@ -33,8 +33,8 @@ def status(services: ServicesDep) -> CalibrationStatusOut:
     dependencies=[Authorized],
     responses=_CONFLICT,
 )
-def wand_start(services: ServicesDep) -> CalibrationStatusOut:
-    return CalibrationStatusOut.model_validate(services.calibration.start_capture())
+def wand_start(appliance: ApplianceDep) -> CalibrationStatusOut:
+    return CalibrationStatusOut.model_validate(appliance.calibration.start_capture())
 
 
 @router.post(
@@ -44,8 +44,8 @@ def wand_start(services: ServicesDep) -> CalibrationStatusOut:
     dependencies=[Authorized],
     responses=_CONFLICT,
 )
-def wand_stop(services: ServicesDep) -> CalibrationStatusOut:
-    return CalibrationStatusOut.model_validate(services.calibration.stop_capture())
+def wand_stop(appliance: ApplianceDep) -> CalibrationStatusOut:
+    return CalibrationStatusOut.model_validate(appliance.calibration.stop_capture())
 
 
 @router.post(
@@ -55,16 +55,16 @@ def wand_stop(services: ServicesDep) -> CalibrationStatusOut:
     dependencies=[Authorized],
     responses=_CONFLICT,
 )
-def wand_solve(services: ServicesDep, body: CalibrationSolveIn | None = None) -> CalibrationStatusOut:
+def wand_solve(appliance: ApplianceDep, body: CalibrationSolveIn | None = None) -> CalibrationStatusOut:
     opts = body or CalibrationSolveIn.model_validate({})
     return CalibrationStatusOut.model_validate(
-        services.calibration.solve(opts.use_initial_poses, opts.refine_intrinsics)
+        appliance.calibration.solve(opts.use_initial_poses, opts.refine_intrinsics)
     )
 
 
 @router.get("/report", summary="Quality report of the last solve", response_model=CalibrationReportOut)
-def report(services: ServicesDep) -> CalibrationReportOut:
-    return CalibrationReportOut(report=services.calibration.report())
+def report(appliance: ApplianceDep) -> CalibrationReportOut:
+    return CalibrationReportOut(report=appliance.calibration.report())
 
 
 @router.post(
@@ -74,5 +74,5 @@ def report(services: ServicesDep) -> CalibrationReportOut:
     dependencies=[Authorized],
     responses=_CONFLICT,
 )
-def apply(services: ServicesDep) -> CalibrationAppliedOut:
-    return CalibrationAppliedOut(applied=True, summary=services.calibration.apply())
+def apply(appliance: ApplianceDep) -> CalibrationAppliedOut:
+    return CalibrationAppliedOut.model_validate(appliance.calibration.apply())

@@ -1,4 +1,4 @@
-"""`/cameras`: list, one camera, change its settings, its latest image (JPEG encoded by the services)."""
+"""`/cameras`: list, one camera, change its settings, its latest image (JPEG encoded by the capture service)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
-from web.deps import Authorized, ServicesDep
+from web.deps import ApplianceDep, Authorized
 from web.models import CameraOut, CameraSettingsIn, ErrorOut
 
 router = APIRouter(prefix="/cameras", tags=["cameras"])
@@ -14,24 +14,29 @@ _ERRORS: dict[int | str, dict[str, object]] = {404: {"model": ErrorOut, "descrip
 
 
 @router.get("", summary="All cameras and their health", response_model=list[CameraOut])
-def list_cameras(services: ServicesDep) -> list[CameraOut]:
-    return [CameraOut.model_validate(c) for c in services.cameras()]
+def list_cameras(appliance: ApplianceDep) -> list[CameraOut]:
+    return [CameraOut.model_validate(c) for c in appliance.capture.cameras()]
 
 
 @router.get("/{camera_id}", summary="One camera", response_model=CameraOut, responses=_ERRORS)
-def get_camera(camera_id: int, services: ServicesDep) -> CameraOut:
-    return CameraOut.model_validate(services.camera(camera_id))
+def get_camera(camera_id: int, appliance: ApplianceDep) -> CameraOut:
+    return CameraOut.model_validate(appliance.capture.camera(camera_id))
 
 
 @router.patch(
     "/{camera_id}",
     summary="Change exposure or gain",
     response_model=CameraOut,
-    responses=_ERRORS,
+    responses={
+        **_ERRORS,
+        409: {"model": ErrorOut, "description": "The camera did not apply the settings in time."},
+        503: {"model": ErrorOut, "description": "The camera refused the settings."},
+    },
     dependencies=[Authorized],
 )
-def patch_camera(camera_id: int, body: CameraSettingsIn, services: ServicesDep) -> CameraOut:
-    return CameraOut.model_validate(services.update_camera(camera_id, body.model_dump(exclude_none=True)))
+def patch_camera(camera_id: int, body: CameraSettingsIn, appliance: ApplianceDep) -> CameraOut:
+    settings = body.model_dump(exclude_none=True)
+    return CameraOut.model_validate(appliance.capture.update_camera(camera_id, settings))
 
 
 @router.get(
@@ -42,7 +47,7 @@ def patch_camera(camera_id: int, body: CameraSettingsIn, services: ServicesDep) 
 )
 def get_image(
     camera_id: int,
-    services: ServicesDep,
+    appliance: ApplianceDep,
     quality: Annotated[int, Query(ge=10, le=100, description="JPEG quality.")] = 80,
 ) -> Response:
-    return Response(services.camera_jpeg(camera_id, quality), media_type="image/jpeg")
+    return Response(appliance.capture.camera_jpeg(camera_id, quality), media_type="image/jpeg")

@@ -4,22 +4,22 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from web.deps import Authorized, ServicesDep
+from web.deps import ApplianceDep, Authorized
 from web.models import CaptureOut, ErrorOut
 
 router = APIRouter(prefix="/capture", tags=["capture"])
 
 
 @router.get("", summary="Capture state", response_model=CaptureOut)
-def get_capture(services: ServicesDep) -> CaptureOut:
-    return CaptureOut.model_validate(services.capture_status())
+def get_capture(appliance: ApplianceDep) -> CaptureOut:
+    return CaptureOut.model_validate(appliance.capture.status())
 
 
 @router.post(
     "/start", summary="Open the cameras and stream", response_model=CaptureOut, dependencies=[Authorized]
 )
-def start_capture(services: ServicesDep) -> CaptureOut:
-    return CaptureOut.model_validate(services.start_capture())
+def start_capture(appliance: ApplianceDep) -> CaptureOut:
+    return CaptureOut.model_validate(appliance.capture.start())
 
 
 @router.post(
@@ -29,5 +29,5 @@ def start_capture(services: ServicesDep) -> CaptureOut:
     dependencies=[Authorized],
     responses={409: {"model": ErrorOut, "description": "A take is recording."}},
 )
-def stop_capture(services: ServicesDep) -> CaptureOut:
-    return CaptureOut.model_validate(services.stop_capture())
+def stop_capture(appliance: ApplianceDep) -> CaptureOut:
+    return CaptureOut.model_validate(appliance.capture.stop())

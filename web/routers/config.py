@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter
 
-from web.deps import ServicesDep
+from web.deps import ApplianceDep
+from web.models import ConfigOut
 
 router = APIRouter(prefix="/config", tags=["config"])
 
 
-@router.get("", summary="The running configuration (token redacted)")
-def get_config(services: ServicesDep) -> dict[str, Any]:
-    return services.config_dict()
+@router.get("", summary="The running configuration (token redacted)", response_model=ConfigOut)
+def get_config(appliance: ApplianceDep) -> ConfigOut:
+    return ConfigOut.model_validate(appliance.config)

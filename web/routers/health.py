@@ -4,19 +4,19 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from web.deps import ServicesDep
+from web.deps import ApplianceDep
 from web.models import HealthOut, StatusOut
 
 router = APIRouter(tags=["status"])
 
 
 @router.get("/health", summary="Liveness", response_model=HealthOut)
-def get_health(services: ServicesDep) -> HealthOut:
-    return HealthOut.model_validate(services.health())
+def get_health(appliance: ApplianceDep) -> HealthOut:
+    return HealthOut.model_validate(appliance.status.health())
 
 
 @router.get(
     "/status", summary="State, rates, latency, trigger and per-camera health", response_model=StatusOut
 )
-def get_status(services: ServicesDep) -> StatusOut:
-    return StatusOut.model_validate(services.status())
+def get_status(appliance: ApplianceDep) -> StatusOut:
+    return StatusOut.model_validate(appliance.status.status())

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from web.deps import ServicesDep
+from web.deps import ApplianceDep
 from web.models import ErrorOut, MarkersOut
 
 router = APIRouter(prefix="/markers", tags=["markers"])
@@ -17,5 +17,5 @@ router = APIRouter(prefix="/markers", tags=["markers"])
     response_model_by_alias=True,
     responses={404: {"model": ErrorOut, "description": "Nothing fused yet."}},
 )
-def latest(services: ServicesDep) -> MarkersOut:
-    return MarkersOut.model_validate(services.latest_markers())
+def latest(appliance: ApplianceDep) -> MarkersOut:
+    return MarkersOut.model_validate(appliance.live.latest_markers())

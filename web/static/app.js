@@ -18,9 +18,10 @@ function headers(json) {
   return h;
 }
 
+// every mutating request says application/json (the server refuses other types: cross-site protection)
 async function api(method, path, body) {
   const res = await fetch(API + path, {
-    method, headers: headers(body !== undefined), body: body === undefined ? undefined : JSON.stringify(body),
+    method, headers: headers(method !== "GET"), body: body === undefined ? undefined : JSON.stringify(body),
   });
   const data = res.status === 204 ? null : await res.json().catch(() => null);
   if (!res.ok) throw new Error((data && data.detail) || res.status + " " + res.statusText);
@@ -100,9 +101,17 @@ function onFrame(msg) {
   }
 }
 
+function base64url(text) {
+  const bytes = new TextEncoder().encode(text);
+  return btoa(String.fromCharCode(...bytes)).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+}
+
 function connectLive() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(`${proto}//${location.host}${API}/live?decimation=2`);
+  // with a token the WebSocket carries it as a subprotocol (a browser cannot set its headers)
+  const token = $("token").value.trim();
+  const protocols = token ? ["mvcap.v1", "mvcap.bearer." + base64url(token)] : [];
+  const ws = new WebSocket(`${proto}//${location.host}${API}/live?decimation=2`, protocols);
   ws.onopen = () => { $("ws-state").textContent = "WebSocket open"; };
   ws.onmessage = (ev) => onFrame(JSON.parse(ev.data));
   ws.onclose = () => { $("ws-state").textContent = "WebSocket closed, reconnecting…"; setTimeout(connectLive, 1000); };
@@ -181,12 +190,29 @@ async function refreshTakes() {
     a.href = `${API}/recordings/${encodeURIComponent(t.id)}/file`;
     a.textContent = t.name;
     a.setAttribute("download", `${t.id}.mcap`);
+    a.addEventListener("click", (ev) => { if ($("token").value.trim()) { ev.preventDefault(); download(a); } });
     const info = document.createElement("div");
     info.className = "dim";
     info.textContent = `${t.state} · ${t.frames} frames · ${t.duration_s.toFixed(1)} s · ${t.drops} drops · ${t.started_at}`;
     li.append(a, info);
     return li;
   }));
+}
+
+// a link cannot send the token: with one, fetch the file with it and save that
+async function download(a) {
+  try {
+    const res = await fetch(a.href, { headers: headers(false) });
+    if (!res.ok) throw new Error(res.status + " " + res.statusText);
+    const url = URL.createObjectURL(await res.blob());
+    const tmp = document.createElement("a");
+    tmp.href = url;
+    tmp.download = a.getAttribute("download");
+    tmp.click();
+    setTimeout(() => URL.revokeObjectURL(url), 10000);
+  } catch (err) {
+    $("record-msg").textContent = "download failed: " + err.message;
+  }
 }
 
 async function onRecord(ev) {

@@ -1,5 +1,0 @@
-import sys
-
-from appliance.cli import main
-
-sys.exit(main())

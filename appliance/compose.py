@@ -1,0 +1,298 @@
+"""The composition root: `build_appliance(config)` builds the running appliance's services from one `AppConfig`.
+
+Owns choosing and wiring the parts (the tracking setup, the capture system the config names — capture-node
+processes or in-process threads —, the fusion pipeline thread, the trigger box, the live bus, the recordings
+folder, calibration) into services with one job each, and `Appliance`, the container the web layer receives:
+`start()` opens everything and tells systemd READY=1 once every camera tried to open; `close()` finalises the
+take being recorded and stops the rest. Test doubles (opener, detector, tracker, writer factory) are injected
+here and never change the architecture: an opener or detector needs `capture.workers = "threads"`.
+NOT here: what each service does (`appliance.capture_service`, `take_service`, `status`, `live_service`,
+`calibration_service`), HTTP (`web`), the command line (`cli`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from appliance import sdnotify
+from appliance.bus import Bus
+from appliance.calibration_service import CalibrationService
+from appliance.capture import CameraSpec, Capture, CaptureSystem, Detector, Opener
+from appliance.capture_service import CaptureService
+from appliance.config import AppConfig
+from appliance.live_service import LiveService
+from appliance.outputs import Output, build_outputs
+from appliance.pipeline import Fuser, LiveFrame, Pipeline
+from appliance.status import StatusService
+from appliance.take_service import TakeService, WriterFactory
+from appliance.takes import TakeStore, Writer
+from appliance.tracking_setup import ActiveSetup, TrackingSetup, build_setup
+from appliance.trigger_monitor import TriggerMonitor
+from mvcap.errors import ConfigError
+from mvcap.geometry import Rig
+from mvcap.messages import Blobs2D, Frame
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Appliance", "build_appliance", "default_detector", "default_tracker", "default_writer_factory"]
+
+
+def default_detector(config: AppConfig, setup: TrackingSetup) -> Detector:
+    """Blob detection with the config's `[detection]` settings, camera ids from the rig."""
+    from mvcap.detection import DetectionConfig, detect_blobs
+
+    det_cfg = DetectionConfig(**config.detection.as_kwargs())
+    camera_ids = [cam.id for cam in setup.rig.cameras]
+
+    def detect(camera_index: int, frame: Frame, frame_index: int) -> Blobs2D:
+        return detect_blobs(frame.image, camera_ids[camera_index], frame_index, frame.t_sensor_ns, det_cfg)
+
+    return detect
+
+
+def default_tracker(config: AppConfig, setup: TrackingSetup) -> Fuser:
+    """The tracker of `[fusion]` for the setup's rig and labels."""
+    from fusion.tracker import Tracker
+
+    return Tracker(
+        setup.rig,
+        list(setup.labels),
+        mode=config.fusion.mode,
+        rate_hz=config.capture.fps_hz,
+        config=dict(config.fusion.options),
+        marker_diameter_mm=setup.marker_diameter_mm,
+    )
+
+
+def default_writer_factory(path: Path, meta: dict[str, Any], setup: TrackingSetup) -> Writer:
+    """A take's MCAP writer (`appliance.recording.RecordingWriter`) for the setup in use at its start."""
+    from appliance.recording import RecordingWriter
+
+    return RecordingWriter(path, setup.rig, list(setup.labels), setup.marker_diameter_mm, meta, foxglove=True)
+
+
+def build_capture(
+    config: AppConfig, setup: TrackingSetup, opener: Opener | None = None, detector: Detector | None = None
+) -> Capture:
+    """The capture system `capture.workers` names: capture-node processes ("process") or threads ("threads").
+
+    Capture nodes open cameras by URL and detect with `[detection]` in their own process, so an injected
+    opener or detector (test doubles) needs `workers = "threads"`; asking for both is a `ConfigError`.
+    """
+    from drivers.base import CaptureContext
+    from drivers.registry import open_camera
+
+    cap = config.capture
+    specs = [
+        CameraSpec(
+            c.url,
+            c.backend_options(),
+            c.settings.model_dump(exclude_none=True),
+            CaptureContext(camera_index=i, fps_hz=cap.fps_hz, scene=config.scene, seed=config.seed),
+        )
+        for i, c in enumerate(config.cameras)
+    ]
+    if cap.workers == "process":
+        injected = [name for name, v in (("opener", opener), ("detector", detector)) if v is not None]
+        if injected:
+            raise ConfigError(
+                f"config: capture.workers: 'process' runs the cameras in capture-node processes, which cannot "
+                f"use an injected {' and '.join(injected)}; set capture.workers = 'threads'"
+            )
+        from appliance.nodes import ProcessCapture
+
+        return ProcessCapture(
+            specs,
+            cap.fps_hz,
+            [cam.id for cam in setup.rig.cameras],
+            config.detection.as_kwargs(),
+            deadline_ms=cap.set_deadline_ms,
+            queue_size=cap.queue_size,
+            switch_interval_s=cap.gil_switch_interval_us / 1e6,
+            detect_threads=cap.detect_threads,
+            nodes=cap.nodes,
+            grab_timeout_s=cap.grab_timeout_s,
+            failures_before_reconnect=cap.failures_before_reconnect,
+            backoff_s=cap.reconnect_backoff_s,
+            backoff_max_s=cap.reconnect_backoff_max_s,
+        )
+    in_capture = cap.detect_in_capture_threads
+    return CaptureSystem(
+        specs,
+        cap.fps_hz,
+        opener or open_camera,
+        (detector or default_detector(config, setup)) if in_capture else None,
+        deadline_ms=cap.set_deadline_ms,
+        queue_size=cap.queue_size,
+        grab_timeout_s=cap.grab_timeout_s,
+        failures_before_reconnect=cap.failures_before_reconnect,
+        backoff_s=cap.reconnect_backoff_s,
+        backoff_max_s=cap.reconnect_backoff_max_s,
+    )
+
+
+def _unsynchronised_reason(config: AppConfig) -> str:
+    """Why the cameras are not hardware-synchronised without a trigger box (from their backends' sync)."""
+    from drivers.base import unsynchronised_reason
+    from drivers.registry import camera_sync_source
+
+    return unsynchronised_reason([camera_sync_source(c.url) for c in config.cameras])
+
+
+class Appliance:
+    """The running appliance: its services and their lifecycle. Built by `build_appliance`.
+
+    `capture`, `takes`, `calibration`, `status` and `live` are what the REST API and the WebSocket call;
+    `config` is the configuration it runs (read once, never changed).
+    """
+
+    def __init__(
+        self,
+        config: AppConfig,
+        *,
+        capture: CaptureService,
+        takes: TakeService,
+        calibration: CalibrationService,
+        status: StatusService,
+        live: LiveService,
+        pipeline: Pipeline,
+        trigger: TriggerMonitor,
+        store: TakeStore,
+        outputs: Sequence[Output] = (),
+    ) -> None:
+        self.config = config
+        self.capture = capture
+        self.takes = takes
+        self.calibration = calibration
+        self.status = status
+        self.live = live
+        self._pipeline = pipeline
+        self._trigger = trigger
+        self._store = store
+        self._outputs = tuple(outputs)
+
+    @property
+    def token(self) -> str | None:
+        """The API token mutating requests must carry, or None when none is configured."""
+        t = self.config.server.token
+        return t.get_secret_value() if t is not None else None
+
+    def start(self, open_timeout_s: float = 15.0) -> None:
+        """Open everything; READY=1 goes to systemd once every camera tried to open."""
+        self._store.ensure()
+        self._store.mark_interrupted(active=set())
+        self._pipeline.start()
+        self._trigger.start()
+        if self.config.capture.autostart:
+            self.capture.start()
+            if not self.capture.wait_first_attempts(open_timeout_s):
+                log.warning("not every camera answered within %.0f s; continuing", open_timeout_s)
+        for output in self._outputs:  # QTM RT, OSC, Foxglove (appliance.outputs), when configured
+            output.start()
+        n = len(self.config.cameras)
+        sdnotify.notify(f"READY=1\nSTATUS={self.capture.connected_count()}/{n} cameras connected")
+
+    def close(self) -> None:
+        """Finalise the take, stop capture and the pipeline. Safe to call twice."""
+        sdnotify.notify("STOPPING=1")
+        for output in self._outputs:
+            output.close()
+        self.takes.close()
+        self.capture.shutdown()
+        self._pipeline.stop()
+        if self._pipeline.is_alive():
+            self._pipeline.join(3.0)
+        self._trigger.stop()
+
+
+def applied_rig_path(config: AppConfig) -> Path:
+    """Where `/calibration/apply` saves the rig it makes live: the state folder, not the recordings folder."""
+    return config.recording.resolved_state_folder() / "rig-applied.json"
+
+
+def build_appliance(
+    config: AppConfig,
+    *,
+    setup: TrackingSetup | None = None,
+    opener: Opener | None = None,
+    detector: Detector | None = None,
+    tracker: Fuser | None = None,
+    writer_factory: WriterFactory | None = None,
+) -> Appliance:
+    """The appliance for `config`. The keyword arguments replace one part each (tests, tools); the capture
+    architecture still comes from `config.capture.workers` alone (see `build_capture`)."""
+    active = ActiveSetup(setup or build_setup(config))
+    current = active.current
+    capture = build_capture(config, current, opener, detector)
+    detects_in_capture = config.capture.workers == "process" or config.capture.detect_in_capture_threads
+    bus: Bus[LiveFrame] = Bus(config.server.live_queue_size)
+    pipeline = Pipeline(
+        capture.assembler,
+        tracker or default_tracker(config, current),
+        bus.publish,
+        len(capture.specs),
+        None if detects_in_capture else (detector or default_detector(config, current)),
+    )
+    store = TakeStore(config.recording.resolved_folder())
+    applied_rig_path(config)  # a state folder that is the recordings folder is refused here
+    lock = threading.RLock()  # capture and take transitions, one at a time
+    capture_service = CaptureService(capture, pipeline, active, config.capture.workers, lock)
+    takes = TakeService(
+        config.recording,
+        store,
+        capture_service,
+        pipeline,
+        active,
+        writer_factory or default_writer_factory,
+        lock,
+    )
+    trigger = TriggerMonitor(config)
+
+    def apply_rig(rig: Rig) -> None:
+        """Make `rig` the live rig: saved as `rig-applied.json` in the state folder (never among the takes),
+        fused from the next frame set on, and written into the takes that start after this."""
+        from mvcap.rigfile import save_rig
+
+        path = applied_rig_path(config)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(
+                f"state folder {path.parent}: cannot create it ({err.strerror}); set recording.state_folder"
+            ) from err
+        save_rig(rig, path)
+        new = active.apply_rig(rig)
+        if tracker is None:  # an injected tracker is the caller's to keep
+            pipeline.replace_tracker(default_tracker(config, new))
+        log.info("rig %s applied live (saved to %s)", rig.name, path)
+
+    from calibration.report import QualityThresholds
+
+    calibration = CalibrationService(
+        current.rig,
+        on_apply=apply_rig,
+        thresholds=QualityThresholds(**config.calibration.thresholds.model_dump()),
+    )
+    pipeline.frameset_observers.append(calibration.add_frameset)
+    live = LiveService(bus, pipeline)
+    outputs = build_outputs(
+        config, live=live, pipeline=pipeline, capture=capture_service, takes=takes, setup=active
+    )
+    return Appliance(
+        config,
+        capture=capture_service,
+        takes=takes,
+        calibration=calibration,
+        status=StatusService(
+            capture_service, takes, pipeline, trigger, bus, active, _unsynchronised_reason(config)
+        ),
+        live=live,
+        pipeline=pipeline,
+        trigger=trigger,
+        store=store,
+        outputs=outputs,
+    )

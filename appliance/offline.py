@@ -1,0 +1,171 @@
+"""Offline tracking: the subsystems and the fusion run over frame sets of recorded or simulated 2D blobs, to MCAP.
+
+Owns the offline take: reading a detections .npz into frame sets, loading a rig with automatic binocular
+pairs, detecting the blobs of simulated mock frames, and `run_offline`, which tracks and records every frame
+set. NOT here: argument parsing (`cli.commands.process`, `cli.commands.simulate`), the live path
+(`appliance.pipeline`), the MCAP schema (`appliance.recording`).
+
+The .npz layout is that of `multiview/*/detections_2d.npz`: `frame` (N,), `cam` (N,), `xy` (N, 2) distorted
+pixels, `rate_hz`; frame sets keep the file's frame numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from mvcap.errors import ConfigError, DataFileError
+from mvcap.geometry import Rig
+from mvcap.messages import Blobs2D
+
+if TYPE_CHECKING:
+    from drivers.mock import MockRenderer
+
+FrameSets = Iterable[tuple[int, list[Blobs2D]]]
+"""(frame index, one `Blobs2D` per camera) per frame set, in frame order."""
+
+
+def npz_frames(path: Path) -> tuple[Iterator[tuple[int, list[Blobs2D]]], float, list[str]]:
+    """The frame sets of a detections .npz, its frame rate in Hz (0 when absent) and its marker labels."""
+    import numpy as np
+
+    from mvcap.npzfile import blob_table
+
+    frame, cam, xy, d = blob_table(path, "detections file")
+    try:
+        rate = float(d["rate_hz"]) if "rate_hz" in d else 0.0
+    except (TypeError, ValueError) as err:
+        raise DataFileError(path, f"rate_hz must be one number in Hz ({err})") from err
+    labels = [str(s) for s in d["labels"]] if "labels" in d else []
+    order = np.lexsort((cam, frame))
+    frame, cam, xy = frame[order], cam[order], xy[order]
+    cams = np.unique(cam)
+    starts = np.r_[0, np.flatnonzero(np.diff(frame)) + 1]
+    ends = np.r_[starts[1:], frame.size]
+
+    def gen() -> Iterator[tuple[int, list[Blobs2D]]]:
+        for s, e in zip(starts, ends, strict=True):
+            f = int(frame[s])
+            c = cam[s:e]
+            t_ns = round(f / rate * 1e9) if rate else 0
+            yield f, [Blobs2D(int(k), f, t_ns, xy[s:e][c == k]) for k in cams]
+
+    return gen(), rate, labels
+
+
+def load_rig_auto_pairs(path: str | Path, partners: int) -> Rig:
+    """Load a rig; when its file names no pairs, form them by `fusion.tracker.auto_pairs` (`partners` best
+    partners per camera, 0 = all pairs)."""
+    from fusion.tracker import auto_pairs
+    from mvcap.rigfile import load_rig
+
+    rig = load_rig(path)
+    raw = json.loads(Path(path).read_text())
+    if raw.get("pairs"):
+        return rig
+    n = len(rig.cameras)
+    pairs = auto_pairs(rig, partners=partners if partners > 0 else n - 1)
+    return Rig(rig.cameras, pairs, rig.name, rig.units, rig.up_axis, {**rig.meta, "pairs": "auto"})
+
+
+@dataclass(frozen=True)
+class OfflineTake:
+    """A recorded take ready to retrack: its frame sets, rig, marker labels, frame rate and marker size."""
+
+    frames: FrameSets
+    rig: Rig
+    labels: list[str]
+    rate_hz: float
+    marker_diameter_mm: float
+
+
+def load_take(
+    src: Path,
+    calibration: str | None = None,
+    partners: int = 0,
+    fps_hz: float = 0.0,
+    n_markers: int = 0,
+    need_labels: bool = True,
+) -> OfflineTake:
+    """The take in a detections .npz or an MCAP recording (whose rig is used unless `calibration` names one).
+
+    `fps_hz` and `n_markers` (when non-zero) override the file's frame rate and marker count; raises
+    `ConfigError` naming the file when the rig, the markers (if `need_labels`: a mode that needs n) or the
+    frame rate are unknown. A simulated take recorded with n unknown names its scene's markers in its metadata."""
+    from appliance.recording import RecordingReader
+
+    frames: FrameSets
+    if src.suffix == ".mcap":
+        reader = RecordingReader(src)
+        rig = load_rig_auto_pairs(calibration, partners) if calibration else reader.rig()
+        if rig is None:
+            raise ConfigError(f"{src}: holds no rig; give --calibration")
+        rate = fps_hz or float(reader.meta.get("rate_hz", 0.0))
+        labels = list(reader.labels) or [f"M{i:02d}" for i in range(len(reader.meta.get("scene_labels", [])))]
+        frames = reader.blobs_by_frame()
+        diameter = reader.marker_diameter_mm
+    else:
+        if not calibration:
+            raise ConfigError(
+                "--calibration is required with a detections .npz (the rig JSON or calibration.json)"
+            )
+        rig = load_rig_auto_pairs(calibration, partners)
+        frames, rate, labels = npz_frames(src)
+        rate = fps_hz or rate
+        diameter = 25.0
+    if n_markers:
+        labels = labels[:n_markers] if len(labels) >= n_markers else [f"M{i:02d}" for i in range(n_markers)]
+    if not labels and need_labels:
+        raise ConfigError(
+            f"{src}: names no markers; give --markers N (the number of markers, known in advance)"
+        )
+    if not rate or rate <= 0:
+        raise ConfigError(f"{src}: has no frame rate; give --fps HZ")
+    return OfflineTake(frames, rig, labels, rate, diameter)
+
+
+def simulated_frames(
+    renderer: MockRenderer, rig: Rig, start: int, n: int, rate_hz: float
+) -> Iterator[tuple[int, list[Blobs2D]]]:
+    """Frame sets of scene frames `start` … `start + n - 1`: every camera's mock image, blob-detected.
+    The frame index is the scene frame, so truth lines up by frame index."""
+    from mvcap.detection import detect_blobs
+
+    for k in range(n):
+        f = start + k
+        t_ns = round(f / rate_hz * 1e9)
+        yield f, [detect_blobs(renderer.render(i, f), cam.id, f, t_ns) for i, cam in enumerate(rig.cameras)]
+
+
+def run_offline(
+    frames: FrameSets,
+    rig: Rig,
+    labels: list[str],
+    rate_hz: float,
+    out: Path,
+    mode: str,
+    options: dict[str, Any],
+    meta: dict[str, Any],
+    marker_diameter_mm: float = 25.0,
+) -> int:
+    """Track every frame set and record blobs, local tracks, fused tracks and timing (`record_frame_set`, the
+    live take's writer too). A set's sensor time is its first camera's `t_ns`. Returns the frame sets done."""
+    from appliance.recording import RecordingWriter, record_frame_set
+    from fusion.tracker import Tracker
+
+    tracker = Tracker(
+        rig, labels, mode=mode, rate_hz=rate_hz, config=options, marker_diameter_mm=marker_diameter_mm
+    )
+    done = 0
+    full_meta = {"rate_hz": rate_hz, "mode": mode, "options": options, **meta}
+    with RecordingWriter(out, rig, labels, marker_diameter_mm, full_meta, foxglove=True) as rec:
+        for frame_index, blobs in frames:
+            t_ns = blobs[0].t_ns if blobs else 0
+            fused = tracker.step(blobs, frame_index, t_ns)
+            stats = {"t_sensor_ns": t_ns, **tracker.last_step_ns, **tracker.mode.stats()}
+            record_frame_set(rec, t_ns, fused, blobs, tracker.last_local_tracks, stats)
+            done += 1
+    return done

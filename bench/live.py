@@ -1,0 +1,313 @@
+"""Live part of `mvcap bench`: a real `mvcap run` subprocess, a WebSocket client, latency, drops, CPU and RSS.
+
+Owns `live_session`: writes a temporary TOML config (8 mock cameras on the paper rig, walk scene, the given
+frame rate, port 0, recordings in the work folder), starts `mvcap run` (`bench.harness.MvcapRun`), connects one
+client to `/api/v1/live`, and, after a warm-up, measures for a fixed window: latency percentiles from the
+timestamps the appliance puts in every message (`timestamps_ns`: exposure, grab = last frame of the set
+arrived, detected, fused, sent) and the client's own receive time (same monotonic clock, same host), dropped
+frame sets (`/api/v1/status`: fusion-queue drops, incomplete sets, camera drops, and the frames the client never
+saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). Optionally keeps running to sample RSS for
+the memory check. NOT here: offline figures (`bench.offline`), starting and stopping the server
+(`bench.harness`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bench.harness import MvcapRun
+from mvcap.errors import MvcapError
+
+log = logging.getLogger(__name__)
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+class LiveBenchError(MvcapError):
+    """The appliance under test started but could not be measured (its WebSocket refused the client)."""
+
+
+def config_toml(fps: float, recordings: Path, n_cameras: int = 8) -> str:
+    """A complete config: n mock cameras on the paper rig at `fps`, any free port, capture on start."""
+    cams = "\n".join(f'[[cameras]]\nurl = "mock://paper/{i}"' for i in range(n_cameras))
+    return (
+        "schema_version = 1\n"
+        'rig = "paper"\n'
+        'scene = "walk"\n'
+        "seed = 0\n\n"
+        f"[capture]\nfps_hz = {fps:.1f}\nautostart = true\n\n"
+        f"[recording]\nfolder = {json.dumps(str(recordings))}\nmin_free_mb = 0.0\n\n"
+        '[server]\nhost = "127.0.0.1"\nport = 0\n\n'
+        f"{cams}\n"
+    )
+
+
+# -- /proc -------------------------------------------------------------------------------------------------
+def cpu_ticks(pid: int) -> int:
+    """utime + stime of a process, in clock ticks."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rindex(")") + 2 :].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def child_pids(pid: int) -> list[int]:
+    """Direct children of a process (the capture node of `mvcap run`), from /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # the process ended meanwhile
+            continue
+        if int(text[text.rindex(")") + 2 :].split()[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _children_ticks(pids: Sequence[int]) -> int:
+    total = 0
+    for p in pids:
+        with contextlib.suppress(OSError):
+            total += cpu_ticks(p)
+    return total
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def percentiles_ms(values_ns: Sequence[int] | NDArray[np.int64]) -> dict[str, float]:
+    """p50, p90, p99, p99.9 and max of nanosecond values, in ms."""
+    if len(values_ns) == 0:
+        return {
+            "n": 0,
+            "p50": float("nan"),
+            "p90": float("nan"),
+            "p99": float("nan"),
+            "p999": float("nan"),
+            "max": float("nan"),
+        }
+    a = np.asarray(values_ns, dtype=np.float64) / 1e6
+    p50, p90, p99, p999 = np.percentile(a, [50, 90, 99, 99.9])
+    return {
+        "n": int(a.size),
+        "p50": round(float(p50), 3),
+        "p90": round(float(p90), 3),
+        "p99": round(float(p99), 3),
+        "p999": round(float(p999), 3),
+        "max": round(float(a.max()), 3),
+    }
+
+
+# -- the client --------------------------------------------------------------------------------------------
+@dataclass
+class _Received:
+    recording: bool = False
+    frames: list[int] = field(default_factory=list)
+    stamps: list[tuple[int, int, int, int, int, int]] = field(default_factory=list)
+    # exposure, grab, detected, fused, sent, received
+    total: int = 0
+    error: str | None = None
+
+
+class LiveClient(threading.Thread):
+    """One WebSocket client on /api/v1/live; keeps the stamps of messages received while `recording`."""
+
+    def __init__(self, ws_url: str) -> None:
+        super().__init__(name="bench-ws", daemon=True)
+        self.ws_url = ws_url
+        self.got = _Received()
+        self.connected = threading.Event()
+        self._stop_event = threading.Event()
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def run(self) -> None:
+        from websockets.sync.client import connect
+
+        try:
+            with connect(self.ws_url, max_size=None, open_timeout=10) as ws:
+                self.connected.set()
+                while not self._stop_event.is_set():
+                    try:
+                        text = ws.recv(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    now = time.monotonic_ns()
+                    self.got.total += 1
+                    if self.got.recording:
+                        self._keep(str(text), now)
+        except Exception as err:  # reported in the result; the server may have died
+            self.got.error = f"{type(err).__name__}: {err}"
+            self.connected.set()
+
+    def _keep(self, text: str, now_ns: int) -> None:
+        msg = json.loads(text)
+        ts = msg.get("timestamps_ns", {})
+        self.got.frames.append(int(msg.get("frame", -1)))
+        self.got.stamps.append(
+            (
+                int(ts.get("exposure", 0)),
+                int(ts.get("grab", 0)),
+                int(ts.get("detected", 0)),
+                int(ts.get("fused", 0)),
+                int(ts.get("sent", 0)),
+                now_ns,
+            )
+        )
+
+
+def _drops(st: dict[str, Any]) -> dict[str, int]:
+    cap = st.get("capture", {})
+    return {
+        "sets": int(cap.get("sets", 0)),
+        "dropped_sets": int(cap.get("dropped_sets", 0)),
+        "incomplete_sets": int(cap.get("incomplete_sets", 0)),
+        "camera_drops": sum(int(c.get("drops", 0)) for c in st.get("cameras", [])),
+        "fused": int(st.get("pipeline", {}).get("fused", 0)),
+        "errors": int(st.get("pipeline", {}).get("errors", 0)),
+    }
+
+
+def _latency(stamps: list[tuple[int, int, int, int, int, int]]) -> dict[str, dict[str, float]]:
+    a = np.asarray(stamps, dtype=np.int64).reshape(-1, 6)
+    exp, grab, det, fused, sent, recv = (a[:, i] for i in range(6))
+    return {
+        "set_complete_to_sent": percentiles_ms(sent - grab),
+        "exposure_to_sent": percentiles_ms(sent - exp),
+        "set_complete_to_fused": percentiles_ms(fused - grab),
+        "detected_to_fused": percentiles_ms(fused - det),
+        "fused_to_sent": percentiles_ms(sent - fused),
+        "sent_to_received": percentiles_ms(recv - sent),
+        "exposure_to_received": percentiles_ms(recv - exp),
+    }
+
+
+def _window(server: MvcapRun, client: LiveClient, seconds: float, fps: float) -> dict[str, Any]:
+    """Measure for `seconds` with the client recording; deltas of the status counters over the window."""
+    pid = server.proc.pid
+    nodes = child_pids(pid)
+    node0 = _children_ticks(nodes)
+    st0, ticks0, t0, rss0 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
+    client.got.recording = True
+    time.sleep(seconds)
+    client.got.recording = False
+    st1, ticks1, t1, rss1 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
+    node1 = _children_ticks(nodes)
+    d0, d1 = _drops(st0), _drops(st1)
+    delta = {k: d1[k] - d0[k] for k in d0}
+    wall = t1 - t0
+    frames = client.got.frames
+    unseen = (max(frames) - min(frames) + 1 - len(set(frames))) if frames else 0
+    expected = fps * wall
+    dropped = delta["dropped_sets"]
+    latency = _latency(client.got.stamps)
+    headline = latency["set_complete_to_sent"]
+    return {
+        "latency_definition": "frame set complete (its last frame grabbed) → WebSocket message serialised to send",
+        "p50_ms": headline["p50"],
+        "p99_ms": headline["p99"],
+        "p999_ms": headline["p999"],
+        "max_ms": headline["max"],
+        "seconds": round(wall, 2),
+        "messages": len(frames),
+        "latency_ms": latency,
+        "fused_per_s": round(delta["fused"] / wall, 1),
+        "dropped": dropped,
+        "dropped_percent": round(100.0 * dropped / max(expected, 1.0), 2),
+        "counters": delta,
+        "frames_not_received_by_client": unseen,
+        "server_cpu_percent": round(100.0 * (ticks1 - ticks0) / CLK_TCK / wall, 1),
+        "node_cpu_percent": round(100.0 * (node1 - node0) / CLK_TCK / wall, 1),
+        "rss_window_start_mb": round(rss0, 1),
+        "rss_window_end_mb": round(rss1, 1),
+        "status_latency_ms": st1.get("latency_ms"),
+    }
+
+
+def _memory(server: MvcapRun, minutes: float, sample_s: float, fps: float) -> dict[str, Any]:
+    """Sample the server's RSS for `minutes` with the client attached; fit the slope after a 20 % warm-up."""
+    pid = server.proc.pid
+    t0 = time.monotonic()
+    end = t0 + minutes * 60
+    samples: list[tuple[float, float]] = []
+    while True:
+        samples.append((time.monotonic() - t0, rss_mb(pid)))
+        if time.monotonic() >= end or server.proc.poll() is not None:
+            break
+        time.sleep(min(sample_s, max(end - time.monotonic(), 0.0)))
+    t = np.array([s[0] for s in samples]) / 60
+    r = np.array([s[1] for s in samples])
+    keep = t >= 0.2 * t[-1]
+    slope = float(np.polyfit(t[keep], r[keep], 1)[0]) if keep.sum() >= 2 and np.ptp(t[keep]) > 0 else 0.0
+    growth = slope * float(np.ptp(t[keep])) if keep.sum() >= 2 else 0.0
+    limit = max(2.0, 0.01 * float(r[0]))
+    return {
+        "fps": fps,
+        "minutes": round(float(t[-1]), 3),
+        "samples": len(samples),
+        "rss_start_mb": round(float(r[0]), 1),
+        "rss_end_mb": round(float(r[-1]), 1),
+        "rss_max_mb": round(float(r.max()), 1),
+        "slope_mb_per_min": round(slope, 4),
+        "growth_after_warmup_mb": round(growth, 2),
+        "flat": bool(abs(growth) <= limit),
+        "criterion": f"flat = fitted growth over the last 80 % of the run ≤ {limit:.1f} MB (max(2 MB, 1 % of RSS))",
+        "rss_mb_series": [[round(a * 60, 1), round(b, 1)] for a, b in samples],
+    }
+
+
+def live_session(
+    fps: float,
+    seconds: float,
+    warmup_s: float,
+    work_dir: Path,
+    memory_minutes: float = 0.0,
+    memory_sample_s: float = 10.0,
+) -> dict[str, Any]:
+    """Start `mvcap run` at `fps`, measure one window (and optionally the memory run), stop it."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    cfg = work_dir / f"live_{fps:g}.toml"
+    cfg.write_text(config_toml(fps, work_dir / "recordings"), encoding="utf-8")
+    t_start = time.monotonic()
+    server = MvcapRun(cfg, work_dir / f"server_{fps:g}.log")
+    client: LiveClient | None = None
+    try:
+        pid = server.proc.pid
+        out: dict[str, Any] = {
+            "startup_s": round(time.monotonic() - t_start, 2),
+            "rss_start_mb": round(rss_mb(pid), 1),
+        }
+        client = LiveClient(server.url.replace("http://", "ws://") + "/api/v1/live")
+        client.start()
+        client.connected.wait(15)
+        if client.got.error:
+            raise LiveBenchError(f"WebSocket client could not connect: {client.got.error}")
+        time.sleep(warmup_s)
+        out.update(_window(server, client, seconds, fps))
+        out["rss_end_mb"] = round(rss_mb(pid), 1)
+        memory = _memory(server, memory_minutes, memory_sample_s, fps) if memory_minutes > 0 else None
+        out["client_error"] = client.got.error
+        out["load_average"] = [round(x, 2) for x in os.getloadavg()]
+        return {"live": out, "memory": memory}
+    finally:
+        if client is not None:
+            client.stop()
+            client.join(5)
+        code = server.stop()
+        log.info("mvcap run (fps %g) exited with %s", fps, code)

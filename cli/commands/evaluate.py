@@ -1,0 +1,97 @@
+"""`mvcap evaluate`: score a recording's fused tracks against truth (a scene, a C3D file or a tracks_3d.npz).
+
+Truth frame i is compared with the recording's frame_index i (simulate and process keep the source's frame
+numbers). Figures: 3D RMSE/median/p95 (mm), MOTA, IDF1, ID switches, fragmentations, predicted share, share of
+truth tracked (`fusion.scoring`). Not here: reading truth and lining it up (`appliance.evaluation`), the metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from cli.options import positive_float
+
+NAME = "evaluate"
+HELP = "score a recording against truth: 3D error, MOTA, IDF1, ID switches"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="a .mcap recording with fused tracks")
+    p.add_argument("--truth", help="scene:NAME, FILE.c3d or tracks_3d.npz (metres, key xyz)")
+    p.add_argument(
+        "--uncertain", action="store_true",
+        help="list the take's uncertain moments (where the tracker chose between close hypotheses); "
+        "no truth needed",
+    )  # fmt: skip
+    p.add_argument("--rig", help="unused for scoring; accepted for symmetry with simulate")
+    p.add_argument("--gate-mm", type=positive_float, default=30.0, help="match gate, mm (default 30)")
+    p.add_argument("--exclude-predicted", action="store_true", help="score only measured samples")
+    p.add_argument(
+        "--cut-jumps-mm", type=positive_float, default=None,
+        help="cut a truth label into separate identities wherever it jumps more than this in one frame "
+        "(vendor labels that move between markers, e.g. 30 for BTS)",
+    )  # fmt: skip
+    p.add_argument("--json", help="write the figures to this JSON file")
+
+
+def uncertain_moments(recording: str) -> list[tuple[int, int, int, str]]:
+    """Runs of frames in which a marker was flagged uncertain: (first frame, last frame, ID, label)."""
+    from appliance.recording import RecordingReader
+
+    open_runs: dict[int, list[Any]] = {}
+    done: list[tuple[int, int, int, str]] = []
+    for f in RecordingReader(recording).fused():
+        if len(f.uncertain) != len(f):
+            continue
+        flagged = {
+            int(i): lab
+            for i, lab, u in zip(f.ids.tolist(), f.labels, f.uncertain.tolist(), strict=False)
+            if u
+        }
+        for i in list(open_runs):
+            if i not in flagged:
+                a, b, lab = open_runs.pop(i)
+                done.append((a, b, i, lab))
+        for i, lab in flagged.items():
+            run = open_runs.setdefault(i, [f.frame_index, f.frame_index, lab])
+            run[1] = f.frame_index
+    done += [(a, b, i, lab) for i, (a, b, lab) in open_runs.items()]
+    return sorted(done)
+
+
+def run(args: argparse.Namespace) -> int:
+    from appliance.evaluation import evaluate_recording
+    from mvcap.errors import ConfigError
+
+    if args.uncertain:
+        moments = uncertain_moments(args.recording)
+        print(f"{len(moments)} uncertain moments")  # noqa: T201 - CLI output
+        for a, b, i, lab in moments:
+            print(f"frames {a}-{b}  ID {i}  {lab}")  # noqa: T201 - CLI output
+        if not args.truth:
+            return 0
+    if not args.truth:
+        raise ConfigError("--truth is required (or --uncertain to list the uncertain moments)")
+
+    score = evaluate_recording(
+        args.recording,
+        args.truth,
+        gate_mm=args.gate_mm,
+        include_predicted=not args.exclude_predicted,
+        cut_jumps_mm=args.cut_jumps_mm or 0.0,
+    )
+    print(score.table())  # noqa: T201 - CLI output
+    if args.json:
+        from mvcap.errors import DataFileError
+
+        figures = {"recording": args.recording, "truth": args.truth, **score.to_dict()}
+        try:
+            Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
+        except OSError as err:
+            raise DataFileError(
+                args.json, f"--json: cannot write the figures ({err.strerror or err})"
+            ) from err
+    return 0

@@ -1,0 +1,71 @@
+"""`mvcap run`: the live appliance — cameras, fusion, recording, REST + WebSocket API and the page at /.
+
+Reads the settings once (the file given, else the embedded default: 8 mock cameras, paper rig, walk scene),
+starts the services and serves them with uvicorn; prints the URL once the socket listens. SIGTERM/SIGINT
+finalise the take being recorded before exiting. Under systemd, READY=1 follows the cameras' opening.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+NAME = "run"
+HELP = "run the live appliance (cameras, fusion, recording, REST/WebSocket API, web page)"
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", metavar="FILE", help="TOML config file (default: the embedded mock config)"
+    )
+    parser.add_argument("--host", help="address to listen on (overrides [server] host)")
+    parser.add_argument("--port", type=int, help="TCP port (overrides [server] port)")
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Refuse a port another program listens on now, before the cameras open (uvicorn would fail after)."""
+    import socket
+
+    from mvcap.errors import ConfigError
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            sock.bind((host, port))
+        except OSError as err:
+            raise ConfigError(
+                f"server: cannot listen on {host}:{port} ({err.strerror or err}); is another mvcap running? "
+                "Choose another --port or [server] port"
+            ) from err
+
+
+def run(args: argparse.Namespace) -> int:
+    from appliance.compose import build_appliance
+    from appliance.config import default_config, load_config
+    from appliance.takes import TakeStore
+    from mvcap.errors import ConfigError
+    from web.server import serve
+
+    config = load_config(args.config) if args.config else default_config()
+    config = config.with_server(args.host, args.port)
+    source = args.config or "embedded default config"
+    try:
+        # A recordings folder that cannot be made, or a rig the fusion refuses, is the config's fault: say so
+        # in one line before any camera or the server starts.
+        TakeStore(config.recording.resolved_folder()).ensure()
+        sys.setswitchinterval(config.capture.gil_switch_interval_us / 1e6)
+        appliance = build_appliance(config)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from err
+
+    def announce(url: str) -> None:
+        print(f"mvcap: serving {len(config.cameras)} cameras on {url}", flush=True)  # noqa: T201 - the URL is the command's output
+
+    if not serve(appliance, announce):
+        return 1
+    sys.stdout.flush()
+    return 0

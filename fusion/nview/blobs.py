@@ -1,0 +1,95 @@
+"""One frame set's blobs as `nview` reads them, and the blob keys of the feedback (Step 9).
+
+Owns `Frame` (every camera's blobs in ideal pixels, NaN-padded, with their merged flags) and the exact integer
+keys that find which marker used a blob a subsystem names (`blob_keys`, `lookup`). Not here: undistortion
+(`fusion.tracker` hands the normalised coordinates in), assignment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.nview.common import BoolArray, FloatArray, IntArray
+from mvcap.detection import DetectionConfig
+from mvcap.geometry import CameraStack
+from mvcap.messages import Blobs2D
+
+_SPLIT_ELONGATION = DetectionConfig().split_elongation  # the detector splits blobs at least this elongated
+
+
+@dataclass
+class Frame:
+    """One frame set's blobs in ideal pixels: uv (C, B, 2) padded with NaN, usable (C, B), merged (C, B).
+
+    `blobs` are the messages themselves (their raw pixels key the feedback of Step 9). `whole` (C, B): a merged
+    blob the detector left whole (one centroid for two touching markers; not one of the two halves it splits
+    off a clearly double blob, which are flagged merged too but have half its area and the low roundness of
+    the double): no marker may be born from it."""
+
+    uv: FloatArray
+    usable: BoolArray
+    merged: BoolArray
+    blobs: Sequence[Blobs2D]
+    any_merged: bool
+    whole: BoolArray | None = None
+
+    @classmethod
+    def build(cls, cams: CameraStack, blobs: Sequence[Blobs2D], norm: Sequence[FloatArray]) -> Frame:
+        n_cam = len(norm)
+        counts = np.array([len(x) for x in norm], dtype=np.int64)
+        b_max = int(counts.max(initial=0))
+        uv = np.full((n_cam, b_max, 2), np.nan)
+        merged = np.zeros((n_cam, b_max), dtype=bool)
+        if b_max:
+            cam = np.repeat(np.arange(n_cam), counts)
+            slot = np.arange(cam.size) - np.repeat(np.cumsum(counts) - counts, counts)
+            uv[cam, slot] = np.concatenate(norm) * cams.f[cam] + cams.c[cam]
+            # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
+            flags = [b.merged for b in blobs]
+            if [f.size for f in flags] == counts.tolist():
+                merged[cam, slot] = np.concatenate(flags)
+            else:  # some camera sent no flags (or the wrong number): use those that fit
+                for c, (f, k) in enumerate(zip(flags, counts.tolist(), strict=True)):
+                    if k and f.size == k:
+                        merged[c, :k] = f
+        whole = None
+        if merged.any():
+            whole = np.zeros_like(merged)
+            for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
+                if k and b.roundness.size == k:  # halves of a split keep the double's roundness (< 1/split)
+                    whole[c, :k] = merged[c, :k] & (b.roundness * _SPLIT_ELONGATION > 1.0)
+        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()), whole)
+
+    def raw_px(self) -> FloatArray:
+        """The blobs' raw (distorted) centroids (C, B, 2), NaN-padded like `uv`."""
+        px = np.full(self.uv.shape, np.nan)
+        for c, b in enumerate(self.blobs):
+            xy = b.xy_px.reshape(-1, 2)
+            px[c, : len(xy)] = xy
+        return px
+
+
+def _key(cam: int | IntArray, px: FloatArray) -> IntArray:
+    """An exact integer key of a blob: camera and its distorted centroid to 1/256 px."""
+    q = np.round(np.nan_to_num(px, nan=-1.0) * 256.0).astype(np.int64) & ((1 << 22) - 1)
+    return np.asarray((np.asarray(cam, dtype=np.int64) << 44) | (q[..., 0] << 22) | q[..., 1], dtype=np.int64)
+
+
+def blob_keys(px: FloatArray, owner: IntArray) -> tuple[IntArray, IntArray]:
+    c, b = np.nonzero(owner >= 0)
+    keys = _key(c, px[c, b])
+    order = np.argsort(keys)
+    return keys[order], owner[c, b][order]
+
+
+def lookup(keys: IntArray, vals: IntArray, cam: IntArray, uv_px: FloatArray) -> IntArray:
+    """Marker owning each blob uv_px (M, 2) of camera `cam` (M,) (-1 = none or unseen)."""
+    if keys.size == 0 or uv_px.shape[0] == 0:
+        return np.full(uv_px.shape[0], -1, dtype=np.int64)
+    k = _key(cam, uv_px)
+    pos = np.clip(np.searchsorted(keys, k), 0, keys.size - 1)
+    hit = (keys[pos] == k) & np.isfinite(uv_px[:, 0])
+    return np.asarray(np.where(hit, vals[pos], -1), dtype=np.int64)

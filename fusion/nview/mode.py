@@ -1,0 +1,236 @@
+"""The `nview` mode itself: `NViewFusion.fuse`, one frame set through the steps, and its output.
+
+Owns `NViewFusion` (the registered mode): predict, gate and assign blobs (Steps 2–3), triangulate with outlier
+rejection and update (4–5), re-identify and acquire (6), output the `FusedFrame` and feed back (Step 9). The
+steps' state and machinery are its bases, one module each (see `fusion.nview`). Not here: the subsystems.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.nview.births import Births
+from fusion.nview.blobs import Frame, blob_keys, lookup
+from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray
+from fusion.nview.gating import assign_sparse, gate_px
+from fusion.nview.views import camera_mask, consistent, rms_residual, take_views, triangulate_views
+from fusion.subsystem import GHOST_ID
+from mvcap.errors import ConfigError
+from mvcap.messages import Blobs2D, Feedback, FusedFrame, LocalTracks
+
+
+class NViewFusion(Births):
+    """N-view fusion centre; n unknown (no labels: tracks born and retired, IDs never reused) or a prior
+    n = len(labels) (n IDs reserved)."""
+
+    name = "nview"
+    uses_blobs = True
+    uses_local_tracks = False  # fuses from the blobs alone; the local tracks only get feedback (Step 9)
+
+    def fuse(
+        self,
+        local: Sequence[LocalTracks],
+        frame_index: int,
+        t_ns: int,
+        *,
+        blobs: Sequence[Blobs2D] | None = None,
+        norm: Sequence[FloatArray] | None = None,
+    ) -> tuple[FusedFrame, list[Feedback]]:
+        """One frame set: predict, assign blobs, triangulate with outlier rejection, update, acquire, feed back."""
+        if blobs is None or norm is None:
+            raise ConfigError(
+                "nview fusion needs every camera's blobs: run it through fusion.tracker.Tracker"
+            )
+        steps = 1 if self._last_frame is None else max(1, frame_index - self._last_frame)
+        self._last_frame = frame_index
+        self._dt_s = steps / self.rate_hz
+        self._predict(self._dt_s)
+        self.since[self.alive] += steps
+        if not self.known_n:  # a marker absent this long dies: its ID retires, its slot waits for a new one
+            self.alive &= self.since <= self._max_lost
+        fr = Frame.build(self.cams, blobs, norm)
+        cls = np.zeros(self.n, dtype=np.int8)
+        self.blob_of[:] = -1
+        self.uncertain[:] = False
+        measured = self._track(fr, cls)
+        self._follow_anchors(measured)
+        self._acquire(fr, measured, cls)
+        if cls.size < self.n:  # new slots were laid out during acquisition
+            cls = np.concatenate([cls, np.zeros(self.n - cls.size, dtype=np.int8)])
+        coasting = self.alive & (self.since > 0) & (self.since <= self._max_predict)
+        cls[coasting] = PREDICTED
+        frame = self._frame(frame_index, t_ns, cls)
+        feedback = self._feedback(local, fr, frame_index)
+        return frame, feedback
+
+    def _track(self, fr: Frame, cls: NDArray[np.int8]) -> BoolArray:
+        """Steps 2–5 for the tracked markers (measured or coasting). Returns which were measured (n,)."""
+        cfg = self.config
+        tracked = np.flatnonzero(self.alive & (self.since <= self._max_predict))
+        measured = np.zeros(self.n, dtype=bool)
+        if tracked.size == 0 or fr.uv.shape[1] == 0:
+            return measured
+        assign = self._assign_2d(fr, tracked)  # (T, C)
+        has = assign >= 0
+        uv = np.where(has[..., None], fr.uv[self._cam_index, np.maximum(assign, 0)], np.nan)
+        if fr.any_merged:
+            self._share_merged(fr, tracked, assign, uv)
+            has = assign >= 0
+        w, thr = self._weights(fr, assign)
+        res = triangulate_views(self.cams, uv, has, w, thr, cfg.min_views)
+        ok = consistent(res, thr, cfg.min_views)
+        self._adapt_sigma(res, ok, w, fr.any_merged)
+        ok &= self._rigid_agrees(tracked, res.X)
+        idx = tracked[ok]
+        self._update(idx, res.X[ok], res.cov[ok] + self._calib_cov)
+        cls[idx] = np.where(self.since[idx] <= 1, SUBSYSTEM, NEW)
+        self.since[idx] = 0
+        self.views[idx] = res.n_views[ok]
+        self.blob_of[idx] = np.where(res.used[ok], assign[ok], -1)
+        self.residual_px[idx] = rms_residual(take_views(res, ok))
+        self.cam_mask[idx] = camera_mask(res.used[ok])
+        measured[idx] = True
+        self._stats["rejected_views"] = int(has.sum() - res.used.sum())
+        return measured
+
+    def _assign_2d(self, fr: Frame, tracked: IntArray) -> IntArray:
+        """Steps 2–3: blob of every tracked marker (T) in every camera, (T, C), -1 = none.
+
+        Projects each marker with its image covariance S = J P Jᵀ + σ² + floor² and gates blobs by the
+        Mahalanobis distance d² ≤ `gate_chi2` and |r| ≤ `max_gate_px`. Only the squared pixel distance is
+        computed for the (camera, marker, blob) triples `gate_px` finds near each other; since
+        d² ≥ |r|² / λmax(S), blobs beyond chi2·λmax are out without a Mahalanobis distance, which is evaluated
+        on the few pairs left."""
+        cfg = self.config
+        n_cam, n_blob = fr.usable.shape
+        n_t = tracked.size
+        uv_pred, JT, z = self.cams.project_kc(self.x[tracked, :3], jacobian=True)  # (T, C, 2), (T, 3, 2C)
+        # S (T, C, 2, 2) = J P Jᵀ + var·I by its entries: (J P)ᵀ = P Jᵀ per marker in one matmul, then the
+        # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
+        MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
+        var = self.sigma_px**2 + cfg.gate_floor_px**2
+        p = MT * JT
+        ad = (p[:, 0] + p[:, 1] + p[:, 2] + var).reshape(n_t, n_cam, 2)
+        q = MT[:, :, 0::2] * JT[:, :, 1::2]  # (T, 3, C)
+        a, b, d = ad[..., 0], q[:, 0] + q[:, 1] + q[:, 2], ad[..., 1]
+        det = a * d - b * b
+        half = 0.5 * (a + d)
+        lam = half + np.sqrt(np.maximum(half * half - det, 0.0))  # λmax(S)
+        lim = np.minimum(cfg.gate_chi2 * lam * (1.0 + 1e-9), cfg.max_gate_px**2)
+        lim = np.where(z > cfg.min_depth_mm, lim, -1.0)  # (T, C); NaN blobs and points behind fail too
+        e, ex, ey = gate_px(fr.uv, uv_pred, lim)
+        tc = e // n_blob  # flat (T, C) index
+        row, cam = np.divmod(tc, n_cam)
+        ae, be, de, dete = a.ravel()[tc], b.ravel()[tc], d.ravel()[tc], det.ravel()[tc]
+        d2 = (de * ex * ex - 2.0 * be * ex * ey + ae * ey * ey) / dete  # rᵀ S⁻¹ r
+        g = d2 <= cfg.gate_chi2
+        cost = d2[g] + np.log(dete[g])
+        self._uv_pred = uv_pred
+        return assign_sparse(cam[g], row[g], (e % n_blob)[g], cost, n_cam, n_t, n_blob)
+
+    def _share_merged(self, fr: Frame, tracked: IntArray, assign: IntArray, uv: FloatArray) -> None:
+        """Two predicted markers in one merged blob (touching markers): the blob is explained by both.
+
+        A tracked marker with no blob in a camera whose prediction lies within `merged_share_px` of a blob flagged
+        merged that another marker took shares it: each gets the blob's centroid shifted by its own offset from
+        the pair's mean prediction (the split by the predicted positions). The views keep the merged blob's low
+        weight (`merged_sigma_px`), so the cameras that see the two apart lead. Both are flagged uncertain.
+        Edits `assign` and `uv` (T, C) in place."""
+        lim = self.config.merged_share_px
+        if lim <= 0:
+            return
+        pred = self._uv_pred  # (T, C, 2)
+        taken = (assign >= 0) & fr.merged[self._cam_index, np.maximum(assign, 0)]
+        t_m, c_m = np.nonzero(taken)
+        t_x, c_x = np.nonzero(assign < 0)
+        if t_m.size == 0 or t_x.size == 0:
+            return
+        same = c_x[:, None] == c_m[None, :]  # (X, M) the same camera
+        d = np.linalg.norm(pred[t_x, c_x][:, None] - fr.uv[c_m, assign[t_m, c_m]][None], axis=2)
+        d = np.where(same, d, np.inf)
+        k = np.argmin(d, axis=1)
+        ok = d[np.arange(t_x.size), k] <= lim
+        if not ok.any():
+            return
+        tx, cx, k = t_x[ok], c_x[ok], k[ok]
+        _, first = np.unique(k, return_index=True)  # one sharer per merged blob (a pair, not a crowd)
+        tx, cx, k = tx[first], cx[first], k[first]
+        tj = t_m[k]
+        blob = assign[tj, cx]
+        centre = fr.uv[cx, blob]
+        mid = 0.5 * (pred[tx, cx] + pred[tj, cx])
+        assign[tx, cx] = blob
+        uv[tx, cx] = centre + (pred[tx, cx] - mid)
+        uv[tj, cx] = centre + (pred[tj, cx] - mid)
+        self.uncertain[tracked[tx]] = True
+        self.uncertain[tracked[tj]] = True
+
+    def _frame(self, frame_index: int, t_ns: int, cls: NDArray[np.int8]) -> FusedFrame:
+        """The output: with a prior n, one row per ID (NaN where not output); with n unknown, one row per marker
+        output this frame, in ID order (the row count varies from frame to frame)."""
+        out = cls > 0
+        p = np.where(out[:, None], self.x[:, :3], np.nan)
+        sigma = np.sqrt(np.diagonal(self.P[:, :3, :3], axis1=1, axis2=2))
+        measured = out & (cls != PREDICTED)
+        n_meas = int(np.count_nonzero(measured))
+        self._stats.update(
+            {
+                "measured": n_meas,
+                "predicted": int((cls == PREDICTED).sum()),
+                "lost": int((self.alive & ~out).sum()),
+                "views_mean": int(self.views[measured].sum()) / n_meas if n_meas else 0.0,
+            }
+        )
+        if self.known_n:
+            rows = np.arange(self.n)
+            labels = self.labels
+        else:
+            rows = np.flatnonzero(out)
+            rows = rows[np.argsort(self.id_of[rows], kind="stable")]
+            labels = tuple(f"ID{i}" for i in self.id_of[rows].tolist())
+        m = measured[rows]
+        return FusedFrame(
+            frame_index=frame_index,
+            ids=self.id_of[rows].copy(),
+            labels=labels,
+            p_mm=p[rows],
+            v_mm_s=np.where(out[rows, None], self.x[rows, 3:], np.nan),
+            a_mm_s2=np.where(out[rows, None], self.accel[rows], np.nan),
+            err_p_mm=np.where(out[rows, None], sigma[rows], np.nan),
+            marker_class=cls[rows].copy(),
+            n_sources=np.where(m, self.views[rows], 0).astype(np.int16),
+            timestamps_ns={"fused": t_ns},
+            residual_px=np.where(m, self.residual_px[rows], np.where(out[rows], 0.0, np.nan)),
+            camera_mask=np.where(m, self.cam_mask[rows], 0).astype(np.int64),
+            uncertain=self.uncertain[rows] & out[rows],
+        )
+
+    def _feedback(self, local: Sequence[LocalTracks], fr: Frame, frame_index: int) -> list[Feedback]:
+        """Step 9: global ID of each local track whose blobs a marker used; `GHOST_ID` for a split match."""
+        if not local:
+            return []
+        owner = np.full(fr.uv.shape[:2], -1, dtype=np.int64)  # (C, B) marker using each blob
+        j, c = np.nonzero(self.blob_of >= 0)
+        owner[c, self.blob_of[j, c]] = j
+        keys, vals = blob_keys(fr.raw_px(), owner)
+        sizes = [len(t) for t in local]
+        if sum(sizes) == 0:
+            return [
+                Feedback(t.subsystem_id, frame_index, t.local_id.copy(), t.global_id.copy(), t.p_mm)
+                for t in local
+            ]
+        cams = np.concatenate([np.broadcast_to(np.asarray(t.cameras), (len(t), 2)) for t in local])
+        uv = np.concatenate([t.uv_px for t in local])  # (R, 2, 2)
+        sides = lookup(keys, vals, cams.ravel(), uv.reshape(-1, 2)).reshape(-1, 2)
+        a, b = sides[:, 0], sides[:, 1]
+        gid = np.where(a >= 0, a, b)
+        gid = np.where((a >= 0) & (b >= 0) & (a != b), GHOST_ID, gid)
+        pos = np.where((gid >= 0)[:, None], self.x[np.maximum(gid, 0), :3], np.nan)
+        bounds = np.cumsum(sizes)[:-1]
+        return [
+            Feedback(t.subsystem_id, frame_index, t.local_id.copy(), g, q)
+            for t, g, q in zip(local, np.split(gid, bounds), np.split(pos, bounds), strict=True)
+        ]

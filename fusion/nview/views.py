@@ -1,0 +1,110 @@
+"""Step 4 of `nview`: N-view triangulation of points from their assigned blobs, with outlier rejection.
+
+Owns `Views` (a batch of triangulated points: position, views used, reprojection errors, covariance) and the
+functions that build and judge them. The DLT, its Gauss–Newton step and the covariance are
+`mvcap.geometry.Triangulator.solve_weighted`; the reprojection is `mvcap.geometry.CameraStack`. Not here:
+which blob is a view of which marker (`fusion.nview.gating`), the filter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.nview.common import BIG, BoolArray, FloatArray, IntArray
+from mvcap.geometry import CameraStack
+
+
+@dataclass
+class Views:
+    """A batch of K points triangulated from their views: X (K, 3), used (K, C), err (K, C) px, cov (K, 3, 3)."""
+
+    X: FloatArray
+    used: BoolArray
+    err: FloatArray
+    cov: FloatArray
+
+    @property
+    def n_views(self) -> IntArray:
+        return np.asarray(self.used.sum(axis=1), dtype=np.int64)
+
+
+_RIDGE_PER_MM2 = 1e-9  # added to Σ w JᵀJ: a point's covariance stays finite along a direction no view fixes
+
+
+def solve_points(cams: CameraStack, uv: FloatArray, used: BoolArray, w: FloatArray) -> Views:
+    """DLT on the used views of each point, then one weighted Gauss–Newton step; covariance (Σ w Jᵀ J)⁻¹.
+
+    `w` (K, C) are the views' inverse variances, 1/px² (a merged blob's centroid weighs less)."""
+    tri = cams.triangulator
+    coef = tri.coefficients(np.where(used[..., None], uv, np.nan))
+    X, cov = tri.solve_weighted(coef, np.where(used, w, 0.0), _RIDGE_PER_MM2)
+    proj, _, _ = cams.project_kc(X, jacobian=False)
+    d = proj - uv
+    err = np.where(used, np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2), np.nan)
+    return Views(X, used.copy(), err, cov)
+
+
+def triangulate_views(
+    cams: CameraStack, uv: FloatArray, used: BoolArray, w: FloatArray, thr_px: FloatArray, min_keep: int
+) -> Views:
+    """N-view triangulation with outlier rejection of points (K) seen in views uv (K, C, 2), `used` (K, C),
+    weighted by the views' inverse variances `w` (K, C), 1/px².
+
+    Drops the worst view of a point while its reprojection error exceeds its threshold `thr_px` (K, C) and more
+    than `min_keep`
+    views remain (§V: the wrong position is eliminated). A point whose views still disagree keeps them; the
+    caller rejects it by `consistent`.
+    """
+    used = used & np.isfinite(uv[..., 0]) & np.isfinite(uv[..., 1])
+    res = solve_points(cams, uv, used, w)
+    for _ in range(uv.shape[1]):
+        ratio = np.where(res.used, res.err / thr_px, -1.0)
+        redo = (np.fmax.reduce(ratio, axis=1) > 1.0) & (res.n_views > min_keep)
+        if not redo.any():
+            break
+        rows = np.flatnonzero(redo)
+        worst = np.nanargmax(ratio[rows], axis=1)
+        res.used[rows, worst] = False
+        sub = solve_points(cams, uv[rows], res.used[rows], w[rows])
+        res.X[rows], res.used[rows], res.err[rows], res.cov[rows] = sub.X, sub.used, sub.err, sub.cov
+    return res
+
+
+def worst_ratio(res: Views, thr_px: FloatArray) -> FloatArray:
+    """Largest reprojection error / threshold over each point's used views (K,); NaN error counts as bad."""
+    worst = np.where(res.used, res.err / thr_px, -1.0).max(axis=1)  # NaN where a used view's error is NaN
+    worst[np.isnan(worst)] = BIG
+    return np.asarray(worst, dtype=np.float64)
+
+
+def consistent(res: Views, thr_px: FloatArray, min_views: int) -> BoolArray:
+    """Points (K,) with ≥ `min_views` views that all reproject within their thresholds `thr_px` (K, C)."""
+    return np.asarray(
+        (res.n_views >= min_views) & (worst_ratio(res, thr_px) <= 1.0) & np.isfinite(res.X[:, 0]),
+        dtype=np.bool_,
+    )
+
+
+def rms_residual(res: Views) -> FloatArray:
+    """RMS reprojection error of each point's used views (K,), px; NaN where none is finite."""
+    e = np.where(res.used & np.isfinite(res.err), res.err, 0.0)
+    k = np.count_nonzero(res.used & np.isfinite(res.err), axis=1)
+    return np.asarray(
+        np.where(k > 0, np.sqrt((e * e).sum(axis=1) / np.maximum(k, 1)), np.nan), dtype=np.float64
+    )
+
+
+def camera_mask(used: BoolArray) -> IntArray:
+    """Bit mask (K,) of the cameras used by each point: bit c set when camera c's view was used."""
+    bits = np.left_shift(np.int64(1), np.arange(used.shape[1], dtype=np.int64))
+    return np.asarray((used.astype(np.int64) * bits).sum(axis=1), dtype=np.int64)
+
+
+def no_views(n_cam: int) -> Views:
+    return Views(np.zeros((0, 3)), np.zeros((0, n_cam), bool), np.zeros((0, n_cam)), np.zeros((0, 3, 3)))
+
+
+def take_views(v: Views, mask: BoolArray | IntArray) -> Views:
+    return Views(v.X[mask], v.used[mask], v.err[mask], v.cov[mask])

@@ -1,0 +1,153 @@
+"""Identity on hard motion (issue 12): the hard scenes, n unknown, merged blobs, fast limbs, confidence, scoring."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from appliance.recording import RecordingReader
+from bench.offline import moving_markers, ring_rig, synthetic_blobs
+from cli.main import main
+from fusion.scoring import cut_jumps, score_tracks
+from fusion.tracker import Tracker
+from mvcap.messages import Blobs2D, FusedFrame
+from mvcap.world import get_scene
+
+
+def _score(tmp_path: Path, recording: Path, truth: str) -> dict[str, float]:
+    js = tmp_path / f"{recording.stem}.json"
+    assert main(["evaluate", str(recording), "--truth", truth, "--json", str(js)]) == 0
+    return dict(json.loads(js.read_text()))
+
+
+def test_the_hard_scenes_reproduce_their_class() -> None:
+    dense = get_scene("dense")
+    p = dense.positions_mm[:200]
+    d = np.linalg.norm(p[:, :, None] - p[:, None], axis=3)
+    d[:, np.arange(51), np.arange(51)] = np.inf
+    nearest = d.min(axis=2).min(axis=0)
+    assert dense.n_markers == 51 and dense.marker_diameter_mm == 25.0
+    assert nearest.min() >= 25.9 and np.count_nonzero(nearest <= 30.1) >= 26  # neighbours 26–30 mm apart
+    fast = get_scene("fast")
+    step = np.linalg.norm(np.diff(fast.positions_mm, axis=0), axis=2)
+    assert 38.0 <= step.max() <= 45.0 and step.max() * fast.rate_hz > 13000.0  # ~40 mm a frame, > 13 m/s
+    occ = get_scene("occlusion")
+    absent = np.isnan(occ.positions_mm[:, :, 0]).sum(axis=0)
+    assert absent.max() == 578 and np.count_nonzero(absent >= 100) == 10
+    assert len(get_scene("occlusion:150").meta["absent"]) == 10  # type: ignore[arg-type]
+
+
+def test_cut_jumps_scores_a_jumping_label_as_two_identities() -> None:
+    f = np.arange(20.0)
+    a = np.stack([f, np.zeros(20), np.zeros(20)], axis=1)
+    b = a + np.array([0.0, 200.0, 0.0])
+    truth = np.stack([a, b], axis=1)  # (20, 2, 3)
+    truth[10:, 0], truth[10:, 1] = b[10:], a[10:]  # the vendor's labels swap at frame 10
+    hyp = np.stack([a, b], axis=1)  # the tracker's do not
+    assert score_tracks(hyp, truth).id_switches == 2
+    cut = cut_jumps(truth, 30.0)
+    assert cut.shape == (20, 4, 3)
+    assert score_tracks(hyp, cut).id_switches == 0
+    assert score_tracks(hyp, cut).idf1 == 0.5  # a hypothesis maps to one piece: cuts cap IDF1
+
+
+def test_n_unknown_new_marker_new_id_and_no_id_is_reused() -> None:
+    """No labels: markers are born with multi-camera support; one appearing mid-take gets a new ID, one that
+    leaves dies after `max_lost_s` and its ID is never given to another marker."""
+    rate = 100.0
+    truth = moving_markers(6, 160, rate, seed=3)
+    truth[:40, 5] = np.nan  # marker 5 walks in at frame 40
+    truth[60:, 2] = np.nan  # marker 2 falls off at frame 60
+    rig = ring_rig(6)
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate, config={"max_lost_s": 0.3})
+    owner: dict[int, set[int]] = {}
+    n_rows = set()
+    for f, blobs in enumerate(synthetic_blobs(rig, truth, rate)):
+        out = tracker.step(blobs, f, round(f * 1e9 / rate))
+        n_rows.add(len(out))
+        ok = out.marker_class != 3
+        for i, p in zip(out.ids[ok].tolist(), out.p_mm[ok], strict=True):
+            d = np.linalg.norm(truth[f] - p, axis=1)
+            owner.setdefault(i, set()).add(int(np.nanargmin(d)))
+    assert len(n_rows) > 1  # the row count varies with the markers present
+    assert all(len(m) == 1 for m in owner.values())  # one marker per ID, never reused
+    assert sorted(next(iter(m)) for m in owner.values()) == list(range(6))  # each marker one ID
+    assert 5 in {next(iter(m)) for i, m in owner.items() if i == max(owner)}  # the newcomer: the newest ID
+
+
+def test_a_whole_merged_blob_makes_no_new_marker() -> None:
+    """Three cameras see one blob the detector left whole but flagged merged: no marker is born from it; the same
+    blob unflagged makes one."""
+    rate = 100.0
+    truth = moving_markers(1, 12, rate, seed=5)
+    rig = ring_rig(4)
+    for merged, expect in ((True, 0), (False, 1)):
+        tracker = Tracker(rig, [], mode="nview", rate_hz=rate)
+        out: FusedFrame | None = None
+        for f, blobs in enumerate(synthetic_blobs(rig, truth, rate)):
+            flagged = [
+                Blobs2D(
+                    b.camera_id,
+                    b.frame_index,
+                    b.t_ns,
+                    b.xy_px,
+                    area_px=np.full(len(b), 40.0),
+                    radius_px=np.full(len(b), 3.6),
+                    roundness=np.full(len(b), 0.62),
+                    peak=np.full(len(b), 200.0),
+                    merged=np.full(len(b), merged),
+                )
+                for b in blobs
+            ]
+            out = tracker.step(flagged, f, round(f * 1e9 / rate))
+        assert out is not None and len(out) == expect
+
+
+@pytest.mark.slow
+def test_fast_limbs_keep_their_ids(tmp_path: Path) -> None:
+    """Feet at ~14 m/s, 40 mm a frame (360 Hz): no ID switch (3 before the acceleration-scaled process noise)."""
+    out = tmp_path / "fast.mcap"
+    assert main(["simulate", "--scene", "fast", "--rig", "ring", "--frames", "300", "--out", str(out)]) == 0
+    score = _score(tmp_path, out, "scene:fast")
+    assert score["id_switches"] == 0
+    assert score["idf1"] > 0.97
+    assert score["rmse_mm"] < 1.0
+
+
+@pytest.mark.slow
+def test_long_occlusion_markers_come_back_under_their_own_ids(tmp_path: Path) -> None:
+    """Ten markers absent for 100–260 frames each, n unknown: they come back under their own IDs."""
+    out = tmp_path / "occ.mcap"
+    args = ["simulate", "--scene", "occlusion:260", "--rig", "ring", "--frames", "400", "--out", str(out)]
+    assert main(args) == 0
+    score = _score(tmp_path, out, "scene:occlusion:260")
+    assert score["id_switches"] == 0
+    assert score["idf1"] > 0.97
+
+
+def test_fused_samples_carry_residual_and_cameras_and_c3d_writes_them(tmp_path: Path) -> None:
+    import ezc3d
+
+    rec = tmp_path / "walk.mcap"
+    assert main(["simulate", "--scene", "walk", "--rig", "ring", "--frames", "30", "--out", str(rec)]) == 0
+    frames = list(RecordingReader(rec).fused())
+    last = frames[-1]
+    measured = last.marker_class != 3
+    assert len(last) > 15
+    assert (last.residual_px[measured] > 0).all() and (last.residual_px[measured] < 1.0).all()
+    assert all(bin(int(m)).count("1") >= 2 for m in last.camera_mask[measured])
+    again = FusedFrame.from_dict(last.to_dict())
+    np.testing.assert_array_equal(again.camera_mask, last.camera_mask)
+    np.testing.assert_allclose(again.residual_px, last.residual_px, atol=1e-4)
+    c3d = tmp_path / "walk.c3d"
+    assert main(["export", str(rec), "--format", "c3d", "--out", str(c3d)]) == 0
+    c = ezc3d.c3d(str(c3d))
+    res = c["data"]["meta_points"]["residuals"][0]  # (n, F)
+    pts = c["data"]["points"][:3]
+    gap = np.isnan(pts[0])
+    assert (res[gap] == -1).all()
+    assert (res[~gap] > 0).mean() > 0.9  # measured samples: their reprojection residual
+    assert c["data"]["meta_points"]["camera_masks"][:, ~gap].any(axis=0).mean() > 0.9
