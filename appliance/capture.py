@@ -77,6 +77,8 @@ class FrameSet:
     t_grab_ns: int
     t_detected_ns: int
     t_assembled_ns: int
+    serial: int = 0
+    """How many sets the assembler had emitted before this one (its place in the queue's history)."""
 
     @property
     def complete(self) -> bool:
@@ -133,9 +135,11 @@ class FrameSetAssembler:
         n_cameras: int,
         period_ns: int,
         deadline_ns: int,
-        queue_size: int = 4,
+        queue_size: int = 2,
         max_pending: int = 16,
     ) -> None:
+        """`queue_size`: sets ready for fusion held at most; when full, the oldest is dropped and counted (a late
+        set is worth nothing to a live client). `max_pending`: sets still waiting for frames."""
         self.n_cameras = n_cameras
         self.period_ns = period_ns
         self.deadline_ns = deadline_ns
@@ -148,6 +152,20 @@ class FrameSetAssembler:
         self._last_key = -1  # highest key emitted (trigger mode)
         self._last_t_ref_ns = -(2**62)  # newest emitted reference time (free-run)
         self._next_free_key = 0
+
+    @property
+    def queued(self) -> int:
+        """Sets ready and waiting for fusion now (at most `queue_size`)."""
+        return len(self._ready)
+
+    @property
+    def queue_size(self) -> int:
+        return self._ready.maxlen or 0
+
+    @property
+    def emitted(self) -> int:
+        """Sets emitted so far (`metrics.sets`): a set's `serial` subtracted from it is how many came after it."""
+        return self.metrics.sets
 
     def set_expected(self, camera_index: int, expected: bool) -> None:
         """A disconnected camera is not waited for (its sets complete without it)."""
@@ -225,6 +243,7 @@ class FrameSetAssembler:
             t_grab_ns=max(cf.frame.t_host_ns for cf in present),
             t_detected_ns=max(cf.t_detected_ns for cf in present),
             t_assembled_ns=time.monotonic_ns(),
+            serial=self.metrics.sets,
         )
         m = self.metrics
         m.sets += 1
@@ -600,7 +619,7 @@ class CaptureSystem:
         opener: Opener,
         detector: Detector | None = None,
         deadline_ms: float = 25.0,
-        queue_size: int = 4,
+        queue_size: int = 2,
         grab_timeout_s: float = 1.0,
         failures_before_reconnect: int = 3,
         backoff_s: float = 0.5,

@@ -27,6 +27,7 @@ from appliance.config import AppConfig
 from appliance.live_service import LiveService
 from appliance.outputs import Output, build_outputs
 from appliance.pipeline import Fuser, LiveFrame, Pipeline
+from appliance.rigid_service import STATE_FILE, BodyStage, RigidBodyService, definitions_from_config
 from appliance.status import StatusService
 from appliance.take_service import TakeService, WriterFactory
 from appliance.takes import TakeStore, Writer
@@ -146,8 +147,8 @@ def _unsynchronised_reason(config: AppConfig) -> str:
 class Appliance:
     """The running appliance: its services and their lifecycle. Built by `build_appliance`.
 
-    `capture`, `takes`, `calibration`, `status` and `live` are what the REST API and the WebSocket call;
-    `config` is the configuration it runs (read once, never changed).
+    `capture`, `takes`, `calibration`, `status`, `live` and `rigid_bodies` are what the REST API and the
+    WebSocket call; `config` is the configuration it runs (read once, never changed).
     """
 
     def __init__(
@@ -162,9 +163,11 @@ class Appliance:
         pipeline: Pipeline,
         trigger: TriggerMonitor,
         store: TakeStore,
+        rigid_bodies: RigidBodyService,
         outputs: Sequence[Output] = (),
     ) -> None:
         self.config = config
+        self.rigid_bodies = rigid_bodies
         self.capture = capture
         self.takes = takes
         self.calibration = calibration
@@ -230,13 +233,23 @@ def build_appliance(
     capture = build_capture(config, current, opener, detector)
     detects_in_capture = config.capture.workers == "process" or config.capture.detect_in_capture_threads
     bus: Bus[LiveFrame] = Bus(config.server.live_queue_size)
+    bodies = BodyStage(rate_hz=config.capture.fps_hz)  # rigid bodies after fusion; defined below
     pipeline = Pipeline(
         capture.assembler,
         tracker or default_tracker(config, current),
         bus.publish,
         len(capture.specs),
         None if detects_in_capture else (detector or default_detector(config, current)),
+        bodies=bodies,
     )
+    state_file = config.recording.resolved_state_folder() / STATE_FILE
+    rigid_bodies = RigidBodyService(bodies, pipeline, definitions_from_config(config), state_file)
+    make_writer = writer_factory or default_writer_factory
+
+    def writer_with_bodies(path: Path, meta: dict[str, Any], setup: TrackingSetup) -> Writer:
+        """The take's writer, its metadata naming the rigid bodies tracked at its start (for retracking)."""
+        return make_writer(path, {**meta, "rigid_bodies": [b.to_dict() for b in bodies.bodies]}, setup)
+
     store = TakeStore(config.recording.resolved_folder())
     applied_rig_path(config)  # a state folder that is the recordings folder is refused here
     lock = threading.RLock()  # capture and take transitions, one at a time
@@ -247,7 +260,7 @@ def build_appliance(
         capture_service,
         pipeline,
         active,
-        writer_factory or default_writer_factory,
+        writer_with_bodies,
         lock,
     )
     trigger = TriggerMonitor(config)
@@ -288,11 +301,19 @@ def build_appliance(
         takes=takes,
         calibration=calibration,
         status=StatusService(
-            capture_service, takes, pipeline, trigger, bus, active, _unsynchronised_reason(config)
+            capture_service,
+            takes,
+            pipeline,
+            trigger,
+            bus,
+            active,
+            _unsynchronised_reason(config),
+            detects_in_fusion_thread=not detects_in_capture,
         ),
         live=live,
         pipeline=pipeline,
         trigger=trigger,
         store=store,
+        rigid_bodies=rigid_bodies,
         outputs=outputs,
     )

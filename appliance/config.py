@@ -144,9 +144,10 @@ class CaptureConfig(_Section):
         le=2000.0,
     )
     queue_size: int = Field(
-        default=4,
+        default=2,
         title="Fusion queue",
-        description="Frame sets waiting for fusion; when full the oldest is dropped and counted.",
+        description="Frame sets waiting for fusion; when full the oldest is dropped and counted. Each one waiting "
+        "adds a frame period of latency, so the default keeps two.",
         ge=1,
         le=1000,
     )
@@ -582,6 +583,37 @@ class FoxgloveConfig(_Section):
     )
 
 
+class RigidBodyConfig(_Section):
+    """One rigid body tracked in 6 DOF (`fusion.rigid`), e.g. made by `mvcap rigidbody define --config`."""
+
+    name: str = Field(
+        title="Name",
+        description="The body's name (letters, digits, '-', '_', '.'); its MCAP channel is /rigid_body/<name>.",
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.\-]+$",
+    )
+    markers_mm: list[tuple[float, float, float]] = Field(
+        title="Markers",
+        description="Its markers [x, y, z] in the body frame, mm (3 or more). The frame's origin is the "
+        "centroid or a chosen marker; z is normal to the first three markers, x points to the first one.",
+        min_length=3,
+        max_length=64,
+    )
+    marker_labels: list[str] = Field(
+        default_factory=list,
+        title="Marker labels",
+        description="Names of its markers, in the same order (optional).",
+        max_length=64,
+    )
+    origin: str = Field(
+        default="centroid",
+        title="Origin",
+        description="Where the body frame's origin is: 'centroid' or 'marker:<i>' (as defined).",
+        pattern=r"^(centroid|marker:\d+)$",
+    )
+
+
 def is_loopback_host(host: str) -> bool:
     """`host` (a bind address) reaches this machine only: localhost or a loopback IP (127.0.0.0/8, ::1)."""
     name = host.strip().lower().rstrip(".")
@@ -645,6 +677,13 @@ class AppConfig(_Section):
     osc: OscConfig | None = Field(default=None, title="OSC output", description="OSC over UDP; absent = off.")
     foxglove: FoxgloveConfig | None = Field(
         default=None, title="Foxglove live", description="Foxglove WebSocket endpoint; absent = off."
+    )
+    rigid_bodies: list[RigidBodyConfig] = Field(
+        default_factory=list,
+        title="Rigid bodies",
+        description="Bodies tracked in 6 DOF from the fused markers ([[rigid_bodies]]); those defined over REST "
+        "are kept in the state folder's rigid-bodies.json.",
+        max_length=64,
     )
 
     @field_validator("labels")

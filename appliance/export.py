@@ -8,6 +8,8 @@ NaN point, residual −1; TRC/CSV: empty cells), never zero; predicted samples (
 
 from __future__ import annotations
 
+import csv
+import struct
 from pathlib import Path
 from typing import Literal, NamedTuple
 
@@ -121,24 +123,35 @@ def _write_c3d(
     c["data"]["meta_points"] = {"residuals": residuals, "camera_masks": masks & ~missing[None]}
     c["header"]["points"]["first_frame"] = int(first_frame)
     c.write(str(dst))
+    _match_header_scale(dst, float(c["parameters"]["POINT"]["SCALE"]["value"][0]))
+
+
+def _match_header_scale(dst: Path, scale: float) -> None:
+    """Write POINT:SCALE into the C3D header's scale factor (words 7-8, bytes 12-15, Intel float), which ezc3d
+    leaves at −1: readers that check the two agree (the pure-Python `c3d` package) refuse the file otherwise."""
+    with open(dst, "r+b") as fh:
+        fh.seek(12)
+        fh.write(struct.pack("<f", scale))
 
 
 def _write_trc(
     dst: Path, frames: NDArray[np.int64], points: FloatArray, labels: list[str], rate: float
 ) -> None:
+    """TRC as OpenSim's own writer (`TRCFileAdapter`) lays it out: every header and data line ends with a tab,
+    so a row whose last marker is a gap (three empty cells) still has every column for OpenSim's reader."""
     n_frames, n = points.shape[:2]
     head = [
         f"PathFileType\t4\t(X/Y/Z)\t{dst.name}",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
         f"{rate:g}\t{rate:g}\t{n_frames}\t{n}\tmm\t{rate:g}\t{int(frames[0]) + 1}\t{n_frames}",
-        "Frame#\tTime\t" + "\t\t\t".join(labels) + "\t\t",
-        "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(n)),
+        "Frame#\tTime\t" + "".join(f"{label}\t\t\t" for label in labels),
+        "\t\t" + "".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}\t" for i in range(n)),
         "",
     ]
     lines = []
     for k in range(n_frames):
-        cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in points[k].ravel()]
-        lines.append(f"{int(frames[k]) + 1}\t{frames[k] / rate:.6f}\t" + "\t".join(cells))
+        cells = "".join(("" if not np.isfinite(v) else f"{v:.3f}") + "\t" for v in points[k].ravel())
+        lines.append(f"{int(frames[k]) + 1}\t{frames[k] / rate:.6f}\t{cells}")
     dst.write_text("\n".join(head + lines) + "\n")
 
 
@@ -150,24 +163,44 @@ def _write_csv(
     labels: list[str],
     rate: float,
 ) -> None:
+    """One row per frame through the `csv` module (labels with commas or quotes are quoted); gaps are empty."""
     cols = (
         ["frame", "time_s"]
         + [f"{lab}_{ax}_mm" for lab in labels for ax in "xyz"]
         + [f"{lab}_class" for lab in labels]
     )
-    lines = [",".join(cols)]
-    for k in range(points.shape[0]):
-        cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in points[k].ravel()]
-        lines.append(
-            ",".join([str(int(frames[k])), f"{frames[k] / rate:.6f}", *cells, *map(str, classes[k].tolist())])
-        )
-    dst.write_text("\n".join(lines) + "\n")
+    with open(dst, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(cols)
+        for k in range(points.shape[0]):
+            cells = ["" if not np.isfinite(v) else f"{v:.3f}" for v in points[k].ravel()]
+            w.writerow(
+                [str(int(frames[k])), f"{frames[k] / rate:.6f}", *cells, *map(str, classes[k].tolist())]
+            )
 
 
-def export_recording(src: str | Path, fmt: str, dst: str | Path, include_predicted: bool = False) -> int:
+def _up_rotation(src_up: str, dst_up: str) -> FloatArray:
+    """The proper rotation (3, 3) taking a frame whose up axis is `src_up` to one whose up axis is `dst_up`
+    (each of x, y, z): Z-up → Y-up is (x, y, z) → (x, z, −y), OpenSim's convention for a Z-up lab."""
+    to_z = {
+        "z": np.eye(3),
+        "y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # inverse of z → y
+        "x": np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]]),  # (x, y, z) → (y, z, x): the old x becomes z
+    }
+    for axis in (src_up, dst_up):
+        if axis not in to_z:
+            raise ConfigError(f"unknown up axis {axis!r}; choose x, y or z")
+    return np.asarray(to_z[dst_up].T @ to_z[src_up], dtype=np.float64)
+
+
+def export_recording(
+    src: str | Path, fmt: str, dst: str | Path, include_predicted: bool = False, up: str | None = None
+) -> int:
     """Write the fused tracks of recording `src` to `dst` as `fmt` (c3d, trc or csv). Returns the frame count.
 
-    Frames missing from the recording (gaps in frame numbers) are written as gaps.
+    Frames missing from the recording (gaps in frame numbers) are written as gaps. `up` (x, y or z) rotates
+    the points so that axis is up (the recording's rig says which axis is up now; unset = keep it), e.g.
+    "y" for OpenSim's Y-up models.
     """
     if fmt not in FORMATS:
         raise ConfigError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
@@ -179,6 +212,9 @@ def export_recording(src: str | Path, fmt: str, dst: str | Path, include_predict
     dense_res = np.full((full.size, points.shape[1]), np.nan)
     dense_mask = np.zeros((full.size, points.shape[1]), dtype=np.int64)
     dense[frames - frames[0]] = points
+    if up is not None:
+        rig = RecordingReader(src).rig()
+        dense = dense @ _up_rotation(str(rig.up_axis) if rig is not None else "z", up).T
     dense_cls[frames - frames[0]] = classes
     dense_res[frames - frames[0]] = t.residual_px
     dense_mask[frames - frames[0]] = t.camera_mask

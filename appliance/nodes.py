@@ -386,7 +386,7 @@ class ProcessCapture:
         camera_ids: list[int],
         detection: dict[str, Any],
         deadline_ms: float = 25.0,
-        queue_size: int = 4,
+        queue_size: int = 2,
         switch_interval_s: float = 0.0002,
         restart_backoff_s: float = 1.0,
         detect_threads: int = 1,

@@ -3,8 +3,9 @@
 Owns `Pipeline` (pulls ordered `FrameSet`s from the assembler, detects blobs for frames not detected in their
 capture thread, runs the tracker, stamps the frame's monotonic timestamps — exposure, grab, detected, fused —
 publishes a `LiveFrame` on the bus, hands it to the active take, pings the systemd watchdog while it makes
-progress, and keeps rate and latency figures), `LiveFrame` (one fused frame and its JSON, built once and
-shared by every WebSocket client; the `sent` stamp is taken when it is first serialised) and `LatencyWindow`.
+progress, and keeps rate and latency figures and the busy time of each stage it runs, of `STAGES`), `LiveFrame`
+(one fused frame and its JSON, built once and shared by every WebSocket client; the `sent` stamp is taken when it
+is first serialised) and `LatencyWindow`.
 NOT here: capture threads (`appliance.capture`), writing files (`appliance.takes`), HTTP (`web`).
 """
 
@@ -23,7 +24,7 @@ from numpy.typing import NDArray
 
 from appliance import sdnotify
 from appliance.capture import Detector, FrameSet, FrameSetAssembler, FrameSetStats
-from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
+from mvcap.messages import Blobs2D, BodyStatus, FusedFrame, LocalTracks, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,14 @@ class Fuser(Protocol):
 
     @property
     def last_local_tracks(self) -> list[LocalTracks]: ...
+
+    def reset(self) -> None: ...
+
+
+class BodyTracking(Protocol):
+    """What the pipeline needs of the post-fusion rigid-body stage (`appliance.rigid_service.BodyStage`)."""
+
+    def step(self, fused: FusedFrame, t_ns: int) -> tuple[RigidBodyPose, ...]: ...
 
     def reset(self) -> None: ...
 
@@ -76,6 +85,26 @@ MarkerJson = TypedDict(
 )
 """One acquired marker as the live view sends it: id, label, p (mm), v (mm/s), `MarkerClass`."""
 
+BodyJson = TypedDict(
+    "BodyJson",
+    {"name": str, "status": str, "p": list[float] | None, "q": list[float] | None, "rms_mm": float | None,
+     "markers": list[int]},
+)  # fmt: skip
+"""One rigid body as the live view sends it (docs/live.md): name, status (measured, predicted, lost), p (mm),
+q (x, y, z, w), RMS marker residual (mm) and the fused marker IDs used."""
+
+
+def body_json(pose: RigidBodyPose) -> BodyJson:
+    lost = pose.status == BodyStatus.LOST
+    return {
+        "name": pose.name,
+        "status": pose.status.name.lower(),
+        "p": None if lost else _rows(pose.p_mm, 2),
+        "q": None if lost else _rows(pose.q_xyzw, 6),
+        "rms_mm": round(pose.rms_mm, 3) if pose.status == BodyStatus.MEASURED else None,
+        "markers": pose.marker_ids.tolist(),
+    }
+
 
 @dataclass(eq=False)
 class LiveFrame:
@@ -87,6 +116,7 @@ class LiveFrame:
     stats: FrameSetStats
     timestamps_ns: dict[str, int]
     on_sent: Callable[[LiveFrame], None] | None = None
+    bodies: tuple[RigidBodyPose, ...] = ()
     _json: dict[bool, str] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -125,6 +155,7 @@ class LiveFrame:
             msg: dict[str, Any] = {
                 "frame": self.frame_index,
                 "markers": self.markers(),
+                "bodies": [body_json(b) for b in self.bodies],
                 "timestamps_ns": self.timestamps_ns,
                 "set": {k: self.stats[k] for k in ("cameras", "missing", "spread_ns", "complete")},
             }
@@ -137,6 +168,18 @@ class LiveFrame:
         return text
 
 
+STAGES = ("capture", "detection", "fusion", "publish")
+"""The stages a frame set passes, in order: capture (grab, in the capture threads or nodes), detection (in the
+nodes, the capture threads or this thread), fusion (the tracker, and the frame-set observers), publish (the live
+bus, the take)."""
+THREAD_STAGES = ("detection", "fusion", "publish")
+"""The stages whose busy time the fusion thread measures (detection only counts when it runs here)."""
+
+
+def _zero_stages() -> dict[str, int]:
+    return dict.fromkeys(THREAD_STAGES, 0)
+
+
 @dataclass
 class PipelineMetrics:
     sets: int = 0
@@ -146,6 +189,11 @@ class PipelineMetrics:
     last_error: str | None = None
     last_frame: int = -1
     heartbeat_ns: int = 0
+    busy_ns: dict[str, int] = field(default_factory=_zero_stages)
+    """Cumulative time the fusion thread spent in each of `THREAD_STAGES` (a writer: the fusion thread)."""
+    max_sets_behind: int = 0
+    """Most frame sets ever assembled after the one whose fusion starts (bounded by the queue: older ones are
+    dropped, not queued)."""
 
 
 class Pipeline(threading.Thread):
@@ -158,8 +206,10 @@ class Pipeline(threading.Thread):
         publish: Callable[[LiveFrame], None],
         n_cameras: int,
         detector: Detector | None = None,
+        bodies: BodyTracking | None = None,
     ) -> None:
         super().__init__(name="fusion", daemon=True)
+        self.bodies = bodies  # rigid bodies, tracked after fusion (appliance.rigid_service.BodyStage)
         self.assembler = assembler
         self.tracker = tracker
         self._publish = publish
@@ -200,6 +250,8 @@ class Pipeline(threading.Thread):
             if self._reset_event.is_set():
                 self._reset_event.clear()
                 self.tracker.reset()
+                if self.bodies is not None:
+                    self.bodies.reset()
             if fs is None:
                 continue
             try:
@@ -232,13 +284,20 @@ class Pipeline(threading.Thread):
         return tuple(out)
 
     def _process(self, fs: FrameSet) -> None:
-        self.metrics.sets += 1
+        m = self.metrics
+        m.sets += 1
+        m.max_sets_behind = max(m.max_sets_behind, self.assembler.emitted - 1 - fs.serial)
+        t_start = time.monotonic_ns()
         blobs = self._blobs(fs)
+        t_blobs = time.monotonic_ns()
         for observe in self.frameset_observers:
             observe(blobs)
-        t_detected = fs.t_detected_ns if self._detector is None else time.monotonic_ns()
+        t_detected = fs.t_detected_ns if self._detector is None else t_blobs
         fused = self.tracker.step(blobs, fs.index, fs.t_exposure_ns)
+        poses = self.bodies.step(fused, fs.t_exposure_ns) if self.bodies is not None else ()
         t_fused = time.monotonic_ns()
+        m.busy_ns["detection"] += t_blobs - t_start
+        m.busy_ns["fusion"] += t_fused - t_blobs
         stamps = {
             "exposure": fs.t_exposure_ns,
             "grab": fs.t_grab_ns,
@@ -247,7 +306,7 @@ class Pipeline(threading.Thread):
         }
         fused = replace(fused, timestamps_ns=stamps)
         live = LiveFrame(
-            fused, blobs, tuple(self.tracker.last_local_tracks), fs.stats(), stamps, self._on_sent
+            fused, blobs, tuple(self.tracker.last_local_tracks), fs.stats(), stamps, self._on_sent, poses
         )
         self.latency_fused.add(t_fused - fs.t_exposure_ns)
         self.latest = live
@@ -255,6 +314,7 @@ class Pipeline(threading.Thread):
         sink = self.sink
         if sink is not None:
             sink(live)
+        m.busy_ns["publish"] += time.monotonic_ns() - t_fused
         self._count(t_fused, fs.index)
 
     def _on_sent(self, live: LiveFrame) -> None:

@@ -24,7 +24,7 @@ from typing import IO, TYPE_CHECKING, Any, Protocol
 
 from mvcap.errors import DataFileError, RecordingError
 from mvcap.geometry import Rig
-from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, RigidBodyPose
 from mvcap.rigfile import rig_from_dict, rig_to_dict
 
 if TYPE_CHECKING:
@@ -34,6 +34,7 @@ PROFILE = "mvcap"
 FORMAT_VERSION = 1
 TOPIC_FUSED = "/fusion/tracks"
 TOPIC_TIMING = "/timing/frameset"
+TOPIC_BODY_PREFIX = "/rigid_body/"  # one channel per rigid body: /rigid_body/<name>
 
 _NUM_OR_NULL: dict[str, Any] = {"type": ["number", "null"]}
 _VEC3: dict[str, Any] = {"type": "array", "items": _NUM_OR_NULL, "minItems": 3, "maxItems": 3}
@@ -89,6 +90,24 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "residual_px": {"type": "array", "items": _NUM_OR_NULL},
             "camera_mask": {"type": "array", "items": {"type": "integer"}},
             "uncertain": {"type": "array", "items": {"type": "boolean"}},
+        },
+    },
+    "mvcap.RigidBodyPose": {
+        "type": "object",
+        "title": "6-DOF pose of one rigid body (body frame to world, mm; quaternion x, y, z, w)",
+        "required": ["name", "frame_index", "status", "p_mm", "q_xyzw"],
+        "properties": {
+            "name": {"type": "string"},
+            "frame_index": {"type": "integer"},
+            "t_ns": {"type": "integer"},
+            "status": {"type": "integer", "description": "0 lost, 1 measured, 2 predicted"},
+            "p_mm": _VEC3,
+            "q_xyzw": {"type": "array", "items": _NUM_OR_NULL, "minItems": 4, "maxItems": 4},
+            "v_mm_s": _VEC3,
+            "w_rad_s": _VEC3,
+            "rms_mm": _NUM_OR_NULL,
+            "marker_ids": {"type": "array", "items": {"type": "integer"}},
+            "body_markers": {"type": "array", "items": {"type": "integer"}},
         },
     },
     "mvcap.FrameSet": {
@@ -228,6 +247,10 @@ class RecordingWriter:
     def write_frameset(self, stats: Mapping[str, Any], t_set_ns: int) -> None:
         self._add(TOPIC_TIMING, "mvcap.FrameSet", dict(stats), t_set_ns, t_set_ns)
 
+    def write_body(self, pose: RigidBodyPose, t_set_ns: int) -> None:
+        """One rigid body's pose on its own channel, `/rigid_body/<name>`."""
+        self._add(TOPIC_BODY_PREFIX + pose.name, "mvcap.RigidBodyPose", pose.to_dict(), t_set_ns, t_set_ns)
+
     def close(self) -> None:
         if self._closed:
             return
@@ -257,6 +280,8 @@ class FrameSetWriter(Protocol):
 
     def write_frameset(self, stats: Mapping[str, Any], t_set_ns: int) -> None: ...
 
+    def write_body(self, pose: RigidBodyPose, t_set_ns: int) -> None: ...
+
 
 def record_frame_set(
     writer: FrameSetWriter,
@@ -265,19 +290,22 @@ def record_frame_set(
     blobs: Sequence[Blobs2D],
     local_tracks: Sequence[LocalTracks],
     stats: Mapping[str, Any],
+    bodies: Sequence[RigidBodyPose] = (),
 ) -> None:
     """Write one frame set, the live take's (`appliance.takes`) and the offline run's (`appliance.offline`) alike.
 
     `t_set_ns` is the set's sensor time, the `t_ns` the tracker stepped with (live: the exposure instant of the
     set, `FrameSet.t_exposure_ns`): every message of the set is logged at it, so a set's messages stay together
-    in log-time order. Order: timing (`stats`, with `frame_index` added), blobs, local tracks, fused. Pass
-    empty `blobs` or `local_tracks` to leave those channels out."""
+    in log-time order. Order: timing (`stats`, with `frame_index` added), blobs, local tracks, fused, the rigid
+    bodies' poses (one channel each). Pass empty `blobs` or `local_tracks` to leave those channels out."""
     writer.write_frameset({"frame_index": fused.frame_index, **stats}, t_set_ns)
     for b in blobs:
         writer.write_blobs(b, t_set_ns)
     for lt in local_tracks:
         writer.write_local_tracks(lt, t_set_ns)
     writer.write_fused(fused, t_set_ns)
+    for pose in bodies:
+        writer.write_body(pose, t_set_ns)
 
 
 class RecordingReader:
@@ -297,9 +325,12 @@ class RecordingReader:
                 meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
                 self._attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
         except (McapError, OSError, ValueError, EOFError) as err:
-            problem = str(err) or ("the file is empty" if self.path.stat().st_size == 0 else type(err).__name__)
+            problem = str(err) or (
+                "the file is empty" if self.path.stat().st_size == 0 else type(err).__name__
+            )
             raise DataFileError(
-                self.path, f"not a readable MCAP recording ({problem}); if it was cut short run `mvcap recover`"
+                self.path,
+                f"not a readable MCAP recording ({problem}); if it was cut short run `mvcap recover`",
             ) from err
         info = meta.get("mvcap", {})
         self.labels: tuple[str, ...] = tuple(json.loads(info.get("labels", "[]")))
@@ -348,6 +379,11 @@ class RecordingReader:
 
     def framesets(self) -> Iterator[dict[str, Any]]:
         yield from self._iter(topics=[TOPIC_TIMING])
+
+    def bodies(self) -> Iterator[RigidBodyPose]:
+        """Every rigid body's pose (`/rigid_body/<name>`), in log-time order (frame sets in order)."""
+        for d in self._iter(prefix=TOPIC_BODY_PREFIX):
+            yield RigidBodyPose.from_dict(d)
 
     def channel_counts(self) -> dict[str, int]:
         s = self._summary

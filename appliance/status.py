@@ -1,20 +1,26 @@
 """What the operator watches: the appliance's status and health as frozen snapshots.
 
 Owns `StatusService` (reads the capture, pipeline, trigger, recorder and bus counters into one `Status`; says
-whether the appliance is idle, capturing or recording, and why it is degraded; liveness as `Health`) and the
-snapshot types it returns. Reading only: it starts and stops nothing. NOT here: the counters themselves (each
+whether the appliance is idle, capturing or recording, and why it is degraded; names the stage that is the
+bottleneck, `find_bottleneck`, from each stage's busy time and drops over the last window; the appliance's CPU
+use, this process and its capture-node children, from /proc; liveness as `Health`) and the snapshot types it
+returns. Reading only: it starts and stops nothing. NOT here: the counters themselves (each
 part keeps its own), HTTP (`web`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 from appliance.bus import Bus
 from appliance.capture_service import CameraStatus, CaptureService, CaptureStatus
-from appliance.pipeline import LiveFrame, Pipeline
+from appliance.pipeline import STAGES, THREAD_STAGES, LiveFrame, Pipeline
 from appliance.take_service import RecordingStatus, TakeService
 from appliance.tracking_setup import ActiveSetup
 from appliance.trigger_monitor import TriggerMonitor, TriggerStatus
@@ -22,6 +28,163 @@ from mvcap import __version__
 
 STALLED_AFTER_NS = 5_000_000_000
 """The fusion thread counts as stalled when it has not looped for this long."""
+WINDOW_NS = 1_000_000_000
+"""Busy shares, drops and CPU use are figured over windows of at least this long (between status reads)."""
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _proc_ticks(pid: int | str) -> tuple[int, int]:
+    """(utime + stime in clock ticks, parent pid) of a process, from /proc/PID/stat."""
+    text = Path(f"/proc/{pid}/stat").read_text()
+    fields = text[text.rindex(")") + 2 :].split()
+    return int(fields[11]) + int(fields[12]), int(fields[1])
+
+
+def _children_ticks(pid: int) -> dict[int, int]:
+    """CPU ticks of every live child of `pid` (the capture nodes), from /proc; {} where /proc is missing."""
+    out: dict[int, int] = {}
+    for entry in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError, ValueError, IndexError):  # ended meanwhile, or not a process
+            ticks, parent = _proc_ticks(entry.name)
+            if parent == pid:
+                out[int(entry.name)] = ticks
+    return out
+
+
+@dataclass(frozen=True)
+class CpuStatus:
+    """CPU use of the appliance over the last window, from /proc (1 core fully used = 100 %)."""
+
+    process_percent: float
+    nodes_percent: float
+    total_percent: float
+    cores: int
+    machine_percent: float
+
+
+@dataclass(frozen=True)
+class StageStatus:
+    """One stage of the pipeline over the last window."""
+
+    name: str
+    busy_percent: float | None
+    dropped: int
+
+
+@dataclass(frozen=True)
+class BottleneckStatus:
+    """The stage that limits the pipeline, and why it is named."""
+
+    stage: str | None
+    saturated: bool
+    reason: str
+    window_s: float
+    stages: tuple[StageStatus, ...]
+
+
+def find_bottleneck(busy: Mapping[str, float | None], dropped: Mapping[str, int], queue_dropped: int) -> tuple[
+    str | None, bool, str
+]:  # fmt: skip
+    """(stage, saturated, reason) from one window's busy shares (0–1, None = not measured here) and drops.
+
+    Sets dropped from the fusion queue mean the fusion thread falls behind: its busiest stage (detection when it
+    runs there, fusion, publish) is named. Else frames dropped before detection (the capture nodes) name
+    detection, and frames the cameras lost (a grab fell behind) name capture. When nothing drops, the busiest
+    measured stage is named, not saturated: the one that saturates first as the load grows.
+    """
+    measured = {k: v for k, v in busy.items() if v is not None}
+    if queue_dropped > 0:
+        thread = {k: measured.get(k, 0.0) for k in THREAD_STAGES}
+        stage = max(thread, key=lambda k: thread[k])
+        return stage, True, (
+            f"{queue_dropped} frame sets dropped from the fusion queue; {stage} keeps the fusion thread "
+            f"{thread[stage]:.0%} busy"
+        )  # fmt: skip
+    if dropped.get("detection", 0) > 0:
+        return "detection", True, f"{dropped['detection']} frames dropped waiting for detection"
+    if dropped.get("capture", 0) > 0:
+        return "capture", True, f"{dropped['capture']} frames lost by the cameras (grabs fell behind)"
+    if not measured or max(measured.values()) <= 0:
+        return None, False, "nothing measured yet"
+    stage = max(measured, key=lambda k: measured[k])
+    return stage, False, f"nothing dropped; {stage} is the busiest stage ({measured[stage]:.0%})"
+
+
+@dataclass
+class _Sample:
+    t_ns: int
+    process_ticks: int
+    children_ticks: dict[int, int]
+    busy_ns: dict[str, int]
+    queue_dropped: int
+    detect_dropped: int
+    camera_drops: int
+
+
+class _Windows:
+    """Deltas of the pipeline's busy time, the drop counters and /proc CPU ticks over windows of `WINDOW_NS`;
+    a read within a window returns the last window's figures."""
+
+    def __init__(self) -> None:
+        self._pid = os.getpid()
+        self._cores = os.cpu_count() or 1
+        self._last: _Sample | None = None
+        self.cpu = CpuStatus(0.0, 0.0, 0.0, self._cores, 0.0)
+        self.bottleneck = BottleneckStatus(None, False, "nothing measured yet", 0.0, ())
+
+    def _sample(
+        self, pipeline: Pipeline, capture: CaptureStatus, cameras: tuple[CameraStatus, ...]
+    ) -> _Sample:
+        try:
+            ticks = _proc_ticks(self._pid)[0]
+        except OSError:  # no /proc (not Linux): CPU use shows 0
+            ticks = 0
+        return _Sample(
+            time.monotonic_ns(),
+            ticks,
+            _children_ticks(self._pid) if ticks else {},
+            dict(pipeline.metrics.busy_ns),
+            capture.dropped_sets,
+            capture.detect_dropped_frames,
+            sum(c.drops for c in cameras),
+        )
+
+    def update(
+        self, pipeline: Pipeline, capture: CaptureStatus, cameras: tuple[CameraStatus, ...], in_thread: bool
+    ) -> None:
+        last = self._last
+        if last is not None and time.monotonic_ns() - last.t_ns < WINDOW_NS:
+            return
+        now = self._sample(pipeline, capture, cameras)
+        self._last = now
+        if last is None:
+            return
+        wall_ns = now.t_ns - last.t_ns
+        tick_ns = 1e9 / _CLK_TCK
+        proc = 100.0 * (now.process_ticks - last.process_ticks) * tick_ns / wall_ns
+        nodes = (
+            100.0 * sum(t - last.children_ticks.get(p, 0) for p, t in now.children_ticks.items()) * tick_ns
+        )
+        nodes /= wall_ns
+        total = proc + nodes
+        self.cpu = CpuStatus(round(proc, 1), round(nodes, 1), round(total, 1), self._cores,
+                             round(total / self._cores, 1))  # fmt: skip
+        busy: dict[str, float | None] = dict.fromkeys(STAGES)
+        for k in THREAD_STAGES:
+            if k != "detection" or in_thread:
+                busy[k] = (now.busy_ns.get(k, 0) - last.busy_ns.get(k, 0)) / wall_ns
+        dropped = {
+            "capture": now.camera_drops - last.camera_drops,
+            "detection": now.detect_dropped - last.detect_dropped,
+            "fusion": now.queue_dropped - last.queue_dropped,
+            "publish": 0,
+        }
+        stage, saturated, reason = find_bottleneck(busy, dropped, dropped["fusion"])
+        stages = tuple(
+            StageStatus(k, None if busy[k] is None else round(100.0 * float(busy[k] or 0.0), 1), dropped[k])
+            for k in STAGES
+        )
+        self.bottleneck = BottleneckStatus(stage, saturated, reason, round(wall_ns / 1e9, 2), stages)
 
 
 @dataclass(frozen=True)
@@ -62,6 +225,7 @@ class PipelineStatus:
     last_error: str | None
     last_frame: int
     alive: bool
+    max_sets_behind: int
 
 
 @dataclass(frozen=True)
@@ -90,6 +254,8 @@ class Status:
     cameras: tuple[CameraStatus, ...]
     recording: RecordingStatus
     live: LiveStatus
+    bottleneck: BottleneckStatus
+    cpu: CpuStatus
 
 
 @dataclass(frozen=True)
@@ -114,8 +280,10 @@ class StatusService:
         bus: Bus[LiveFrame],
         setup: ActiveSetup,
         unsynchronised_reason: str,
+        detects_in_fusion_thread: bool = False,
     ) -> None:
-        """`unsynchronised_reason`: why the cameras are not hardware-synchronised when no trigger box runs."""
+        """`unsynchronised_reason`: why the cameras are not hardware-synchronised when no trigger box runs;
+        `detects_in_fusion_thread`: detection runs in the fusion thread (its busy time is measured there)."""
         self._capture = capture
         self._takes = takes
         self._pipeline = pipeline
@@ -124,6 +292,9 @@ class StatusService:
         self._setup = setup
         self._unsynchronised_reason = unsynchronised_reason
         self._started_ns = time.monotonic_ns()
+        self._detects_here = detects_in_fusion_thread
+        self._windows = _Windows()
+        self._windows_lock = threading.Lock()
 
     def _state(self, cameras: tuple[CameraStatus, ...]) -> str:
         if not self._capture.running:
@@ -136,12 +307,18 @@ class StatusService:
         fps, target = self._pipeline.metrics.fps_hz, self._capture.fps_hz
         if 0 < fps < 0.9 * target:
             problems.append(f"fusing {fps:.0f} of {target:.0f} frame sets/s, the rest dropped")
+        b = self._windows.bottleneck
+        if b.saturated and b.stage is not None:
+            problems.append(f"bottleneck: {b.stage}")
         return state + (f" (degraded: {'; '.join(problems)})" if problems else "")
 
     def status(self) -> Status:
         cameras = self._capture.cameras()
         p = self._pipeline.metrics
         running = self._capture.running
+        capture = self._capture.status()
+        with self._windows_lock:
+            self._windows.update(self._pipeline, capture, cameras, self._detects_here)
         return Status(
             state=self._state(cameras),
             version=__version__,
@@ -152,8 +329,10 @@ class StatusService:
                 Percentiles.from_summary(self._pipeline.latency_fused.summary_ms()),
                 Percentiles.from_summary(self._pipeline.latency_sent.summary_ms()),
             ),
-            capture=self._capture.status(),
-            pipeline=PipelineStatus(p.fused, p.errors, p.last_error, p.last_frame, self._pipeline.is_alive()),
+            capture=capture,
+            pipeline=PipelineStatus(
+                p.fused, p.errors, p.last_error, p.last_frame, self._pipeline.is_alive(), p.max_sets_behind
+            ),
             trigger=self._trigger.status(self._unsynchronised_reason),
             cameras=cameras,
             recording=self._takes.status(),
@@ -163,6 +342,8 @@ class StatusService:
                 self._bus.dropped,
                 self._bus.stalled_disconnects,
             ),
+            bottleneck=self._windows.bottleneck,
+            cpu=self._windows.cpu,
         )
 
     def health(self) -> Health:

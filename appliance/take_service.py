@@ -209,6 +209,7 @@ class TakeService:
                 camera_states=lambda: [(c.name, c.url, c.connected) for c in capture.cameras()],
             )
             self._write_first_sidecar(recorder)
+            self._set_reserve(recorder)
             self._take = recorder
             recorder.start()
             recorder.opened.wait(10.0)
@@ -221,6 +222,16 @@ class TakeService:
             log.info("take %s started", take_id)
             self._last_event = f"take {take_id} started"
             return TakeInfo.from_meta(recorder.summary())
+
+    def _set_reserve(self, recorder: TakeRecorder) -> None:
+        """Set disk aside for the end of the take (`TakeStore.make_reserve`); 507 if there is no room for it."""
+        try:
+            recorder.reserve = self.store.make_reserve(recorder.take_id, MIN_FREE_FLOOR_BYTES)
+        except OSError as err:
+            self.store.remove_files(recorder.take_id)
+            raise DiskFullError(
+                f"no room for take {recorder.take_id} in {self.store.folder} ({err.strerror or err}); delete takes"
+            ) from err
 
     def _write_first_sidecar(self, recorder: TakeRecorder) -> None:
         """The sidecar exists before the first frame (a take the API names can always be found)."""

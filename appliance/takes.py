@@ -8,7 +8,9 @@ drop-oldest queue from the pipeline into `appliance.recording.record_frame_set`;
 during the take and stops cleanly when the disk fills, ENOSPC included).
 A sidecar is padded to a fixed size when first written and rewritten atomically (temporary file + rename); when
 that fails (a full disk) it is overwritten in place inside the space it already holds, so it tells the truth even
-then, and no temporary file is left. NOT here: the MCAP layout and its time rule (`appliance.recording`).
+then, and no temporary file is left. While a take records, a hidden reserve file (`MIN_FREE_FLOOR_BYTES`) holds disk
+space for its end: freed before the file is closed, it gives the last chunk and the summary room on a disk that
+another program filled. NOT here: the MCAP layout and its time rule (`appliance.recording`).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Any, Protocol
 
 from appliance.recording import FrameSetWriter, record_frame_set
 from mvcap.errors import ConfigError, RecordingError
-from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +79,9 @@ class RecordedFrame(Protocol):
     @property
     def stats(self) -> Mapping[str, object]: ...
 
+    @property
+    def bodies(self) -> tuple[RigidBodyPose, ...]: ...
+
 
 class Writer(FrameSetWriter, Protocol):
     """What the recorder needs of `appliance.recording.RecordingWriter`."""
@@ -116,9 +121,26 @@ class TakeStore:
             raise ConfigError(
                 f"recordings folder {self.folder}: not writable by this user; set recording.folder"
             )
-        for tmp in self.folder.glob("*.json.tmp"):  # left by a process killed while writing a sidecar
+        # left by a process killed while writing a sidecar, or during a take
+        for tmp in (*self.folder.glob("*.json.tmp"), *self.folder.glob(".*.reserve")):
             with suppress(OSError):
                 tmp.unlink()
+
+    def make_reserve(self, take_id: str, size_bytes: int) -> Path:
+        """Set `size_bytes` of disk aside for take `take_id` (a hidden file no take id can name): freed when the
+        take ends, it gives the last chunk and the summary room on a disk that filled. `OSError` if no room."""
+        path = self.folder / f".{take_id}.reserve"
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                os.posix_fallocate(fd, 0, size_bytes)
+            finally:
+                os.close(fd)
+        except OSError:
+            with suppress(OSError):
+                path.unlink()
+            raise
+        return path
 
     def _path(self, take_id: str, suffix: str) -> Path:
         if not _ID_RE.fullmatch(take_id):
@@ -276,8 +298,10 @@ class TakeRecorder(threading.Thread):
         local_tracks: bool = True,
         on_end: Callable[[TakeRecorder], None] | None = None,
         camera_states: CameraStates | None = None,
+        reserve: Path | None = None,
     ) -> None:
         super().__init__(name="rec", daemon=True)
+        self.reserve = reserve  # `TakeStore.make_reserve`: freed before the file is closed
         self.store = store
         self.meta = dict(meta)
         self.take_id = str(meta["id"])
@@ -355,6 +379,7 @@ class TakeRecorder(threading.Thread):
                 self.reason = f"the take failed: {self.error}"
         finally:
             self.opened.set()
+            self._release_reserve()
             self._close(writer)
             with self._cond:
                 self._stopping = True
@@ -384,6 +409,12 @@ class TakeRecorder(threading.Thread):
                     log.warning("take %s: %s", self.take_id, self.error)
                     return
 
+    def _release_reserve(self) -> None:
+        if self.reserve is not None:
+            with suppress(OSError):
+                self.reserve.unlink()
+            self.reserve = None
+
     def _watch_cameras(self) -> None:
         """Note each camera lost or back since the last look (every 0.2 s), with its time in the take."""
         if self._camera_states is None:
@@ -406,7 +437,7 @@ class TakeRecorder(threading.Thread):
         t_exp = f.timestamps_ns["exposure"]  # the set's sensor time, as the tracker stepped with it
         blobs = item.blobs if self._blobs else ()
         local_tracks = item.local_tracks if self._local_tracks else ()
-        record_frame_set(writer, t_exp, f, blobs, local_tracks, item.stats)
+        record_frame_set(writer, t_exp, f, blobs, local_tracks, item.stats, item.bodies)
         s = self.stats
         s.frames += 1
         if s.first_exposure_ns is None:

@@ -1,13 +1,14 @@
 """Live part of `mvcap bench`: a real `mvcap run` subprocess, a WebSocket client, latency, drops, CPU and RSS.
 
-Owns `live_session`: writes a temporary TOML config (8 mock cameras on the paper rig, walk scene, the given
-frame rate, port 0, recordings in the work folder), starts `mvcap run` (`bench.harness.MvcapRun`), connects one
-client to `/api/v1/live`, and, after a warm-up, measures for a fixed window: latency percentiles from the
+Owns `live_session`: writes a temporary TOML config (8 mock cameras on the paper rig by default, or replay
+cameras serving pre-rendered frames from memory, on a preset or a rig JSON, walk scene, the given frame rate,
+port 0, recordings in the work folder), starts `mvcap run` (`bench.harness.MvcapRun`), times it to the first
+fused frame set, connects one client to `/api/v1/live`, and, after a warm-up, measures for a fixed window: latency percentiles from the
 timestamps the appliance puts in every message (`timestamps_ns`: exposure, grab = last frame of the set
 arrived, detected, fused, sent) and the client's own receive time (same monotonic clock, same host), dropped
 frame sets (`/api/v1/status`: fusion-queue drops, incomplete sets, camera drops, and the frames the client never
 saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). Optionally keeps running to sample RSS for
-the memory check. NOT here: offline figures (`bench.offline`), starting and stopping the server
+the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here: offline figures (`bench.offline`), starting and stopping the server
 (`bench.harness`).
 """
 
@@ -17,12 +18,14 @@ import contextlib
 import json
 import logging
 import os
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,12 +42,31 @@ class LiveBenchError(MvcapError):
     """The appliance under test started but could not be measured (its WebSocket refused the client)."""
 
 
-def config_toml(fps: float, recordings: Path, n_cameras: int = 8) -> str:
-    """A complete config: n mock cameras on the paper rig at `fps`, any free port, capture on start."""
-    cams = "\n".join(f'[[cameras]]\nurl = "mock://paper/{i}"' for i in range(n_cameras))
+Source = Literal["mock", "replay"]
+"""What the cameras of a live run are: `mock` renders every frame (the default `mvcap run`), `replay` serves
+frames rendered at open from memory (`drivers.replay`), so the run measures the pipeline, not the renderer."""
+
+
+def config_toml(
+    fps: float,
+    recordings: Path,
+    n_cameras: int = 8,
+    source: Source = "mock",
+    rig: str = "paper",
+    replay_frames: int = 48,
+) -> str:
+    """A complete config: n mock (or replay) cameras on `rig` (a preset or a rig JSON path) at `fps`, any free
+    port, capture on start."""
+    if source == "mock":
+        cams = "\n".join(f'[[cameras]]\nurl = "mock://{rig}/{i}"' for i in range(n_cameras))
+    else:
+        cams = "\n".join(
+            f'[[cameras]]\nurl = "replay://mock/{rig}/{i}"\n[cameras.options]\nframes = {replay_frames}'
+            for i in range(n_cameras)
+        )
     return (
         "schema_version = 1\n"
-        'rig = "paper"\n'
+        f"rig = {json.dumps(rig)}\n"
         'scene = "walk"\n'
         "seed = 0\n\n"
         f"[capture]\nfps_hz = {fps:.1f}\nautostart = true\n\n"
@@ -272,6 +294,46 @@ def _memory(server: MvcapRun, minutes: float, sample_s: float, fps: float) -> di
     }
 
 
+@contextlib.contextmanager
+def cpu_hogs(n: int, seconds: float) -> Iterator[list[subprocess.Popen[bytes]]]:
+    """`n` child processes that each keep one core busy (a Python busy loop) for at most `seconds`: the "machine
+    saturated by another process" of the overload run. They end by themselves at their deadline and are killed
+    on exit."""
+    code = f"import time\nend = time.monotonic() + {seconds:.3f}\nwhile time.monotonic() < end:\n    pass\n"
+    hogs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
+    try:
+        yield hogs
+    finally:
+        for h in hogs:
+            if h.poll() is None:
+                h.kill()
+        for h in hogs:
+            h.wait(10)
+
+
+def _first_fused_s(server: MvcapRun, t_start: float, timeout_s: float = 60.0) -> float | None:
+    """Seconds from `t_start` (just before `mvcap run` was started) to the first fused frame set in its status;
+    None if none came within `timeout_s`."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and server.proc.poll() is None:
+        with contextlib.suppress(OSError, ValueError):
+            if int(server.status().get("pipeline", {}).get("fused", 0)) > 0:
+                return round(time.monotonic() - t_start, 2)
+        time.sleep(0.02)
+    return None
+
+
+@dataclass(frozen=True)
+class LiveSetup:
+    """What one live run starts: its cameras (`source`, how many, on which rig) and its name for the files."""
+
+    name: str
+    source: Source = "mock"
+    n_cameras: int = 8
+    rig: str = "paper"
+    replay_frames: int = 48
+
+
 def live_session(
     fps: float,
     seconds: float,
@@ -279,18 +341,28 @@ def live_session(
     work_dir: Path,
     memory_minutes: float = 0.0,
     memory_sample_s: float = 10.0,
+    setup: LiveSetup | None = None,
 ) -> dict[str, Any]:
-    """Start `mvcap run` at `fps`, measure one window (and optionally the memory run), stop it."""
+    """Start `mvcap run` at `fps` with `setup`'s cameras (8 rendering mock cameras on the paper rig by default),
+    measure one window (and optionally the memory run), stop it."""
+    setup = setup or LiveSetup(f"{fps:g}")
     work_dir.mkdir(parents=True, exist_ok=True)
-    cfg = work_dir / f"live_{fps:g}.toml"
-    cfg.write_text(config_toml(fps, work_dir / "recordings"), encoding="utf-8")
+    cfg = work_dir / f"live_{setup.name}.toml"
+    toml = config_toml(
+        fps, work_dir / "recordings", setup.n_cameras, setup.source, setup.rig, setup.replay_frames
+    )
+    cfg.write_text(toml, encoding="utf-8")
     t_start = time.monotonic()
-    server = MvcapRun(cfg, work_dir / f"server_{fps:g}.log")
+    server = MvcapRun(cfg, work_dir / f"server_{setup.name}.log")
     client: LiveClient | None = None
     try:
         pid = server.proc.pid
         out: dict[str, Any] = {
+            "fps": fps,
+            "cameras": setup.n_cameras,
+            "source": setup.source,
             "startup_s": round(time.monotonic() - t_start, 2),
+            "first_fused_s": _first_fused_s(server, t_start),
             "rss_start_mb": round(rss_mb(pid), 1),
         }
         client = LiveClient(server.url.replace("http://", "ws://") + "/api/v1/live")

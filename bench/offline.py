@@ -44,6 +44,9 @@ TARGETS = {
     "fusion_only_framesets_per_s": 5000.0,
     "live_p99_ms_240": 3.0,
     "triangulation_speedup": 10.0,
+    "startup_s": 3.0,
+    "detection_ms_per_frame": 0.08,
+    "overload_frame_periods": 3.0,  # p99 ≤ this many frame periods + processing (the quiet run's p50)
 }
 
 
@@ -64,11 +67,12 @@ class BenchLevel:
     memory_sample_s: float
     peer_batch_frames: int
     peer_min_s: float  # each timed run of a peer call lasts at least this long
+    replay_frames: int = 48  # frames each replay camera of the live replay runs holds in memory
 
 
 LEVELS = {
-    "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5, 0.02),
-    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 1.0, 0.1, 0.5, 50, 0.1),
+    "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5, 0.02, 8),
+    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 1.0, 0.1, 0.5, 50, 0.1, 24),
     "full": BenchLevel("full", 7, 30, 240, 30, 100, 3, 60.0, 3.0, 10.0, 10.0, 100, 0.3),
 }
 
@@ -269,9 +273,11 @@ def bench_offline(data: OfflineData, level: BenchLevel, modes: Sequence[str]) ->
             "subsystems_fusion_from_2d": stat([r for r, _ in fusion]),
             "subsystems_share": round(float(np.median([s for _, s in fusion])), 3),
         }
+    cameras = len(data.rig.cameras)
     return {
         "modes": per_mode,
         "detection": stat(detection),
+        "detection_ms_per_frame": stat([1e3 / (r * cameras) for r in detection]),
         "frame_copy": stat(copies),
         "render_ms_per_set": stat([s * 1e3 for s in data.render_s_per_set]),
         "sets_whole_and_detection": len(data.frames),

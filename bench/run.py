@@ -1,7 +1,8 @@
 """`mvcap bench` put together: offline figures, live runs, scaling, peers, memory; DIR/bench.json and bench.md.
 
-Owns the order of the parts, checking the settings against the level, the progress lines (`[bench] ...` on
-stdout) and the result's keys. NOT here: parsing the command line (`cli.commands.bench`), the measurements
+Owns the order of the parts (the live runs: rendering mock cameras at 120 and 240 fps, replay cameras at 240 fps
+with 8 and 16 cameras, the overload run with the machine saturated by busy-loop processes), checking the settings
+against the level, the progress lines (`[bench] ...` on stdout) and the result's keys. NOT here: parsing the command line (`cli.commands.bench`), the measurements
 themselves (`bench.offline`, `bench.live`).
 """
 
@@ -11,11 +12,14 @@ import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bench import offline as b
 from bench.offline import LEVELS, BenchLevel
 from mvcap.errors import ConfigError
+
+if TYPE_CHECKING:  # bench.live imports the WebSocket client: only when live runs are measured
+    from bench.live import LiveSetup
 
 
 @dataclass(frozen=True)
@@ -64,26 +68,92 @@ def resolve_modes(text: str) -> list[str]:
     return modes
 
 
-def _live(level: BenchLevel, work: Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
+OVERLOAD_HOGS = 2  # busy-loop processes, one per core of the 2-core reference machine
+REPLAY_FPS = 240.0
+
+
+@dataclass
+class LiveResults:
+    """The live part's results: `live` (one entry per run), the memory run, the overload run, start-up time."""
+
+    live: dict[str, Any]
+    memory: dict[str, Any] | None = None
+    overload: dict[str, Any] | None = None
+    startup_s: float | None = None
+
+
+def _session(
+    live: dict[str, Any],
+    key: str,
+    fps: float,
+    level: BenchLevel,
+    work: Path,
+    setup: LiveSetup | None = None,
+    minutes: float = 0.0,
+) -> dict[str, Any] | None:
+    """One `live_session`, its result stored under `live[key]` (an error entry if the server failed)."""
     from bench.harness import ServerStartError
     from bench.live import LiveBenchError, live_session
 
-    live: dict[str, Any] = {}
-    memory = None
-    for fps in (120.0, 240.0):
+    try:
+        res = live_session(
+            fps, level.live_s, level.live_warmup_s, work, minutes, level.memory_sample_s, setup
+        )
+    except (LiveBenchError, ServerStartError, OSError) as err:  # the server under test failed: a result
+        live[key] = {"error": f"{type(err).__name__}: {err}"}
+        return None
+    live[key] = res["live"]
+    return res
+
+
+def _live(level: BenchLevel, work: Path) -> LiveResults:
+    from bench.live import LiveSetup, cpu_hogs
+    from bench.offline import ring_rig
+    from mvcap.rigfile import save_rig
+
+    out = LiveResults({})
+    for fps in (120.0, 240.0):  # the rendering mock cameras, as `mvcap run` runs by default
         minutes = level.memory_minutes if fps == 120.0 else 0.0
         say(
             f"live {fps:g} fps: {level.live_s:g} s window"
             + (f", then {minutes:g} min memory run" if minutes else "")
         )
-        try:
-            res = live_session(fps, level.live_s, level.live_warmup_s, work, minutes, level.memory_sample_s)
-        except (LiveBenchError, ServerStartError, OSError) as err:  # the server under test failed: a result
-            live[f"{fps:g}"] = {"error": f"{type(err).__name__}: {err}"}
-            continue
-        live[f"{fps:g}"] = res["live"]
-        memory = res["memory"] or memory
-    return live, memory
+        res = _session(out.live, f"{fps:g}", fps, level, work, minutes=minutes)
+        if res is not None:
+            out.memory = res["memory"] or out.memory
+            if fps == 120.0:
+                out.startup_s = res["live"].get("first_fused_s")
+    rig16 = work / "ring16.json"
+    save_rig(ring_rig(16), rig16)
+    for n, rig in ((8, "paper"), (16, str(rig16))):
+        key = f"replay_{REPLAY_FPS:g}_{n}cam"
+        say(f"live replay {REPLAY_FPS:g} fps, {n} cameras ({level.replay_frames} frames each held in memory)")
+        _session(
+            out.live, key, REPLAY_FPS, level, work, LiveSetup(key, "replay", n, rig, level.replay_frames)
+        )
+    say(f"overload: live replay {REPLAY_FPS:g} fps, 8 cameras, with {OVERLOAD_HOGS} busy-loop processes")
+    overload: dict[str, Any] = {}
+    bound_s = (
+        120.0 + level.live_warmup_s + level.live_s
+    )  # start-up allowance + the window: the hogs end by then
+    with cpu_hogs(OVERLOAD_HOGS, bound_s):
+        setup = LiveSetup("overload", "replay", 8, "paper", level.replay_frames)
+        res = _session(overload, "run", REPLAY_FPS, level, work, setup)
+    run = overload["run"]
+    period_ms = round(1e3 / REPLAY_FPS, 3)
+    if res is None:
+        out.overload = {"error": run["error"], "frame_period_ms": period_ms, "hogs": OVERLOAD_HOGS}
+    else:
+        out.overload = {
+            "p50_ms": run["p50_ms"],
+            "p99_ms": run["p99_ms"],
+            "frame_period_ms": period_ms,
+            "dropped": run["dropped"],
+            "fused_per_s": run["fused_per_s"],
+            "hogs": OVERLOAD_HOGS,
+            "run": run,
+        }
+    return out
 
 
 def run_bench(req: BenchRequest) -> tuple[Path, Path]:
@@ -107,11 +177,10 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
     say("peers: aniposelib, memory floor, modes")
     peers = b.bench_peers(offline, level)
     if not req.live:
-        live: dict[str, Any] = {"skipped": {"error": "skipped (--no-live)"}}
-        memory = None
+        lr = LiveResults({"skipped": {"error": "skipped (--no-live)"}})
     else:
         with tempfile.TemporaryDirectory(prefix="mvcap-bench-") as tmp:
-            live, memory = _live(level, Path(tmp))
+            lr = _live(level, Path(tmp))
     result: dict[str, Any] = {
         "schema_version": 1,
         "command": command,
@@ -122,8 +191,11 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
         "offline_framesets_per_s": {m: v["whole"] for m, v in offline["modes"].items()},
         "fusion_only_framesets_per_s": fusion_only,
         "offline": offline,
-        "live": live,
-        "memory": memory,
+        "live": lr.live,
+        "memory": lr.memory,
+        "overload": lr.overload,
+        "startup_s": lr.startup_s,
+        "detection_ms_per_frame": offline["detection_ms_per_frame"],
         "scaling": scaling,
         "peers": peers,
         "profile_fusion": profile,

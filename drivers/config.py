@@ -1,9 +1,9 @@
 """Validated options of every camera and trigger-box backend in `drivers` (pydantic v2), and their union.
 
 Responsible for: one options class per backend (`MockCameraConfig`, `OpenCVCameraConfig` for `v4l2://` and
-`file://`, `AravisCameraConfig`, `TriggerBoxConfig`, `FreeRunTriggerConfig`), each with `extra="forbid"`, a `kind`
-discriminator equal to the URL scheme, and a title, a description and bounds on every field; `CameraOptions`,
-the union of the camera classes discriminated by `kind` (= the camera URL's scheme), which `appliance.config`
+`file://`, `AravisCameraConfig`, `ReplayCameraConfig`, `TriggerBoxConfig`, `FreeRunTriggerConfig`), each with
+`extra="forbid"`, a `kind` discriminator equal to the URL scheme, and a title, a description and bounds on every
+field; `CameraOptions`, the union of the camera classes discriminated by `kind` (= the camera URL's scheme), which `appliance.config`
 validates a config file's `[[cameras]] options` with; `validate_options()` that turns a pydantic failure into a
 `ConfigError` naming the device and the field; `with_context()` that fills the options a config leaves unset from
 the `CaptureContext`; `camera_setting_ranges()`, the bounds a backend's options put on the camera settings the
@@ -265,7 +265,80 @@ class MockCameraConfig(_DriverConfig):
     )
 
 
-CameraConfigModel = MockCameraConfig | OpenCVCameraConfig | AravisCameraConfig
+ReplayLoop = Literal["pingpong", "wrap"]
+
+
+class ReplayCameraConfig(_DriverConfig):
+    """A replay camera (`drivers.replay`): frames held in memory, served at the trigger rate without rendering.
+    `replay://mock/<preset>/<camera>` (or `replay://mock//path/rig.json/<camera>`) renders `frames` frames of the
+    mock camera when it opens; `replay:///path/folder` reads a folder of 8-bit images (one camera of
+    `mvcap render`'s `OUT/<camera name>/`)."""
+
+    model_config = ConfigDict(title="Replay camera (replay://)")
+
+    kind: Literal["replay"] = Field(
+        "replay", title="Backend", description="Camera backend discriminator: the URL scheme."
+    )
+    camera_id: int | None = Field(
+        default=None,
+        title="Camera id",
+        description="`Frame.camera_id` of a folder's frames; unset = its index in the config (a mock source keeps "
+        "its rig camera's id).",
+        ge=0,
+        le=255,
+    )
+    frames: int = Field(
+        default=48,
+        title="Frames held",
+        description="Frames a mock source renders at open (each 752×480 frame is 0.36 MB of memory); a folder "
+        "holds at most this many of its images (the first, in name order).",
+        ge=2,
+        le=100_000,
+    )
+    loop: ReplayLoop = Field(
+        default="pingpong",
+        title="Loop",
+        description="After the last frame: `pingpong` plays them backwards and forwards again (markers never jump); "
+        "`wrap` starts again at the first.",
+    )
+    fps: float | None = Field(
+        default=None,
+        title="Frame rate (Hz)",
+        description="Frames per second of the trigger schedule; unset = the capture's rate (else 240).",
+        gt=0,
+        le=2000,
+    )
+    scene: str | None = Field(
+        default=None,
+        title="Scene",
+        description="What a mock source films (as MockCameraConfig.scene); unset = the capture's scene (else walk).",
+        min_length=1,
+    )
+    seed: int | None = Field(
+        default=None,
+        title="Seed",
+        description="Seed of a mock source's noise; unset = the capture's seed (else 0).",
+        ge=0,
+        le=2**31 - 1,
+    )
+    start_frame: int = Field(
+        0, title="Start frame", description="Scene frame of a mock source's first held frame.", ge=0
+    )
+    realtime: bool = Field(
+        default=True,
+        title="Real-time pacing",
+        description="Hand frame k over at its trigger time; false serves them as fast as they are asked for.",
+    )
+    trigger_epoch_ns: int | None = Field(
+        default=None,
+        title="Trigger epoch (monotonic ns)",
+        description="time.monotonic_ns() of trigger 0, shared by cameras in different processes; unset = the "
+        "capture's epoch, else when the first camera of this rate opens here.",
+        ge=0,
+    )
+
+
+CameraConfigModel = MockCameraConfig | OpenCVCameraConfig | AravisCameraConfig | ReplayCameraConfig
 CameraOptions = Annotated[CameraConfigModel, Field(discriminator="kind")]
 """The options of any camera backend; `kind` is the camera URL's scheme."""
 CAMERA_OPTIONS: dict[str, type[CameraConfigModel]] = {
@@ -273,6 +346,7 @@ CAMERA_OPTIONS: dict[str, type[CameraConfigModel]] = {
     "v4l2": OpenCVCameraConfig,
     "file": OpenCVCameraConfig,
     "aravis": AravisCameraConfig,
+    "replay": ReplayCameraConfig,
 }
 """URL scheme → its options class (`drivers.registry.BACKENDS` holds the same pairs; a test keeps them equal)."""
 
@@ -283,6 +357,7 @@ _SETTING_FIELDS: dict[str, dict[str, tuple[type[BaseModel], str, str]]] = {
         "gain_db": (OpenCVCameraConfig, "gain", "driver units"),  # V4L2 gain has no dB
     },
     "file": {},  # a video file has neither exposure nor gain
+    "replay": {},  # frames held in memory: neither
     "aravis": {
         "exposure_us": (AravisCameraConfig, "exposure_us", "µs"),
         "gain_db": (AravisCameraConfig, "gain_db", "dB"),

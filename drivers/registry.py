@@ -26,6 +26,7 @@ from drivers.config import (
     FreeRunTriggerConfig,
     MockCameraConfig,
     OpenCVCameraConfig,
+    ReplayCameraConfig,
     TriggerBoxConfig,
     validate_options,
 )
@@ -60,6 +61,8 @@ BACKENDS: dict[str, Backend] = {
         Backend("file", "camera", "drivers.opencv:open_camera", OpenCVCameraConfig, "video file (OpenCV)"),
         Backend("aravis", "camera", "drivers.aravis:open_camera", AravisCameraConfig, "GenICam camera (Aravis)",
                 "trigger-input"),
+        Backend("replay", "camera", "drivers.replay:open_camera", ReplayCameraConfig,
+                "replay camera (frames held in memory)", "software-schedule"),
         Backend(FREE_RUN, "trigger", "drivers.trigger:open_free_run", FreeRunTriggerConfig, "no trigger box"),
         Backend(SERIAL_PATH, "trigger", _SERIAL, TriggerBoxConfig, "trigger box on a serial port"),
         Backend("emulator", "trigger", "drivers.trigger_emulator:open_emulated", TriggerBoxConfig,

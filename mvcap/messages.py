@@ -328,3 +328,72 @@ class FusedFrame:
             camera_mask=_arr(d.get("camera_mask", []), np.int64, ()),
             uncertain=_arr(d.get("uncertain", []), np.bool_, ()),
         )
+
+
+class BodyStatus(IntEnum):
+    """How a rigid body's pose of one frame was obtained (`fusion.rigid`)."""
+
+    LOST = 0  # not found and no longer predicted: the pose is NaN
+    MEASURED = 1  # fitted to ≥ 3 of its markers this frame
+    PREDICTED = 2  # fewer than 3 markers this frame: the SE(3) filter's constant-velocity prediction
+
+
+@dataclass(frozen=True, eq=False)
+class RigidBodyPose:
+    """One rigid body's 6-DOF pose for one frame set (`fusion.rigid.RigidBodyTracker`).
+
+    The pose maps the body frame to the world: p_world = R(q) · p_body + `p_mm`. `q_xyzw` (4,) is the unit
+    quaternion of R in (x, y, z, w) order (scalar last, Hamilton, as ROS and Foxglove), w ≥ 0. `v_mm_s` (3,)
+    and `w_rad_s` (3,) are the filter's linear and angular (world frame) velocities. `rms_mm` is the RMS
+    residual of the markers used (NaN unless measured); `marker_ids` (k,) the fused marker IDs used and
+    `body_markers` (k,) which of the definition's markers each one is. NaN everywhere when `LOST`.
+    """
+
+    name: str
+    frame_index: int
+    t_ns: int
+    status: BodyStatus
+    p_mm: FloatArray
+    q_xyzw: FloatArray
+    v_mm_s: FloatArray
+    w_rad_s: FloatArray
+    rms_mm: float
+    marker_ids: IntArray
+    body_markers: IntArray
+
+    @property
+    def measured(self) -> bool:
+        return self.status == BodyStatus.MEASURED
+
+    def to_dict(self) -> dict[str, Any]:
+        rms = round(self.rms_mm, 4) if math.isfinite(self.rms_mm) else None
+        return {
+            "name": self.name,
+            "frame_index": self.frame_index,
+            "t_ns": self.t_ns,
+            "status": int(self.status),
+            "p_mm": _nan_to_none(np.round(self.p_mm, 4)),
+            "q_xyzw": _nan_to_none(np.round(self.q_xyzw, 7)),
+            "v_mm_s": _nan_to_none(np.round(self.v_mm_s, 2)),
+            "w_rad_s": _nan_to_none(np.round(self.w_rad_s, 4)),
+            "rms_mm": rms,
+            "marker_ids": self.marker_ids.tolist(),
+            "body_markers": self.body_markers.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RigidBodyPose:
+        rms = d.get("rms_mm")
+        return cls(
+            name=str(d["name"]),
+            frame_index=int(d["frame_index"]),
+            t_ns=int(d["t_ns"]),
+            status=BodyStatus(int(d["status"])),
+            p_mm=np.asarray(_none_to_nan(d["p_mm"]), dtype=np.float64).reshape(3),
+            q_xyzw=np.asarray(_none_to_nan(d["q_xyzw"]), dtype=np.float64).reshape(4),
+            v_mm_s=np.asarray(_none_to_nan(d["v_mm_s"]), dtype=np.float64).reshape(3),
+            w_rad_s=np.asarray(_none_to_nan(d["w_rad_s"]), dtype=np.float64).reshape(3),
+            rms_mm=math.nan if rms is None else float(rms),
+            marker_ids=_arr(d.get("marker_ids", []), np.int64, ()),
+            body_markers=_arr(d.get("body_markers", []), np.int64, ()),
+        )

@@ -17,7 +17,7 @@ from appliance.compose import build_appliance, default_writer_factory
 from appliance.config import AppConfig, parse_config
 from appliance.takes import Writer
 from mvcap.errors import ConfigError
-from mvcap.messages import Blobs2D, FusedFrame, LocalTracks
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, RigidBodyPose
 from web.app import create_app
 
 TOKEN = "s3cret-token"
@@ -80,7 +80,8 @@ def test_cameras_list_get_patch_and_jpeg(client: TestClient) -> None:
     assert r.json()["settings"]["exposure_us"] == 800.0
     assert client.patch("/api/v1/cameras/0", json={"exposure_us": -1}).status_code == 422
     assert client.patch("/api/v1/cameras/0", json={"bogus": 1}).status_code == 422
-    assert client.patch("/api/v1/cameras/0", json={}).status_code == 400
+    assert client.patch("/api/v1/cameras/0", json={}).status_code == 422  # the schema asks for one setting
+    assert client.patch("/api/v1/cameras/0", json={"gain_db": False}).status_code == 422  # not 0 dB
     wait_for(lambda: client.get("/api/v1/cameras/0/image").status_code == 200)
     img = client.get("/api/v1/cameras/0/image")
     assert img.headers["content-type"] == "image/jpeg"
@@ -215,6 +216,9 @@ class FillingWriter:
 
     def write_fused(self, f: FusedFrame, t_set_ns: int) -> None:
         self.inner.write_fused(f, t_set_ns)
+
+    def write_body(self, pose: RigidBodyPose, t_set_ns: int) -> None:
+        self.inner.write_body(pose, t_set_ns)
 
     def close(self) -> None:
         self.inner.close()

@@ -39,7 +39,7 @@ class Corpus:
     busy_port: int  # a port something already listens on
 
 
-def _make_inputs(d: Path) -> None:
+def _make_inputs(d: Path, out: Path) -> None:
     from mvcap.presets import make_preset
     from mvcap.rigfile import save_rig
 
@@ -59,20 +59,27 @@ def _make_inputs(d: Path) -> None:
     (d / "one_cam.toml").write_text(
         'schema_version = 1\nrig = "paper"\n[[cameras]]\nurl = "mock://paper/0"\n'
     )
-    for name, folder in (("rec_under_file", d / "notdir" / "rec"), ("rec_proc", "/proc/x/rec")):
+    for name, folder in (
+        ("rec_under_file", d / "notdir" / "rec"),
+        ("rec_proc", "/proc/x/rec"),
+        ("rec_out", out / "rec"),  # a run that fails must not have made it
+    ):
         (d / f"{name}.toml").write_text(
             f'schema_version = 1\n[recording]\nfolder = "{folder}"\n' + MOCK_CAMERAS
         )
     save_rig(make_preset("paper"), d / "rig.json")
     rig = json.loads((d / "rig.json").read_text())
-    for name, change in {
-        "rig_pairs": lambda r: r.update(pairs=[["a"]]),
-        "rig_K": lambda r: r["cameras"][0].update(K=[[1, 2], [3, 4]]),
-        "rig_t": lambda r: r["cameras"][0].update(t=["x", 0, 0]),
-        "rig_cameras": lambda r: r.update(cameras=["a", "b"]),
-    }.items():
+    for name, path, value in (
+        ("rig_pairs", ["pairs"], [["a"]]),
+        ("rig_K", ["cameras", 0, "K"], [[1, 2], [3, 4]]),
+        ("rig_t", ["cameras", 0, "t"], ["x", 0, 0]),
+        ("rig_cameras", ["cameras"], ["a", "b"]),
+    ):
         bad = copy.deepcopy(rig)
-        change(bad)
+        node = bad
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
         (d / f"{name}.json").write_text(json.dumps(bad))
     r = run_mvcap("simulate", "--scene", "walk", "--frames", "10", "--out", str(d / "good.mcap"))
     assert r.returncode == 0, r.stderr
@@ -90,7 +97,7 @@ def _make_inputs(d: Path) -> None:
 def corpus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Corpus]:
     inputs = tmp_path_factory.mktemp("inputs")
     out = tmp_path_factory.mktemp("out")
-    _make_inputs(inputs)
+    _make_inputs(inputs, out)
     with socket.socket() as listener:
         listener.bind(("127.0.0.1", 0))
         listener.listen()
@@ -133,12 +140,12 @@ CASES: list[tuple[str, list[str], str]] = [
     ("toml-is-a-folder", ["check-config", "{i}/adir"], "adir"),
     ("toml-is-json", ["check-config", "{i}/rig.json"], "rig.json"),
     ("check-rig-one-camera", ["check-config", "--rig", "{i}/one_cam.toml"], "one_cam.toml"),
-    ("run-toml-not-utf8", ["run", "--config", "{i}/bad.toml"], "bad.toml"),
-    ("run-recordings-under-a-file", ["run", "--config", "{i}/rec_under_file.toml"], "notdir/rec"),
-    ("run-recordings-in-proc", ["run", "--config", "{i}/rec_proc.toml"], "/proc/x/rec"),
+    ("run-toml-not-utf8", ["run", "--config", "{i}/bad.toml", "--port", "0"], "bad.toml"),
+    ("run-recordings-under-a-file", ["run", "--config", "{i}/rec_under_file.toml", "--port", "0"], "notdir/rec"),
+    ("run-recordings-in-proc", ["run", "--config", "{i}/rec_proc.toml", "--port", "0"], "/proc/x/rec"),
     ("run-one-camera", ["run", "--config", "{i}/one_cam.toml", "--port", "0"], "one_cam.toml"),
-    ("run-port-busy", ["run", "--port", "{port}"], "{port}"),
-    ("run-port-too-big", ["run", "--port", "70000"], "--port"),
+    ("run-port-busy", ["run", "--config", "{i}/rec_out.toml", "--port", "{port}"], "{port}"),
+    ("run-port-too-big", ["run", "--config", "{i}/rec_out.toml", "--port", "70000"], "--port"),
     # simulate: scenes, rigs, numbers
     ("frames-zero", ["simulate", "--scene", "walk", "--frames", "0", "--out", "{o}/s.mcap"], "--frames"),
     ("frames-negative", ["simulate", "--scene", "walk", "--frames", "-5", "--out", "{o}/s.mcap"], "--frames"),

@@ -362,9 +362,12 @@ def test_camera_lost_and_back_mid_take_the_take_goes_on_and_says_so(tmp_path: Pa
             assert _camera(http, lost)["reconnects"] >= 1
             stopped = http.post(f"/api/v1/recordings/{take_id}/stop", json={}).json()
             assert stopped["state"] == "finished", stopped
+            _sigterm_s(server)
+            log = server.log_text()
     finally:
         del fake
         gc.collect()
+    assert "Traceback" not in log, log[-3000:]
     meta = _sidecar(takes, take_id)
     # the sidecar tells the camera was lost during the take (beyond listing it among the take's cameras)
     told = json.dumps({k: v for k, v in meta.items() if k != "cameras"})
@@ -414,5 +417,8 @@ def test_trigger_garbage_and_unplug_mid_take_the_take_goes_on_and_status_reports
             assert stopped["state"] == "finished", stopped
             assert http.get("/api/v1/health").json()["pipeline_alive"] is True
             assert server.proc.poll() is None
+            _sigterm_s(server)
+            log = server.log_text()
     finally:
         emu.stop()
+    assert "Traceback" not in log, log[-3000:]

@@ -71,7 +71,7 @@ def test_other_json_files_are_not_takes_and_cannot_be_read_or_deleted_as_takes(t
 def test_the_applied_rig_goes_to_the_state_folder_never_the_recordings_folder(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    base = {"schema_version": 1, "rig": "paper", "cameras": [{"url": "mock://paper/0"}]}
+    base = {"schema_version": 1, "rig": "paper", "cameras": [{"url": f"mock://paper/{i}"} for i in range(2)]}
     config = parse_config({**base, "recording": {"folder": str(tmp_path / "takes")}}, "test")
     assert applied_rig_path(config) == tmp_path / "state" / "rig-applied.json"
     config = parse_config({**base, "recording": {"state_folder": str(tmp_path / "s")}}, "test")
@@ -101,7 +101,7 @@ class FullDisk:
         def free(folder: Path) -> int:
             return 0 if self.full.is_set() else real_free(folder)
 
-        monkeypatch.setattr(takes.os, "fsync", fsync)
+        monkeypatch.setattr(os, "fsync", fsync)  # only .tmp files fail, only once full
         monkeypatch.setattr(takes, "free_bytes", free)
         monkeypatch.setattr(take_service, "free_bytes", free)
 
@@ -343,7 +343,8 @@ def test_real_mvcap_run_on_a_real_full_disk_tells_the_truth(tmp_path: Path, tmpf
         r = http.post("/api/v1/recordings", json={"name": "real disk"})
         assert r.status_code == 201, r.text
         take_id = r.json()["id"]
-        wait_until(lambda: http.get(f"/api/v1/recordings/{take_id}").json()["frames"] >= 10, 60.0, "frames")
+        # 2 s: the writer has flushed a chunk (it does every second), so even a file the full disk cut has frames
+        wait_until(lambda: http.get(f"/api/v1/recordings/{take_id}").json()["frames"] >= 60, 60.0, "frames")
         _fill(tmpfs_4m)
         take = wait_until(
             lambda: (t := http.get(f"/api/v1/recordings/{take_id}").json())["state"] != "recording" and t,
@@ -363,8 +364,10 @@ def test_real_mvcap_run_on_a_real_full_disk_tells_the_truth(tmp_path: Path, tmpf
     (tmpfs_4m / ".filler").unlink()
     mcap = tmpfs_4m / f"{take_id}.mcap"
     if meta["finalised"]:
-        fused = RecordingReader(mcap).channel_counts()["/fusion/tracks"]
+        counts = RecordingReader(mcap).channel_counts()
+        assert counts.get("/fusion/tracks", 0) > 0, (counts, meta, mcap.stat().st_size)
+        fused = counts["/fusion/tracks"]
     else:
         recover(mcap, tmp_path / "recovered.mcap")
         fused = RecordingReader(tmp_path / "recovered.mcap").channel_counts()["/fusion/tracks"]
-    assert fused > 0
+    assert fused > 0, meta

@@ -119,6 +119,10 @@ class PipelineOut(_Out):
     last_error: str | None = Field(None, description="The last fusion error, if any.")
     last_frame: int = Field(description="Index of the last fused frame (-1 = none).")
     alive: bool = Field(description="The fusion thread is running.")
+    max_sets_behind: int = Field(
+        description="Most frame sets ever assembled after the one whose fusion was starting: the fusion queue "
+        "bounds it (older sets are dropped, not queued)."
+    )
 
 
 class TriggerGapOut(_Out):
@@ -294,6 +298,45 @@ class LiveOut(_Out):
     )
 
 
+class StageOut(_Out):
+    """One stage of the pipeline over the last window."""
+
+    name: str = Field(description="capture, detection, fusion or publish.")
+    busy_percent: float | None = Field(
+        None,
+        description="Share of the window the stage kept its thread busy, %; null where it runs in a capture "
+        "node or a camera thread (their CPU is under `cpu.nodes_percent`).",
+    )
+    dropped: int = Field(
+        description="Drops the stage caused in the window: frames the cameras lost (capture), frames dropped "
+        "before detection (detection), sets dropped from the fusion queue (fusion)."
+    )
+
+
+class BottleneckOut(_Out):
+    """The stage that limits the pipeline."""
+
+    stage: str | None = Field(
+        None, description="capture, detection, fusion or publish; null before anything was measured."
+    )
+    saturated: bool = Field(
+        description="True when the stage drops frames or sets now; false names the busiest stage."
+    )
+    reason: str = Field(description="Why this stage is named, with the figures.")
+    window_s: float = Field(description="Length of the window the figures cover, s (0 = none yet).")
+    stages: list[StageOut] = Field(description="Every stage's busy share and drops in the window.")
+
+
+class CpuOut(_Out):
+    """CPU use of the appliance over the last window (1 core fully used = 100 %)."""
+
+    process_percent: float = Field(description="This process (fusion, web, camera threads if in-process), %.")
+    nodes_percent: float = Field(description="Its capture-node child processes together, %.")
+    total_percent: float = Field(description="Both, % of one core.")
+    cores: int = Field(description="Cores of the machine.")
+    machine_percent: float = Field(description="Both, % of all the machine's cores.")
+
+
 class StatusOut(_Out):
     """Everything the operator watches."""
 
@@ -311,6 +354,8 @@ class StatusOut(_Out):
     cameras: list[CameraOut] = Field(description="Per-camera health.")
     recording: RecordingOut = Field(description="The take being recorded, if any.")
     live: LiveOut = Field(description="The live feed.")
+    bottleneck: BottleneckOut = Field(description="The stage that limits the pipeline, from the last window.")
+    cpu: CpuOut = Field(description="CPU use of the appliance and its capture nodes, from /proc.")
 
 
 class MarkerOut(_Out):

@@ -190,6 +190,7 @@ class FoxgloveLive:
         self._sub: Subscription[LiveFrame] | None = None
         self._thread: threading.Thread | None = None
         self._server: Any = None
+        self._context: Any = None
         self.port = config.port
         self.frames_logged = 0
 
@@ -198,6 +199,7 @@ class FoxgloveLive:
         from foxglove.channels import FrameTransformsChannel, PointCloudChannel
 
         ctx = foxglove.Context()
+        self._context = ctx  # the server and the channels live as long as their context
         self._server = foxglove.start_server(
             name="mvcap", host=self._host, port=self._config.port, context=ctx
         )

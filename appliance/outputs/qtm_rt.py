@@ -396,7 +396,7 @@ class QtmRtServer:
         if cmd == "quit":
             client.transport.close()
 
-    async def _dispatch(self, client: _Client, cmd: str, args: list[str]) -> bytes | None:  # noqa: C901 - one branch per command
+    async def _dispatch(self, client: _Client, cmd: str, args: list[str]) -> bytes | None:  # noqa: C901, PLR0912 - one branch per command
         text = wire.PacketType.COMMAND
         if cmd == "version":
             if args:

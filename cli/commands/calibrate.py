@@ -65,8 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--init", help="rig file whose poses start the solve (default: solve from scratch)")
     p.add_argument("--wand", default="0,120,500", help="marker positions along the wand, mm")
     p.add_argument("--refine-intrinsics", action="store_true", help="also refine fx, fy, cx, cy, k1, k2")
-    p.add_argument("--max-frames", type=positive_int, default=3000, help="use at most this many wand frames (evenly)")
-    p.add_argument("--min-shared", type=positive_int, default=15, help="wand frames a camera must share with another")
+    p.add_argument(
+        "--max-frames", type=positive_int, default=3000, help="use at most this many wand frames (evenly)"
+    )
+    p.add_argument(
+        "--min-shared", type=positive_int, default=15, help="wand frames a camera must share with another"
+    )
     p.add_argument("--out", required=True)
     p.add_argument("--report", help="write the quality report JSON here")
     _config_arg(p)

@@ -31,12 +31,12 @@ def run(args: argparse.Namespace) -> int:
     if args.rig:
         from appliance.compose import default_tracker
         from appliance.tracking_setup import build_setup
-
         from mvcap.errors import ConfigError
 
         try:
             setup = build_setup(config)
-            default_tracker(config, setup)  # the tracker `mvcap run` builds: a rig it refuses is refused here too
+            # the tracker `mvcap run` builds: a rig it refuses is refused here too, in the same words
+            default_tracker(config, setup)
         except ConfigError as err:
             raise ConfigError(f"{args.file}: {err}") from err
         lines.append(f"  rig {setup.rig.name}: {len(setup.rig.cameras)} cameras, {len(setup.labels)} markers")

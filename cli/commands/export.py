@@ -13,11 +13,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", required=True, choices=("c3d", "trc", "csv"), help="output format")
     p.add_argument("--out", required=True, help="output file")
     p.add_argument("--include-predicted", action="store_true", help="write predicted samples instead of gaps")
+    p.add_argument(
+        "--up",
+        choices=("x", "y", "z"),
+        help="rotate the points so this axis is up (default: the recording's, z for mvcap rigs; y for OpenSim)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from appliance.export import export_recording
 
-    n = export_recording(args.recording, args.format, args.out, include_predicted=args.include_predicted)
+    n = export_recording(
+        args.recording, args.format, args.out, include_predicted=args.include_predicted, up=args.up
+    )
     print(f"exported {n} frames → {args.out}")  # noqa: T201 - CLI output
     return 0

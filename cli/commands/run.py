@@ -54,8 +54,9 @@ def run(args: argparse.Namespace) -> int:
     config = config.with_server(args.host, args.port)
     source = args.config or "embedded default config"
     try:
-        # A recordings folder that cannot be made, or a rig the fusion refuses, is the config's fault: say so
-        # in one line before any camera or the server starts.
+        # A busy port, a recordings folder that cannot be made or a rig the fusion refuses is the config's fault:
+        # say so in one line before any camera or the server starts (and before the folder is made).
+        _check_port_free(config.server.host, config.server.port)
         TakeStore(config.recording.resolved_folder()).ensure()
         sys.setswitchinterval(config.capture.gil_switch_interval_us / 1e6)
         appliance = build_appliance(config)

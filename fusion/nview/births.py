@@ -86,9 +86,12 @@ class Births(ReIdentification):
         if len(cand.X) == 0:
             return
         if measured.any():
+            taken = self._prefer_more_views(cand, blob, measured)
             d = norm3(cand.X[:, None] - self.x[measured, :3][None]).min(axis=1)
-            fresh = d > self.min_sep_mm
+            fresh = (d > self.min_sep_mm) & ~taken
             cand, blob = take_views(cand, fresh), blob[fresh]
+            if len(cand.X) == 0:
+                return
         R = cand.cov + self._calib_cov
         slots = np.flatnonzero(self.alive & ~measured)
         age = self._confirm(cand.X)
@@ -121,6 +124,39 @@ class Births(ReIdentification):
         placed = self._new_identities(ready, cand, blob, R, cls)
         keep = left[~np.isin(left, placed)]
         self._tent_p, self._tent_age = cand.X[keep], age[keep]
+
+    def _prefer_more_views(self, cand: Views, blob: IntArray, measured: BoolArray) -> BoolArray:
+        """Prefer the hypothesis more cameras support: a marker measured this frame by two views only, with a
+        candidate of ≥ `acquire_views` views (from blobs nobody explained) within its gate (d² on P + R, P
+        wide along the pair's depth), is measured by that candidate instead. → candidates (K,) so taken."""
+        cfg = self.config
+        taken = np.zeros(len(cand.X), dtype=bool)
+        two = np.flatnonzero(measured & (self.views == 2) & (self.since == 0))
+        strong = np.flatnonzero(cand.n_views >= cfg.acquire_views)
+        if two.size == 0 or strong.size == 0 or not cfg.prefer_more_views:
+            return taken
+        R = cand.cov[strong] + self._calib_cov
+        S = self.P[two, None, :3, :3] + R[None]  # (M, K, 3, 3)
+        diff = cand.X[strong][None] - self.x[two, None, :3]
+        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
+        c = np.where(d2 <= cfg.reacquire_chi2, d2, BIG)
+        r, k = linear_sum_assignment(c)
+        ok = c[r, k] < BIG
+        idx, rows = two[r[ok]], strong[k[ok]]
+        if idx.size == 0:
+            return taken
+        v = self.x[idx, 3:].copy()
+        self._init(idx, cand.X[rows], R[k[ok]])  # the two-view fix was the wrong point: restart from this one
+        self.x[idx, 3:] = v
+        self.blob_of[idx] = blob[rows]
+        self.views[idx] = cand.n_views[rows]
+        sub = take_views(cand, rows)
+        self.residual_px[idx] = rms_residual(sub)
+        self.cam_mask[idx] = camera_mask(sub.used)
+        self.uncertain[idx] = True
+        self._stats["more_views"] = int(idx.size)
+        taken[rows] = True
+        return taken
 
     def _confirm(self, X: FloatArray) -> IntArray:
         """Ages (K,) of unclaimed candidates X (K, 3): frames in a row a candidate was found near the last one.
@@ -160,7 +196,10 @@ class Births(ReIdentification):
         strong = cand.n_views >= cfg.acquire_views
         # Within the kinematic gate a coasting marker needs no partners' consent (its prediction is sharp);
         # a lost one, or one beyond the gate (up to `rigid_widen` times it), needs them.
-        near = (d2 <= cfg.reacquire_chi2) & (coasting[:, None] | rig_ok)
+        # With n unknown, a lost marker none of whose partners is measured stays unassigned (a new ID is no
+        # worse than a guess): `lost_needs_partner`.
+        consent = rig_ok & (n_rig >= 1)[:, None] if self._partner_needed() else rig_ok
+        near = (d2 <= cfg.reacquire_chi2) & (coasting[:, None] | consent)
         near |= (n_rig >= 1)[:, None] & rig_ok & (d2 <= cfg.rigid_widen * cfg.reacquire_chi2)
         # A two-view candidate takes a lost marker only when ≥ `rigid_vouch` rigid partners vouch for it.
         vouched = (n_rig >= max(cfg.rigid_vouch, 1))[:, None] & rig_ok & (cfg.rigid_vouch > 0)
@@ -229,6 +268,8 @@ class Births(ReIdentification):
         if plausible_only:
             chi2 = self.config.reacquire_chi2
             ok = rig_ok & ((n_rig >= 2)[:, None] | (d2 <= chi2))
+            if self._partner_needed():
+                ok &= (n_rig >= 1)[:, None]
             cost = np.where(ok, cost, BIG)
         r, s = linear_sum_assignment(cost.T)
         good = cost.T[r, s] < BIG
@@ -236,6 +277,9 @@ class Births(ReIdentification):
         self._init(lost[s], cand.X[rows[r]], R[rows[r]])
         self._mark(lost[s], cand, blob, rows[r], cls)
         return np.asarray(rows[r], dtype=np.int64)
+
+    def _partner_needed(self) -> bool:
+        return (not self.known_n) and self.config.lost_needs_partner
 
     def _mark(
         self, idx: IntArray, cand: Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]

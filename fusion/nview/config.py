@@ -50,6 +50,7 @@ class NViewConfig:
     anchors: int = 3  # a lost marker follows this many rigid partners (or nearest markers) (0 = stays put)
     rigid_min_frames: int = 20  # frames both measured before a pair's distance statistics count
     rigid_std_mm: float = 12.0  # a pair whose distance varies less than this is rigid (same body segment)
+    rigid_max_mm: float = 0.0  # ... and its markers are at most this far apart (one segment; 0 = no limit)
     rigid_floor_mm: float = 6.0  # added to a rigid pair's distance σ (noise, skin motion)
     rigid_z2_cap: float = 25.0  # a partner's share of the re-identification cost is at most this (robust)
     ambiguity_margin: float = 0.0  # a re-identification whose runner-up costs < this more waits (0 = off) ...
@@ -67,3 +68,5 @@ class NViewConfig:
         8.0  # a marker lost this long dies (its ID is retired, its slot reused under a new ID)
     )
     initial_slots: int = 32  # slots laid out at the start; they grow as markers appear
+    prefer_more_views: bool = True  # a two-view fix gives way to a candidate of ≥ `acquire_views` in its gate
+    lost_needs_partner: bool = True  # a lost marker is taken back only with a rigid partner's consent (n unknown)

@@ -131,7 +131,12 @@ class ReIdentification(KalmanSteps):
         with np.errstate(divide="ignore", invalid="ignore"):
             std = np.sqrt(self.pair_m2[at] / np.maximum(cnt - 1.0, 1.0))
         std = np.where((cnt >= self.config.rigid_min_frames) & (at < self.pair_n.size - 1), std, INF)
-        return np.asarray(std, dtype=np.float64), self.pair_mean[at]
+        # Segment length: markers farther apart than a body segment is long are not on one segment, however
+        # steady their distance looked (a heel and the other elbow over one stride).
+        mean = self.pair_mean[at]
+        if self.config.rigid_max_mm > 0:
+            std = np.where(mean <= self.config.rigid_max_mm, std, INF)
+        return np.asarray(std, dtype=np.float64), mean
 
     def _remember(self, idx: IntArray, measured: BoolArray) -> None:
         """Markers `idx` were measured: keep their position and a snapshot of the markers measured with them."""

@@ -113,6 +113,7 @@ def _load_builtin() -> None:
         "mvcap.world.hard",
         "mvcap.world.files",
         "mvcap.world.calibration_scenes",
+        "mvcap.world.bodies",
     ):
         try:
             importlib.import_module(module)

@@ -1,0 +1,724 @@
+"""Rigid bodies (6 DOF): their definition from ≥ 3 markers, and tracking their pose from the fused markers.
+
+Owns `RigidBodyDefinition` (marker geometry in the body frame, mm), `define_body` (the body frame from marker
+positions), `similar_bodies` (the definition-time warning), `RigidBodyTracker` (a pose per body per frame from a
+`FusedFrame`) and the small SE(3) kernels it needs (Kabsch fit, rotation vector exp/log, quaternion).
+NOT here: where definitions are stored (`appliance.config`, `appliance.rigid_service`), the fusion of markers
+(`fusion.tracker`), messages (`mvcap.messages.RigidBodyPose`), scoring against truth (`appliance.evaluation`).
+
+**Body frame** (`define_body`): origin at the markers' centroid, or at one chosen marker; z normal to the plane of
+the first three markers, (m1 − m0) × (m2 − m0); x from the centroid towards marker 0, made orthogonal to z;
+y = z × x. So a body defined twice from the same markers in the same order has the same frame.
+
+**Tracking**, every frame (`RigidBodyTracker.step`), over the fused markers that are measured this frame (NaN
+rows and predicted rows are ignored):
+
+1. *Gated* (a body tracked or coasting): the SE(3) filter predicts the pose; each body marker takes the nearest
+   unused fused marker within the gate (`gate_mm`, widened while coasting); the matches must agree with the
+   body's pairwise distances (within `distance_tol_mm`; the marker breaking most distances is dropped until they
+   do, so a ghost next to a marker or a wrong neighbour is cut out); ≥ 3 left → Kabsch fit.
+2. *Search* (no track, or the gate failed): correspondences from the geometry alone. For each triangle of the
+   body, every triple of unused fused markers whose three distances match its sides (within `distance_tol_mm`)
+   is a hypothesis; its Kabsch pose is scored by how many body markers then land within `inlier_mm` of a fused
+   marker (then by the RMS): RANSAC over the triangles, exhaustive because they are few. The best is refitted
+   on its inliers. So a body is found again from any 3 of its markers after a full occlusion.
+3. A fit whose RMS residual exceeds `max_rms_mm` is refused. Markers one body took are not offered to the next.
+
+**Filter**: constant velocity on SE(3), an α-β filter on position and on rotation: predict p + v·dt and
+exp(ω·dt)·R; correct with the position residual and the rotation-vector residual log(R_meas · R_predᵀ).
+The pose reported when measured is the fit itself (no filter lag); the filter gives velocity and prediction.
+
+**Two similar bodies never swap**, for two reasons. While tracked, each body only takes markers inside its own
+prediction gate (a few mm), and the tracked bodies go first, so a neighbour's markers are not on offer. When a
+body is searched for, a hypothesis made of only 3 markers whose triangle is also (within 2 × `distance_tol_mm`)
+a triangle of another body, or another triangle of itself, is accepted only inside the body's own prediction
+gate, never to re-acquire it: the body's unique distance signature (its triangles that no other body has) is
+what finds it again. `similar_bodies` warns at definition time when two bodies' sorted pairwise-distance
+signatures agree within 2 × `distance_tol_mm` (then no measured distance can tell them apart).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mvcap.errors import ConfigError
+from mvcap.messages import BodyStatus, FusedFrame, MarkerClass, RigidBodyPose
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+DEFAULT_DISTANCE_TOL_MM = 2.0
+SIMILARITY_FACTOR = 2.0  # bodies (or triangles) closer than this × distance_tol_mm are "too alike"
+# A gated fit with an RMS below this × distance_tol_mm is taken without checking its pairwise distances: one
+# marker off by e moves the RMS of a 4-marker fit by ~0.43 e, so every marker is then within ~tol of its place.
+FAST_ACCEPT = 0.25
+_NAN3 = np.full(3, np.nan)
+_NAN4 = np.full(4, np.nan)
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+# --- SE(3) kernels ---------------------------------------------------------------------------------------------
+
+
+def kabsch(body_mm: FloatArray, world_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Rotation R (3, 3) and translation t (3,) minimising Σ‖world − (R body + t)‖² over rows (K, 3), det R = +1."""
+    cb = body_mm.mean(axis=0)
+    cw = world_mm.mean(axis=0)
+    u, _, vt = np.linalg.svd((body_mm - cb).T @ (world_mm - cw))
+    r = vt.T @ u.T
+    if _det3(r) < 0:
+        vt[2] *= -1.0
+        r = vt.T @ u.T
+    return r, cw - r @ cb
+
+
+def _det3(r: FloatArray) -> float:
+    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
+    return float(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g))
+
+
+def rotvec_exp(w: FloatArray | Sequence[float]) -> FloatArray:
+    """Rotation matrix (3, 3) of the rotation vector `w` (3,) rad (Rodrigues), in Python floats (3 values)."""
+    x, y, z = (float(v) for v in w)
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-18:
+        a, b = 1.0, 0.5
+    else:
+        th = math.sqrt(th2)
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    return np.array(
+        [
+            [1 - b * (y * y + z * z), -a * z + b * x * y, a * y + b * x * z],
+            [a * z + b * x * y, 1 - b * (x * x + z * z), -a * x + b * y * z],
+            [-a * y + b * x * z, a * x + b * y * z, 1 - b * (x * x + y * y)],
+        ]
+    )
+
+
+def rotvec_log(r: FloatArray) -> FloatArray:
+    """Rotation vector (3,) rad of the rotation matrix `r` (3, 3); angles up to π."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+    c = min(1.0, max(-1.0, (r00 + r11 + r22 - 1.0) / 2.0))
+    th = math.acos(c)
+    vx, vy, vz = r21 - r12, r02 - r20, r10 - r01
+    if th < 1e-7:
+        return np.array([vx / 2.0, vy / 2.0, vz / 2.0])
+    if math.pi - th < 1e-4:  # near π: the axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        i = int(np.argmax(axis))
+        others = [j for j in range(3) if j != i]
+        axis[others] = (r[i] + r[:, i])[others] / (4 * axis[i])
+        if (vx, vy, vz)[i] < 0:
+            axis = -axis
+        return np.asarray(th * axis / np.linalg.norm(axis), dtype=np.float64)
+    k = th / (2.0 * math.sin(th))
+    return np.array([vx * k, vy * k, vz * k])
+
+
+def quat_from_matrix(r: FloatArray) -> FloatArray:
+    """Unit quaternion (x, y, z, w), w ≥ 0, of rotation matrix `r` (3, 3) (Shepperd's method)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r.tolist()
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        x, y, z, w = (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, s / 4
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        return np.array([x / n, y / n, z / n, w / n])
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-300))
+        q = np.zeros(4)
+        q[i] = s / 4
+        q[j] = (r[j, i] + r[i, j]) / s
+        q[k] = (r[k, i] + r[i, k]) / s
+        q[3] = (r[k, j] - r[j, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def matrix_from_quat(q: FloatArray) -> FloatArray:
+    """Rotation matrix (3, 3) of the quaternion (x, y, z, w) (normalised here)."""
+    x, y, z, w = (float(v) for v in q / np.linalg.norm(q))
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _pairwise(p: FloatArray) -> FloatArray:
+    d = p[:, None, :] - p[None, :, :]
+    return np.asarray(np.sqrt(np.einsum("ijk,ijk->ij", d, d)), dtype=np.float64)
+
+
+# --- definitions -----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RigidBodyDefinition:
+    """A rigid body: `markers_mm` (K, 3), K ≥ 3, its markers in the body frame; `marker_labels` (K,) their names
+    (may be empty); `origin` how the frame was placed ("centroid" or "marker:<i>", see the module docstring)."""
+
+    name: str
+    markers_mm: FloatArray
+    marker_labels: tuple[str, ...] = ()
+    origin: str = "centroid"
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.markers_mm, dtype=np.float64)
+        if m.ndim != 2 or m.shape[1] != 3 or m.shape[0] < 3 or not np.all(np.isfinite(m)):
+            raise ConfigError(f"rigid body {self.name!r}: needs 3 or more finite marker positions (K, 3), mm")
+        if not self.name or len(self.name) > 64 or not all(c.isalnum() or c in "-_." for c in self.name):
+            raise ConfigError(
+                f"rigid body {self.name!r}: a name is 1–64 letters, digits, '-', '_' or '.' (it names a channel)"
+            )
+        if self.marker_labels and len(self.marker_labels) != m.shape[0]:
+            raise ConfigError(
+                f"rigid body {self.name!r}: {len(self.marker_labels)} labels for {m.shape[0]} markers"
+            )
+        object.__setattr__(self, "markers_mm", m)
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.markers_mm.shape[0])
+
+    def signature_mm(self) -> FloatArray:
+        """Sorted pairwise distances (K(K−1)/2,), mm: the body's shape, whatever the marker order."""
+        d = _pairwise(self.markers_mm)
+        return np.sort(d[np.triu_indices(self.n_markers, 1)])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "markers_mm": np.round(self.markers_mm, 4).tolist(),
+            "marker_labels": list(self.marker_labels),
+            "origin": self.origin,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RigidBodyDefinition:
+        try:
+            return cls(
+                str(d["name"]),
+                np.asarray(d["markers_mm"], dtype=np.float64),
+                tuple(str(s) for s in d.get("marker_labels", ())),
+                str(d.get("origin", "centroid")),
+            )
+        except (KeyError, TypeError, ValueError) as err:
+            if isinstance(err, ConfigError):
+                raise
+            raise ConfigError(
+                f"rigid body definition: needs name and markers_mm [[x, y, z], ...] ({err})"
+            ) from err
+
+
+def body_frame(points_mm: FloatArray, origin_marker: int | None = None) -> tuple[FloatArray, FloatArray]:
+    """The body frame of markers (K, 3) world mm (module docstring): rotation R (3, 3), columns x y z in the
+    world, and origin (3,). Raises `ConfigError` when the first three markers are (nearly) in a line."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    centroid = p.mean(axis=0)
+    z = np.cross(p[1] - p[0], p[2] - p[0])
+    span = max(float(np.linalg.norm(p[1] - p[0]) * np.linalg.norm(p[2] - p[0])), 1e-12)
+    if float(np.linalg.norm(z)) < 0.05 * span:  # sin of the angle at marker 0 below ~3°
+        raise ConfigError(
+            "rigid body: its first three markers are nearly in a line; list another marker third"
+        )
+    z /= np.linalg.norm(z)
+    x = p[0] - centroid
+    x -= (x @ z) * z
+    if float(np.linalg.norm(x)) < 1e-6:  # marker 0 above the centroid: x along marker 0 → marker 1
+        x = p[1] - p[0]
+        x -= (x @ z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    if origin_marker is None:
+        origin = centroid
+    elif 0 <= origin_marker < p.shape[0]:
+        origin = p[origin_marker]
+    else:
+        raise ConfigError(f"rigid body: origin marker {origin_marker} is not one of its {p.shape[0]} markers")
+    return np.stack([x, y, z], axis=1), origin
+
+
+def define_body(
+    name: str,
+    points_mm: FloatArray,
+    marker_labels: Sequence[str] = (),
+    origin_marker: int | None = None,
+) -> RigidBodyDefinition:
+    """A body from its markers' world positions (K, 3) mm, K ≥ 3, in this order (the frame depends on it)."""
+    p = np.asarray(points_mm, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] < 3 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
+        raise ConfigError(f"rigid body {name!r}: needs 3 or more measured markers, got {p.shape[0]}")
+    d = _pairwise(p)[np.triu_indices(p.shape[0], 1)]
+    if float(d.min()) < 1.0:
+        raise ConfigError(
+            f"rigid body {name!r}: two of its markers are less than 1 mm apart (the same marker?)"
+        )
+    r, origin = body_frame(p, origin_marker)
+    local = (p - origin) @ r
+    where = "centroid" if origin_marker is None else f"marker:{origin_marker}"
+    return RigidBodyDefinition(name, local, tuple(marker_labels), where)
+
+
+def _triangles(b: RigidBodyDefinition) -> tuple[IntArray, FloatArray]:
+    """Every triangle (T, 3) of marker indices (a, b, c) and its sides (T, 3): |ab|, |bc|, |ac|, mm."""
+    tri = np.array(list(itertools.combinations(range(b.n_markers), 3)), dtype=np.int64)
+    d = _pairwise(b.markers_mm)
+    sides = np.stack([d[tri[:, 0], tri[:, 1]], d[tri[:, 1], tri[:, 2]], d[tri[:, 0], tri[:, 2]]], axis=1)
+    return tri, sides
+
+
+def similar_bodies(
+    bodies: Sequence[RigidBodyDefinition], distance_tol_mm: float = DEFAULT_DISTANCE_TOL_MM
+) -> list[str]:
+    """Warnings for bodies too alike to tell apart by their geometry, and for a body whose own triangles are.
+
+    Two bodies are too alike when one's sorted pairwise-distance signature matches the other's (or a subset of
+    the other's markers' signature, when it has more) within `SIMILARITY_FACTOR` × `distance_tol_mm`: the
+    tracker matches a distance within `distance_tol_mm`, so closer signatures can match either body. Bodies
+    that only share a triangle are noted too: from those 3 markers alone they are told apart by the
+    prediction gate only (never re-acquired from them)."""
+    lim = SIMILARITY_FACTOR * distance_tol_mm
+    out: list[str] = []
+    for a, b in itertools.combinations(bodies, 2):
+        small, big = (a, b) if a.n_markers <= b.n_markers else (b, a)
+        sig = small.signature_mm()
+        worst = math.inf
+        for subset in itertools.combinations(range(big.n_markers), small.n_markers):
+            sub = RigidBodyDefinition(big.name, big.markers_mm[list(subset)])
+            worst = min(worst, float(np.max(np.abs(sub.signature_mm() - sig))))
+        if worst < lim:
+            out.append(
+                f"rigid bodies {a.name!r} and {b.name!r} are too alike: their marker distances agree within "
+                f"{worst:.1f} mm (< {lim:.1f} mm = {SIMILARITY_FACTOR:g} × the {distance_tol_mm:g} mm distance "
+                "tolerance), so they can swap after an occlusion; move a marker of one by 10 mm or more"
+            )
+        elif _shared_triangles(a, b, lim):
+            out.append(
+                f"rigid bodies {a.name!r} and {b.name!r} share a triangle of markers (within {lim:.1f} mm): when "
+                "only those 3 markers are seen, each is followed by its prediction and not found again from them"
+            )
+    for b in bodies:
+        if _self_ambiguous(b, lim).any():
+            out.append(
+                f"rigid body {b.name!r} has two triangles of markers alike within {lim:.1f} mm (a symmetric "
+                "layout): from those 3 markers alone its orientation is ambiguous; make its distances all differ"
+            )
+    return out
+
+
+def _sorted_sides(sides: FloatArray) -> FloatArray:
+    return np.sort(sides, axis=1)
+
+
+def _shared_triangles(a: RigidBodyDefinition, b: RigidBodyDefinition, lim: float) -> bool:
+    sa = _sorted_sides(_triangles(a)[1])
+    sb = _sorted_sides(_triangles(b)[1])
+    return bool(np.any(np.max(np.abs(sa[:, None] - sb[None]), axis=2) < lim))
+
+
+def _self_ambiguous(b: RigidBodyDefinition, lim: float) -> NDArray[np.bool_]:
+    """Per triangle (T,): alike another triangle of the same body, or isosceles (two ways to lay it on)."""
+    s = _sorted_sides(_triangles(b)[1])
+    close = np.max(np.abs(s[:, None] - s[None]), axis=2) < lim
+    np.fill_diagonal(close, False)
+    iso = (np.diff(s, axis=1) < lim).any(axis=1)
+    return np.asarray(close.any(axis=1) | iso, dtype=np.bool_)
+
+
+# --- tracking --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RigidTrackerOptions:
+    """Tolerances of `RigidBodyTracker` (mm unless named otherwise).
+
+    `distance_tol_mm`: a measured distance between two markers matches the body's within this (fused markers
+    are good to ~0.3 mm; markers wobble on their posts). `inlier_mm`: a body marker is found when a fused marker
+    lies this close to where the pose puts it. `gate_mm`: the prediction gate of a tracked body, widened by
+    `gate_growth_mm` per frame coasted, up to `max_gate_mm`. `max_rms_mm`: a fit with a larger RMS residual is
+    refused. `max_coast_frames`: frames a body is predicted without markers before it is lost (then only the
+    search finds it). `alpha`, `beta`: the α-β gains of the SE(3) filter.
+    """
+
+    distance_tol_mm: float = DEFAULT_DISTANCE_TOL_MM
+    inlier_mm: float = 3.0
+    gate_mm: float = 10.0
+    gate_growth_mm: float = 5.0
+    max_gate_mm: float = 60.0
+    max_rms_mm: float = 2.0
+    max_coast_frames: int = 30
+    alpha: float = 0.8
+    beta: float = 0.3
+
+
+@dataclass
+class _Track:
+    """One body's SE(3) filter state: position (3,) mm, velocity (3,) mm/s, rotation (3, 3), angular velocity
+    (3,) rad/s in the world frame; `coast` frames since the last fit, `t_ns`/`frame` of the last step."""
+
+    p: FloatArray
+    r: FloatArray
+    v: FloatArray = field(default_factory=lambda: np.zeros(3))
+    w: FloatArray = field(default_factory=lambda: np.zeros(3))
+    coast: int = 0
+    t_ns: int = 0
+    frame: int = 0
+    updates: int = 1
+
+    def predict(self, dt_s: float) -> tuple[FloatArray, FloatArray]:
+        return self.p + self.v * dt_s, rotvec_exp(self.w * dt_s) @ self.r
+
+    def correct(
+        self, p_m: FloatArray, r_m: FloatArray, pred: tuple[FloatArray, FloatArray], dt_s: float, alpha: float,
+        beta: float,
+    ) -> None:  # fmt: skip
+        """The α-β update on SE(3): position residual and rotation-vector residual log(R_m R_predᵀ)."""
+        p_pred, r_pred = pred
+        rp = p_m - p_pred
+        rr = rotvec_log(r_m @ r_pred.T)
+        if (
+            self.updates == 1 or self.coast > 0
+        ):  # a second sight, or back from coasting: velocity from the jump
+            a, b = 1.0, 1.0
+        else:
+            a, b = alpha, beta
+        self.p = p_pred + a * rp
+        self.r = rotvec_exp(a * rr) @ r_pred
+        if dt_s > 0:
+            self.v = self.v + (b / dt_s) * rp
+            self.w = self.w + (b / dt_s) * rr
+        self.updates += 1
+
+
+@dataclass(frozen=True)
+class _Model:
+    """Precomputed geometry of one definition: distances (K, K), triangles (T, 3) with sides (T, 3), and which
+    triangles are ambiguous (T,) (shared with another body or itself)."""
+
+    body: RigidBodyDefinition
+    dist: FloatArray
+    tri: IntArray
+    sides: FloatArray
+    ambiguous: NDArray[np.bool_]
+    rows: IntArray  # arange(K)
+    centroid: FloatArray  # (3,)
+    centred: FloatArray  # (K, 3) markers − centroid
+    centred_sq: float  # Σ |centred|²
+
+
+@dataclass(frozen=True)
+class _Fit:
+    r: FloatArray
+    t: FloatArray
+    rms_mm: float
+    body_idx: IntArray  # (k,) which body markers
+    point_idx: IntArray  # (k,) rows of the candidate points
+
+
+class RigidBodyTracker:
+    """The poses of `bodies` from each `FusedFrame` (module docstring). `rate_hz` times a step when frames
+    carry no time. One thread; `set_bodies` keeps the tracks of bodies whose name and geometry stay."""
+
+    def __init__(
+        self,
+        bodies: Sequence[RigidBodyDefinition] = (),
+        rate_hz: float = 120.0,
+        options: RigidTrackerOptions | None = None,
+    ) -> None:
+        self.options = options or RigidTrackerOptions()
+        self.rate_hz = rate_hz
+        self._models: list[_Model] = []
+        self._tracks: dict[str, _Track] = {}
+        self.set_bodies(bodies)
+
+    @property
+    def bodies(self) -> tuple[RigidBodyDefinition, ...]:
+        return tuple(m.body for m in self._models)
+
+    def set_bodies(self, bodies: Sequence[RigidBodyDefinition]) -> None:
+        names = [b.name for b in bodies]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"rigid bodies: names must be unique, got {', '.join(names)}")
+        lim = SIMILARITY_FACTOR * self.options.distance_tol_mm
+        old = {m.body.name: m.body for m in self._models}
+        models = []
+        for b in bodies:
+            tri, sides = _triangles(b)
+            amb = _self_ambiguous(b, lim)
+            s = _sorted_sides(sides)
+            for other in bodies:
+                if other is not b:
+                    so = _sorted_sides(_triangles(other)[1])
+                    amb |= np.max(np.abs(s[:, None] - so[None]), axis=2).min(axis=1) < lim
+            cb = b.markers_mm.mean(axis=0)
+            bc = b.markers_mm - cb
+            models.append(
+                _Model(
+                    b, _pairwise(b.markers_mm), tri, sides, amb, np.arange(b.n_markers), cb, bc,
+                    float(np.einsum("ij,ij->", bc, bc)),
+                )
+            )  # fmt: skip
+            prev = old.get(b.name)
+            if prev is not None and (
+                prev.markers_mm.shape != b.markers_mm.shape or not np.allclose(prev.markers_mm, b.markers_mm)
+            ):
+                self._tracks.pop(b.name, None)
+        self._models = models
+        self._tracks = {k: v for k, v in self._tracks.items() if k in set(names)}
+
+    def reset(self) -> None:
+        self._tracks.clear()
+
+    def step(self, fused: FusedFrame, t_ns: int = 0) -> tuple[RigidBodyPose, ...]:
+        """Every body's pose for this frame, in definition order. `t_ns` is the frame set's sensor time (the
+        tracker's); when 0 or not increasing, frame indices at `rate_hz` time the filter."""
+        if not self._models:
+            return ()
+        ok = np.isfinite(fused.p_mm).all(axis=1)
+        ok &= (fused.marker_class != MarkerClass.PREDICTED) & (fused.marker_class != 0)
+        rows = np.flatnonzero(ok)
+        points = fused.p_mm[rows]
+        ids = fused.ids[rows]
+        used = np.zeros(rows.size, dtype=bool)
+        poses: dict[str, RigidBodyPose] = {}
+        order = sorted(self._models, key=lambda m: self._priority(m.body.name))
+        for model in order:
+            poses[model.body.name] = self._step_body(model, fused, t_ns, points, ids, used)
+        return tuple(poses[m.body.name] for m in self._models)
+
+    def _priority(self, name: str) -> int:
+        tr = self._tracks.get(name)
+        return tr.coast if tr is not None else 1 << 30
+
+    def _step_body(
+        self,
+        model: _Model,
+        fused: FusedFrame,
+        t_ns: int,
+        points: FloatArray,
+        ids: IntArray,
+        used: NDArray[np.bool_],
+    ) -> RigidBodyPose:
+        o = self.options
+        name = model.body.name
+        tr = self._tracks.get(name)
+        dt_s = 0.0
+        pred: tuple[FloatArray, FloatArray] | None = None
+        gate = o.gate_mm
+        if tr is not None:
+            if t_ns > tr.t_ns > 0:
+                dt_s = (t_ns - tr.t_ns) / 1e9
+            else:
+                dt_s = max(fused.frame_index - tr.frame, 1) / self.rate_hz
+            pred = tr.predict(dt_s)
+            gate = min(o.gate_mm + o.gate_growth_mm * tr.coast, o.max_gate_mm)
+        fit = self._gated(model, pred, gate, points, used) if pred is not None else None
+        if fit is None:
+            fit = self._search(model, pred, gate, points, used)
+        if fit is None:
+            return self._unmeasured(name, tr, fused, t_ns, dt_s, pred)
+        used[fit.point_idx] = True
+        if tr is None:
+            tr = _Track(fit.t.copy(), fit.r.copy())
+        else:
+            tr.correct(fit.t, fit.r, pred or tr.predict(dt_s), dt_s, o.alpha, o.beta)
+            tr.coast = 0
+        tr.t_ns, tr.frame = t_ns, fused.frame_index
+        self._tracks[name] = tr
+        return RigidBodyPose(
+            name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(fit.r), tr.v.copy(),
+            tr.w.copy(), fit.rms_mm, ids[fit.point_idx], fit.body_idx,
+        )  # fmt: skip
+
+    def _unmeasured(
+        self,
+        name: str,
+        tr: _Track | None,
+        fused: FusedFrame,
+        t_ns: int,
+        dt_s: float,
+        pred: tuple[FloatArray, FloatArray] | None,
+    ) -> RigidBodyPose:
+        """A predicted pose while the body coasts (`max_coast_frames`), else lost (NaN, the track forgotten)."""
+        if tr is None or pred is None or tr.coast + 1 > self.options.max_coast_frames:
+            self._tracks.pop(name, None)
+            return RigidBodyPose(
+                name, fused.frame_index, t_ns, BodyStatus.LOST, _NAN3, _NAN4, _NAN3, _NAN3, math.nan, _EMPTY,
+                _EMPTY,
+            )  # fmt: skip
+        tr.coast += (
+            1  # the filter is not moved: the next prediction runs from the last fit over the whole gap
+        )
+        return RigidBodyPose(
+            name, fused.frame_index, t_ns, BodyStatus.PREDICTED, pred[0], quat_from_matrix(pred[1]), tr.v.copy(),
+            tr.w.copy(), math.nan, _EMPTY, _EMPTY,
+        )  # fmt: skip
+
+    def _consistent(self, model: _Model, kk: IntArray, jj: IntArray, points: FloatArray) -> NDArray[np.bool_]:
+        """Which of the matches (body marker kk[i] ↔ point jj[i]) to keep: drop the one breaking most body
+        distances (beyond `distance_tol_mm`) until none is broken. Returns a mask over the matches."""
+        body_d = model.dist if kk.size == model.body.n_markers else model.dist[np.ix_(kk, kk)]
+        bad = np.abs(_pairwise(points[jj]) - body_d) > self.options.distance_tol_mm
+        keep = np.ones(kk.size, dtype=bool)
+        if not bad.any():
+            return keep
+        while keep.sum() >= 3:
+            sub = bad[np.ix_(keep, keep)]
+            counts = sub.sum(axis=1)
+            if not counts.any():
+                return keep
+            keep[np.flatnonzero(keep)[int(np.argmax(counts))]] = False
+        return np.zeros(kk.size, dtype=bool)
+
+    def _fit(self, model: _Model, kk: IntArray, jj: IntArray, points: FloatArray) -> _Fit | None:
+        """Kabsch fit of body markers `kk` to points `jj`; the RMS from the singular values (Σ|q_c|² + Σ|b_c|²
+        − 2 Σ d_i s_i = the summed squared residual), so no residual is formed on the hot path."""
+        k = kk.size
+        if k == model.body.n_markers:
+            bc, cb, b2 = model.centred, model.centroid, model.centred_sq
+        else:
+            body = model.body.markers_mm[kk]
+            cb = body.mean(axis=0)
+            bc = body - cb
+            b2 = float(np.einsum("ij,ij->", bc, bc))
+        q = points[jj]
+        cq = q.sum(axis=0) / k
+        u, sv, vt = np.linalg.svd(bc.T @ q)  # Σ bc = 0, so q need not be centred
+        r = vt.T @ u.T
+        s1, s2, s3 = sv.tolist()
+        if _det3(r) < 0:
+            vt[2] *= -1.0
+            r = vt.T @ u.T
+            s3 = -s3
+        q2 = float(np.einsum("ij,ij->", q, q)) - k * float(cq @ cq)
+        rms = math.sqrt(max(q2 + b2 - 2.0 * (s1 + s2 + s3), 0.0) / k)
+        if rms > self.options.max_rms_mm:
+            return None
+        return _Fit(r, cq - r @ cb, rms, kk, jj)
+
+    def _gated(
+        self,
+        model: _Model,
+        pred: tuple[FloatArray, FloatArray] | None,
+        gate: float,
+        points: FloatArray,
+        used: NDArray[np.bool_],
+    ) -> _Fit | None:
+        if pred is None or points.shape[0] < 3:
+            return None
+        p_pred, r_pred = pred
+        where = model.body.markers_mm @ r_pred.T + p_pred  # (K, 3) predicted markers
+        diff = where[:, None, :] - points[None, :, :]
+        d2 = np.einsum("kni,kni->kn", diff, diff)
+        d2[:, used] = np.inf
+        nearest = np.argmin(d2, axis=1)
+        dk = d2[model.rows, nearest]
+        ok = dk < gate * gate
+        kk = np.flatnonzero(ok)
+        if kk.size < 3:
+            return None
+        jj = nearest[kk]
+        if len(set(jj.tolist())) != jj.size:  # two body markers on one point: the nearer keeps it
+            keep = np.ones(kk.size, dtype=bool)
+            for j in np.unique(jj):
+                same = np.flatnonzero(jj == j)
+                if same.size > 1:
+                    keep[same] = False
+                    keep[same[int(np.argmin(dk[kk[same]]))]] = True
+            kk, jj = kk[keep], jj[keep]
+            if kk.size < 3:
+                return None
+        fit = self._fit(model, kk, jj, points)
+        if fit is not None and fit.rms_mm <= FAST_ACCEPT * self.options.distance_tol_mm:
+            return fit  # every marker within ~1 mm of its place: the distances agree, no need to check them
+        keep = self._consistent(model, kk, jj, points)
+        if keep.sum() < 3:
+            return None
+        return self._fit(model, kk[keep], jj[keep], points)
+
+    def _search(
+        self,
+        model: _Model,
+        pred: tuple[FloatArray, FloatArray] | None,
+        gate: float,
+        points: FloatArray,
+        used: NDArray[np.bool_],
+    ) -> _Fit | None:
+        """The body from its geometry alone (module docstring, step 2)."""
+        free = np.flatnonzero(~used)
+        if free.size < 3:
+            return None
+        q = points[free]
+        dq = _pairwise(q)
+        tol = self.options.distance_tol_mm
+        body = model.body.markers_mm
+        best: tuple[int, float, _Fit] | None = None
+        for t_i in range(model.tri.shape[0]):
+            a, b, c = model.tri[t_i]
+            s_ab, s_bc, s_ac = model.sides[t_i]
+            ii, jj = np.nonzero(np.abs(dq - s_ab) < tol)
+            if ii.size == 0:
+                continue
+            m_bc = np.abs(dq - s_bc) < tol
+            m_ac = np.abs(dq - s_ac) < tol
+            pair, kk = np.nonzero(m_bc[jj] & m_ac[ii])
+            for h in range(pair.size):
+                trip = np.array([ii[pair[h]], jj[pair[h]], kk[h]])
+                cand = self._hypothesis(model, np.array([a, b, c]), trip, q, body)
+                if cand is None:
+                    continue
+                n_in, fit = cand
+                if n_in == 3 and model.ambiguous[t_i] and not self._in_gate(fit, pred, gate):
+                    continue  # a triangle another body (or this one) also has: never re-acquired from it
+                if (
+                    pred is not None
+                    and n_in < model.body.n_markers
+                    and not self._in_gate(fit, pred, 4 * gate)
+                ):
+                    continue  # a partial match far from where the body is expected
+                if best is None or (n_in, -fit.rms_mm) > (best[0], -best[1]):
+                    best = (n_in, fit.rms_mm, fit)
+            if best is not None and best[0] == model.body.n_markers:
+                break
+        if best is None:
+            return None
+        fit = best[2]
+        return _Fit(fit.r, fit.t, fit.rms_mm, fit.body_idx, free[fit.point_idx])
+
+    def _hypothesis(
+        self, model: _Model, tri: IntArray, trip: IntArray, q: FloatArray, body: FloatArray
+    ) -> tuple[int, _Fit] | None:
+        """Fit the triangle, then take every body marker landing within `inlier_mm` of a point; refit."""
+        r, t = kabsch(body[tri], q[trip])
+        where = body @ r.T + t
+        diff = where[:, None, :] - q[None, :, :]
+        d2 = np.einsum("kni,kni->kn", diff, diff)
+        nearest = np.argmin(d2, axis=1)
+        ok = d2[np.arange(body.shape[0]), nearest] < self.options.inlier_mm**2
+        ok[tri] = True
+        kk = np.flatnonzero(ok)
+        jj = nearest[kk]
+        jj[np.searchsorted(kk, tri)] = trip
+        if np.unique(jj).size != jj.size:
+            kk, jj = tri, trip
+        keep = self._consistent(model, kk, jj, q)
+        if keep.sum() < 3:
+            return None
+        fit = self._fit(model, kk[keep], jj[keep], q)
+        return None if fit is None else (int(keep.sum()), fit)
+
+    @staticmethod
+    def _in_gate(fit: _Fit, pred: tuple[FloatArray, FloatArray] | None, gate: float) -> bool:
+        return pred is not None and float(np.linalg.norm(fit.t - pred[0])) < gate

@@ -1,0 +1,153 @@
+"""Foxglove's well-known schemas: a `mvcap simulate` take decoded with `mcap` + `foxglove-schemas-protobuf`
+(markers as foxglove.PointCloud in metres, cameras as foxglove.FrameTransforms, at the take's sensor times),
+and the live endpoint read by a plain WebSocket client speaking Foxglove's protocol (`foxglove.sdk.v1`, the successor of foxglove.websocket.v1)."""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from mcap.reader import make_reader
+from websockets.sync.client import connect
+
+from appliance.compose import build_appliance
+from appliance.config import parse_config
+from appliance.outputs.foxglove import TOPIC_CAMERAS, TOPIC_MARKERS, FoxgloveLive, _quaternion
+from appliance.recording import TOPIC_FUSED, RecordingReader
+from cli.main import main
+from mvcap.presets import make_preset
+
+
+def _points(pc: PointCloud) -> tuple[np.ndarray, np.ndarray]:
+    names = [(f.name, f.offset, f.type) for f in pc.fields]
+    assert names == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("id", 12, 5)] and pc.point_stride == 16
+    rows = np.frombuffer(pc.data, dtype=np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("id", "<u4")]))
+    return np.column_stack([rows["x"], rows["y"], rows["z"]]), rows["id"].astype(np.int64)
+
+
+def test_a_simulated_take_decodes_as_point_clouds_in_metres_and_camera_transforms(tmp_path: Path) -> None:
+    out = tmp_path / "walk.mcap"
+    assert main(["simulate", "--scene", "walk", "--rig", "paper", "--frames", "40", "--out", str(out)]) == 0
+    fused = {f.frame_index: f for f in RecordingReader(out).fused()}
+    fused_log = {}
+    clouds: list[tuple[int, PointCloud]] = []
+    transforms: list[tuple[int, FrameTransforms]] = []
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        fox = {c.topic: c for c in summary.channels.values() if c.topic.startswith("/foxglove/")}
+        assert set(fox) == {TOPIC_MARKERS, TOPIC_CAMERAS}
+        for c in fox.values():
+            assert (
+                c.message_encoding == "protobuf"
+                and int(c.metadata["epoch_offset_ns"]) > 1_600_000_000 * 10**9
+            )
+        assert summary.schemas[fox[TOPIC_MARKERS].schema_id].name == "foxglove.PointCloud"
+        assert summary.schemas[fox[TOPIC_CAMERAS].schema_id].name == "foxglove.FrameTransforms"
+        for _s, ch, m in reader.iter_messages(log_time_order=False):
+            if ch.topic == TOPIC_MARKERS:
+                pc = PointCloud()
+                pc.ParseFromString(m.data)
+                clouds.append((m.log_time, pc))
+            elif ch.topic == TOPIC_CAMERAS:
+                tf = FrameTransforms()
+                tf.ParseFromString(m.data)
+                transforms.append((m.log_time, tf))
+            elif ch.topic == TOPIC_FUSED:
+                fused_log[json.loads(m.data)["frame_index"]] = m.log_time
+    assert len(clouds) == len(fused) == 40
+    order = sorted(fused)
+    for k, (log_time, pc) in zip(order, clouds, strict=True):
+        assert log_time == fused_log[k]  # one clock in the file: the sensor time
+        assert pc.timestamp.seconds * 10**9 + pc.timestamp.nanos == log_time and pc.frame_id == "world"
+        xyz_m, ids = _points(pc)
+        f = fused[k]
+        ok = np.all(np.isfinite(f.p_mm), axis=1)
+        assert ids.tolist() == f.ids[ok].tolist()
+        np.testing.assert_allclose(xyz_m, f.p_mm[ok] / 1000.0, rtol=0, atol=1e-6)  # metres, float32
+    # 40 frames at the simulation's rate fit in one second: the cameras once, with the first frame
+    assert len(transforms) == 1 and transforms[0][0] == fused_log[order[0]]
+    rig = make_preset("paper")
+    tfs = transforms[0][1].transforms
+    assert [t.child_frame_id for t in tfs] == [f"camera/{c.name}" for c in rig.cameras]
+    for t, cam in zip(tfs, rig.cameras, strict=True):
+        assert t.parent_frame_id == "world"
+        np.testing.assert_allclose(
+            [t.translation.x, t.translation.y, t.translation.z], cam.center_mm / 1000.0
+        )
+
+
+def test_the_quaternion_of_a_rotation_matrix() -> None:
+    from scipy.spatial.transform import Rotation
+
+    for seed in range(20):
+        r = Rotation.random(random_state=seed)
+        q = np.array(_quaternion(r.as_matrix()))
+        ref = r.as_quat()
+        assert np.allclose(q, ref, atol=1e-9) or np.allclose(q, -ref, atol=1e-9)
+        assert q[3] >= 0
+
+
+def _recv_json(ws: Any, op: str, timeout_s: float = 5.0) -> dict[str, Any]:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        msg = ws.recv(timeout=timeout_s)
+        if isinstance(msg, str) and json.loads(msg)["op"] == op:
+            return dict(json.loads(msg))
+    raise AssertionError(f"no {op} message")
+
+
+@pytest.mark.slow
+def test_the_live_endpoint_serves_a_plain_foxglove_websocket_client(tmp_path: Path) -> None:
+    config = parse_config(
+        {
+            "cameras": [{"url": f"mock://paper/{i}"} for i in range(4)],
+            "capture": {"fps_hz": 60.0, "workers": "threads"},
+            "recording": {"folder": str(tmp_path / "takes")},
+            "foxglove": {"port": 0},
+        },
+        "test",
+    )
+    app = build_appliance(config)
+    app.start()
+    try:
+        [live] = [o for o in app._outputs if isinstance(o, FoxgloveLive)]
+        with connect(f"ws://127.0.0.1:{live.port}", subprotocols=["foxglove.sdk.v1"]) as ws:  # type: ignore[list-item]
+            assert _recv_json(ws, "serverInfo")["name"] == "mvcap"
+            channels = {c["topic"]: c for c in _recv_json(ws, "advertise")["channels"]}
+            assert channels[TOPIC_MARKERS]["schemaName"] == "foxglove.PointCloud"
+            assert channels[TOPIC_MARKERS]["encoding"] == "protobuf"
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [{"id": 7, "channelId": channels[TOPIC_MARKERS]["id"]}],
+                    }
+                )
+            )
+            got: list[tuple[int, PointCloud]] = []
+            end = time.monotonic() + 10.0
+            while len(got) < 20 and time.monotonic() < end:
+                msg = ws.recv(timeout=5.0)
+                if isinstance(msg, bytes) and msg[0] == 0x01:  # opcode 1: a message data frame
+                    sub_id, log_time = struct.unpack_from("<IQ", msg, 1)
+                    assert sub_id == 7
+                    pc = PointCloud()
+                    pc.ParseFromString(msg[13:])
+                    got.append((log_time, pc))
+        assert len(got) == 20
+        now_ns = time.time_ns()
+        for log_time, pc in got:
+            assert abs(log_time - now_ns) < 60 * 10**9  # the epoch clock
+            xyz_m, _ = _points(pc)
+            assert xyz_m.shape[0] > 0 and np.all(np.abs(xyz_m) < 20.0)  # metres, not mm
+    finally:
+        app.close()
