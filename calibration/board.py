@@ -264,5 +264,6 @@ def calibrate_board(
     }
     poses = np.full((uv.shape[0], 4, 4), np.nan)
     poses[:, :3, :3], poses[:, :3, 3], poses[:, 3] = Rb, tb, [0, 0, 0, 1]
+    poses[~keep] = np.nan  # frames no camera could solve by PnP
     report_progress(1.0, f"done: {report['status']}, RMS {report['reprojection_rms_px']:.3f} px")
     return BoardCalibration(replace(solved, meta=meta), report, poses)

@@ -146,7 +146,15 @@ def _check(name: str, value: float, status: str, limit: str, message: str) -> di
     return {"name": name, "value": value, "status": status, "limit": limit, "message": message}
 
 
-def _camera_checks(rig: Rig, cams: dict[str, dict[str, Any]], th: QualityThresholds) -> list[dict[str, Any]]:
+def _camera_checks(
+    rig: Rig, cams: dict[str, dict[str, Any]], th: QualityThresholds, target: str
+) -> list[dict[str, Any]]:
+    """Per camera checks; the advice names the `target` that was moved ("wand" or "board")."""
+    more, move = (
+        ("wave the wand more in front of", "wave it")
+        if target == "wand"
+        else ("show the board more to", "move it")
+    )
     checks = []
     for cam in rig.cameras:
         c = cams[cam.name]
@@ -157,7 +165,7 @@ def _camera_checks(rig: Rig, cams: dict[str, dict[str, Any]], th: QualityThresho
                 c["points"],
                 st,
                 f"≥ {th.points_warn}",
-                f"camera {cam.name}: {c['points']} points — wave the wand more in front of camera {cam.name}",
+                f"camera {cam.name}: {c['points']} points — {more} camera {cam.name}",
             )
         )
         st = _status_high(c["rms_px"], th.rms_px_warn, th.rms_px_fail)
@@ -178,8 +186,8 @@ def _camera_checks(rig: Rig, cams: dict[str, dict[str, Any]], th: QualityThresho
                 c["image_coverage"],
                 st,
                 f"≥ {th.image_coverage_warn}",
-                f"camera {cam.name}: the wand covered {100 * c['image_coverage']:.0f} % of the image — "
-                f"wave it into the corners of camera {cam.name}'s view",
+                f"camera {cam.name}: the {target} covered {100 * c['image_coverage']:.0f} % of the image — "
+                f"{move} into the corners of camera {cam.name}'s view",
             )
         )
         c["status"] = max((ch["status"] for ch in checks[-3:]), key=STATUS_ORDER.__getitem__)
@@ -194,7 +202,8 @@ def quality_report(
     thresholds: QualityThresholds | None = None,
 ) -> dict[str, Any]:
     """The report (see the module docstring) for observations `uv_px` (F, C, K, 2) and their residuals
-    (F, C, K, 2) (NaN = not used), K markers per frame (wand) or board points."""
+    (F, C, K, 2) (NaN = not used), K markers per frame (wand) or board points (`wand` None: the advice names
+    the board)."""
     th = thresholds or QualityThresholds()
     used_uv = np.where(np.isfinite(residuals_px), uv_px, np.nan)
     cams: dict[str, dict[str, Any]] = {}
@@ -205,7 +214,8 @@ def quality_report(
             "points": int(np.all(np.isfinite(r), axis=-1).sum()),
             "image_coverage": image_coverage(used_uv[:, ci].reshape(-1, 2), cam.image_size, th.image_grid),
         }
-    checks = _camera_checks(rig, cams, th)
+    target = "wand" if wand is not None else "board"
+    checks = _camera_checks(rig, cams, th, target)
     points = triangulate_frames(rig, used_uv)
     residual = ray_residual_mm(rig, used_uv, points)
     checks.append(
@@ -260,7 +270,8 @@ def quality_report(
             "warn" if cov["share"] < th.volume_coverage_warn else "pass",
             f"≥ {th.volume_coverage_warn}",
             f"points fill {100 * cov['share']:.0f} % of the volume seen by ≥ 2 cameras — "
-            "wave the wand through the empty parts (low and high, near the edges)",
+            f"{'wave the wand' if target == 'wand' else 'move the board'} through the empty parts "
+            "(low and high, near the edges)",
         )
     )
     report["checks"] = checks

@@ -2,7 +2,7 @@
 
 Sub-commands: `intrinsics` (board images → one-camera rig file with K, dist, image_size, rms_px), `stereo`
 (left/right images → two-camera rig), `wand` (wand blobs from a recording or a blob table → rig + report),
-`board` (corner CSV → rig + report), `ground` (L-frame → rig moved onto the floor). Reading recordings
+`board` (corner CSV → rig + report), `videos` (board videos → intrinsics, rig, report), `ground` (L-frame → rig moved onto the floor). Reading recordings
 (`appliance.recording`) happens here; the solvers live in `calibration`. Progress goes to stderr.
 """
 
@@ -81,6 +81,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         + ",".join(("frame", "camera", "point_id", "x_px", "y_px", "board_x", "board_y", "board_z")),
     )
     p.add_argument("--intrinsics", required=True, help="rig file with the cameras and intrinsics")
+    p.add_argument("--out", required=True)
+    p.add_argument("--report")
+    _config_arg(p)
+
+    p = sub.add_parser("videos", help="intrinsics and the whole rig from each camera's video of a board")
+    p.add_argument(
+        "--board", required=True, help="board file: caliscope's charuco.toml or mvcap's board.json"
+    )
+    p.add_argument("--videos", required=True, help="folder with one video (or image folder) per camera")
+    p.add_argument("--timestamps", help="caliscope timestamps.csv (default: the folder's, else frame index)")
+    p.add_argument("--refine-intrinsics", action="store_true", help="also refine fx, fy, cx, cy and k1..k3")
+    p.add_argument("--max-views", type=int, default=40, help="board views used for each camera's intrinsics")
+    p.add_argument("--observations", help="also write the detected corners here (board CSV)")
+    p.add_argument(
+        "--compare", help="also score this rig on the same detections (camera_array.toml or rig JSON)"
+    )
     p.add_argument("--out", required=True)
     p.add_argument("--report")
     _config_arg(p)
@@ -246,6 +262,34 @@ def _run_board(args: argparse.Namespace) -> int:
     return 0 if cal.report["status"] != "fail" else 1
 
 
+def _run_videos(args: argparse.Namespace) -> int:
+    from calibration.charuco import write_board_csv
+    from calibration.report import format_report
+    from calibration.videos import calibrate_video_folder, compare_with, format_summary
+    from mvcap.rigfile import save_rig
+
+    cal = calibrate_video_folder(
+        args.board,
+        args.videos,
+        args.timestamps,
+        args.refine_intrinsics,
+        _thresholds(args),
+        _progress,
+        args.max_views,
+    )
+    if args.compare:
+        cal.report["compare"] = compare_with(cal, args.compare)
+    save_rig(cal.rig, args.out)
+    if args.report:
+        _write_json(args.report, cal.report)
+    if args.observations:
+        write_board_csv(args.observations, cal.observations, [c.name for c in cal.rig.cameras])
+    _say(format_summary(cal))
+    _say(format_report(cal.report))
+    _say(f"wrote {args.out}" + "".join(f" and {f}" for f in (args.report, args.observations) if f))
+    return 0 if cal.report["status"] != "fail" else 1
+
+
 def _lframe_spec(text: str) -> Any:
     from calibration.ground import LFrameSpec
     from mvcap.errors import ConfigError
@@ -306,6 +350,7 @@ def run(args: argparse.Namespace) -> int:
         "stereo": _run_stereo,
         "wand": _run_wand,
         "board": _run_board,
+        "videos": _run_videos,
         "ground": _run_ground,
     }
     return handlers[args.calibrate_command](args)
