@@ -200,7 +200,7 @@ def test_chessboard_target_and_board_advice(tmp_path: Path) -> None:
     """A chessboard target from mvcap's board file is found (all corners, in order), and the quality report of
     a board solve names the board in its advice, not a wand."""
     from calibration.report import quality_report
-    from mvcap.geometry import Camera, Rig
+    from mvcap.geometry import Camera, Rig, look_at
 
     spec = {"pattern": "chessboard", "columns": 4, "rows": 3, "square_mm": 30.0}
     path = tmp_path / "board.json"
@@ -218,19 +218,16 @@ def test_chessboard_target_and_board_advice(tmp_path: Path) -> None:
     assert ids.tolist() == list(range(12))
     assert {round(float(x)) for x in uv[:, 0]} == {120, 160, 200, 240}
     assert {round(float(y)) for y in uv[:, 1]} == {100, 140, 180}
-    cams = tuple(
-        Camera(
-            f"c{i}",
-            i,
-            (640, 480),
-            [[500, 0, 320], [0, 500, 240], [0, 0, 1]],
-            [],
-            np.eye(3),
-            [100.0 * i, 0, 2000.0],
-        )
-        for i in range(2)
-    )
-    uv_obs = np.full((1, 2, 4, 2), 320.0)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    poses = [
+        look_at(np.array([x, -2000.0, 500.0]), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0, 1]))
+        for x in (-500.0, 500.0)
+    ]
+    cams = tuple(Camera(f"c{i}", i, (640, 480), K, np.zeros(0), R, t) for i, (R, t) in enumerate(poses))
+    points = np.array(
+        [[0.0, 0, 500], [30, 0, 500], [0, 0, 530], [30, 0, 530]]
+    )  # a small board near the centre
+    uv_obs = np.stack([cam.project(points) for cam in cams])[None]  # (1, 2, 4, 2)
     report = quality_report(Rig(cams), uv_obs, np.zeros_like(uv_obs))
     messages = " ".join(c["message"] for c in report["checks"])
     assert "the board covered" in messages and "show the board more to camera c0" in messages
