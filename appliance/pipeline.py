@@ -85,13 +85,16 @@ MarkerJson = TypedDict(
 )
 """One acquired marker as the live view sends it: id, label, p (mm), v (mm/s), `MarkerClass`."""
 
-BodyJson = TypedDict(
-    "BodyJson",
-    {"name": str, "status": str, "p": list[float] | None, "q": list[float] | None, "rms_mm": float | None,
-     "markers": list[int]},
-)  # fmt: skip
-"""One rigid body as the live view sends it (docs/live.md): name, status (measured, predicted, lost), p (mm),
-q (x, y, z, w), RMS marker residual (mm) and the fused marker IDs used."""
+class BodyJson(TypedDict):
+    """One rigid body as the live view sends it (docs/live.md): name, status (measured, predicted, lost), p
+    (mm), q (x, y, z, w), RMS marker residual (mm) and the fused marker IDs used."""
+
+    name: str
+    status: str
+    p: list[float] | None
+    q: list[float] | None
+    rms_mm: float | None
+    markers: list[int]
 
 
 def body_json(pose: RigidBodyPose) -> BodyJson:

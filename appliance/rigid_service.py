@@ -46,7 +46,11 @@ def load_definitions(path: str | Path) -> list[RigidBodyDefinition]:
         raise DataFileError(p, f"cannot read the rigid-body file ({err.strerror or err})") from err
     except ValueError as err:
         raise DataFileError(p, f"not JSON ({err})") from err
-    if not isinstance(raw, dict) or raw.get("format") != FILE_FORMAT or not isinstance(raw.get("bodies"), list):
+    if (
+        not isinstance(raw, dict)
+        or raw.get("format") != FILE_FORMAT
+        or not isinstance(raw.get("bodies"), list)
+    ):
         raise DataFileError(p, f'not a rigid-body file (needs "format": "{FILE_FORMAT}" and a "bodies" list)')
     try:
         return [RigidBodyDefinition.from_dict(d) for d in raw["bodies"]]
@@ -66,7 +70,9 @@ def save_definitions(path: str | Path, bodies: Sequence[RigidBodyDefinition]) ->
 def definitions_from_config(config: AppConfig) -> list[RigidBodyDefinition]:
     """The config's `[[rigid_bodies]]`."""
     return [
-        RigidBodyDefinition(b.name, np.asarray(b.markers_mm, dtype=np.float64), tuple(b.marker_labels), b.origin)
+        RigidBodyDefinition(
+            b.name, np.asarray(b.markers_mm, dtype=np.float64), tuple(b.marker_labels), b.origin
+        )
         for b in config.rigid_bodies
     ]
 
@@ -214,7 +220,11 @@ class RigidBodyService:
         if live is None:
             raise NotFoundError("no fused frame yet; start capture first (POST /api/v1/capture/start)")
         f = live.fused
-        ok = np.isfinite(f.p_mm).all(axis=1) & (f.marker_class != MarkerClass.PREDICTED) & (f.marker_class != 0)
+        ok = (
+            np.isfinite(f.p_mm).all(axis=1)
+            & (f.marker_class != MarkerClass.PREDICTED)
+            & (f.marker_class != 0)
+        )
         centre = np.asarray(centre_mm, dtype=np.float64)
         inside = ok & (np.linalg.norm(np.where(ok[:, None], f.p_mm, 0.0) - centre, axis=1) <= radius_mm)
         rows = np.flatnonzero(inside)

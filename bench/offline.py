@@ -683,40 +683,110 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def live_label(key: str, v: dict[str, Any]) -> str:
+    """How a live run is named in the report: `120` → "live 120 fps (8 mock cameras rendering)",
+    `replay_240_16cam` → "live replay 240 fps, 16 cameras"."""
+    if key.startswith("replay_"):
+        return f"live replay {v.get('fps', 240):g} fps, {v.get('cameras', '?')} cameras"
+    return (
+        f"live {key} fps ({v.get('cameras', 8)} mock cameras rendering)"
+        if key[:1].isdigit()
+        else f"live {key}"
+    )
+
+
+def _cpu_bound(v: dict[str, Any], cores: int, what: str) -> str:
+    node, main = float(v.get("node_cpu_percent", float("nan"))), float(v["server_cpu_percent"])
+    busy = (
+        f" = {node + main:.0f} % of the {cores} cores' {100 * cores} %: at each frame burst the processes "
+        "wait for a core, the fusion queue fills and drops sets"
+        if node + main >= 75 * cores
+        else ""
+    )
+    return f"CPU: capture nodes ({what}) {node:.0f} % of a core in all, main process (fusion, web) {main:.0f} %{busy}"
+
+
 def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
-    for fps, v in (result.get("live") or {}).items():
+    cores = int((result.get("machine") or {}).get("cores") or 1)
+    for key, v in (result.get("live") or {}).items():
+        label = live_label(key, v)
         if "error" in v:
             rows.append(
-                {
-                    "figure": f"live {fps} fps",
-                    "target": "",
-                    "measured": "n/a",
-                    "verdict": v["error"],
-                    "bound": "",
-                }
+                {"figure": label, "target": "", "measured": "n/a", "verdict": v["error"], "bound": ""}
             )
             continue
         lat = v["latency_ms"]["set_complete_to_sent"]
-        target = TARGETS["live_p99_ms_240"] if fps == "240" else None
-        fused = v.get("fused_per_s", 0.0)
-        node, main = float(v.get("node_cpu_percent", float("nan"))), float(v["server_cpu_percent"])
-        cores = int((result.get("machine") or {}).get("cores") or 1)
-        busy = (
-            f" = {node + main:.0f} % of the {cores} cores' {100 * cores} %: at each frame burst the processes "
-            "wait for a core, the fusion queue fills and drops sets"
-            if node + main >= 75 * cores
-            else ""
+        fps = float(v.get("fps", key if key[:1].isdigit() else 240))
+        target = TARGETS["live_p99_ms_240"] if fps == 240.0 else None
+        replay = v.get("source") == "replay"
+        what = (
+            f"{v.get('cameras', 8)} replay cameras serving frames from memory + detection"
+            if replay
+            else f"{v.get('cameras', 8)} mock cameras rendering + detection"
         )
+        verdict = _miss(lat["p99"], target, False) if target else "—"
+        if replay and target and v["dropped"] > 0:
+            verdict += f"; {v['dropped']} sets dropped (target 0)"
         rows.append(
             {
-                "figure": f"live {fps} fps: frame set complete → WebSocket sent, p99 (ms)",
-                "target": f"≤ {target:g}" if target else "(report)",
+                "figure": f"{label}: frame set complete → WebSocket sent, p99 (ms)",
+                "target": (f"≤ {target:g}" + (", 0 dropped" if replay else "")) if target else "(report)",
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g}, p99.9 {lat['p999']:.3g}, max {lat['max']:.3g}",
-                "verdict": _miss(lat["p99"], target, False) if target else "—",
-                "bound": f"fused {fused:.0f} of {fps} sets/s, {v['dropped']} sets dropped; CPU: capture nodes (8 mock "
-                f"cameras rendering + detection) {node:.0f} % of a core in all, main process (fusion, web) "
-                f"{main:.0f} %{busy}",
+                "verdict": verdict,
+                "bound": f"fused {v.get('fused_per_s', 0.0):.0f} of {fps:g} sets/s, {v['dropped']} sets dropped; "
+                + _cpu_bound(v, cores, what),
+            }
+        )
+    rows.extend(_overload_rows(result))
+    return rows
+
+
+def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = []
+    ov = result.get("overload") or {}
+    if ov:
+        quiet = (result.get("live") or {}).get("replay_240_8cam") or {}
+        processing = float(quiet.get("p50_ms") or 0.0)
+        limit = TARGETS["overload_frame_periods"] * float(ov["frame_period_ms"]) + processing
+        rows.append(
+            {
+                "figure": f"overload: live replay 240 fps, 8 cameras, {ov.get('hogs', 2)} busy-loop processes "
+                "saturating the cores: fused sets' latency p99 (ms)",
+                "target": f"≤ 3 frame periods + processing = {limit:.3g}",
+                "measured": "n/a" if "error" in ov else f"p50 {ov['p50_ms']:.3g}, p99 {ov['p99_ms']:.3g}",
+                "verdict": ov["error"] if "error" in ov else _miss(ov["p99_ms"], limit, False),
+                "bound": "n/a"
+                if "error" in ov
+                else f"fused {ov['fused_per_s']:.0f} of 240 sets/s, {ov['dropped']} dropped: the fusion queue holds "
+                "2 sets and drops the oldest, so a fused set waits at most 2 sets; the rest is the OS scheduler "
+                "sharing the cores with the hogs (processing = the quiet run's p50)",
+            }
+        )
+    startup = result.get("startup_s")
+    if "startup_s" in result:
+        rows.append(
+            {
+                "figure": "start-up: `mvcap run` (8 mock cameras, 120 fps) started → first fused frame set (s)",
+                "target": f"≤ {TARGETS['startup_s']:g}",
+                "measured": "n/a" if startup is None else f"{startup:.3g}",
+                "verdict": "no fused frame (see live 120)"
+                if startup is None
+                else _miss(startup, TARGETS["startup_s"], False),
+                "bound": "interpreter and imports (numpy, scipy, OpenCV, FastAPI) in the main process and again in "
+                "each spawned capture node, then each mock camera's truth and blob stamps before its first frame",
+            }
+        )
+    det = result.get("detection_ms_per_frame") or {}
+    if det.get("median") is not None:
+        rows.append(
+            {
+                "figure": "detection, one 752×480 frame, one core (ms)",
+                "target": f"≤ {TARGETS['detection_ms_per_frame']:g}",
+                "measured": _fmt(det),
+                "verdict": _miss(det["median"], TARGETS["detection_ms_per_frame"], False),
+                "bound": "mvcap.detection in NumPy/OpenCV calls per frame; reading the frame from memory takes "
+                "about 0.03 ms (the memory floor under Peers)",
             }
         )
     return rows
@@ -840,17 +910,28 @@ def _offline_md(off: dict[str, Any]) -> list[str]:
 
 
 def _live_md(result: dict[str, Any]) -> list[str]:
-    lines = ["## Live (`mvcap run` subprocess, 8 mock cameras, WebSocket client on /api/v1/live)", ""]
+    lines = [
+        "## Live (`mvcap run` subprocess: mock cameras rendering, or replay cameras serving frames from memory; "
+        "WebSocket client on /api/v1/live)",
+        "",
+    ]
     rows = []
-    for fps, v in (result.get("live") or {}).items():
+    runs = dict((result.get("live") or {}).items())
+    ov = result.get("overload") or {}
+    if "run" in ov:
+        runs["overload"] = {**ov["run"], "cameras": 8}
+    for key, v in runs.items():
+        label = (
+            live_label(key, v) if key != "overload" else f"overload ({ov.get('hogs', 2)} busy-loop processes)"
+        )
         if "error" in v:
-            rows.append([fps, v["error"], "", "", "", "", "", "", ""])  # one cell per column
+            rows.append([label, v["error"], "", "", "", "", "", "", ""])  # one cell per column
             continue
         lat = v["latency_ms"]
         c, e, r = lat["set_complete_to_sent"], lat["exposure_to_sent"], lat["sent_to_received"]
         rows.append(
             [
-                fps,
+                label,
                 f"{c['p50']:.3g} / {c['p99']:.3g} / {c['p999']:.3g} / {c['max']:.3g}",
                 f"{e['p50']:.3g} / {e['p99']:.3g}",
                 f"{r['p50']:.3g} / {r['p99']:.3g}",
@@ -863,7 +944,7 @@ def _live_md(result: dict[str, Any]) -> list[str]:
         )
     lines += _md_table(
         [
-            "fps",
+            "run",
             "set complete → sent ms p50/p99/p99.9/max",
             "exposure → sent p50/p99",
             "sent → client p50/p99",

@@ -35,11 +35,20 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
         assert key in result, key
     assert "paper" in result["offline_framesets_per_s"]
     assert result["offline_framesets_per_s"]["paper"]["median"] > 0
-    for fps in ("120", "240"):
-        live = result["live"][fps]
+    for run in ("120", "240", "replay_240_8cam", "replay_240_16cam"):
+        live = result["live"][run]
         assert "error" not in live, live
         assert {"p50_ms", "p99_ms", "dropped"} <= set(live)
         assert live["messages"] > 0
+    assert result["live"]["replay_240_16cam"]["cameras"] == 16
+    assert result["live"]["replay_240_8cam"]["source"] == "replay"
+    overload = result["overload"]
+    assert "error" not in overload, overload
+    assert {"p99_ms", "frame_period_ms"} <= set(overload) and overload["hogs"] == 2
+    assert overload["frame_period_ms"] == pytest.approx(1000 / 240, abs=1e-3)
+    assert result["startup_s"] > 0
+    assert {"median", "min", "max"} <= set(result["detection_ms_per_frame"])
+    assert result["detection_ms_per_frame"]["median"] > 0
     scaling = result["scaling"]["modes"]
     assert set(scaling) == {"nview", "paper"}  # the default mode and the paper's
     for mode in scaling.values():
@@ -56,6 +65,14 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     assert "| figure | target | measured | verdict |" in md
     assert "| case | mode nview | mode paper |" in md  # the scaling table, both modes side by side
     assert "200 markers, 8 cameras" in md
+    for row in (
+        "live replay 240 fps, 8 cameras",
+        "live replay 240 fps, 16 cameras",
+        "overload:",
+        "start-up:",
+    ):
+        assert row in md, row
+    assert "detection, one 752×480 frame" in md
     assert "load average" in proc.stdout
 
 

@@ -28,7 +28,17 @@ from appliance.takes import DiskFullError
 from mvcap import __version__
 from mvcap.errors import ConfigError, ConflictError, DriverError, MvcapError, SettingRangeError
 from web.openapi import EDGE_RESPONSES, declare_json_posts, method_not_allowed
-from web.routers import calibration, cameras, capture, config, health, live, markers, recordings
+from web.routers import (
+    calibration,
+    cameras,
+    capture,
+    config,
+    health,
+    live,
+    markers,
+    recordings,
+    rigid_bodies,
+)
 from web.security import SecurityMiddleware, SecurityPolicy, validation_error_handler
 
 API_PREFIX = "/api/v1"
@@ -105,7 +115,7 @@ def create_app(appliance: Appliance, *, manage_lifecycle: bool = True) -> FastAP
     app.add_middleware(  # outermost: runs first
         SecurityMiddleware, policy=SecurityPolicy.from_config(server), routes=app.router.routes
     )
-    for router in (health, cameras, capture, recordings, markers, config, calibration, live):
+    for router in (health, cameras, capture, recordings, markers, rigid_bodies, config, calibration, live):
         app.include_router(router.router, prefix=API_PREFIX, responses=EDGE_RESPONSES)
     app.router.routes.append(_PageMount("/", StaticFiles(directory=static_dir(), html=True), name="static"))
     return app

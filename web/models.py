@@ -450,3 +450,75 @@ class CalibrationAppliedOut(_Out):
     applied: bool = Field(True, description="The solved rig is now the live rig.")
     rig_name: str = Field(description="Name of the rig now in use.")
     summary: JsonDocument = Field(description="The calibration figures stored in the rig file's meta.")
+
+
+Coordinate_mm = Annotated[float, Field(ge=-1e6, le=1e6, description="mm")]
+
+
+class RigidBodyDefinitionOut(_Out):
+    """A rigid body's definition: its markers in the body frame."""
+
+    name: str = Field(description="Body name; its MCAP channel is /rigid_body/<name>.")
+    markers_mm: list[list[float]] = Field(
+        description="Markers [x, y, z] in the body frame, mm. Origin: the centroid or a chosen marker; z normal "
+        "to the first three markers, x towards the first one, y = z × x."
+    )
+    marker_labels: list[str] = Field(description="Names of the markers, in the same order (may be empty).")
+    origin: str = Field(description="Where the origin is: 'centroid' or 'marker:<i>'.")
+    source: Literal["config", "defined"] = Field(
+        description="From the config's [[rigid_bodies]], or defined over REST (kept in the state folder)."
+    )
+
+
+class RigidBodyPoseOut(_Out):
+    """A rigid body's pose in the latest fused frame (body frame to world)."""
+
+    name: str = Field(description="Body name.")
+    status: Literal["measured", "predicted", "lost"] = Field(
+        description="measured: fitted to ≥ 3 of its markers; predicted: the filter's constant-velocity "
+        "prediction (fewer markers); lost: not found (pose null)."
+    )
+    p_mm: list[float] | None = Field(description="Position of the body origin [x, y, z], mm; null when lost.")
+    q_xyzw: list[float] | None = Field(
+        description="Orientation as a unit quaternion [x, y, z, w] (scalar last, w ≥ 0); null when lost."
+    )
+    v_mm_s: list[float] | None = Field(description="Velocity [x, y, z], mm/s; null when lost.")
+    w_rad_s: list[float] | None = Field(description="Angular velocity (world frame) [x, y, z], rad/s.")
+    rms_mm: float | None = Field(description="RMS marker residual of the fit, mm; null unless measured.")
+    marker_ids: list[int] = Field(description="Fused marker IDs the fit used.")
+
+
+class RigidBodiesOut(_Out):
+    """The rigid bodies: their definitions and their poses in the latest fused frame."""
+
+    frame: int | None = Field(description="Frame index of the poses; null before the first fused frame.")
+    definitions: list[RigidBodyDefinitionOut] = Field(description="Every defined body.")
+    poses: list[RigidBodyPoseOut] = Field(description="Every body's latest pose, in definition order.")
+
+
+class RigidBodyIn(_In):
+    """Define a rigid body from the measured markers now inside a sphere (3 or more)."""
+
+    name: str = Field(
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.\-]+$",
+        description="Body name: letters, digits, '-', '_', '.'.",
+    )
+    centre_mm: list[Coordinate_mm] = Field(
+        min_length=3, max_length=3, description="Centre of the sphere [x, y, z], mm (world frame)."
+    )
+    radius_mm: float = Field(gt=0, le=10000, description="Radius of the sphere, mm.")
+    origin_marker: int | None = Field(
+        None, ge=0, le=63, description="Put the origin on this marker (index in ID order); null = centroid."
+    )
+
+
+class RigidBodyDefinedOut(_Out):
+    """A body just defined, tracked from the next frame set on."""
+
+    definition: RigidBodyDefinitionOut = Field(description="The new body's definition.")
+    warnings: list[str] = Field(
+        description="Bodies it is too alike to be told apart from (sorted pairwise distances within "
+        "2 × the 2 mm distance tolerance), or a symmetric layout."
+    )

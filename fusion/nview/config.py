@@ -69,4 +69,6 @@ class NViewConfig:
     )
     initial_slots: int = 32  # slots laid out at the start; they grow as markers appear
     prefer_more_views: bool = True  # a two-view fix gives way to a candidate of ≥ `acquire_views` in its gate
-    lost_needs_partner: bool = True  # a lost marker is taken back only with a rigid partner's consent (n unknown)
+    lost_needs_partner: bool = (
+        True  # a lost marker is taken back only with a rigid partner's consent (n unknown)
+    )
