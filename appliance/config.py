@@ -72,7 +72,8 @@ class CameraConfig(_Section):
     url: str = Field(
         title="Camera URL",
         description="Device URL: mock://<rig>/<index>, v4l2:///dev/v4l/by-id/..., file:///path/video.avi, "
-        "aravis://<device-id> (`mvcap list-devices` prints them).",
+        "aravis://<device-id> (`mvcap list-devices` prints them), replay://mock/<rig>/<index> or "
+        "replay:///path/folder (frames held in memory).",
         min_length=4,
         max_length=500,
         pattern=r"^[a-z0-9+]+://",
@@ -83,7 +84,8 @@ class CameraConfig(_Section):
     options: CameraOptions = Field(
         title="Backend options",
         description="Options of the URL's backend (`drivers.config`: MockCameraConfig for mock://, "
-        "OpenCVCameraConfig for v4l2:// and file://, AravisCameraConfig for aravis://), checked at load; may be "
+        "OpenCVCameraConfig for v4l2:// and file://, AravisCameraConfig for aravis://, ReplayCameraConfig for "
+        "replay://), checked at load; may be "
         "left out. Unset ones (frame rate, scene, seed, camera id) come from the capture.",
     )
 

@@ -7,7 +7,11 @@ NOT here: the metrics themselves (`fusion.scoring`), the command line (`cli.comm
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -78,3 +82,146 @@ def evaluate_recording(
         classes[inside] == MarkerClass.PREDICTED,
         gate_mm=gate_mm,
     )
+
+
+SEEN_GATE_MM = 5.0  # a body marker counts as seen when a measured fused marker lies this close to its truth
+GROSS_MM = 20.0  # a measured pose farther than this from its truth is a gross error (or a swap)
+
+
+@dataclass(frozen=True)
+class BodyScore:
+    """One rigid body scored against its truth pose (`mvcap.world.bodies`).
+
+    `position_rms_mm` and `rotation_rms_deg` over the frames where the pose was measured; `availability` the
+    share of the frames with ≥ 3 of its markers seen (`seen3_frames`: a measured fused marker within
+    `SEEN_GATE_MM` of each) in which the pose was measured; `gross_errors` measured frames farther than
+    `GROSS_MM` from the truth; `swaps` the runs of frames in which the pose sat nearer another body's truth
+    than its own (so was that body's)."""
+
+    name: str
+    frames: int
+    measured_frames: int
+    seen3_frames: int
+    available_frames: int
+    position_rms_mm: float
+    rotation_rms_deg: float
+    position_max_mm: float
+    rotation_max_deg: float
+    gross_errors: int
+    swaps: int
+
+    @property
+    def availability(self) -> float:
+        return self.available_frames / self.seen3_frames if self.seen3_frames else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "availability": self.availability}
+
+
+def body_scores_table(scores: Sequence[BodyScore]) -> str:
+    """The body scores as a plain-text table."""
+    head = f"{'body':<12}{'pos RMS mm':>11}{'max':>7}{'rot RMS °':>10}{'max':>7}{'avail ≥3':>10}{'swaps':>7}{'gross':>7}"
+    lines = [head]
+    for s in scores:
+        lines.append(
+            f"{s.name:<12}{s.position_rms_mm:>11.3f}{s.position_max_mm:>7.2f}{s.rotation_rms_deg:>10.3f}"
+            f"{s.rotation_max_deg:>7.2f}{100 * s.availability:>9.2f}%{s.swaps:>7d}{s.gross_errors:>7d}"
+        )
+    return "\n".join(lines)
+
+
+def _truth_def_poses(
+    definition: Any, truth: Any, labels: Sequence[str]
+) -> tuple[FloatArray, FloatArray]:
+    """The truth pose of the definition's frame per frame: rotations (F, 3, 3), positions (F, 3). The fixed offset between the definition's frame and the
+    scene's body frame is the Kabsch fit of one onto the other (markers matched by label, else by order)."""
+    from scipy.spatial.transform import Rotation
+
+    from fusion.rigid import kabsch
+
+    cols = list(truth.marker_indices)
+    if definition.marker_labels and all(lab in labels for lab in definition.marker_labels):
+        order = [cols.index(labels.index(lab)) for lab in definition.marker_labels]
+    else:
+        order = list(range(len(cols)))
+    rx, tx = kabsch(definition.markers_mm, truth.markers_body_mm[order])
+    rt = Rotation.from_quat(truth.quat_xyzw).as_matrix()
+    r_def = rt @ rx
+    p_def = rt @ tx + truth.position_mm
+    return r_def, p_def
+
+
+def evaluate_bodies(recording: str | Path, truth_spec: str) -> list[BodyScore]:
+    """Score the rigid-body poses of `recording` (`/rigid_body/<name>`) against the truth poses of the scene
+    `truth_spec` (`scene:NAME`, a scene of `mvcap.world.bodies`), body by body, by name."""
+    from scipy.spatial.transform import Rotation
+
+    from appliance.offline import recording_body_definitions
+    from appliance.recording import RecordingReader
+    from mvcap.messages import MarkerClass
+    from mvcap.world import get_scene
+    from mvcap.world.bodies import scene_bodies
+
+    path = Path(recording)
+    if not truth_spec.startswith("scene:"):
+        raise DataFileError(path, f"rigid bodies are scored against a mock scene (scene:NAME), not {truth_spec}")
+    reader = RecordingReader(path)
+    scene = get_scene(truth_spec[len("scene:") :], int(reader.meta.get("seed", 0)))
+    truths = {b.name: b for b in scene_bodies(scene)}
+    definitions = {d.name: d for d in recording_body_definitions(path)}
+    poses: dict[str, dict[int, Any]] = {}
+    for pose in reader.bodies():
+        poses.setdefault(pose.name, {})[pose.frame_index] = pose
+    names = [n for n in definitions if n in truths and n in poses]
+    if not names:
+        raise DataFileError(path, f"has no rigid-body poses of the bodies of {truth_spec} ({', '.join(truths)})")
+    fused = {f.frame_index: f for f in reader.fused()}
+    ref = {n: _truth_def_poses(definitions[n], truths[n], scene.labels) for n in names}
+    scores = []
+    for n in names:
+        r_def, p_def = ref[n]
+        truth_now = scene.positions_mm[:, list(truths[n].marker_indices)]
+        pos_err, rot_err, swap_frames = [], [], []
+        seen3 = available = gross = 0
+        frames = sorted(f for f in poses[n] if 0 <= f < scene.n_frames)
+        for f in frames:
+            pose = poses[n][f]
+            fr = fused.get(f)
+            seen = 0
+            if fr is not None:
+                ok = np.isfinite(fr.p_mm).all(axis=1) & (fr.marker_class != MarkerClass.PREDICTED)
+                pts = fr.p_mm[ok]
+                if pts.size:
+                    d = np.linalg.norm(truth_now[f][:, None, :] - pts[None], axis=2)
+                    seen = int(np.sum(np.nanmin(np.where(np.isfinite(d), d, np.inf), axis=1) < SEEN_GATE_MM))
+            measured = pose.measured
+            seen3 += seen >= 3
+            available += seen >= 3 and measured
+            if not measured:
+                continue
+            e = float(np.linalg.norm(pose.p_mm - p_def[f]))
+            pos_err.append(e)
+            r_est = Rotation.from_quat(pose.q_xyzw).as_matrix()
+            rot_err.append(float(np.degrees(np.linalg.norm(Rotation.from_matrix(r_est @ r_def[f].T).as_rotvec()))))
+            gross += e > GROSS_MM
+            others = [float(np.linalg.norm(pose.p_mm - ref[m][1][f])) for m in names if m != n]
+            swap_frames.append(e > GROSS_MM and bool(others) and min(others) < e)
+        pe, re = np.asarray(pos_err), np.asarray(rot_err)
+        runs = int(np.sum(np.diff(np.r_[0, np.asarray(swap_frames, dtype=int)]) == 1)) if swap_frames else 0
+        nan = pe.size == 0
+        scores.append(
+            BodyScore(
+                name=n,
+                frames=len(frames),
+                measured_frames=len(pos_err),
+                seen3_frames=seen3,
+                available_frames=available,
+                position_rms_mm=math.nan if nan else float(np.sqrt(np.mean(pe**2))),
+                rotation_rms_deg=math.nan if nan else float(np.sqrt(np.mean(re**2))),
+                position_max_mm=math.nan if nan else float(pe.max()),
+                rotation_max_deg=math.nan if nan else float(re.max()),
+                gross_errors=gross,
+                swaps=runs,
+            )
+        )
+    return scores

@@ -234,3 +234,57 @@ def export_recording(
     if not out.is_file():  # ezc3d does not report a failed write
         raise DataFileError(out, "the export could not be written; check that the folder is writable")
     return int(full.size)
+
+
+BODY_COLUMNS = ("x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw", "rms_mm", "markers", "status")
+
+
+def export_bodies_csv(src: str | Path, dst: str | Path, include_predicted: bool = False) -> int:
+    """Write the rigid-body poses of `src` (`/rigid_body/<name>`) to a CSV: one row per frame, per body the
+    position of its origin (mm), its quaternion (x, y, z, w, scalar last), the RMS marker residual (mm), the
+    number of markers used and the status (measured, predicted, lost). A pose not measured is a gap unless
+    `include_predicted` (then predicted poses are written, with an empty residual). Returns the frame count."""
+    rec = RecordingReader(src)
+    by_frame: dict[int, dict[str, object]] = {}
+    names: list[str] = []
+    for pose in rec.bodies():
+        if pose.name not in names:
+            names.append(pose.name)
+        by_frame.setdefault(pose.frame_index, {})[pose.name] = pose
+    if not by_frame:
+        raise DataFileError(rec.path, "has no rigid-body poses (/rigid_body/<name>); define bodies and retrack")
+    rate = float(rec.meta.get("rate_hz", 0.0)) or 0.0
+    if rate <= 0:
+        raise DataFileError(rec.path, "metadata has no rate_hz; cannot set the export times")
+    frames = sorted(by_frame)
+    out = Path(dst)
+    if out.is_dir() or not out.parent.is_dir():
+        problem = "is a folder" if out.is_dir() else f"folder {out.parent} does not exist"
+        raise DataFileError(out, f"cannot export here: {problem}; give a file path such as bodies.csv")
+    try:
+        with open(out, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(["frame", "time_s", *(f"{n}_{c}" for n in names for c in BODY_COLUMNS)])
+            for f in range(frames[0], frames[-1] + 1):
+                row = [str(f), f"{f / rate:.6f}"]
+                for n in names:
+                    row += _body_cells(by_frame.get(f, {}).get(n), include_predicted)
+                w.writerow(row)
+    except OSError as err:
+        raise DataFileError(out, f"cannot write the export ({err.strerror or err})") from err
+    return frames[-1] - frames[0] + 1
+
+
+def _body_cells(pose: object, include_predicted: bool) -> list[str]:
+    from mvcap.messages import BodyStatus, RigidBodyPose
+
+    if not isinstance(pose, RigidBodyPose):
+        return [""] * len(BODY_COLUMNS)
+    status = pose.status.name.lower()
+    shown = pose.status == BodyStatus.MEASURED or (include_predicted and pose.status == BodyStatus.PREDICTED)
+    if not shown:
+        return [""] * (len(BODY_COLUMNS) - 1) + [status]
+    pos = [f"{v:.3f}" for v in pose.p_mm.tolist()]
+    quat = [f"{v:.6f}" for v in pose.q_xyzw.tolist()]
+    rms = f"{pose.rms_mm:.4f}" if np.isfinite(pose.rms_mm) else ""
+    return [*pos, *quat, rms, str(pose.marker_ids.size), status]

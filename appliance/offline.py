@@ -12,7 +12,7 @@ pixels, `rate_hz`; frame sets keep the file's frame numbers.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -23,6 +23,8 @@ from mvcap.messages import Blobs2D
 
 if TYPE_CHECKING:
     from drivers.mock import MockRenderer
+    from fusion.rigid import RigidBodyDefinition
+    from mvcap.world import Scene
 
 FrameSets = Iterable[tuple[int, list[Blobs2D]]]
 """(frame index, one `Blobs2D` per camera) per frame set, in frame order."""
@@ -150,22 +152,62 @@ def run_offline(
     options: dict[str, Any],
     meta: dict[str, Any],
     marker_diameter_mm: float = 25.0,
+    bodies: Sequence[RigidBodyDefinition] = (),
 ) -> int:
-    """Track every frame set and record blobs, local tracks, fused tracks and timing (`record_frame_set`, the
-    live take's writer too). A set's sensor time is its first camera's `t_ns`. Returns the frame sets done."""
+    """Track every frame set and record blobs, local tracks, fused tracks, timing and the poses of `bodies`
+    (`record_frame_set` and `appliance.rigid_service.BodyStage`, the live take's too; the definitions go in the
+    metadata as `rigid_bodies`). A set's sensor time is its first camera's `t_ns`. Returns the frame sets done."""
     from appliance.recording import RecordingWriter, record_frame_set
+    from appliance.rigid_service import BodyStage
     from fusion.tracker import Tracker
 
     tracker = Tracker(
         rig, labels, mode=mode, rate_hz=rate_hz, config=options, marker_diameter_mm=marker_diameter_mm
     )
+    stage = BodyStage(bodies, rate_hz)
     done = 0
     full_meta = {"rate_hz": rate_hz, "mode": mode, "options": options, **meta}
+    if bodies:
+        full_meta["rigid_bodies"] = [b.to_dict() for b in bodies]
     with RecordingWriter(out, rig, labels, marker_diameter_mm, full_meta, foxglove=True) as rec:
         for frame_index, blobs in frames:
             t_ns = blobs[0].t_ns if blobs else 0
             fused = tracker.step(blobs, frame_index, t_ns)
             stats = {"t_sensor_ns": t_ns, **tracker.last_step_ns, **tracker.mode.stats()}
-            record_frame_set(rec, t_ns, fused, blobs, tracker.last_local_tracks, stats)
+            poses = stage.step(fused, t_ns)
+            record_frame_set(rec, t_ns, fused, blobs, tracker.last_local_tracks, stats, poses)
             done += 1
     return done
+
+
+def scene_body_definitions(scene: Scene) -> list[RigidBodyDefinition]:
+    """The rigid bodies of a mock scene (`mvcap.world.bodies`), defined from their markers at the first frame
+    where all of them are present (`fusion.rigid.define_body`, origin at the centroid)."""
+    import numpy as np
+
+    from fusion.rigid import define_body
+    from mvcap.world.bodies import scene_bodies
+
+    out = []
+    for b in scene_bodies(scene):
+        cols = list(b.marker_indices)
+        world = scene.positions_mm[:, cols]
+        full = np.flatnonzero(np.isfinite(world).all(axis=(1, 2)))
+        if full.size == 0:
+            raise ConfigError(f"scene {scene.name}: rigid body {b.name} never shows all its markers")
+        out.append(define_body(b.name, world[int(full[0])], [scene.labels[c] for c in cols]))
+    return out
+
+
+def recording_body_definitions(src: Path) -> list[RigidBodyDefinition]:
+    """The rigid bodies a recording was tracked with (its metadata's `rigid_bodies`), none if it names none."""
+    from appliance.recording import RecordingReader
+    from fusion.rigid import RigidBodyDefinition
+
+    if src.suffix != ".mcap":
+        return []
+    raw = RecordingReader(src).meta.get("rigid_bodies", [])
+    try:
+        return [RigidBodyDefinition.from_dict(d) for d in raw]
+    except ConfigError as err:
+        raise DataFileError(src, f"metadata rigid_bodies: {err}") from err

@@ -13,7 +13,7 @@ read-only (zero copy).
 
 NOT responsible for: what the frames show (`drivers.mock` renders them, `mvcap render` writes folders), blob
 detection, threads or queues (`appliance`). An MCAP take holds blobs, not images, so it cannot be replayed
-through a camera (`mvcap retrack` replays a take's blobs offline).
+through a camera (`mvcap process` retracks a take's blobs offline).
 
 Options are `drivers.config.ReplayCameraConfig` fields; frame rate, scene, seed and trigger epoch default to the
 `CaptureContext`'s. Its sync source is "software-schedule" (`drivers.registry`).

@@ -247,6 +247,7 @@ def _run_board(args: argparse.Namespace) -> int:
 
 
 def _run_videos(args: argparse.Namespace) -> int:
+    from appliance.calibration_inputs import report_thresholds
     from calibration.charuco import write_board_csv
     from calibration.report import format_report
     from calibration.videos import calibrate_video_folder, compare_with, format_summary

@@ -62,6 +62,21 @@ def uncertain_moments(recording: str) -> list[tuple[int, int, int, str]]:
     return sorted(done)
 
 
+def _body_scores(recording: str, truth: str) -> list[Any]:
+    """The rigid bodies' scores when the take has body poses and the truth is a scene with bodies, else []."""
+    from appliance.evaluation import evaluate_bodies
+    from appliance.recording import RecordingReader
+    from mvcap.world import get_scene
+    from mvcap.world.bodies import scene_bodies
+
+    if not truth.startswith("scene:") or not scene_bodies(get_scene(truth[len("scene:") :])):
+        return []
+    counts = RecordingReader(recording).channel_counts()
+    if not any(topic.startswith("/rigid_body/") for topic in counts):
+        return []
+    return list(evaluate_bodies(recording, truth))
+
+
 def run(args: argparse.Namespace) -> int:
     from appliance.evaluation import evaluate_recording
     from mvcap.errors import ConfigError
@@ -84,10 +99,17 @@ def run(args: argparse.Namespace) -> int:
         cut_jumps_mm=args.cut_jumps_mm or 0.0,
     )
     print(score.table())  # noqa: T201 - CLI output
+    bodies = _body_scores(args.recording, args.truth)
+    if bodies:
+        from appliance.evaluation import body_scores_table
+
+        print(body_scores_table(bodies))  # noqa: T201 - CLI output
     if args.json:
         from mvcap.errors import DataFileError
 
         figures = {"recording": args.recording, "truth": args.truth, **score.to_dict()}
+        if bodies:
+            figures["rigid_bodies"] = [b.to_dict() for b in bodies]
         try:
             Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
         except OSError as err:

@@ -44,11 +44,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="tracker/fusion option, e.g. eps1_mm=30 or gate_px=8 (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--bodies", metavar="BODIES.json",
+        help="rigid bodies to track (`mvcap rigidbody define`); default: those the .mcap was tracked with",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output .mcap")
 
 
 def run(args: argparse.Namespace) -> int:
-    from appliance.offline import load_take, run_offline
+    from appliance.offline import load_take, recording_body_definitions, run_offline
+    from appliance.rigid_service import load_definitions
 
     src = Path(args.detections)
     options = parse_options(args.option)
@@ -57,9 +62,10 @@ def run(args: argparse.Namespace) -> int:
     rig = take.rig
     labels = take.labels if need_n else []
     meta = {"source": str(src), "command": "process", "pairs": [list(p) for p in rig.pairs]}
+    bodies = load_definitions(args.bodies) if args.bodies else recording_body_definitions(src)
     n = run_offline(
         take.frames, rig, labels, take.rate_hz, Path(args.out), args.mode, options, meta,
-        take.marker_diameter_mm,
+        take.marker_diameter_mm, bodies,
     )  # fmt: skip
     print(f"processed {n} frame sets with {len(rig.pairs)} subsystems → {args.out}")  # noqa: T201 - CLI output
     return 0

@@ -20,7 +20,7 @@ HELP = "simulate a take: mock cameras, blob detection, binocular subsystems and 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", required=True, help="walk, paper, c3d:PATH or trc:PATH")
+    p.add_argument("--scene", required=True, help="walk, paper, drone, twins, walk+prop, c3d:PATH or trc:PATH")
     p.add_argument("--rig", default="paper", help="paper, ring or a rig JSON file (default: paper)")
     p.add_argument("--frames", type=int, required=True, help="number of frame sets")
     p.add_argument("--start", type=int, default=0, help="first scene frame (default 0)")
@@ -43,11 +43,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--marker-mm", type=non_negative_float, default=0.0,
         help="marker diameter, mm (default: the scene's, 25 for the built-in scenes and files)",
     )  # fmt: skip
+    p.add_argument(
+        "--bodies", metavar="BODIES.json",
+        help="rigid bodies to track (`mvcap rigidbody define`); default: the scene's own (drone, twins, "
+        "walk+prop)",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output .mcap")
 
 
 def run(args: argparse.Namespace) -> int:
-    from appliance.offline import run_offline, simulated_frames
+    from appliance.offline import run_offline, scene_body_definitions, simulated_frames
+    from appliance.rigid_service import load_definitions
     from drivers.mock import MockRenderer
     from mvcap.errors import ConfigError
     from mvcap.world import get_scene, resolve_rig
@@ -77,9 +83,10 @@ def run(args: argparse.Namespace) -> int:
         "marker_mm": scene.marker_diameter_mm,
     }
     frames = simulated_frames(renderer, rig, args.start, args.frames, scene.rate_hz)
+    bodies = load_definitions(args.bodies) if args.bodies else scene_body_definitions(scene)
     n = run_offline(
         frames, rig, labels, scene.rate_hz, Path(args.out), args.mode, parse_options(args.option), meta,
-        scene.marker_diameter_mm,
+        scene.marker_diameter_mm, bodies,
     )  # fmt: skip
     print(f"simulated {n} frame sets of {args.scene} with rig {rig.name} → {args.out}")  # noqa: T201 - CLI output
     return 0
