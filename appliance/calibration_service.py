@@ -5,7 +5,8 @@ Owns `CalibrationService` and its frozen snapshots `CalibrationStatus` and `Appl
 the pipeline thread feeds frame sets with `add_frameset` while HTTP handlers call `start_capture`,
 `stop_capture`, `solve`, `status`, `report`, `apply`. The solve runs on one named worker thread
 (`calibration-solve`). Not here: HTTP (`web`), the solvers (`calibration`), where the applied rig goes (the
-`on_apply` callback given by the composition root: saved beside the takes and fused from the next frame set).
+`on_apply` callback given by the composition root: saved to the state folder, never among the takes
+(`appliance.compose.applied_rig_path`), and fused from the next frame set).
 
 State machine (`status().state`): idle → capturing (start_capture) → captured (stop_capture) → solving
 (solve) → solved | failed. `apply()` is allowed in `solved`; `start_capture()` from any state but `solving`.

@@ -580,6 +580,12 @@ class Capture(Protocol):
         ...
 
     @property
+    def detect_busy_ns(self) -> tuple[int, ...]:
+        """Per capture node: time its detection spent detecting so far; () where detection is not timed apart
+        (it runs in the camera threads, or the fusion thread times it)."""
+        ...
+
+    @property
     def node_restarts(self) -> int:
         """Times a capture-node process died and was restarted; 0 for in-process threads."""
         ...
@@ -650,6 +656,11 @@ class CaptureSystem:
     def detect_dropped(self) -> int:
         """Always 0: no detection queue here (blobs are found in the grab thread or the fusion thread)."""
         return 0
+
+    @property
+    def detect_busy_ns(self) -> tuple[int, ...]:
+        """(): no capture node (the fusion thread times detection when it runs there)."""
+        return ()
 
     @property
     def node_restarts(self) -> int:

@@ -118,6 +118,10 @@ class CaptureService:
         """Wait until every camera tried to open once (READY=1 is sent after this)."""
         return self._capture.wait_first_attempts(timeout_s)
 
+    def detect_busy_ns(self) -> tuple[int, ...]:
+        """Per capture node, the time its detection spent detecting so far (the status's busy shares)."""
+        return self._capture.detect_busy_ns
+
     def connected_count(self) -> int:
         return sum(self._capture.metrics(i).connected for i in range(len(self._capture.specs)))
 

@@ -56,10 +56,11 @@ def default_detector(config: AppConfig, setup: TrackingSetup) -> Detector:
 
 
 def default_tracker(config: AppConfig, setup: TrackingSetup) -> Fuser:
-    """The tracker of `[fusion]` for the setup's rig and labels."""
+    """The tracker of `[fusion]` for the setup's rig and labels; its fused markers labelled by `[fusion]
+    markerset` when set (`fusion.labeling.LabelledTracker`)."""
     from fusion.tracker import Tracker
 
-    return Tracker(
+    tracker = Tracker(
         setup.rig,
         list(setup.labels),
         mode=config.fusion.mode,
@@ -67,6 +68,12 @@ def default_tracker(config: AppConfig, setup: TrackingSetup) -> Fuser:
         config=dict(config.fusion.options),
         marker_diameter_mm=setup.marker_diameter_mm,
     )
+    if config.fusion.markerset is None:
+        return tracker
+    from fusion.labeling import LabelledTracker, Labeller
+    from fusion.markerset import load_markerset
+
+    return LabelledTracker(tracker, Labeller(load_markerset(config.fusion.markerset)))
 
 
 def default_writer_factory(path: Path, meta: dict[str, Any], setup: TrackingSetup) -> Writer:
@@ -240,6 +247,8 @@ def build_appliance(
         bus.publish,
         len(capture.specs),
         None if detects_in_capture else (detector or default_detector(config, current)),
+        max_set_age_ns=config.capture.max_set_age_ns(),
+        deadline_ns=round(config.capture.set_deadline_ms * 1e6),
         bodies=bodies,
     )
     state_file = config.recording.resolved_state_folder() / STATE_FILE
@@ -293,7 +302,13 @@ def build_appliance(
     pipeline.frameset_observers.append(calibration.add_frameset)
     live = LiveService(bus, pipeline)
     outputs = build_outputs(
-        config, live=live, pipeline=pipeline, capture=capture_service, takes=takes, setup=active
+        config,
+        live=live,
+        pipeline=pipeline,
+        capture=capture_service,
+        takes=takes,
+        setup=active,
+        bodies=lambda: bodies.bodies,
     )
     return Appliance(
         config,

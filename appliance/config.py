@@ -153,6 +153,17 @@ class CaptureConfig(_Section):
         ge=1,
         le=1000,
     )
+    max_set_age_ms: float | None = Field(
+        default=None,
+        title="Oldest set fused",
+        description="A frame set whose last frame was grabbed longer ago than this when fusion's turn comes is "
+        "dropped unfused, counted (pipeline.stale_sets): it bounds the latency of the sets that are fused when the "
+        "machine is overloaded. A set emitted incomplete at its deadline gets set_deadline_ms more. Unset = 3 "
+        "frame periods.",
+        ge=1.0,
+        le=10_000.0,
+    )
+
     grab_timeout_s: float = Field(
         default=1.0, title="Grab timeout", description="Seconds a grab may block.", gt=0.0, le=60.0
     )
@@ -211,6 +222,12 @@ class CaptureConfig(_Section):
         "detection is mostly GIL-free C code; with mvcap.detection on 2 cores the fusion thread is faster.",
     )
 
+    def max_set_age_ns(self) -> int:
+        """`max_set_age_ms` in ns, or its default: 3 frame periods."""
+        if self.max_set_age_ms is not None:
+            return round(self.max_set_age_ms * 1e6)
+        return round(3e9 / self.fps_hz)
+
 
 class DetectionSettings(_Section):
     """Blob detection; unset fields keep `mvcap.detection.DetectionConfig`'s defaults."""
@@ -252,6 +269,13 @@ class FusionConfig(_Section):
     )
     options: dict[str, OptionValue] = Field(
         default_factory=dict, title="Mode options", description="Options passed to the fusion mode."
+    )
+    markerset: str | None = Field(
+        default=None,
+        title="Marker set",
+        description="A marker-set JSON file (`mvcap markerset learn`) whose names label the fused markers (fusion.labeling); unset = markers stay numbered.",
+        min_length=1,
+        max_length=4096,
     )
 
 
@@ -687,6 +711,19 @@ class AppConfig(_Section):
         "are kept in the state folder's rigid-bodies.json.",
         max_length=64,
     )
+
+    @model_validator(mode="after")
+    def _qtm_rt_remote_needs_token(self) -> AppConfig:
+        """[qtm_rt] host beyond this machine is the same risk as [server] host: TakeControl starts takes."""
+        q = self.qtm_rt
+        if q is None or q.host is None or is_loopback_host(q.host) or self.server.token is not None:
+            return self
+        if not self.server.allow_unauthenticated_remote:
+            raise ValueError(
+                f"qtm_rt.host {q.host!r} is reachable from other machines but no token is set: any QTM client "
+                "could take control and start takes; set [server] token (the QTM password) or serve 127.0.0.1"
+            )
+        return self
 
     @field_validator("labels")
     @classmethod

@@ -225,3 +225,36 @@ def evaluate_bodies(recording: str | Path, truth_spec: str) -> list[BodyScore]:
             )
         )
     return scores
+
+
+def load_truth_labels(spec: str, seed: int = 0) -> tuple[str, ...]:
+    """The marker names (M) of a truth spec (`load_truth`): a scene's labels, a C3D's POINT:LABELS or a tracks
+    .npz's `labels`."""
+    if spec.startswith("scene:"):
+        from mvcap.world import get_scene
+
+        return get_scene(spec[len("scene:") :], seed).labels
+    path = Path(spec)
+    if path.suffix.lower() == ".c3d":
+        from mvcap.world.files import read_c3d
+
+        return read_c3d(str(path)).labels
+    from mvcap.npzfile import load_npz
+
+    d = load_npz(path, "tracks file")
+    if "labels" not in d:
+        raise DataFileError(path, "has no labels: scoring labels needs the truth's marker names")
+    return tuple(str(s) for s in d["labels"])
+
+
+def evaluate_labels(
+    recording: str | Path, truth_spec: str, gate_mm: float = 30.0, first_frame: int = 0, seed: int = 0
+) -> Any:
+    """The labels of a recording's fused tracks against named truth (`fusion.labeling.score_labels`): shares
+    of fused samples correctly, wrongly and not labelled, from frame `first_frame` on."""
+    from appliance.recording import RecordingReader
+    from fusion.labeling import score_labels
+
+    truth = load_truth(truth_spec, seed)
+    names = load_truth_labels(truth_spec, seed)
+    return score_labels(RecordingReader(recording).fused(), truth, names, gate_mm, first_frame)

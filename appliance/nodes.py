@@ -114,9 +114,11 @@ class FinalReport:
 
 @dataclass(frozen=True)
 class DetectDropped:
-    """Frames the node dropped so far because detection fell behind (a running total)."""
+    """Frames the node dropped so far because detection fell behind, and the time its detection threads spent
+    detecting and packing frames (running totals)."""
 
     frames: int
+    busy_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -209,9 +211,11 @@ class _Node:
         self._data = data
         self._det_cfg = DetectionConfig(**setup.detection)
         self._send_lock = threading.Lock()
+        self.parent_gone = False
         self._pending: deque[CapturedFrame] = deque(maxlen=max(2 * len(setup.specs), 4))
         self._ready = threading.Condition()
         self.dropped = 0
+        self.detect_busy_ns = 0
         self.stop = threading.Event()
         self.workers = [
             CameraWorker(
@@ -237,8 +241,15 @@ class _Node:
         self.send_bytes(encode_event(event))
 
     def send_bytes(self, data: bytes) -> None:
+        """Send to the main process; once it is gone (SIGKILL, crash) drop silently and stop the node."""
         with self._send_lock:
-            self._data.send_bytes(data)
+            if self.parent_gone:
+                return
+            try:
+                self._data.send_bytes(data)
+            except OSError:  # BrokenPipeError, ConnectionResetError: nobody reads any more
+                self.parent_gone = True
+                self.stop.set()
 
     def sink(self, cf: CapturedFrame) -> None:
         with self._ready:
@@ -267,8 +278,11 @@ class _Node:
                 return
             f = cf.frame
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
+            t_start = time.monotonic_ns()
             b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg)
-            packed = pack_frame(cf.camera_index, f, b, time.monotonic_ns())
+            t_done = time.monotonic_ns()
+            packed = pack_frame(cf.camera_index, f, b, t_done)
+            self.detect_busy_ns += t_done - t_start
             batch.append(_LENGTH.pack(len(packed)) + packed)
             with self._ready:  # more of this frame set already waiting: send them together (one wake-up)
                 more = bool(self._pending) and self._pending[0].frame.trigger_seq == f.trigger_seq >= 0
@@ -284,7 +298,7 @@ class _Node:
                     announced[w.index] = True
                     self.send(FirstAttemptDone(w.index))
                 self.send(self.report(w))
-            self.send(DetectDropped(self.dropped))
+            self.send(DetectDropped(self.dropped, self.detect_busy_ns))
 
     @staticmethod
     def report(w: CameraWorker) -> CameraReport:
@@ -365,6 +379,7 @@ class _Link:
     rx: threading.Thread | None = None
     restarts: int = 0
     dropped: int = 0
+    detect_busy_ns: int = 0
 
 
 def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
@@ -437,6 +452,11 @@ class ProcessCapture:
         """Frames the nodes dropped because detection fell behind."""
         return sum(link.dropped for link in self._links)
 
+    @property
+    def detect_busy_ns(self) -> tuple[int, ...]:
+        """Per node: the time its detection threads spent detecting so far (restarts from 0 with the node)."""
+        return tuple(link.detect_busy_ns for link in self._links)
+
     def start(self) -> None:
         if self._running:
             return
@@ -497,8 +517,9 @@ class ProcessCapture:
             case CameraConnected(camera, connected):
                 self._metrics[lo + camera].connected = connected
                 self.assembler.set_expected(lo + camera, connected)
-            case DetectDropped(frames):
+            case DetectDropped(frames, busy_ns):
                 link.dropped = frames
+                link.detect_busy_ns = busy_ns
             case FirstAttemptDone(camera):
                 self._first_attempt[lo + camera].set()
             case CameraReport():
@@ -558,7 +579,8 @@ class ProcessCapture:
         end = time.monotonic() + timeout_s
         return all(e.wait(max(0.0, end - time.monotonic())) for e in self._first_attempt)
 
-    def stop(self, timeout_s: float = 5.0) -> None:
+    def stop(self, timeout_s: float = 1.5) -> None:
+        """Stop every node within `timeout_s` in all (they stop in parallel), then terminate the late ones."""
         with self._lock:
             self._running = False
             taken = [(link.cmd, link.proc, link.rx) for link in self._links]
@@ -569,15 +591,20 @@ class ProcessCapture:
                 with contextlib.suppress(OSError):
                     cmd.send(StopNode())
                 cmd.close()
-        for _cmd, proc, rx in taken:
-            if proc is not None:
-                proc.join(timeout_s)
-                if proc.is_alive():
-                    log.warning("capture node did not stop within %.0f s; terminating it", timeout_s)
-                    proc.terminate()
-                    proc.join(2.0)
+        deadline = time.monotonic() + timeout_s
+        procs = [proc for _cmd, proc, _rx in taken if proc is not None]
+        for proc in procs:
+            proc.join(max(0.0, deadline - time.monotonic()))
+        late = [proc for proc in procs if proc.is_alive()]
+        if late:
+            log.warning("%d capture node(s) did not stop within %.1f s; terminating", len(late), timeout_s)
+            for proc in late:
+                proc.terminate()
+            for proc in late:
+                proc.join(0.5)
+        for _cmd, _proc, rx in taken:
             if rx is not None:
-                rx.join(timeout_s)
+                rx.join(max(0.1, deadline - time.monotonic()))
         for m in self._metrics:
             m.connected = False
             m.fps_hz = 0.0

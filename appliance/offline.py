@@ -23,6 +23,7 @@ from mvcap.messages import Blobs2D
 
 if TYPE_CHECKING:
     from drivers.mock import MockRenderer
+    from fusion.markerset import MarkerSet
     from fusion.rigid import RigidBodyDefinition
     from mvcap.world import Scene
 
@@ -153,27 +154,37 @@ def run_offline(
     meta: dict[str, Any],
     marker_diameter_mm: float = 25.0,
     bodies: Sequence[RigidBodyDefinition] = (),
+    markerset: MarkerSet | None = None,
 ) -> int:
     """Track every frame set and record blobs, local tracks, fused tracks, timing and the poses of `bodies`
     (`record_frame_set` and `appliance.rigid_service.BodyStage`, the live take's too; the definitions go in the
-    metadata as `rigid_bodies`). A set's sensor time is its first camera's `t_ns`. Returns the frame sets done."""
+    metadata as `rigid_bodies`). With a `markerset`, fused tracks are labelled (`fusion.labeling.Labeller`,
+    its time per set in the frameset stats as `labelling_ns`). A set's sensor time is its first camera's `t_ns`.
+    Returns the frame sets done."""
     from appliance.recording import RecordingWriter, record_frame_set
     from appliance.rigid_service import BodyStage
+    from fusion.labeling import Labeller
     from fusion.tracker import Tracker
 
     tracker = Tracker(
         rig, labels, mode=mode, rate_hz=rate_hz, config=options, marker_diameter_mm=marker_diameter_mm
     )
     stage = BodyStage(bodies, rate_hz)
+    labeller = Labeller(markerset) if markerset is not None else None
     done = 0
     full_meta = {"rate_hz": rate_hz, "mode": mode, "options": options, **meta}
     if bodies:
         full_meta["rigid_bodies"] = [b.to_dict() for b in bodies]
+    if markerset is not None:
+        full_meta["markerset"] = markerset.name
     with RecordingWriter(out, rig, labels, marker_diameter_mm, full_meta, foxglove=True) as rec:
         for frame_index, blobs in frames:
             t_ns = blobs[0].t_ns if blobs else 0
             fused = tracker.step(blobs, frame_index, t_ns)
             stats = {"t_sensor_ns": t_ns, **tracker.last_step_ns, **tracker.mode.stats()}
+            if labeller is not None:
+                fused = labeller.step(fused)
+                stats["labelling_ns"] = labeller.last_ns
             poses = stage.step(fused, t_ns)
             record_frame_set(rec, t_ns, fused, blobs, tracker.last_local_tracks, stats, poses)
             done += 1
@@ -211,3 +222,54 @@ def recording_body_definitions(src: Path) -> list[RigidBodyDefinition]:
         return [RigidBodyDefinition.from_dict(d) for d in raw]
     except ConfigError as err:
         raise DataFileError(src, f"metadata rigid_bodies: {err}") from err
+
+
+def labelled_take(path: str | Path) -> tuple[Any, tuple[str, ...], float, str]:
+    """A labelled take's positions (F, M, 3) mm with NaN gaps, its M labels, rate (Hz) and up axis, from a C3D
+    or TRC file, a tracks .npz (`xyz` metres or `xyz_mm`, with `labels`) or an MCAP recording whose fused
+    tracks carry labels (rows named `ID<n>` are unlabelled and left out): the input of `mvcap markerset learn`."""
+    import re
+
+    import numpy as np
+
+    src = Path(path)
+    suffix = src.suffix.lower()
+    if suffix in (".c3d", ".trc"):
+        from mvcap.world.files import read_c3d, read_trc
+
+        scene = read_c3d(str(src)) if suffix == ".c3d" else read_trc(str(src))
+        return scene.positions_mm, scene.labels, scene.rate_hz, scene.up_axis
+    if suffix == ".npz":
+        from mvcap.npzfile import load_npz
+
+        d = load_npz(src, "tracks file")
+        if "labels" not in d or not ("xyz" in d or "xyz_mm" in d):
+            raise DataFileError(src, "a labelled tracks .npz needs labels (M,) and xyz (F, M, 3) m or xyz_mm")
+        xyz = d["xyz_mm"].astype(np.float64) if "xyz_mm" in d else d["xyz"].astype(np.float64) * 1000.0
+        xyz[np.all(xyz == 0, axis=2)] = np.nan
+        rate = float(d["rate_hz"]) if "rate_hz" in d else 0.0
+        return xyz, tuple(str(s) for s in d["labels"]), rate, "z"
+    if suffix != ".mcap":
+        raise DataFileError(src, "a labelled take is a .c3d, .trc, tracks .npz or .mcap file")
+    from appliance.recording import RecordingReader
+
+    reader = RecordingReader(src)
+    unnamed = re.compile(r"ID\d+$")
+    rows: list[dict[str, Any]] = []
+    names: list[str] = []
+    for f in reader.fused():
+        row = {}
+        for lab, pos in zip(f.labels, f.p_mm, strict=False):
+            if not unnamed.match(lab) and np.all(np.isfinite(pos)):
+                row[lab] = pos
+                if lab not in names:
+                    names.append(lab)
+        rows.append(row)
+    if not names:
+        raise DataFileError(src, "its fused tracks carry no labels (record with --markerset, or use a C3D)")
+    xyz = np.full((len(rows), len(names), 3), np.nan)
+    for i, row in enumerate(rows):
+        for lab, pos in row.items():
+            xyz[i, names.index(lab)] = pos
+    rig = reader.rig()
+    return xyz, tuple(names), float(reader.meta.get("rate_hz", 0.0)), rig.up_axis if rig else "z"

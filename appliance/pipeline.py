@@ -85,6 +85,7 @@ MarkerJson = TypedDict(
 )
 """One acquired marker as the live view sends it: id, label, p (mm), v (mm/s), `MarkerClass`."""
 
+
 class BodyJson(TypedDict):
     """One rigid body as the live view sends it (docs/live.md): name, status (measured, predicted, lost), p
     (mm), q (x, y, z, w), RMS marker residual (mm) and the fused marker IDs used."""
@@ -194,6 +195,8 @@ class PipelineMetrics:
     heartbeat_ns: int = 0
     busy_ns: dict[str, int] = field(default_factory=_zero_stages)
     """Cumulative time the fusion thread spent in each of `THREAD_STAGES` (a writer: the fusion thread)."""
+    stale: int = 0
+    """Frame sets dropped unfused because they were older than `max_set_age_ns` when their turn came."""
     max_sets_behind: int = 0
     """Most frame sets ever assembled after the one whose fusion starts (bounded by the queue: older ones are
     dropped, not queued)."""
@@ -209,6 +212,8 @@ class Pipeline(threading.Thread):
         publish: Callable[[LiveFrame], None],
         n_cameras: int,
         detector: Detector | None = None,
+        max_set_age_ns: int | None = None,
+        deadline_ns: int = 0,
         bodies: BodyTracking | None = None,
     ) -> None:
         super().__init__(name="fusion", daemon=True)
@@ -218,6 +223,8 @@ class Pipeline(threading.Thread):
         self._publish = publish
         self._n_cameras = n_cameras
         self._detector = detector
+        self._max_age_ns = max_set_age_ns  # None: sets are fused however old
+        self._deadline_ns = deadline_ns  # the extra age of a set emitted incomplete at its deadline
         self.sink: Callable[[LiveFrame], None] | None = None
         # Called with every frame set's blobs in the fusion thread (e.g. the wand capture of calibration).
         self.frameset_observers: list[Callable[[Sequence[Blobs2D]], None]] = []
@@ -257,6 +264,9 @@ class Pipeline(threading.Thread):
                     self.bodies.reset()
             if fs is None:
                 continue
+            if self._too_old(fs):
+                self.metrics.stale += 1  # a late set is worth nothing to a live client: drop it, counted
+                continue
             try:
                 self._process(fs)
             except Exception as err:  # a bad frame set must not stop the appliance; counted and shown
@@ -264,6 +274,14 @@ class Pipeline(threading.Thread):
                 if self.metrics.last_error is None:
                     log.exception("fusion failed on frame set %d", fs.index)
                 self.metrics.last_error = f"frame {fs.index}: {err}"
+
+    def _too_old(self, fs: FrameSet) -> bool:
+        """Whether the set's last frame was grabbed more than `max_set_age_ns` ago (plus the set deadline for a
+        set emitted incomplete at it)."""
+        if self._max_age_ns is None:
+            return False
+        limit = self._max_age_ns + (0 if fs.complete else self._deadline_ns)
+        return time.monotonic_ns() - fs.t_grab_ns > limit
 
     def _heartbeat(self) -> None:
         now = time.monotonic_ns()

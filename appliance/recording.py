@@ -250,6 +250,9 @@ class RecordingWriter:
     def write_body(self, pose: RigidBodyPose, t_set_ns: int) -> None:
         """One rigid body's pose on its own channel, `/rigid_body/<name>`."""
         self._add(TOPIC_BODY_PREFIX + pose.name, "mvcap.RigidBodyPose", pose.to_dict(), t_set_ns, t_set_ns)
+        if self._foxglove is not None:
+            for channel_id, data in self._foxglove.body_messages(pose, t_set_ns):
+                self._add_bytes(channel_id, data, t_set_ns, t_set_ns)
 
     def close(self) -> None:
         if self._closed:

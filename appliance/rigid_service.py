@@ -255,3 +255,35 @@ class RigidBodyService:
 def status_name(status: BodyStatus) -> str:
     """measured, predicted or lost: how the live message and the CSV export name a `BodyStatus`."""
     return status.name.lower()
+
+
+def define_from_take(
+    take: str | Path, frame: int, marker_ids: Sequence[int], name: str, origin_marker: int | None = None
+) -> RigidBodyDefinition:
+    """A body from fused markers of a recording: the markers `marker_ids` (in that order) at frame `frame`.
+
+    Raises `ConfigError` naming what is missing (the frame, an ID not measured there) and how to find it."""
+    from appliance.recording import RecordingReader
+
+    if len(marker_ids) < 3 or len(set(marker_ids)) != len(marker_ids):
+        raise ConfigError(f"rigid body {name!r}: give 3 or more different marker IDs (--markers ID,ID,ID)")
+    for f in RecordingReader(take).fused():
+        if f.frame_index != frame:
+            continue
+        rows = {int(i): k for k, i in enumerate(f.ids.tolist())}
+        ok = (
+            np.isfinite(f.p_mm).all(axis=1)
+            & (f.marker_class != MarkerClass.PREDICTED)
+            & (f.marker_class != 0)
+        )
+        missing = [i for i in marker_ids if i not in rows or not ok[rows[i]]]
+        if missing:
+            measured = sorted(int(i) for i in f.ids[ok].tolist())
+            raise ConfigError(
+                f"{take}: frame {frame}: marker IDs {missing} are not measured there (measured: {measured}); "
+                "choose another frame or IDs (`mvcap export --format csv` lists them)"
+            )
+        picked = [rows[i] for i in marker_ids]
+        labels = [f.labels[k] if k < len(f.labels) else f"ID{marker_ids[j]}" for j, k in enumerate(picked)]
+        return define_body(name, f.p_mm[picked], labels, origin_marker)
+    raise ConfigError(f"{take}: has no fused frame {frame}; give a frame index the take holds (--frame N)")

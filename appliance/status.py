@@ -14,7 +14,7 @@ import contextlib
 import os
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,19 +82,22 @@ class BottleneckStatus:
     stages: tuple[StageStatus, ...]
 
 
-def find_bottleneck(busy: Mapping[str, float | None], dropped: Mapping[str, int], queue_dropped: int) -> tuple[
-    str | None, bool, str
-]:  # fmt: skip
+def find_bottleneck(
+    busy: Mapping[str, float | None],
+    dropped: Mapping[str, int],
+    queue_dropped: int,
+    fusion_thread: Sequence[str] = THREAD_STAGES,
+) -> tuple[str | None, bool, str]:
     """(stage, saturated, reason) from one window's busy shares (0–1, None = not measured here) and drops.
 
-    Sets dropped from the fusion queue mean the fusion thread falls behind: its busiest stage (detection when it
-    runs there, fusion, publish) is named. Else frames dropped before detection (the capture nodes) name
+    Sets dropped from the fusion queue (full, or too old when their turn came) mean the fusion thread falls behind: its busiest stage (of `fusion_thread`:
+    detection when it runs there, fusion, publish) is named. Else frames dropped before detection (the capture nodes) name
     detection, and frames the cameras lost (a grab fell behind) name capture. When nothing drops, the busiest
     measured stage is named, not saturated: the one that saturates first as the load grows.
     """
     measured = {k: v for k, v in busy.items() if v is not None}
     if queue_dropped > 0:
-        thread = {k: measured.get(k, 0.0) for k in THREAD_STAGES}
+        thread = {k: measured.get(k, 0.0) for k in fusion_thread}
         stage = max(thread, key=lambda k: thread[k])
         return stage, True, (
             f"{queue_dropped} frame sets dropped from the fusion queue; {stage} keeps the fusion thread "
@@ -116,7 +119,9 @@ class _Sample:
     process_ticks: int
     children_ticks: dict[int, int]
     busy_ns: dict[str, int]
+    node_detect_busy_ns: tuple[int, ...]
     queue_dropped: int
+    stale: int
     detect_dropped: int
     camera_drops: int
 
@@ -133,7 +138,11 @@ class _Windows:
         self.bottleneck = BottleneckStatus(None, False, "nothing measured yet", 0.0, ())
 
     def _sample(
-        self, pipeline: Pipeline, capture: CaptureStatus, cameras: tuple[CameraStatus, ...]
+        self,
+        pipeline: Pipeline,
+        capture: CaptureStatus,
+        cameras: tuple[CameraStatus, ...],
+        node_detect_busy_ns: tuple[int, ...],
     ) -> _Sample:
         try:
             ticks = _proc_ticks(self._pid)[0]
@@ -144,18 +153,27 @@ class _Windows:
             ticks,
             _children_ticks(self._pid) if ticks else {},
             dict(pipeline.metrics.busy_ns),
+            node_detect_busy_ns,
             capture.dropped_sets,
+            pipeline.metrics.stale,
             capture.detect_dropped_frames,
             sum(c.drops for c in cameras),
         )
 
     def update(
-        self, pipeline: Pipeline, capture: CaptureStatus, cameras: tuple[CameraStatus, ...], in_thread: bool
+        self,
+        pipeline: Pipeline,
+        capture: CaptureStatus,
+        cameras: tuple[CameraStatus, ...],
+        node_detect_busy_ns: tuple[int, ...],
+        in_thread: bool,
     ) -> None:
+        """`node_detect_busy_ns`: per capture node, its detection's busy time so far (() without nodes);
+        `in_thread`: detection runs in the fusion thread, which times it."""
         last = self._last
         if last is not None and time.monotonic_ns() - last.t_ns < WINDOW_NS:
             return
-        now = self._sample(pipeline, capture, cameras)
+        now = self._sample(pipeline, capture, cameras, node_detect_busy_ns)
         self._last = now
         if last is None:
             return
@@ -173,13 +191,19 @@ class _Windows:
         for k in THREAD_STAGES:
             if k != "detection" or in_thread:
                 busy[k] = (now.busy_ns.get(k, 0) - last.busy_ns.get(k, 0)) / wall_ns
-        dropped = {
-            "capture": now.camera_drops - last.camera_drops,
-            "detection": now.detect_dropped - last.detect_dropped,
-            "fusion": now.queue_dropped - last.queue_dropped,
+        nodes_now, nodes_last = now.node_detect_busy_ns, last.node_detect_busy_ns
+        if not in_thread and nodes_now and len(nodes_now) == len(nodes_last):
+            # the busiest node's detection (a restarted node counts from 0 again: clamped)
+            deltas = [max(0, a - b) for a, b in zip(nodes_now, nodes_last, strict=True)]
+            busy["detection"] = max(deltas) / wall_ns
+        dropped = {  # a restarted node's counters start again from 0: never a negative count
+            "capture": max(0, now.camera_drops - last.camera_drops),
+            "detection": max(0, now.detect_dropped - last.detect_dropped),
+            "fusion": max(0, now.queue_dropped - last.queue_dropped) + max(0, now.stale - last.stale),
             "publish": 0,
         }
-        stage, saturated, reason = find_bottleneck(busy, dropped, dropped["fusion"])
+        here = THREAD_STAGES if in_thread else tuple(k for k in THREAD_STAGES if k != "detection")
+        stage, saturated, reason = find_bottleneck(busy, dropped, dropped["fusion"], here)
         stages = tuple(
             StageStatus(k, None if busy[k] is None else round(100.0 * float(busy[k] or 0.0), 1), dropped[k])
             for k in STAGES
@@ -226,6 +250,7 @@ class PipelineStatus:
     last_frame: int
     alive: bool
     max_sets_behind: int
+    stale_sets: int
 
 
 @dataclass(frozen=True)
@@ -318,7 +343,9 @@ class StatusService:
         running = self._capture.running
         capture = self._capture.status()
         with self._windows_lock:
-            self._windows.update(self._pipeline, capture, cameras, self._detects_here)
+            self._windows.update(
+                self._pipeline, capture, cameras, self._capture.detect_busy_ns(), self._detects_here
+            )
         return Status(
             state=self._state(cameras),
             version=__version__,
@@ -331,7 +358,13 @@ class StatusService:
             ),
             capture=capture,
             pipeline=PipelineStatus(
-                p.fused, p.errors, p.last_error, p.last_frame, self._pipeline.is_alive(), p.max_sets_behind
+                p.fused,
+                p.errors,
+                p.last_error,
+                p.last_frame,
+                self._pipeline.is_alive(),
+                p.max_sets_behind,
+                p.stale,
             ),
             trigger=self._trigger.status(self._unsynchronised_reason),
             cameras=cameras,

@@ -5,9 +5,10 @@ recorder) and `RecordingStatus`. At most one take records at a time; while it do
 service guards `CaptureService.stop`). A take that ends by itself (disk full, write error) is reported by the
 recorder's `on_end` callback in the `rec` thread; the service keeps the last takes' final summaries, so `stop` and
 `get` tell how a take ended even if its sidecar could not be written. A take does not start (507) while the disk
-has less than `recording.min_free_mb` (and never less than `takes.MIN_FREE_FLOOR_BYTES`) free, and one that cannot
-open its file leaves no files behind. A take's file is not served while it records (409). NOT here: the recordings folder and the `rec` thread
-(`appliance.takes`), the MCAP layout (`appliance.recording`), export formats (`appliance.export`), HTTP (`web`).
+has less than `recording.min_free_mb` (never less than `takes.MIN_FREE_FLOOR_BYTES`) plus its reserve free; one
+that cannot open its file leaves no files behind. A take's file is not served while it records (409).
+NOT here: the recordings folder and the `rec` thread (`appliance.takes`), the MCAP layout (`appliance.recording`),
+export formats (`appliance.export`), HTTP (`web`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from appliance.config import RecordingConfig
 from appliance.pipeline import Pipeline
 from appliance.takes import (
     MIN_FREE_FLOOR_BYTES,
+    RESERVE_BYTES,
     SIDECAR_KIND,
     STATE_DISK_FULL,
     STATE_RECORDING,
@@ -176,12 +178,15 @@ class TakeService:
         return max(int(self._config.min_free_mb * 1e6), MIN_FREE_FLOOR_BYTES)
 
     def _check_free(self) -> None:
-        min_free = self.min_free_bytes()
+        """507 unless the disk has room for the reserve above the threshold a take stops at (so a take that
+        stopped on a full disk, its reserve freed, is not followed by one that stops at once)."""
+        need = self.min_free_bytes() + RESERVE_BYTES
         free = free_bytes(self.store.folder)
-        if free < min_free:
+        if free < need:
             raise DiskFullError(
-                f"only {free / 1e6:.1f} MB free in {self.store.folder} (need {min_free / 1e6:.1f} MB); "
-                "delete takes or set recording.min_free_mb"
+                f"only {free / 1e6:.1f} MB free in {self.store.folder} (a take needs {need / 1e6:.1f} MB: "
+                "recording.min_free_mb, at least 1 MiB, and a 1 MiB reserve); delete takes or set "
+                "recording.min_free_mb"
             )
 
     def start(self, name: str) -> TakeInfo:
@@ -226,7 +231,7 @@ class TakeService:
     def _set_reserve(self, recorder: TakeRecorder) -> None:
         """Set disk aside for the end of the take (`TakeStore.make_reserve`); 507 if there is no room for it."""
         try:
-            recorder.reserve = self.store.make_reserve(recorder.take_id, MIN_FREE_FLOOR_BYTES)
+            recorder.reserve = self.store.make_reserve(recorder.take_id, RESERVE_BYTES)
         except OSError as err:
             self.store.remove_files(recorder.take_id)
             raise DiskFullError(

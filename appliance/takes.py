@@ -8,7 +8,7 @@ drop-oldest queue from the pipeline into `appliance.recording.record_frame_set`;
 during the take and stops cleanly when the disk fills, ENOSPC included).
 A sidecar is padded to a fixed size when first written and rewritten atomically (temporary file + rename); when
 that fails (a full disk) it is overwritten in place inside the space it already holds, so it tells the truth even
-then, and no temporary file is left. While a take records, a hidden reserve file (`MIN_FREE_FLOOR_BYTES`) holds disk
+then, and no temporary file is left. While a take records, a hidden reserve file (`RESERVE_BYTES`) holds disk
 space for its end: freed before the file is closed, it gives the last chunk and the summary room on a disk that
 another program filled. NOT here: the MCAP layout and its time rule (`appliance.recording`).
 """
@@ -42,9 +42,8 @@ _SLUG_RE = re.compile(r"[^A-Za-z0-9_-]+")
 EXPORT_FORMATS = ("c3d", "trc", "csv")
 
 SIDECAR_KIND = "mvcap take"  # `kind` of every take sidecar (older sidecars: recognised by id and state)
-MIN_FREE_FLOOR_BYTES = (
-    1 << 20
-)  # a take never starts, and stops, below this, whatever recording.min_free_mb says
+MIN_FREE_FLOOR_BYTES = 1 << 20  # a take stops below this free, whatever recording.min_free_mb says
+RESERVE_BYTES = 1 << 20  # set aside while a take records (`TakeStore.make_reserve`), freed for its end
 MAX_CAMERA_EVENTS = 64  # camera lost / back events kept in a sidecar (more are counted)
 _SIDECAR_SLACK_BYTES = 16384  # room a sidecar keeps for what it gains by the end of the take
 _MAX_TEXT = 1000  # characters of an error message kept in a sidecar
@@ -420,7 +419,12 @@ class TakeRecorder(threading.Thread):
         if self._camera_states is None:
             return
         t_s = round((time.monotonic_ns() - self._t0_ns) / 1e9, 2)
-        for name, url, connected in self._camera_states():
+        try:
+            states = self._camera_states()
+        except Exception as err:  # the status is the capture's business; the take goes on
+            log.debug("take %s: camera states unavailable: %s", self.take_id, err)
+            return
+        for name, url, connected in states:
             was = self._connected.get(url, True)  # a camera missing at the start is "lost" at 0 s
             self._connected[url] = connected
             if connected == was:

@@ -3,13 +3,13 @@
 Owns `live_session`: writes a temporary TOML config (8 mock cameras on the paper rig by default, or replay
 cameras serving pre-rendered frames from memory, on a preset or a rig JSON, walk scene, the given frame rate,
 port 0, recordings in the work folder), starts `mvcap run` (`bench.harness.MvcapRun`), times it to the first
-fused frame set, connects one client to `/api/v1/live`, and, after a warm-up, measures for a fixed window: latency percentiles from the
-timestamps the appliance puts in every message (`timestamps_ns`: exposure, grab = last frame of the set
-arrived, detected, fused, sent) and the client's own receive time (same monotonic clock, same host), dropped
-frame sets (`/api/v1/status`: fusion-queue drops, incomplete sets, camera drops, and the frames the client never
-saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). Optionally keeps running to sample RSS for
-the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here: offline figures (`bench.offline`), starting and stopping the server
-(`bench.harness`).
+fused frame set, connects one client to `/api/v1/live`, and, after a warm-up, measures for a fixed window:
+latency percentiles from the timestamps the appliance puts in every message (`timestamps_ns`: exposure, grab =
+last frame of the set arrived, detected, fused, sent) and the client's own receive time (same monotonic clock, same host), dropped
+frame sets (`/api/v1/status`: fusion-queue drops and sets too old to fuse, incomplete sets, camera drops, and the
+frames the client never saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). Optionally keeps
+running to sample RSS for the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here:
+offline figures (`bench.offline`), starting and stopping the server (`bench.harness`).
 """
 
 from __future__ import annotations
@@ -203,6 +203,7 @@ def _drops(st: dict[str, Any]) -> dict[str, int]:
         "camera_drops": sum(int(c.get("drops", 0)) for c in st.get("cameras", [])),
         "fused": int(st.get("pipeline", {}).get("fused", 0)),
         "errors": int(st.get("pipeline", {}).get("errors", 0)),
+        "stale": int(st.get("pipeline", {}).get("stale_sets", 0)),
     }
 
 
@@ -237,7 +238,7 @@ def _window(server: MvcapRun, client: LiveClient, seconds: float, fps: float) ->
     frames = client.got.frames
     unseen = (max(frames) - min(frames) + 1 - len(set(frames))) if frames else 0
     expected = fps * wall
-    dropped = delta["dropped_sets"]
+    dropped = delta["dropped_sets"] + delta["stale"]  # from the fusion queue, or too old when their turn came
     latency = _latency(client.got.stamps)
     headline = latency["set_complete_to_sent"]
     return {
@@ -259,6 +260,8 @@ def _window(server: MvcapRun, client: LiveClient, seconds: float, fps: float) ->
         "rss_window_start_mb": round(rss0, 1),
         "rss_window_end_mb": round(rss1, 1),
         "status_latency_ms": st1.get("latency_ms"),
+        "status_bottleneck": st1.get("bottleneck"),
+        "status_cpu": st1.get("cpu"),
     }
 
 

@@ -706,6 +706,14 @@ def _cpu_bound(v: dict[str, Any], cores: int, what: str) -> str:
     return f"CPU: capture nodes ({what}) {node:.0f} % of a core in all, main process (fusion, web) {main:.0f} %{busy}"
 
 
+def _named_bottleneck(v: dict[str, Any]) -> str:
+    """The stage the appliance's status named the bottleneck at the end of the window, if it named one."""
+    b = v.get("status_bottleneck") or {}
+    if not b.get("stage"):
+        return ""
+    return f"; the status names {b['stage']} ({b.get('reason', '')})"
+
+
 def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     cores = int((result.get("machine") or {}).get("cores") or 1)
@@ -735,7 +743,8 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g}, p99.9 {lat['p999']:.3g}, max {lat['max']:.3g}",
                 "verdict": verdict,
                 "bound": f"fused {v.get('fused_per_s', 0.0):.0f} of {fps:g} sets/s, {v['dropped']} sets dropped; "
-                + _cpu_bound(v, cores, what),
+                + _cpu_bound(v, cores, what)
+                + _named_bottleneck(v),
             }
         )
     rows.extend(_overload_rows(result))
@@ -758,9 +767,11 @@ def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "verdict": ov["error"] if "error" in ov else _miss(ov["p99_ms"], limit, False),
                 "bound": "n/a"
                 if "error" in ov
-                else f"fused {ov['fused_per_s']:.0f} of 240 sets/s, {ov['dropped']} dropped: the fusion queue holds "
-                "2 sets and drops the oldest, so a fused set waits at most 2 sets; the rest is the OS scheduler "
-                "sharing the cores with the hogs (processing = the quiet run's p50)",
+                else f"fused {ov['fused_per_s']:.0f} of 240 sets/s, {ov['dropped']} dropped from the fusion queue "
+                f"and {ov.get('stale', 0)} too old when their turn came (the queue holds 2 sets; a set grabbed more "
+                "than 3 frame periods before fusion starts is dropped unfused), so what remains is serialising and "
+                "sending with the cores shared with the hogs (processing = the quiet run's p50)"
+                + _named_bottleneck(ov.get("run") or {}),
             }
         )
     startup = result.get("startup_s")

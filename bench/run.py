@@ -149,6 +149,7 @@ def _live(level: BenchLevel, work: Path) -> LiveResults:
             "p99_ms": run["p99_ms"],
             "frame_period_ms": period_ms,
             "dropped": run["dropped"],
+            "stale": run["counters"].get("stale", 0),
             "fused_per_s": run["fused_per_s"],
             "hogs": OVERLOAD_HOGS,
             "run": run,

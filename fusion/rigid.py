@@ -59,6 +59,7 @@ SIMILARITY_FACTOR = 2.0  # bodies (or triangles) closer than this × distance_to
 # A gated fit with an RMS below this × distance_tol_mm is taken without checking its pairwise distances: one
 # marker off by e moves the RMS of a 4-marker fit by ~0.43 e, so every marker is then within ~tol of its place.
 FAST_ACCEPT = 0.25
+TRIM_MM, TRIM_FACTOR = 1.0, 3.0  # a marker whose residual exceeds both (mm, × the others' median) is dropped
 _NAN3 = np.full(3, np.nan)
 _NAN4 = np.full(4, np.nan)
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -365,20 +366,26 @@ class RigidTrackerOptions:
 
 @dataclass
 class _Track:
-    """One body's SE(3) filter state: position (3,) mm, velocity (3,) mm/s, rotation (3, 3), angular velocity
-    (3,) rad/s in the world frame; `coast` frames since the last fit, `t_ns`/`frame` of the last step."""
+    """One body's SE(3) filter state: position (3,) mm, rotation (3, 3), and in Python floats (the hot path is
+    3-vectors, cheaper as floats than as numpy calls) velocity [3] mm/s and angular velocity [3] rad/s in the
+    world frame; `coast` frames since the last fit, `t_ns`/`frame` of the last fit."""
 
     p: FloatArray
     r: FloatArray
-    v: FloatArray = field(default_factory=lambda: np.zeros(3))
-    w: FloatArray = field(default_factory=lambda: np.zeros(3))
+    v: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    w: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     coast: int = 0
     t_ns: int = 0
     frame: int = 0
     updates: int = 1
 
     def predict(self, dt_s: float) -> tuple[FloatArray, FloatArray]:
-        return self.p + self.v * dt_s, rotvec_exp(self.w * dt_s) @ self.r
+        """Constant velocity: p + v·dt and exp(ω·dt)·R."""
+        px, py, pz = self.p.tolist()
+        vx, vy, vz = self.v
+        wx, wy, wz = self.w
+        p = np.array([px + vx * dt_s, py + vy * dt_s, pz + vz * dt_s])
+        return p, rotvec_exp((wx * dt_s, wy * dt_s, wz * dt_s)) @ self.r
 
     def correct(
         self, p_m: FloatArray, r_m: FloatArray, pred: tuple[FloatArray, FloatArray], dt_s: float, alpha: float,
@@ -386,19 +393,17 @@ class _Track:
     ) -> None:  # fmt: skip
         """The α-β update on SE(3): position residual and rotation-vector residual log(R_m R_predᵀ)."""
         p_pred, r_pred = pred
-        rp = p_m - p_pred
-        rr = rotvec_log(r_m @ r_pred.T)
-        if (
-            self.updates == 1 or self.coast > 0
-        ):  # a second sight, or back from coasting: velocity from the jump
-            a, b = 1.0, 1.0
-        else:
-            a, b = alpha, beta
-        self.p = p_pred + a * rp
-        self.r = rotvec_exp(a * rr) @ r_pred
+        pm, pp = p_m.tolist(), p_pred.tolist()
+        rp = [pm[0] - pp[0], pm[1] - pp[1], pm[2] - pp[2]]
+        rr = rotvec_log(r_m @ r_pred.T).tolist()
+        # a second sight, or back from coasting: the whole residual (velocity from the jump)
+        a, b = (1.0, 1.0) if self.updates == 1 or self.coast > 0 else (alpha, beta)
+        self.p = np.array([pp[0] + a * rp[0], pp[1] + a * rp[1], pp[2] + a * rp[2]])
+        self.r = rotvec_exp((a * rr[0], a * rr[1], a * rr[2])) @ r_pred
         if dt_s > 0:
-            self.v = self.v + (b / dt_s) * rp
-            self.w = self.w + (b / dt_s) * rr
+            k = b / dt_s
+            self.v = [self.v[i] + k * rp[i] for i in range(3)]
+            self.w = [self.w[i] + k * rr[i] for i in range(3)]
         self.updates += 1
 
 
@@ -477,6 +482,7 @@ class RigidBodyTracker:
                 self._tracks.pop(b.name, None)
         self._models = models
         self._tracks = {k: v for k, v in self._tracks.items() if k in set(names)}
+        self._batch = _Batch.of(models)
 
     def reset(self) -> None:
         self._tracks.clear()
@@ -493,10 +499,76 @@ class RigidBodyTracker:
         ids = fused.ids[rows]
         used = np.zeros(rows.size, dtype=bool)
         poses: dict[str, RigidBodyPose] = {}
-        order = sorted(self._models, key=lambda m: self._priority(m.body.name))
-        for model in order:
-            poses[model.body.name] = self._step_body(model, fused, t_ns, points, ids, used)
+        order = sorted(range(len(self._models)), key=lambda i: self._priority(self._models[i].body.name))
+        timing = {i: self._timing(self._models[i], fused, t_ns) for i in order}
+        fast = self._batch_gated(timing, points)
+        for i in order:
+            model = self._models[i]
+            poses[model.body.name] = self._step_body(
+                model, fused, t_ns, points, ids, used, timing[i], fast.get(i)
+            )
         return tuple(poses[m.body.name] for m in self._models)
+
+    def _timing(self, model: _Model, fused: FusedFrame, t_ns: int) -> tuple[float, float] | None:
+        """(dt s since the body's last fit, its gate mm), or None for a body with no track."""
+        tr = self._tracks.get(model.body.name)
+        if tr is None:
+            return None
+        o = self.options
+        dt_s = (
+            (t_ns - tr.t_ns) / 1e9
+            if t_ns > tr.t_ns > 0
+            else max(fused.frame_index - tr.frame, 1) / self.rate_hz
+        )
+        return dt_s, min(o.gate_mm + o.gate_growth_mm * tr.coast, o.max_gate_mm)
+
+    def _batch_gated(
+        self, timing: dict[int, tuple[float, float] | None], points: FloatArray
+    ) -> dict[int, tuple[_Fit, tuple[FloatArray, FloatArray]]]:
+        """Step 1 for every tracked body at once (one distance matrix, one batched SVD): the bodies whose every
+        marker has its own nearest point inside the gate and whose fit is clean (RMS ≤ `FAST_ACCEPT` ×
+        `distance_tol_mm`). The rest go the body-by-body way (`_gated`, `_search`)."""
+        alive = [i for i, t in timing.items() if t is not None]
+        if not alive or points.shape[0] < 3:
+            return {}
+        bt = self._batch
+        idx = np.asarray(alive)
+        tracks = [self._tracks[self._models[i].body.name] for i in alive]
+        dt = np.array([timing[i][0] for i in alive])  # type: ignore[index]
+        gate = np.array([timing[i][1] for i in alive])  # type: ignore[index]
+        p_pred = np.array([t.p for t in tracks]) + np.array([t.v for t in tracks]) * dt[:, None]
+        r_pred = _exp_batch(np.array([t.w for t in tracks]) * dt[:, None]) @ np.array([t.r for t in tracks])
+        where = np.einsum("bij,bkj->bki", r_pred, bt.far[idx]) + p_pred[:, None, :]  # (B, Kmax, 3)
+        diff = where[:, :, None, :] - points[None, None, :, :]
+        d2 = np.einsum("bkni,bkni->bkn", diff, diff)
+        nearest = np.argmin(d2, axis=2)  # (B, Kmax)
+        dk = d2.min(axis=2)
+        real = bt.real[idx]
+        full = ((dk < (gate * gate)[:, None]) | ~real).all(axis=1)
+        if not full.any():
+            return {}
+        q = points[nearest]  # (B, Kmax, 3); pad rows hold some point, weighted out below
+        k = bt.count[idx]
+        cq = np.einsum("bk,bki->bi", real, q) / k[:, None]
+        u, sv, vt = np.linalg.svd(np.einsum("bki,bkj->bij", bt.centred[idx], q))
+        flip = np.linalg.det(u @ vt) < 0
+        if flip.any():  # a reflection: turn the last axis (Kabsch's sign correction)
+            vt[flip, 2] *= -1.0
+            sv[flip, 2] *= -1.0
+        r = np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)
+        q2 = np.einsum("bk,bki,bki->b", real, q, q) - k * np.einsum("bi,bi->b", cq, cq)
+        rms = np.sqrt(np.maximum(q2 + bt.centred_sq[idx] - 2.0 * sv.sum(axis=1), 0.0) / k)
+        t = cq - np.einsum("bij,bj->bi", r, bt.centroid[idx])
+        good = full & (rms <= FAST_ACCEPT * self.options.distance_tol_mm)
+        out = {}
+        for b in np.flatnonzero(good).tolist():
+            i = alive[b]
+            n_k = int(k[b])
+            jj = nearest[b, :n_k]
+            if len(set(jj.tolist())) != n_k:
+                continue  # two markers on one point: the careful way
+            out[i] = (_Fit(r[b], t[b], float(rms[b]), self._models[i].rows, jj), (p_pred[b], r_pred[b]))
+        return out
 
     def _priority(self, name: str) -> int:
         tr = self._tracks.get(name)
@@ -510,27 +582,27 @@ class RigidBodyTracker:
         points: FloatArray,
         ids: IntArray,
         used: NDArray[np.bool_],
+        timing: tuple[float, float] | None,
+        fast: tuple[_Fit, tuple[FloatArray, FloatArray]] | None,
     ) -> RigidBodyPose:
         o = self.options
         name = model.body.name
         tr = self._tracks.get(name)
-        dt_s = 0.0
+        dt_s, gate = timing if timing is not None else (0.0, o.gate_mm)
         pred: tuple[FloatArray, FloatArray] | None = None
-        gate = o.gate_mm
-        if tr is not None:
-            if t_ns > tr.t_ns > 0:
-                dt_s = (t_ns - tr.t_ns) / 1e9
-            else:
-                dt_s = max(fused.frame_index - tr.frame, 1) / self.rate_hz
+        fit: _Fit | None = None
+        if fast is not None and not used[fast[0].point_idx].any():
+            fit, pred = fast
+        elif tr is not None:
             pred = tr.predict(dt_s)
-            gate = min(o.gate_mm + o.gate_growth_mm * tr.coast, o.max_gate_mm)
-        fit = self._gated(model, pred, gate, points, used) if pred is not None else None
-        if fit is None:
+            fit = self._gated(model, pred, gate, points, used)
+        searched = fit is None
+        if searched:
             fit = self._search(model, pred, gate, points, used)
         if fit is None:
             return self._unmeasured(name, tr, fused, t_ns, dt_s, pred)
         used[fit.point_idx] = True
-        if tr is None:
+        if tr is None or searched:  # found by its geometry: a new track (its old velocity explains nothing)
             tr = _Track(fit.t.copy(), fit.r.copy())
         else:
             tr.correct(fit.t, fit.r, pred or tr.predict(dt_s), dt_s, o.alpha, o.beta)
@@ -538,8 +610,8 @@ class RigidBodyTracker:
         tr.t_ns, tr.frame = t_ns, fused.frame_index
         self._tracks[name] = tr
         return RigidBodyPose(
-            name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(fit.r), tr.v.copy(),
-            tr.w.copy(), fit.rms_mm, ids[fit.point_idx], fit.body_idx,
+            name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(fit.r), np.array(tr.v),
+            np.array(tr.w), fit.rms_mm, ids[fit.point_idx], fit.body_idx,
         )  # fmt: skip
 
     def _unmeasured(
@@ -562,8 +634,8 @@ class RigidBodyTracker:
             1  # the filter is not moved: the next prediction runs from the last fit over the whole gap
         )
         return RigidBodyPose(
-            name, fused.frame_index, t_ns, BodyStatus.PREDICTED, pred[0], quat_from_matrix(pred[1]), tr.v.copy(),
-            tr.w.copy(), math.nan, _EMPTY, _EMPTY,
+            name, fused.frame_index, t_ns, BodyStatus.PREDICTED, pred[0], quat_from_matrix(pred[1]), np.array(tr.v),
+            np.array(tr.w), math.nan, _EMPTY, _EMPTY,
         )  # fmt: skip
 
     def _consistent(self, model: _Model, kk: IntArray, jj: IntArray, points: FloatArray) -> NDArray[np.bool_]:
@@ -646,7 +718,23 @@ class RigidBodyTracker:
         keep = self._consistent(model, kk, jj, points)
         if keep.sum() < 3:
             return None
-        return self._fit(model, kk[keep], jj[keep], points)
+        return self._trimmed(model, self._fit(model, kk[keep], jj[keep], points), points)
+
+    def _trimmed(self, model: _Model, fit: _Fit | None, points: FloatArray) -> _Fit | None:
+        """Drop the one marker far worse than the rest (a blob merged with a neighbour's, a marker knocked on
+        its post): its residual above `TRIM_MM` and `TRIM_FACTOR` × the others' median, with ≥ 3 left."""
+        if fit is None or fit.body_idx.size < 4 or fit.rms_mm <= FAST_ACCEPT * self.options.distance_tol_mm:
+            return fit
+        body = model.body.markers_mm[fit.body_idx]
+        res = np.linalg.norm(points[fit.point_idx] - (body @ fit.r.T + fit.t), axis=1)
+        worst = int(np.argmax(res))
+        rest = np.delete(res, worst)
+        if res[worst] < TRIM_MM or res[worst] < TRIM_FACTOR * float(np.median(rest)):
+            return fit
+        keep = np.ones(res.size, dtype=bool)
+        keep[worst] = False
+        better = self._fit(model, fit.body_idx[keep], fit.point_idx[keep], points)
+        return better if better is not None and better.rms_mm < fit.rms_mm else fit
 
     def _search(
         self,
@@ -722,3 +810,53 @@ class RigidBodyTracker:
     @staticmethod
     def _in_gate(fit: _Fit, pred: tuple[FloatArray, FloatArray] | None, gate: float) -> bool:
         return pred is not None and float(np.linalg.norm(fit.t - pred[0])) < gate
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Every body's markers padded to the most any body has, Kmax, for the batched gate: `far` (B, Kmax, 3)
+    (pad rows 1e9 mm away: never in a gate), `centred` (B, Kmax, 3) markers − centroid (pad rows 0),
+    `centroid` (B, 3), `centred_sq` (B,), `count` (B,) markers, `real` (B, Kmax) which rows are markers."""
+
+    far: FloatArray
+    centred: FloatArray
+    centroid: FloatArray
+    centred_sq: FloatArray
+    count: FloatArray
+    real: NDArray[np.bool_]
+
+    @classmethod
+    def of(cls, models: Sequence[_Model]) -> _Batch:
+        k_max = max((m.body.n_markers for m in models), default=3)
+        n = len(models)
+        far = np.full((n, k_max, 3), 1e9)
+        centred = np.zeros((n, k_max, 3))
+        real = np.zeros((n, k_max), dtype=bool)
+        for b, m in enumerate(models):
+            k = m.body.n_markers
+            far[b, :k] = m.body.markers_mm
+            centred[b, :k] = m.centred
+            real[b, :k] = True
+        centroid = np.array([m.centroid for m in models]).reshape(n, 3)
+        centred_sq = np.array([m.centred_sq for m in models], dtype=np.float64)
+        count = np.array([m.body.n_markers for m in models], dtype=np.float64)
+        return cls(far, centred, centroid, centred_sq, count, real)
+
+
+def _exp_batch(w: FloatArray) -> FloatArray:
+    """Rotation matrices (B, 3, 3) of rotation vectors (B, 3) (Rodrigues, batched)."""
+    th2 = np.einsum("bi,bi->b", w, w)
+    # a frame's turn (< 0.1 rad): the series of sin θ/θ and (1 − cos θ)/θ², good to 1e-9
+    if float(th2.max()) < 1e-2:
+        a = 1.0 - th2 / 6.0 + th2 * th2 / 120.0
+        b = 0.5 - th2 / 24.0 + th2 * th2 / 720.0
+    else:
+        th = np.sqrt(th2)
+        small = th2 < 1e-18
+        safe = np.where(small, 1.0, th)
+        a = np.where(small, 1.0, np.sin(safe) / safe)
+        b = np.where(small, 0.5, (1.0 - np.cos(safe)) / np.where(small, 1.0, th2))
+    k = np.zeros((w.shape[0], 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.asarray(np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k), dtype=np.float64)

@@ -120,6 +120,9 @@ def test_a_setting_the_device_refuses_is_rolled_back_and_the_camera_keeps_stream
         wait_until(lambda: _camera(c, 0)["connected"], 20.0, "camera 0 streaming")
         assert c.patch("/api/v1/cameras/0", json={"exposure_us": 900.0}).status_code == 200
         frames = _camera(c, 0)["frames"]
+        # the mock renders its first frame at a new brightness slowly (it draws its marker stamps once per level)
+        wait_until(lambda: _camera(c, 0)["frames"] > frames + 3, 20.0, "camera 0 streaming at 900 µs")
+        frames = _camera(c, 0)["frames"]
         r = c.patch("/api/v1/cameras/0", json={"exposure_us": 400.0, "gain_db": 18.0})
         assert r.status_code == 503, r.text
         assert "restored" in r.json()["detail"] and "Gain register" in r.json()["detail"]

@@ -23,6 +23,8 @@ import pytest
 
 from tests.cli import run_mvcap
 
+pytestmark = pytest.mark.slow  # ~60 `mvcap` processes
+
 DATA = Path(__file__).resolve().parent / "data"
 DETECTIONS = DATA / "bts_gait9" / "detections_2d.npz"
 CALIBRATION = DATA / "bts_gait9" / "calibration.json"

@@ -195,9 +195,10 @@ def test_sigkill_mid_take_marks_it_interrupted_and_recover_keeps_90_percent_of_i
     takes = tmp_path / "takes"
     with mvcap_server(config) as server, client(server) as http:
         take_id = start_take(http, "killed")["id"]
+        wait_take_frames(http, take_id, 1)  # frames flowing (the cameras take a while on a loaded machine)
         t0 = time.monotonic()
-        wait_take_frames(http, take_id, 30)
-        time.sleep(max(0.0, TAKE_S - (time.monotonic() - t0)))  # the take runs its length
+        time.sleep(TAKE_S)  # the take runs its length
+        recorded_s = http.get(f"/api/v1/recordings/{take_id}").json()["duration_s"]
         server.proc.kill()
         wall_s = time.monotonic() - t0
         server.proc.wait(timeout=20)
@@ -214,7 +215,9 @@ def test_sigkill_mid_take_marks_it_interrupted_and_recover_keeps_90_percent_of_i
     r = run_mvcap("recover", str(takes / f"{take_id}.mcap"), "--out", str(fixed), timeout_s=120)
     assert r.returncode == 0, r.stderr
     kept_s = _exposure_span_s(fixed)
-    assert kept_s >= 0.9 * wall_s, f"recover kept {kept_s:.1f} s of a take that ran {wall_s:.1f} s"
+    why = f"recover kept {kept_s:.1f} s of a take that ran {wall_s:.1f} s ({recorded_s:.1f} s recorded)"
+    assert kept_s >= 0.9 * recorded_s, why  # what the take had recorded: recover loses at most its last chunk
+    assert kept_s >= 0.9 * wall_s, why  # and the take recorded while it ran
 
 
 @pytest.mark.parametrize("situation", ["recording", "capture stopped, websocket clients came and went"])
@@ -369,9 +372,10 @@ def test_camera_lost_and_back_mid_take_the_take_goes_on_and_says_so(tmp_path: Pa
         gc.collect()
     assert "Traceback" not in log, log[-3000:]
     meta = _sidecar(takes, take_id)
-    # the sidecar tells the camera was lost during the take (beyond listing it among the take's cameras)
-    told = json.dumps({k: v for k, v in meta.items() if k != "cameras"})
-    assert lost in told or f'"{name}"' in told, meta
+    # the sidecar tells the camera was lost during the take, when (s into the take), and which
+    events = [e for e in meta.get("camera_events", []) if e["url"] == lost or e["camera"] == name]
+    assert [e["event"] for e in events][:1] == ["lost"], meta
+    assert 0 < events[0]["t_s"] <= meta["duration_s"], meta
 
 
 # -- trigger garbage and unplug (pty emulator) ---------------------------------------------------------------

@@ -19,7 +19,7 @@ from websockets.sync.client import connect
 
 from appliance.compose import build_appliance
 from appliance.config import parse_config
-from appliance.outputs.foxglove import TOPIC_CAMERAS, TOPIC_MARKERS, FoxgloveLive, _quaternion
+from appliance.outputs.foxglove import TOPIC_BODIES, TOPIC_CAMERAS, TOPIC_MARKERS, FoxgloveLive, _quaternion
 from appliance.recording import TOPIC_FUSED, RecordingReader
 from cli.main import main
 from mvcap.presets import make_preset
@@ -44,7 +44,7 @@ def test_a_simulated_take_decodes_as_point_clouds_in_metres_and_camera_transform
         summary = reader.get_summary()
         assert summary is not None
         fox = {c.topic: c for c in summary.channels.values() if c.topic.startswith("/foxglove/")}
-        assert set(fox) == {TOPIC_MARKERS, TOPIC_CAMERAS}
+        assert set(fox) == {TOPIC_MARKERS, TOPIC_CAMERAS, TOPIC_BODIES}  # bodies: none in this scene
         for c in fox.values():
             assert (
                 c.message_encoding == "protobuf"
@@ -82,6 +82,35 @@ def test_a_simulated_take_decodes_as_point_clouds_in_metres_and_camera_transform
         assert t.parent_frame_id == "world"
         np.testing.assert_allclose(
             [t.translation.x, t.translation.y, t.translation.z], cam.center_mm / 1000.0
+        )
+
+
+def test_rigid_bodies_are_frame_transforms_equal_to_their_poses(tmp_path: Path) -> None:
+    out = tmp_path / "drone.mcap"
+    assert main(["simulate", "--scene", "drone", "--rig", "paper", "--frames", "30", "--out", str(out)]) == 0
+    poses = {p.frame_index: p for p in RecordingReader(out).bodies() if p.name == "drone"}
+    pose_log: dict[int, int] = {}
+    got: list[tuple[int, FrameTransforms]] = []
+    with open(out, "rb") as fh:
+        for _s, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+            if ch.topic == TOPIC_BODIES:
+                tf = FrameTransforms()
+                tf.ParseFromString(m.data)
+                got.append((m.log_time, tf))
+            elif ch.topic == "/rigid_body/drone":
+                pose_log[m.log_time] = json.loads(m.data)["frame_index"]
+    tracked = [p for p in poses.values() if p.status != 0]
+    assert len(got) == len(tracked) >= 20
+    for log_time, tf in got:
+        [t] = tf.transforms
+        pose = poses[pose_log[log_time]]  # logged with its frame set
+        assert (t.parent_frame_id, t.child_frame_id) == ("world", "body/drone")
+        # the MCAP's own pose is rounded (0.01 mm, 1e-6): compare to that
+        np.testing.assert_allclose(
+            [t.translation.x, t.translation.y, t.translation.z], pose.p_mm / 1000.0, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            [t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w], pose.q_xyzw, atol=1e-5
         )
 
 

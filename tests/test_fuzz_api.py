@@ -21,14 +21,26 @@ SEED = 20261217
 EXAMPLES_PER_OPERATION = 15
 """With the coverage and stateful phases, ~600 requests: ~40 s on the loaded 2-core machine."""
 RUN_TIMEOUT_S = 300.0
+CONFIG = """
+# The one exception to schemathesis's defaults, and why: the document's bounds on exposure_us and gain_db are
+# those of every camera backend together, and each camera checks its own narrower range (GET /cameras:
+# setting_ranges) with a 422 naming the field and the range. A value valid for the document can be invalid for
+# this camera, so a 422 there is the right answer to a schema-valid request.
+[[operations]]
+include-path = "/api/v1/cameras/{camera_id}"
+include-method = "PATCH"
+checks.positive_data_acceptance.expected-statuses = ["2XX", "401", "403", "404", "409", "422", "429", "5XX"]
+"""
 
 
 def test_schemathesis_finds_no_server_error_and_no_schema_mismatch(tmp_path: Path) -> None:
     assert ST.exists(), f"schemathesis is not installed in this venv ({ST}): pip install -e '.[dev]'"
     config = write_config(tmp_path)
     with mvcap_server(config) as server:
+        (tmp_path / "schemathesis.toml").write_text(CONFIG)
         cmd = [
             str(ST),
+            f"--config-file={tmp_path / 'schemathesis.toml'}",
             "run",
             f"{server.url}/openapi.json",
             "--checks=all",

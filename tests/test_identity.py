@@ -119,13 +119,25 @@ def test_fast_limbs_keep_their_ids(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_long_occlusion_markers_come_back_under_their_own_ids(tmp_path: Path) -> None:
-    """Ten markers absent for 100–260 frames each, n unknown: they come back under their own IDs."""
+    """Ten markers absent for 100–578 frames each, n unknown: they come back under their own IDs."""
     out = tmp_path / "occ.mcap"
-    args = ["simulate", "--scene", "occlusion:260", "--rig", "ring", "--frames", "400", "--out", str(out)]
+    args = ["simulate", "--scene", "occlusion", "--rig", "ring", "--frames", "720", "--out", str(out)]
     assert main(args) == 0
-    score = _score(tmp_path, out, "scene:occlusion:260")
+    score = _score(tmp_path, out, "scene:occlusion")
     assert score["id_switches"] == 0
-    assert score["idf1"] > 0.97
+    assert score["idf1"] > 0.98
+
+
+@pytest.mark.slow
+def test_dense_cluster_no_worse_than_measured(tmp_path: Path) -> None:
+    """51 markers, 26 of them 26–30 mm from a neighbour (most blobs touch): the figures reached, not the target
+    (issue 12 asks 0 switches and IDF1 ≥ 0.99; 14 switches and IDF1 0.940 on these 300 frames)."""
+    out = tmp_path / "dense.mcap"
+    assert main(["simulate", "--scene", "dense", "--rig", "ring", "--frames", "300", "--out", str(out)]) == 0
+    score = _score(tmp_path, out, "scene:dense")
+    assert score["idf1"] >= 0.93
+    assert score["id_switches"] <= 16
+    assert score["tracked_share"] >= 0.9
 
 
 def test_fused_samples_carry_residual_and_cameras_and_c3d_writes_them(tmp_path: Path) -> None:

@@ -126,3 +126,20 @@ def test_no_bundle_is_lost_at_the_live_rate(
     assert lost == []
     for f, markers in seen.items():
         assert frames[f] == {m["label"]: _f32(m["p"]) for m in markers}
+
+
+def test_rigid_bodies_go_out_as_position_and_quaternion_unless_lost() -> None:
+    from mvcap.messages import BodyStatus, RigidBodyPose
+
+    def pose(name: str, status: BodyStatus) -> RigidBodyPose:
+        nan = status == BodyStatus.LOST
+        p = np.full(3, np.nan) if nan else np.array([100.0, -20.5, 1500.0])
+        q = np.full(4, np.nan) if nan else np.array([0.0, 0.0, 0.5**0.5, 0.5**0.5])
+        z = np.zeros(3)
+        return RigidBodyPose(name, 3, 0, status, p, q, z, z, 0.2, np.arange(3), np.arange(3))
+
+    bodies = [pose("drone", BodyStatus.MEASURED), pose("wand", BodyStatus.LOST)]
+    [data] = frame_bundle(3, 10**9, 0, [], bodies)
+    msgs = [(m.address, m.params) for m in OscBundle(data)]
+    assert msgs[1][0] == "/mvcap/body/drone" and len(msgs) == 2
+    np.testing.assert_allclose(msgs[1][1], [100.0, -20.5, 1500.0, 0.0, 0.0, 0.5**0.5, 0.5**0.5], rtol=1e-6)

@@ -308,3 +308,92 @@ def test_ten_seconds_of_3d_and_6d_equal_the_websocket_frame_by_frame(tmp_path: P
     assert missing == [] and extra == []
     for f in window:
         assert qtm_frames[f] == ws_frames[f], f
+
+
+def test_frequency_sends_about_n_frames_per_second_of_sensor_time() -> None:
+    from appliance.outputs.qtm_rt import _Stream
+
+    stream = _Stream((wire.Component.C3D,), frequency_hz=30.0)
+    sent = [k for k in range(240) if stream.wants(k, k * 1_000_000_000 // 120)]  # 2 s at 120 Hz
+    assert len(sent) == 60 and set(np.diff(sent).tolist()) == {4}
+
+
+def test_a_qtm_rt_host_beyond_this_machine_needs_the_token() -> None:
+    from mvcap.errors import ConfigError
+
+    cams = [{"url": "mock://paper/0"}]
+    with pytest.raises(ConfigError, match="QTM password"):
+        parse_config({"cameras": cams, "qtm_rt": {"host": "0.0.0.0"}}, "test")
+    ok = parse_config({"cameras": cams, "qtm_rt": {"host": "0.0.0.0"}, "server": {"token": TOKEN}}, "test")
+    assert ok.qtm_rt is not None and ok.qtm_rt.port == 22223
+
+
+@pytest.mark.slow
+def test_6d_streams_the_rigid_bodies_the_websocket_shows(tmp_path: Path) -> None:
+    """The drone scene with its body defined: The_6D names it, and each streamed 6D / 6DRes / 6DEuler body
+    equals the WebSocket's pose for that frame (position, rotation from its quaternion, residual)."""
+    from scipy.spatial.transform import Rotation
+
+    from mvcap.world.bodies import DRONE_MM
+
+    config = _config(tmp_path, fps_hz=30.0)
+    data = config.model_dump(exclude_unset=True)
+    data.update(scene="drone", rigid_bodies=[{"name": "drone", "markers_mm": DRONE_MM.tolist()}])
+    app = build_appliance(parse_config(data, "test"))
+    qtm: dict[int, Any] = {}
+    got_params: list[Any] = []
+    started, done = threading.Event(), threading.Event()
+
+    def on_packet(pk: QRTPacket) -> None:
+        _, six = pk.get_6d()
+        _, six_res = pk.get_6d_residual()
+        _, euler = pk.get_6d_euler()
+        qtm[pk.framenumber] = (six, six_res, euler)
+
+    async def client(port: int) -> None:
+        conn = await qtm_rt.connect("127.0.0.1", port=port, timeout=5)
+        assert conn is not None
+        got_params.append(ET.fromstring(await conn.get_parameters(["6d"])))
+        await conn.stream_frames("allframes", ["6d", "6dres", "6deuler"], on_packet)
+        started.set()
+        await asyncio.sleep(4.0)
+        await conn.stream_frames_stop()
+        conn.disconnect()
+        done.set()
+
+    ws: dict[int, Any] = {}
+    with TestClient(create_app(app), base_url="http://127.0.0.1") as http:
+        port = _server(app).port
+        with http.websocket_connect("ws://127.0.0.1/api/v1/live") as sock:
+            t = threading.Thread(target=lambda: run(client(port), 30.0), name="qtm-client")
+            t.start()
+            assert started.wait(15.0)
+            while not done.is_set():
+                msg = json.loads(sock.receive_text())
+                ws[msg["frame"]] = msg["bodies"]
+            t.join(10.0)
+    [root] = got_params
+    assert [b.findtext("Name") for b in root.findall("The_6D/Body")] == ["drone"]
+    assert len(root.findall("The_6D/Body/Points/Point")) == 4
+    common = sorted(set(qtm) & set(ws))
+    assert len(common) >= 30
+    measured = 0
+    for f in common:
+        six, six_res, euler = qtm[f]
+        [body] = ws[f]
+        assert len(six) == len(six_res) == len(euler) == 1
+        (pos, rot), (_, _, res) = six[0], six_res[0]
+        if body["status"] == "lost":
+            assert np.isnan(pos.x) and np.isnan(res.residual)
+            continue
+        np.testing.assert_allclose([pos.x, pos.y, pos.z], body["p"], atol=0.01)
+        expected = Rotation.from_quat(body["q"]).as_matrix()
+        np.testing.assert_allclose(np.array(rot.matrix).reshape(3, 3, order="F"), expected, atol=1e-4)
+        a1, a2, a3 = euler[0][1]
+        np.testing.assert_allclose(
+            Rotation.from_euler("XYZ", [a1, a2, a3], degrees=True).as_matrix(), expected, atol=1e-4
+        )
+        if body["status"] == "measured":
+            measured += 1
+            assert res.residual == pytest.approx(body["rms_mm"], abs=1e-3)
+    assert measured >= 10

@@ -279,6 +279,7 @@ def wait_for_message(
     raise AssertionError(f"no {want!r} from the service within {deadline_s} s")
 
 
+@pytest.mark.slow
 def test_exec_start_runs_under_the_units_sandbox(tmp_path: Path) -> None:
     """The unit's ExecStart, under what this machine can build of the unit's sandbox, comes up, says READY=1,
     pings the watchdog, serves /api/v1/health, records a take whose files are 0640 in a 0750 folder, and exits 0

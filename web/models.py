@@ -123,6 +123,10 @@ class PipelineOut(_Out):
         description="Most frame sets ever assembled after the one whose fusion was starting: the fusion queue "
         "bounds it (older sets are dropped, not queued)."
     )
+    stale_sets: int = Field(
+        description="Frame sets dropped unfused because they were older than capture.max_set_age_ms when fusion's "
+        "turn came (the machine is overloaded)."
+    )
 
 
 class TriggerGapOut(_Out):
@@ -304,8 +308,9 @@ class StageOut(_Out):
     name: str = Field(description="capture, detection, fusion or publish.")
     busy_percent: float | None = Field(
         None,
-        description="Share of the window the stage kept its thread busy, %; null where it runs in a capture "
-        "node or a camera thread (their CPU is under `cpu.nodes_percent`).",
+        description="Share of the window the stage kept its thread busy, % (detection in capture nodes: the "
+        "busiest node's); null where it is not timed apart (capture; detection in the camera threads): their "
+        "CPU is under `cpu`.",
     )
     dropped: int = Field(
         description="Drops the stage caused in the window: frames the cameras lost (capture), frames dropped "

@@ -9,6 +9,7 @@ or a slow client loses frames (counted) but never slows the pipeline. NOT here: 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
@@ -18,6 +19,7 @@ if TYPE_CHECKING:
     from appliance.pipeline import Pipeline
     from appliance.take_service import TakeService
     from appliance.tracking_setup import ActiveSetup
+    from fusion.rigid import RigidBodyDefinition
 
 
 class Output(Protocol):
@@ -36,6 +38,7 @@ def build_outputs(
     capture: CaptureService,
     takes: TakeService,
     setup: ActiveSetup,
+    bodies: Callable[[], Sequence[RigidBodyDefinition]] = tuple,
 ) -> list[Output]:
     """The outputs the config's `[qtm_rt]`, `[osc]` and `[foxglove]` sections turn on (none by default)."""
     outputs: list[Output] = []
@@ -49,7 +52,7 @@ def build_outputs(
                 config.server.host,
                 subscribe=live.subscribe,
                 latest=lambda: pipeline.latest,
-                info=lambda: measurement_info(setup.current, config.capture.fps_hz),
+                info=lambda: measurement_info(setup.current, config.capture.fps_hz, bodies()),
                 rig=lambda: setup.current.rig,
                 capture=capture,
                 takes=takes,

@@ -5,7 +5,8 @@ Owns the message builders (foxglove-sdk's `foxglove.messages`, protobuf-encoded,
   with a position, predictions included), fields x, y, z (float32, m) and id (uint32, the tracker id);
 - `/foxglove/cameras` `foxglove.FrameTransforms`: world → `camera/<name>` (centre, world-from-camera rotation;
   camera axes x right, y down, z forward), with the first frame and then once per second of sensor time.
-Rigid bodies join `/foxglove/cameras`'s transform tree when they exist (the labels issue).
+- `/foxglove/bodies` `foxglove.FrameTransforms`: world → `body/<name>` for each rigid body tracked that frame
+  (its pose: p_world = R(q) · p_body + p, metres), so Foxglove's 3D panel shows the bodies' axes.
 
 `FoxgloveMcap` adds these channels to a take (`appliance.recording.RecordingWriter(foxglove=True)`), logged
 like every channel of the take at the frame set's sensor time (`log_time` = `publish_time` = the messages'
@@ -24,7 +25,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,12 +36,13 @@ from appliance.config import FoxgloveConfig
 from appliance.pipeline import LiveFrame
 from appliance.tracking_setup import TrackingSetup
 from mvcap.geometry import Rig
-from mvcap.messages import FusedFrame
+from mvcap.messages import BodyStatus, FusedFrame, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
 TOPIC_MARKERS = "/foxglove/markers"
 TOPIC_CAMERAS = "/foxglove/cameras"
+TOPIC_BODIES = "/foxglove/bodies"
 WORLD_FRAME = "world"
 CAMERAS_EVERY_NS = 1_000_000_000
 
@@ -125,6 +127,34 @@ def camera_transforms(rig: Rig, t_ns: int) -> Any:
     return FrameTransforms(transforms=out)
 
 
+def body_transforms(poses: Sequence[RigidBodyPose], t_ns: int) -> Any:
+    """A `foxglove.FrameTransforms`: world → body/<name> for every rigid body tracked this frame (measured or
+    predicted; a lost one is left out), in metres, stamped `t_ns`."""
+    from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Vector3
+
+    ts = _timestamp(t_ns)
+    out = []
+    for b in poses:
+        if (
+            b.status == BodyStatus.LOST
+            or not np.all(np.isfinite(b.p_mm))
+            or not np.all(np.isfinite(b.q_xyzw))
+        ):
+            continue
+        x, y, z = (float(v) / 1000.0 for v in b.p_mm)
+        qx, qy, qz, qw = (float(v) for v in b.q_xyzw)
+        out.append(
+            FrameTransform(
+                timestamp=ts,
+                parent_frame_id=WORLD_FRAME,
+                child_frame_id=f"body/{b.name}",
+                translation=Vector3(x=x, y=y, z=z),
+                rotation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+            )
+        )
+    return FrameTransforms(transforms=out)
+
+
 class _CameraClock:
     """When the camera transforms are due: with the first frame, then once per `CAMERAS_EVERY_NS`."""
 
@@ -154,7 +184,11 @@ class FoxgloveMcap:
         from foxglove.messages import FrameTransforms, PointCloud
 
         meta = {"epoch_offset_ns": str(offset_ns), "units": "m", "frame": WORLD_FRAME}
-        for topic, cls in ((TOPIC_MARKERS, PointCloud), (TOPIC_CAMERAS, FrameTransforms)):
+        for topic, cls in (
+            (TOPIC_MARKERS, PointCloud),
+            (TOPIC_CAMERAS, FrameTransforms),
+            (TOPIC_BODIES, FrameTransforms),
+        ):
             schema = cls.get_schema()
             sid = self._w.register_schema(schema.name, schema.encoding, bytes(schema.data))
             self._channels[topic] = self._w.register_channel(topic, "protobuf", sid, meta)
@@ -169,6 +203,12 @@ class FoxgloveMcap:
             out.append((self._channels[TOPIC_CAMERAS], camera_transforms(self._rig, t_ns).encode()))
         out.append((self._channels[TOPIC_MARKERS], markers_point_cloud(f, t_ns).encode()))
         return out
+
+    def body_messages(self, pose: RigidBodyPose, t_sensor_ns: int) -> list[tuple[int, bytes]]:
+        """The body's transform (none while it is lost, or before the first fused frame registered the channels)."""
+        if TOPIC_BODIES not in self._channels or pose.status == BodyStatus.LOST:
+            return []
+        return [(self._channels[TOPIC_BODIES], body_transforms([pose], int(t_sensor_ns)).encode())]
 
 
 class FoxgloveLive:
@@ -206,9 +246,10 @@ class FoxgloveLive:
         self.port = int(self._server.port)
         markers = PointCloudChannel(TOPIC_MARKERS, context=ctx)
         cameras = FrameTransformsChannel(TOPIC_CAMERAS, context=ctx)
+        bodies = FrameTransformsChannel(TOPIC_BODIES, context=ctx)
         self._sub = self._subscribe(self._queue_size)
         self._thread = threading.Thread(
-            target=self._run, args=(markers, cameras), name="foxglove", daemon=True
+            target=self._run, args=(markers, cameras, bodies), name="foxglove", daemon=True
         )
         self._thread.start()
         log.info("foxglove: live WebSocket on ws://%s:%d", self._host, self.port)
@@ -221,7 +262,7 @@ class FoxgloveLive:
         if self._server is not None:
             self._server.stop()
 
-    def _run(self, markers: Any, cameras: Any) -> None:
+    def _run(self, markers: Any, cameras: Any, bodies: Any) -> None:
         sub = self._sub
         assert sub is not None
         offset_ns = time.time_ns() - time.monotonic_ns()
@@ -235,4 +276,6 @@ class FoxgloveLive:
             if clock.due(t_ns):
                 cameras.log(camera_transforms(self._setup().rig, epoch_ns), log_time=epoch_ns)
             markers.log(markers_point_cloud(live.fused, epoch_ns), log_time=epoch_ns)
+            if live.bodies:
+                bodies.log(body_transforms(live.bodies, epoch_ns), log_time=epoch_ns)
             self.frames_logged += 1

@@ -8,8 +8,8 @@ host's wall clock and its monotonic clock, taken when the output starts. Each bu
 - `/mvcap/frame` int32 frame index, int32 marker count, int64 sensor time (ns, monotonic);
 - `/mvcap/marker/<label or id>` float32 x y z (mm, world frame), one per acquired marker (the WebSocket's
   markers: same labels, same positions);
-- `/mvcap/body/<name>` float32 x y z (mm) qx qy qz qw, one per rigid body (rigid bodies come with the labels
-  issue; until then there are none).
+- `/mvcap/body/<name>` float32 x y z (mm) qx qy qz qw (world-from-body, scalar last), one per rigid body
+  tracked this frame (measured or predicted; a lost one is left out).
 Characters OSC reserves in an address (space # * , / ? [ ] { }) become `_` in a label. A frame whose bundle
 would exceed `MAX_DATAGRAM_BYTES` is split into several bundles with the same timetag.
 NOT here: choosing the output (`appliance.outputs.build_outputs`), the target setting (`config.OscConfig`).
@@ -24,9 +24,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
+
 from appliance.bus import Subscription
 from appliance.config import OscConfig
 from appliance.pipeline import LiveFrame, MarkerJson
+from mvcap.messages import BodyStatus, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
@@ -71,13 +74,23 @@ def _bundles(timetag: int, elements: Sequence[bytes]) -> list[bytes]:
 
 
 def frame_bundle(
-    frame_index: int, t_sensor_ns: int, epoch_offset_ns: int, markers: Sequence[MarkerJson]
+    frame_index: int,
+    t_sensor_ns: int,
+    epoch_offset_ns: int,
+    markers: Sequence[MarkerJson],
+    bodies: Sequence[RigidBodyPose] = (),
 ) -> list[bytes]:
-    """The bundle(s) of one frame; `epoch_offset_ns` turns the monotonic sensor time into Unix-epoch time."""
+    """The bundle(s) of one frame; `epoch_offset_ns` turns the monotonic sensor time into Unix-epoch time. A
+    body that is lost this frame is left out."""
     elements = [osc_message("/mvcap/frame", "iih", frame_index & 0x7FFFFFFF, len(markers), t_sensor_ns)]
     for m in markers:
         x, y, z = m["p"]
         elements.append(osc_message(f"/mvcap/marker/{address_part(m['label'])}", "fff", x, y, z))
+    for b in bodies:
+        if b.status == BodyStatus.LOST or not np.all(np.isfinite(b.p_mm)):
+            continue
+        pose = [float(v) for v in (*b.p_mm, *b.q_xyzw)]
+        elements.append(osc_message(f"/mvcap/body/{address_part(b.name)}", "fffffff", *pose))
     return _bundles(ntp_timetag(t_sensor_ns + epoch_offset_ns), elements)
 
 
@@ -128,7 +141,7 @@ class OscOutput:
             if live is None:
                 continue
             t_ns = int(live.timestamps_ns.get("exposure", 0))
-            for data in frame_bundle(live.frame_index, t_ns, offset_ns, live.markers()):
+            for data in frame_bundle(live.frame_index, t_ns, offset_ns, live.markers(), live.bodies):
                 try:
                     sock.send(data)
                     self.sent_bundles += 1

@@ -19,10 +19,11 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import math
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -36,10 +37,11 @@ from appliance.outputs import qtm_rt_wire as wire
 from appliance.pipeline import LiveFrame
 from appliance.take_service import TakeService
 from appliance.tracking_setup import TrackingSetup
+from fusion.rigid import RigidBodyDefinition, matrix_from_quat
 from mvcap import __version__
 from mvcap.errors import MvcapError
 from mvcap.geometry import Rig
-from mvcap.messages import FusedFrame
+from mvcap.messages import BodyStatus, FusedFrame, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
@@ -546,13 +548,31 @@ def marker_residual_mm(f: FusedFrame, rig: Rig) -> NDArray[np.float64]:
     return np.where(np.isfinite(f.residual_px), out, np.nan)
 
 
+def body_pose(pose: RigidBodyPose) -> wire.RigidBodyPose:
+    """A tracked rigid body as 6D carries it: NaN position and rotation when lost, the RMS residual (mm) when
+    measured, NaN when predicted."""
+    if pose.status == BodyStatus.LOST or not np.all(np.isfinite(pose.q_xyzw)):
+        return wire.RigidBodyPose(pose.name, (math.nan,) * 3, np.full((3, 3), np.nan), math.nan)
+    x, y, z = (float(v) for v in pose.p_mm)
+    residual = float(pose.rms_mm) if pose.status == BodyStatus.MEASURED else math.nan
+    return wire.RigidBodyPose(pose.name, (x, y, z), matrix_from_quat(pose.q_xyzw), residual)
+
+
 def qtm_frame_of(live: LiveFrame, rig: Rig) -> wire.QtmFrame:
-    """The `QtmFrame` of a live frame, with the positions the WebSocket sends (rounded to 0.01 mm)."""
+    """The `QtmFrame` of a live frame, with the positions the WebSocket sends (rounded to 0.01 mm) and its
+    rigid bodies (in definition order, as The_6D lists them)."""
     f = live.fused
     p = np.round(f.p_mm, 2).astype(np.float32)
     residual = marker_residual_mm(f, rig).astype(np.float32)
     return wire.qtm_frame(
-        live.frame_index, int(live.timestamps_ns.get("exposure", 0)), f.labels, f.ids, p, residual, live.stats
+        live.frame_index,
+        int(live.timestamps_ns.get("exposure", 0)),
+        f.labels,
+        f.ids,
+        p,
+        residual,
+        live.stats,
+        tuple(body_pose(b) for b in live.bodies),
     )
 
 
@@ -587,9 +607,12 @@ def _components(names: list[str]) -> tuple[wire.Component, ...]:
     return tuple(dict.fromkeys(out))
 
 
-def measurement_info(setup: TrackingSetup, fps_hz: float) -> wire.MeasurementInfo:
+def measurement_info(
+    setup: TrackingSetup, fps_hz: float, bodies: Sequence[RigidBodyDefinition] = ()
+) -> wire.MeasurementInfo:
     """What `GetParameters` describes: the rate, the rig's cameras (QTM ids from 1; pose = centre and
-    world-from-camera rotation, mvcap camera axes x right, y down, z forward) and the labels."""
+    world-from-camera rotation, mvcap camera axes x right, y down, z forward), the labels and the rigid bodies
+    (their markers in the body frame, mm)."""
     cams = tuple(
         wire.CameraInfo(
             id=i + 1,
@@ -600,5 +623,14 @@ def measurement_info(setup: TrackingSetup, fps_hz: float) -> wire.MeasurementInf
         )
         for i, c in enumerate(setup.rig.cameras)
     )
+    defs = tuple(
+        wire.RigidBodyDef(
+            b.name,
+            wire.label_rgb(i),
+            tuple((float(x), float(y), float(z)) for x, y, z in b.markers_mm),
+            tuple(b.marker_labels),
+        )
+        for i, b in enumerate(bodies)
+    )
     up = {"x": "+X", "y": "+Y", "z": "+Z"}.get(str(setup.rig.up_axis).lower(), "+Z")
-    return wire.MeasurementInfo(fps_hz, cams, tuple(setup.labels), (), up)
+    return wire.MeasurementInfo(fps_hz, cams, tuple(setup.labels), defs, up)

@@ -14,8 +14,8 @@ Conventions mvcap chooses where QTM leaves them to the measurement:
 - The timestamp is the frame's exposure instant in µs of the host's monotonic clock (mvcap's sensor time).
 - 2D drop rate and out-of-sync rate (‰) are this frame's missing and late cameras per thousand.
 - 6D rotation matrices are sent column by column; 6DEuler angles are degrees, rotations about X, then the
-  new Y, then the new Z (QTM's default "Qualisys standard"). Rigid bodies come with the labels issue; until
-  then `QtmFrame.bodies` is empty and the 6D components carry zero bodies.
+  new Y, then the new Z (QTM's default "Qualisys standard"). Bodies are listed in definition order, as
+  The_6D lists them; one not tracked this frame has NaN position, rotation and residual.
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def discovery_reply(info: str, base_port: int) -> bytes:
 @dataclass(frozen=True)
 class RigidBodyPose:
     """One rigid body this frame: position (mm), world-from-body rotation (3, 3), residual (mm); NaN = not
-    tracked. Filled once rigid bodies exist (the labels issue)."""
+    tracked (`outputs.qtm_rt.body_pose` makes one from `mvcap.messages.RigidBodyPose`)."""
 
     name: str
     position_mm: tuple[float, float, float]
@@ -371,10 +371,16 @@ def _general_xml(info: MeasurementInfo) -> str:
     )
 
 
-def _label_color(i: int) -> int:
-    """A distinct RGB colour per label, packed as QTM's RGBColor integer (0xBBGGRR)."""
+def label_rgb(i: int) -> tuple[int, int, int]:
+    """A distinct colour (r, g, b 0-255) for the i-th label or body (golden-ratio hues)."""
     hue = (i * 0.618034) % 1.0
     r, g, b = (int(255 * (0.5 + 0.5 * math.cos(2 * math.pi * (hue + k / 3)))) for k in range(3))
+    return r, g, b
+
+
+def _label_color(i: int) -> int:
+    """`label_rgb` packed as QTM's RGBColor integer (0xBBGGRR)."""
+    r, g, b = label_rgb(i)
     return r | g << 8 | b << 16
 
 

@@ -12,6 +12,8 @@ COMMAND_MODULES = (
     "process",
     "export",
     "evaluate",
+    "rigidbody",
+    "markerset",
     "recover",
     "calibrate",
     "check_config",

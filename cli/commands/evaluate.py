@@ -8,6 +8,7 @@ truth tracked (`fusion.scoring`). Not here: reading truth and lining it up (`app
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--cut-jumps-mm", type=positive_float, default=None,
         help="cut a truth label into separate identities wherever it jumps more than this in one frame "
         "(vendor labels that move between markers, e.g. 30 for BTS)",
+    )  # fmt: skip
+    p.add_argument(
+        "--labels", action="store_true",
+        help="also score the marker labels (a take labelled with --markerset): shares of fused samples "
+        "correctly, wrongly and not labelled against the truth's names",
+    )  # fmt: skip
+    p.add_argument(
+        "--labels-from", type=int, default=0, metavar="FRAME",
+        help="score labels from this frame on (e.g. after the frames a marker set was learned on)",
     )  # fmt: skip
     p.add_argument("--json", help="write the figures to this JSON file")
 
@@ -69,10 +79,12 @@ def _body_scores(recording: str, truth: str) -> list[Any]:
     from mvcap.world import get_scene
     from mvcap.world.bodies import scene_bodies
 
-    if not truth.startswith("scene:") or not scene_bodies(get_scene(truth[len("scene:") :])):
+    if not truth.startswith("scene:"):
         return []
     counts = RecordingReader(recording).channel_counts()
     if not any(topic.startswith("/rigid_body/") for topic in counts):
+        return []
+    if not scene_bodies(get_scene(truth[len("scene:") :])):
         return []
     return list(evaluate_bodies(recording, truth))
 
@@ -99,6 +111,12 @@ def run(args: argparse.Namespace) -> int:
         cut_jumps_mm=args.cut_jumps_mm or 0.0,
     )
     print(score.table())  # noqa: T201 - CLI output
+    label_score = None
+    if args.labels:
+        from appliance.evaluation import evaluate_labels
+
+        label_score = evaluate_labels(args.recording, args.truth, args.gate_mm, args.labels_from)
+        print(label_score.table())  # noqa: T201 - CLI output
     bodies = _body_scores(args.recording, args.truth)
     if bodies:
         from appliance.evaluation import body_scores_table
@@ -110,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
         figures = {"recording": args.recording, "truth": args.truth, **score.to_dict()}
         if bodies:
             figures["rigid_bodies"] = [b.to_dict() for b in bodies]
+        if label_score is not None:
+            figures["labels"] = dataclasses.asdict(label_score)
         try:
             Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
         except OSError as err:

@@ -48,12 +48,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--bodies", metavar="BODIES.json",
         help="rigid bodies to track (`mvcap rigidbody define`); default: those the .mcap was tracked with",
     )  # fmt: skip
+    p.add_argument(
+        "--markerset", metavar="SET.json",
+        help="label the fused tracks with this marker set (`mvcap markerset learn`); default: unlabelled",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output .mcap")
 
 
 def run(args: argparse.Namespace) -> int:
     from appliance.offline import load_take, recording_body_definitions, run_offline
     from appliance.rigid_service import load_definitions
+    from fusion.markerset import load_markerset
 
     src = Path(args.detections)
     options = parse_options(args.option)
@@ -65,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     bodies = load_definitions(args.bodies) if args.bodies else recording_body_definitions(src)
     n = run_offline(
         take.frames, rig, labels, take.rate_hz, Path(args.out), args.mode, options, meta,
-        take.marker_diameter_mm, bodies,
+        take.marker_diameter_mm, bodies, load_markerset(args.markerset) if args.markerset else None,
     )  # fmt: skip
     print(f"processed {n} frame sets with {len(rig.pairs)} subsystems → {args.out}")  # noqa: T201 - CLI output
     return 0

@@ -48,6 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="rigid bodies to track (`mvcap rigidbody define`); default: the scene's own (drone, twins, "
         "walk+prop)",
     )  # fmt: skip
+    p.add_argument(
+        "--markerset", metavar="SET.json",
+        help="label the fused tracks with this marker set (`mvcap markerset learn`); default: unlabelled",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output .mcap")
 
 
@@ -55,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from appliance.offline import run_offline, scene_body_definitions, simulated_frames
     from appliance.rigid_service import load_definitions
     from drivers.mock import MockRenderer
+    from fusion.markerset import load_markerset
     from mvcap.errors import ConfigError
     from mvcap.world import get_scene, resolve_rig
 
@@ -86,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     bodies = load_definitions(args.bodies) if args.bodies else scene_body_definitions(scene)
     n = run_offline(
         frames, rig, labels, scene.rate_hz, Path(args.out), args.mode, parse_options(args.option), meta,
-        scene.marker_diameter_mm, bodies,
+        scene.marker_diameter_mm, bodies, load_markerset(args.markerset) if args.markerset else None,
     )  # fmt: skip
     print(f"simulated {n} frame sets of {args.scene} with rig {rig.name} → {args.out}")  # noqa: T201 - CLI output
     return 0

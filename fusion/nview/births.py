@@ -120,6 +120,9 @@ class Births(ReIdentification):
         n_whole = np.count_nonzero((blob >= 0) & whole[self._cam_index, np.maximum(blob, 0)], axis=1)
         clean = cand.n_views - n_whole
         merged = (n_whole > 0) & (clean < np.where(cand.n_views >= cfg.acquire_views, cfg.acquire_views, 2))
+        # Next to a tracked marker (n unknown), a new ID waits `birth_near_frames` (a mis-triangulation of its
+        # neighbours' blobs rarely persists that long; a real newcomer does).
+        need = np.where(self._near_coasting(cand.X[left]), np.maximum(need, cfg.birth_near_frames), need)
         ready = left[(age[left] >= need) & ~hold[left] & ~merged[left]]
         placed = self._new_identities(ready, cand, blob, R, cls)
         keep = left[~np.isin(left, placed)]
@@ -198,7 +201,7 @@ class Births(ReIdentification):
         # a lost one, or one beyond the gate (up to `rigid_widen` times it), needs them.
         # With n unknown, a lost marker none of whose partners is measured stays unassigned (a new ID is no
         # worse than a guess): `lost_needs_partner`.
-        consent = rig_ok & (n_rig >= 1)[:, None] if self._partner_needed() else rig_ok
+        consent = rig_ok & self._partner_seen(slots, n_rig)[:, None] if self._partner_needed() else rig_ok
         near = (d2 <= cfg.reacquire_chi2) & (coasting[:, None] | consent)
         near |= (n_rig >= 1)[:, None] & rig_ok & (d2 <= cfg.rigid_widen * cfg.reacquire_chi2)
         # A two-view candidate takes a lost marker only when ≥ `rigid_vouch` rigid partners vouch for it.
@@ -269,7 +272,7 @@ class Births(ReIdentification):
             chi2 = self.config.reacquire_chi2
             ok = rig_ok & ((n_rig >= 2)[:, None] | (d2 <= chi2))
             if self._partner_needed():
-                ok &= (n_rig >= 1)[:, None]
+                ok &= self._partner_seen(lost, n_rig)[:, None]
             cost = np.where(ok, cost, BIG)
         r, s = linear_sum_assignment(cost.T)
         good = cost.T[r, s] < BIG
@@ -278,8 +281,24 @@ class Births(ReIdentification):
         self._mark(lost[s], cand, blob, rows[r], cls)
         return np.asarray(rows[r], dtype=np.int64)
 
+    def _near_coasting(self, X: FloatArray) -> BoolArray:
+        """(K,) candidates within `birth_clear` marker diameters of a tracked marker (n unknown): that marker
+        mis-triangulated, or a newcomer; two tracks on one marker would take turns on it."""
+        coast = np.flatnonzero(self.alive & (self.since <= self._max_predict))
+        if self.known_n or coast.size == 0 or len(X) == 0 or self.config.birth_clear <= 0:
+            return np.zeros(len(X), dtype=bool)
+        d = norm3(X[:, None] - self.x[coast, :3][None]).min(axis=1)
+        return np.asarray(d < self.config.birth_clear * self.min_sep_mm, dtype=np.bool_)
+
     def _partner_needed(self) -> bool:
         return (not self.known_n) and self.config.lost_needs_partner
+
+    def _partner_seen(self, slots: IntArray, n_rig: IntArray) -> BoolArray:
+        """(S,) a slot with rigid partners learnt has one measured now (`n_rig` > 0); a slot that never learnt
+        any (too short a life) falls back on the kinematic gate alone."""
+        std, _mean = self._pair_rows(slots)
+        learnt = np.any(std <= self.config.rigid_std_mm, axis=1)
+        return np.asarray((n_rig >= 1) | ~learnt, dtype=np.bool_)
 
     def _mark(
         self, idx: IntArray, cand: Views, blob: IntArray, rows: IntArray, cls: NDArray[np.int8]

@@ -77,7 +77,7 @@ def register_scene(name: str, factory: SceneFactory) -> None:
 
 
 def get_scene(spec: str, seed: int = 0) -> Scene:
-    """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, ..."""
+    """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, `subject:PATH?scale=S&start=F`, ..."""
     _load_builtin()
     name, _, arg = spec.partition(":")
     factory = _REGISTRY.get(name)
@@ -114,6 +114,7 @@ def _load_builtin() -> None:
         "mvcap.world.files",
         "mvcap.world.calibration_scenes",
         "mvcap.world.bodies",
+        "mvcap.world.subjects",
     ):
         try:
             importlib.import_module(module)

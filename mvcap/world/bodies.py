@@ -11,7 +11,7 @@ frame, kept in `Scene.meta["rigid_bodies"]` (read it with `scene_bodies(scene)`)
 - `twins`: two 4-marker bodies of the same layout, `twin_b` 12 % larger than `twin_a` (similar but
   distinguishable: every distance differs by 10 mm or more), on mirrored figure-eights 180 mm apart in height, so
   they cross each other twice a lap; both absent for frames 1045–1079, which ends as they cross.
-- `walk+prop`: the `walk` actor (25 markers) carrying a 5-marker prop (a 330 mm stick) in the right hand, held
+- `walk+prop`: the `walk` actor (25 markers) carrying a 5-marker prop (330 mm long, 190 mm across) in the right hand, held
   along the forearm; the prop's markers face out from its axis and the body hides them as it does its own.
 
 Marker indices: body markers follow the scene's other markers; their labels are `<body>_<i>`. The truth pose maps
@@ -42,8 +42,9 @@ GRAVITY_MM_S2 = 9810.0
 # Body layouts (mm, body frame): every pairwise distance differs from every other by ≥ 5 mm and no triangle is
 # nearly isosceles, so any 3 markers give the pose (see fusion.rigid.similar_bodies).
 DRONE_MM = np.array([[115.0, 8.0, 6.0], [-48.0, 92.0, -4.0], [-70.0, -78.0, 12.0], [12.0, -18.0, 58.0]])
+# The prop: 330 mm long with a cross-piece 190 mm across, so its roll is measured about as well as its yaw.
 PROP_MM = np.array(
-    [[0.0, 0.0, 0.0], [140.0, 12.0, 0.0], [330.0, -6.0, 14.0], [75.0, 0.0, 55.0], [230.0, -42.0, -20.0]]
+    [[0.0, 0.0, 0.0], [145.0, 84.0, 7.0], [328.0, -14.0, 26.0], [75.0, -95.0, 23.0], [227.0, 52.0, -53.0]]
 )
 TWIN_SCALE = 1.12
 GHOST_OFFSET_MM = np.array([0.0, 0.0, 35.0])  # the drone's ghost, from marker 1 in the body frame
@@ -159,7 +160,7 @@ def twins_scene(arg: str = "", seed: int = 0) -> Scene:
 
 
 def walk_prop_scene(arg: str = "", seed: int = 0) -> Scene:
-    """`walk+prop`: the walk actor with a 5-marker stick in the right hand, along the forearm."""
+    """`walk+prop`: the walk actor with a 5-marker prop in the right hand, along the forearm."""
     base = actor_scene("walk+prop", WALK_RATE_HZ, round(DURATION_S * WALK_RATE_HZ))
     assert base.capsules_mm is not None and base.normals is not None
     names = list(base.meta["capsule_names"])  # type: ignore[call-overload]

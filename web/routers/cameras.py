@@ -30,7 +30,24 @@ def get_camera(camera_id: int, appliance: ApplianceDep) -> CameraOut:
     responses={
         **_ERRORS,
         409: {"model": ErrorOut, "description": "The camera did not apply the settings in time."},
-        503: {"model": ErrorOut, "description": "The camera refused the settings."},
+        503: {
+            "model": ErrorOut,
+            "description": "The camera refused the settings (the previous ones restored).",
+        },
+        422: {
+            "description": "Invalid body (a list of errors), or a setting outside this camera's own range "
+            "(GET /cameras: setting_ranges; one message naming the field and the range).",
+            "content": {
+                "application/json": {
+                    "schema": {
+                        "anyOf": [
+                            {"$ref": "#/components/schemas/HTTPValidationError"},
+                            {"$ref": "#/components/schemas/ErrorOut"},
+                        ]
+                    }
+                }
+            },
+        },
     },
     dependencies=[Authorized],
 )

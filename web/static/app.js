@@ -6,6 +6,7 @@ const API = "/api/v1";
 const $ = (id) => document.getElementById(id);
 const view = { yaw: -0.6, pitch: 0.3, dist: 4500, center: null, up: "z" };
 let markers = [];
+let bodies = [];  // rigid bodies of the last frame: {name, status, p (mm), q [x, y, z, w], rms_mm, markers}
 let framesReceived = 0;
 let activeTake = null;
 
@@ -72,7 +73,40 @@ function draw() {
     ctx.fillStyle = m.class === 3 ? "#d29922" : "#58d6ff";
     ctx.beginPath(); ctx.arc(s[0], s[1], r, 0, 2 * Math.PI); ctx.fill();
   }
+  drawBodies(ctx, w, h);
   requestAnimationFrame(draw);
+}
+
+const AXIS_MM = 150;
+const AXIS_COLOURS = ["#ff5f56", "#3fb950", "#4c8dff"];  // body x, y, z: red, green, blue
+
+function rotate(q, v) {  // v rotated by the unit quaternion q = [x, y, z, w]
+  const [x, y, z, w] = q;
+  const tx = 2 * (y * v[2] - z * v[1]), ty = 2 * (z * v[0] - x * v[2]), tz = 2 * (x * v[1] - y * v[0]);
+  return [v[0] + w * tx + (y * tz - z * ty), v[1] + w * ty + (z * tx - x * tz), v[2] + w * tz + (x * ty - y * tx)];
+}
+
+function drawBodies(ctx, w, h) {  // each rigid body: three short lines along its axes at its pose
+  ctx.lineWidth = 3;
+  for (const b of bodies) {
+    if (!b.p || !b.q) continue;
+    const o = project(b.p, w, h);
+    if (!o) continue;
+    ctx.globalAlpha = b.status === "measured" ? 1.0 : 0.4;
+    for (let k = 0; k < 3; k++) {
+      const axis = [0, 0, 0];
+      axis[k] = AXIS_MM;
+      const d = rotate(b.q, axis);
+      const e = project([b.p[0] + d[0], b.p[1] + d[1], b.p[2] + d[2]], w, h);
+      if (!e) continue;
+      ctx.strokeStyle = AXIS_COLOURS[k];
+      ctx.beginPath(); ctx.moveTo(o[0], o[1]); ctx.lineTo(e[0], e[1]); ctx.stroke();
+    }
+    ctx.globalAlpha = 1.0;
+    ctx.fillStyle = "#c9d1d9";
+    ctx.fillText(b.name, o[0] + 6, o[1] - 6);
+  }
+  ctx.lineWidth = 1;
 }
 
 function fromView(q) {  // inverse of toViewAxes
@@ -84,7 +118,9 @@ function fromView(q) {  // inverse of toViewAxes
 function onFrame(msg) {
   framesReceived += 1;
   markers = msg.markers;
+  bodies = msg.bodies || [];
   const live = $("live");
+  live.dataset.bodies = String(bodies.filter((b) => b.status === "measured").length);
   live.dataset.frames = String(framesReceived);
   live.dataset.frame = String(msg.frame);
   live.dataset.markers = String(markers.length);

@@ -1,0 +1,620 @@
+"""Automatic labelling of fused tracks with a marker set, live and offline, and its scoring against truth.
+
+Owns `Labeller`, a post-fusion stage: it reads each `FusedFrame` (rows `ids`, `p_mm`, `marker_class`; the row
+count may vary), gives each track ID a label from the `MarkerSet` or none, keeps the label while that ID lives,
+and writes the labels on the frame's `labels` (unlabelled rows keep the tracker's own name, e.g. `ID12`). Also
+`score_labels`, the share of fused samples correctly, wrongly and not labelled against labelled truth.
+
+Method, per frame set (measured rows only; predicted rows keep their ID's label but are no evidence):
+1. Check: every labelled track is tested against its labelled rigid partners (pairs whose learned distance SD is
+   below `rigid_sd_mm`); a track that breaks more of them than it keeps for `strikes` frames loses its label.
+2. Grow: each free label (held by no track seen now) × each unlabelled track is scored by its distances to the
+   labelled tracks over the rigid pairs; a pair is taken when it agrees with 2 or more partners, breaks none, and
+   is the only plausible track for the label and the only plausible label for the track (the margin test).
+3. Seed: a segment none of whose markers is labelled is searched whole: track triples matching its widest
+   triangle up to scale (0.8–1.25), a proper similarity fit of its template predicting the rest, hypotheses
+   costed by fit residual, markers missing and (planar or 3-marker segments, while the subject stands as in
+   the take learned) the world's up; the best is taken only when no other hypothesis comes within `margin`.
+Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
+use the median of those known. A label once given sticks to its ID; a label whose track has gone is free for a
+new ID that fits it (re-labelling from the neighbours after an ID change). Never a guess: when two hypotheses
+fit alike, the markers stay unlabelled.
+NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file (`fusion.markerset`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion.markerset import MarkerSet, kabsch
+from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, MarkerClass
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+_UP = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class LabellingConfig:
+    """Tolerances of the labeller (mm unless named otherwise)."""
+
+    rigid_sd_mm: float = 10.0  # a pair whose learned distance SD is below this is a rigid pair
+    tol_mm: float = 10.0  # distance tolerance of a rigid pair: tol_mm + tol_sd·SD + tol_rel·distance
+    tol_sd: float = 3.0
+    tol_rel: float = 0.05
+    soft_rel: float = 0.05  # further relative tolerance of pairs across segments
+    soft_max_mm: float = 600.0  # pairs across segments further apart than this are no evidence
+    unknown_scale_rel: float = 0.2  # extra relative tolerance while no segment scale is known
+    scale_min: float = 0.8
+    scale_max: float = 1.25
+    fit_rms_mm: float = 12.0  # a segment hypothesis fits its tracks within this RMS (at scale 1)
+    seed_tol_mm: float = 16.0  # a track triangle matches a segment's when each side is within this
+    margin: float = 1.5  # a hypothesis wins when the runner-up costs this much more
+    up_spread_deg: float = 25.0  # segments whose up varied less than this in the take learned use the up
+    up_deg: float = 30.0  # cost unit of the up's angle
+    strikes: int = 3  # frames of broken rigid pairs before a label is taken off its track
+    seed_every: int = 3  # frames between whole-segment searches while segments are missing
+    seed_confirm: int = 3  # a segment is labelled when the same tracks win this many searches in a row
+
+
+class Labeller:
+    """Labels the tracks of successive fused frames with `markerset` (see the module docstring)."""
+
+    def __init__(self, markerset: MarkerSet, config: LabellingConfig | None = None) -> None:
+        self.markerset = markerset
+        self.config = config or LabellingConfig()
+        ms, c = markerset, self.config
+        m = len(ms.markers)
+        self.names = ms.markers
+        self.seg_of = np.full(m, -1, dtype=np.int64)
+        for s, seg in enumerate(ms.segments):
+            for name in seg.markers:
+                self.seg_of[ms.index(name)] = s
+        d, sd = ms.distance_mm, ms.spread_mm
+        self.d_mm = np.where(np.isfinite(d), d, 0.0)
+        self.sd_mm = np.where(np.isfinite(sd), sd, np.inf)
+        self.rigid = np.isfinite(sd) & (sd < c.rigid_sd_mm) & np.isfinite(d)
+        np.fill_diagonal(self.rigid, False)
+        same = (self.seg_of[:, None] == self.seg_of[None, :]) & (self.seg_of[:, None] >= 0)
+        self.hard = self.rigid & same  # pairs inside one segment: rigid by construction
+        # Stable pairs across segments, near each other (across one joint): evidence, not law.
+        self.soft = self.rigid & ~same & (self.d_mm < c.soft_max_mm)
+        edges = np.argwhere(np.triu(self.hard | self.soft, 1))
+        self._edge_a, self._edge_b = edges[:, 0].astype(np.int64), edges[:, 1].astype(np.int64)
+        self._edge_hard = self.hard[self._edge_a, self._edge_b]
+        self.up = np.eye(3)[_UP.get(ms.up_axis, 2)]
+        self._seg_idx = [np.array([ms.index(n) for n in seg.markers], dtype=np.int64) for seg in ms.segments]
+        self._bases = [_widest_triangle(seg.template_mm) for seg in ms.segments]
+        self._hoods = {
+            ms.index(h.marker): (np.array([ms.index(n) for n in h.partners], dtype=np.int64), h.template_mm)
+            for h in ms.neighbourhoods
+        }
+        self._frames = 0
+        self.last_ns = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.label_of: dict[int, int] = {}  # track ID -> marker index
+        self.holder: dict[int, int] = {}  # marker index -> track ID
+        self._strikes = np.zeros(len(self.names), dtype=np.int64)  # per marker: frames its track looked wrong
+        self.seg_scale = np.full(len(self.markerset.segments), np.nan)
+        self._last_key: tuple[frozenset[int], frozenset[int]] | None = None
+        self._pending: dict[int, tuple[tuple[int, ...], int]] = {}  # segment -> (track IDs, wins in a row)
+        self._refresh()
+
+    # --- the stage ---------------------------------------------------------------------------------------
+
+    def step(self, fused: FusedFrame) -> FusedFrame:
+        """Label `fused` (a new frame with `labels` replaced); updates the ID → label map."""
+        t0 = time.perf_counter_ns()
+        ids = fused.ids.astype(np.int64)
+        p = np.asarray(fused.p_mm, dtype=np.float64)
+        measured = np.all(np.isfinite(p), axis=1)
+        if len(fused.marker_class) == len(ids):
+            measured &= fused.marker_class != MarkerClass.PREDICTED
+        rows = np.flatnonzero(measured)
+        self._frames += 1
+        if rows.size:
+            self._label(ids[rows], p[rows])
+        names = list(fused.labels) if len(fused.labels) == len(ids) else [f"ID{i}" for i in ids.tolist()]
+        for r, i in enumerate(ids.tolist()):
+            lab = self.label_of.get(int(i))
+            if lab is not None:
+                names[r] = self.names[lab]
+        self.last_ns = time.perf_counter_ns() - t0
+        return replace(fused, labels=tuple(names))
+
+    def _label(self, ids: IntArray, p: FloatArray) -> None:
+        labelled = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
+        if labelled.any():
+            self._check(ids[labelled], p[labelled])
+            labelled = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
+        present = set(ids.tolist())
+        free = [m for m in range(len(self.names)) if self.holder.get(m) not in present]
+        if not free or labelled.all():
+            return
+        key = (frozenset(ids[~labelled].tolist()), frozenset(free))
+        periodic = self._frames % self.config.seed_every == 0
+        if key == self._last_key and not periodic:
+            return  # nothing changed since the last attempt: try again at the next period
+        self._last_key = key
+        self._predict_from_neighbours(ids, p)
+        self._grow(ids, p)
+        if periodic and self._seed(ids, p):
+            self._grow(ids, p)
+
+    # --- 1. check ------------------------------------------------------------------------------------------
+
+    def _scale_of(self, marks: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Per marker: its segment's scale (else the median of those known, else 1) and the extra relative
+        tolerance (0 when its own segment's scale is known)."""
+        known = self.seg_scale[np.isfinite(self.seg_scale)]
+        default = float(np.median(known)) if known.size else 1.0
+        seg = self.seg_of[marks]
+        own = np.where(seg >= 0, self.seg_scale[np.maximum(seg, 0)], np.nan)
+        extra = np.where(np.isfinite(own), 0.0, 0.03 if known.size else self.config.unknown_scale_rel)
+        return np.where(np.isfinite(own), own, default), extra
+
+    def _refresh(self) -> None:
+        """Expected distances and tolerances (M, M) of every pair for the present segment scales."""
+        c = self.config
+        s, e = self._scale_of(np.arange(len(self.names)))
+        rel = c.tol_rel + np.maximum.outer(e, e) + np.where(self.soft, c.soft_rel, 0.0)
+        sd = np.where(np.isfinite(self.sd_mm), self.sd_mm, 0.0)
+        self._expect = 0.5 * (s[:, None] + s[None, :]) * self.d_mm
+        self._tol = c.tol_mm + c.tol_sd * sd + rel * self.d_mm
+
+    def _tolerance(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """Expected distances (A, B), their tolerances and the rigid mask of markers `a` × `b`."""
+        ix = np.ix_(a, b)
+        return self._expect[ix], self._tol[ix], self.rigid[ix]
+
+    def _check(self, ids: IntArray, p: FloatArray) -> None:
+        m = len(self.names)
+        marks = np.array([self.label_of[int(i)] for i in ids.tolist()], dtype=np.int64)
+        where = np.full((m, 3), np.nan)
+        where[marks] = p
+        a, b, hard = self._edge_a, self._edge_b, self._edge_hard
+        diff = where[a] - where[b]
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        seen = np.isfinite(dist)
+        off = seen & (np.abs(dist - self._expect[a, b]) > 1.5 * self._tol[a, b])
+        ok = seen & ~off
+
+        def count(mask: NDArray[np.bool_]) -> IntArray:
+            return np.bincount(a[mask], minlength=m) + np.bincount(b[mask], minlength=m)
+
+        h_bad, h_good = count(off & hard), count(ok & hard)
+        s_bad, s_good = count(off & ~hard), count(ok & ~hard)
+        # A track breaking its own segment, or a whole segment sitting where its neighbours say it is not.
+        suspect = ((h_bad >= 1) & (h_bad > h_good)) | ((s_bad >= 3) & (s_bad > 2 * s_good + h_good))
+        self._strikes = np.where(suspect, self._strikes + 1, 0)
+        for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
+            track = self.holder.get(mark)
+            if track is not None:
+                self._unlabel(track)
+        if self._frames % 10 == 1:
+            self._update_scales(marks, np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2))
+
+    def _update_scales(self, marks: IntArray, dist: FloatArray) -> None:
+        seg = self.seg_of[marks]
+        expect, tol, _rigid = self._tolerance(marks, marks)
+        good = self.hard[np.ix_(marks, marks)] & (np.abs(dist - expect) <= tol)
+        same = good & (seg[:, None] == seg[None, :]) & (seg[:, None] >= 0)
+        d = self.d_mm[np.ix_(marks, marks)]
+        for s in np.unique(seg[seg >= 0]).tolist():
+            pick = same & (seg[:, None] == s) & (d > 30.0)
+            if pick.any():
+                ratio = float(np.median(dist[pick] / d[pick]))
+                old = self.seg_scale[s]
+                self.seg_scale[s] = ratio if not np.isfinite(old) else 0.7 * old + 0.3 * ratio
+        self._refresh()
+
+    def _unlabel(self, track_id: int) -> None:
+        m = self.label_of.pop(track_id, None)
+        if m is not None:
+            self._strikes[m] = 0
+            if self.holder.get(m) == track_id:
+                del self.holder[m]
+
+    def _assign(self, track_id: int, mark: int) -> None:
+        old = self.holder.get(mark)
+        if old is not None:
+            self.label_of.pop(old, None)
+        self._unlabel(track_id)
+        self.label_of[track_id] = mark
+        self.holder[mark] = track_id
+
+    # --- 2. grow -------------------------------------------------------------------------------------------
+
+    def _split(self, ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
+        """Rows labelled, their marker indices, and rows unlabelled."""
+        lab = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
+        rows = np.flatnonzero(lab)
+        marks = np.array([self.label_of[int(ids[r])] for r in rows.tolist()], dtype=np.int64)
+        return rows, marks, np.flatnonzero(~lab)
+
+    def _grow(self, ids: IntArray, p: FloatArray) -> None:
+        for _ in range(4):
+            rows, marks, free_rows = self._split(ids)
+            present = set(ids.tolist())
+            free = np.array(
+                [m for m in range(len(self.names)) if self.holder.get(m) not in present], dtype=np.int64
+            )
+            if not rows.size or not free_rows.size or not free.size:
+                return
+            expect, tol, _rigid = self._tolerance(free, marks)  # (L, A)
+            dist = np.linalg.norm(p[free_rows][:, None, :] - p[rows][None, :, :], axis=2)  # (U, A)
+            res = np.abs(dist[None, :, :] - expect[:, None, :]) / tol[:, None, :]  # (L, U, A)
+            hard = self.hard[np.ix_(free, marks)][:, None, :]
+            soft = self.soft[np.ix_(free, marks)][:, None, :]
+            ok = _plausible(res, hard, soft, 1.0)
+            loose = _plausible(res, hard, soft, 1.5)  # the margin: no rival may come even this close
+            per_label, per_track = loose.sum(axis=1), loose.sum(axis=0)
+            take = ok & (per_label[:, None] == 1) & (per_track[None, :] == 1)
+            hits = np.argwhere(take)
+            if not hits.size:
+                return
+            for li, ui in hits.tolist():
+                self._assign(int(ids[free_rows[ui]]), int(free[li]))
+
+    def _predict_from_neighbours(self, ids: IntArray, p: FloatArray) -> None:
+        """Step 2a: a free label whose learned neighbourhood has 3 or more partners labelled now is predicted
+        by a similarity fit of that neighbourhood (a proper rotation: mirror images differ) and given to the
+        one unlabelled track near the prediction, when no other track is nearly as near."""
+        c = self.config
+        rows, marks, free_rows = self._split(ids)
+        if not rows.size or not free_rows.size:
+            return
+        where = {int(m): int(r) for m, r in zip(marks.tolist(), rows.tolist(), strict=True)}
+        q = p[free_rows]
+        claims: dict[int, list[int]] = {}
+        for mark, (partners, template) in self._hoods.items():
+            if mark in where:
+                continue
+            have = [k for k, m in enumerate(partners.tolist()) if m in where]
+            if len(have) < 3:
+                continue
+            src = template[1:][have]
+            dst = p[[where[int(partners[k])] for k in have]]
+            fit = _robust_fit(src, dst, c.fit_rms_mm)
+            if fit is None:
+                continue
+            r, t, scale, rms = fit
+            if not c.scale_min <= scale <= c.scale_max:
+                continue
+            pred = scale * template[0] @ r.T + t
+            dist = np.linalg.norm(q - pred, axis=1)
+            gate = c.tol_mm + 2.0 * rms
+            order = np.argsort(dist)
+            if dist[order[0]] > gate or (dist.size > 1 and dist[order[1]] < dist[order[0]] + gate):
+                continue
+            claims.setdefault(int(order[0]), []).append(mark)
+        for u, wanted in claims.items():
+            if len(wanted) == 1:  # two labels predicted onto one track: neither
+                self._assign(int(ids[free_rows[u]]), wanted[0])
+
+    # --- 3. seed -------------------------------------------------------------------------------------------
+
+    def _seed(self, ids: IntArray, p: FloatArray) -> bool:
+        """Search whole segments none of whose markers is labelled now; True when one was labelled."""
+        present = set(ids.tolist())
+        held = {m for m, i in self.holder.items() if i in present}
+        order = sorted(range(len(self._seg_idx)), key=lambda s: -len(self._seg_idx[s]))
+        found = False
+        for s in order:
+            idx = self._seg_idx[s]
+            if idx.size < 3 or held.intersection(idx.tolist()):
+                continue
+            rows, marks, free_rows = self._split(ids)
+            if free_rows.size < 3:
+                break
+            if idx.size == 3 and not rows.size:
+                continue  # a triangle alone is not enough: it needs labelled neighbours to confirm it
+            best = self._seed_segment(s, p[free_rows], marks, p[rows])
+            if best is None:
+                self._pending.pop(s, None)
+                continue
+            mapping, scale = best
+            tracks = tuple(int(ids[free_rows[u]]) if u >= 0 else -1 for u in mapping.tolist())
+            seen_before = self._pending.get(s, ((), 0))
+            times = seen_before[1] + 1 if seen_before[0] == tracks else 1
+            self._pending[s] = (tracks, times)
+            if times >= self.config.seed_confirm:  # the same tracks won this many searches in a row
+                del self._pending[s]
+                for k, u in enumerate(mapping.tolist()):
+                    if u >= 0:
+                        self._assign(int(ids[free_rows[u]]), int(idx[k]))
+                self.seg_scale[s] = scale
+                self._refresh()
+                held.update(idx.tolist())
+                found = True
+        return found
+
+    def _scale_range(self) -> tuple[float, float]:
+        c = self.config
+        known = self.seg_scale[np.isfinite(self.seg_scale)]
+        if known.size:
+            med = float(np.median(known))
+            return max(c.scale_min, 0.9 * med), min(c.scale_max, 1.1 * med)
+        return c.scale_min, c.scale_max
+
+    def _seed_segment(
+        self, s: int, q: FloatArray, anchor_marks: IntArray, anchors: FloatArray
+    ) -> tuple[IntArray, float] | None:
+        """The one hypothesis (track row per segment marker, -1 missing; scale) for segment `s` among the
+        unlabelled tracks `q` (U, 3), or None when none fits or two fit alike. Labelled tracks (`anchors` (A, 3)
+        of markers `anchor_marks`) confirm or refute a hypothesis through the stable pairs across segments."""
+        c, seg = self.config, self.markerset.segments[s]
+        template, idx = seg.template_mm, self._seg_idx[s]
+        k = template.shape[0]
+        base = np.array(self._bases[s], dtype=np.int64)
+        lo, hi = self._scale_range()
+        triples = _triangle_matches(template, self._bases[s], q, c.seed_tol_mm, lo, hi)
+        if triples.size == 0:
+            return None
+        mappings, scales = _predict(template, base, q, triples, 2.0 * c.fit_rms_mm)
+        need = k if k <= 4 else k - 1  # a 5+ marker segment may miss one marker, no more
+        keep = ((mappings >= 0).sum(axis=1) >= need) & (scales >= lo) & (scales <= hi)
+        use_up = bool(np.isfinite(seg.up_spread_deg) and seg.up_spread_deg < c.up_spread_deg)
+        planar = k == 3 or float(np.linalg.svd(template - template.mean(axis=0), compute_uv=False)[2]) < 15.0
+        soft = self.soft[np.ix_(idx, anchor_marks)] if anchor_marks.size else np.zeros((k, 0), dtype=bool)
+        hyps: list[tuple[float, IntArray, float]] = []
+        for mapping in mappings[keep]:
+            got = mapping >= 0
+            r, t, scale = kabsch(template[got], q[mapping[got]], scale=True)
+            fit = scale * template[got] @ r.T + t - q[mapping[got]]
+            rms = float(np.sqrt(np.mean(np.sum(fit**2, axis=1))))
+            if rms > c.fit_rms_mm * scale or not lo <= scale <= hi:
+                continue
+            cost = rms / (c.fit_rms_mm * scale) + float((~got).sum())
+            angle = 180.0
+            if use_up and planar:
+                angle = float(np.degrees(np.arccos(np.clip(float((r @ seg.up_local) @ self.up), -1.0, 1.0))))
+                cost += angle / c.up_deg
+            if soft[got].any():
+                expect, tol, _rigid = self._tolerance(idx[got], anchor_marks)
+                dist = np.linalg.norm(q[mapping[got]][:, None, :] - anchors[None, :, :], axis=2)
+                res = np.abs(dist - expect) / tol
+                s_ok, s_bad = int((soft[got] & (res < 1.0)).sum()), int((soft[got] & (res > 2.0)).sum())
+                if s_bad > s_ok:
+                    continue
+                cost += s_bad + 0.5 * max(0, 2 - s_ok)
+            elif k == 3 and angle > c.up_deg:
+                continue  # nothing to confirm a bare triangle: its neighbours, or standing as it stood
+            hyps.append((cost, mapping, scale))
+        if not hyps:
+            return None
+        hyps.sort(key=lambda h: h[0])
+        best = hyps[0]
+        for other in hyps[1:]:
+            if other[0] >= best[0] + c.margin:
+                break
+            if not np.array_equal(other[1], best[1]):
+                return None  # two hypotheses fit alike: leave the segment unlabelled
+        return best[1], best[2]
+
+
+def _predict(
+    template: FloatArray, base: IntArray, q: FloatArray, triples: IntArray, gate_mm: float
+) -> tuple[IntArray, FloatArray]:
+    """For each base-triangle match (T, 3): the similarity fit of the template's base onto it (proper rotation,
+    batched Kabsch–Umeyama), the track nearest each predicted marker within `gate_mm`·scale (one track per
+    marker; -1 none), as mappings (T, k), and the scales (T,)."""
+    src = template[base]
+    dst = q[triples]  # (T, 3, 3)
+    cs, cd = src.mean(axis=0), dst.mean(axis=1)
+    a, b = src - cs, dst - cd[:, None, :]
+    h = np.einsum("ki,tkj->tij", a, b)
+    u, sv, vt = np.linalg.svd(h)
+    det = np.sign(np.linalg.det(np.einsum("tji,tkj->tik", vt, u)))
+    det[det == 0] = 1.0
+    diag = np.ones((len(triples), 3))
+    diag[:, 2] = det
+    r = np.einsum("tji,tj,tkj->tik", vt, diag, u)  # Vᵀ diag Uᵀ
+    scale = (sv * diag).sum(axis=1) / max(float((a * a).sum()), 1e-12)
+    t = cd - scale[:, None] * np.einsum("tij,j->ti", r, cs)
+    pred = scale[:, None, None] * np.einsum("kj,tij->tki", template, r) + t[:, None, :]  # (T, k, 3)
+    dist = np.linalg.norm(pred[:, :, None, :] - q[None, None, :, :], axis=3)  # (T, k, U)
+    near = np.argmin(dist, axis=2)
+    ok = np.take_along_axis(dist, near[..., None], axis=2)[..., 0] < gate_mm * scale[:, None]
+    mapping = np.where(ok, near, -1).astype(np.int64)
+    mapping[:, base] = triples
+    for t_i in range(mapping.shape[0]):  # one track per marker: a doubly used track is no match for either
+        row = mapping[t_i]
+        vals, counts = np.unique(row[row >= 0], return_counts=True)
+        for v in vals[counts > 1].tolist():
+            dup = row == v
+            dup[base] = False
+            row[dup] = -1
+    return mapping, scale
+
+
+def _robust_fit(
+    src: FloatArray, dst: FloatArray, rms_mm: float
+) -> tuple[FloatArray, FloatArray, float, float] | None:
+    """Similarity fit src → dst (K, 3), dropping the worst point while the RMS exceeds `rms_mm` and 4 or more
+    remain: (R, t, scale, RMS), or None when no 3 points fit."""
+    keep = np.arange(src.shape[0])
+    while True:
+        r, t, scale = kabsch(src[keep], dst[keep], scale=True)
+        err = np.linalg.norm(scale * src[keep] @ r.T + t - dst[keep], axis=1)
+        rms = float(np.sqrt(np.mean(err**2)))
+        if rms <= rms_mm:
+            return r, t, scale, rms
+        if keep.size <= 3:
+            return None
+        keep = np.delete(keep, int(np.argmax(err)))
+
+
+def _plausible(
+    res: FloatArray, hard: NDArray[np.bool_], soft: NDArray[np.bool_], gate: float
+) -> NDArray[np.bool_]:
+    """Label × track pairs (L, U) whose normalised residuals `res` (L, U, A) to the anchors agree: no segment
+    pair broken, no more stable pairs broken than kept, and 2 agreeing pairs of which one inside the segment
+    (or 3 stable pairs); `gate` scales what agreeing (< gate) and broken (> 2·gate) mean."""
+    near, far = res < gate, res > 2.0 * gate
+    h_ok, h_bad = (hard & near).sum(axis=2), (hard & far).sum(axis=2)
+    s_ok, s_bad = (soft & near).sum(axis=2), (soft & far).sum(axis=2)
+    return np.asarray((h_bad == 0) & (s_bad <= s_ok) & (((h_ok >= 1) & (h_ok + s_ok >= 2)) | (s_ok >= 3)))
+
+
+def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:
+    """The three template markers spanning the largest triangle (the best-conditioned seed)."""
+    k = template.shape[0]
+    best, area = (0, min(1, k - 1), min(2, k - 1)), -1.0
+    for a in range(k):
+        for b in range(a + 1, k):
+            for c in range(b + 1, k):
+                x = 0.5 * float(
+                    np.linalg.norm(np.cross(template[b] - template[a], template[c] - template[a]))
+                )
+                if x > area:
+                    best, area = (a, b, c), x
+    return best
+
+
+def _triangle_matches(
+    template: FloatArray, base: tuple[int, int, int], q: FloatArray, tol_mm: float, lo: float, hi: float
+) -> IntArray:
+    """Track triples (T, 3) whose distances match the template's base triangle up to one scale."""
+    a, b, e = base
+    d1 = float(np.linalg.norm(template[a] - template[b]))
+    d2 = float(np.linalg.norm(template[b] - template[e]))
+    d3 = float(np.linalg.norm(template[e] - template[a]))
+    dist = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+    r1, r2, r3 = dist / d1, dist / d2, dist / d3
+    m1 = (r1 >= lo) & (r1 <= hi)
+    m2 = (r2 >= lo) & (r2 <= hi)
+    m3 = (r3 >= lo) & (r3 <= hi)
+    cand = m1[:, :, None] & m2[None, :, :] & m3.T[:, None, :]  # (a, b, c)
+    ia, ib, ic = np.nonzero(cand)
+    if ia.size == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    x1, x2, x3 = r1[ia, ib], r2[ib, ic], r3[ic, ia]
+    mean = (x1 + x2 + x3) / 3.0
+    eps = tol_mm / np.array([d1, d2, d3])  # shape tolerance: tol_mm on each side
+    keep = (np.abs(x1 - mean) < eps[0]) & (np.abs(x2 - mean) < eps[1]) & (np.abs(x3 - mean) < eps[2])
+    return np.stack([ia[keep], ib[keep], ic[keep]], axis=1).astype(np.int64)
+
+
+class _Tracker(Protocol):
+    def step(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> FusedFrame: ...
+
+    @property
+    def last_local_tracks(self) -> list[LocalTracks]: ...
+
+    def reset(self) -> None: ...
+
+
+class LabelledTracker:
+    """A tracker whose fused frames come out labelled by `labeller` (the live pipeline's `Fuser`)."""
+
+    def __init__(self, tracker: _Tracker, labeller: Labeller) -> None:
+        self.tracker = tracker
+        self.labeller = labeller
+
+    def step(self, blobs: Sequence[Blobs2D], frame_index: int, t_ns: int) -> FusedFrame:
+        return self.labeller.step(self.tracker.step(blobs, frame_index, t_ns))
+
+    @property
+    def last_local_tracks(self) -> list[LocalTracks]:
+        return self.tracker.last_local_tracks
+
+    def reset(self) -> None:
+        self.tracker.reset()
+        self.labeller.reset()
+
+
+# --- scoring -----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelScore:
+    """Shares of fused samples matched to a truth marker (within the gate) that carry its label, another label
+    or none; `ghost_labelled` samples matched to no truth yet labelled; `wrong_runs_over_5` runs of more than 5
+    frames in which one ID held a wrong label; `longest_wrong_run` frames."""
+
+    samples: int
+    correct: float
+    wrong: float
+    unlabelled: float
+    ghost_labelled: int
+    wrong_runs_over_5: int
+    longest_wrong_run: int
+
+    def table(self) -> str:
+        return (
+            f"labels: {self.samples} fused samples matched to truth: correct {100 * self.correct:.2f} %, "
+            f"wrong {100 * self.wrong:.3f} %, unlabelled {100 * self.unlabelled:.2f} %; "
+            f"labelled ghosts {self.ghost_labelled}; wrong labels held > 5 frames: {self.wrong_runs_over_5} "
+            f"(longest {self.longest_wrong_run})"
+        )
+
+
+def score_labels(
+    frames: Iterable[FusedFrame],
+    truth_mm: FloatArray,
+    truth_labels: tuple[str, ...] | list[str],
+    gate_mm: float = 30.0,
+    first_frame: int = 0,
+) -> LabelScore:
+    """Score the labels of fused frames against truth (F, M, 3) mm (frame index = truth row) named
+    `truth_labels`: each measured fused sample is matched to the nearest truth marker within `gate_mm` (one
+    sample per truth marker, Hungarian). Frames before `first_frame` are not scored."""
+    from scipy.optimize import linear_sum_assignment
+
+    names = [str(s) for s in truth_labels]
+    correct = wrong = unlabelled = ghosts = 0
+    run: dict[int, int] = {}
+    runs_over, longest = 0, 0
+    for f in frames:
+        if f.frame_index < first_frame or not 0 <= f.frame_index < truth_mm.shape[0]:
+            continue
+        truth = truth_mm[f.frame_index]
+        seen = np.flatnonzero(np.all(np.isfinite(truth), axis=1))
+        p = np.asarray(f.p_mm, dtype=np.float64)
+        rows = np.flatnonzero(np.all(np.isfinite(p), axis=1) & (f.marker_class != MarkerClass.PREDICTED))
+        match = np.full(len(f), -1, dtype=np.int64)
+        if rows.size and seen.size:
+            dist = np.linalg.norm(p[rows][:, None, :] - truth[seen][None, :, :], axis=2)
+            ri, ci = linear_sum_assignment(np.where(dist < gate_mm, dist, 1e6))
+            ok = dist[ri, ci] < gate_mm
+            match[rows[ri[ok]]] = seen[ci[ok]]
+        wrong_now: set[int] = set()
+        for r in rows.tolist():
+            lab = f.labels[r] if r < len(f.labels) else ""
+            is_label = lab in names
+            if match[r] < 0:
+                ghosts += int(is_label)
+            elif not is_label:
+                unlabelled += 1
+            elif lab == names[match[r]]:
+                correct += 1
+            else:
+                wrong += 1
+                wrong_now.add(int(f.ids[r]))
+        for i in list(run):
+            if i not in wrong_now:
+                runs_over += int(run[i] > 5)
+                del run[i]
+        for i in wrong_now:
+            run[i] = run.get(i, 0) + 1
+            longest = max(longest, run[i])
+    runs_over += sum(1 for n in run.values() if n > 5)
+    total = max(correct + wrong + unlabelled, 1)
+    return LabelScore(
+        correct + wrong + unlabelled,
+        correct / total,
+        wrong / total,
+        unlabelled / total,
+        ghosts,
+        runs_over,
+        longest,
+    )
