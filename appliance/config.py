@@ -624,13 +624,13 @@ class RigidBodyConfig(_Section):
         description="Its markers [x, y, z] in the body frame, mm (3 or more). The frame's origin is the "
         "centroid or a chosen marker; z is normal to the first three markers, x points to the first one.",
         min_length=3,
-        max_length=64,
+        max_length=12,
     )
     marker_labels: list[str] = Field(
         default_factory=list,
         title="Marker labels",
         description="Names of its markers, in the same order (optional).",
-        max_length=64,
+        max_length=12,
     )
     origin: str = Field(
         default="centroid",

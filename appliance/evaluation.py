@@ -1,7 +1,8 @@
 """Scoring a recording against truth: truth read from a scene, a C3D file or a tracks_3d.npz, lined up by frame.
 
 Owns reading truth files into (F, M, 3) mm with NaN gaps (`load_truth`) and `evaluate_recording`: truth frame i
-is compared with the recording's frame_index i (simulate and process keep the source's frame numbers).
+is compared with the recording's frame_index i (simulate and process keep the source's frame numbers); also the
+rigid bodies' and the labels' scores, and a take's uncertain moments (`uncertain_moments`).
 NOT here: the metrics themselves (`fusion.scoring`), the command line (`cli.commands.evaluate`).
 """
 
@@ -130,9 +131,7 @@ def body_scores_table(scores: Sequence[BodyScore]) -> str:
     return "\n".join(lines)
 
 
-def _truth_def_poses(
-    definition: Any, truth: Any, labels: Sequence[str]
-) -> tuple[FloatArray, FloatArray]:
+def _truth_def_poses(definition: Any, truth: Any, labels: Sequence[str]) -> tuple[FloatArray, FloatArray]:
     """The truth pose of the definition's frame per frame: rotations (F, 3, 3), positions (F, 3). The fixed offset between the definition's frame and the
     scene's body frame is the Kabsch fit of one onto the other (markers matched by label, else by order)."""
     from scipy.spatial.transform import Rotation
@@ -164,7 +163,9 @@ def evaluate_bodies(recording: str | Path, truth_spec: str) -> list[BodyScore]:
 
     path = Path(recording)
     if not truth_spec.startswith("scene:"):
-        raise DataFileError(path, f"rigid bodies are scored against a mock scene (scene:NAME), not {truth_spec}")
+        raise DataFileError(
+            path, f"rigid bodies are scored against a mock scene (scene:NAME), not {truth_spec}"
+        )
     reader = RecordingReader(path)
     scene = get_scene(truth_spec[len("scene:") :], int(reader.meta.get("seed", 0)))
     truths = {b.name: b for b in scene_bodies(scene)}
@@ -174,7 +175,9 @@ def evaluate_bodies(recording: str | Path, truth_spec: str) -> list[BodyScore]:
         poses.setdefault(pose.name, {})[pose.frame_index] = pose
     names = [n for n in definitions if n in truths and n in poses]
     if not names:
-        raise DataFileError(path, f"has no rigid-body poses of the bodies of {truth_spec} ({', '.join(truths)})")
+        raise DataFileError(
+            path, f"has no rigid-body poses of the bodies of {truth_spec} ({', '.join(truths)})"
+        )
     fused = {f.frame_index: f for f in reader.fused()}
     ref = {n: _truth_def_poses(definitions[n], truths[n], scene.labels) for n in names}
     scores = []
@@ -202,7 +205,9 @@ def evaluate_bodies(recording: str | Path, truth_spec: str) -> list[BodyScore]:
             e = float(np.linalg.norm(pose.p_mm - p_def[f]))
             pos_err.append(e)
             r_est = Rotation.from_quat(pose.q_xyzw).as_matrix()
-            rot_err.append(float(np.degrees(np.linalg.norm(Rotation.from_matrix(r_est @ r_def[f].T).as_rotvec()))))
+            rot_err.append(
+                float(np.degrees(np.linalg.norm(Rotation.from_matrix(r_est @ r_def[f].T).as_rotvec())))
+            )
             gross += e > GROSS_MM
             others = [float(np.linalg.norm(pose.p_mm - ref[m][1][f])) for m in names if m != n]
             swap_frames.append(e > GROSS_MM and bool(others) and min(others) < e)
@@ -258,3 +263,46 @@ def evaluate_labels(
     truth = load_truth(truth_spec, seed)
     names = load_truth_labels(truth_spec, seed)
     return score_labels(RecordingReader(recording).fused(), truth, names, gate_mm, first_frame)
+
+
+def uncertain_moments(recording: str | Path) -> list[tuple[int, int, int, str]]:
+    """Runs of frames in which a marker was flagged uncertain (the tracker chose between close hypotheses):
+    (first frame, last frame, ID, label), sorted. Needs no truth."""
+    from appliance.recording import RecordingReader
+
+    open_runs: dict[int, list[Any]] = {}
+    done: list[tuple[int, int, int, str]] = []
+    for f in RecordingReader(recording).fused():
+        if len(f.uncertain) != len(f):
+            continue
+        flagged = {
+            int(i): lab
+            for i, lab, u in zip(f.ids.tolist(), f.labels, f.uncertain.tolist(), strict=False)
+            if u
+        }
+        for i in list(open_runs):
+            if i not in flagged:
+                a, b, lab = open_runs.pop(i)
+                done.append((a, b, i, lab))
+        for i, lab in flagged.items():
+            run = open_runs.setdefault(i, [f.frame_index, f.frame_index, lab])
+            run[1] = f.frame_index
+    done += [(a, b, i, lab) for i, (a, b, lab) in open_runs.items()]
+    return sorted(done)
+
+
+def recorded_body_scores(recording: str | Path, truth_spec: str) -> list[BodyScore]:
+    """`evaluate_bodies` when the take has body poses (`/rigid_body/...`) and the truth is a scene with bodies,
+    else []."""
+    from appliance.recording import RecordingReader
+    from mvcap.world import get_scene
+    from mvcap.world.bodies import scene_bodies
+
+    if not truth_spec.startswith("scene:"):
+        return []
+    counts = RecordingReader(recording).channel_counts()
+    if not any(topic.startswith("/rigid_body/") for topic in counts):
+        return []
+    if not scene_bodies(get_scene(truth_spec[len("scene:") :])):
+        return []
+    return evaluate_bodies(recording, truth_spec)

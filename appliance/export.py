@@ -252,7 +252,9 @@ def export_bodies_csv(src: str | Path, dst: str | Path, include_predicted: bool 
             names.append(pose.name)
         by_frame.setdefault(pose.frame_index, {})[pose.name] = pose
     if not by_frame:
-        raise DataFileError(rec.path, "has no rigid-body poses (/rigid_body/<name>); define bodies and retrack")
+        raise DataFileError(
+            rec.path, "has no rigid-body poses (/rigid_body/<name>); define bodies and retrack"
+        )
     rate = float(rec.meta.get("rate_hz", 0.0)) or 0.0
     if rate <= 0:
         raise DataFileError(rec.path, "metadata has no rate_hz; cannot set the export times")

@@ -558,7 +558,7 @@ class ProcessCapture:
             return
         log.warning(
             "capture node (cameras %d–%d) exited unexpectedly (code %s); restarting",
-            link.lo, link.hi - 1, getattr(link.proc, "exitcode", None),
+            link.lo, link.hi - 1, link.proc.exitcode if link.proc is not None else None,
         )  # fmt: skip
         link.restarts += 1
         for i in range(link.lo, link.hi):

@@ -100,7 +100,7 @@ def find_bottleneck(
         thread = {k: measured.get(k, 0.0) for k in fusion_thread}
         stage = max(thread, key=lambda k: thread[k])
         return stage, True, (
-            f"{queue_dropped} frame sets dropped from the fusion queue; {stage} keeps the fusion thread "
+            f"{queue_dropped} frame sets dropped by the fusion thread (queue full, or too old); {stage} keeps it "
             f"{thread[stage]:.0%} busy"
         )  # fmt: skip
     if dropped.get("detection", 0) > 0:

@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 
 from calibration.wand import WandSpec
 from mvcap.errors import CalibrationError
-from mvcap.geometry import Camera, FloatArray, Rig, RigTriangulator, triangulate_dlt
+from mvcap.geometry import Camera, FloatArray, Rig, RigTriangulator, distort_opencv, triangulate_dlt
 
 Progress = Callable[[float, str], None]
 """progress(fraction in [0, 1] of this solve, message)."""
@@ -73,12 +73,7 @@ def project_many(
 ) -> FloatArray:
     """Per-row projection: R (N, 3, 3), t (N, 3), intr (N, 4) fx fy cx cy, dist (N, 8) OpenCV, X (N, 3)."""
     pc = np.einsum("nij,nj->ni", R, X) + t
-    x, y = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
-    k1, k2, p1, p2, k3, k4, k5, k6 = dist.T
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    xd, yd = distort_opencv(pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2], dist.T)  # `mvcap.geometry`'s model
     return np.stack([intr[:, 0] * xd + intr[:, 2], intr[:, 1] * yd + intr[:, 3]], axis=1)
 
 

@@ -60,7 +60,7 @@ class LabellingConfig:
     up_deg: float = 30.0  # cost unit of the up's angle
     strikes: int = 3  # frames of broken rigid pairs before a label is taken off its track
     seed_every: int = 3  # frames between whole-segment searches while segments are missing
-    seed_confirm: int = 3  # a segment is labelled when the same tracks win this many searches in a row
+    seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
 
 
 class Labeller:

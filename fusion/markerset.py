@@ -220,7 +220,11 @@ def learn_markerset(
 
 
 def _neighbourhoods(
-    positions_mm: FloatArray, labels: tuple[str, ...], mean: FloatArray, sd: FloatArray, seen: NDArray[np.bool_]
+    positions_mm: FloatArray,
+    labels: tuple[str, ...],
+    mean: FloatArray,
+    sd: FloatArray,
+    seen: NDArray[np.bool_],
 ) -> tuple[Neighbourhood, ...]:
     out: list[Neighbourhood] = []
     up = np.array([0.0, 0.0, 1.0])
@@ -302,7 +306,11 @@ def markerset_to_dict(ms: MarkerSet) -> dict[str, Any]:
             for j in ms.joints
         ],
         "neighbourhoods": [
-            {"marker": h.marker, "partners": list(h.partners), "template_mm": np.round(h.template_mm, 3).tolist()}
+            {
+                "marker": h.marker,
+                "partners": list(h.partners),
+                "template_mm": np.round(h.template_mm, 3).tolist(),
+            }
             for h in ms.neighbourhoods
         ],
         "meta": ms.meta,
@@ -330,14 +338,14 @@ class _Reader:
             raise self.fail(where, "names must be unique")
         return tuple(value)
 
-    def matrix(self, value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
+    def matrix(self, value: Any, shape: tuple[int, ...], where: str, distances: bool = False) -> FloatArray:
         try:
             a = np.array(
                 [[math.nan if v is None else float(v) for v in row] for row in value], dtype=np.float64
             ).reshape(shape)
         except (TypeError, ValueError) as err:
             raise self.fail(where, f"must be a {shape} array of numbers (null = unknown)") from err
-        if np.any(a[np.isfinite(a)] < 0) and len(shape) == 2 and shape[0] == shape[1]:
+        if distances and np.any(a[np.isfinite(a)] < 0):
             raise self.fail(where, "distances and spreads cannot be negative")
         return a
 
@@ -360,8 +368,8 @@ def markerset_from_dict(data: Any, source: str | Path = "markerset") -> MarkerSe
     markers = rd.names(rd.get(data, "markers", "top level"), "markers")
     m = len(markers)
     pairs = rd.get(data, "pairs", "top level")
-    distance = rd.matrix(rd.get(pairs, "distance_mm", "pairs"), (m, m), "pairs.distance_mm")
-    spread = rd.matrix(rd.get(pairs, "spread_mm", "pairs"), (m, m), "pairs.spread_mm")
+    distance = rd.matrix(rd.get(pairs, "distance_mm", "pairs"), (m, m), "pairs.distance_mm", True)
+    spread = rd.matrix(rd.get(pairs, "spread_mm", "pairs"), (m, m), "pairs.spread_mm", True)
     segments_raw = data.get("segments", [])
     if not isinstance(segments_raw, list):
         raise rd.fail("segments", "must be a list")
@@ -392,7 +400,9 @@ def markerset_from_dict(data: Any, source: str | Path = "markerset") -> MarkerSe
         if marker not in markers or not set(partners) <= set(markers) or len(partners) < 3:
             raise rd.fail(where, "must name one of the markers and 3 or more others as partners")
         shape = (1 + len(partners), 3)
-        hoods.append(Neighbourhood(marker, partners, rd.matrix(rd.get(h, "template_mm", where), shape, where)))
+        hoods.append(
+            Neighbourhood(marker, partners, rd.matrix(rd.get(h, "template_mm", where), shape, where))
+        )
     meta = data.get("meta", {})
     name = str(data.get("name", Path(str(source)).stem))
     return MarkerSet(
@@ -415,8 +425,8 @@ def _segment(rd: _Reader, s: Any, i: int, markers: tuple[str, ...]) -> Segment:
         name=name,
         markers=names,
         template_mm=rd.matrix(rd.get(s, "template_mm", where), (k, 3), f"{where}.template_mm"),
-        distance_mm=rd.matrix(rd.get(s, "distance_mm", where), (k, k), f"{where}.distance_mm"),
-        spread_mm=rd.matrix(rd.get(s, "spread_mm", where), (k, k), f"{where}.spread_mm"),
+        distance_mm=rd.matrix(rd.get(s, "distance_mm", where), (k, k), f"{where}.distance_mm", True),
+        spread_mm=rd.matrix(rd.get(s, "spread_mm", where), (k, k), f"{where}.spread_mm", True),
         up_local=rd.matrix([s.get("up_local") or [None] * 3], (3,), f"{where}.up_local"),
         up_spread_deg=math.nan if s.get("up_spread_deg") is None else _number(rd, s, "up_spread_deg", where),
     )

@@ -169,7 +169,6 @@ class PaperFusion:
 
     def reset(self) -> None:
         self.filter.reset()
-        self._frame_index = 0
         self._cleared = np.zeros(0, dtype=np.int64)
         self._new_age: dict[tuple[int, int], int] = {}
         self._stats: dict[str, Any] = {}
@@ -196,7 +195,6 @@ class PaperFusion:
     ) -> tuple[FusedFrame, list[Feedback]]:
         """Steps 1–9 for one frame set."""
         rows = _Rows.build(local)
-        self._frame_index = frame_index
         p_hat = self.filter.predict()  # Step 1
         eps2 = self.eps2_mm()
         acquired = self.filter.acquired

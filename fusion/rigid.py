@@ -16,7 +16,9 @@ rows and predicted rows are ignored):
 1. *Gated* (a body tracked or coasting): the SE(3) filter predicts the pose; each body marker takes the nearest
    unused fused marker within the gate (`gate_mm`, widened while coasting); the matches must agree with the
    body's pairwise distances (within `distance_tol_mm`; the marker breaking most distances is dropped until they
-   do, so a ghost next to a marker or a wrong neighbour is cut out); ≥ 3 left → Kabsch fit.
+   do, so a ghost next to a marker or a wrong neighbour is cut out); ≥ 3 left → Kabsch fit; one marker far worse
+   than the others is then dropped. The clean case (every marker matched, RMS ≤ `FAST_ACCEPT` × the tolerance)
+   runs for all tracked bodies at once: one distance matrix and one batched SVD per frame set.
 2. *Search* (no track, or the gate failed): correspondences from the geometry alone. For each triangle of the
    body, every triple of unused fused markers whose three distances match its sides (within `distance_tol_mm`)
    is a hypothesis; its Kabsch pose is scored by how many body markers then land within `inlier_mm` of a fused
@@ -55,6 +57,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 DEFAULT_DISTANCE_TOL_MM = 2.0
+MAX_MARKERS = 12  # per body: the search tries every triangle (220 at 12) and the warning every subset
 SIMILARITY_FACTOR = 2.0  # bodies (or triangles) closer than this × distance_tol_mm are "too alike"
 # A gated fit with an RMS below this × distance_tol_mm is taken without checking its pairwise distances: one
 # marker off by e moves the RMS of a 4-marker fit by ~0.43 e, so every marker is then within ~tol of its place.
@@ -179,6 +182,10 @@ class RigidBodyDefinition:
         m = np.asarray(self.markers_mm, dtype=np.float64)
         if m.ndim != 2 or m.shape[1] != 3 or m.shape[0] < 3 or not np.all(np.isfinite(m)):
             raise ConfigError(f"rigid body {self.name!r}: needs 3 or more finite marker positions (K, 3), mm")
+        if m.shape[0] > MAX_MARKERS:
+            raise ConfigError(
+                f"rigid body {self.name!r}: {m.shape[0]} markers, at most {MAX_MARKERS}; pick fewer (a smaller sphere)"
+            )
         if not self.name or len(self.name) > 64 or not all(c.isalnum() or c in "-_." for c in self.name):
             raise ConfigError(
                 f"rigid body {self.name!r}: a name is 1–64 letters, digits, '-', '_' or '.' (it names a channel)"

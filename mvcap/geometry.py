@@ -10,6 +10,8 @@ kind that fusion (both modes, the tracker) and calibration use:
   with per-view weights and the point's covariance; `triangulate_dlt` its cached wrapper; `RigTriangulator`
   both stages from distorted pixels);
 - batched 3×3 inverses (`inv3`).
+- OpenCV's distortion model (`distort_opencv`), which `Camera.project` and calibration's bundle adjustment
+  (`calibration.bundle.project_many`, per-observation cameras) both evaluate.
 
 Not here: reading or writing rig files (`mvcap.rigfile`), presets (`mvcap.presets`), solving a calibration
 (`calibration`).
@@ -36,6 +38,21 @@ UpAxis = Literal["x", "y", "z"]
 
 # Distortion models that `Camera.project` evaluates in numpy. Longer ones (thin prism, tilt) go through cv2.
 _NUMPY_DIST_LEN = (0, 4, 5, 8)
+
+
+def distort_opencv(
+    x: FloatArray, y: FloatArray, coefs: Sequence[float] | FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """OpenCV's rational radial + tangential distortion of normalised coordinates x, y (N,).
+
+    `coefs` = k1 k2 p1 p2 k3 k4 k5 k6: eight scalars (one camera, `Camera.distort_normalized`) or eight (N,)
+    rows, one value per point (a bundle adjustment's per-observation cameras, `calibration.bundle`)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = coefs
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return xd, yd
 
 
 def _as_matrix(value: object, shape: tuple[int, ...], what: str) -> FloatArray:
@@ -123,14 +140,9 @@ class Camera:
         d = self.dist
         if self._no_dist:
             return np.asarray(xy, dtype=np.float64)
-        x, y = xy[:, 0], xy[:, 1]
         dd = np.zeros(8)
         dd[: min(8, d.size)] = d[:8]
-        k1, k2, p1, p2, k3, k4, k5, k6 = dd
-        r2 = x * x + y * y
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        xd, yd = distort_opencv(xy[:, 0], xy[:, 1], dd)
         return np.stack([xd, yd], axis=1)
 
     def project(self, points_mm: FloatArray) -> FloatArray:

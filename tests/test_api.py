@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import json
-import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from appliance.config import AppConfig, parse_config
 from appliance.takes import Writer
 from mvcap.errors import ConfigError
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, RigidBodyPose
+from tests.waiting import wait_until
 from web.app import create_app
 
 TOKEN = "s3cret-token"
@@ -45,13 +45,7 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
 
 
 def wait_for(pred: Any, timeout_s: float = 10.0) -> Any:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
+    return wait_until(pred, timeout_s, "condition")
 
 
 def test_status_shows_state_rates_latency_trigger_and_each_camera(client: TestClient) -> None:

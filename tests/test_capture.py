@@ -317,10 +317,9 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
         proc = pc._links[0].proc
         assert proc is not None
         proc.kill()  # the node dies: the supervisor restarts it, sets flow again
-        end = time.monotonic() + 60
-        while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(0).connected):
-            time.sleep(0.1)
-        assert pc.node_restarts == 1
+        wait_until(
+            lambda: pc.node_restarts == 1 and pc.metrics(0).connected, 60.0, "the node restarted", poll_s=0.1
+        )
         pc.assembler.clear()
         after = [s for s in (pc.assembler.get(5.0) for _ in range(5)) if s is not None]
         assert len(after) == 5
@@ -370,9 +369,9 @@ def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_thei
         proc = pc._links[1].proc
         assert proc is not None
         proc.kill()
-        end = time.monotonic() + 60
-        while time.monotonic() < end and not (pc.node_restarts == 1 and pc.metrics(3).connected):
-            time.sleep(0.1)
+        wait_until(
+            lambda: pc.node_restarts == 1 and pc.metrics(3).connected, 60.0, "the node restarted", poll_s=0.1
+        )
         assert pc.node_restarts == 1 and pc.metrics(0).connected
         wait_until(lambda: _sets_complete(pc), 30.0, "complete frame sets after the restart", poll_s=0.0)
         pc.assembler.clear()

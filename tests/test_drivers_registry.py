@@ -54,7 +54,7 @@ def test_drivers_have_no_import_circle_and_the_contracts_import_no_backend() -> 
     circles = sorted(m for m in graph if reaches(m, m, {m}))
     assert circles == []
     assert graph["drivers.base"] == set()
-    assert graph["drivers.config"] == set()
+    assert graph["drivers.config"] <= {"drivers.base"}  # options may use the contracts' types, no backend
     assert graph["drivers.registry"] == {"drivers.base", "drivers.config"}  # backends only lazily, by name
 
 

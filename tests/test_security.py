@@ -285,6 +285,19 @@ def test_malformed_text_is_refused_not_a_500(client: TestClient, body: bytes) ->
     assert client.get("/api/v1/recordings").json() == []
 
 
+@pytest.mark.parametrize("depth", [500, 900, 980])
+@pytest.mark.parametrize("where", ["body", "field", "extra"])
+def test_a_deeply_nested_body_that_parses_is_a_422_not_a_500(client: TestClient, depth: int, where: str) -> None:
+    # found by R11 against a real `mvcap run`: 900 nested `[` parse, then the surrogate check recursed into a 500
+    nested = "[" * depth + "]" * depth
+    body = {"body": nested, "field": f'{{"name":{nested}}}', "extra": f'{{"name":"ok","x":{nested}}}'}[where]
+    for path, send in (("/api/v1/recordings", client.post), ("/api/v1/cameras/0", client.patch)):
+        r = send(path, content=body.encode(), headers=JSON)
+        assert r.status_code in (400, 422), (path, r.status_code, r.text[:300])
+        assert len(r.content) < 20_000
+    assert client.get("/api/v1/recordings").json() == []
+
+
 # -- against a real `mvcap run` ------------------------------------------------------------------------------
 def write_run_config(
     tmp_path: Path, live_stall_s: float = 2.0, autostart: bool = True, server: tuple[str, ...] = ()

@@ -31,6 +31,7 @@ import httpx
 import pytest
 
 from appliance import sdnotify
+from bench.harness import free_port
 
 UNIT = Path(__file__).resolve().parents[1] / "systemd" / "mvcap.service"
 INSTALL_EXEC = "/opt/mvcap/.venv/bin/mvcap"
@@ -251,12 +252,6 @@ def state_folder() -> Iterator[Path]:
         yield state
     finally:
         shutil.rmtree(base, ignore_errors=True)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def status_fields(pid: int) -> dict[str, str]:

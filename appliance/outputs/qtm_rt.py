@@ -23,6 +23,7 @@ import math
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import cast
@@ -191,7 +192,7 @@ class QtmRtServer:
         self._last_take: str | None = None
         self._control_busy = 0
         self._seen = (False, False)  # (capture running, take recording) as last announced
-        self.closed_clients: list[ClientStats] = []
+        self.closed_clients: deque[ClientStats] = deque(maxlen=100)  # the last connections' counters
         self.frames_encoded = 0
 
     # -- lifecycle ---------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 Truth frame i is compared with the recording's frame_index i (simulate and process keep the source's frame
 numbers). Figures: 3D RMSE/median/p95 (mm), MOTA, IDF1, ID switches, fragmentations, predicted share, share of
-truth tracked (`fusion.scoring`). Not here: reading truth and lining it up (`appliance.evaluation`), the metrics.
+truth tracked (`fusion.scoring`). Not here: reading truth, lining it up, the uncertain moments and the body scores
+(`appliance.evaluation`), the metrics.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
 
 from cli.options import positive_float
 
@@ -47,50 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", help="write the figures to this JSON file")
 
 
-def uncertain_moments(recording: str) -> list[tuple[int, int, int, str]]:
-    """Runs of frames in which a marker was flagged uncertain: (first frame, last frame, ID, label)."""
-    from appliance.recording import RecordingReader
-
-    open_runs: dict[int, list[Any]] = {}
-    done: list[tuple[int, int, int, str]] = []
-    for f in RecordingReader(recording).fused():
-        if len(f.uncertain) != len(f):
-            continue
-        flagged = {
-            int(i): lab
-            for i, lab, u in zip(f.ids.tolist(), f.labels, f.uncertain.tolist(), strict=False)
-            if u
-        }
-        for i in list(open_runs):
-            if i not in flagged:
-                a, b, lab = open_runs.pop(i)
-                done.append((a, b, i, lab))
-        for i, lab in flagged.items():
-            run = open_runs.setdefault(i, [f.frame_index, f.frame_index, lab])
-            run[1] = f.frame_index
-    done += [(a, b, i, lab) for i, (a, b, lab) in open_runs.items()]
-    return sorted(done)
-
-
-def _body_scores(recording: str, truth: str) -> list[Any]:
-    """The rigid bodies' scores when the take has body poses and the truth is a scene with bodies, else []."""
-    from appliance.evaluation import evaluate_bodies
-    from appliance.recording import RecordingReader
-    from mvcap.world import get_scene
-    from mvcap.world.bodies import scene_bodies
-
-    if not truth.startswith("scene:"):
-        return []
-    counts = RecordingReader(recording).channel_counts()
-    if not any(topic.startswith("/rigid_body/") for topic in counts):
-        return []
-    if not scene_bodies(get_scene(truth[len("scene:") :])):
-        return []
-    return list(evaluate_bodies(recording, truth))
-
-
 def run(args: argparse.Namespace) -> int:
-    from appliance.evaluation import evaluate_recording
+    from appliance.evaluation import evaluate_recording, recorded_body_scores, uncertain_moments
     from mvcap.errors import ConfigError
 
     if args.uncertain:
@@ -117,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
         label_score = evaluate_labels(args.recording, args.truth, args.gate_mm, args.labels_from)
         print(label_score.table())  # noqa: T201 - CLI output
-    bodies = _body_scores(args.recording, args.truth)
+    bodies = recorded_body_scores(args.recording, args.truth)
     if bodies:
         from appliance.evaluation import body_scores_table
 

@@ -51,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
     part = positions[a:b]
     if part.shape[0] < 2:
         raise ConfigError(f"--frames {a}:{b} keeps {part.shape[0]} of the take's {positions.shape[0]} frames")
-    meta: dict[str, object] = {"source": str(args.take), "frames": [a or 0, b if b is not None else positions.shape[0]]}
+    meta: dict[str, object] = {
+        "source": str(args.take),
+        "frames": [a or 0, b if b is not None else positions.shape[0]],
+    }
     if rate:
         meta["rate_hz"] = rate
     ms = learn_markerset(

@@ -20,7 +20,9 @@ HELP = "simulate a take: mock cameras, blob detection, binocular subsystems and 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", required=True, help="walk, paper, drone, twins, walk+prop, c3d:PATH or trc:PATH")
+    p.add_argument(
+        "--scene", required=True, help="walk, paper, drone, twins, walk+prop, c3d:PATH or trc:PATH"
+    )
     p.add_argument("--rig", default="paper", help="paper, ring or a rig JSON file (default: paper)")
     p.add_argument("--frames", type=int, required=True, help="number of frame sets")
     p.add_argument("--start", type=int, default=0, help="first scene frame (default 0)")

@@ -67,7 +67,9 @@ class NViewConfig:
     max_lost_s: float = (
         8.0  # a marker lost this long dies (its ID is retired, its slot reused under a new ID)
     )
-    birth_clear: float = 2.0  # a candidate within this many marker diameters of a tracked marker (n unknown) ...
+    birth_clear: float = (
+        2.0  # a candidate within this many marker diameters of a tracked marker (n unknown) ...
+    )
     birth_near_frames: int = 10  # ... needs this many frames in a row for a new ID
     initial_slots: int = 32  # slots laid out at the start; they grow as markers appear
     prefer_more_views: bool = True  # a two-view fix gives way to a candidate of ≥ `acquire_views` in its gate

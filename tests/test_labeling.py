@@ -1,0 +1,141 @@
+"""Automatic labelling of fused tracks with a marker set (issue 14): the same subject, new subjects of other
+proportions, IDs that change after an occlusion, ghosts, and never a guess when two hypotheses fit alike."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from fusion.labeling import LabelledTracker, Labeller, score_labels
+from fusion.markerset import MarkerSet, learn_markerset, save_markerset
+from mvcap.messages import FusedFrame
+from mvcap.world import get_scene
+
+CMU = Path(__file__).parent / "data" / "c3d" / "85_02.c3d"
+LEARN_FRAMES = 240  # the first 2 s at 120 Hz
+
+
+@pytest.fixture(scope="module")
+def cmu_set() -> MarkerSet:
+    scene = get_scene(f"c3d:{CMU}")
+    return learn_markerset(scene.positions_mm[:LEARN_FRAMES], scene.labels, name="cmu41")
+
+
+def fused_frames(positions_mm: np.ndarray, seed: int = 0, first: int = 0) -> list[FusedFrame]:
+    """What a tracker with n unknown gives: rows in any order, 0.5 mm noise, a ghost per frame, and every 60
+    frames one marker hidden for 10 frames that comes back under a new ID."""
+    rng = np.random.default_rng(seed)
+    n_frames, m, _ = positions_mm.shape
+    ids = np.arange(m)
+    next_id, hidden = m, np.zeros(m, dtype=int)
+    out = []
+    for f in range(first, n_frames):
+        if f % 60 == 5:
+            hidden[rng.integers(m)] = 10
+        rows, pos = [], []
+        for k in range(m):
+            if hidden[k] > 0:
+                hidden[k] -= 1
+                if hidden[k] == 0:
+                    ids[k], next_id = next_id, next_id + 1
+                continue
+            if np.all(np.isfinite(positions_mm[f, k])):
+                rows.append(int(ids[k]))
+                pos.append(positions_mm[f, k] + rng.normal(0.0, 0.5, 3))
+        rows.append(10**6)
+        pos.append(positions_mm[f, rng.integers(m)] + rng.normal(0.0, 300.0, 3))  # a ghost
+        order = rng.permutation(len(rows))
+        n = len(rows)
+        out.append(
+            FusedFrame(
+                f, np.array(rows, dtype=np.int64)[order], tuple(f"ID{rows[i]}" for i in order),
+                np.array(pos)[order], np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)),
+                np.ones(n, dtype=np.int8), np.ones(n, dtype=np.int16),
+            )
+        )  # fmt: skip
+    return out
+
+
+def label_all(ms: MarkerSet, frames: list[FusedFrame]) -> list[FusedFrame]:
+    labeller = Labeller(ms)
+    return [labeller.step(f) for f in frames]
+
+
+def test_the_same_subject_is_labelled_after_the_frames_learned(cmu_set: MarkerSet) -> None:
+    scene = get_scene(f"c3d:{CMU}")
+    out = label_all(cmu_set, fused_frames(scene.positions_mm, first=LEARN_FRAMES))
+    score = score_labels(out, scene.positions_mm, scene.labels)
+    assert score.correct > 0.985, score.table()
+    assert score.wrong == 0.0 and score.wrong_runs_over_5 == 0, score.table()
+    held: dict[int, set[str]] = {}
+    for f in out:
+        for i, lab in zip(f.ids.tolist(), f.labels, strict=True):
+            if lab in cmu_set.markers:
+                held.setdefault(i, set()).add(lab)
+    assert all(len(v) == 1 for v in held.values())  # a label sticks to its ID while it lives
+    assert sum(lab in cmu_set.markers for lab in out[-1].labels) >= 39  # new IDs relabelled from neighbours
+
+
+@pytest.mark.parametrize(("scale", "start"), [(1.15, 300), (0.85, 400)])
+def test_a_new_subject_of_other_proportions_is_labelled(cmu_set: MarkerSet, scale: float, start: int) -> None:
+    scene = get_scene(f"subject:{CMU}?scale={scale}&start={start}")
+    frames = fused_frames(scene.positions_mm)
+    out = label_all(cmu_set, frames)
+    score = score_labels(out, scene.positions_mm, scene.labels)
+    assert score.correct > 0.95 and score.wrong <= 0.001, score.table()
+    in_first_second = score_labels(out[:120], scene.positions_mm, scene.labels)
+    assert in_first_second.correct > 0.8 and in_first_second.wrong == 0.0, in_first_second.table()
+
+
+def test_two_identical_subjects_stay_unlabelled_rather_than_guessed(cmu_set: MarkerSet) -> None:
+    scene = get_scene(f"c3d:{CMU}")
+    one = scene.positions_mm[LEARN_FRAMES : LEARN_FRAMES + 90]
+    twins = np.concatenate([one, one + np.array([3000.0, 0.0, 0.0])], axis=1)
+    out = label_all(cmu_set, fused_frames(twins))
+    assert not any(lab in cmu_set.markers for f in out for lab in f.labels)
+
+
+def test_score_labels_counts_correct_wrong_unlabelled_and_ghosts() -> None:
+    truth = np.array([[[0.0, 0, 0], [100.0, 0, 0], [200.0, 0, 0]]])
+    frame = FusedFrame(
+        0, np.array([1, 2, 3, 4]), ("A", "C", "ID3", "B"),
+        np.array([[1.0, 0, 0], [101.0, 0, 0], [199.0, 0, 0], [900.0, 0, 0]]),
+        np.zeros((4, 3)), np.zeros((4, 3)), np.zeros((4, 3)), np.ones(4, dtype=np.int8), np.ones(4, dtype=np.int16),
+    )  # fmt: skip
+    score = score_labels([frame], truth, ("A", "B", "C"))
+    assert (
+        score.samples == 3 and score.correct == pytest.approx(1 / 3) and score.wrong == pytest.approx(1 / 3)
+    )
+    assert score.unlabelled == pytest.approx(1 / 3) and score.ghost_labelled == 1
+
+
+def test_the_config_markerset_labels_the_live_tracker(cmu_set: MarkerSet, tmp_path: Path) -> None:
+    from appliance.compose import default_tracker
+    from appliance.config import default_config_text, parse_config
+    from appliance.tracking_setup import build_setup
+
+    path = tmp_path / "set.json"
+    save_markerset(cmu_set, path)
+    data = tomllib.loads(default_config_text())
+    data.setdefault("fusion", {})["markerset"] = str(path)
+    config = parse_config(data, "test")
+    tracker = default_tracker(config, build_setup(config))
+    assert isinstance(tracker, LabelledTracker)
+    assert tracker.labeller.markerset.markers == cmu_set.markers
+
+
+@pytest.mark.slow
+def test_simulate_with_a_markerset_records_named_markers(cmu_set: MarkerSet, tmp_path: Path) -> None:
+    path, out, js = tmp_path / "set.json", tmp_path / "take.mcap", tmp_path / "score.json"
+    save_markerset(cmu_set, path)
+    argv = ["simulate", "--scene", f"c3d:{CMU}", "--rig", "ring", "--frames", "40", "--start", "240"]
+    assert main([*argv, "--markerset", str(path), "--out", str(out)]) == 0
+    truth = f"scene:c3d:{CMU}"
+    assert main(["evaluate", str(out), "--truth", truth, "--labels", "--json", str(js)]) == 0
+    labels = json.loads(js.read_text())["labels"]
+    assert labels["correct"] > 0.7 and labels["wrong"] < 0.01
