@@ -381,7 +381,13 @@ class CameraWorker(threading.Thread):
             self.settings.update(req.settings)
             return dict(self.settings)
         self._requests.put(req)
-        return req.result.result(timeout=timeout_s)
+        try:
+            return req.result.result(timeout=timeout_s)
+        except TimeoutError:
+            # withdrawn unless the thread is applying it: a timed-out request must never apply later unseen
+            if req.result.cancel():
+                raise
+            return req.result.result(timeout=timeout_s)
 
     # -- the thread ----------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -480,6 +486,8 @@ class CameraWorker(threading.Thread):
                 req = self._requests.get_nowait()
             except queue.Empty:
                 return
+            if not req.result.set_running_or_notify_cancel():
+                continue  # the caller gave up waiting (request_settings' timeout): nothing applied
             assert self._device is not None
             before = self._reported
             try:

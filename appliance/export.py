@@ -73,7 +73,8 @@ def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
             residual[r, c] = f.residual_px
             mask[r, c] = f.camera_mask
         for i, name in zip(f.ids.tolist(), f.labels, strict=False):
-            names.setdefault(int(i), name)
+            if names.get(int(i), "ID").startswith("ID"):  # a marker-set label, once given, names the ID
+                names[int(i)] = name
     labels: list[str] = list(rec.labels)
     if len(labels) != n:
         labels = [names.get(int(i), f"ID{i}") for i in ids.tolist()]

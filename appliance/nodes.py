@@ -533,6 +533,8 @@ class ProcessCapture:
                     fut, url = entry
                     if error is None:
                         fut.set_result(value)
+                    elif error.startswith("TimeoutError"):  # the camera thread was too slow: nothing applied
+                        fut.set_exception(TimeoutError(f"{url}: {error}"))
                     else:
                         fut.set_exception(DriverError(url, error))
             case _:

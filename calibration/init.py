@@ -1,9 +1,10 @@
 """Initial camera poses from wand observations alone: pairwise essential matrices chained over the camera graph.
 
 Owns `camera_graph` (shared wand frames per camera pair), `relative_pose` (one pair: `cv2.findEssentialMat` +
-`recoverPose` on undistorted points, metric scale from the wand length), `initial_rig` (a maximum spanning tree
-of the graph by shared frames, poses chained from its root) and `check_links` (refuses a camera that shares too
-few frames with the others, saying what to capture). Not here: refinement (`calibration.bundle`).
+`recoverPose` on undistorted points, the wand triangulated by `mvcap.geometry.triangulate_dlt`, metric scale
+from the wand length), `initial_rig` (a maximum spanning tree of the graph by shared frames, poses chained from
+its root) and `check_links` (refuses a camera that shares too few frames with the others, saying what to
+capture). Not here: refinement (`calibration.bundle`).
 
 Deterministic: RANSAC is seeded with `cv2.setRNGSeed`, edges are visited in a fixed order and ties broken by
 camera index, so the same observations always give the same rig.
@@ -19,7 +20,7 @@ from numpy.typing import NDArray
 
 from calibration.wand import WandSpec
 from mvcap.errors import CalibrationError
-from mvcap.geometry import Camera, FloatArray, Rig
+from mvcap.geometry import Camera, FloatArray, Rig, triangulate_dlt
 
 RANSAC_SEED = 20240611
 MIN_SHARED_FRAMES = 15
@@ -102,8 +103,7 @@ def relative_pose(
     inl = pose_mask.ravel() > 0
     P_a = np.hstack([np.eye(3), np.zeros((3, 1))])
     P_b = np.hstack([R, t.reshape(3, 1)])
-    X = cv2.triangulatePoints(P_a, P_b, xa.T, xb.T)
-    X = (X[:3] / X[3]).T.reshape(-1, k, 3)
+    X = triangulate_dlt(np.stack([P_a, P_b]), np.stack([xa, xb], axis=1)).reshape(-1, k, 3)  # unit baseline
     good = inl.reshape(-1, k).all(axis=1)
     lengths = np.linalg.norm(X[good, -1] - X[good, 0], axis=1)
     if lengths.size < 5:

@@ -377,7 +377,16 @@ def markerset_from_dict(data: Any, source: str | Path = "markerset") -> MarkerSe
     used = [n for s in segments for n in s.markers]
     if len(set(used)) != len(used):
         raise rd.fail("segments", "a marker belongs to two segments")
-    seg_names = {s.name for s in segments}
+    joints = _joint_links(rd, data, {s.name for s in segments}, markers)
+    hoods = _hoods(rd, data, markers)
+    meta = data.get("meta", {})
+    name = str(data.get("name", Path(str(source)).stem))
+    return MarkerSet(name, markers, tuple(segments), distance, spread, joints, up, dict(meta or {}), hoods)
+
+
+def _joint_links(
+    rd: _Reader, data: Any, seg_names: set[str], markers: tuple[str, ...]
+) -> tuple[JointLink, ...]:
     joints = []
     for i, j in enumerate(data.get("joints", []) or []):
         where = f"joints[{i}]"
@@ -392,6 +401,10 @@ def markerset_from_dict(data: Any, source: str | Path = "markerset") -> MarkerSe
         except (TypeError, ValueError) as err:
             raise rd.fail(where, "distance_mm and spread_mm must be numbers") from err
         joints.append(JointLink((pair[0], pair[1]), (via[0], via[1]), d_mm, s_mm))
+    return tuple(joints)
+
+
+def _hoods(rd: _Reader, data: Any, markers: tuple[str, ...]) -> tuple[Neighbourhood, ...]:
     hoods = []
     for i, h in enumerate(data.get("neighbourhoods", []) or []):
         where = f"neighbourhoods[{i}]"
@@ -403,11 +416,7 @@ def markerset_from_dict(data: Any, source: str | Path = "markerset") -> MarkerSe
         hoods.append(
             Neighbourhood(marker, partners, rd.matrix(rd.get(h, "template_mm", where), shape, where))
         )
-    meta = data.get("meta", {})
-    name = str(data.get("name", Path(str(source)).stem))
-    return MarkerSet(
-        name, markers, tuple(segments), distance, spread, tuple(joints), up, dict(meta or {}), tuple(hoods)
-    )
+    return tuple(hoods)
 
 
 def _segment(rd: _Reader, s: Any, i: int, markers: tuple[str, ...]) -> Segment:

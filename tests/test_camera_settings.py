@@ -7,6 +7,8 @@ Aravis's own fake GenICam camera (MVCAP_REQUIRE_ARAVIS=1 makes its tests fail in
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -133,6 +135,55 @@ def test_a_setting_the_device_refuses_is_rolled_back_and_the_camera_keeps_stream
         wait_until(lambda: _camera(c, 0)["frames"] > frames + 10, 10.0, "camera 0 streaming on")
         camera = _camera(c, 0)
         assert camera["connected"] and camera["reconnects"] == 0
+
+
+class StallingCamera(RefusingCamera):
+    """A real mock camera whose next grab, once `stall` is set, blocks for 4 s (a loaded machine, a slow
+    first frame at a new brightness): longer than a settings request waits."""
+
+    def __init__(self, inner: CameraDevice) -> None:
+        super().__init__(inner)
+        self.stall = threading.Event()
+        self.stalling = threading.Event()
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        if self.stall.is_set():
+            self.stall.clear()
+            self.stalling.set()
+            time.sleep(4.0)
+        return self.inner.grab(timeout_s)
+
+    def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
+        return self.inner.apply_settings(settings)
+
+
+def test_a_setting_the_camera_thread_is_too_slow_to_apply_is_409_and_never_applied_later(
+    tmp_path: Path,
+) -> None:
+    # found by R11 on a loaded machine: the request timed out (503 "refused ... restored"), then applied anyway
+    devices: list[StallingCamera] = []
+
+    def opener(
+        url: str, options: Mapping[str, Any] | None = None, context: CaptureContext | None = None
+    ) -> CameraDevice:
+        cam = StallingCamera(open_camera(url, options, context))
+        devices.append(cam)
+        return cam
+
+    appliance = build_appliance(make_config(tmp_path), opener=opener)
+    with TestClient(create_app(appliance), base_url=BASE) as c:
+        wait_until(lambda: _camera(c, 0)["connected"], 20.0, "camera 0 streaming")
+        device = next(d for d in devices if d.info.url.endswith("/0"))
+        before = dict(device.info.settings)
+        device.stall.set()
+        assert device.stalling.wait(20.0), "the capture thread never grabbed again"
+        r = c.patch("/api/v1/cameras/0", json={"gain_db": 6.0})
+        assert r.status_code == 409, r.text
+        frames = _camera(c, 0)["frames"]
+        wait_until(lambda: _camera(c, 0)["frames"] > frames + 5, 20.0, "camera 0 streaming after the stall")
+        assert "gain_db" not in _camera(c, 0)["settings"]
+        assert device.info.settings.get("gain_db") == before.get("gain_db")  # the device never got it
+        assert c.patch("/api/v1/cameras/0", json={"gain_db": 6.0}).status_code == 200
 
 
 # -- Aravis's fake GenICam camera --------------------------------------------------------------------------

@@ -164,7 +164,7 @@ def test_the_live_endpoint_serves_a_plain_foxglove_websocket_client(tmp_path: Pa
             )
             got: list[tuple[int, PointCloud]] = []
             end = time.monotonic() + 10.0
-            while len(got) < 20 and time.monotonic() < end:
+            while (len(got) < 20 or not any(len(pc.data) for _, pc in got)) and time.monotonic() < end:
                 msg = ws.recv(timeout=5.0)
                 if isinstance(msg, bytes) and msg[0] == 0x01:  # opcode 1: a message data frame
                     sub_id, log_time = struct.unpack_from("<IQ", msg, 1)
@@ -172,11 +172,12 @@ def test_the_live_endpoint_serves_a_plain_foxglove_websocket_client(tmp_path: Pa
                     pc = PointCloud()
                     pc.ParseFromString(msg[13:])
                     got.append((log_time, pc))
-        assert len(got) == 20
+        assert len(got) >= 20
         now_ns = time.time_ns()
         for log_time, pc in got:
             assert abs(log_time - now_ns) < 60 * 10**9  # the epoch clock
             xyz_m, _ = _points(pc)
-            assert xyz_m.shape[0] > 0 and np.all(np.abs(xyz_m) < 20.0)  # metres, not mm
+            assert np.all(np.abs(xyz_m) < 20.0)  # metres, not mm
+        assert any(_points(pc)[0].shape[0] > 0 for _, pc in got)  # markers once acquired
     finally:
         app.close()

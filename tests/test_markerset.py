@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from cli.main import main
-from fusion.markerset import learn_markerset, load_markerset, save_markerset
+from fusion.markerset import MarkerSet, learn_markerset, load_markerset, save_markerset
 from mvcap.errors import ConfigError, DataFileError
 from mvcap.world import get_scene
 
@@ -18,16 +20,16 @@ CMU = DATA / "c3d" / "85_02.c3d"
 
 
 def _short(name: str) -> str:
-    return name.split(":")[-1]
+    return name.rsplit(":", maxsplit=1)[-1]
 
 
 @pytest.fixture(scope="module")
-def cmu_set():  # type: ignore[no-untyped-def]
+def cmu_set() -> MarkerSet:
     scene = get_scene(f"c3d:{CMU}")
     return learn_markerset(scene.positions_mm[:240], scene.labels, name="cmu41")
 
 
-def test_learning_finds_the_rigid_segments_of_the_cmu_set(cmu_set) -> None:  # type: ignore[no-untyped-def]
+def test_learning_finds_the_rigid_segments_of_the_cmu_set(cmu_set: MarkerSet) -> None:
     segments = [{_short(n) for n in s.markers} for s in cmu_set.segments]
     assert {"LFHD", "RFHD", "LBHD", "RBHD"} in segments  # the head band
     assert {"LFWT", "RFWT", "LBWT", "RBWT"} in segments  # the pelvis
@@ -38,7 +40,7 @@ def test_learning_finds_the_rigid_segments_of_the_cmu_set(cmu_set) -> None:  # t
         np.testing.assert_allclose(shape, seg.distance_mm, atol=2.0)  # the mean shape has the mean distances
 
 
-def test_a_marker_set_file_round_trips(cmu_set, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_a_marker_set_file_round_trips(cmu_set: MarkerSet, tmp_path: Path) -> None:
     path = tmp_path / "set.json"
     save_markerset(cmu_set, path)
     data = json.loads(path.read_text())
@@ -62,10 +64,7 @@ def test_a_marker_set_file_round_trips(cmu_set, tmp_path: Path) -> None:  # type
     ],
 )
 def test_a_bad_marker_set_file_names_the_file_and_the_field(
-    cmu_set,
-    tmp_path: Path,
-    change,
-    words: str,  # type: ignore[no-untyped-def]
+    cmu_set: MarkerSet, tmp_path: Path, change: Callable[[dict[str, Any]], object], words: str
 ) -> None:
     path = tmp_path / "bad.json"
     save_markerset(cmu_set, path)

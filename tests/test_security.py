@@ -287,7 +287,9 @@ def test_malformed_text_is_refused_not_a_500(client: TestClient, body: bytes) ->
 
 @pytest.mark.parametrize("depth", [500, 900, 980])
 @pytest.mark.parametrize("where", ["body", "field", "extra"])
-def test_a_deeply_nested_body_that_parses_is_a_422_not_a_500(client: TestClient, depth: int, where: str) -> None:
+def test_a_deeply_nested_body_that_parses_is_a_422_not_a_500(
+    client: TestClient, depth: int, where: str
+) -> None:
     # found by R11 against a real `mvcap run`: 900 nested `[` parse, then the surrogate check recursed into a 500
     nested = "[" * depth + "]" * depth
     body = {"body": nested, "field": f'{{"name":{nested}}}', "extra": f'{{"name":"ok","x":{nested}}}'}[where]

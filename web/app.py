@@ -18,6 +18,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 from starlette.routing import Match, Mount
@@ -76,6 +77,12 @@ async def _mvcap_error(request: Request, err: Exception) -> JSONResponse:
     return JSONResponse({"detail": str(err)}, status_code=_status_for(err))
 
 
+def _operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operationId: its handler's name (`start_take`), which generated clients turn into
+    their function names (FastAPI's default appends the path and method: `start_take_api_v1_recordings_post`)."""
+    return route.name
+
+
 def static_dir() -> Path:
     return Path(str(resources.files("web").joinpath("static")))
 
@@ -98,6 +105,7 @@ def create_app(appliance: Appliance, *, manage_lifecycle: bool = True) -> FastAP
         version=__version__,
         description="Optical motion capture appliance: cameras, live fused markers, takes (MCAP) and exports.",
         lifespan=lifespan,
+        generate_unique_id_function=_operation_id,
     )
     app.state.appliance = appliance
     app.add_exception_handler(MvcapError, _mvcap_error)

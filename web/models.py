@@ -65,10 +65,26 @@ def _has_lone_surrogate(value: object) -> bool:
     return False
 
 
-class ErrorOut(_Out):
-    """An error: what is wrong and what to do."""
+class FieldErrorOut(_Out):
+    """One problem with one field of a request (a 422's `detail` items; pydantic's error, bounded)."""
 
-    detail: str = Field(description="Human-readable message naming the thing and the problem.")
+    loc: list[str | int] = Field(
+        description="Where: 'body', 'query' or 'path', then the field names / indices."
+    )
+    msg: str = Field(description="What is wrong with it.")
+    type: str = Field(description="pydantic's error type, e.g. 'missing', 'int_parsing'.")
+    input: Any = Field(None, description="The rejected value, at most 200 characters of it.")
+    ctx: dict[str, Any] | None = Field(None, description="The limit that was broken, when there is one.")
+
+
+class ErrorOut(_Out):
+    """Every error answer (4xx, 5xx): what is wrong and what to do. `detail` is one message naming the thing
+    and the problem; a 422 for a request that fails validation lists each field's problem instead."""
+
+    detail: str | list[FieldErrorOut] = Field(
+        description="Human-readable message naming the thing and the problem; for a 422 from validation, "
+        "one entry per field problem (at most 20, then one saying how many more)."
+    )
 
 
 class HealthOut(_Out):

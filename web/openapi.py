@@ -39,13 +39,30 @@ _NOTHING_TO_SEND: dict[str, Any] = {
 }
 
 
+_ERROR_REF = "#/components/schemas/ErrorOut"
+_FASTAPI_422_MODELS = ("HTTPValidationError", "ValidationError")
+
+
+def _one_error_model(schema: dict[str, Any]) -> None:
+    """Every 4xx/5xx answer in `schema` says `ErrorOut` (a 422 included: FastAPI's HTTPValidationError, whose
+    `detail` list `ErrorOut.detail` also takes, is dropped), so a client has one error type to handle."""
+    for item in schema.get("paths", {}).values():
+        for op in item.values():
+            for code, resp in op.get("responses", {}).items():
+                if code[:1] in ("4", "5"):
+                    resp["content"] = {"application/json": {"schema": {"$ref": _ERROR_REF}}}
+    for name in _FASTAPI_422_MODELS:
+        schema.get("components", {}).get("schemas", {}).pop(name, None)
+
+
 def declare_json_posts(app: FastAPI) -> None:
-    """Make `app.openapi()` declare a required JSON body on every POST."""
+    """Make `app.openapi()` declare a required JSON body on every POST, and one error model (`ErrorOut`)."""
     build = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = build()
+            _one_error_model(schema)
             for item in schema.get("paths", {}).values():
                 post = item.get("post")
                 if post is None:

@@ -22,8 +22,9 @@ every camera instead of averaging binocular 3D points (Eq. 11). Per frame set:
    grew while coasting (the principled ε2 of Step 6), plus the marker-set cost: a lost marker's *rigid
    partners* (pairs whose distance hardly varies, learnt online) must be at their usual distances from the
    candidate. A lost marker is predicted by the rigid motion (Kabsch) of its partners since it was last seen.
-   IDs are reserved (n known, never more than n tracks): a confirmed new candidate takes a plausible lost ID
-   before a never-used one.
+   n is unknown by default: tracks are born with ≥ `acquire_views` cameras (never from a whole merged blob),
+   die after `max_lost_s`, and an ID is never reused; with labels (a prior n) the n IDs are reserved and a
+   confirmed new candidate takes a plausible lost ID before a never-used one.
 7. Feed back (Step 9) to each subsystem the global ID of every local track whose blobs a marker used, and
    `GHOST_ID` for a local track whose two blobs belong to two different markers (a wrong stereo match). Only
    for a caller that passes local tracks: nothing of the result depends on them, so the mode declares

@@ -60,7 +60,15 @@ def patch_camera(camera_id: int, body: CameraSettingsIn, appliance: ApplianceDep
     "/{camera_id}/image",
     summary="The camera's latest frame as JPEG",
     response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, **_ERRORS},
+    responses={
+        200: {"content": {"image/jpeg": {}}},
+        **_ERRORS,
+        503: {
+            "model": ErrorOut,
+            "description": "The capture is not running, or its node failed the request.",
+        },
+        504: {"model": ErrorOut, "description": "The capture node did not answer in time; try again."},
+    },
 )
 def get_image(
     camera_id: int,

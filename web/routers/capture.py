@@ -16,7 +16,13 @@ def get_capture(appliance: ApplianceDep) -> CaptureOut:
 
 
 @router.post(
-    "/start", summary="Open the cameras and stream", response_model=CaptureOut, dependencies=[Authorized]
+    "/start",
+    summary="Open the cameras and stream",
+    response_model=CaptureOut,
+    dependencies=[Authorized],
+    responses={
+        503: {"model": ErrorOut, "description": "The capture system could not start (a driver failed)."}
+    },
 )
 def start_capture(appliance: ApplianceDep) -> CaptureOut:
     return CaptureOut.model_validate(appliance.capture.start())
