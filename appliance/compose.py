@@ -215,7 +215,7 @@ class Appliance:
         self.capture.shutdown()
         self._pipeline.stop()
         if self._pipeline.is_alive():
-            self._pipeline.join(3.0)
+            self._pipeline.join(1.0)  # it checks the stop flag every set; SIGTERM's whole budget is 3 s
         self._trigger.stop()
 
 
