@@ -599,9 +599,9 @@ class ProcessCapture:
             proc.join(max(0.0, deadline - time.monotonic()))
         late = [proc for proc in procs if proc.is_alive()]
         if late:
-            log.warning("%d capture node(s) did not stop within %.1f s; terminating", len(late), timeout_s)
+            log.warning("%d capture node(s) did not stop within %.1f s; killing them", len(late), timeout_s)
             for proc in late:
-                proc.terminate()
+                proc.kill()  # SIGKILL: a node ignores SIGTERM (node_main), so terminate() would only wait
             for proc in late:
                 proc.join(0.5)
         for _cmd, _proc, rx in taken:

@@ -7,6 +7,8 @@ fails comes back by itself and the reconnect is counted; drops are counted; a st
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 import threading
 import time
 from typing import Any
@@ -328,6 +330,31 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
     finally:
         pc.stop()
     assert not pc.running and not pc.metrics(0).connected
+
+
+@pytest.mark.slow  # node processes start
+def test_capture_nodes_that_do_not_stop_in_time_are_killed_not_waited_for() -> None:
+    """A node ignores SIGTERM (systemd signals the whole group; the parent decides): a late node must be
+    SIGKILLed, so `stop` ends within its budget and leaves no node behind (R11: terminate() only waited)."""
+    from appliance.nodes import ProcessCapture
+
+    specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(4)]
+    pc = ProcessCapture(specs, 30.0, [0, 1, 2, 3], {}, deadline_ms=100.0, queue_size=64, nodes=2)
+    pc.start()
+    procs = [link.proc for link in pc._links]
+    try:
+        assert pc.wait_first_attempts(60)
+        for proc in procs:  # what SIGTERM to the process group does to a node: nothing
+            assert proc is not None and proc.pid is not None
+            os.kill(proc.pid, signal.SIGTERM)
+        time.sleep(0.3)
+        assert all(proc is not None and proc.is_alive() for proc in procs)
+    finally:
+        t0 = time.monotonic()
+        pc.stop(timeout_s=0.0)  # every node is late
+        took_s = time.monotonic() - t0
+    assert not any(proc is not None and proc.is_alive() for proc in procs)
+    assert took_s < 0.5, f"stop took {took_s:.2f} s: it waited for late nodes instead of killing them"
 
 
 def _sets_complete(pc: Any, n: int = 5) -> bool:

@@ -85,8 +85,7 @@ def test_process_without_markers_or_rate_names_the_argument(
     npz = tmp_path / "d.npz"
     np.savez(npz, frame=np.zeros(1, int), cam=np.zeros(1, int), xy=np.zeros((1, 2)))
     cal = DATA / "bts_gait9" / "calibration.json"
-    code = main(
-        ["process", "--detections", str(npz), "--calibration", str(cal), "--out", str(tmp_path / "x.mcap")]
-    )
+    args = ["process", "--detections", str(npz), "--calibration", str(cal), "--out", str(tmp_path / "x.mcap")]
+    code = main([*args, "--mode", "paper"])  # paper needs n; nview tracks an unknown n (issue 12)
     assert code == 2
     assert "--markers" in capsys.readouterr().err
