@@ -229,13 +229,16 @@ class RigidBodyService:
         inside = ok & (np.linalg.norm(np.where(ok[:, None], f.p_mm, 0.0) - centre, axis=1) <= radius_mm)
         rows = np.flatnonzero(inside)
         rows = rows[np.argsort(f.ids[rows], kind="stable")]
-        if rows.size < 3:
-            raise ConfigError(
+        if rows.size < 3:  # what is in view now, not the request, is wrong: a conflict with the state (409)
+            raise ConflictError(
                 f"rigid body {name!r}: {rows.size} measured markers within {radius_mm:g} mm of {list(centre_mm)}, "
                 "a body needs 3 or more; widen the sphere or move the body into view"
             )
         labels = [f.labels[i] if i < len(f.labels) else f"ID{int(f.ids[i])}" for i in rows.tolist()]
-        body = define_body(name, f.p_mm[rows], labels, origin_marker)
+        try:
+            body = define_body(name, f.p_mm[rows], labels, origin_marker)
+        except ConfigError as err:  # a degenerate layout of the markers now in view
+            raise ConflictError(str(err)) from err
         with self._lock:
             if name in {b.name for b in self._stage.bodies}:
                 raise ConflictError(f"rigid body {name!r} already exists; choose another name")

@@ -251,7 +251,7 @@ def test_rest_defines_a_body_from_a_sphere_and_the_live_feed_carries_its_pose(tm
         empty = c.post(
             "/api/v1/rigid-bodies", json={"name": "x", "centre_mm": [5e3, 5e3, 5e3], "radius_mm": 1}
         )
-        assert empty.status_code == 400 and "needs 3 or more" in empty.json()["detail"]
+        assert empty.status_code == 409 and "needs 3 or more" in empty.json()["detail"]
 
         def measured() -> dict[str, Any]:
             poses = c.get("/api/v1/rigid-bodies").json()["poses"]

@@ -22,12 +22,12 @@ def get_rigid_bodies(appliance: ApplianceDep) -> RigidBodiesOut:
     status_code=status.HTTP_201_CREATED,
     dependencies=[Authorized],
     responses={
-        400: {
-            "model": ErrorOut,
-            "description": "Fewer than 3 measured markers inside, or a degenerate layout.",
-        },
         404: {"model": ErrorOut, "description": "Nothing fused yet."},
-        409: {"model": ErrorOut, "description": "A body of that name exists."},
+        409: {
+            "model": ErrorOut,
+            "description": "A body of that name exists, or fewer than 3 measured markers are inside the sphere now, "
+            "or their layout is degenerate.",
+        },
     },
 )
 def define_rigid_body(body: RigidBodyIn, appliance: ApplianceDep) -> RigidBodyDefinedOut:
