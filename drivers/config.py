@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from drivers.base import SettingRange
+from drivers.base import CaptureContext, SettingRange
 from mvcap.errors import ConfigError
 
 
@@ -488,6 +488,20 @@ def validate_options(cls: type[_C], device: str, options: dict[str, Any]) -> _C:
         raise ConfigError(
             f"{device}: bad {cls.__name__} settings: {problems}; fix them in the config file"
         ) from err
+
+
+def with_capture_context(options: _C, device: str, context: CaptureContext) -> _C:
+    """`with_context` for the software-triggered cameras: rate, scene, seed and trigger epoch of the capture."""
+    return with_context(
+        options,
+        device,
+        {
+            "fps": context.fps_hz,
+            "scene": context.scene,
+            "seed": context.seed,
+            "trigger_epoch_ns": context.trigger_epoch_ns,
+        },
+    )
 
 
 def with_context(options: _C, device: str, fallbacks: Mapping[str, Any]) -> _C:

@@ -25,7 +25,7 @@ import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, ClassVar
+from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -33,7 +33,8 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 
 from drivers.base import CameraInfo, CaptureContext, SettingRange
-from drivers.config import MockCameraConfig, camera_setting_ranges, with_context
+from drivers.config import MockCameraConfig, camera_setting_ranges, with_capture_context, with_context
+from drivers.schedule import TriggerSchedule
 from mvcap.errors import ConfigError, DeviceTimeoutError, DriverError, MvcapError
 from mvcap.geometry import Camera, Rig
 from mvcap.messages import Frame
@@ -313,33 +314,6 @@ def _shared_scene(spec: str, seed: int) -> Scene:
 
 
 # -- the device -----------------------------------------------------------------------------------------------
-class _Schedule:
-    """One trigger schedule per frame rate: frame k is exposed at t0 + k · period (monotonic ns)."""
-
-    _lock: ClassVar[threading.Lock] = threading.Lock()
-    _by_period: ClassVar[dict[tuple[int, int | None], _Schedule]] = {}
-
-    def __init__(self, period_ns: int, epoch_ns: int | None = None) -> None:
-        self.period_ns = period_ns
-        self.t0_ns = time.monotonic_ns() if epoch_ns is None else epoch_ns
-
-    @classmethod
-    def for_fps(cls, fps: float, epoch_ns: int | None = None) -> _Schedule:
-        """The schedule of this rate: shared by every camera of the process, or fixed by `epoch_ns`."""
-        key = (round(1e9 / fps), epoch_ns)
-        with cls._lock:
-            sched = cls._by_period.get(key)
-            if sched is None:
-                sched = cls._by_period[key] = cls(*key)
-            return sched
-
-    def t_ns(self, k: int) -> int:
-        return self.t0_ns + k * self.period_ns
-
-    def next_index(self, now_ns: int) -> int:
-        return max(0, -(-(now_ns - self.t0_ns) // self.period_ns))
-
-
 class MockCamera:
     """A `CameraDevice` that renders its frames. `open_camera(url, options)` builds one from a URL."""
 
@@ -350,7 +324,7 @@ class MockCamera:
         self._camera = renderer.rig.cameras[camera_index]
         self._config = config
         self._fps = config.fps or DEFAULT_FPS
-        self._schedule = _Schedule.for_fps(self._fps, config.trigger_epoch_ns)
+        self._schedule = TriggerSchedule.for_fps(self._fps, config.trigger_epoch_ns)
         self._next_k: int | None = None
         self._driver_seq = 0
         self._free_run = False
@@ -456,7 +430,7 @@ class MockCamera:
         self._renderer.gain_db = self._config.gain_db
         if "fps" in update:
             self._fps = self._config.fps or DEFAULT_FPS
-            self._schedule = _Schedule.for_fps(self._fps, self._config.trigger_epoch_ns)
+            self._schedule = TriggerSchedule.for_fps(self._fps, self._config.trigger_epoch_ns)
             self._next_k = None
         return self._settings()
 
@@ -476,16 +450,7 @@ def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) ->
     From the `CaptureContext` it takes the frame rate, the scene, the seed and the trigger epoch, unless the
     options set them; the camera is the URL's, not the context's index.
     """
-    config = with_context(
-        options,
-        url,
-        {
-            "fps": context.fps_hz,
-            "scene": context.scene,
-            "seed": context.seed,
-            "trigger_epoch_ns": context.trigger_epoch_ns,
-        },
-    )
+    config = with_capture_context(options, url, context)
     config = with_context(config, url, {"fps": DEFAULT_FPS, "scene": DEFAULT_SCENE, "seed": 0})
     seed = config.seed or 0
     rig_spec, camera = _split_url(url)

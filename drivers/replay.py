@@ -21,17 +21,17 @@ Options are `drivers.config.ReplayCameraConfig` fields; frame rate, scene, seed 
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
 from numpy.typing import NDArray
 
 from drivers.base import CameraInfo, CaptureContext, SettingRange
-from drivers.config import MockCameraConfig, ReplayCameraConfig, with_context
+from drivers.config import MockCameraConfig, ReplayCameraConfig, with_capture_context, with_context
+from drivers.schedule import TriggerSchedule
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError, MvcapError
 from mvcap.geometry import Rig
 from mvcap.messages import Frame
@@ -43,34 +43,6 @@ MAX_LAG_FRAMES = 4  # the camera's buffer ring: a consumer further behind loses 
 IMAGE_SUFFIXES = (".png", ".pgm", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
 MOCK_SOURCE = "mock"
 DEFAULT_SCENE = "walk"
-
-
-class TriggerSchedule:
-    """One trigger schedule per frame rate (and epoch): frame k is triggered at t0 + k · period, monotonic ns."""
-
-    _lock: ClassVar[threading.Lock] = threading.Lock()
-    _by_key: ClassVar[dict[tuple[int, int | None], TriggerSchedule]] = {}
-
-    def __init__(self, period_ns: int, epoch_ns: int | None = None) -> None:
-        self.period_ns = period_ns
-        self.t0_ns = time.monotonic_ns() if epoch_ns is None else epoch_ns
-
-    @classmethod
-    def for_fps(cls, fps: float, epoch_ns: int | None = None) -> TriggerSchedule:
-        """The schedule of this rate: shared by every replay camera of the process, or fixed by `epoch_ns`."""
-        key = (round(1e9 / fps), epoch_ns)
-        with cls._lock:
-            sched = cls._by_key.get(key)
-            if sched is None:
-                sched = cls._by_key[key] = cls(*key)
-            return sched
-
-    def t_ns(self, k: int) -> int:
-        return self.t0_ns + k * self.period_ns
-
-    def next_index(self, now_ns: int) -> int:
-        """The first trigger at or after `now_ns` (0 before the epoch)."""
-        return max(0, -(-(now_ns - self.t0_ns) // self.period_ns))
 
 
 def held_index(k: int, n_frames: int, loop: str) -> int:
@@ -283,16 +255,7 @@ def open_camera(url: str, options: ReplayCameraConfig, context: CaptureContext) 
     All frames are loaded here, before the first grab; from the `CaptureContext` it takes the frame rate, the
     scene, the seed and the trigger epoch, unless the options set them.
     """
-    config = with_context(
-        options,
-        url,
-        {
-            "fps": context.fps_hz,
-            "scene": context.scene,
-            "seed": context.seed,
-            "trigger_epoch_ns": context.trigger_epoch_ns,
-        },
-    )
+    config = with_capture_context(options, url, context)
     config = with_context(config, url, {"fps": DEFAULT_FPS})
     kind, where = _source(url)
     if kind == MOCK_SOURCE:

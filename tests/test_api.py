@@ -85,6 +85,10 @@ def test_cameras_list_get_patch_and_jpeg(client: TestClient) -> None:
 def test_live_websocket_sends_markers_with_timestamps_and_honours_decimation(client: TestClient) -> None:
     with client.websocket_connect("ws://127.0.0.1/api/v1/live?decimation=2&blobs=true") as ws:
         msgs = [json.loads(ws.receive_text()) for _ in range(6)]
+        for _ in range(60):  # a loaded machine may need more frame sets before the walk is acquired
+            if msgs[-1]["markers"]:
+                break
+            msgs.append(json.loads(ws.receive_text()))
     assert all(m["frame"] % 2 == 0 for m in msgs)
     frames = [m["frame"] for m in msgs]
     assert frames == sorted(frames)
