@@ -35,7 +35,7 @@ from pydantic import ValidationError
 from drivers.base import CameraInfo, CaptureContext, SettingRange
 from drivers.config import MockCameraConfig, camera_setting_ranges, with_capture_context, with_context
 from drivers.schedule import TriggerSchedule
-from mvcap.errors import ConfigError, DeviceTimeoutError, DriverError, MvcapError
+from mvcap.errors import ConfigError, DriverError, MvcapError
 from mvcap.geometry import Camera, Rig
 from mvcap.messages import Frame
 from mvcap.presets import PRESETS, make_preset
@@ -370,19 +370,9 @@ class MockCamera:
     def _wait_for(self, k: int, timeout_s: float) -> int:
         """Block until frame k has been read out; return k or, if the consumer fell behind, a newer frame."""
         exposure_ns = round(self._renderer.exposure_us * 1e3)
-        now = time.monotonic_ns()
-        newest = self._schedule.next_index(now - exposure_ns) - 1
-        if newest - k >= MAX_LAG_FRAMES:
-            self.frames_dropped += newest - k
-            return newest
-        ready = self._schedule.t_ns(k) + exposure_ns
-        wait_s = (ready - now) / 1e9
-        if wait_s > timeout_s:
-            time.sleep(max(timeout_s, 0.0))
-            raise DeviceTimeoutError(self._url, f"no frame within {timeout_s:.3f} s (fps {self._fps})")
-        if wait_s > 0:
-            time.sleep(wait_s)
-        return k
+        got = self._schedule.wait_for(k, timeout_s, self._url, self._fps, exposure_ns, MAX_LAG_FRAMES)
+        self.frames_dropped += got - k
+        return got
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
         if self._closed:

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from drivers.base import CameraInfo, CaptureContext, SettingRange
 from drivers.config import MockCameraConfig, ReplayCameraConfig, with_capture_context, with_context
 from drivers.schedule import TriggerSchedule
-from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError, MvcapError
+from mvcap.errors import ConfigError, DeviceNotFoundError, DriverError, MvcapError
 from mvcap.geometry import Rig
 from mvcap.messages import Frame
 
@@ -108,18 +108,9 @@ class ReplayCamera:
 
     def _wait_for(self, k: int, timeout_s: float) -> int:
         """Block until trigger k; return k or, if the consumer fell behind the buffer ring, the newest frame."""
-        now = time.monotonic_ns()
-        newest = self._schedule.next_index(now + 1) - 1
-        if newest - k >= MAX_LAG_FRAMES:
-            self.frames_dropped += newest - k
-            return newest
-        wait_s = (self._schedule.t_ns(k) - now) / 1e9
-        if wait_s > timeout_s:
-            time.sleep(max(timeout_s, 0.0))
-            raise DeviceTimeoutError(self._url, f"no frame within {timeout_s:.3f} s (fps {self._fps})")
-        if wait_s > 0:
-            time.sleep(wait_s)
-        return k
+        got = self._schedule.wait_for(k, timeout_s, self._url, self._fps, max_lag=MAX_LAG_FRAMES)
+        self.frames_dropped += got - k
+        return got
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
         if self._closed:

@@ -11,6 +11,8 @@ import threading
 import time
 from typing import ClassVar
 
+from mvcap.errors import DeviceTimeoutError
+
 
 class TriggerSchedule:
     """One trigger schedule per frame rate (and epoch): frame k is triggered at t0 + k · period, monotonic ns."""
@@ -39,3 +41,22 @@ class TriggerSchedule:
     def next_index(self, now_ns: int) -> int:
         """The first trigger at or after `now_ns` (0 before the epoch)."""
         return max(0, -(-(now_ns - self.t0_ns) // self.period_ns))
+
+    def wait_for(
+        self, k: int, timeout_s: float, device: str, fps: float, ready_after_ns: int = 0, max_lag: int = 4
+    ) -> int:
+        """Block until frame k is ready (`ready_after_ns` after its trigger: the exposure, for a sensor that
+        reads out after it); return k, or the newest ready frame when the consumer is `max_lag` or more behind
+        (the camera's buffer ring: the caller counts the frames skipped). `DeviceTimeoutError` naming `device`
+        when frame k is further away than `timeout_s`."""
+        now = time.monotonic_ns()
+        newest = self.next_index(now - ready_after_ns) - 1
+        if newest - k >= max_lag:
+            return newest
+        wait_s = (self.t_ns(k) + ready_after_ns - now) / 1e9
+        if wait_s > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            raise DeviceTimeoutError(device, f"no frame within {timeout_s:.3f} s (fps {fps})")
+        if wait_s > 0:
+            time.sleep(wait_s)
+        return k
