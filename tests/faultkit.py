@@ -6,12 +6,14 @@ from the appliance, so refactoring its insides does not break these tests.
 
 from __future__ import annotations
 
+import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from bench.harness import MvcapRun
 from tests.waiting import wait_until
@@ -84,3 +86,23 @@ def wait_take_frames(http: httpx.Client, take_id: str, n: int, timeout_s: float 
         return t if t["frames"] >= n else {}  # {}: not yet
 
     return wait_until(grown, timeout_s, f"take {take_id} reaching {n} frames", poll_s=0.2)
+
+
+@contextmanager
+def small_tmpfs(mnt: Path, size: str = "4m") -> Iterator[Path]:
+    """A tmpfs of `size` mounted at `mnt` (made here), unmounted after; the test is skipped, saying why, where
+    mounting is not allowed (not root, a container)."""
+    mnt.mkdir()
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a {size} tmpfs here (needs root outside a container): {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30, check=False)

@@ -34,7 +34,15 @@ from appliance.recording import RecordingReader
 from bench.harness import MvcapRun
 from drivers.trigger_emulator import TriggerEmulator
 from tests.cli import run_mvcap
-from tests.faultkit import client, mvcap_server, rss_kb, start_take, wait_take_frames, write_config
+from tests.faultkit import (
+    client,
+    mvcap_server,
+    rss_kb,
+    small_tmpfs,
+    start_take,
+    wait_take_frames,
+    write_config,
+)
 from tests.waiting import wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]
@@ -257,21 +265,8 @@ def test_sigterm_finalises_within_3_s(tmp_path: Path, situation: str) -> None:
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     """A 4 MB tmpfs at tmp_path/small; skipped where mounting is not allowed (not root, a container)."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a 4 MB tmpfs here (needs root, no container): {r.stderr.strip()}")
-    try:
+    with small_tmpfs(tmp_path / "small") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30, check=False)
 
 
 @pytest.mark.parametrize(("min_free_mb", "how"), [(1.0, "below min_free_mb"), (0.0, "ENOSPC")])

@@ -11,7 +11,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import subprocess
 import threading
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -29,6 +28,7 @@ from drivers.base import CameraDevice, CameraInfo, CaptureContext, SettingRange
 from drivers.registry import open_camera
 from mvcap.errors import ConfigError, DeviceNotFoundError, DriverError
 from mvcap.messages import Frame
+from tests.faultkit import small_tmpfs
 from tests.test_api import FillingWriter, make_config
 from tests.waiting import wait_until
 from web.app import create_app
@@ -280,21 +280,8 @@ def test_a_camera_lost_and_back_during_a_take_is_in_its_sidecar_with_times(tmp_p
 # -- a real disk filling under a real `mvcap run` ---------------------------------------------------------------
 @pytest.fixture
 def tmpfs_4m(tmp_path: Path) -> Iterator[Path]:
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    r = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(mnt)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a 4 MB tmpfs here (needs root outside a container): {r.stderr.strip()}")
-    try:
+    with small_tmpfs(tmp_path / "tmpfs") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30, check=False)
 
 
 def _fill(folder: Path) -> None:
