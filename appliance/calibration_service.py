@@ -15,6 +15,7 @@ REST mapping (`web.routers.calibration`, one call each, all return `status()` un
 - POST /calibration/wand/start → `start_capture()`; POST /calibration/wand/stop → `stop_capture()`
 - POST /calibration/wand/solve {use_initial_poses, refine_intrinsics} → `solve(...)` (returns at once)
 - GET /calibration/status → `status()` (state, fraction 0–1, message, frames captured, wand frames, error)
+- GET /calibration/coverage → `coverage()` (per camera: the image cells the wand visited, a heat map)
 - GET /calibration/report → `report()` (the `calibration.report` JSON document, or None before a solve)
 - POST /calibration/apply → `apply()` (calls `on_apply(rig)`, returns the rig's calibration summary)
 """
@@ -59,6 +60,30 @@ class CalibrationStatus:
     error: str | None = None
 
 
+COVERAGE_CELLS = (16, 10)
+"""Columns and rows of the coverage grid laid over every camera's image."""
+
+
+@dataclass(frozen=True)
+class CameraCoverage:
+    """Where in one camera's image the wand has been: wand markers per cell (rows of `columns` counts)."""
+
+    name: str
+    image_size: tuple[int, int]
+    samples: int
+    cells: tuple[tuple[int, ...], ...]
+    fraction: float
+
+
+@dataclass(frozen=True)
+class CalibrationCoverage:
+    """Every camera's coverage grid (`COVERAGE_CELLS`) of the wand capture in progress (or the last)."""
+
+    columns: int
+    rows: int
+    cameras: tuple[CameraCoverage, ...]
+
+
 @dataclass(frozen=True)
 class AppliedCalibration:
     """The rig `apply()` made live and the calibration figures stored in its meta."""
@@ -94,6 +119,7 @@ class CalibrationService:
         self._error: str | None = None
         self._rows: list[FloatArray] = []
         self._framesets = 0
+        self._cells = np.zeros((len(rig), COVERAGE_CELLS[1], COVERAGE_CELLS[0]), dtype=np.int64)
         self._result: WandCalibration | None = None
         self._thread: threading.Thread | None = None
 
@@ -103,6 +129,7 @@ class CalibrationService:
             if self._state == "solving":
                 raise CalibrationError("a solve is running; wait for it to finish before capturing again")
             self._rows, self._framesets, self._result = [], 0, None
+            self._cells[:] = 0
             self._state, self._fraction, self._message, self._error = "capturing", 0.0, "wave the wand", None
         log.info("wand capture started")
         return self.status()
@@ -124,10 +151,38 @@ class CalibrationService:
             if not self._capturing():
                 return
             self._framesets += 1
+            self._count_cells(row)
             if np.isfinite(row[:, 0, 0]).sum() >= 2:
                 self._rows.append(row)
                 if len(self._rows) > self._max_frames:
                     self._rows = self._rows[::2]
+
+    def _count_cells(self, row: FloatArray) -> None:
+        """Add the wand markers of one frame set (C, K, 2) to each camera's coverage grid."""
+        cols, rows = COVERAGE_CELLS
+        for ci in np.flatnonzero(np.isfinite(row[:, 0, 0])):
+            w, h = self._rig.cameras[ci].image_size
+            uv = row[ci]
+            cx = np.clip((uv[:, 0] * cols / w).astype(int), 0, cols - 1)
+            cy = np.clip((uv[:, 1] * rows / h).astype(int), 0, rows - 1)
+            np.add.at(self._cells[ci], (cy, cx), 1)
+
+    def coverage(self) -> CalibrationCoverage:
+        """Per camera, the image cells the wand's markers visited during the capture (a heat map)."""
+        cols, rows = COVERAGE_CELLS
+        with self._lock:
+            cells = self._cells.copy()
+        cams = tuple(
+            CameraCoverage(
+                cam.name,
+                (int(cam.image_size[0]), int(cam.image_size[1])),
+                int(c.sum() // max(self._spec.n_markers, 1)),
+                tuple(tuple(int(v) for v in r) for r in c),
+                round(float((c > 0).mean()), 3),
+            )
+            for cam, c in zip(self._rig.cameras, cells, strict=True)
+        )
+        return CalibrationCoverage(cols, rows, cams)
 
     def stop_capture(self) -> CalibrationStatus:
         with self._lock:

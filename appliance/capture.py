@@ -115,7 +115,7 @@ class AssemblerMetrics:
     incomplete: int = 0
     dropped: int = 0  # sets dropped because fusion fell behind (oldest first)
     late_frames: int = 0  # frames that arrived after their set was emitted
-    duplicate_frames: int = 0
+    duplicate_frames: int = 0  # a second frame of one camera for one set (the first is kept)
     last_spread_ns: int = 0
 
 
@@ -152,11 +152,6 @@ class FrameSetAssembler:
         self._last_key = -1  # highest key emitted (trigger mode)
         self._last_t_ref_ns = -(2**62)  # newest emitted reference time (free-run)
         self._next_free_key = 0
-
-    @property
-    def queued(self) -> int:
-        """Sets ready and waiting for fusion now (at most `queue_size`)."""
-        return len(self._ready)
 
     @property
     def queue_size(self) -> int:

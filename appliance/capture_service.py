@@ -16,6 +16,7 @@ import logging
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from appliance.capture import Capture
@@ -65,6 +66,7 @@ class CaptureStatus:
     incomplete_sets: int
     dropped_sets: int
     late_frames: int
+    duplicate_frames: int
     last_spread_ms: float
     workers: str
     detect_dropped_frames: int
@@ -88,7 +90,9 @@ class CaptureService:
         setup: ActiveSetup,
         workers: str,
         lock: threading.RLock,
+        settings_file: Path | None = None,
     ) -> None:
+        self._settings_file = settings_file
         self._capture = capture
         self._pipeline = pipeline
         self._setup = setup
@@ -135,6 +139,7 @@ class CaptureService:
             incomplete_sets=a.incomplete,
             dropped_sets=a.dropped,
             late_frames=a.late_frames,
+            duplicate_frames=a.duplicate_frames,
             last_spread_ms=round(a.last_spread_ns / 1e6, 3),
             workers=self._workers,
             detect_dropped_frames=self._capture.detect_dropped,
@@ -209,8 +214,11 @@ class CaptureService:
     def camera(self, camera_id: int) -> CameraStatus:
         return self._camera(self._index(camera_id))
 
-    def update_camera(self, camera_id: int, settings: Mapping[str, SettingValue]) -> CameraStatus:
-        """Check the settings given (None = leave as is) against the camera's ranges, then store and apply them.
+    def update_camera(
+        self, camera_id: int, settings: Mapping[str, SettingValue], persist: bool = False
+    ) -> CameraStatus:
+        """Check the settings given (None = leave as is) against the camera's ranges, then store and apply them;
+        with `persist` also save them to the state folder (`appliance.camera_state`), applied at the next start.
 
         400 if none is given, 422 (`SettingRangeError`, naming the field and the range) if one is outside, 409
         if the camera is slow, 503 if the device refuses them (they are rolled back; the camera keeps running).
@@ -231,6 +239,14 @@ class CaptureService:
             raise DriverError(
                 url, f"the camera refused {clean} ({err}); its previous settings were restored"
             ) from err
+        if persist:
+            if self._settings_file is None:
+                raise ConfigError(
+                    "camera settings: no state folder to keep them in; set recording.state_folder"
+                )
+            from appliance.camera_state import save_settings
+
+            save_settings(self._settings_file, i, url, clean)
         return self._camera(i)
 
     def camera_jpeg(self, camera_id: int, quality: int = 80) -> bytes:

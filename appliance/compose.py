@@ -23,16 +23,22 @@ from appliance.bus import Bus
 from appliance.calibration_service import CalibrationService
 from appliance.capture import CameraSpec, Capture, CaptureSystem, Detector, Opener
 from appliance.capture_service import CaptureService
+from appliance.cluster.centre import ClusterCapture
 from appliance.config import AppConfig
+from appliance.ground_service import GroundService
 from appliance.live_service import LiveService
+from appliance.masks import STATE_FILE as MASKS_FILE
+from appliance.masks import MaskService, MaskSet, load_saved_masks
 from appliance.outputs import Output, build_outputs
 from appliance.pipeline import Fuser, LiveFrame, Pipeline
+from appliance.review import ReviewService
 from appliance.rigid_service import STATE_FILE, BodyStage, RigidBodyService, definitions_from_config
 from appliance.status import StatusService
 from appliance.take_service import TakeService, WriterFactory
 from appliance.takes import TakeStore, Writer
 from appliance.tracking_setup import ActiveSetup, TrackingSetup, build_setup
 from appliance.trigger_monitor import TriggerMonitor
+from mvcap import kernels
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig
 from mvcap.messages import Blobs2D, Frame
@@ -42,15 +48,20 @@ log = logging.getLogger(__name__)
 __all__ = ["Appliance", "build_appliance", "default_detector", "default_tracker", "default_writer_factory"]
 
 
-def default_detector(config: AppConfig, setup: TrackingSetup) -> Detector:
-    """Blob detection with the config's `[detection]` settings, camera ids from the rig."""
+def default_detector(config: AppConfig, setup: TrackingSetup, masks: MaskSet | None = None) -> Detector:
+    """Blob detection with the config's `[detection]` settings, camera ids from the rig, each camera's
+    reflection mask from `masks` (read per frame, so a new mask applies from the next frame)."""
     from mvcap.detection import DetectionConfig, detect_blobs
 
     det_cfg = DetectionConfig(**config.detection.as_kwargs())
     camera_ids = [cam.id for cam in setup.rig.cameras]
+    mask_set = masks or MaskSet(len(camera_ids))
 
     def detect(camera_index: int, frame: Frame, frame_index: int) -> Blobs2D:
-        return detect_blobs(frame.image, camera_ids[camera_index], frame_index, frame.t_sensor_ns, det_cfg)
+        return detect_blobs(
+            frame.image, camera_ids[camera_index], frame_index, frame.t_sensor_ns, det_cfg,
+            mask_set.get(camera_index),
+        )  # fmt: skip
 
     return detect
 
@@ -77,33 +88,54 @@ def default_tracker(config: AppConfig, setup: TrackingSetup) -> Fuser:
 
 
 def default_writer_factory(path: Path, meta: dict[str, Any], setup: TrackingSetup) -> Writer:
-    """A take's MCAP writer (`appliance.recording.RecordingWriter`) for the setup in use at its start."""
-    from appliance.recording import RecordingWriter
+    """A take's MCAP writer (`appliance.recording.RecordingWriter`) for the setup in use at its start, dated by
+    the monotonic → Unix-epoch offset read as it opens (the sensor times are monotonic)."""
+    from appliance.recording import RecordingWriter, monotonic_epoch_offset_ns
 
-    return RecordingWriter(path, setup.rig, list(setup.labels), setup.marker_diameter_mm, meta, foxglove=True)
+    return RecordingWriter(
+        path, setup.rig, list(setup.labels), setup.marker_diameter_mm, meta, foxglove=True,
+        epoch_offset_ns=monotonic_epoch_offset_ns(),
+    )  # fmt: skip
 
 
 def build_capture(
-    config: AppConfig, setup: TrackingSetup, opener: Opener | None = None, detector: Detector | None = None
+    config: AppConfig,
+    setup: TrackingSetup,
+    opener: Opener | None = None,
+    detector: Detector | None = None,
+    masks: MaskSet | None = None,
 ) -> Capture:
     """The capture system `capture.workers` names: capture-node processes ("process") or threads ("threads").
 
     Capture nodes open cameras by URL and detect with `[detection]` in their own process, so an injected
     opener or detector (test doubles) needs `workers = "threads"`; asking for both is a `ConfigError`.
     """
+    from appliance.camera_state import SETTINGS_FILE, load_saved_settings
     from drivers.base import CaptureContext
     from drivers.registry import open_camera
 
     cap = config.capture
+    saved = load_saved_settings(
+        config.recording.resolved_state_folder() / SETTINGS_FILE, [c.url for c in config.cameras]
+    )  # kept with PATCH /cameras/{id}?persist=true: over the config's
     specs = [
         CameraSpec(
             c.url,
             c.backend_options(),
-            c.settings.model_dump(exclude_none=True),
+            {**c.settings.model_dump(exclude_none=True), **saved[i]},
             CaptureContext(camera_index=i, fps_hz=cap.fps_hz, scene=config.scene, seed=config.seed),
         )
         for i, c in enumerate(config.cameras)
     ]
+    if config.cluster is not None:  # the cameras run on capture nodes on other hosts (`mvcap node`)
+        if opener is not None or detector is not None:
+            raise ConfigError(
+                "config: [cluster]: the cameras run on capture nodes, not with an injected opener"
+            )
+        ids = [cam.id for cam in setup.rig.cameras]
+        return ClusterCapture(
+            specs, cap.fps_hz, ids, config.cluster, deadline_ms=cap.set_deadline_ms, queue_size=cap.queue_size
+        )
     if cap.workers == "process":
         injected = [name for name, v in (("opener", opener), ("detector", detector)) if v is not None]
         if injected:
@@ -127,13 +159,14 @@ def build_capture(
             failures_before_reconnect=cap.failures_before_reconnect,
             backoff_s=cap.reconnect_backoff_s,
             backoff_max_s=cap.reconnect_backoff_max_s,
+            masks=masks,
         )
     in_capture = cap.detect_in_capture_threads
     return CaptureSystem(
         specs,
         cap.fps_hz,
         opener or open_camera,
-        (detector or default_detector(config, setup)) if in_capture else None,
+        (detector or default_detector(config, setup, masks)) if in_capture else None,
         deadline_ms=cap.set_deadline_ms,
         queue_size=cap.queue_size,
         grab_timeout_s=cap.grab_timeout_s,
@@ -154,7 +187,7 @@ def _unsynchronised_reason(config: AppConfig) -> str:
 class Appliance:
     """The running appliance: its services and their lifecycle. Built by `build_appliance`.
 
-    `capture`, `takes`, `calibration`, `status`, `live` and `rigid_bodies` are what the REST API and the
+    `capture`, `takes`, `calibration`, `status`, `live`, `rigid_bodies`, `masks`, `review` and `ground` are what the REST API and the
     WebSocket call; `config` is the configuration it runs (read once, never changed).
     """
 
@@ -171,9 +204,15 @@ class Appliance:
         trigger: TriggerMonitor,
         store: TakeStore,
         rigid_bodies: RigidBodyService,
+        masks: MaskService,
+        review: ReviewService,
+        ground: GroundService,
         outputs: Sequence[Output] = (),
     ) -> None:
         self.config = config
+        self.ground = ground
+        self.masks = masks
+        self.review = review
         self.rigid_bodies = rigid_bodies
         self.capture = capture
         self.takes = takes
@@ -199,8 +238,10 @@ class Appliance:
         self._trigger.start()
         if self.config.capture.autostart:
             self.capture.start()
-            if not self.capture.wait_first_attempts(open_timeout_s):
-                log.warning("not every camera answered within %.0f s; continuing", open_timeout_s)
+        # while the capture nodes start (they load their own): loading holds this process's GIL for a second
+        kernels.warm_up_before_live()
+        if self.config.capture.autostart and not self.capture.wait_first_attempts(open_timeout_s):
+            log.warning("not every camera answered within %.0f s; continuing", open_timeout_s)
         for output in self._outputs:  # QTM RT, OSC, Foxglove (appliance.outputs), when configured
             output.start()
         n = len(self.config.cameras)
@@ -237,16 +278,24 @@ def build_appliance(
     architecture still comes from `config.capture.workers` alone (see `build_capture`)."""
     active = ActiveSetup(setup or build_setup(config))
     current = active.current
-    capture = build_capture(config, current, opener, detector)
-    detects_in_capture = config.capture.workers == "process" or config.capture.detect_in_capture_threads
+    mask_file = config.recording.resolved_state_folder() / MASKS_FILE
+    saved_masks = load_saved_masks(mask_file, len(config.cameras))
+    mask_set = MaskSet(
+        len(config.cameras), saved_masks if saved_masks is not None else [c.mask_px for c in config.cameras]
+    )
+    capture = build_capture(config, current, opener, detector, mask_set)
+    detects_in_capture = (
+        config.cluster is not None
+        or config.capture.workers == "process"
+        or config.capture.detect_in_capture_threads
+    )
     bus: Bus[LiveFrame] = Bus(config.server.live_queue_size)
     bodies = BodyStage(rate_hz=config.capture.fps_hz)  # rigid bodies after fusion; defined below
     pipeline = Pipeline(
         capture.assembler,
         tracker or default_tracker(config, current),
         bus.publish,
-        len(capture.specs),
-        None if detects_in_capture else (detector or default_detector(config, current)),
+        None if detects_in_capture else (detector or default_detector(config, current, mask_set)),
         max_set_age_ns=config.capture.max_set_age_ns(),
         deadline_ns=round(config.capture.set_deadline_ms * 1e6),
         bodies=bodies,
@@ -262,7 +311,12 @@ def build_appliance(
     store = TakeStore(config.recording.resolved_folder())
     applied_rig_path(config)  # a state folder that is the recordings folder is refused here
     lock = threading.RLock()  # capture and take transitions, one at a time
-    capture_service = CaptureService(capture, pipeline, active, config.capture.workers, lock)
+    workers = "cluster" if config.cluster is not None else config.capture.workers
+    from appliance.camera_state import SETTINGS_FILE
+
+    capture_service = CaptureService(
+        capture, pipeline, active, workers, lock, config.recording.resolved_state_folder() / SETTINGS_FILE
+    )
     takes = TakeService(
         config.recording,
         store,
@@ -300,6 +354,10 @@ def build_appliance(
         thresholds=QualityThresholds(**config.calibration.thresholds.model_dump()),
     )
     pipeline.frameset_observers.append(calibration.add_frameset)
+    masks = MaskService(mask_set, current.rig, mask_file)
+    pipeline.frameset_observers.append(masks.add_frameset)
+    ground = GroundService(lambda: active.current.rig, apply_rig)
+    pipeline.frameset_observers.append(ground.add_frameset)
     live = LiveService(bus, pipeline)
     outputs = build_outputs(
         config,
@@ -324,11 +382,15 @@ def build_appliance(
             active,
             _unsynchronised_reason(config),
             detects_in_fusion_thread=not detects_in_capture,
+            cluster=capture.status if isinstance(capture, ClusterCapture) else None,
         ),
         live=live,
         pipeline=pipeline,
         trigger=trigger,
         store=store,
         rigid_bodies=rigid_bodies,
+        masks=masks,
+        review=ReviewService(active, takes),
+        ground=ground,
         outputs=outputs,
     )

@@ -81,6 +81,13 @@ class CameraConfig(_Section):
     settings: CameraSettings = Field(
         default_factory=CameraSettings, title="Settings", description="Exposure and gain."
     )
+    mask_px: list[tuple[float, float, float]] = Field(
+        default_factory=list,
+        title="Reflection mask",
+        description="Discs [x, y, radius] in image pixels that blob detection ignores (static reflections); the "
+        "state folder's masks.json, written by the page or POST /masks/save, replaces them.",
+        max_length=512,
+    )
     options: CameraOptions = Field(
         title="Backend options",
         description="Options of the URL's backend (`drivers.config`: MockCameraConfig for mock://, "
@@ -651,6 +658,101 @@ def is_loopback_host(host: str) -> bool:
         return False  # a host name: it may resolve to anything
 
 
+_NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+
+
+class ClusterNodeConfig(_Section):
+    """One capture node of a cluster: its name and the cameras it hosts."""
+
+    name: str = Field(
+        title="Node name",
+        description="The node's name in key expressions (mvcap/<rig>/node/<name>/...): letters, digits, - and _.",
+        pattern=_NAME_PATTERN,
+    )
+    cameras: list[int] = Field(
+        title="Cameras",
+        description="Indices into [[cameras]] of the cameras this node runs.",
+        min_length=1,
+        max_length=64,
+    )
+    endpoint: str | None = Field(
+        default=None,
+        title="Node's endpoint",
+        description="Where this node connects (a router or relay on its way to the centre); unset = [cluster] "
+        "endpoint.",
+        min_length=5,
+        max_length=256,
+    )
+
+
+class ClusterConfig(_Section):
+    """Capture nodes on other hosts over Zenoh (`appliance.cluster`); absent = the cameras run on this host."""
+
+    rig: str = Field(
+        default="mvcap",
+        title="Rig key",
+        description="The rig's name in key expressions (mvcap/<rig>/...): rigs on one network stay apart.",
+        pattern=_NAME_PATTERN,
+    )
+    node: str | None = Field(
+        default=None,
+        title="This node",
+        description="The node `mvcap node` runs with this file (`--name` overrides); unused by the centre.",
+        pattern=_NAME_PATTERN,
+    )
+    nodes: list[ClusterNodeConfig] = Field(
+        title="Nodes", description="Every capture node and its cameras.", min_length=1, max_length=64
+    )
+    mode: Literal["peer", "client"] = Field(
+        default="peer",
+        title="Zenoh mode",
+        description="peer: the centre listens on `endpoint`, nodes connect to it; client: every process "
+        "connects to a Zenoh router (zenohd) at `endpoint`.",
+    )
+    endpoint: str = Field(
+        default="tcp/127.0.0.1:7447",
+        title="Endpoint",
+        description="Zenoh locator (tcp/HOST:PORT, tls/HOST:PORT): the centre's (peer) or the router's (client).",
+        min_length=5,
+        max_length=256,
+    )
+    multicast_scouting: bool = Field(
+        default=False,
+        title="Multicast scouting",
+        description="Let Zenoh find peers by UDP multicast as well as by `endpoint`.",
+    )
+    zenoh_config: str | None = Field(
+        default=None,
+        title="Zenoh config file",
+        description="A Zenoh JSON5 config (TLS certificates, access control) read first; ours is applied over it.",
+        max_length=4096,
+    )
+    heartbeat_ms: float = Field(
+        default=100.0, title="Heartbeat", description="How often a node says it is alive, ms.", ge=10, le=5000
+    )
+    node_timeout_ms: float = Field(
+        default=1000.0,
+        title="Node timeout",
+        description="A node silent for this long is disconnected: its cameras are no longer waited for, ms.",
+        ge=50,
+        le=60000,
+    )
+    trigger_epoch_ns: int = Field(
+        default=0,
+        title="Trigger epoch",
+        description="CLOCK_MONOTONIC time of trigger 0 for software-triggered cameras (mock, replay) on every "
+        "node; 0 = boot, shared by nodes on one machine. Hardware-triggered cameras ignore it.",
+        ge=0,
+    )
+
+    def node_named(self, name: str) -> ClusterNodeConfig:
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        known = ", ".join(n.name for n in self.nodes)
+        raise ConfigError(f"cluster: no node named {name!r}; the nodes are {known}")
+
+
 class AppConfig(_Section):
     """The whole appliance configuration (one TOML file)."""
 
@@ -711,6 +813,36 @@ class AppConfig(_Section):
         "are kept in the state folder's rigid-bodies.json.",
         max_length=64,
     )
+    cluster: ClusterConfig | None = Field(
+        default=None,
+        title="Cluster",
+        description="Capture nodes on other hosts (`mvcap node`); absent = the cameras run on this host.",
+    )
+
+    @model_validator(mode="after")
+    def _cluster_cameras(self) -> AppConfig:
+        """Every camera belongs to exactly one node of [cluster]."""
+        if self.cluster is None:
+            return self
+        names = [n.name for n in self.cluster.nodes]
+        if len(set(names)) != len(names):
+            raise ValueError(f"cluster.nodes: node names must be unique, got {names}")
+        owner: dict[int, str] = {}
+        for node in self.cluster.nodes:
+            for i in node.cameras:
+                if not 0 <= i < len(self.cameras):
+                    raise ValueError(
+                        f"cluster.nodes {node.name!r}: camera {i} does not exist (cameras are 0..{len(self.cameras) - 1})"
+                    )
+                if i in owner:
+                    raise ValueError(f"cluster.nodes: camera {i} is in both {owner[i]!r} and {node.name!r}")
+                owner[i] = node.name
+        orphans = [i for i in range(len(self.cameras)) if i not in owner]
+        if orphans:
+            raise ValueError(
+                f"cluster.nodes: cameras {orphans} belong to no node; list each in one node's cameras"
+            )
+        return self
 
     @model_validator(mode="after")
     def _qtm_rt_remote_needs_token(self) -> AppConfig:

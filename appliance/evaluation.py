@@ -136,14 +136,14 @@ def _truth_def_poses(definition: Any, truth: Any, labels: Sequence[str]) -> tupl
     scene's body frame is the Kabsch fit of one onto the other (markers matched by label, else by order)."""
     from scipy.spatial.transform import Rotation
 
-    from fusion.rigid import kabsch
+    from mvcap.geometry import kabsch
 
     cols = list(truth.marker_indices)
     if definition.marker_labels and all(lab in labels for lab in definition.marker_labels):
         order = [cols.index(labels.index(lab)) for lab in definition.marker_labels]
     else:
         order = list(range(len(cols)))
-    rx, tx = kabsch(definition.markers_mm, truth.markers_body_mm[order])
+    rx, tx, _ = kabsch(definition.markers_mm, truth.markers_body_mm[order])
     rt = Rotation.from_quat(truth.quat_xyzw).as_matrix()
     r_def = rt @ rx
     p_def = rt @ tx + truth.position_mm

@@ -3,7 +3,9 @@
 Owns `export_recording` and `fused_arrays`. Points are the fused tracks, labelled by the recording's labels
 (or `ID<n>`), in mm in the world frame, one row per frame in frame order. A missing sample is a gap (C3D:
 NaN point, residual −1; TRC/CSV: empty cells), never zero; predicted samples (class 3) are gaps unless
-`include_predicted`. Not here: reading MCAP records (`appliance.recording`).
+`include_predicted`. C3D residuals are in the point units (mm, `appliance.residuals.marker_residual_mm`), each
+point's fourth word laid out as the C3D standard says (below). Not here: reading MCAP records
+(`appliance.recording`).
 """
 
 from __future__ import annotations
@@ -17,13 +19,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from appliance.recording import RecordingReader
+from appliance.residuals import marker_residual_mm
 from mvcap.errors import ConfigError, DataFileError
 from mvcap.messages import MarkerClass
 
 FloatArray = NDArray[np.float64]
 ExportFormat = Literal["c3d", "trc", "csv"]
 FORMATS: tuple[str, ...] = ("c3d", "trc", "csv")
-_RESIDUAL_UNIT_PX = 0.01  # a float C3D stores a residual as a whole number of |POINT:SCALE|
+_RESIDUAL_UNIT_MM = 0.05  # |POINT:SCALE|: a C3D residual is a whole number (1 … 255) of it, so ≤ 12.75 mm
+_C3D_CAMERAS = 7  # the camera mask's bits
 
 
 def fused_arrays(
@@ -37,7 +41,8 @@ def fused_arrays(
 class FusedTable(NamedTuple):
     """A recording's fused tracks as dense arrays, one column per marker ID (ids (n,), in ID order), frame
     order: points (F, n, 3) mm, classes (F, n), residual_px (F, n) (> 0 measured, 0 predicted, NaN gap or not
-    given), camera_mask (F, n) (0 = not given)."""
+    given), camera_mask (F, n) (0 = not given), residual_mm (F, n) (`marker_residual_mm` with the recording's
+    rig; NaN without one)."""
 
     frames: NDArray[np.int64]
     points: FloatArray
@@ -47,11 +52,13 @@ class FusedTable(NamedTuple):
     ids: NDArray[np.int64]
     residual_px: FloatArray
     camera_mask: NDArray[np.int64]
+    residual_mm: FloatArray
 
 
 def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
     """Every fused frame of `src` laid out by marker ID: frames whose rows vary in number (n unknown) line up."""
     rec = RecordingReader(src)
+    rig = rec.rig()
     fused = list(rec.fused())
     if not fused:
         raise DataFileError(rec.path, "has no fused tracks (/fusion/tracks); run `mvcap process` on it first")
@@ -62,6 +69,7 @@ def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
     classes = np.zeros((n_f, n), dtype=np.int8)
     residual = np.full((n_f, n), np.nan)
     mask = np.zeros((n_f, n), dtype=np.int64)
+    residual_mm = np.full((n_f, n), np.nan)
     names: dict[int, str] = {}
     for r, f in enumerate(fused):
         c = np.array([col[int(i)] for i in f.ids.tolist()], dtype=np.int64)
@@ -72,6 +80,8 @@ def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
         if len(f.residual_px) == len(f):
             residual[r, c] = f.residual_px
             mask[r, c] = f.camera_mask
+            if rig is not None:
+                residual_mm[r, c] = marker_residual_mm(f, rig)
         for i, name in zip(f.ids.tolist(), f.labels, strict=False):
             if names.get(int(i), "ID").startswith("ID"):  # a marker-set label, once given, names the ID
                 names[int(i)] = name
@@ -84,8 +94,9 @@ def fused_table(src: str | Path, include_predicted: bool = False) -> FusedTable:
     frames = np.array([f.frame_index for f in fused], dtype=np.int64)
     order = np.argsort(frames, kind="stable")
     return FusedTable(
-        frames[order], points[order], classes[order], labels, rate, ids, residual[order], mask[order]
-    )
+        frames[order], points[order], classes[order], labels, rate, ids, residual[order], mask[order],
+        residual_mm[order],
+    )  # fmt: skip
 
 
 def _write_c3d(
@@ -95,36 +106,68 @@ def _write_c3d(
     rate: float,
     first_frame: int,
     classes: NDArray[np.int8] | None = None,
-    residual_px: FloatArray | None = None,
+    residual_mm: FloatArray | None = None,
     camera_mask: NDArray[np.int64] | None = None,
 ) -> None:
-    """C3D residual per the standard: > 0 a measured point (the fusion's RMS reprojection residual, px, in units of
-    |POINT:SCALE| = 0.01 px, at least one unit), 0 a computed one (a prediction, or a mode that gives no residual), −1 a gap. Camera mask: the first
-    7 rig cameras used (the C3D field has 7 bits)."""
+    """Points (F, n, 3) mm as a float C3D (ezc3d writes it), then each point's fourth word per the standard."""
     import ezc3d
 
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c["parameters"]["POINT"]["LABELS"]["value"] = labels
     c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
-    c["parameters"]["POINT"]["SCALE"]["value"] = [-_RESIDUAL_UNIT_PX]  # float points; residuals in its units
+    c["parameters"]["POINT"]["SCALE"]["value"] = [-_RESIDUAL_UNIT_MM]  # float points; residuals in its units
     data = np.ones((4, points.shape[1], points.shape[0]))
     data[:3] = points.transpose(2, 1, 0)
     missing = ~np.all(np.isfinite(points), axis=2).T  # (n, F)
     data[:, missing] = np.nan
     c["data"]["points"] = data
-    res = np.zeros(missing.shape)
-    masks = np.zeros((7, *missing.shape), dtype=bool)
-    if residual_px is not None and classes is not None and camera_mask is not None:
-        measured = (classes.T != MarkerClass.PREDICTED) & np.isfinite(residual_px.T) & (residual_px.T > 0)
-        res = np.where(measured, np.maximum(np.nan_to_num(residual_px.T), _RESIDUAL_UNIT_PX), 0.0)
-        bits = np.right_shift(camera_mask.T[None], np.arange(7)[:, None, None]) & 1
-        masks = (bits > 0) & measured[None]
-    residuals = np.where(missing, -1.0, res)[None]
-    c["data"]["meta_points"] = {"residuals": residuals, "camera_masks": masks & ~missing[None]}
     c["header"]["points"]["first_frame"] = int(first_frame)
     c.write(str(dst))
     _match_header_scale(dst, float(c["parameters"]["POINT"]["SCALE"]["value"][0]))
+    _write_point_words(dst, c3d_point_words(points, classes, residual_mm, camera_mask))
+
+
+def c3d_point_words(
+    points: FloatArray,
+    classes: NDArray[np.int8] | None,
+    residual_mm: FloatArray | None,
+    camera_mask: NDArray[np.int64] | None,
+) -> NDArray[np.float32]:
+    """The fourth word of every point (F, n), as the C3D standard lays it out (C3D.org, "3D point data"): an
+    int16 whose low byte is the residual / |POINT:SCALE| and whose high byte bits 0-6 say which cameras
+    1-7 saw the point, stored in a float file as that integer's float value; < 0 (−1) = invalid (a gap).
+    Here: a measured point carries its residual in mm (at least one unit, at most 255: 12.75 mm) and the first
+    7 rig cameras that measured it; 0 = a computed point (a prediction, or a measured one whose residual the
+    fusion mode does not give: the standard's "interpolated / computed"); −1 = a gap."""
+    gap = ~np.all(np.isfinite(points), axis=2)
+    words = np.zeros(gap.shape, dtype=np.float32)
+    if residual_mm is not None and classes is not None and camera_mask is not None:
+        measured = (classes != MarkerClass.PREDICTED) & np.isfinite(residual_mm) & ~gap
+        units = np.clip(np.rint(np.nan_to_num(residual_mm) / _RESIDUAL_UNIT_MM), 1, 255).astype(np.int64)
+        cameras = camera_mask & ((1 << _C3D_CAMERAS) - 1)
+        words = np.where(measured, (cameras << 8) | units, 0).astype(np.float32)
+    return np.where(gap, np.float32(-1.0), words)
+
+
+def _write_point_words(dst: Path, words: NDArray[np.float32]) -> None:
+    """Overwrite the fourth float of every point in the data section of the float, Intel-order, point-only C3D
+    that ezc3d wrote (ezc3d 1.7 swaps the residual and camera bytes of float files: pyomeca/ezc3d#386)."""
+    with open(dst, "r+b") as fh:
+        header = fh.read(512)
+        n_points, n_analog, first, last, _gap, _scale, start_block = struct.unpack_from("<HHHHHfH", header, 2)
+        n_frames = last - first + 1
+        if n_analog or n_points != words.shape[1] or n_frames != words.shape[0]:
+            raise DataFileError(dst, "the C3D written has an unexpected layout; cannot set its residuals")
+        fh.seek((start_block - 1) * 512)
+        block = (
+            np.frombuffer(fh.read(n_frames * n_points * 16), dtype="<f4")
+            .reshape(n_frames, n_points, 4)
+            .copy()
+        )
+        block[:, :, 3] = words
+        fh.seek((start_block - 1) * 512)
+        fh.write(block.tobytes())
 
 
 def _match_header_scale(dst: Path, scale: float) -> None:
@@ -210,14 +253,14 @@ def export_recording(
     full = np.arange(frames[0], frames[-1] + 1)
     dense = np.full((full.size, *points.shape[1:]), np.nan)
     dense_cls = np.zeros((full.size, points.shape[1]), dtype=np.int8)
-    dense_res = np.full((full.size, points.shape[1]), np.nan)
+    dense_res = np.full((full.size, points.shape[1]), np.nan)  # mm
     dense_mask = np.zeros((full.size, points.shape[1]), dtype=np.int64)
     dense[frames - frames[0]] = points
     if up is not None:
         rig = RecordingReader(src).rig()
         dense = dense @ _up_rotation(str(rig.up_axis) if rig is not None else "z", up).T
     dense_cls[frames - frames[0]] = classes
-    dense_res[frames - frames[0]] = t.residual_px
+    dense_res[frames - frames[0]] = t.residual_mm
     dense_mask[frames - frames[0]] = t.camera_mask
     out = Path(dst)
     if out.is_dir() or not out.parent.is_dir():

@@ -30,7 +30,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
-from typing import Any, assert_never
+from typing import TYPE_CHECKING, Any, assert_never
 
 import numpy as np
 
@@ -45,6 +45,9 @@ from appliance.capture import (
 )
 from mvcap.errors import DriverError
 from mvcap.messages import Blobs2D, Frame
+
+if TYPE_CHECKING:
+    from appliance.masks import MaskSet
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +68,8 @@ class NodeSetup:
     settings: tuple[dict[str, Any], ...]
     switch_interval_s: float
     detect_threads: int = 1
+    masks: tuple[tuple[tuple[float, float, float], ...], ...] = ()
+    """Per camera of the node: the reflection mask's discs x, y, radius px (`appliance.masks`)."""
 
 
 # -- the wire ---------------------------------------------------------------------------------------------------
@@ -83,10 +88,12 @@ ReplyValue = dict[str, Any] | bytes | None
 
 @dataclass(frozen=True)
 class CameraConnected:
-    """A camera of the node opened (True) or lost its device (False). `camera` is the node's local index."""
+    """A camera of the node opened (True) or lost its device (False). `camera` is the node's local index;
+    `reconnects` travels with it so the status never shows a camera back with the count of before."""
 
     camera: int
     connected: bool
+    reconnects: int
 
 
 @dataclass(frozen=True)
@@ -153,11 +160,21 @@ class EncodeJpeg:
 
 
 @dataclass(frozen=True)
+class SetMask:
+    """Detect camera `camera`'s frames with these reflection-mask discs (x, y, radius px; () = none); answered
+    by a `Reply` with None."""
+
+    req_id: int
+    camera: int
+    discs: tuple[tuple[float, float, float], ...]
+
+
+@dataclass(frozen=True)
 class StopNode:
     """Stop the cameras, send the `FinalReport` and exit."""
 
 
-NodeCommand = ApplySettings | EncodeJpeg | StopNode
+NodeCommand = ApplySettings | EncodeJpeg | SetMask | StopNode
 """What the main process asks of a node."""
 
 
@@ -205,11 +222,14 @@ class _Node:
 
     def __init__(self, setup: NodeSetup, data: Connection) -> None:
         from drivers.registry import open_camera
-        from mvcap.detection import DetectionConfig
+        from mvcap.detection import DetectionConfig, ReflectionMask
 
         self.setup = setup
         self._data = data
         self._det_cfg = DetectionConfig(**setup.detection)
+        self.masks: list[ReflectionMask | None] = [None] * len(setup.specs)
+        for i, discs in enumerate(setup.masks):
+            self.masks[i] = ReflectionMask(discs) if discs else None
         self._send_lock = threading.Lock()
         self.parent_gone = False
         self._pending: deque[CapturedFrame] = deque(maxlen=max(2 * len(setup.specs), 4))
@@ -259,7 +279,7 @@ class _Node:
             self._ready.notify()
 
     def on_connected(self, i: int, connected: bool) -> None:
-        self.send(CameraConnected(i, connected))
+        self.send(CameraConnected(i, connected, self.workers[i].metrics.reconnects))
 
     def detect_loop(self) -> None:
         from mvcap.detection import detect_blobs
@@ -279,7 +299,8 @@ class _Node:
             f = cf.frame
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
             t_start = time.monotonic_ns()
-            b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg)
+            mask = self.masks[cf.camera_index]
+            b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg, mask)
             t_done = time.monotonic_ns()
             packed = pack_frame(cf.camera_index, f, b, t_done)
             self.detect_busy_ns += t_done - t_start
@@ -334,16 +355,22 @@ def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.setswitchinterval(setup.switch_interval_s)
+    from mvcap import kernels
+
+    kernels.warm_up_before_live()  # before the cameras stream: loading the kernels holds the GIL for about a second
     node = _Node(setup, data)
     node.start()
     try:
-        _serve_commands(commands, node.workers, node.send)
+        _serve_commands(commands, node.workers, node.send, node.masks)
     finally:
         node.close()
 
 
 def _serve_commands(
-    commands: Connection, workers: list[CameraWorker], send: Callable[[NodeEvent], None]
+    commands: Connection,
+    workers: list[CameraWorker],
+    send: Callable[[NodeEvent], None],
+    masks: list[Any] | None = None,
 ) -> None:
     while True:
         try:
@@ -360,6 +387,12 @@ def _serve_commands(
                 case EncodeJpeg(_, camera, quality):
                     frame = workers[camera].latest
                     value = None if frame is None else encode_jpeg(frame.image, quality)
+                case SetMask(_, camera, discs):
+                    from mvcap.detection import ReflectionMask
+
+                    if masks is not None:
+                        masks[camera] = ReflectionMask(discs) if discs else None
+                    value = None
                 case _:
                     assert_never(cmd)
             send(Reply(cmd.req_id, value))
@@ -410,6 +443,7 @@ class ProcessCapture:
         failures_before_reconnect: int = 3,
         backoff_s: float = 0.5,
         backoff_max_s: float = 10.0,
+        masks: MaskSet | None = None,
     ) -> None:
         self.specs = list(cameras)
         self.fps_hz = fps_hz
@@ -437,6 +471,18 @@ class ProcessCapture:
         self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), nodes)]
         self._epoch_ns = 0
         self._running = False
+        self._masks = masks
+        if masks is not None:
+            masks.on_change(self._send_mask)
+
+    def _send_mask(self, index: int, discs: tuple[tuple[float, float, float], ...]) -> None:
+        """Tell the camera's node its new reflection mask (a node (re)started later gets it in its setup)."""
+        if not self._running:
+            return
+        try:
+            self._request(index, lambda req_id, camera: SetMask(req_id, camera, discs))
+        except (DriverError, TimeoutError) as err:  # a node restarting gets the mask in its setup
+            log.warning("camera %d: reflection mask not sent to its node (%s)", index, err)
 
     @property
     def running(self) -> bool:
@@ -480,7 +526,8 @@ class ProcessCapture:
         cmd_rx, cmd_tx = ctx.Pipe(duplex=False)
         setup = NodeSetup(self._node_specs(link), self._camera_ids[link.lo : link.hi], self._detection,
                           self._worker_kwargs, tuple(self._settings[link.lo : link.hi]), self._switch_s,
-                          self._detect_threads)  # fmt: skip
+                          self._detect_threads,
+                          tuple(self._masks.discs(i) for i in range(link.lo, link.hi)) if self._masks else ())  # fmt: skip
         name = "mvcap-node" if len(self._links) == 1 else f"mvcap-node-{link.lo}"
         proc = ctx.Process(target=node_main, args=(setup, data_tx, cmd_rx), name=name, daemon=True)
         proc.start()
@@ -514,8 +561,9 @@ class ProcessCapture:
     def _handle(self, link: _Link, event: NodeEvent) -> None:
         lo = link.lo
         match event:
-            case CameraConnected(camera, connected):
+            case CameraConnected(camera, connected, reconnects):
                 self._metrics[lo + camera].connected = connected
+                self._metrics[lo + camera].reconnects = reconnects + self._reconnect_base[lo + camera]
                 self.assembler.set_expected(lo + camera, connected)
             case DetectDropped(frames, busy_ns):
                 link.dropped = frames

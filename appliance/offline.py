@@ -83,6 +83,7 @@ class OfflineTake:
     labels: list[str]
     rate_hz: float
     marker_diameter_mm: float
+    epoch_offset_ns: int | None = None  # an MCAP source's (`RecordingReader.epoch_offset_ns`): keeps its date
 
 
 def load_take(
@@ -110,6 +111,7 @@ def load_take(
         labels = list(reader.labels) or [f"M{i:02d}" for i in range(len(reader.meta.get("scene_labels", [])))]
         frames = reader.blobs_by_frame()
         diameter = reader.marker_diameter_mm
+        epoch_offset_ns = reader.epoch_offset_ns
     else:
         if not calibration:
             raise ConfigError(
@@ -119,6 +121,7 @@ def load_take(
         frames, rate, labels = npz_frames(src)
         rate = fps_hz or rate
         diameter = 25.0
+        epoch_offset_ns = None
     if n_markers:
         labels = labels[:n_markers] if len(labels) >= n_markers else [f"M{i:02d}" for i in range(n_markers)]
     if not labels and need_labels:
@@ -127,20 +130,38 @@ def load_take(
         )
     if not rate or rate <= 0:
         raise ConfigError(f"{src}: has no frame rate; give --fps HZ")
-    return OfflineTake(frames, rig, labels, rate, diameter)
+    return OfflineTake(frames, rig, labels, rate, diameter, epoch_offset_ns)
 
 
 def simulated_frames(
-    renderer: MockRenderer, rig: Rig, start: int, n: int, rate_hz: float
+    renderer: MockRenderer, rig: Rig, start: int, n: int, rate_hz: float, workers: int = 0
 ) -> Iterator[tuple[int, list[Blobs2D]]]:
     """Frame sets of scene frames `start` … `start + n - 1`: every camera's mock image, blob-detected.
-    The frame index is the scene frame, so truth lines up by frame index."""
+    The frame index is the scene frame, so truth lines up by frame index. `workers` > 0: detected in that
+    many worker processes, the frames handed over in shared memory (`appliance.detect_pool`)."""
     from mvcap.detection import detect_blobs
 
+    if workers > 0 and len({c.image_size for c in rig.cameras}) == 1:  # the slots hold one image size
+        yield from _pooled_frames(renderer, rig, range(start, start + n), rate_hz, workers)
+        return
     for k in range(n):
         f = start + k
         t_ns = round(f / rate_hz * 1e9)
         yield f, [detect_blobs(renderer.render(i, f), cam.id, f, t_ns) for i, cam in enumerate(rig.cameras)]
+
+
+def _pooled_frames(
+    renderer: MockRenderer, rig: Rig, frames: range, rate_hz: float, workers: int
+) -> Iterator[tuple[int, list[Blobs2D]]]:
+    from appliance.detect_pool import SharedFrameDetector
+
+    w, h = rig.cameras[0].image_size
+    sets = (
+        (f, round(f / rate_hz * 1e9), [renderer.render(i, f) for i in range(len(rig.cameras))])
+        for f in frames
+    )
+    with SharedFrameDetector([c.id for c in rig.cameras], (h, w), workers) as pool:
+        yield from pool.detect_sets(sets)
 
 
 def run_offline(
@@ -155,17 +176,20 @@ def run_offline(
     marker_diameter_mm: float = 25.0,
     bodies: Sequence[RigidBodyDefinition] = (),
     markerset: MarkerSet | None = None,
+    epoch_offset_ns: int | None = None,
 ) -> int:
     """Track every frame set and record blobs, local tracks, fused tracks, timing and the poses of `bodies`
     (`record_frame_set` and `appliance.rigid_service.BodyStage`, the live take's too; the definitions go in the
     metadata as `rigid_bodies`). With a `markerset`, fused tracks are labelled (`fusion.labeling.Labeller`,
-    its time per set in the frameset stats as `labelling_ns`). A set's sensor time is its first camera's `t_ns`.
-    Returns the frame sets done."""
+    its time per set in the frameset stats as `labelling_ns`). A set's sensor time is its first camera's `t_ns`;
+    `epoch_offset_ns` dates it (`RecordingWriter`; None: the first set is dated now). Returns the frame sets done."""
     from appliance.recording import RecordingWriter, record_frame_set
     from appliance.rigid_service import BodyStage
     from fusion.labeling import Labeller
     from fusion.tracker import Tracker
+    from mvcap import kernels
 
+    kernels.warm_up_in_background()  # no deadline offline: the reference runs until the kernels are loaded
     tracker = Tracker(
         rig, labels, mode=mode, rate_hz=rate_hz, config=options, marker_diameter_mm=marker_diameter_mm
     )
@@ -177,7 +201,9 @@ def run_offline(
         full_meta["rigid_bodies"] = [b.to_dict() for b in bodies]
     if markerset is not None:
         full_meta["markerset"] = markerset.name
-    with RecordingWriter(out, rig, labels, marker_diameter_mm, full_meta, foxglove=True) as rec:
+    with RecordingWriter(
+        out, rig, labels, marker_diameter_mm, full_meta, foxglove=True, epoch_offset_ns=epoch_offset_ns
+    ) as rec:
         for frame_index, blobs in frames:
             t_ns = blobs[0].t_ns if blobs else 0
             fused = tracker.step(blobs, frame_index, t_ns)

@@ -164,7 +164,14 @@ class LiveFrame:
                 "set": {k: self.stats[k] for k in ("cameras", "missing", "spread_ns", "complete")},
             }
             if include_blobs:
-                msg["blobs"] = [{"camera": b.camera_id, "xy_px": _rows(b.xy_px, 2)} for b in self.blobs]
+                msg["blobs"] = [
+                    {
+                        "camera": b.camera_id,
+                        "xy_px": _rows(b.xy_px, 2),
+                        "radius_px": np.round(b.radius_px, 2).tolist(),
+                    }
+                    for b in self.blobs
+                ]
             text = json.dumps(msg, separators=(",", ":"))
             self._json[include_blobs] = text
         if first and self.on_sent is not None:
@@ -210,7 +217,6 @@ class Pipeline(threading.Thread):
         assembler: FrameSetAssembler,
         tracker: Fuser,
         publish: Callable[[LiveFrame], None],
-        n_cameras: int,
         detector: Detector | None = None,
         max_set_age_ns: int | None = None,
         deadline_ns: int = 0,
@@ -221,7 +227,6 @@ class Pipeline(threading.Thread):
         self.assembler = assembler
         self.tracker = tracker
         self._publish = publish
-        self._n_cameras = n_cameras
         self._detector = detector
         self._max_age_ns = max_set_age_ns  # None: sets are fused however old
         self._deadline_ns = deadline_ns  # the extra age of a set emitted incomplete at its deadline

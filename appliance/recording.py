@@ -4,8 +4,10 @@ Owns `RecordingWriter`, `record_frame_set` (the one way a frame set is written, 
 `RecordingReader` and `recover`. Layout (docs/recording.md): JSON messages with jsonschema schemas on
 `/cameras/<name>/blobs` (one channel per camera), `/subsystems/<i>/local_tracks`, `/fusion/tracks` and
 `/timing/frameset`; attachment `rig.json` (mvcap rig file) and `markers.json`; metadata `mvcap` (labels, marker
-diameter, rate, caller's meta). One time rule: every message of a frame set is logged at the set's sensor time
-(`log_time`); `publish_time` is the message's own sensor time (a blob's camera frame, else the set's).
+diameter, rate, caller's meta) and `mvcap.clock` (`epoch_offset_ns`). One time rule: every message of a frame set
+is logged at the set's sensor time on the Unix-epoch clock (`log_time` = sensor ns + `epoch_offset_ns`, one
+offset per file, so Foxglove dates a take and plays it at real speed); `publish_time` is the message's own
+sensor time, unshifted (a blob's camera frame, else the set's), and the payloads keep their sensor `t_ns`.
 
 The writer closes a chunk (zstd) every `chunk_bytes` of messages or `flush_interval_ns` of host (monotonic) time,
 and writes it straight to the file, so after a crash (SIGKILL) at most the open chunk is lost; `recover` copies
@@ -35,6 +37,17 @@ FORMAT_VERSION = 1
 TOPIC_FUSED = "/fusion/tracks"
 TOPIC_TIMING = "/timing/frameset"
 TOPIC_BODY_PREFIX = "/rigid_body/"  # one channel per rigid body: /rigid_body/<name>
+CLOCK_METADATA = "mvcap.clock"  # {"epoch_offset_ns": ..., "sensor_clock": ...}
+
+
+def monotonic_epoch_offset_ns() -> int:
+    """Unix-epoch ns − monotonic ns now (the wall clock read between two monotonic reads, their midpoint):
+    what a live take adds to its sensor times (the host's monotonic clock) to date them."""
+    before = time.monotonic_ns()
+    wall = time.time_ns()
+    after = time.monotonic_ns()
+    return wall - (before + after) // 2
+
 
 _NUM_OR_NULL: dict[str, Any] = {"type": ["number", "null"]}
 _VEC3: dict[str, Any] = {"type": "array", "items": _NUM_OR_NULL, "minItems": 3, "maxItems": 3}
@@ -53,6 +66,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "roundness": {"type": "array", "items": {"type": "number"}},
             "peak": {"type": "array", "items": {"type": "number"}},
             "merged": {"type": "array", "items": {"type": "boolean"}},
+            "moments_px2": {"type": "array", "items": {"type": "array", "items": _NUM_OR_NULL}},
+            "peak_count": {"type": "array", "items": {"type": "integer"}},
         },
     },
     "mvcap.LocalTracks": {
@@ -157,9 +172,13 @@ class RecordingWriter:
         chunk_bytes: int = 512 * 1024,
         flush_interval_ns: int = 1_000_000_000,
         foxglove: bool = False,
+        epoch_offset_ns: int | None = None,
     ) -> None:
         """`foxglove`: also write Foxglove's well-known schemas (`appliance.outputs.foxglove.FoxgloveMcap`:
-        markers and cameras in metres, at the same sensor times), as takes and `mvcap simulate` do."""
+        markers and cameras in metres, at the same times), as takes and `mvcap simulate` do.
+        `epoch_offset_ns`: sensor ns + it = Unix-epoch ns, the file's `log_time` (a live take:
+        `monotonic_epoch_offset_ns()` at its start; a retracked take: its source's). None: fixed at the first
+        frame set, which is then dated the moment it is written (a simulation's clock starts at 0)."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -185,6 +204,7 @@ class RecordingWriter:
         self._last_flush_ns = time.monotonic_ns()
         self._closed = False
         self.messages = 0
+        self.epoch_offset_ns: int | None = None
         info = {
             "format_version": str(FORMAT_VERSION),
             "labels": json.dumps(list(labels)),
@@ -201,6 +221,15 @@ class RecordingWriter:
             from appliance.outputs.foxglove import FoxgloveMcap
 
             self._foxglove = FoxgloveMcap(self._w, rig)
+        if epoch_offset_ns is not None:
+            self._set_epoch(int(epoch_offset_ns), "given")
+
+    def _set_epoch(self, offset_ns: int, how: str) -> None:
+        """Fix the file's one epoch offset and write it out (metadata `mvcap.clock`, before any message)."""
+        self.epoch_offset_ns = offset_ns
+        self._w.add_metadata(CLOCK_METADATA, {"epoch_offset_ns": str(offset_ns), "fixed": how})
+        if self._foxglove is not None:
+            self._foxglove.epoch_offset_ns = offset_ns
 
     def _channel(self, topic: str, schema: str) -> int:
         cid = self._channels.get(topic)
@@ -216,7 +245,12 @@ class RecordingWriter:
         self._add_bytes(self._channel(topic, schema), data, log_ns, pub_ns)
 
     def _add_bytes(self, channel_id: int, data: bytes, log_ns: int, pub_ns: int) -> None:
-        self._w.add_message(channel_id, int(log_ns), data, int(pub_ns), self.messages)
+        """`log_ns`: the set's sensor time, logged on the epoch clock; `pub_ns`: sensor time, as it is."""
+        offset = self.epoch_offset_ns
+        if offset is None:
+            offset = time.time_ns() - int(log_ns)
+            self._set_epoch(offset, "first frame set")
+        self._w.add_message(channel_id, int(log_ns) + offset, data, int(pub_ns), self.messages)
         self.messages += 1
         self._pending += len(data)
         # the flush clock is the host's: a crash loses at most `flush_interval_ns` of wall time, whatever the
@@ -239,7 +273,7 @@ class RecordingWriter:
         self._add(topic, "mvcap.LocalTracks", t.to_dict(), t_set_ns, t_set_ns)
 
     def write_fused(self, f: FusedFrame, t_set_ns: int) -> None:
-        self._add(TOPIC_FUSED, "mvcap.FusedFrame", f.to_dict(), t_set_ns, t_set_ns)
+        self._add(TOPIC_FUSED, "mvcap.FusedFrame", f.to_dict(), t_set_ns, t_set_ns)  # fixes the epoch
         if self._foxglove is not None:
             for channel_id, data in self._foxglove.messages(f, t_set_ns):
                 self._add_bytes(channel_id, data, t_set_ns, t_set_ns)
@@ -336,6 +370,11 @@ class RecordingReader:
                 f"not a readable MCAP recording ({problem}); if it was cut short run `mvcap recover`",
             ) from err
         info = meta.get("mvcap", {})
+        clock = meta.get(CLOCK_METADATA, {})
+        # sensor ns + this = Unix-epoch ns (= log_time); None for a file written before the epoch clock
+        self.epoch_offset_ns: int | None = (
+            int(clock["epoch_offset_ns"]) if "epoch_offset_ns" in clock else None
+        )
         self.labels: tuple[str, ...] = tuple(json.loads(info.get("labels", "[]")))
         self.marker_diameter_mm = float(info.get("marker_diameter_mm", "25.0"))
         self.meta: dict[str, Any] = json.loads(info.get("meta", "{}"))
@@ -353,8 +392,7 @@ class RecordingReader:
             reader = make_reader(f)
             summary = reader.get_summary()
             if topics is None and prefix is not None and summary is not None:
-                # name the topics: the reader then skips the others (the Foxglove channels, on another clock,
-                # would otherwise wait in its log-time queue until the end)
+                # name the topics: the reader then skips the others
                 topics = [c.topic for c in summary.channels.values() if c.topic.startswith(prefix)]
             for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
                 if prefix is None or channel.topic.startswith(prefix):

@@ -24,7 +24,7 @@ import numpy as np
 
 from fusion.rigid import RigidBodyDefinition, RigidBodyTracker, define_body, similar_bodies
 from mvcap.errors import ConfigError, ConflictError, DataFileError, NotFoundError
-from mvcap.messages import BodyStatus, FusedFrame, MarkerClass, RigidBodyPose
+from mvcap.messages import FusedFrame, MarkerClass, RigidBodyPose
 
 if TYPE_CHECKING:
     from appliance.config import AppConfig
@@ -253,11 +253,6 @@ class RigidBodyService:
             log.warning("%s", w)
         log.info("rigid body %s defined from %d markers (IDs %s)", name, rows.size, f.ids[rows].tolist())
         return RigidBodyDefined(RigidBodyInfo.of(body, "defined"), warnings)
-
-
-def status_name(status: BodyStatus) -> str:
-    """measured, predicted or lost: how the live message and the CSV export name a `BodyStatus`."""
-    return status.name.lower()
 
 
 def define_from_take(

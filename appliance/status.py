@@ -14,12 +14,13 @@ import contextlib
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from appliance.bus import Bus
 from appliance.capture_service import CameraStatus, CaptureService, CaptureStatus
+from appliance.cluster.centre import ClusterStatus
 from appliance.pipeline import STAGES, THREAD_STAGES, LiveFrame, Pipeline
 from appliance.take_service import RecordingStatus, TakeService
 from appliance.tracking_setup import ActiveSetup
@@ -281,6 +282,8 @@ class Status:
     live: LiveStatus
     bottleneck: BottleneckStatus
     cpu: CpuStatus
+    cluster: ClusterStatus | None = None
+    """The capture nodes on other hosts (`[cluster]`); None on one host."""
 
 
 @dataclass(frozen=True)
@@ -306,6 +309,7 @@ class StatusService:
         setup: ActiveSetup,
         unsynchronised_reason: str,
         detects_in_fusion_thread: bool = False,
+        cluster: Callable[[], ClusterStatus] | None = None,
     ) -> None:
         """`unsynchronised_reason`: why the cameras are not hardware-synchronised when no trigger box runs;
         `detects_in_fusion_thread`: detection runs in the fusion thread (its busy time is measured there)."""
@@ -318,14 +322,17 @@ class StatusService:
         self._unsynchronised_reason = unsynchronised_reason
         self._started_ns = time.monotonic_ns()
         self._detects_here = detects_in_fusion_thread
+        self._cluster = cluster
         self._windows = _Windows()
         self._windows_lock = threading.Lock()
 
-    def _state(self, cameras: tuple[CameraStatus, ...]) -> str:
+    def _state(self, cameras: tuple[CameraStatus, ...], cluster: ClusterStatus | None = None) -> str:
         if not self._capture.running:
             return "idle"
         state = "recording" if self._takes.recording else "capturing"
         problems = []
+        if cluster is not None and cluster.degraded:
+            problems.append(cluster.message)
         lost = [c.name for c in cameras if not c.connected]
         if lost:
             problems.append(f"camera {', '.join(lost)} disconnected")
@@ -342,12 +349,13 @@ class StatusService:
         p = self._pipeline.metrics
         running = self._capture.running
         capture = self._capture.status()
+        cluster = self._cluster() if self._cluster is not None else None
         with self._windows_lock:
             self._windows.update(
                 self._pipeline, capture, cameras, self._capture.detect_busy_ns(), self._detects_here
             )
         return Status(
-            state=self._state(cameras),
+            state=self._state(cameras, cluster),
             version=__version__,
             uptime_s=round((time.monotonic_ns() - self._started_ns) / 1e9, 1),
             up_axis=self._setup.current.rig.up_axis,
@@ -377,6 +385,7 @@ class StatusService:
             ),
             bottleneck=self._windows.bottleneck,
             cpu=self._windows.cpu,
+            cluster=cluster,
         )
 
     def health(self) -> Health:

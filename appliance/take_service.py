@@ -357,6 +357,24 @@ class TakeService:
         self.store.delete(take_id)
         self._ended.pop(take_id, None)
 
+    def rename(self, take_id: str, name: str) -> TakeInfo:
+        """Give a finished take a new name (its id and files stay); 409 while it records."""
+        active = self._take
+        if active is not None and active.take_id == take_id:
+            raise ConflictError(f"take {take_id} is recording; stop it before renaming it")
+        meta = self.store.read_meta(take_id)
+        meta.pop("size_bytes", None)  # read_meta adds it from the file
+        meta["name"] = name
+        try:
+            self.store.write_meta(meta)
+        except OSError as err:
+            raise ConflictError(
+                f"take {take_id}: cannot rewrite its sidecar ({err.strerror or err})"
+            ) from err
+        if take_id in self._ended:
+            self._ended[take_id] = {**self._ended[take_id], "name": name}
+        return self._final(take_id)
+
     def export(self, take_id: str, fmt: str, include_predicted: bool = False) -> Path:
         """Export the take to `fmt` (c3d, trc, csv) beside it; returns the file."""
         from appliance.export import export_recording

@@ -7,8 +7,11 @@ fused frame set, connects one client to `/api/v1/live`, and, after a warm-up, me
 latency percentiles from the timestamps the appliance puts in every message (`timestamps_ns`: exposure, grab =
 last frame of the set arrived, detected, fused, sent) and the client's own receive time (same monotonic clock, same host), dropped
 frame sets (`/api/v1/status`: fusion-queue drops and sets too old to fuse, incomplete sets, camera drops, and the
-frames the client never saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). Optionally keeps
-running to sample RSS for the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here:
+frames the client never saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). With
+`LiveSetup.qtm_rt`, a Qualisys client (`qtm-rt` 3.1.0, `QtmClient`) streams 3D and 6D from the appliance's
+`[qtm_rt]` server beside the WebSocket client: its receive times, joined by frame number with the WebSocket's
+stamps, give the QTM stream's latency and its latency added over the WebSocket, and the frames it missed.
+Optionally keeps running to sample RSS for the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here:
 offline figures (`bench.offline`), starting and stopping the server (`bench.harness`).
 """
 
@@ -54,9 +57,10 @@ def config_toml(
     source: Source = "mock",
     rig: str = "paper",
     replay_frames: int = 48,
+    qtm_rt_port: int | None = None,
 ) -> str:
     """A complete config: n mock (or replay) cameras on `rig` (a preset or a rig JSON path) at `fps`, any free
-    port, capture on start."""
+    port, capture on start; the QTM RT server on `qtm_rt_port` (no discovery) when given."""
     if source == "mock":
         cams = "\n".join(f'[[cameras]]\nurl = "mock://{rig}/{i}"' for i in range(n_cameras))
     else:
@@ -72,7 +76,8 @@ def config_toml(
         f"[capture]\nfps_hz = {fps:.1f}\nautostart = true\n\n"
         f"[recording]\nfolder = {json.dumps(str(recordings))}\nmin_free_mb = 0.0\n\n"
         '[server]\nhost = "127.0.0.1"\nport = 0\n\n'
-        f"{cams}\n"
+        + (f"[qtm_rt]\nport = {qtm_rt_port}\ndiscovery = false\n\n" if qtm_rt_port is not None else "")
+        + f"{cams}\n"
     )
 
 
@@ -194,6 +199,104 @@ class LiveClient(threading.Thread):
         )
 
 
+class QtmClient(threading.Thread):
+    """The Qualisys client `qtm-rt` (its asyncio connection, on this thread's own loop) streaming every frame's
+    3D and 6D from the appliance's QTM RT server; keeps (frame number, receive time) while `recording`."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(name="bench-qtm", daemon=True)
+        self.port = port
+        self.frames: list[tuple[int, int]] = []  # (frame number, monotonic ns when qtm-rt handed it over)
+        self.total = 0
+        self.recording = False
+        self.error: str | None = None
+        self.connected = threading.Event()
+        self._stop_event = threading.Event()
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def _on_packet(self, packet: Any) -> None:
+        now = time.monotonic_ns()
+        self.total += 1
+        if self.recording:
+            self.frames.append((int(packet.framenumber), now))
+
+    def run(self) -> None:
+        import asyncio
+
+        try:
+            asyncio.run(self._session())
+        except Exception as err:  # reported in the result; the server may have died
+            self.error = f"{type(err).__name__}: {err}"
+        finally:
+            self.connected.set()
+
+    async def _session(self) -> None:
+        import asyncio
+
+        import qtm_rt
+
+        conn = None
+        for _ in range(10):  # a loaded machine may answer late: retry (qtm-rt returns None or times out)
+            with contextlib.suppress(TimeoutError, OSError):
+                conn = await qtm_rt.connect("127.0.0.1", port=self.port, version="1.25", timeout=5)
+            if conn is not None:
+                break
+            await asyncio.sleep(0.5)
+        if conn is None:
+            raise LiveBenchError(f"qtm-rt could not connect to the QTM RT server on port {self.port}")
+        await conn.stream_frames("allframes", ["3d", "6d"], self._on_packet)
+        self.connected.set()
+        while not self._stop_event.is_set():
+            await asyncio.sleep(0.1)
+        await conn.stream_frames_stop()
+        conn.disconnect()
+
+
+def free_tcp_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a server whose port the bench must know before it starts)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def qtm_stream_result(
+    qtm: Sequence[tuple[int, int]], ws_frames: Sequence[int], ws_stamps: Sequence[tuple[int, ...]]
+) -> dict[str, Any]:
+    """The QTM stream against the WebSocket over one window, frame by frame: latency from the frame set
+    complete (the WebSocket message's grab stamp) to qtm-rt's receipt, latency added over the WebSocket
+    (qtm-rt's receipt − the WebSocket client's), and the frames one client had and the other did not (within
+    the span both were recording)."""
+    ws = {f: st for f, st in zip(ws_frames, ws_stamps, strict=True)}
+    got = dict(qtm)
+    both = sorted(set(got) & set(ws))
+    if not both:
+        return {"frames": len(got), "error": "no frame reached both clients"}
+    lo, hi = max(min(got), min(ws)), min(max(got), max(ws))
+    grab = np.array([ws[f][1] for f in both], dtype=np.int64)
+    ws_recv = np.array([ws[f][5] for f in both], dtype=np.int64)
+    qtm_recv = np.array([got[f] for f in both], dtype=np.int64)
+    added = qtm_recv - ws_recv
+    return {
+        "latency_definition": "frame set complete (its last frame grabbed) → qtm-rt's on_packet",
+        "frames": len(got),
+        "frames_compared": len(both),
+        "set_complete_to_qtm_received": percentiles_ms(qtm_recv - grab),
+        "set_complete_to_ws_received": percentiles_ms(ws_recv - grab),
+        "added_over_ws_ms": {
+            "p50": round(float(np.percentile(added, 50)) / 1e6, 3),
+            "p99": round(float(np.percentile(added, 99)) / 1e6, 3),
+            "max": round(float(added.max()) / 1e6, 3),
+        },
+        "missing_vs_ws": sum(1 for f in ws if lo <= f <= hi and f not in got),
+        "extra_vs_ws": sum(1 for f in got if lo <= f <= hi and f not in ws),
+        "frame_number_gaps": int(max(got) - min(got) + 1 - len(got)),
+    }
+
+
 def _drops(st: dict[str, Any]) -> dict[str, int]:
     cap = st.get("capture", {})
     return {
@@ -221,15 +324,21 @@ def _latency(stamps: list[tuple[int, int, int, int, int, int]]) -> dict[str, dic
     }
 
 
-def _window(server: MvcapRun, client: LiveClient, seconds: float, fps: float) -> dict[str, Any]:
-    """Measure for `seconds` with the client recording; deltas of the status counters over the window."""
+def _window(
+    server: MvcapRun, client: LiveClient, seconds: float, fps: float, qtm: QtmClient | None = None
+) -> dict[str, Any]:
+    """Measure for `seconds` with the client(s) recording; deltas of the status counters over the window."""
     pid = server.proc.pid
     nodes = child_pids(pid)
     node0 = _children_ticks(nodes)
     st0, ticks0, t0, rss0 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
     client.got.recording = True
+    if qtm is not None:
+        qtm.recording = True
     time.sleep(seconds)
     client.got.recording = False
+    if qtm is not None:
+        qtm.recording = False
     st1, ticks1, t1, rss1 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
     node1 = _children_ticks(nodes)
     d0, d1 = _drops(st0), _drops(st1)
@@ -241,7 +350,9 @@ def _window(server: MvcapRun, client: LiveClient, seconds: float, fps: float) ->
     dropped = delta["dropped_sets"] + delta["stale"]  # from the fusion queue, or too old when their turn came
     latency = _latency(client.got.stamps)
     headline = latency["set_complete_to_sent"]
+    qtm_result = None if qtm is None else qtm_stream_result(qtm.frames, frames, client.got.stamps)
     return {
+        "qtm_rt": qtm_result,
         "latency_definition": "frame set complete (its last frame grabbed) → WebSocket message serialised to send",
         "p50_ms": headline["p50"],
         "p99_ms": headline["p99"],
@@ -335,6 +446,7 @@ class LiveSetup:
     n_cameras: int = 8
     rig: str = "paper"
     replay_frames: int = 48
+    qtm_rt: bool = False  # also run the QTM RT server and a `qtm-rt` client (`QtmClient`)
 
 
 def live_session(
@@ -351,13 +463,15 @@ def live_session(
     setup = setup or LiveSetup(f"{fps:g}")
     work_dir.mkdir(parents=True, exist_ok=True)
     cfg = work_dir / f"live_{setup.name}.toml"
+    qtm_port = free_tcp_port() if setup.qtm_rt else None
     toml = config_toml(
-        fps, work_dir / "recordings", setup.n_cameras, setup.source, setup.rig, setup.replay_frames
+        fps, work_dir / "recordings", setup.n_cameras, setup.source, setup.rig, setup.replay_frames, qtm_port
     )
     cfg.write_text(toml, encoding="utf-8")
     t_start = time.monotonic()
     server = MvcapRun(cfg, work_dir / f"server_{setup.name}.log")
     client: LiveClient | None = None
+    qtm: QtmClient | None = None
     try:
         pid = server.proc.pid
         out: dict[str, Any] = {
@@ -373,16 +487,27 @@ def live_session(
         client.connected.wait(15)
         if client.got.error:
             raise LiveBenchError(f"WebSocket client could not connect: {client.got.error}")
+        if qtm_port is not None:
+            qtm = QtmClient(qtm_port)
+            qtm.start()
+            qtm.connected.wait(15)
+            if qtm.error:
+                raise LiveBenchError(f"qtm-rt client could not stream: {qtm.error}")
         time.sleep(warmup_s)
-        out.update(_window(server, client, seconds, fps))
+        out.update(_window(server, client, seconds, fps, qtm))
         out["rss_end_mb"] = round(rss_mb(pid), 1)
         memory = _memory(server, memory_minutes, memory_sample_s, fps) if memory_minutes > 0 else None
         out["client_error"] = client.got.error
+        if qtm is not None:
+            out["qtm_client_error"] = qtm.error
         out["load_average"] = [round(x, 2) for x in os.getloadavg()]
         return {"live": out, "memory": memory}
     finally:
         if client is not None:
             client.stop()
             client.join(5)
+        if qtm is not None:
+            qtm.stop()
+            qtm.join(5)
         code = server.stop()
         log.info("mvcap run (fps %g) exited with %s", fps, code)

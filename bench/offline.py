@@ -15,6 +15,7 @@ only checks that it runs.
 from __future__ import annotations
 
 import cProfile
+import functools
 import io
 import json
 import math
@@ -41,12 +42,14 @@ BlobSet = list[Blobs2D]
 N_CAMERAS = 8
 TARGETS = {
     "offline_framesets_per_s": 500.0,
+    "offline_both_cores_framesets_per_s": 1000.0,
     "fusion_only_framesets_per_s": 5000.0,
     "live_p99_ms_240": 3.0,
     "triangulation_speedup": 10.0,
     "startup_s": 3.0,
     "detection_ms_per_frame": 0.08,
     "overload_frame_periods": 3.0,  # p99 ≤ this many frame periods + processing (the quiet run's p50)
+    "qtm_rt_added_p99_ms": 0.5,  # the QTM RT stream's p99 latency added over the WebSocket's (issue 15)
 }
 
 
@@ -164,6 +167,9 @@ def _t_ns(frame: int, rate_hz: float) -> int:
 def prepare_offline(level: BenchLevel, start: int = 120) -> OfflineData:
     """Render and detect the walk scene through the 8 paper cameras (752×480, 25 markers)."""
     from drivers.mock import MockRenderer
+    from mvcap import kernels
+
+    kernels.warm_up()  # the compiled kernels loaded (or compiled) before anything is timed
     from mvcap.detection import detect_blobs
     from mvcap.presets import make_preset
     from mvcap.world import get_scene
@@ -236,6 +242,58 @@ def _time_whole(data: OfflineData, mode: str) -> float:
     return len(data.frames) / (time.perf_counter() - t0)
 
 
+def _time_whole_workers(data: OfflineData, mode: str, workers: int = 2) -> float:
+    """The whole path on every core: detection in `workers` processes, the frames handed over in shared
+    memory (`appliance.detect_pool`), fusion in this one meanwhile (sets/s; the workers' start excluded)."""
+    from appliance.detect_pool import SharedFrameDetector
+
+    tracker = _tracker(data, mode)
+    w, h = data.rig.cameras[0].image_size
+    sets = [
+        (f, _t_ns(f, data.rate_hz), images) for f, images in zip(data.frame_indices, data.frames, strict=True)
+    ]
+    with SharedFrameDetector([c.id for c in data.rig.cameras], (h, w), workers) as pool:
+        for _ in pool.detect_sets(sets[: 2 * workers]):  # the workers' first sets, untimed
+            pass
+        t0 = time.perf_counter()
+        for f, blobs in pool.detect_sets(sets):
+            tracker.step(blobs, f, blobs[0].t_ns)
+        return len(sets) / (time.perf_counter() - t0)
+
+
+def _reference(data: OfflineData, level: BenchLevel, modes: Sequence[str]) -> dict[str, Any]:
+    """Detection and fusion from 2D with the NumPy reference, each run interleaved with one on the compiled
+    kernels (the load of a shared machine changes by the second): both, and the kernels' speed-up."""
+    from mvcap import kernels
+
+    def interleaved(fn: Callable[[], float]) -> dict[str, Any]:
+        ref, out = [], []
+        for _ in range(level.repeats):
+            with kernels.use("numpy"):
+                ref.append(fn())
+            out.append(fn())
+        return {
+            "numpy": stat(ref),
+            "kernels": stat(out),
+            "speedup": round(float(np.median(out) / np.median(ref)), 2),
+        }
+
+    per_frame = 1e3 / len(data.rig.cameras)
+    detection = interleaved(lambda: per_frame / _time_detection(data))
+    detection["speedup"] = round(1.0 / detection["speedup"], 2)  # ms: lower is faster
+    return {
+        "detection_ms_per_frame": detection["numpy"],
+        "detection_ms_per_frame_interleaved": detection,
+        "subsystems_fusion_from_2d": {
+            mode: interleaved(functools.partial(_fusion_rate, data, mode)) for mode in modes
+        },
+    }
+
+
+def _fusion_rate(data: OfflineData, mode: str) -> float:
+    return _time_fusion(data, mode)[0]
+
+
 def _time_fusion(data: OfflineData, mode: str) -> tuple[float, float]:
     """Frame sets/s of subsystems + fusion on 2D blobs, and the share of it spent in the subsystems."""
     tracker = _tracker(data, mode)
@@ -269,12 +327,19 @@ def bench_offline(data: OfflineData, level: BenchLevel, modes: Sequence[str]) ->
         whole = [_time_whole(data, mode) for _ in range(level.repeats)]
         per_mode[mode] = {
             "whole": stat(whole),
+            "whole_2_workers": stat(
+                [_time_whole_workers(data, mode) for _ in range(max(level.repeats // 2, 1))]
+            ),
             "detection": stat(detection),
             "subsystems_fusion_from_2d": stat([r for r, _ in fusion]),
             "subsystems_share": round(float(np.median([s for _, s in fusion])), 3),
         }
     cameras = len(data.rig.cameras)
+    from mvcap import kernels
+
     return {
+        "kernels": kernels.backend(),
+        "numpy_reference": _reference(data, level, modes),
         "modes": per_mode,
         "detection": stat(detection),
         "detection_ms_per_frame": stat([1e3 / (r * cameras) for r in detection]),
@@ -654,6 +719,19 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "hand-offs cost more than the GIL-free OpenCV work gains)",
             }
         )
+        if "whole_2_workers" in v:
+            two = v["whole_2_workers"]["median"]
+            rows.append(
+                {
+                    "figure": f"offline whole path, both cores, mode {mode} (sets/s)",
+                    "target": f"≥ {TARGETS['offline_both_cores_framesets_per_s']:.0f}",
+                    "measured": _fmt(v["whole_2_workers"]),
+                    "verdict": _miss(two, TARGETS["offline_both_cores_framesets_per_s"], True),
+                    "bound": f"detection in 2 worker processes (frames in shared memory), fusion "
+                    f"{1e3 / fus:.2f} ms/set in the main process meanwhile: the slower of the two bounds it, "
+                    "with the 2 cores shared by 3 processes",
+                }
+            )
         rows.append(
             {
                 "figure": f"subsystems + fusion from 2D, mode {mode} (sets/s)",
@@ -667,6 +745,7 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
             }
         )
     rows.extend(_live_rows(result))
+    rows.extend(qtm_rt_rows(result))
     rows.extend(_peer_rows(result))
     mem = result.get("memory") or {}
     if mem.get("samples"):
@@ -751,6 +830,43 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def qtm_rt_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """A row per live run that had a `qtm-rt` client beside the WebSocket one (`bench.live.QtmClient`)."""
+    rows = []
+    for key, v in (result.get("live") or {}).items():
+        q = v.get("qtm_rt") if isinstance(v, dict) else None
+        if not q:
+            continue
+        label = live_label(key, v)
+        if "error" in q:
+            rows.append({"figure": f"{label}: QTM RT", "target": "", "measured": "n/a", "verdict": q["error"],
+                         "bound": ""})  # fmt: skip
+            continue
+        lat, ws, added = (
+            q["set_complete_to_qtm_received"],
+            q["set_complete_to_ws_received"],
+            q["added_over_ws_ms"],
+        )
+        target = TARGETS["qtm_rt_added_p99_ms"]
+        verdict = _miss(added["p99"], target, False)
+        if q["missing_vs_ws"]:
+            verdict += f"; {q['missing_vs_ws']} frames the WebSocket had were missing (target 0)"
+        rows.append(
+            {
+                "figure": f"{label}: QTM RT (qtm-rt 3.1.0, 3D + 6D): frame set complete → client received (ms); "
+                "added over the WebSocket, p99",
+                "target": f"added ≤ {target:g}, 0 missing",
+                "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g} (WebSocket client p50 {ws['p50']:.3g}, "
+                f"p99 {ws['p99']:.3g}); added p50 {added['p50']:.3g}, p99 {added['p99']:.3g}",
+                "verdict": verdict,
+                "bound": f"{q['frames_compared']} frames compared, {q['missing_vs_ws']} missing, "
+                f"{q['extra_vs_ws']} extra; both clients read the same bus, each with its own queue, and "
+                "qtm-rt parses every packet in Python on an asyncio loop",
+            }
+        )
+    return rows
+
+
 def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     ov = result.get("overload") or {}
@@ -796,8 +912,11 @@ def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "target": f"≤ {TARGETS['detection_ms_per_frame']:g}",
                 "measured": _fmt(det),
                 "verdict": _miss(det["median"], TARGETS["detection_ms_per_frame"], False),
-                "bound": "mvcap.detection in NumPy/OpenCV calls per frame; reading the frame from memory takes "
-                "about 0.03 ms (the memory floor under Peers)",
+                "bound": f"kernels: {result.get('offline', {}).get('kernels', '?')}; one compiled pass per frame "
+                "(threshold, components, moments), then Python building the blobs and the reference's slow path "
+                "for crowded and merged blobs (NumPy reference: "
+                f"{_fmt((result.get('offline', {}).get('numpy_reference') or {}).get('detection_ms_per_frame'))}"
+                " ms); reading the frame from memory takes about 0.03 ms (the memory floor under Peers)",
             }
         )
     return rows

@@ -128,9 +128,8 @@ def _live(level: BenchLevel, work: Path) -> LiveResults:
     for n, rig in ((8, "paper"), (16, str(rig16))):
         key = f"replay_{REPLAY_FPS:g}_{n}cam"
         say(f"live replay {REPLAY_FPS:g} fps, {n} cameras ({level.replay_frames} frames each held in memory)")
-        _session(
-            out.live, key, REPLAY_FPS, level, work, LiveSetup(key, "replay", n, rig, level.replay_frames)
-        )
+        setup = LiveSetup(key, "replay", n, rig, level.replay_frames, qtm_rt=n == 8)  # + a qtm-rt client
+        _session(out.live, key, REPLAY_FPS, level, work, setup)
     say(f"overload: live replay {REPLAY_FPS:g} fps, 8 cameras, with {OVERLOAD_HOGS} busy-loop processes")
     overload: dict[str, Any] = {}
     bound_s = (
@@ -155,6 +154,19 @@ def _live(level: BenchLevel, work: Path) -> LiveResults:
             "run": run,
         }
     return out
+
+
+def _cluster(level: BenchLevel) -> dict[str, Any]:
+    """The cluster scenario (`bench.cluster`): nodes and a centre as processes, in namespaces where possible."""
+    from bench.cluster import run_cluster_bench
+    from bench.harness import ServerStartError
+
+    window_s = 20.0 if level.name == "full" else 5.0  # ≥ the 5 s the status's transit p99 covers
+    with tempfile.TemporaryDirectory(prefix="mvcap-bench-cluster-") as tmp:
+        try:
+            return run_cluster_bench(window_s, Path(tmp), say)
+        except (OSError, TimeoutError, RuntimeError, ServerStartError) as err:  # a result, not a crash
+            return {"error": f"{type(err).__name__}: {err}"}
 
 
 def run_bench(req: BenchRequest) -> tuple[Path, Path]:
@@ -182,6 +194,9 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
     else:
         with tempfile.TemporaryDirectory(prefix="mvcap-bench-") as tmp:
             lr = _live(level, Path(tmp))
+    cluster = (
+        _cluster(level) if req.live and level.name != "smoke" else {"skipped": "smoke level or --no-live"}
+    )
     result: dict[str, Any] = {
         "schema_version": 1,
         "command": command,
@@ -195,6 +210,7 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
         "live": lr.live,
         "memory": lr.memory,
         "overload": lr.overload,
+        "cluster": cluster,
         "startup_s": lr.startup_s,
         "detection_ms_per_frame": offline["detection_ms_per_frame"],
         "scaling": scaling,

@@ -61,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(int(args.verbose), 2)
     logging.basicConfig(
-        level=min(level, logging.INFO) if args.command == "run" else level,
+        level=min(level, logging.INFO) if args.command in ("run", "node") else level,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     if not args.command:

@@ -263,6 +263,13 @@ class MockCameraConfig(_DriverConfig):
     drop_prob: float = Field(
         0.0, title="Drop probability", description="Chance that a frame is lost.", ge=0, lt=1
     )
+    static_reflections: int = Field(
+        0,
+        title="Static reflections",
+        description="Marker-like reflections that stay put in every frame (masked with a reflection mask).",
+        ge=0,
+        le=50,
+    )
 
 
 ReplayLoop = Literal["pingpong", "wrap"]

@@ -140,6 +140,7 @@ class MockRenderer:
         noise_sigma: float = 2.0,
         ghosts_per_frame: float = 0.0,
         drop_prob: float = 0.0,
+        static_reflections: int = 0,
         exposure_us: float = REFERENCE_EXPOSURE_US,
         background: float = 12.0,
         marker_peak: float = 235.0,
@@ -151,6 +152,7 @@ class MockRenderer:
         self.seed = int(seed)
         self.noise_sigma = float(noise_sigma)
         self.ghosts_per_frame = float(ghosts_per_frame)
+        self.static_reflections = int(static_reflections)
         self.drop_prob = float(drop_prob)
         self.background = float(background)
         self.marker_peak = float(marker_peak)
@@ -222,6 +224,16 @@ class MockRenderer:
         elongated = rng.random(n) < 0.25
         return Ghosts(xy, diameter, elongated)
 
+    def static_reflections_px(self, camera_index: int) -> FloatArray:
+        """(S, 3) x, y, diameter of the camera's static reflections (a shiny screw, a lamp's glint): marker-like
+        blobs at seeded places that stay put in every frame, the same for the same seed and camera."""
+        if self.static_reflections <= 0:
+            return np.zeros((0, 3))
+        rng = np.random.default_rng([self.seed, 0x5747, camera_index])
+        w, h = self.rig.cameras[camera_index].image_size
+        xy = rng.uniform([40.0, 40.0], [w - 40.0, h - 40.0], size=(self.static_reflections, 2))
+        return np.column_stack([xy, rng.uniform(4.0, 7.0, self.static_reflections)])
+
     def dropped(self, camera_index: int, trigger_seq: int) -> bool:
         """Whether this camera loses the frame of trigger `trigger_seq` (deterministic per seed)."""
         if self.drop_prob <= 0:
@@ -244,6 +256,8 @@ class MockRenderer:
         seen = np.isfinite(uv[:, 0])
         level = self.level
         for (u, v), d in zip(uv[seen].tolist(), diameter[seen].tolist(), strict=True):
+            _draw(img, u, v, d, level)
+        for u, v, d in self.static_reflections_px(camera_index).tolist():
             _draw(img, u, v, d, level)
         ghosts = self.ghosts(camera_index, k)
         for (u, v), d, streak in zip(
@@ -457,6 +471,7 @@ def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) ->
         noise_sigma=config.noise_sigma,
         ghosts_per_frame=config.ghosts_per_frame,
         drop_prob=config.drop_prob,
+        static_reflections=config.static_reflections,
         exposure_us=config.exposure_us,
         background=config.background,
         marker_peak=config.marker_peak,

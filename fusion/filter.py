@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from mvcap import kernels
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -76,6 +78,10 @@ class AlphaBetaFilter:
         Returns p̂ (n, 3); NaN for markers never measured.
         """
         dt = self.dt_s
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            state = (self.p, self.v_hat, self.a_hat, self.dp, self.dv, self.da)
+            self.p_hat, self.dp_hat = kernels.ab_predict(state, dt, self.config.predict_acceleration)
+            return self.p_hat
         acc = self.a_hat if self.config.predict_acceleration else np.zeros_like(self.a_hat)
         dacc = self.da if self.config.predict_acceleration else np.zeros_like(self.da)
         self.p_hat = self.p + self.v_hat * dt + 0.5 * acc * dt * dt
@@ -91,6 +97,9 @@ class AlphaBetaFilter:
         First measurement: p = measurement, v = a = 0. Others: p = p̂ and Δp = Δp̂ (Eq. 3); v̂ relaxes towards
         `coast_v_mm_s` (3,) (default zero) and â towards zero by the coast decays. Returns Δp (n, 3).
         """
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            self._update_compiled(measured_mm, is_measured, coast_v_mm_s)
+            return self.dp
         m = np.asarray(is_measured, dtype=bool) & np.logical_and.reduce(np.isfinite(measured_mm), axis=1)
         first = m & (self.n_measured == 0)
         cont = m & ~first
@@ -108,6 +117,24 @@ class AlphaBetaFilter:
         if np.count_nonzero(pred_only):
             self._update_predicted(pred_only, coast_v_mm_s)
         return self.dp
+
+    def _update_compiled(
+        self, measured_mm: FloatArray, is_measured: BoolArray, coast_v_mm_s: FloatArray | None
+    ) -> None:
+        """`update` by `mvcap.kernels.ab_update`, in place (the same Eqs. 3–7, marker by marker)."""
+        cfg = self.config
+        target = np.zeros(3) if coast_v_mm_s is None else np.asarray(coast_v_mm_s, dtype=float)
+        if not np.isfinite(target).all():
+            target = np.nan_to_num(target)
+        state = (self.p, self.p_hat, self.dp, self.dp_hat, self.v, self.v_hat, self.dv, self.a, self.a_hat)
+        kernels.ab_update(
+            measured_mm,
+            is_measured,
+            target,
+            (cfg.alpha, cfg.beta, self.dt_s, cfg.coast_v_decay, cfg.coast_a_decay),
+            (*state, self.da, self.p_last),
+            (self.frames_since, self.n_measured),
+        )
 
     def _update_continuing(self, measured_mm: FloatArray, cont: BoolArray) -> None:
         """Eqs. (4)–(7) and Table II's Δp for the markers `cont` (n,) measured again.

@@ -32,7 +32,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion.markerset import MarkerSet, kabsch
+from fusion.markerset import MarkerSet
+from mvcap.geometry import kabsch, proper_rotation
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, MarkerClass
 
 FloatArray = NDArray[np.float64]
@@ -411,14 +412,8 @@ def _predict(
     dst = q[triples]  # (T, 3, 3)
     cs, cd = src.mean(axis=0), dst.mean(axis=1)
     a, b = src - cs, dst - cd[:, None, :]
-    h = np.einsum("ki,tkj->tij", a, b)
-    u, sv, vt = np.linalg.svd(h)
-    det = np.sign(np.linalg.det(np.einsum("tji,tkj->tik", vt, u)))
-    det[det == 0] = 1.0
-    diag = np.ones((len(triples), 3))
-    diag[:, 2] = det
-    r = np.einsum("tji,tj,tkj->tik", vt, diag, u)  # Vᵀ diag Uᵀ
-    scale = (sv * diag).sum(axis=1) / max(float((a * a).sum()), 1e-12)
+    r, sv = proper_rotation(np.einsum("ki,tkj->tij", a, b))
+    scale = sv.sum(axis=1) / max(float((a * a).sum()), 1e-12)  # Umeyama's scale
     t = cd - scale[:, None] * np.einsum("tij,j->ti", r, cs)
     pred = scale[:, None, None] * np.einsum("kj,tij->tki", template, r) + t[:, None, :]  # (T, k, 3)
     dist = np.linalg.norm(pred[:, :, None, :] - q[None, None, :, :], axis=3)  # (T, k, U)

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mvcap.errors import DataFileError
+from mvcap.geometry import kabsch
 
 FloatArray = NDArray[np.float64]
 
@@ -119,18 +120,6 @@ def pair_statistics(positions_mm: FloatArray) -> tuple[FloatArray, FloatArray, F
     np.fill_diagonal(mean, 0.0)
     np.fill_diagonal(sd, 0.0)
     return mean, sd, together
-
-
-def kabsch(src: FloatArray, dst: FloatArray, scale: bool = False) -> tuple[FloatArray, FloatArray, float]:
-    """The proper rotation R (3, 3), translation t (3,) and scale s with dst ≈ s R src + t (least squares)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src - cs, dst - cd
-    u, sv, vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    diag = np.array([1.0, 1.0, d])
-    r = vt.T @ np.diag(diag) @ u.T
-    s = float((sv * diag).sum() / max((a * a).sum(), 1e-12)) if scale else 1.0
-    return r, cd - s * (r @ cs), s
 
 
 def _template(frames_mm: FloatArray, up: FloatArray) -> tuple[FloatArray, FloatArray, float]:

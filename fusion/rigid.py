@@ -2,7 +2,8 @@
 
 Owns `RigidBodyDefinition` (marker geometry in the body frame, mm), `define_body` (the body frame from marker
 positions), `similar_bodies` (the definition-time warning), `RigidBodyTracker` (a pose per body per frame from a
-`FusedFrame`) and the small SE(3) kernels it needs (Kabsch fit, rotation vector exp/log, quaternion).
+`FusedFrame`) and the small SE(3) kernels it needs (rotation vector exp/log, quaternion); the Kabsch fit is
+`mvcap.geometry`'s (`kabsch`, `proper_rotation`).
 NOT here: where definitions are stored (`appliance.config`, `appliance.rigid_service`), the fusion of markers
 (`fusion.tracker`), messages (`mvcap.messages.RigidBodyPose`), scoring against truth (`appliance.evaluation`).
 
@@ -25,6 +26,10 @@ rows and predicted rows are ignored):
    marker (then by the RMS): RANSAC over the triangles, exhaustive because they are few. The best is refitted
    on its inliers. So a body is found again from any 3 of its markers after a full occlusion.
 3. A fit whose RMS residual exceeds `max_rms_mm` is refused. Markers one body took are not offered to the next.
+4. *Weighted*: the matches kept are refitted with each fused marker weighted by how well its cameras agree on
+   it, w = 1 / (`RESIDUAL_FLOOR_PX`² + r²) with r its RMS reprojection residual (`FusedFrame.residual_px`),
+   when the weights differ by more than `WEIGHT_SPREAD` (a marker whose blobs merge with a neighbour's in some
+   views sits a few mm off with a residual ten times the others'; it then barely moves the pose).
 
 **Filter**: constant velocity on SE(3), an α-β filter on position and on rotation: predict p + v·dt and
 exp(ω·dt)·R; correct with the position residual and the rotation-vector residual log(R_meas · R_predᵀ).
@@ -51,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mvcap.errors import ConfigError
+from mvcap.geometry import kabsch, proper_rotation
 from mvcap.messages import BodyStatus, FusedFrame, MarkerClass, RigidBodyPose
 
 FloatArray = NDArray[np.float64]
@@ -63,29 +69,14 @@ SIMILARITY_FACTOR = 2.0  # bodies (or triangles) closer than this × distance_to
 # marker off by e moves the RMS of a 4-marker fit by ~0.43 e, so every marker is then within ~tol of its place.
 FAST_ACCEPT = 0.25
 TRIM_MM, TRIM_FACTOR = 1.0, 3.0  # a marker whose residual exceeds both (mm, × the others' median) is dropped
+RESIDUAL_FLOOR_PX = 0.05  # a marker's weight is 1 / (floor² + residual²); good mock markers: ~0.03 px
+WEIGHT_SPREAD = 2.0  # refit weighted only when the matched markers' weights differ by more than this factor
 _NAN3 = np.full(3, np.nan)
 _NAN4 = np.full(4, np.nan)
 _EMPTY = np.zeros(0, dtype=np.int64)
 
 
 # --- SE(3) kernels ---------------------------------------------------------------------------------------------
-
-
-def kabsch(body_mm: FloatArray, world_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Rotation R (3, 3) and translation t (3,) minimising Σ‖world − (R body + t)‖² over rows (K, 3), det R = +1."""
-    cb = body_mm.mean(axis=0)
-    cw = world_mm.mean(axis=0)
-    u, _, vt = np.linalg.svd((body_mm - cb).T @ (world_mm - cw))
-    r = vt.T @ u.T
-    if _det3(r) < 0:
-        vt[2] *= -1.0
-        r = vt.T @ u.T
-    return r, cw - r @ cb
-
-
-def _det3(r: FloatArray) -> float:
-    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
-    return float(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g))
 
 
 def rotvec_exp(w: FloatArray | Sequence[float]) -> FloatArray:
@@ -453,6 +444,7 @@ class RigidBodyTracker:
         self.rate_hz = rate_hz
         self._models: list[_Model] = []
         self._tracks: dict[str, _Track] = {}
+        self._weights: FloatArray | None = None  # this frame's point weights (`step`)
         self.set_bodies(bodies)
 
     @property
@@ -505,6 +497,11 @@ class RigidBodyTracker:
         points = fused.p_mm[rows]
         ids = fused.ids[rows]
         used = np.zeros(rows.size, dtype=bool)
+        res_px = fused.residual_px[rows] if len(fused.residual_px) == len(fused) else None
+        # a marker's weight in the pose (4. Weighted); NaN (a mode that gives no residual): the floor's
+        self._weights = (
+            None if res_px is None else 1.0 / (RESIDUAL_FLOOR_PX**2 + np.nan_to_num(res_px, nan=0.0) ** 2)
+        )
         poses: dict[str, RigidBodyPose] = {}
         order = sorted(range(len(self._models)), key=lambda i: self._priority(self._models[i].body.name))
         timing = {i: self._timing(self._models[i], fused, t_ns) for i in order}
@@ -557,12 +554,7 @@ class RigidBodyTracker:
         q = points[nearest]  # (B, Kmax, 3); pad rows hold some point, weighted out below
         k = bt.count[idx]
         cq = np.einsum("bk,bki->bi", real, q) / k[:, None]
-        u, sv, vt = np.linalg.svd(np.einsum("bki,bkj->bij", bt.centred[idx], q))
-        flip = np.linalg.det(u @ vt) < 0
-        if flip.any():  # a reflection: turn the last axis (Kabsch's sign correction)
-            vt[flip, 2] *= -1.0
-            sv[flip, 2] *= -1.0
-        r = np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)
+        r, sv = proper_rotation(np.einsum("bki,bkj->bij", bt.centred[idx], q))
         q2 = np.einsum("bk,bki,bki->b", real, q, q) - k * np.einsum("bi,bi->b", cq, cq)
         rms = np.sqrt(np.maximum(q2 + bt.centred_sq[idx] - 2.0 * sv.sum(axis=1), 0.0) / k)
         t = cq - np.einsum("bij,bj->bi", r, bt.centroid[idx])
@@ -609,6 +601,7 @@ class RigidBodyTracker:
         if fit is None:
             return self._unmeasured(name, tr, fused, t_ns, dt_s, pred)
         used[fit.point_idx] = True
+        fit = self._weighted(model, fit, points)
         if tr is None or searched:  # found by its geometry: a new track (its old velocity explains nothing)
             tr = _Track(fit.t.copy(), fit.r.copy())
         else:
@@ -620,6 +613,25 @@ class RigidBodyTracker:
             name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(fit.r), np.array(tr.v),
             np.array(tr.w), fit.rms_mm, ids[fit.point_idx], fit.body_idx,
         )  # fmt: skip
+
+    def _weighted(self, model: _Model, fit: _Fit, points: FloatArray) -> _Fit:
+        """The fit's matches refitted with each point weighted by its residual (module docstring, 4.): the
+        weighted Kabsch solution (weighted centroids, `mvcap.geometry.proper_rotation` of the weighted
+        cross-covariance); `rms_mm` stays the unweighted RMS of the markers' distances to the new pose."""
+        if self._weights is None:
+            return fit
+        w = self._weights[fit.point_idx]
+        if float(w.max()) <= WEIGHT_SPREAD * float(w.min()):
+            return fit
+        body = model.body.markers_mm[fit.body_idx]
+        q = points[fit.point_idx]
+        w = w / w.sum()
+        cb, cq = w @ body, w @ q
+        r, _ = proper_rotation((body - cb).T @ ((q - cq) * w[:, None]))
+        t = cq - r @ cb
+        d = q - (body @ r.T + t)
+        rms = math.sqrt(float(np.einsum("ij,ij->", d, d)) / q.shape[0])
+        return _Fit(r, t, rms, fit.body_idx, fit.point_idx)
 
     def _unmeasured(
         self,
@@ -674,13 +686,8 @@ class RigidBodyTracker:
             b2 = float(np.einsum("ij,ij->", bc, bc))
         q = points[jj]
         cq = q.sum(axis=0) / k
-        u, sv, vt = np.linalg.svd(bc.T @ q)  # Σ bc = 0, so q need not be centred
-        r = vt.T @ u.T
+        r, sv = proper_rotation(bc.T @ q)  # Σ bc = 0, so q need not be centred
         s1, s2, s3 = sv.tolist()
-        if _det3(r) < 0:
-            vt[2] *= -1.0
-            r = vt.T @ u.T
-            s3 = -s3
         q2 = float(np.einsum("ij,ij->", q, q)) - k * float(cq @ cq)
         rms = math.sqrt(max(q2 + b2 - 2.0 * (s1 + s2 + s3), 0.0) / k)
         if rms > self.options.max_rms_mm:
@@ -796,7 +803,7 @@ class RigidBodyTracker:
         self, model: _Model, tri: IntArray, trip: IntArray, q: FloatArray, body: FloatArray
     ) -> tuple[int, _Fit] | None:
         """Fit the triangle, then take every body marker landing within `inlier_mm` of a point; refit."""
-        r, t = kabsch(body[tri], q[trip])
+        r, t, _ = kabsch(body[tri], q[trip])
         where = body @ r.T + t
         diff = where[:, None, :] - q[None, :, :]
         d2 = np.einsum("kni,kni->kn", diff, diff)

@@ -2,11 +2,14 @@
 
 Owns the per-frame 2D stage: threshold and external contours (cv2.findContours), both over only the band
 of columns holding a bright pixel, then for each blob the grey-level, background-subtracted moments of its
-region of interest: intensity-weighted centroid, area, radius, roundness and peak. Blobs too small (noise,
+region of interest: intensity-weighted centroid, area, radius, roundness, peak, second moments and peak count.
+Blobs too small (noise,
 hot pixels), too large (lamps, reflections of the floor) or too elongated (streaks) are rejected. Two
 touching markers make one blob with a large area and low roundness: it is flagged `merged` and, when it is
 clearly two (elongation ≥ `split_elongation`), split into two centroids along its major axis.
-`FrameSetDetector` detects a set of frames (one per camera) on a small thread pool.
+`FrameSetDetector` detects a set of frames (one per camera) on a small thread pool. A `ReflectionMask`
+(discs in image pixels, e.g. around static reflections) blacks its pixels out before thresholding, so a masked
+pixel is never part of a blob.
 
 Not here: undistortion (`mvcap.geometry.Camera.undistort_px`), matching blobs to markers (`fusion`).
 Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid error at the default noise,
@@ -18,7 +21,7 @@ from __future__ import annotations
 import math
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
@@ -27,6 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from mvcap import kernels
 from mvcap.errors import ConfigError
 from mvcap.messages import Blobs2D
 
@@ -84,6 +88,52 @@ class DetectionConfig:
 _DEFAULT_CONFIG = DetectionConfig()  # frozen: one shared instance spares a validation per frame
 
 
+class ReflectionMask:
+    """Discs of one camera's image that detection ignores: `circles_px` (K, 3) x, y, radius in distorted
+    pixels (pixel centres at integers). A pixel whose centre lies within a disc is set to 0 before
+    thresholding, so it never belongs to a blob and never weighs in a neighbouring blob's centroid.
+    The (H, W) keep image (255 = keep, 0 = masked) is built once per image size and cached."""
+
+    def __init__(self, circles_px: Sequence[Sequence[float]] | FloatArray) -> None:
+        c = np.asarray(circles_px, dtype=np.float64).reshape(-1, 3)
+        if not np.all(np.isfinite(c)) or np.any(c[:, 2] <= 0):
+            raise ConfigError(
+                f"reflection mask: need finite (x, y, radius > 0) discs in px, got {c.tolist()}"
+            )
+        self.circles_px: FloatArray = c
+        self._keep: dict[tuple[int, int], ImageU8] = {}
+        self._lock = threading.Lock()
+
+    def keep(self, shape: tuple[int, int]) -> ImageU8:
+        """(H, W) uint8: 255 where detection looks, 0 inside a disc."""
+        img = self._keep.get(shape)
+        if img is None:
+            img = np.full(shape, 255, np.uint8)
+            ys, xs = np.ogrid[: shape[0], : shape[1]]
+            for x, y, r in self.circles_px.tolist():
+                x0, x1 = max(int(x - r), 0), min(int(x + r) + 2, shape[1])
+                y0, y1 = max(int(y - r), 0), min(int(y + r) + 2, shape[0])
+                inside = (xs[:, x0:x1] - x) ** 2 + (ys[y0:y1] - y) ** 2 <= r * r
+                img[y0:y1, x0:x1][inside] = 0
+            with self._lock:
+                self._keep[shape] = img
+        return img
+
+    def apply(self, image: ImageU8) -> ImageU8:
+        """A copy of `image` with the masked pixels at 0 (the image itself when there are no discs)."""
+        if not len(self.circles_px):
+            return image
+        return np.asarray(cv2.bitwise_and(image, self.keep((image.shape[0], image.shape[1]))), np.uint8)
+
+    def covers(self, xy_px: FloatArray) -> BoolArray:
+        """(N,) whether each point (N, 2) lies within a disc."""
+        p = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
+        if not len(self.circles_px) or not len(p):
+            return np.zeros(len(p), dtype=bool)
+        d2 = ((p[:, None, :] - self.circles_px[None, :, :2]) ** 2).sum(axis=2)
+        return np.asarray((d2 <= self.circles_px[None, :, 2] ** 2).any(axis=1))
+
+
 def _floor(image: ImageU8, config: DetectionConfig) -> int:
     """Grey level below which pixels carry no weight: background + floor_sigmas · noise, below threshold."""
     if config.background is None or config.noise_sigma is None:
@@ -132,11 +182,47 @@ class _Frame:
     cfg: DetectionConfig
 
 
-_Row = tuple[float, float, float, float, float, bool]  # x, y, area, roundness, peak, merged of one blob
+# x, y, area, roundness, peak, merged, second moments xx, xy, yy (px²), peak count of one blob
+_Row = tuple[float, float, float, float, float, bool, float, float, float, float]
+_PEAK_SHARE = 0.5  # a local maximum is a peak when it reaches this share of its blob's brightest weight ...
+_PEAK_RADIUS_PX = 2  # ... and is the brightest within this many pixels (a (5, 5) neighbourhood)
+
+
+def _peak_counts(weights: FloatArray) -> FloatArray:
+    """Separate intensity peaks (K,) of blobs' background-subtracted weights (K, H, W): local maxima over a
+    (5, 5) neighbourhood in the top half of each blob's range. A flat (saturated) top is one peak: ties go to
+    the first pixel in raster order."""
+    k, h, w = weights.shape
+    r = _PEAK_RADIUS_PX
+    v = weights - np.arange(h * w, dtype=np.float64).reshape(h, w) * 1e-6  # the tie-break
+    p = np.pad(v, ((0, 0), (r, r), (r, r)), constant_values=-np.inf)
+    mx = p[:, :, 0:w].copy()
+    for d in range(1, 2 * r + 1):  # separable max filter: along x, then along y
+        np.maximum(mx, p[:, :, d : d + w], out=mx)
+    my = mx[:, 0:h].copy()
+    for d in range(1, 2 * r + 1):
+        np.maximum(my, mx[:, d : d + h], out=my)
+    top = weights.reshape(k, -1).max(axis=1, initial=0.0)
+    peak = (v >= my) & (weights > 0) & (weights >= _PEAK_SHARE * top[:, None, None])
+    return np.asarray(peak.sum(axis=(1, 2)), dtype=np.float64)
+
+
+def _shape_of(m: dict[str, float], weights: Any, merged: bool) -> tuple[float, float, float, float]:
+    """Second central moments μ20/μ00, μ11/μ00, μ02/μ00 (px²) and peak count of one blob from its cv2 moments
+    and weights (H, W); a blob round enough not to be flagged merged has one peak (two equal spots within 2σ,
+    elongation < √2, make one)."""
+    peaks = float(_peak_counts(np.asarray(weights, dtype=np.float64)[None])[0]) if merged else 1.0
+    return m["mu20"] / m["m00"], m["mu11"] / m["m00"], m["mu02"] / m["m00"], peaks
 
 
 def _classify(
-    f: _Frame, rows: list[_Row], centre: tuple[float, float], area: float, m: dict[str, float], peak: float
+    f: _Frame,
+    rows: list[_Row],
+    centre: tuple[float, float],
+    area: float,
+    m: dict[str, float],
+    peak: float,
+    weights: Any,
 ) -> bool:
     """Apply the shape rules to one measured blob and add it; False when it needs the split (slow) path."""
     roundness, _ = _shape(m)
@@ -145,7 +231,7 @@ def _classify(
     merged = roundness * f.cfg.merge_elongation < 1.0
     if merged and roundness * f.cfg.split_elongation <= 1.0 <= roundness * f.cfg.max_split_elongation:
         return False
-    rows.append((centre[0], centre[1], area, roundness, peak, merged))
+    rows.append((centre[0], centre[1], area, roundness, peak, merged, *_shape_of(m, weights, merged)))
     return True
 
 
@@ -168,10 +254,11 @@ def _one_blob(f: _Frame, i: int, crowded: bool, rows: list[_Row]) -> None:
         return
     cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
     peak = float(roi.max())
-    if not _classify(f, rows, (x0 + cx, y0 + cy), area, m, peak):
+    if not _classify(f, rows, (x0 + cx, y0 + cy), area, m, peak, weights):
         roundness, angle = _shape(m)
+        shape = _shape_of(m, weights, True)  # the halves keep the whole blob's moments and peak count
         for px, py in _split(weights.astype(np.float64), cx, cy, angle):
-            rows.append((x0 + px, y0 + py, area / 2, roundness, peak, True))
+            rows.append((x0 + px, y0 + py, area / 2, roundness, peak, True, *shape))
 
 
 _OFFSETS: dict[int, IntArray] = {}
@@ -234,8 +321,8 @@ def _roundness(m: FloatArray) -> FloatArray:
 def _fast_blobs(f: _Frame, corner: IntArray, mask_row: IntArray) -> tuple[FloatArray, BoolArray | None]:
     """Measure small, uncrowded blobs together on fixed (S, S) windows with top-left `corner` (2, K), each
     weighted within its own padded box (`_box_masks` rows `mask_row` (K,)) so a neighbour further away never
-    moves its centroid. Returns the kept blobs' columns (6, K') x, y, area, roundness, peak, merged and
-    which blobs (K,) need the split path (None: none)."""
+    moves its centroid. Returns the kept blobs' columns (10, K') x, y, area, roundness, peak, merged, second
+    moments xx, xy, yy (px²), peak count and which blobs (K,) need the split path (None: none)."""
     cfg = f.cfg
     width = f.img.shape[1]
     start = corner[0] + width * corner[1]  # (K,) flat index of each window's top-left pixel
@@ -243,8 +330,11 @@ def _fast_blobs(f: _Frame, corner: IntArray, mask_row: IntArray) -> tuple[FloatA
     box = _box_masks(cfg.roi_pad_px)[mask_row]  # (K, S·S) 1 inside each blob's padded box
     weights = cv2.subtract(flat, f.floor) * box  # type: ignore[call-overload]
     m = _BASIS @ weights.T  # (6, K) raw moments m00, m10, m01, m20, m11, m02
-    cols = np.empty((6, len(flat)))  # x, y, area, roundness, peak, merged
+    cols = np.empty((10, len(flat)))  # x, y, area, roundness, peak, merged, moments xx, xy, yy, peak count
     np.divide(m[1:3], m[0], out=cols[:2])  # m00 > 0: the blob's own pixels exceed threshold > floor
+    np.divide(m[3:6], m[0], out=cols[6:9])  # raw second moments / m00 in window coordinates, then central:
+    cols[6:9] -= cols[0:2].take(_PAIR_A - 1, axis=0) * cols[0:2].take(_PAIR_B - 1, axis=0)
+    cols[9] = 1.0  # round enough not to be merged: one peak (see `_shape_of`)
     cols[:2] += corner
     np.matmul((flat > cfg.threshold) * box, _ONES, out=cols[2])  # area: the threshold mask in the box
     cols[3] = _roundness(m)
@@ -260,15 +350,28 @@ def _fast_blobs(f: _Frame, corner: IntArray, mask_row: IntArray) -> tuple[FloatA
     area, roundness = cols[2], cols[3]
     ok = (area >= cfg.min_area_px) & (area <= cfg.max_area_px) & (roundness * cfg.max_elongation >= 1.0)
     merged = cols[5] = roundness * cfg.merge_elongation < 1.0
+    if merged.any():
+        cols[9, merged] = _peak_counts(weights[merged].reshape(-1, _WINDOW, _WINDOW))
     split = merged & (roundness * cfg.split_elongation <= 1.0) & (roundness * cfg.max_split_elongation >= 1.0)
     return cols[:, ok & ~split], ok & split
 
 
+def _with_shape(cols: FloatArray) -> FloatArray:
+    """Columns (6, N) without the shape rows padded to (10, N): moments NaN (not measured), peak count 0."""
+    if len(cols) >= 10:
+        return cols
+    pad = np.full((10 - len(cols), cols.shape[1]), np.nan)
+    pad[-1] = 0.0
+    return np.concatenate([cols, pad])
+
+
 def _blobs(cols: FloatArray, camera_id: int, frame_index: int, t_ns: int) -> Blobs2D:
-    """Blobs2D from columns (6, N) x, y, area, roundness, peak, merged, sorted by y then x."""
+    """Blobs2D from columns (10, N) x, y, area, roundness, peak, merged, moments xx, xy, yy, peak count,
+    sorted by y then x; from (6, N) (no shape columns) the moments are NaN and the peak count 0."""
     if cols.shape[1] == 0:
         return Blobs2D(camera_id, frame_index, t_ns, np.zeros((0, 2)))
-    s = cols[:, np.lexsort(cols[:2])]  # (6, N), rows contiguous
+    cols = _with_shape(cols)
+    s = cols[:, np.lexsort(cols[:2])]  # (10, N), rows contiguous
     return Blobs2D(
         camera_id=camera_id,
         frame_index=frame_index,
@@ -279,6 +382,8 @@ def _blobs(cols: FloatArray, camera_id: int, frame_index: int, t_ns: int) -> Blo
         roundness=s[3],
         peak=s[4],
         merged=s[5] > 0.5,
+        moments_px2=np.ascontiguousarray(s[6:9].T),
+        peak_count=s[9].astype(np.int64),
     )
 
 
@@ -390,7 +495,7 @@ def _prepare(img: ImageU8, cfg: DetectionConfig) -> _Prepared | None:
 
 
 def _measure(f: _Frame, big: BoolArray, fast: BoolArray, crowded: BoolArray) -> FloatArray:
-    """Columns (6, N') x, y, area, roundness, peak, merged of the frame's blobs: the batched ones first, then
+    """Columns (10, N') (`_blobs`' rows) of the frame's blobs: the batched ones first, then
     the slow path's (crowded, large or split) in contour order."""
     parts: list[FloatArray] = []
     slow: list[int] = []
@@ -411,7 +516,7 @@ def _measure(f: _Frame, big: BoolArray, fast: BoolArray, crowded: BoolArray) -> 
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1) if parts else _NONE
 
 
-_NONE = np.zeros((6, 0))
+_NONE = np.zeros((10, 0))
 
 
 def detect_blobs(
@@ -420,14 +525,22 @@ def detect_blobs(
     frame_index: int,
     t_ns: int,
     config: DetectionConfig | None = None,
+    mask: ReflectionMask | None = None,
 ) -> Blobs2D:
     """Blobs of one (H, W) uint8 frame, in distorted pixel coordinates (pixel centres at integers).
 
     Small blobs whose window touches no other blob are measured together in numpy over fixed 13×13 windows;
     large, crowded or merged ones one by one on their own ROI. Thread-safe (each thread has its own scratch).
+    `mask`: pixels inside its discs are ignored (never part of a blob).
     """
     cfg = config or _DEFAULT_CONFIG
     img = _checked(image, camera_id)
+    if mask is not None:
+        img = mask.apply(img)
+    if kernels.active():  # the compiled path (mvcap.kernels.detect); this module's code is its reference
+        from mvcap.kernels.detect import detect_compiled
+
+        return detect_compiled(img, cfg, camera_id, frame_index, t_ns)
     return _finish(img, _prepare(img, cfg), cfg, camera_id, frame_index, t_ns)
 
 
@@ -505,6 +618,13 @@ class FrameSetDetector:
         frames, times = _per_frame(frame_index, n, "frame indices"), _per_frame(t_ns, n, "times")
         imgs = [_checked(img, cid) for img, cid in zip(images, ids, strict=True)]
         cfg = self.config
+        if kernels.active():  # the compiled path, whose kernel runs GIL-free: whole frames shared out
+            from mvcap.kernels.detect import detect_compiled
+
+            def compiled(run: range) -> list[Blobs2D]:
+                return [detect_compiled(imgs[i], cfg, ids[i], frames[i], times[i]) for i in run]
+
+            return self._shared_out(compiled, n)
         k = self.n_threads
         runs = [run for run in (range(n * i // k, n * (i + 1) // k) for i in range(k)) if run]  # consecutive
         if self._pool is None or len(runs) < 2:
@@ -518,6 +638,21 @@ class FrameSetDetector:
             for fut in futures:
                 prepared += fut.result()
         return [_finish(imgs[i], prepared[i], cfg, ids[i], frames[i], times[i]) for i in range(n)]
+
+    def _shared_out(self, work: Callable[[range], list[Blobs2D]], n: int) -> list[Blobs2D]:
+        """`work` over n frames in n_threads runs of consecutive frames, one in this thread; results in order."""
+        k = self.n_threads
+        runs = [run for run in (range(n * i // k, n * (i + 1) // k) for i in range(k)) if run]
+        if self._pool is None or len(runs) < 2:
+            return work(range(n))
+        futures = [self._pool.submit(work, r) for r in runs[1:]]
+        try:
+            out = work(runs[0])
+        finally:
+            wait(futures)  # every run ends before we go on, even if ours failed
+        for fut in futures:
+            out += fut.result()
+        return out
 
     def close(self) -> None:
         """Stop the pool's threads (after the work in hand). Idempotent."""

@@ -9,7 +9,9 @@ kind that fusion (both modes, the tracker) and calibration use:
 - the N-view DLT plus one Gauss–Newton step (`Triangulator`: conditioned DLT, optionally refined, or refined
   with per-view weights and the point's covariance; `triangulate_dlt` its cached wrapper; `RigTriangulator`
   both stages from distorted pixels);
-- batched 3×3 inverses (`inv3`).
+- batched 3×3 inverses (`inv3`);
+- the rigid (or similarity) fit of corresponding points, Kabsch's (`kabsch`; `proper_rotation` its batched
+  core from cross-covariances, which the rigid-body tracker, marker-set labelling and re-identification use).
 - OpenCV's distortion model (`distort_opencv`), which `Camera.project` and calibration's bundle adjustment
   (`calibration.bundle.project_many`, per-observation cameras) both evaluate.
 
@@ -31,6 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from mvcap import kernels
 from mvcap.errors import GeometryError
 
 FloatArray = NDArray[np.float64]
@@ -414,6 +417,31 @@ def inv3(M: FloatArray) -> FloatArray:
     return np.asarray((adj / det[:, None]).reshape(-1, 3, 3), dtype=np.float64)
 
 
+# -- rigid fits (Kabsch) ---------------------------------------------------------------------------------------
+def proper_rotation(h: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Kabsch's rotation from cross-covariances H = Σ w (a − ā)(b − b̄)ᵀ (..., 3, 3) of source points a and
+    target points b: the proper rotation R (..., 3, 3), det R = +1, minimising Σ w ‖(b − b̄) − R (a − ā)‖², and
+    H's singular values (..., 3) with the last one negated where a reflection was turned into a rotation.
+
+    Their sum is tr(R H), the cross term of the fit's summed squared residual (Σ|a−ā|² + Σ|b−b̄|² − 2 tr(R H))
+    and the numerator of Umeyama's scale. Because Σ (a − ā) = 0, H may be formed with an uncentred b."""
+    u, sv, vt = np.linalg.svd(h)
+    d = np.ones(sv.shape)
+    d[..., 2] = np.sign(np.linalg.det(u @ vt))  # ±1 (U Vᵀ is orthogonal)
+    r = (np.swapaxes(vt, -1, -2) * d[..., None, :]) @ np.swapaxes(u, -1, -2)  # V diag(1, 1, ±1) Uᵀ
+    return np.asarray(r, dtype=np.float64), np.asarray(sv * d, dtype=np.float64)
+
+
+def kabsch(src: FloatArray, dst: FloatArray, scale: bool = False) -> tuple[FloatArray, FloatArray, float]:
+    """The least-squares fit dst ≈ s R src + t of corresponding points (K, 3), K ≥ 3: the proper rotation R
+    (3, 3), the translation t (3,) mm and, with `scale` (Umeyama's similarity), the scale s (else 1)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    a = src - cs
+    r, sv = proper_rotation(a.T @ (dst - cd))
+    s = float(sv.sum() / max(float((a * a).sum()), 1e-12)) if scale else 1.0
+    return r, cd - s * (r @ cs), s
+
+
 def _camera_centres(P: FloatArray) -> FloatArray:
     """Centres (V, 3) of projection matrices (V, 3, 4) = [M | p]: C = −M⁻¹ p, one batched 3×3 solve."""
     return np.asarray(-np.linalg.solve(P[:, :, :3], P[:, :, 3:])[..., 0], dtype=np.float64)
@@ -552,6 +580,11 @@ class Triangulator:
             self._gn = (np.ascontiguousarray(hess), np.ascontiguousarray(grad.T), np.ascontiguousarray(proj))
         return self._gn
 
+    def _kernel_constants(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The DLT (10, 5V) and the Gauss–Newton constants, as `mvcap.kernels.triangulate` takes them."""
+        hess, grad, rows = self._gn_constants()
+        return self._dlt, hess, grad, rows
+
     def coefficients(self, uv: FloatArray) -> FloatArray:
         """Observations (N, V, 2), NaN = unseen, in this triangulator's image coordinates → the coefficients
         (5, V, N) of `solve`: x², y², x, y, 1 per view, zero where unseen."""
@@ -573,6 +606,10 @@ class Triangulator:
 
         `refine`: then one Gauss–Newton step on the pixel reprojection error (to first order the geometric
         optimum, which the algebraic DLT only approximates)."""
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            return kernels.triangulate(
+                self._kernel_constants(), coef, (self.spread_mm, self.centre_mm), refine
+            )[0]
         n = coef.shape[2]
         S = self._dlt @ coef.reshape(5 * self.n_views, n)  # (10, N)
         X = _solve_sym3(S[:6], S[6:9], S[9] < 1.5)  # (3, N) conditioned
@@ -591,6 +628,12 @@ class Triangulator:
         views' inverse variances, 1/px² (zero where unseen), and the covariance (Σ w Jᵀ J + ridge I)⁻¹ at the DLT
         point (`ridge_per_mm2`, 1/mm², keeps it finite along a direction no view constrains). NaN where fewer
         than two views see a point."""
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            ridge = ridge_per_mm2 * self.spread_mm**2
+            X, cov = kernels.triangulate(
+                self._kernel_constants(), coef, (self.spread_mm, self.centre_mm), True, weights, ridge
+            )
+            return X, cov if cov is not None else np.zeros((len(X), 3, 3))
         n = coef.shape[2]
         S = self._dlt @ coef.reshape(5 * self.n_views, n)  # (10, N)
         X = _solve_sym3(S[:6], S[6:9], S[9] < 1.5)  # (3, N) conditioned
@@ -851,6 +894,7 @@ class Undistorter:
             if cam.dist.size <= 8:  # longer models (thin prism, tilt) stay zero here and go through cv2
                 d[i, : cam.dist.size] = cam.dist
         self._via_cv2 = tuple(i for i, cam in enumerate(self.cameras) if cam.dist.size > 8)
+        self._dist_c8 = np.ascontiguousarray(d)  # (C, 8) for the compiled kernel
         K = np.stack([cam.K for cam in self.cameras])
         k = np.stack([K[:, 0, 2], K[:, 1, 2], 1.0 / K[:, 0, 0], 1.0 / K[:, 1, 1]])  # (4, C)
         # Per camera (C,), or one float where every camera shares it: cx, cy, 1/fx, 1/fy and the 8 distortion terms
@@ -859,6 +903,10 @@ class Undistorter:
         self._used = [bool(np.any(row)) for row in d.T]
         self._grid_k = self._gathered(self._k, None)
         self._grid_terms = self._terms(None)
+        # A rig without distortion: `Camera.undistort`'s own arithmetic, (u − c) / f per camera (C, 2).
+        self._pinhole = not self._grid_terms.any and not self._via_cv2
+        self._c_px = K[:, :2, 2].copy()
+        self._f_px = np.stack([K[:, 0, 0], K[:, 1, 1]], axis=1)
         self._min_iter = max(1, self._iterations_at_border() - 1)
 
     def _iterations_at_border(self) -> int:
@@ -906,6 +954,14 @@ class Undistorter:
             return _undistort_general(xd, yd, terms, min_iter, out)
         return _undistort_radial(xd, yd, terms, min_iter, out)
 
+    def _solve_compiled(self, xd: FloatArray, yd: FloatArray, cam: NDArray[np.int64]) -> FloatArray | None:
+        """`_solve` by the compiled kernel: (2, M) of finite x_d, y_d (M,) of cameras `cam` (M,); None if
+        Newton did not converge."""
+        if not self._grid_terms.any:
+            return np.stack([xd, yd])
+        general = self._grid_terms.tangential or self._grid_terms.rational
+        return kernels.undistort(xd, yd, cam, self._dist_c8, general, self._min_iter)
+
     def distorted_normalized(self, uv_px: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """(C, N, 2) distorted pixels → x_d, y_d (C, N) normalised, zero where unseen, and `seen` (C, N)."""
         cx, cy, ifx, ify = self._grid_k
@@ -926,9 +982,18 @@ class Undistorter:
     ) -> None:
         """Ideal normalised x, y into `out` (2, C, N), zero where unseen, of the distorted pixels `uv_px`
         (C, N, 2) given their `distorted_normalized` x_d, y_d and `seen`."""
-        its = (
-            self._solve(xd, yd, self._grid_terms, self._min_iter, out) if self._newton_pays(xd.size) else None
-        )
+        if kernels.active():  # the compiled Newton (per point); the reference below
+            cam = np.repeat(np.arange(len(self.cameras)), xd.shape[1])
+            done = self._solve_compiled(xd.ravel(), yd.ravel(), cam)
+            if done is not None:
+                out[0], out[1] = done[0].reshape(xd.shape), done[1].reshape(xd.shape)
+            its = None if done is None else 0
+        else:
+            its = (
+                self._solve(xd, yd, self._grid_terms, self._min_iter, out)
+                if self._newton_pays(xd.size)
+                else None
+            )
         for i in range(len(self.cameras)) if its is None else self._via_cv2:
             out[:, i] = self.cameras[i].undistort(uv_px[i]).T  # cv2 keeps NaN rows NaN
             np.copyto(out[:, i], 0.0, where=~seen[i])
@@ -948,14 +1013,19 @@ class Undistorter:
 
     def normalized(self, uv_px: Sequence[FloatArray]) -> list[FloatArray]:
         """One (N_i, 2) array of distorted pixels per camera → their ideal normalised coordinates (N_i, 2): what
-        `[cam.undistort(p) for cam, p in zip(cameras, uv_px)]` gives, in one pass. NaN rows stay NaN."""
+        `[cam.undistort(p) for cam, p in zip(cameras, uv_px)]` gives, in one pass (bit for bit on cameras
+        without distortion, within 1e-6 px otherwise). NaN rows stay NaN."""
         if len(uv_px) != len(self.cameras):
             raise GeometryError(
                 f"expected {len(self.cameras)} point arrays (one per camera), got {len(uv_px)}"
             )
         parts = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in uv_px]
         counts = [len(p) for p in parts]
-        if not self._newton_pays(sum(counts)):
+        if self._pinhole:  # divides by f as `Camera.undistort` does (not × 1/f), so both give the same bits
+            cam = np.repeat(np.arange(len(parts)), counts)
+            ideal = (np.concatenate(parts) - self._c_px[cam]) / self._f_px[cam]
+            return np.split(ideal, np.cumsum(counts)[:-1])
+        if not (kernels.active() or self._newton_pays(sum(counts))):
             return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
         flat = np.concatenate(parts)  # (M, 2)
         cam = np.repeat(np.arange(len(parts)), counts)
@@ -969,9 +1039,15 @@ class Undistorter:
         if not all_seen:
             np.copyto(xd, 0.0, where=~seen)
             np.copyto(yd, 0.0, where=~seen)
-        out = np.empty_like(flat)
-        if self._solve(xd, yd, self._terms(cam), self._min_iter, out.T) is None:
-            return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
+        if kernels.active():  # the compiled Newton (per point); the reference below
+            done = self._solve_compiled(xd, yd, cam)
+            if done is None:
+                return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
+            out = np.ascontiguousarray(done.T)
+        else:
+            out = np.empty_like(flat)
+            if self._solve(xd, yd, self._terms(cam), self._min_iter, out.T) is None:
+                return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
         if not all_seen:
             out[~seen] = np.nan
         pieces = np.split(out, np.cumsum(counts)[:-1])

@@ -85,7 +85,12 @@ def _none_to_nan(values: Any) -> Any:
 
 @dataclass(frozen=True, eq=False)
 class Blobs2D:
-    """Detected blobs of one camera frame. Arrays have one row per blob: `xy_px` (N, 2) distorted pixels."""
+    """Detected blobs of one camera frame. Arrays have one row per blob: `xy_px` (N, 2) distorted pixels.
+
+    Shape: `area_px` (N,) pixels above threshold; `moments_px2` (N, 3) the grey-level second central moments
+    μ20/μ00, μ11/μ00, μ02/μ00 (the blob's covariance σxx², σxy, σyy², px²; NaN = not given); `peak_count` (N,)
+    separate intensity peaks (2 for two touching markers; 0 = not given). The halves of a split blob keep the
+    whole blob's moments and peak count."""
 
     camera_id: int
     frame_index: int
@@ -96,6 +101,8 @@ class Blobs2D:
     roundness: FloatArray = field(default_factory=lambda: np.zeros(0))
     peak: FloatArray = field(default_factory=lambda: np.zeros(0))
     merged: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    moments_px2: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    peak_count: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     def __len__(self) -> int:
         return int(self.xy_px.shape[0])
@@ -111,6 +118,8 @@ class Blobs2D:
             "roundness": np.round(self.roundness, 3).tolist(),
             "peak": np.round(self.peak, 1).tolist(),
             "merged": self.merged.astype(bool).tolist(),
+            "moments_px2": _nan_to_none(np.round(self.moments_px2, 4)),
+            "peak_count": self.peak_count.astype(np.int64).tolist(),
         }
 
     @classmethod
@@ -130,40 +139,56 @@ class Blobs2D:
             roundness=col("roundness"),
             peak=col("peak"),
             merged=_arr(d.get("merged") or np.zeros(n, dtype=bool), np.bool_, ()),
+            moments_px2=_arr(_none_to_nan(d.get("moments_px2") or np.full((n, 3), np.nan)), np.float64, (3,)),
+            peak_count=_arr(d.get("peak_count") or np.zeros(n, dtype=np.int64), np.int64, ()),
         )
 
     def to_bytes(self) -> bytes:
         """Compact binary form for the hot path between processes or hosts (`from_bytes` reads it back).
 
-        Little-endian: header `<iqqI` (camera_id, frame_index, t_ns, N), then float64 (6, N) columns x, y,
-        area, radius, roundness, peak, then N bytes of `merged`. Exact (no rounding), unlike `to_dict`."""
+        Little-endian: header `<iqqI` (camera_id, frame_index, t_ns, N), then format 1: float64 (6, N) columns
+        x, y, area, radius, roundness, peak, then N bytes of `merged`; format 2 (written) adds float64 (3, N)
+        `moments_px2` columns and N uint8 `peak_count` (capped at 255). The body's length tells the format, so
+        format 1 bytes from an older node still read. Exact (no rounding), unlike `to_dict`."""
         n = len(self)
-        cols = np.empty((6, n), dtype="<f8")
+        cols = np.empty((9, n), dtype="<f8")
         cols[0:2] = self.xy_px.reshape(n, 2).T
         for row, col in enumerate((self.area_px, self.radius_px, self.roundness, self.peak), start=2):
             cols[row] = col if col.size == n else np.nan
+        cols[6:9] = self.moments_px2.reshape(n, 3).T if self.moments_px2.size == 3 * n else np.nan
         merged = self.merged if self.merged.size == n else np.zeros(n, dtype=bool)
+        peaks = np.clip(self.peak_count, 0, 255) if self.peak_count.size == n else np.zeros(n)
         head = _BLOBS_HEAD.pack(self.camera_id, self.frame_index, self.t_ns, n)
-        return head + cols.tobytes() + merged.astype(np.uint8).tobytes()
+        v1 = cols[:6].tobytes() + merged.astype(np.uint8).tobytes()
+        return head + v1 + cols[6:].tobytes() + peaks.astype(np.uint8).tobytes()
 
     @classmethod
     def from_bytes(cls, data: bytes | memoryview, offset: int = 0) -> Blobs2D:
-        """Read `to_bytes` output starting at `offset`; `ValueError` names what is short or wrong."""
+        """Read `to_bytes` output (format 1 or 2) starting at `offset`; `ValueError` names what is short or
+        wrong."""
         if len(data) - offset < _BLOBS_HEAD.size:
             raise ValueError(f"Blobs2D bytes: {len(data) - offset} bytes, shorter than the header")
         camera_id, frame_index, t_ns, n = _BLOBS_HEAD.unpack_from(data, offset)
         body = offset + _BLOBS_HEAD.size
-        if len(data) - body != 49 * n:
+        size = len(data) - body
+        if size not in (_BYTES_V1 * n, _BYTES_V2 * n):
             raise ValueError(
-                f"Blobs2D bytes: {n} blobs need {49 * n} bytes after the header, got {len(data) - body}"
+                f"Blobs2D bytes: {n} blobs need {_BYTES_V2 * n} bytes after the header "
+                f"({_BYTES_V1 * n} in format 1), got {size}"
             )
         cols = np.frombuffer(data, dtype="<f8", count=6 * n, offset=body).reshape(6, n).astype(np.float64)
         merged = np.frombuffer(data, dtype=np.uint8, count=n, offset=body + 48 * n).astype(bool)
+        if n and size == _BYTES_V2 * n:
+            moments = np.frombuffer(data, dtype="<f8", count=3 * n, offset=body + 49 * n).reshape(3, n).T
+            peaks = np.frombuffer(data, dtype=np.uint8, count=n, offset=body + 73 * n).astype(np.int64)
+        else:  # format 1: no shape beyond the roundness
+            moments, peaks = np.full((n, 3), np.nan), np.zeros(n, dtype=np.int64)
         return cls(camera_id, frame_index, t_ns, np.ascontiguousarray(cols[0:2].T), cols[2], cols[3], cols[4],
-                   cols[5], merged)  # fmt: skip
+                   cols[5], merged, np.ascontiguousarray(moments, dtype=np.float64), peaks)  # fmt: skip
 
 
 _BLOBS_HEAD = struct.Struct("<iqqI")
+_BYTES_V1, _BYTES_V2 = 49, 74  # bytes per blob after the header: format 1 (no shape), format 2
 
 
 @dataclass(frozen=True, eq=False)

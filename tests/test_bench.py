@@ -42,6 +42,9 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
         assert live["messages"] > 0
     assert result["live"]["replay_240_16cam"]["cameras"] == 16
     assert result["live"]["replay_240_8cam"]["source"] == "replay"
+    qtm = result["live"]["replay_240_8cam"]["qtm_rt"]  # a qtm-rt client beside the WebSocket one
+    assert qtm["frames_compared"] > 0 and qtm["missing_vs_ws"] == 0
+    assert {"p50", "p99"} <= set(qtm["set_complete_to_qtm_received"]) and "p99" in qtm["added_over_ws_ms"]
     overload = result["overload"]
     assert "error" not in overload, overload
     assert {"p99_ms", "frame_period_ms"} <= set(overload) and overload["hogs"] == 2
@@ -49,6 +52,9 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     assert result["startup_s"] > 0
     assert {"median", "min", "max"} <= set(result["detection_ms_per_frame"])
     assert result["detection_ms_per_frame"]["median"] > 0
+    assert result["offline"]["kernels"] in ("numba", "numpy")  # and the NumPy reference measured beside it
+    assert result["offline"]["numpy_reference"]["detection_ms_per_frame"]["median"] > 0
+    assert result["offline"]["modes"]["nview"]["whole_2_workers"]["median"] > 0  # detection in 2 processes
     scaling = result["scaling"]["modes"]
     assert set(scaling) == {"nview", "paper"}  # the default mode and the paper's
     for mode in scaling.values():
@@ -70,6 +76,7 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
         "live replay 240 fps, 16 cameras",
         "overload:",
         "start-up:",
+        "QTM RT (qtm-rt 3.1.0, 3D + 6D)",
     ):
         assert row in md, row
     assert "detection, one 752×480 frame" in md

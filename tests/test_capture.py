@@ -246,6 +246,21 @@ def test_free_run_frames_are_grouped_by_time_and_stale_frames_are_late() -> None
     assert asm.metrics.late_frames == 1
 
 
+def test_a_cameras_second_frame_for_one_trigger_is_counted_and_the_first_kept() -> None:
+    asm = FrameSetAssembler(2, PERIOD_NS, 10**9, queue_size=8)
+    t0 = time.monotonic_ns()
+    first = Frame(0, 10, 5, t0, t0, np.zeros((1, 1), np.uint8))
+    again = Frame(0, 11, 5, t0 + 1000, t0 + 1000, np.ones((1, 1), np.uint8))  # the driver repeats trigger 5
+    asm.add(CapturedFrame(0, first, None, t0))
+    asm.add(CapturedFrame(0, again, None, t0 + 1000))
+    asm.add(CapturedFrame(1, Frame(1, 10, 5, t0, t0, np.zeros((1, 1), np.uint8)), None, t0))
+    fs = asm.get(0.1)
+    assert fs is not None and fs.index == 5 and fs.complete
+    kept = fs.frames[0]
+    assert kept is not None and kept.frame.driver_seq == 10
+    assert asm.metrics.duplicate_frames == 1 and asm.metrics.late_frames == 0
+
+
 def test_full_fusion_queue_drops_the_oldest_set_and_counts_it() -> None:
     asm = FrameSetAssembler(1, PERIOD_NS, 10**9, queue_size=2)
     t0 = time.monotonic_ns()

@@ -149,6 +149,30 @@ def test_flags_two_markers_overlapping_in_a_rendered_view() -> None:
     assert blobs.merged.all() and len(blobs) == 2
 
 
+def test_blobs_report_their_second_moments_and_peak_count() -> None:
+    """Each blob says its shape: one marker is one round peak; two markers 3 px apart merge into one blob the
+    detector leaves whole, elongated along the pair, with two peaks; 5 px apart it splits them, and both halves
+    keep the double's two peaks; 8 px apart they are two round blobs of one peak each."""
+    rig = make_preset("paper")
+    cam = rig.cameras[0]
+    base = cam.center_mm + 3000 * cam.optical_axis
+    found = {}
+    for sep_px in (0.0, 3.0, 5.0, 8.0):
+        pts = [base] if sep_px == 0 else [base, base + sep_px * cam.R[0] * 3000 / 500]  # along image x
+        labels = tuple(f"m{i}" for i in range(len(pts)))
+        r = MockRenderer(rig, Scene("pair", 30.0, np.stack(pts)[None], labels, marker_diameter_mm=25.0))
+        found[sep_px] = detect_blobs(r.render(0, 0), 0, 0, 0)
+    one = found[0.0]
+    assert len(one) == 1 and one.peak_count.tolist() == [1]
+    assert one.moments_px2[0, 0] == pytest.approx(one.moments_px2[0, 2], rel=0.1)  # round: σxx² ≈ σyy²
+    assert abs(one.moments_px2[0, 1]) < 0.1 * one.moments_px2[0, 0]
+    whole = found[3.0]
+    assert len(whole) == 1 and whole.merged.all() and whole.peak_count.tolist() == [2]
+    assert whole.moments_px2[0, 0] > 2 * whole.moments_px2[0, 2]  # long along the pair (image x)
+    assert len(found[5.0]) == 2 and found[5.0].peak_count.tolist() == [2, 2]
+    assert len(found[8.0]) == 2 and found[8.0].peak_count.tolist() == [1, 1]
+
+
 def test_empty_frame_and_bad_config() -> None:
     assert len(detect_blobs(_canvas(), 1, 2, 3)) == 0
     with pytest.raises(ConfigError, match="threshold"):

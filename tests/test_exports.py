@@ -104,6 +104,17 @@ def test_up_axis_rotations_are_proper() -> None:
 
 
 # -- C3D ---------------------------------------------------------------------------------------------------
+def _expected_residual_mm(src: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(F, n) residual in mm and camera mask of every sample, from the MCAP's fused frames and rig."""
+    from appliance.residuals import marker_residual_mm
+
+    reader = RecordingReader(src)
+    rig = reader.rig()
+    assert rig is not None
+    fused = list(reader.fused())
+    return np.stack([marker_residual_mm(f, rig) for f in fused]), np.stack([f.camera_mask for f in fused])
+
+
 @pytest.mark.filterwarnings("ignore:No analog data found:UserWarning")
 def test_c3d_through_ezc3d_and_the_c3d_package(tmp_path: Path) -> None:
     import c3d
@@ -115,30 +126,34 @@ def test_c3d_through_ezc3d_and_the_c3d_package(tmp_path: Path) -> None:
     gap = np.isnan(mcap[:, :, 0])
     classes = np.stack([f.marker_class for f in RecordingReader(src).fused()])
     predicted = (classes == MarkerClass.PREDICTED) & ~gap
+    residual_mm, camera_mask = _expected_residual_mm(src)
+    measured = ~gap & ~predicted & np.isfinite(residual_mm)
+    assert measured.sum() >= 12 and np.all(residual_mm[measured] > 0.5)  # mm: px x depth / f, not px
 
     e = ezc3d.c3d(str(tmp_path / "t.c3d"))
     assert e["parameters"]["POINT"]["LABELS"]["value"] == LABELS
+    assert e["parameters"]["POINT"]["UNITS"]["value"] == ["mm"]
+    assert e["parameters"]["POINT"]["SCALE"]["value"][0] < 0  # float points
     pts = e["data"]["points"][:3].transpose(2, 1, 0)
     assert np.array_equal(np.isnan(pts[:, :, 0]), gap)
     np.testing.assert_allclose(pts[~gap], mcap[~gap], atol=1e-4)
     res = e["data"]["meta_points"]["residuals"][0].T  # (F, n)
-    assert np.all(res[gap] == -1.0)  # gaps invalid
-    assert np.all(res[predicted] == 0.0)  # predictions: computed
-    measured = ~gap & ~predicted
-    assert np.all(res[measured] > 0.0)
-    np.testing.assert_allclose(res[:, 0], 0.35, atol=1e-6)  # the fusion's residual, not 0
-    masks = e["data"]["meta_points"]["camera_masks"]  # (7, n, F)
-    assert masks[:, 0, 0].tolist() == [True, True, False, True, False, False, False]  # cameras 0, 1, 3
+    assert np.all(res[gap] < 0)  # gaps invalid
+    # (ezc3d 1.7 reads a float file's residual and camera bytes swapped, pyomeca/ezc3d#386: the values are
+    # checked with the `c3d` package, which reads them as the standard lays them out)
 
     with open(tmp_path / "t.c3d", "rb") as fh:
         reader = c3d.Reader(fh)
         assert [str(label).strip() for label in reader.point_labels] == LABELS
+        scale_mm = abs(reader.point_scale)
         frames = [p for _, p, _ in reader.read_frames()]
-    got = np.stack(frames)  # (F, n, 5): x, y, z, residual, cameras
-    invalid = got[:, :, 3] < 0
-    assert np.array_equal(invalid, gap)
+    got = np.stack(frames)  # (F, n, 5): x, y, z, residual (mm), cameras (bits 0-6 = cameras 1-7)
+    assert np.array_equal(got[:, :, 3] < 0, gap)  # gaps invalid
     np.testing.assert_allclose(got[:, :, :3][~gap], mcap[~gap], atol=1e-4)
-    assert np.all(got[:, :, 3][predicted] == 0.0) and np.all(got[:, :, 3][measured] > 0.0)
+    assert np.all(got[:, :, 3][predicted] == 0.0)  # predictions: computed
+    np.testing.assert_allclose(got[:, :, 3][measured], residual_mm[measured], atol=scale_mm / 2 + 1e-6)
+    assert got[:, :, 4][measured].astype(int).tolist() == camera_mask[measured].tolist()
+    assert got[0, 0, 4] == 0b1011  # marker A: cameras 1, 2 and 4 (rig cameras 0, 1, 3)
 
 
 # -- CSV ---------------------------------------------------------------------------------------------------

@@ -43,7 +43,7 @@ from tests.faultkit import (
     wait_take_frames,
     write_config,
 )
-from tests.waiting import wait_until
+from tests.waiting import wait_until, wait_until_async
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]
 
@@ -154,10 +154,13 @@ async def _websocket_load(server: MvcapRun) -> dict[str, Any]:
         )
         counts = [0] * HEALTHY_CLIENTS
         readers = [asyncio.create_task(_count_messages(ws, counts, i)) for i, ws in enumerate(healthy)]
-        end = time.monotonic() + 60
-        while (await live())["clients"] < HEALTHY_CLIENTS + STALLED_CLIENTS and time.monotonic() < end:
-            await asyncio.sleep(0.2)
-        await asyncio.sleep(2.0)  # warm-up: every healthy client receiving
+
+        async def all_connected() -> bool:
+            return bool((await live())["clients"] >= HEALTHY_CLIENTS + STALLED_CLIENTS)
+
+        await wait_until_async(all_connected, 60.0, "every client connected", poll_s=0.2)
+        # Warm-up: every healthy client receiving (a few frames each, so the queues are past their start).
+        await wait_until_async(lambda: min(counts) >= 3, 60.0, "every healthy client receiving", poll_s=0.2)
         start, counts0, rss0 = await live(), list(counts), rss_kb(server.pid)
         await asyncio.sleep(LOAD_S)  # the load itself (not a wait for a condition)
         stop, counts1, rss1 = await live(), list(counts), rss_kb(server.pid)

@@ -1,5 +1,6 @@
 """Foxglove's well-known schemas: a `mvcap simulate` take decoded with `mcap` + `foxglove-schemas-protobuf`
-(markers as foxglove.PointCloud in metres, cameras as foxglove.FrameTransforms, at the take's sensor times),
+(markers as foxglove.PointCloud in metres, cameras as foxglove.FrameTransforms, at the take's sensor times on
+the epoch clock: dated when it was made, spaced at the frame rate),
 and the live endpoint read by a plain WebSocket client speaking Foxglove's protocol (`foxglove.sdk.v1`, the successor of foxglove.websocket.v1)."""
 
 from __future__ import annotations
@@ -34,22 +35,29 @@ def _points(pc: PointCloud) -> tuple[np.ndarray, np.ndarray]:
 
 def test_a_simulated_take_decodes_as_point_clouds_in_metres_and_camera_transforms(tmp_path: Path) -> None:
     out = tmp_path / "walk.mcap"
+    made_ns = time.time_ns()
     assert main(["simulate", "--scene", "walk", "--rig", "paper", "--frames", "40", "--out", str(out)]) == 0
+    done_ns = time.time_ns()
     fused = {f.frame_index: f for f in RecordingReader(out).fused()}
+    offset = RecordingReader(out).epoch_offset_ns
+    assert offset is not None
+    sensor_ns: dict[int, int] = {}
     fused_log = {}
     clouds: list[tuple[int, PointCloud]] = []
     transforms: list[tuple[int, FrameTransforms]] = []
     with open(out, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
-        assert summary is not None
+        assert summary is not None and summary.statistics is not None
+        # Foxglove's timeline: the take's own span, dated today (not 1970), 40 frames at 120 Hz long
+        assert made_ns <= summary.statistics.message_start_time <= done_ns
+        assert summary.statistics.message_end_time - summary.statistics.message_start_time == round(
+            39 / 120 * 1e9
+        )
         fox = {c.topic: c for c in summary.channels.values() if c.topic.startswith("/foxglove/")}
         assert set(fox) == {TOPIC_MARKERS, TOPIC_CAMERAS, TOPIC_BODIES}  # bodies: none in this scene
         for c in fox.values():
-            assert (
-                c.message_encoding == "protobuf"
-                and int(c.metadata["epoch_offset_ns"]) > 1_600_000_000 * 10**9
-            )
+            assert c.message_encoding == "protobuf" and int(c.metadata["epoch_offset_ns"]) == offset
         assert summary.schemas[fox[TOPIC_MARKERS].schema_id].name == "foxglove.PointCloud"
         assert summary.schemas[fox[TOPIC_CAMERAS].schema_id].name == "foxglove.FrameTransforms"
         for _s, ch, m in reader.iter_messages(log_time_order=False):
@@ -63,10 +71,15 @@ def test_a_simulated_take_decodes_as_point_clouds_in_metres_and_camera_transform
                 transforms.append((m.log_time, tf))
             elif ch.topic == TOPIC_FUSED:
                 fused_log[json.loads(m.data)["frame_index"]] = m.log_time
+                sensor_ns[json.loads(m.data)["frame_index"]] = m.publish_time
     assert len(clouds) == len(fused) == 40
     order = sorted(fused)
+    # real speed: one frame period (120 Hz) between frames, and the sensor time kept as publish_time
+    assert [sensor_ns[k] for k in order] == [round(k / 120 * 1e9) for k in order]
+    np.testing.assert_allclose(np.diff([fused_log[k] for k in order]), 1e9 / 120, atol=1)
     for k, (log_time, pc) in zip(order, clouds, strict=True):
-        assert log_time == fused_log[k]  # one clock in the file: the sensor time
+        assert log_time == fused_log[k] == sensor_ns[k] + offset  # one clock in the file: epoch
+        assert made_ns <= log_time <= done_ns + 10**9
         assert pc.timestamp.seconds * 10**9 + pc.timestamp.nanos == log_time and pc.frame_id == "world"
         xyz_m, ids = _points(pc)
         f = fused[k]
@@ -181,3 +194,66 @@ def test_the_live_endpoint_serves_a_plain_foxglove_websocket_client(tmp_path: Pa
         assert any(_points(pc)[0].shape[0] > 0 for _, pc in got)  # markers once acquired
     finally:
         app.close()
+
+
+def test_a_retracked_take_keeps_its_source_date(tmp_path: Path) -> None:
+    src, out = tmp_path / "drone.mcap", tmp_path / "again.mcap"
+    assert main(["simulate", "--scene", "drone", "--rig", "paper", "--frames", "10", "--out", str(src)]) == 0
+    assert main(["process", "--detections", str(src), "--out", str(out)]) == 0
+    first, again = RecordingReader(src), RecordingReader(out)
+    assert first.epoch_offset_ns is not None and again.epoch_offset_ns == first.epoch_offset_ns
+    with open(src, "rb") as a, open(out, "rb") as b:
+        sa, sb = make_reader(a).get_summary(), make_reader(b).get_summary()
+        assert sa is not None and sb is not None and sa.statistics and sb.statistics
+        assert sb.statistics.message_start_time == sa.statistics.message_start_time
+
+
+@pytest.mark.slow
+def test_a_live_take_is_dated_within_its_wall_clock_window_and_spaced_at_the_frame_rate(
+    tmp_path: Path,
+) -> None:
+    from tests.waiting import wait_until
+
+    config = parse_config(
+        {
+            "cameras": [{"url": f"mock://paper/{i}"} for i in range(4)],
+            "capture": {"fps_hz": 60.0, "workers": "threads"},
+            "recording": {"folder": str(tmp_path / "takes")},
+        },
+        "test",
+    )
+    app = build_appliance(config)
+    started_ns = time.time_ns()
+    app.start()
+    try:
+        take = app.takes.start("dated")
+        wait_until(lambda: app.takes.get(take.id).frames >= 30, 90.0, "30 frames in the take")
+        app.takes.stop(take.id)
+        stopped_ns = time.time_ns()
+        path = app.takes.file(take.id)
+    finally:
+        app.close()
+    offset = RecordingReader(path).epoch_offset_ns
+    assert offset is not None
+    logs, pubs = [], []
+    with open(path, "rb") as fh:
+        for _s, ch, m in make_reader(fh).iter_messages(topics=[TOPIC_MARKERS, TOPIC_FUSED]):
+            if ch.topic == TOPIC_FUSED:
+                logs.append(m.log_time)
+                pubs.append(m.publish_time)
+            else:
+                pc = PointCloud()
+                pc.ParseFromString(m.data)
+                assert pc.timestamp.seconds * 10**9 + pc.timestamp.nanos == m.log_time
+    assert len(logs) >= 30
+    # the exposures, dated: after the cameras started, before the take stopped (on a loaded machine the
+    # pipeline may still hold sets exposed before the take began)
+    assert started_ns <= logs[0] and logs[-1] <= stopped_ns
+    assert all(log - pub == offset for log, pub in zip(logs, pubs, strict=True))  # sensor ns kept
+    assert abs(offset - (time.time_ns() - time.monotonic_ns())) < 50_000_000  # monotonic -> epoch
+    period_ns = 1e9 / 60.0
+    # real speed: sets lie whole trigger periods apart on the timeline (one, or more where a loaded machine
+    # dropped sets), as they were exposed, not as they were processed
+    steps = np.diff(logs) / period_ns
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-3)
+    assert steps.min() > 0.999

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mvcap.errors import DataFileError, GeometryError
-from mvcap.geometry import Camera, midpoint_two_rays, triangulate_dlt
+from mvcap.geometry import Camera, Undistorter, kabsch, midpoint_two_rays, proper_rotation, triangulate_dlt
 from mvcap.presets import make_preset
 from mvcap.rigfile import load_rig, save_rig
 
@@ -18,7 +18,15 @@ def _camera(dist: list[float]) -> Camera:
     rng = np.random.default_rng(1)
     R, _ = cv2.Rodrigues(rng.normal(size=3) * 0.3)
     K = np.array([[610.0, 0.4, 371.0], [0.0, 605.0, 243.0], [0, 0, 1]])
-    return Camera("a", 0, (752, 480), K, np.array(dist), R, np.array([30.0, -50.0, 3000.0]))
+    return Camera(
+        "a",
+        0,
+        (752, 480),
+        K,
+        np.array(dist),
+        np.asarray(R, dtype=np.float64),
+        np.array([30.0, -50.0, 3000.0]),
+    )
 
 
 @pytest.mark.parametrize(
@@ -61,6 +69,54 @@ def test_triangulation_midpoint_and_dlt_recover_points() -> None:
     uv = np.stack([c.undistort_px(c.project(pts)) for c in rig.cameras], axis=1)
     uv[::3, 2:5] = np.nan  # some views unseen
     assert np.max(np.abs(triangulate_dlt(P, uv) - pts)) < 1e-6
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return np.asarray(q * np.sign(np.linalg.det(q)))
+
+
+def test_kabsch_recovers_a_pose_and_a_scale_and_never_a_mirror() -> None:
+    rng = np.random.default_rng(5)
+    body_mm = rng.uniform(-80, 80, size=(6, 3))
+    r_true, t_true = _rotation(rng), np.array([120.0, -40.0, 1500.0])
+    world_mm = body_mm @ r_true.T + t_true + rng.normal(scale=0.1, size=(6, 3))
+    r, t, s = kabsch(body_mm, world_mm)
+    assert s == 1.0 and np.abs(r - r_true).max() < 5e-3 and np.abs(t - t_true).max() < 0.5  # 0.1 mm noise
+    r, t, s = kabsch(body_mm, 1.25 * body_mm @ r_true.T + t_true, scale=True)  # a similarity
+    assert s == pytest.approx(1.25) and np.abs(r - r_true).max() < 1e-9
+    mirrored = body_mm * np.array([1.0, 1.0, -1.0])  # no rotation maps the points onto their mirror image
+    r, _, _ = kabsch(body_mm, mirrored)
+    assert np.linalg.det(r) == pytest.approx(1.0) and np.abs(r @ r.T - np.eye(3)).max() < 1e-12
+
+
+def test_proper_rotation_batched_equals_one_by_one_and_gives_the_residual() -> None:
+    rng = np.random.default_rng(6)
+    src = rng.normal(scale=100.0, size=(40, 5, 3))
+    dst = np.einsum("bij,bkj->bki", np.stack([_rotation(rng) for _ in range(40)]), src)
+    dst[::4, :, 2] *= -1.0  # some reflections
+    a = src - src.mean(axis=1, keepdims=True)
+    b = dst - dst.mean(axis=1, keepdims=True)
+    r, sv = proper_rotation(np.einsum("bki,bkj->bij", a, b))
+    assert np.allclose(np.linalg.det(r), 1.0)
+    for i in range(40):
+        r_i, _, _ = kabsch(src[i], dst[i])
+        np.testing.assert_allclose(r[i], r_i, atol=1e-12)
+    residual = b - np.einsum("bij,bkj->bki", r, a)  # Σ|a|² + Σ|b|² − 2 Σ sv: the summed squared residual
+    ss = (a * a).sum(axis=(1, 2)) + (b * b).sum(axis=(1, 2)) - 2.0 * sv.sum(axis=1)
+    np.testing.assert_allclose(ss, (residual * residual).sum(axis=(1, 2)), atol=1e-6)
+
+
+def test_undistorter_of_a_pinhole_rig_gives_camera_undistort_bit_for_bit() -> None:
+    """The tracker's batched undistortion (`Undistorter`) and `Camera.undistort` agree to the last bit on
+    cameras without distortion, so retracking a take through either gives the same tracks (a 1-ulp difference
+    once flipped a tie between two tracks in `bench/compare_fusion.sh`'s cmu85_ring, paper mode)."""
+    rig = make_preset("ring")
+    rng = np.random.default_rng(7)
+    px = [rng.uniform(0, 752, size=(int(n), 2)) for n in rng.integers(0, 40, size=len(rig.cameras))]
+    px[1][::5] = np.nan
+    for got, cam, p in zip(Undistorter(rig.cameras).normalized(px), rig.cameras, px, strict=True):
+        np.testing.assert_array_equal(got, cam.undistort(p))
 
 
 @pytest.mark.parametrize("kind", ["paper", "ring"])

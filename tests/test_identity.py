@@ -131,13 +131,16 @@ def test_long_occlusion_markers_come_back_under_their_own_ids(tmp_path: Path) ->
 @pytest.mark.slow
 def test_dense_cluster_no_worse_than_measured(tmp_path: Path) -> None:
     """51 markers, 26 of them 26–30 mm from a neighbour (most blobs touch): the figures reached, not the target
-    (issue 12 asks 0 switches and IDF1 ≥ 0.99; 19 switches and IDF1 0.937 on these 300 frames)."""
+    (issue 12 asks 0 switches and IDF1 ≥ 0.99; 13 switches, IDF1 0.940, 42 false positives on these 300
+    frames; 19, 0.937 and 58 before merged blobs were shared by the predicted markers)."""
     out = tmp_path / "dense.mcap"
     assert main(["simulate", "--scene", "dense", "--rig", "ring", "--frames", "300", "--out", str(out)]) == 0
     score = _score(tmp_path, out, "scene:dense")
-    assert score["idf1"] >= 0.93
-    assert score["id_switches"] <= 20
-    assert score["tracked_share"] >= 0.9
+    assert score["idf1"] >= 0.935
+    assert score["id_switches"] <= 15
+    assert score["tracked_share"] >= 0.91
+    assert score["false_positives"] <= 48
+    assert score["rmse_mm"] <= 3.65  # 3.58 (3.60 before)
 
 
 def test_fused_samples_carry_residual_and_cameras_and_c3d_writes_them(tmp_path: Path) -> None:
@@ -163,3 +166,112 @@ def test_fused_samples_carry_residual_and_cameras_and_c3d_writes_them(tmp_path: 
     assert (res[gap] == -1).all()
     assert (res[~gap] > 0).mean() > 0.9  # measured samples: their reprojection residual
     assert c["data"]["meta_points"]["camera_masks"][:, ~gap].any(axis=0).mean() > 0.9
+
+
+def test_two_views_of_small_split_halves_make_no_ghost_marker() -> None:
+    """Two touching markers a few pixels across: the detector splits their blob into halves that are neither
+    marker's centroid. Paired across two cameras, such halves cross at a ghost a marker's width off, which no
+    third camera checks (cmu85_ring had 247 false samples from them): no ID is born from it. The same two-view
+    point from well-resolved halves (a large blob's) is a marker and gets an ID."""
+    rate = 100.0
+    n_frames = 40
+    truth = moving_markers(1, n_frames, rate, seed=5)
+    ghost = truth[:, 0] + np.array([30.0, 0.0, 0.0])  # seen in cameras 0 and 1 only
+    rig = ring_rig(5)
+    for half_area_px, expect in ((4.0, 1), (40.0, 2)):
+        tracker = Tracker(rig, [], mode="nview", rate_hz=rate)
+        ids: set[int] = set()
+        blob_sets = synthetic_blobs(rig, truth, rate)
+        for f, blobs in enumerate(blob_sets):
+            frame = []
+            for b in blobs:
+                if b.camera_id > 1:
+                    frame.append(b)
+                    continue
+                xy = np.vstack([b.xy_px, rig.cameras[b.camera_id].project(ghost[f : f + 1])])
+                n = len(xy)
+                frame.append(
+                    Blobs2D(
+                        b.camera_id,
+                        b.frame_index,
+                        b.t_ns,
+                        xy,
+                        area_px=np.full(n, half_area_px),
+                        radius_px=np.full(n, 1.2),
+                        roundness=np.full(n, 0.47),  # a split's halves keep the double's roundness
+                        peak=np.full(n, 200.0),
+                        merged=np.ones(n, dtype=bool),
+                    )
+                )
+            out = tracker.step(frame, f, round(f * 1e9 / rate))
+            ids.update(out.ids[out.marker_class != 3].tolist())
+        assert len(ids) == expect, half_area_px
+
+
+def test_two_markers_in_one_merged_blob_are_both_measured_by_their_predictions() -> None:
+    """Two markers 40 mm apart: two cameras see one merged blob for both, one camera sees them apart and the
+    fourth sees neither. The merged blob is explained by both predicted markers (split by their predictions),
+    so the second stays measured, close to its truth; without the share it has one view and only coasts."""
+    rate = 100.0
+    n_frames = 40
+    a = moving_markers(1, n_frames, rate, seed=2)[:, 0]
+    truth = np.stack([a, a + np.array([0.0, 0.0, 40.0])], axis=1)  # (F, 2, 3)
+    rig = ring_rig(4)
+    for share, expect_measured in ((0.5, True), (0.0, False)):
+        tracker = Tracker(rig, [], mode="nview", rate_hz=rate, config={"merged_share": share})
+        errors, measured = [], []
+        for f, blobs in enumerate(synthetic_blobs(rig, truth, rate, noise_px=0.05)):
+            frame = []
+            for b in blobs:
+                if (
+                    f < 10 or b.camera_id == 2
+                ):  # apart in every camera while the markers are born, then in one
+                    frame.append(b)
+                    continue
+                if b.camera_id == 3:  # sees neither
+                    frame.append(Blobs2D(b.camera_id, b.frame_index, b.t_ns, np.zeros((0, 2))))
+                    continue
+                uv = rig.cameras[b.camera_id].project(truth[f])
+                sep = float(np.linalg.norm(uv[0] - uv[1]))
+                frame.append(
+                    Blobs2D(
+                        b.camera_id,
+                        b.frame_index,
+                        b.t_ns,
+                        uv.mean(axis=0, keepdims=True),
+                        area_px=np.array([np.pi * (1.5 * sep) ** 2]),
+                        radius_px=np.array([1.5 * sep]),
+                        roundness=np.array([0.62]),  # left whole: one centroid for both
+                        peak=np.array([220.0]),
+                        merged=np.array([True]),
+                    )
+                )
+            out = tracker.step(frame, f, round(f * 1e9 / rate))
+            if f >= 15:
+                rows = out.marker_class != 3
+                d = np.linalg.norm(out.p_mm[rows][:, None] - truth[f][None], axis=2)  # (rows, 2)
+                got = d.min(axis=0)
+                measured.append(got[1] < 5.0)
+                errors.append(got[1])
+        if expect_measured:
+            assert all(measured) and float(np.max(errors)) < 1.5
+            assert tracker.mode.stats()["measured"] == 2
+        else:
+            assert not any(measured)
+
+
+@pytest.mark.parametrize("rescue", [True, False])
+def test_a_newborn_keeps_its_marker_when_a_wrong_two_view_fix_pulls_it_away(
+    tmp_path: Path, rescue: bool
+) -> None:
+    """The paper scene at 30 fps: a marker born at rest with a wide velocity gate next frame takes a wrong
+    two-view pairing 130 mm off, while its own blobs in ≥ 3 cameras go free; the point more cameras support,
+    near its prediction, wins back (it was re-born under 4 IDs in frames 4–10: 4 switches). Without that
+    rescue, a switch comes back."""
+    rec = tmp_path / "paper.mcap"
+    assert main(["simulate", "--scene", "paper", "--rig", "paper", "--frames", "14", "--out", str(rec)]) == 0
+    out = tmp_path / "paper_nview.mcap"
+    option = f"rescue_two_view={str(rescue).lower()}"
+    assert main(["process", "--detections", str(rec), "--option", option, "--out", str(out)]) == 0
+    switches = _score(tmp_path, out, "scene:paper")["id_switches"]
+    assert switches == 0 if rescue else switches >= 1

@@ -3,6 +3,7 @@ the frame's sensor time on the epoch clock, the WebSocket's markers, no bundle l
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Iterator
@@ -20,6 +21,7 @@ from appliance.config import OscConfig, parse_config
 from appliance.outputs.osc import OscOutput, frame_bundle
 from appliance.pipeline import MarkerJson
 from mvcap.errors import ConfigError
+from tests.waiting import wait_until
 
 
 def _f32(p: list[float]) -> tuple[float, ...]:
@@ -99,8 +101,9 @@ def test_no_bundle_is_lost_at_the_live_rate(
     host, port = str(server.server_address[0]), int(server.server_address[1])
     config = parse_config(
         {
-            "cameras": [{"url": f"mock://paper/{i}"} for i in range(4)],
-            "capture": {"fps_hz": 120.0, "workers": "threads"},
+            # the rate: 240 fps, replay cameras serving frames held in memory
+            "cameras": [{"url": f"replay://mock/paper/{i}", "options": {"frames": 24}} for i in range(4)],
+            "capture": {"fps_hz": 240.0, "workers": "threads"},
             "recording": {"folder": str(tmp_path / "takes")},
             "osc": {"target": f"{host}:{port}"},
         },
@@ -116,7 +119,10 @@ def test_no_bundle_is_lost_at_the_live_rate(
                 live = sub.get_blocking(0.5)
                 if live is not None:
                     seen[live.frame_index] = live.markers()
-        time.sleep(0.5)  # the last bundles in flight
+        # The last bundles in flight: wait for every fused frame's bundle; past the deadline the assertion
+        # below names the lost frames.
+        with contextlib.suppress(AssertionError):
+            wait_until(lambda: all(f in frames for f in seen), 10.0, "an OSC bundle for every fused frame")
         [osc] = [o for o in app._outputs if isinstance(o, OscOutput)]
         assert osc.dropped == 0
     finally:

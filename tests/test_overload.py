@@ -181,7 +181,7 @@ def test_a_set_older_than_the_age_limit_when_its_turn_comes_is_dropped_unfused_a
     config = _config(tmp_path)
     fuser = SlowFuser(default_tracker(config, build_setup(config)), delay_s=0.0)
     assembler = FrameSetAssembler(1, round(1e9 / FPS_HZ), 10**9)
-    pipeline = Pipeline(assembler, fuser, lambda live: None, 1, max_set_age_ns=50_000_000)
+    pipeline = Pipeline(assembler, fuser, lambda live: None, max_set_age_ns=50_000_000)
     now = time.monotonic_ns()
     assembler.add(_captured(0, now - 1_000_000_000))  # grabbed a second ago: too late to be worth fusing
     assembler.add(_captured(1, now))

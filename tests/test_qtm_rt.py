@@ -23,6 +23,7 @@ from appliance.compose import Appliance, build_appliance
 from appliance.config import parse_config
 from appliance.outputs import qtm_rt_wire as wire
 from appliance.outputs.qtm_rt import QtmRtServer
+from tests.waiting import wait_until_async
 from web.app import create_app
 
 TOKEN = "qtm-password-1"
@@ -161,6 +162,8 @@ def test_connect_parameters_current_frame_and_errors(appliance: Appliance) -> No
         labels = [e.text for e in root.findall("The_3D/Label/Name")]
         assert len(labels) == 25 and labels[:2] == ["LFHD", "RFHD"]  # the walk scene's marker set
         assert len(root.findall("General/Camera")) == 4 and root.find("The_6D/Body") is None
+        # qtm-rt waits for ever on a NoMoreData answer (no frame fused yet): ask once one is
+        await wait_until_async(lambda: _server(appliance)._latest() is not None, 30.0, "a fused frame")
         pk = await conn.get_current_frame(["3d", "6d"])
         info, markers = pk.get_3d_markers()
         assert info.marker_count == len(labels) == len(markers)
@@ -173,11 +176,15 @@ def test_connect_parameters_current_frame_and_errors(appliance: Appliance) -> No
             await conn.take_control("wrong")
         conn.disconnect()
 
-    run(session())
+    run(session(), 60.0)
 
 
 def test_take_control_start_stop_make_a_take_and_send_events(appliance: Appliance) -> None:
     port = _server(appliance).port
+
+    def _take_has_frames() -> bool:
+        take = appliance.takes.status().take
+        return take is not None and take.frames > 0
 
     async def session() -> list[Any]:
         events: list[Any] = []
@@ -190,7 +197,7 @@ def test_take_control_start_stop_make_a_take_and_send_events(appliance: Applianc
         assert await conn.new() == b"Already connected"
         assert await conn.start() == b"Starting measurement"
         await conn.await_event(QRTEvent.EventCaptureStarted, timeout=5)
-        await asyncio.sleep(0.5)
+        await wait_until_async(_take_has_frames, 30.0, "the take QTM started records frames")
         assert await conn.stop() == b"Stopping measurement"
         await conn.await_event(QRTEvent.EventCaptureStopped, timeout=5)
         assert (await conn.save("ignored.qtm")).startswith(b"Measurement saved")
@@ -217,8 +224,7 @@ def test_frequency_divisor_and_the_udp_stream(appliance: Appliance) -> None:
         conn = await qtm_rt.connect("127.0.0.1", port=port, timeout=5)
         assert conn is not None
         await conn.stream_frames("frequencydivisor:3", ["3d"], lambda p: got.append(p.framenumber))
-        while len(got) < 6:
-            await asyncio.sleep(0.05)
+        await wait_until_async(lambda: len(got) >= 6, 20.0, "six frames at frequencydivisor:3")
         await conn.stream_frames_stop()
         # UDP: the data packets go to our socket; qtm-rt cannot read UDP, its parser can
         conn._protocol.send_command(
@@ -254,13 +260,14 @@ def test_discovery_finds_the_server(tmp_path: Path) -> None:
         app.close()
 
 
-@pytest.mark.slow
-def test_ten_seconds_of_3d_and_6d_equal_the_websocket_frame_by_frame(tmp_path: Path) -> None:
-    """qtm-rt streams 3D, 3DNoLabels and 6D for 10 s: every frame the WebSocket sent in that window is there,
-    with the same marker count, labels and positions (float32 of the WebSocket's)."""
-    app = build_appliance(_config(tmp_path, fps_hz=120.0))
+def _stream_beside_the_websocket(
+    app: Appliance, enough: Any, timeout_s: float = 45.0
+) -> tuple[dict[int, Any], dict[int, Any], set[int]]:
+    """qtm-rt streams 3D, 3DNoLabels and 6D until `enough(frames, sensor span s)` while our WebSocket is read:
+    (qtm-rt's frames, the WebSocket's frames, the 6D body counts seen); a frame = {label or id: (x, y, z)}."""
     port_box: list[int] = []
     qtm_frames: dict[int, dict[str, tuple[float, float, float]]] = {}
+    stamps_us: list[int] = []
     labels_box: list[list[str]] = []
     started, done = threading.Event(), threading.Event()
     six_d_bodies: set[int] = set()
@@ -274,40 +281,79 @@ def test_ten_seconds_of_3d_and_6d_equal_the_websocket_frame_by_frame(tmp_path: P
         markers = {labels[i]: (m.x, m.y, m.z) for i, m in enumerate(lab) if not np.isnan(m.x)}
         markers.update({str(m.id): (m.x, m.y, m.z) for m in nolab})
         qtm_frames[pk.framenumber] = markers
+        stamps_us.append(pk.timestamp)
+
+    def span_s() -> float:
+        return (stamps_us[-1] - stamps_us[0]) / 1e6 if stamps_us else 0.0
 
     async def client() -> None:
-        conn = await qtm_rt.connect("127.0.0.1", port=port_box[0], timeout=5)
-        assert conn is not None
-        root = ET.fromstring(await conn.get_parameters(["3d"]))
-        labels_box.append([str(e.text) for e in root.findall("The_3D/Label/Name")])
-        await conn.stream_frames("allframes", ["3d", "3dnolabels", "6d"], on_packet)
-        started.set()
-        await asyncio.sleep(10.0)
-        await conn.stream_frames_stop()
-        conn.disconnect()
-        done.set()
+        try:  # `done` ends the WebSocket reader below, whatever happens here
+            conn = await qtm_rt.connect("127.0.0.1", port=port_box[0], timeout=5)
+            assert conn is not None
+            root = ET.fromstring(await conn.get_parameters(["3d"]))
+            labels_box.append([str(e.text) for e in root.findall("The_3D/Label/Name")])
+            await conn.stream_frames("allframes", ["3d", "3dnolabels", "6d"], on_packet)
+            started.set()
+            # the pipeline fuses what a loaded machine lets it: the window is in frames or sensor time
+            await wait_until_async(
+                lambda: enough(len(qtm_frames), span_s()), timeout_s, "the streaming window"
+            )
+            await conn.stream_frames_stop()
+            conn.disconnect()
+        finally:
+            done.set()
 
     ws_frames: dict[int, dict[str, tuple[float, float, float]]] = {}
     with TestClient(create_app(app), base_url="http://127.0.0.1") as http:
         port_box.append(_server(app).port)
         with http.websocket_connect("ws://127.0.0.1/api/v1/live") as ws:
-            t = threading.Thread(target=lambda: run(client(), 60.0), name="qtm-client")
+            t = threading.Thread(target=lambda: run(client(), timeout_s + 15.0), name="qtm-client")
             t.start()
             assert started.wait(15.0)
             while not done.is_set():
                 msg = json.loads(ws.receive_text())
                 ws_frames[msg["frame"]] = {m["label"]: _f32(m["p"]) for m in msg["markers"]}
             t.join(10.0)
-    assert six_d_bodies == {0}
+    return qtm_frames, ws_frames, six_d_bodies
+
+
+def _assert_every_frame_equal(qtm_frames: dict[int, Any], ws_frames: dict[int, Any], at_least: int) -> None:
+    """Every frame the WebSocket sent while qtm-rt streamed reached qtm-rt, and nothing else did, with the
+    same marker count, labels and positions (float32 of the WebSocket's)."""
     qtm_span = range(min(qtm_frames), max(qtm_frames) + 1)
     window = sorted(f for f in ws_frames if f in qtm_span)
     # the pipeline fuses what the machine lets it (it drops frame sets under load); what it fused, both carried
-    assert len(window) >= 50, len(window)
+    assert len(window) >= at_least, len(window)
     missing = [f for f in window if f not in qtm_frames]
     extra = [f for f in qtm_frames if f not in ws_frames and min(ws_frames) <= f <= max(ws_frames)]
     assert missing == [] and extra == []
     for f in window:
         assert qtm_frames[f] == ws_frames[f], f
+
+
+@pytest.mark.slow
+def test_3d_and_6d_streams_equal_the_websocket_frame_by_frame(tmp_path: Path) -> None:
+    """qtm-rt streams 3D, 3DNoLabels and 6D until it holds 100 frames: every frame the WebSocket sent in that
+    window is there, with the same marker count, labels and positions."""
+    app = build_appliance(_config(tmp_path, fps_hz=120.0))
+    qtm_frames, ws_frames, six_d_bodies = _stream_beside_the_websocket(app, lambda n, _s: n >= 100)
+    assert six_d_bodies == {0}
+    _assert_every_frame_equal(qtm_frames, ws_frames, at_least=50)
+
+
+@pytest.mark.slow
+def test_240_fps_replay_cameras_stream_10_s_with_no_frame_missing(tmp_path: Path) -> None:
+    """The issue's target run: replay cameras (`replay://mock/paper/<i>`, frames held in memory) at 240 fps;
+    qtm-rt streams 3D and 6D over 10 s of sensor time; every fused frame the WebSocket sent is there, equal."""
+    data = _config(tmp_path, fps_hz=240.0).model_dump(exclude_unset=True)
+    data["cameras"] = [{"url": f"replay://mock/paper/{i}", "options": {"frames": 24}} for i in range(4)]
+    app = build_appliance(parse_config(data, "test"))
+    qtm_frames, ws_frames, six_d_bodies = _stream_beside_the_websocket(
+        app, lambda _n, span_s: span_s >= 10.0, timeout_s=90.0
+    )
+    assert six_d_bodies == {0}
+    assert (max(qtm_frames) - min(qtm_frames)) / 240.0 >= 10.0  # frame numbers: 10 s of triggers at 240 fps
+    _assert_every_frame_equal(qtm_frames, ws_frames, at_least=100)
 
 
 def test_frequency_sends_about_n_frames_per_second_of_sensor_time() -> None:
@@ -351,21 +397,23 @@ def test_6d_streams_the_rigid_bodies_the_websocket_shows(tmp_path: Path) -> None
         qtm[pk.framenumber] = (six, six_res, euler)
 
     async def client(port: int) -> None:
-        conn = await qtm_rt.connect("127.0.0.1", port=port, timeout=5)
-        assert conn is not None
-        got_params.append(ET.fromstring(await conn.get_parameters(["6d"])))
-        await conn.stream_frames("allframes", ["6d", "6dres", "6deuler"], on_packet)
-        started.set()
-        await asyncio.sleep(4.0)
-        await conn.stream_frames_stop()
-        conn.disconnect()
-        done.set()
+        try:  # `done` ends the WebSocket reader below, whatever happens here
+            conn = await qtm_rt.connect("127.0.0.1", port=port, timeout=5)
+            assert conn is not None
+            got_params.append(ET.fromstring(await conn.get_parameters(["6d"])))
+            await conn.stream_frames("allframes", ["6d", "6dres", "6deuler"], on_packet)
+            started.set()
+            await wait_until_async(lambda: len(qtm) >= 90, 45.0, "90 6D frames streamed to qtm-rt")
+            await conn.stream_frames_stop()
+            conn.disconnect()
+        finally:
+            done.set()
 
     ws: dict[int, Any] = {}
     with TestClient(create_app(app), base_url="http://127.0.0.1") as http:
         port = _server(app).port
         with http.websocket_connect("ws://127.0.0.1/api/v1/live") as sock:
-            t = threading.Thread(target=lambda: run(client(port), 30.0), name="qtm-client")
+            t = threading.Thread(target=lambda: run(client(port), 60.0), name="qtm-client")
             t.start()
             assert started.wait(15.0)
             while not done.is_set():

@@ -110,8 +110,12 @@ def test_trc_and_csv_exports(tmp_path: Path) -> None:
 
 
 def test_live_and_offline_frame_sets_share_one_time_rule(tmp_path: Path) -> None:
-    """log_time = the frame set's sensor time on every channel; publish_time = a blob's own camera time."""
+    """log_time = the frame set's sensor time on the epoch clock (one offset per file, dating the take when it
+    was written) on every channel; publish_time = the sensor time itself (a blob's own camera time)."""
+    import time
+
     rig = make_preset("paper")
+    written_ns = time.time_ns()
     store = TakeStore(tmp_path)
     recorder = TakeRecorder(
         store,
@@ -136,12 +140,15 @@ def test_live_and_offline_frame_sets_share_one_time_rule(tmp_path: Path) -> None
     recorder.stop()
     assert recorder.state == "finished" and recorder.stats.frames == 3
     times = _times(store.mcap_path("live"))
+    offset = RecordingReader(store.mcap_path("live")).epoch_offset_ns
+    assert offset is not None
+    assert written_ns <= 1_000_000_000 + offset <= time.time_ns()  # the first set is dated when written
     for topic in ("/timing/frameset", "/fusion/tracks", "/cameras/a/blobs", "/cameras/b/blobs"):
-        assert [(k, log) for k, log, _ in times[topic]] == [
+        assert [(k, log - offset) for k, log, _ in times[topic]] == [
             (k, 1_000_000_000 + k * 10_000_000) for k in range(3)
         ]
-    assert [pub - log for _, log, pub in times["/cameras/b/blobs"]] == [7, 7, 7]
-    assert all(pub == log for _, log, pub in times["/fusion/tracks"] + times["/timing/frameset"])
+    assert [pub - (log - offset) for _, log, pub in times["/cameras/b/blobs"]] == [7, 7, 7]
+    assert all(pub == log - offset for _, log, pub in times["/fusion/tracks"] + times["/timing/frameset"])
 
     frames = [
         (k, [Blobs2D(c.id, k, k * 10_000_000, np.zeros((0, 2))) for c in rig.cameras]) for k in range(5)
@@ -149,9 +156,13 @@ def test_live_and_offline_frame_sets_share_one_time_rule(tmp_path: Path) -> None
     offline = tmp_path / "offline.mcap"
     assert run_offline(frames, rig, ["A", "B"], 100.0, offline, "nview", {}, {}) == 5
     times = _times(offline)
+    offset = RecordingReader(offline).epoch_offset_ns
+    assert offset is not None
     assert set(times) >= {"/timing/frameset", "/fusion/tracks", "/cameras/a/blobs"}
     for rows in times.values():
-        assert [(log, pub) for k, log, pub in rows] == [(k * 10_000_000, k * 10_000_000) for k, _, _ in rows]
+        assert [(log - offset, pub) for k, log, pub in rows] == [
+            (k * 10_000_000, k * 10_000_000) for k, _, _ in rows
+        ]
     assert [k for k, _, _ in times["/fusion/tracks"]] == list(range(5))
     framesets = list(RecordingReader(offline).framesets())
     assert [s["frame_index"] for s in framesets] == list(range(5)) and framesets[0]["t_sensor_ns"] == 0

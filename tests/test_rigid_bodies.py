@@ -71,9 +71,9 @@ def _truth_pose(
     definition: RigidBodyDefinition, truth: BodyTruth, frame: int
 ) -> tuple[FloatArray, FloatArray]:
     """The truth pose of the definition's frame (the scene's body frame moved by the fixed offset)."""
-    from fusion.rigid import kabsch
+    from mvcap.geometry import kabsch
 
-    rx, tx = kabsch(definition.markers_mm, truth.markers_body_mm)
+    rx, tx, _ = kabsch(definition.markers_mm, truth.markers_body_mm)
     rt = Rotation.from_quat(truth.quat_xyzw[frame]).as_matrix()
     return rt @ rx, rt @ tx + truth.position_mm[frame]
 
@@ -298,3 +298,34 @@ def test_simulate_evaluate_and_define_from_a_take_on_mock_cameras(tmp_path: Path
     run_cli("rigidbody", "define", "--take", str(take), "--frame", "720", "--markers",
             ",".join(map(str, ids)), "--name", "part", "--out", str(bodies))  # fmt: skip
     assert [b.n_markers for b in load_definitions(bodies)] == [3]
+
+
+def test_a_marker_its_cameras_disagree_on_barely_moves_the_pose() -> None:
+    """One drone marker 2 mm off (its blobs merged with a neighbour's in some views) with a reprojection residual
+    ten times the others': weighted by its residual, the pose stays within 0.1° and 0.3 mm of the truth, where
+    the unweighted fit of the same markers is off by several times that."""
+    from fusion.rigid import RigidBodyTracker, define_body
+
+    body = define_body("drone", DRONE_MM)
+    r_true = Rotation.from_euler("xyz", [10.0, -20.0, 35.0], degrees=True).as_matrix()
+    t_true = np.array([100.0, -50.0, 1100.0])
+    world = body.markers_mm @ r_true.T + t_true
+    world[3] += np.array([2.0, 0.0, 0.0])
+    z = np.zeros((4, 3))
+    cls = np.full(4, MarkerClass.SUBSYSTEM, dtype=np.int8)
+
+    def pose_error(residual_px: NDArray[np.float64]) -> tuple[float, float]:
+        tracker = RigidBodyTracker([body], 120.0)
+        f = FusedFrame(0, np.arange(4), ("", "", "", ""), world, z, z, z, cls, np.full(4, 8, dtype=np.int16),
+                       residual_px=residual_px, camera_mask=np.full(4, 0xFF))  # fmt: skip
+        [pose] = tracker.step(f, 1)
+        assert pose.status == BodyStatus.MEASURED and len(pose.marker_ids) == 4
+        rot = Rotation.from_quat(pose.q_xyzw).as_matrix() @ r_true.T
+        return float(np.degrees(np.linalg.norm(Rotation.from_matrix(rot).as_rotvec()))), float(
+            np.linalg.norm(pose.p_mm - t_true)
+        )
+
+    rot_w, pos_w = pose_error(np.array([0.03, 0.03, 0.03, 0.4]))
+    rot_u, pos_u = pose_error(np.full(4, 0.03))  # the same residual everywhere: the plain fit
+    assert rot_w < 0.1 and pos_w < 0.3
+    assert rot_u > 3 * rot_w and pos_u > 2 * pos_w

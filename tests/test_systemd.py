@@ -457,7 +457,7 @@ def test_stalled_pipeline_stops_pinging_the_watchdog(tmp_path: Path, monkeypatch
     monkeypatch.setenv("WATCHDOG_USEC", "100000")  # ping every 50 ms
     asm = FrameSetAssembler(1, 10_000_000, 10_000_000)
     tracker = BlockingTracker()
-    pipe = Pipeline(asm, tracker, lambda live: None, 1, detector=lambda i, f, k: None)  # type: ignore[arg-type, return-value]
+    pipe = Pipeline(asm, tracker, lambda live: None, detector=lambda i, f, k: None)  # type: ignore[arg-type, return-value]
     pipe.start()
 
     def pings(window_s: float) -> int:

@@ -44,7 +44,7 @@ def _sidecar(folder: Path, take_id: str) -> dict[str, Any]:
 def _ended(c: TestClient, take_id: str) -> dict[str, Any]:
     def done() -> dict[str, Any]:
         t: dict[str, Any] = c.get(f"/api/v1/recordings/{take_id}").json()
-        return t if t["state"] != "recording" else {}
+        return t if t["state"] != "recording" and t["finalised"] is not None else {}  # ended, and closed
 
     return wait_until(done, 30.0, f"take {take_id} ending")
 

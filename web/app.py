@@ -34,10 +34,13 @@ from web.routers import (
     cameras,
     capture,
     config,
+    ground,
     health,
     live,
     markers,
+    masks,
     recordings,
+    review,
     rigid_bodies,
 )
 from web.security import SecurityMiddleware, SecurityPolicy, validation_error_handler
@@ -123,7 +126,8 @@ def create_app(appliance: Appliance, *, manage_lifecycle: bool = True) -> FastAP
     app.add_middleware(  # outermost: runs first
         SecurityMiddleware, policy=SecurityPolicy.from_config(server), routes=app.router.routes
     )
-    for router in (health, cameras, capture, recordings, markers, rigid_bodies, config, calibration, live):
+    for router in (health, cameras, capture, recordings, review, markers, rigid_bodies, masks, config,
+                   calibration, ground, live):  # fmt: skip
         app.include_router(router.router, prefix=API_PREFIX, responses=EDGE_RESPONSES)
     app.router.routes.append(_PageMount("/", StaticFiles(directory=static_dir(), html=True), name="static"))
     return app

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from pydantic import (
     AliasChoices,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     SecretStr,
@@ -26,6 +27,16 @@ from appliance.config import AppConfig, ServerConfig
 from drivers.config import all_camera_setting_ranges
 
 SettingValue = float | int | str | bool | None
+
+
+def _not_bool(value: object) -> object:
+    if isinstance(value, bool):  # JSON true/false is not a count (pydantic's lax int would take it as 1/0)
+        raise ValueError("a whole number, not true or false")
+    return value
+
+
+Count = Annotated[int, BeforeValidator(_not_bool)]
+"""A whole number from JSON: 60 or 60.0, never true."""
 JsonDocument = Annotated[
     Mapping[str, object], WithJsonSchema({"type": "object", "description": "A JSON document."})
 ]
@@ -123,6 +134,9 @@ class CaptureOut(_Out):
     incomplete_sets: int = Field(description="Sets emitted at their deadline with frames missing.")
     dropped_sets: int = Field(description="Sets dropped because fusion fell behind (oldest first).")
     late_frames: int = Field(description="Frames that arrived after their set was emitted (dropped).")
+    duplicate_frames: int = Field(
+        description="A camera's second frame for one trigger's set (dropped, the first kept): a driver fault."
+    )
     last_spread_ms: float = Field(description="Exposure-time spread of the last set, ms.")
     workers: str = Field(description="'process' (capture-node child process) or 'threads' (in this process).")
     detect_dropped_frames: int = Field(
@@ -288,7 +302,8 @@ class TakeOut(_Out):
         None, description="How the take ended: stopped by request, disk full, write error, shutdown, ..."
     )
     finalised: bool | None = Field(
-        None, description="The MCAP file is complete (null while recording); false: run `mvcap recover`."
+        None,
+        description="The MCAP file is complete (null while recording or still closing); false: run `mvcap recover`.",
     )
     camera_events: list[CameraEventOut] = Field(
         description="Cameras lost and back during the take, in order (the take goes on with the others)."
@@ -362,6 +377,45 @@ class CpuOut(_Out):
     machine_percent: float = Field(description="Both, % of all the machine's cores.")
 
 
+class NodeOut(_Out):
+    """One capture node of a cluster, as the fusion centre sees it."""
+
+    name: str = Field(description="The node's name ([cluster] nodes).")
+    cameras: list[int] = Field(description="Indices of the cameras it runs.")
+    state: str = Field(description="connected, disconnected, refused or never seen.")
+    connected: bool = Field(description="Heard from within [cluster] node_timeout_ms and not refused.")
+    error: str | None = Field(description="Why the node is refused (another wire version, other cameras).")
+    last_seen_s: float | None = Field(
+        description="Seconds since the centre last heard from it; null = never."
+    )
+    lag_ms: float = Field(
+        description="How far its newest frame trails the newest node's, in trigger time, ms."
+    )
+    transit_p99_ms: float | None = Field(
+        description="p99 publish → receive time over the last 5 s of frame messages, ms (meaningful when node and centre share a "
+        "clock: one machine, or PTP)."
+    )
+    dropped: int = Field(description="Frames lost on the way: lost messages + late frames + detection drops.")
+    lost_messages: int = Field(description="Frame messages that never arrived (sequence gaps).")
+    late_frames: int = Field(description="Frames that arrived after their frame set was fused (dropped).")
+    detect_dropped: int = Field(description="Frames the node dropped because its detection fell behind.")
+    restarts: int = Field(description="Times the node came back with a new session.")
+
+
+class ClusterOut(_Out):
+    """Capture nodes on other hosts ([cluster])."""
+
+    rig: str = Field(description="The rig's name in key expressions (mvcap/<rig>/...).")
+    mode: str = Field(description="Zenoh mode: peer or client (through a router).")
+    endpoint: str = Field(
+        description="The Zenoh endpoint the centre listens on (peer) or the router's (client)."
+    )
+    wire_version: int = Field(description="The cluster wire version this centre speaks.")
+    degraded: bool = Field(description="Some node is not connected: fusion runs with the cameras it has.")
+    message: str = Field(description="Which nodes are missing and how many cameras are fused.")
+    nodes: list[NodeOut] = Field(description="Every node of [cluster] nodes.")
+
+
 class StatusOut(_Out):
     """Everything the operator watches."""
 
@@ -381,6 +435,9 @@ class StatusOut(_Out):
     live: LiveOut = Field(description="The live feed.")
     bottleneck: BottleneckOut = Field(description="The stage that limits the pipeline, from the last window.")
     cpu: CpuOut = Field(description="CPU use of the appliance and its capture nodes, from /proc.")
+    cluster: ClusterOut | None = Field(
+        default=None, description="Capture nodes on other hosts ([cluster]); null when the cameras are local."
+    )
 
 
 class MarkerOut(_Out):
@@ -547,3 +604,130 @@ class RigidBodyDefinedOut(_Out):
         description="Bodies it is too alike to be told apart from (sorted pairwise distances within "
         "2 × the 2 mm distance tolerance), or a symmetric layout."
     )
+
+
+# -- the operator page: reflection masks, calibration coverage, the rig, take replay --------------------------
+class MaskDiscIn(_In):
+    """One masked disc in a camera's image."""
+
+    x_px: float = Field(
+        strict=True, ge=-10_000, le=100_000, description="Centre column, px (pixel centres at integers)."
+    )
+    y_px: float = Field(strict=True, ge=-10_000, le=100_000, description="Centre row, px.")
+    r_px: float = Field(strict=True, gt=0, le=10_000, description="Radius, px.")
+
+
+class CameraMaskIn(_In):
+    """A camera's whole mask (replaces the one in force; an empty list clears it)."""
+
+    discs: list[MaskDiscIn] = Field(max_length=512, description="The discs detection ignores.")
+
+
+class CameraMaskOut(_Out):
+    """One camera's reflection mask."""
+
+    camera: int = Field(description="Camera index (as in /cameras).")
+    name: str = Field(description="Camera name from the rig.")
+    discs_px: list[list[float]] = Field(
+        description="Masked discs [x, y, radius], px: detection never sees a blob there."
+    )
+
+
+class MaskLearnIn(_In):
+    """Learn the static reflections: record frame sets with the volume empty, mask the blobs that stay put."""
+
+    frames: Count = Field(60, ge=5, le=10_000, description="Frame sets to record.")
+    margin_px: float = Field(
+        3.0, strict=True, ge=0, le=100, description="Dilation added around each blob's radius, px."
+    )
+
+
+class MaskLearningOut(_Out):
+    """Where learning the static reflections is."""
+
+    state: Literal["idle", "learning", "done"] = Field(description="idle, learning, or done (masks applied).")
+    frames: int = Field(description="Frame sets recorded so far.")
+    target_frames: int = Field(description="Frame sets asked for.")
+    margin_px: float = Field(description="Dilation around each blob, px.")
+    found: int = Field(description="Discs added by the last learning.")
+    message: str = Field(description="What is happening, or what to do.")
+
+
+class MasksOut(_Out):
+    """Every camera's reflection mask and the learning's state."""
+
+    cameras: list[CameraMaskOut] = Field(description="One per camera, in camera order.")
+    learning: MaskLearningOut = Field(description="Learning the static reflections.")
+    saved_to: str | None = Field(description="The state file the masks were saved to, if any.")
+
+
+class CameraCoverageOut(_Out):
+    """Where in one camera's image the wand has been."""
+
+    name: str = Field(description="Camera name.")
+    image_size: list[int] = Field(description="Image width, height, px.")
+    samples: int = Field(description="Wand sightings in this camera.")
+    cells: list[list[int]] = Field(description="Wand markers per grid cell, rows top to bottom.")
+    fraction: float = Field(description="Share of cells the wand visited, 0–1.")
+
+
+class CalibrationCoverageOut(_Out):
+    """Every camera's wand coverage grid."""
+
+    columns: int = Field(description="Grid columns over each image.")
+    rows: int = Field(description="Grid rows over each image.")
+    cameras: list[CameraCoverageOut] = Field(description="One per camera, in rig order.")
+
+
+class RigOut(_Out):
+    """The rig in use (after an applied calibration, that one)."""
+
+    name: str = Field(description="Rig name.")
+    up_axis: str = Field(description="The world's up axis: x, y or z.")
+    rig: dict[str, Any] = Field(description="The rig as its JSON file holds it (mvcap-rig format).")
+
+
+class TakeReplayOut(_Out):
+    """A take's fused markers and rigid bodies for replay."""
+
+    take_id: str = Field(description="Take id.")
+    rate_hz: float = Field(description="The take's frame rate, Hz.")
+    step: int = Field(description="Every step-th frame of the take is given.")
+    labels: list[str] = Field(description="Marker labels of the take.")
+    frames: list[dict[str, Any]] = Field(
+        description="Per frame: frame, t_s, markers [{id, label, p (mm)}], bodies [{name, p (mm), q [x,y,z,w]}]."
+    )
+
+
+class GroundIn(_In):
+    """Set the floor with the L-frame lying on it: its marker layout and how many frame sets to record."""
+
+    frames: Count = Field(30, ge=3, le=3000, description="Frame sets to record with the L-frame still.")
+    long_mm: float = Field(
+        600.0, strict=True, gt=0, le=10_000, description="Corner to the long arm's end marker, mm."
+    )
+    short_mm: float = Field(
+        400.0, strict=True, gt=0, le=10_000, description="Corner to the short arm's end marker, mm."
+    )
+    mid_mm: float = Field(
+        200.0,
+        strict=True,
+        ge=0,
+        le=10_000,
+        description="Corner to the mid marker on the long arm (0 = none).",
+    )
+    height_mm: float = Field(
+        8.0, strict=True, ge=0, le=1000, description="Marker centres above the floor, mm."
+    )
+
+
+class GroundStatusOut(_Out):
+    """Setting the floor with the L-frame."""
+
+    state: Literal["idle", "recording", "done", "failed"] = Field(description="Where it is.")
+    frames: int = Field(description="Frame sets recorded.")
+    target_frames: int = Field(description="Frame sets asked for.")
+    message: str = Field(description="What happened, or what to do.")
+    markers_mm: list[list[float]] = Field(description="The L-frame's markers in the new world, mm.")
+    fit_mm: float | None = Field(description="Largest misfit of the L-frame's distances, mm.")
+    rotation_deg: float | None = Field(description="Rotation the floor applied to the rig, degrees.")

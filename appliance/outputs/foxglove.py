@@ -9,12 +9,11 @@ Owns the message builders (foxglove-sdk's `foxglove.messages`, protobuf-encoded,
   (its pose: p_world = R(q) · p_body + p, metres), so Foxglove's 3D panel shows the bodies' axes.
 
 `FoxgloveMcap` adds these channels to a take (`appliance.recording.RecordingWriter(foxglove=True)`), logged
-like every channel of the take at the frame set's sensor time (`log_time` = `publish_time` = the messages'
-`timestamp`), so a take plays in real time. One clock per file on purpose: Foxglove's timeline spans every
-message of the file, so Foxglove channels on the epoch clock beside mvcap's on the monotonic one would make a
-timeline from 1970 to today. The epoch instant is kept instead: each Foxglove channel's metadata
-`epoch_offset_ns` = the wall clock when the writer opened − the first frame's sensor time (sensor time +
-offset = Unix-epoch ns).
+like every channel of the take at the frame set's sensor time on the Unix-epoch clock (`log_time` = the
+messages' `timestamp` = sensor ns + the file's `epoch_offset_ns`; `publish_time` = sensor ns), so Foxglove
+dates a take and plays it at real speed. One offset per file (the recording's `mvcap.clock` metadata, and each
+Foxglove channel's metadata `epoch_offset_ns`): Foxglove's timeline spans every message of the file, so all
+channels share the clock, and sensor time = `timestamp` − offset.
 `FoxgloveLive` serves the same channels on a Foxglove WebSocket (foxglove-sdk's server, thread `foxglove`,
 read-only), with `log_time` = the sensor time on the epoch clock (offset taken when it starts).
 NOT here: mvcap's own channels (`appliance.recording`), choosing the outputs (`appliance.outputs`).
@@ -24,7 +23,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -34,6 +32,7 @@ from numpy.typing import NDArray
 from appliance.bus import Subscription
 from appliance.config import FoxgloveConfig
 from appliance.pipeline import LiveFrame
+from appliance.recording import monotonic_epoch_offset_ns
 from appliance.tracking_setup import TrackingSetup
 from mvcap.geometry import Rig
 from mvcap.messages import BodyStatus, FusedFrame, RigidBodyPose
@@ -170,15 +169,22 @@ class _CameraClock:
 
 class FoxgloveMcap:
     """The Foxglove channels of one take, on the take's `mcap.writer.Writer`; `messages()` gives what to write
-    for a fused frame as (channel id, protobuf bytes), logged at the frame's sensor time."""
+    for a fused frame as (channel id, protobuf bytes), stamped at the frame's sensor time + `epoch_offset_ns`
+    (set by the `RecordingWriter` before its first message)."""
 
-    def __init__(self, writer: Any, rig: Rig, opened_epoch_ns: int | None = None) -> None:
+    def __init__(self, writer: Any, rig: Rig) -> None:
         self._w = writer
         self._rig = rig
-        self._opened_ns = time.time_ns() if opened_epoch_ns is None else opened_epoch_ns
         self.epoch_offset_ns: int | None = None
         self._channels: dict[str, int] = {}
         self._clock = _CameraClock()
+
+    def _epoch_ns(self, t_sensor_ns: int) -> int:
+        if self.epoch_offset_ns is None:
+            raise RuntimeError("FoxgloveMcap: the recording's epoch offset is not set yet")
+        if not self._channels:
+            self._register(self.epoch_offset_ns)
+        return int(t_sensor_ns) + self.epoch_offset_ns
 
     def _register(self, offset_ns: int) -> None:
         from foxglove.messages import FrameTransforms, PointCloud
@@ -194,21 +200,18 @@ class FoxgloveMcap:
             self._channels[topic] = self._w.register_channel(topic, "protobuf", sid, meta)
 
     def messages(self, f: FusedFrame, t_sensor_ns: int) -> list[tuple[int, bytes]]:
-        t_ns = int(t_sensor_ns)
-        if self.epoch_offset_ns is None:
-            self.epoch_offset_ns = self._opened_ns - t_ns
-            self._register(self.epoch_offset_ns)
+        epoch_ns = self._epoch_ns(t_sensor_ns)
         out = []
-        if self._clock.due(t_ns):
-            out.append((self._channels[TOPIC_CAMERAS], camera_transforms(self._rig, t_ns).encode()))
-        out.append((self._channels[TOPIC_MARKERS], markers_point_cloud(f, t_ns).encode()))
+        if self._clock.due(int(t_sensor_ns)):
+            out.append((self._channels[TOPIC_CAMERAS], camera_transforms(self._rig, epoch_ns).encode()))
+        out.append((self._channels[TOPIC_MARKERS], markers_point_cloud(f, epoch_ns).encode()))
         return out
 
     def body_messages(self, pose: RigidBodyPose, t_sensor_ns: int) -> list[tuple[int, bytes]]:
         """The body's transform (none while it is lost, or before the first fused frame registered the channels)."""
         if TOPIC_BODIES not in self._channels or pose.status == BodyStatus.LOST:
             return []
-        return [(self._channels[TOPIC_BODIES], body_transforms([pose], int(t_sensor_ns)).encode())]
+        return [(self._channels[TOPIC_BODIES], body_transforms([pose], self._epoch_ns(t_sensor_ns)).encode())]
 
 
 class FoxgloveLive:
@@ -265,7 +268,7 @@ class FoxgloveLive:
     def _run(self, markers: Any, cameras: Any, bodies: Any) -> None:
         sub = self._sub
         assert sub is not None
-        offset_ns = time.time_ns() - time.monotonic_ns()
+        offset_ns = monotonic_epoch_offset_ns()  # the exposure stamps are monotonic
         clock = _CameraClock()
         while not sub.closed:
             live = sub.get_blocking(0.5)

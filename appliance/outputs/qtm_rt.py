@@ -29,20 +29,20 @@ from dataclasses import dataclass, field
 from typing import cast
 
 import numpy as np
-from numpy.typing import NDArray
 
 from appliance.bus import Subscription
 from appliance.capture_service import CaptureService
 from appliance.config import QtmRtConfig
 from appliance.outputs import qtm_rt_wire as wire
 from appliance.pipeline import LiveFrame
+from appliance.residuals import marker_residual_mm
 from appliance.take_service import TakeService
 from appliance.tracking_setup import TrackingSetup
 from fusion.rigid import RigidBodyDefinition, matrix_from_quat
 from mvcap import __version__
 from mvcap.errors import MvcapError
 from mvcap.geometry import Rig
-from mvcap.messages import BodyStatus, FusedFrame, RigidBodyPose
+from mvcap.messages import BodyStatus, RigidBodyPose
 
 log = logging.getLogger(__name__)
 
@@ -528,25 +528,6 @@ class QtmRtServer:
         if self._last_take is None:
             raise _CommandError("No measurement to save")
         return f"Measurement saved as take {self._last_take}"
-
-
-def marker_residual_mm(f: FusedFrame, rig: Rig) -> NDArray[np.float64]:
-    """Each row's residual in mm (n,): the tracker's RMS reprojection residual (px) carried back to the marker
-    over the cameras used, `residual_px · mean(depth_c / f_c)` (the distance from the point to the rays, to
-    first order). 0 for a prediction; NaN when the mode gives no residual (`paper`) or the row is not output."""
-    n = len(f)
-    if len(f.residual_px) != n or n == 0:
-        return np.full(n, np.nan)
-    cams = rig.cameras
-    R = np.stack([c.R for c in cams])  # (C, 3, 3)
-    t = np.stack([c.t_mm for c in cams])  # (C, 3)
-    focal = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
-    p = np.nan_to_num(f.p_mm)
-    depth = np.einsum("cj,nj->nc", R[:, 2, :], p) + t[:, 2]  # (n, C)
-    used = (f.camera_mask[:, None] >> np.arange(len(cams))) & 1 > 0
-    scale = np.where(used, np.abs(depth) / focal, 0.0).sum(axis=1) / np.maximum(used.sum(axis=1), 1)
-    out = np.where(used.any(axis=1), f.residual_px * scale, 0.0)
-    return np.where(np.isfinite(f.residual_px), out, np.nan)
 
 
 def body_pose(pose: RigidBodyPose) -> wire.RigidBodyPose:

@@ -6,6 +6,7 @@ Modules import their heavy dependencies inside `run`, so that `mvcap --help` sta
 # Order is the order `mvcap --help` lists them.
 COMMAND_MODULES = (
     "run",
+    "node",
     "render",
     "detect",
     "simulate",

@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     n = run_offline(
         take.frames, rig, labels, take.rate_hz, Path(args.out), args.mode, options, meta,
         take.marker_diameter_mm, bodies, load_markerset(args.markerset) if args.markerset else None,
+        take.epoch_offset_ns,
     )  # fmt: skip
     print(f"processed {n} frame sets with {len(rig.pairs)} subsystems → {args.out}")  # noqa: T201 - CLI output
     return 0

@@ -54,6 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--markerset", metavar="SET.json",
         help="label the fused tracks with this marker set (`mvcap markerset learn`); default: unlabelled",
     )  # fmt: skip
+    p.add_argument(
+        "--workers", type=int, default=0,
+        help="detect in this many worker processes, frames in shared memory (0 = in this process)",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output .mcap")
 
 
@@ -89,7 +93,9 @@ def run(args: argparse.Namespace) -> int:
         "rig_spec": args.rig,
         "marker_mm": scene.marker_diameter_mm,
     }
-    frames = simulated_frames(renderer, rig, args.start, args.frames, scene.rate_hz)
+    if args.workers < 0:
+        raise ConfigError(f"--workers must be 0 (detect in this process) or more, got {args.workers}")
+    frames = simulated_frames(renderer, rig, args.start, args.frames, scene.rate_hz, args.workers)
     bodies = load_definitions(args.bodies) if args.bodies else scene_body_definitions(scene)
     n = run_offline(
         frames, rig, labels, scene.rate_hz, Path(args.out), args.mode, parse_options(args.option), meta,

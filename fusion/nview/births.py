@@ -27,24 +27,31 @@ from fusion.nview.views import (
     triangulate_views,
     worst_ratio,
 )
+from mvcap.geometry import inv3
 
 
 class Births(ReIdentification):
     """Step 6: candidates from free blobs take back coasting or lost markers, or a new ID."""
 
-    def _free_blobs(self, fr: Frame) -> BoolArray:
-        """Usable blobs (C, B) that no marker took this frame."""
+    def _free_blobs(self, fr: Frame, weak: BoolArray | None = None) -> BoolArray:
+        """Usable blobs (C, B) that no marker took this frame, or only a `weak` (n,) one."""
         free = fr.usable.copy()
-        taken = self.blob_of.ravel()
+        taken = (self.blob_of if weak is None else np.where(weak[:, None], -1, self.blob_of)).ravel()
         k = np.flatnonzero(taken >= 0)
         free[k % free.shape[0], taken[k]] = False
         return free
 
-    def _candidates(self, fr: Frame) -> tuple[Views, IntArray]:
-        """Step 6a: N-view points built from free blobs, each blob in one point. → views, blob index (K, C)."""
+    def _candidates(
+        self, fr: Frame, weak: BoolArray | None = None, near: BoolArray | None = None
+    ) -> tuple[Views, IntArray]:
+        """Step 6a: N-view points built from free blobs (and the blobs of `weak` (n,) markers, which a better
+        supported point may take: `_prefer_more_views`; only those `near` (C, B) if given), each blob in one
+        point. → views, blob index (K, C)."""
         cfg = self.config
         n_cam, n_blob = fr.usable.shape
-        free = self._free_blobs(fr)
+        free = self._free_blobs(fr, weak)
+        if near is not None:
+            free &= near
         flat = np.flatnonzero(free)
         cam_of, b_of = np.divmod(flat, n_blob)  # in camera order
         if cam_of.size == 0 or cam_of[0] == cam_of[-1]:  # free blobs in fewer than two cameras: no ray pairs
@@ -81,12 +88,14 @@ class Births(ReIdentification):
     def _acquire(self, fr: Frame, measured: BoolArray, cls: NDArray[np.int8]) -> None:
         """Step 6: candidates take back coasting/lost markers by 3D Mahalanobis distance, else a free ID."""
         cfg = self.config
+        if measured.any() and cfg.prefer_more_views and cfg.rescue_two_view:
+            self._rescue_two_view(fr, measured)
         cand, blob = self._candidates(fr)
         self._stats["candidates"] = len(cand.X)
         if len(cand.X) == 0:
             return
         if measured.any():
-            taken = self._prefer_more_views(cand, blob, measured)
+            taken = self._prefer_more_views(cand, blob, measured, np.full(len(cand.X), -1))
             d = norm3(cand.X[:, None] - self.x[measured, :3][None]).min(axis=1)
             fresh = (d > self.min_sep_mm) & ~taken
             cand, blob = take_views(cand, fresh), blob[fresh]
@@ -128,36 +137,87 @@ class Births(ReIdentification):
         keep = left[~np.isin(left, placed)]
         self._tent_p, self._tent_age = cand.X[keep], age[keep]
 
-    def _prefer_more_views(self, cand: Views, blob: IntArray, measured: BoolArray) -> BoolArray:
+    def _rescue_two_view(self, fr: Frame, measured: BoolArray) -> None:
+        """A marker measured by two views only, whose own blobs with others nobody explained make a point that
+        ≥ `acquire_views` cameras support near its prediction, is measured by that point instead: the two-view
+        fix was a wrong pairing (a newborn's wide gate at a low frame rate takes a neighbour's blobs)."""
+        weak = measured & (self.views == 2) & (self.since == 0)
+        rows_of, x_prior, P_prior, _since, fix = self._prior
+        at = np.searchsorted(rows_of, np.flatnonzero(weak))
+        off = fix[at] - x_prior[at, :3]
+        # ... only where the fix left its prediction by more than 1σ (d² on P⁻): else a point nearer it hardly is
+        d2 = (off[:, None, :] @ inv3(P_prior[at, :3, :3] + self._calib_cov) @ off[:, :, None])[:, 0, 0]
+        weak[np.flatnonzero(weak)[d2 <= 1.0]] = False
+        if not weak.any():
+            return
+        # Only the blobs within the 2D gate cap of a weak marker's prediction can make its better point.
+        pred = self._uv_pred[np.isin(self._uv_rows, np.flatnonzero(weak))]  # (W, C, 2)
+        d2 = ((fr.uv[None] - pred[:, :, None]) ** 2).sum(axis=3)  # (W, C, B)
+        near = np.any(d2 <= self.config.max_gate_px**2, axis=0)
+        cand, blob = self._candidates(fr, weak, near)
+        if len(cand.X) == 0:
+            return
+        lender = self._lenders(fr, weak, blob)
+        own = lender >= 0  # the others are points from free blobs alone: `_acquire` builds them again
+        if own.any():
+            self._prefer_more_views(take_views(cand, own), blob[own], measured, lender[own], closer=True)
+
+    def _lenders(self, fr: Frame, weak: BoolArray, blob: IntArray) -> IntArray:
+        """(K,) the `weak` marker whose blobs each candidate (blobs (K, C)) uses: -1 none, -2 several."""
+        owner = np.full(fr.usable.shape, -1, dtype=np.int64)  # (C, B)
+        j, c = np.nonzero(weak[:, None] & (self.blob_of >= 0))
+        owner[c, self.blob_of[j, c]] = j
+        uses = np.where(blob >= 0, owner[self._cam_index, np.maximum(blob, 0)], -1)  # (K, C)
+        hi, lo = uses.max(axis=1), np.where(uses >= 0, uses, np.iinfo(np.int64).max).min(axis=1)
+        return np.asarray(np.where(hi < 0, -1, np.where(hi == lo, hi, -2)), dtype=np.int64)
+
+    def _prefer_more_views(
+        self, cand: Views, blob: IntArray, measured: BoolArray, lender: IntArray, *, closer: bool = False
+    ) -> BoolArray:
         """Prefer the hypothesis more cameras support: a marker measured this frame by two views only, with a
-        candidate of ≥ `acquire_views` views (from blobs nobody explained) within its gate (d² on P + R, P
-        wide along the pair's depth), is measured by that candidate instead. → candidates (K,) so taken."""
+        candidate of ≥ `acquire_views` views (from blobs nobody explained, or its own: `lender` (K,)) within its
+        gate, is measured by that candidate instead. The gate is the prediction's (d² on P⁻ + R, before the
+        two-view update: a wrong two-view fix pulls the state, and its small covariance, away from the
+        marker). `closer`: only a candidate nearer the prediction than the two-view fix (by d²) replaces it (a
+        neighbour's point one marker width off must not). → candidates (K,) so taken."""
         cfg = self.config
         taken = np.zeros(len(cand.X), dtype=bool)
         two = np.flatnonzero(measured & (self.views == 2) & (self.since == 0))
         strong = np.flatnonzero(cand.n_views >= cfg.acquire_views)
         if two.size == 0 or strong.size == 0 or not cfg.prefer_more_views:
             return taken
+        rows_of, x_prior, P_prior, since_prior, fix = self._prior
+        at = np.searchsorted(rows_of, two)  # `_track` measured them: they are in its sorted rows
         R = cand.cov[strong] + self._calib_cov
-        S = self.P[two, None, :3, :3] + R[None]  # (M, K, 3, 3)
-        diff = cand.X[strong][None] - self.x[two, None, :3]
-        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
-        c = np.where(d2 <= cfg.reacquire_chi2, d2, BIG)
+        S = P_prior[at, None, :3, :3] + R[None]  # (M, K, 3, 3)
+        diff = cand.X[strong][None] - x_prior[at, None, :3]
+        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
+        own = (lender[strong][None, :] == -1) | (lender[strong][None, :] == two[:, None])
+        if closer:
+            off = fix[at] - x_prior[at, :3]
+            d2_fix = (off[:, None, None, :] @ inv3(S).reshape(S.shape) @ off[:, None, :, None])[..., 0, 0]
+            own &= d2 < d2_fix
+        c = np.where((d2 <= cfg.reacquire_chi2) & own, d2, BIG)
         r, k = linear_sum_assignment(c)
         ok = c[r, k] < BIG
         idx, rows = two[r[ok]], strong[k[ok]]
         if idx.size == 0:
             return taken
-        v = self.x[idx, 3:].copy()
-        self._init(idx, cand.X[rows], R[k[ok]])  # the two-view fix was the wrong point: restart from this one
-        self.x[idx, 3:] = v
+        moved = (
+            norm3(self.x[idx, :3] - cand.X[rows]) > self.radius_mm
+        )  # not just a third view of the same point
+        # The two-view fix was the wrong point: back to the prediction, updated with this one instead.
+        self.x[idx], self.P[idx] = x_prior[at[r[ok]]], P_prior[at[r[ok]]]
+        self.since[idx] = since_prior[at[r[ok]]]
+        self._update(idx, cand.X[rows], R[k[ok]])
+        self.since[idx] = 0
         self.blob_of[idx] = blob[rows]
         self.views[idx] = cand.n_views[rows]
         sub = take_views(cand, rows)
         self.residual_px[idx] = rms_residual(sub)
         self.cam_mask[idx] = camera_mask(sub.used)
-        self.uncertain[idx] = True
-        self._stats["more_views"] = int(idx.size)
+        self.uncertain[idx] = moved
+        self._stats["more_views"] = int(moved.sum())
         taken[rows] = True
         return taken
 
@@ -188,7 +248,7 @@ class Births(ReIdentification):
         vague to tell a ghost from the marker)."""
         S = self.P[slots, None, :3, :3] + R[None]  # (S, K, 3, 3)
         diff = cand.X[None] - self.x[slots, None, :3]
-        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
+        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
         cfg = self.config
         rig, n_rig, rig_ok = self._rigid_cost(slots, cand.X)
         # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
@@ -265,7 +325,7 @@ class Births(ReIdentification):
             return rows[:0]
         S = self.P[lost, None, :3, :3] + R[rows][None]
         diff = cand.X[rows][None] - self.x[lost, None, :3]
-        d2 = (diff[..., None, :] @ np.linalg.inv(S) @ diff[..., None])[..., 0, 0]
+        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
         rig, n_rig, rig_ok = self._rigid_cost(lost, cand.X[rows])
         cost = np.minimum(d2, 4 * self.config.reacquire_chi2) + rig
         if plausible_only:

@@ -18,6 +18,7 @@ from mvcap.geometry import CameraStack
 from mvcap.messages import Blobs2D
 
 _SPLIT_ELONGATION = DetectionConfig().split_elongation  # the detector splits blobs at least this elongated
+_DISC = np.array([1.0, 0.0, 1.0])  # σxx², σxy, σyy² of a disc per r²/4
 
 
 @dataclass
@@ -27,7 +28,9 @@ class Frame:
     `blobs` are the messages themselves (their raw pixels key the feedback of Step 9). `whole` (C, B): a merged
     blob the detector left whole (one centroid for two touching markers; not one of the two halves it splits
     off a clearly double blob, which are flagged merged too but have half its area and the low roundness of
-    the double): no marker may be born from it."""
+    the double), or a half too small (< `split_min_area_px`) for the split to find either marker's centroid: no
+    marker may be born from it. `spread` (C, B, 3): where any blob is merged, each blob's extent as second
+    moments σxx², σxy, σyy² (px²) of a disc of its radius r: r²/4, 0, r²/4 (NaN where no radius)."""
 
     uv: FloatArray
     usable: BoolArray
@@ -35,9 +38,16 @@ class Frame:
     blobs: Sequence[Blobs2D]
     any_merged: bool
     whole: BoolArray | None = None
+    spread: FloatArray | None = None
 
     @classmethod
-    def build(cls, cams: CameraStack, blobs: Sequence[Blobs2D], norm: Sequence[FloatArray]) -> Frame:
+    def build(
+        cls,
+        cams: CameraStack,
+        blobs: Sequence[Blobs2D],
+        norm: Sequence[FloatArray],
+        split_min_area_px: float = 0.0,
+    ) -> Frame:
         n_cam = len(norm)
         counts = np.array([len(x) for x in norm], dtype=np.int64)
         b_max = int(counts.max(initial=0))
@@ -55,13 +65,19 @@ class Frame:
                 for c, (f, k) in enumerate(zip(flags, counts.tolist(), strict=True)):
                     if k and f.size == k:
                         merged[c, :k] = f
-        whole = None
+        whole = spread = None
         if merged.any():
             whole = np.zeros_like(merged)
+            spread = np.full((n_cam, b_max, 3), np.nan)
             for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
                 if k and b.roundness.size == k:  # halves of a split keep the double's roundness (< 1/split)
                     whole[c, :k] = merged[c, :k] & (b.roundness * _SPLIT_ELONGATION > 1.0)
-        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()), whole)
+                if k and b.area_px.size == k:  # a half of a blob a few pixels across is no marker's centroid
+                    whole[c, :k] |= merged[c, :k] & (b.area_px < split_min_area_px)
+                # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
+                if k and b.radius_px.size == k:
+                    spread[c, :k] = (b.radius_px**2 / 4)[:, None] * _DISC
+        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()), whole, spread)
 
     def raw_px(self) -> FloatArray:
         """The blobs' raw (distorted) centroids (C, B, 2), NaN-padded like `uv`."""

@@ -15,8 +15,10 @@ class NViewConfig:
     merged_sigma_px: float = (
         1.0  # centroid noise of a blob the detector flagged merged (two markers touching)
     )
-    merged_share_px: float = (
-        0.0  # a marker with no blob shares a merged blob its prediction is this near (0 = off)
+    split_min_area_px: float = 10.0  # a half of a split merged blob smaller than this makes no new ID
+    merged_share: float = (
+        0.5  # a marker with no blob shares a merged blob its prediction lies within this many of the blob's
+        # radii of (0 = off)
     )
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
@@ -73,5 +75,6 @@ class NViewConfig:
     birth_near_frames: int = 10  # ... needs this many frames in a row for a new ID
     initial_slots: int = 32  # slots laid out at the start; they grow as markers appear
     prefer_more_views: bool = True  # a two-view fix gives way to a candidate of ≥ `acquire_views` in its gate
+    rescue_two_view: bool = True  # ... also one that uses the two-view fix's own blobs
     # With n unknown a lost marker that learnt rigid partners is taken back only with a measured one's consent
     lost_needs_partner: bool = True

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from fusion.nview.births import Births
 from fusion.nview.blobs import Frame, blob_keys, lookup
-from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray
+from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray, expand
 from fusion.nview.gating import assign_sparse, gate_px
 from fusion.nview.views import camera_mask, consistent, rms_residual, take_views, triangulate_views
 from fusion.subsystem import GHOST_ID
@@ -51,7 +51,7 @@ class NViewFusion(Births):
         self.since[self.alive] += steps
         if not self.known_n:  # a marker absent this long dies: its ID retires, its slot waits for a new one
             self.alive &= self.since <= self._max_lost
-        fr = Frame.build(self.cams, blobs, norm)
+        fr = Frame.build(self.cams, blobs, norm, self.config.split_min_area_px)
         cls = np.zeros(self.n, dtype=np.int8)
         self.blob_of[:] = -1
         self.uncertain[:] = False
@@ -85,6 +85,8 @@ class NViewFusion(Births):
         self._adapt_sigma(res, ok, w, fr.any_merged)
         ok &= self._rigid_agrees(tracked, res.X)
         idx = tracked[ok]
+        # The predictions, for `_prefer_more_views`, the frames since each was last measured, the fixes
+        self._prior = (idx, self.x[idx].copy(), self.P[idx].copy(), self.since[idx].copy(), res.X[ok])
         self._update(idx, res.X[ok], res.cov[ok] + self._calib_cov)
         cls[idx] = np.where(self.since[idx] <= 1, SUBSYSTEM, NEW)
         self.since[idx] = 0
@@ -128,34 +130,45 @@ class NViewFusion(Births):
         d2 = (de * ex * ex - 2.0 * be * ex * ey + ae * ey * ey) / dete  # rᵀ S⁻¹ r
         g = d2 <= cfg.gate_chi2
         cost = d2[g] + np.log(dete[g])
-        self._uv_pred = uv_pred
+        self._uv_pred, self._uv_rows = uv_pred, tracked
         return assign_sparse(cam[g], row[g], (e % n_blob)[g], cost, n_cam, n_t, n_blob)
 
     def _share_merged(self, fr: Frame, tracked: IntArray, assign: IntArray, uv: FloatArray) -> None:
         """Two predicted markers in one merged blob (touching markers): the blob is explained by both.
 
-        A tracked marker with no blob in a camera whose prediction lies within `merged_share_px` of a blob flagged
-        merged that another marker took shares it: each gets the blob's centroid shifted by its own offset from
-        the pair's mean prediction (the split by the predicted positions). The views keep the merged blob's low
-        weight (`merged_sigma_px`), so the cameras that see the two apart lead. Both are flagged uncertain.
-        Edits `assign` and `uv` (T, C) in place."""
-        lim = self.config.merged_share_px
-        if lim <= 0:
+        A tracked marker short of views (≤ `min_views` blobs assigned) with no blob in a camera whose prediction
+        lies inside a blob flagged merged that another marker took (within `merged_share` of the blob's radii: d² ≤ 4·share² on the second moments of a disc of
+        its radius) shares it: each gets the blob's centroid shifted by its own offset
+        from the pair's mean prediction (the split by the predicted positions). The views keep the merged
+        blob's low weight (`merged_sigma_px`), so the cameras that see the two apart lead. Both are flagged
+        uncertain. Edits `assign` and `uv` (T, C) in place."""
+        share = self.config.merged_share
+        if share <= 0 or fr.spread is None:
             return
         pred = self._uv_pred  # (T, C, 2)
         taken = (assign >= 0) & fr.merged[self._cam_index, np.maximum(assign, 0)]
         t_m, c_m = np.nonzero(taken)
-        t_x, c_x = np.nonzero(assign < 0)
+        few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views  # the ones short of views
+        t_x, c_x = np.nonzero((assign < 0) & few[:, None])
         if t_m.size == 0 or t_x.size == 0:
             return
-        same = c_x[:, None] == c_m[None, :]  # (X, M) the same camera
-        d = np.linalg.norm(pred[t_x, c_x][:, None] - fr.uv[c_m, assign[t_m, c_m]][None], axis=2)
-        d = np.where(same, d, np.inf)
-        k = np.argmin(d, axis=1)
-        ok = d[np.arange(t_x.size), k] <= lim
-        if not ok.any():
+        # The (marker without a blob, merged blob) pairs of the same camera: runs of the merged blobs by camera.
+        order = np.argsort(c_m, kind="stable")
+        t_m, c_m = t_m[order], c_m[order]
+        start = np.searchsorted(c_m, c_x, side="left")
+        x, k = expand(start, np.searchsorted(c_m, c_x, side="right") - start)  # (E,) each
+        b_m = assign[t_m, c_m]
+        sxx, sxy, syy = np.moveaxis(fr.spread[c_m[k], b_m[k]], -1, 0)  # (E,) each
+        det = sxx * syy - sxy * sxy
+        r = pred[t_x[x], c_x[x]] - fr.uv[c_m[k], b_m[k]]  # (E, 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d2 = (syy * r[:, 0] ** 2 - 2 * sxy * r[:, 0] * r[:, 1] + sxx * r[:, 1] ** 2) / det
+        hit = np.flatnonzero((det > 0) & (d2 <= 4.0 * share * share))
+        if hit.size == 0:
             return
-        tx, cx, k = t_x[ok], c_x[ok], k[ok]
+        hit = hit[np.lexsort((d2[hit], x[hit]))]  # by marker, nearest blob first
+        hit = hit[np.r_[True, x[hit][1:] != x[hit][:-1]]]
+        tx, cx, k = t_x[x[hit]], c_x[x[hit]], k[hit]
         _, first = np.unique(k, return_index=True)  # one sharer per merged blob (a pair, not a crowd)
         tx, cx, k = tx[first], cx[first], k[first]
         tj = t_m[k]

@@ -21,6 +21,7 @@ from fusion.nview.common import (
     pairs_of,
 )
 from fusion.nview.filter import KalmanSteps
+from mvcap.geometry import proper_rotation
 
 
 class ReIdentification(KalmanSteps):
@@ -83,10 +84,7 @@ class ReIdentification(KalmanSteps):
         if turn.size:
             wl = w[turn, :, None]
             H = ((a[turn] - ca[turn, None]) * wl).transpose(0, 2, 1) @ (self.x[None, :, :3] - cb[turn, None])
-            U, sv, Vt = np.linalg.svd(H)
-            D = np.ones((turn.size, 3))
-            D[:, 2] = np.sign(np.linalg.det(U @ Vt))
-            R = (Vt.transpose(0, 2, 1) * D[:, None, :]) @ U.transpose(0, 2, 1)  # V diag(D) Uᵀ: then → now
+            R, sv = proper_rotation(H)  # Kabsch: then → now
             rigid = (sv[:, 1] > 1e-3 * np.maximum(sv[:, 0], 1e-9)) & (sv[:, 1] > 100.0)
             turn = turn[rigid]
             off[turn] = (R[rigid] @ off[turn, :, None])[..., 0]

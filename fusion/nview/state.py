@@ -64,6 +64,7 @@ class NViewState:
         self.cam_mask = np.zeros(n, dtype=np.int64)  # bit c: camera c's blob was used
         self.uncertain = np.zeros(n, dtype=bool)  # the tracker chose between close hypotheses this frame
         self._uv_pred: FloatArray = np.zeros((0, len(self.rig.cameras), 2))  # tracked markers' projections
+        self._uv_rows: IntArray = np.zeros(0, dtype=np.int64)  # ... of these markers
         self.x = np.zeros((n, 6))  # position mm, velocity mm/s
         self.P = np.tile(np.eye(6), (n, 1, 1))
         self.alive = np.zeros(n, dtype=bool)  # has a state (acquired at least once)
@@ -87,6 +88,15 @@ class NViewState:
         self.pair_n = np.zeros(n * (n - 1) // 2 + 1)
         self.pair_mean = np.zeros_like(self.pair_n)
         self.pair_m2 = np.zeros_like(self.pair_n)
+        # This frame's measured markers (K,): predicted states (K, 6), covariances (K, 6, 6), frames unmeasured
+        # (K,) and the triangulated fixes (K, 3) they were updated with
+        self._prior: tuple[IntArray, FloatArray, FloatArray, IntArray, FloatArray] = (
+            np.zeros(0, np.int64),
+            np.zeros((0, 6)),
+            np.zeros((0, 6, 6)),
+            np.zeros(0, np.int64),
+            np.zeros((0, 3)),
+        )
         self._tent_p = np.zeros((0, 3))  # unconfirmed candidates of the last frame (tentative markers)
         self._tent_age = np.zeros(0, dtype=np.int64)
         self._dt_s = 1.0 / self.rate_hz

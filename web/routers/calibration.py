@@ -9,6 +9,7 @@ from fastapi import APIRouter
 from web.deps import ApplianceDep, Authorized
 from web.models import (
     CalibrationAppliedOut,
+    CalibrationCoverageOut,
     CalibrationReportOut,
     CalibrationSolveIn,
     CalibrationStatusOut,
@@ -60,6 +61,15 @@ def wand_solve(appliance: ApplianceDep, body: CalibrationSolveIn | None = None) 
     return CalibrationStatusOut.model_validate(
         appliance.calibration.solve(opts.use_initial_poses, opts.refine_intrinsics)
     )
+
+
+@router.get(
+    "/coverage",
+    summary="Where the wand has been in each camera's image (a heat map per camera)",
+    response_model=CalibrationCoverageOut,
+)
+def coverage(appliance: ApplianceDep) -> CalibrationCoverageOut:
+    return CalibrationCoverageOut.model_validate(appliance.calibration.coverage())
 
 
 @router.get("/report", summary="Quality report of the last solve", response_model=CalibrationReportOut)

@@ -51,9 +51,16 @@ def get_camera(camera_id: int, appliance: ApplianceDep) -> CameraOut:
     },
     dependencies=[Authorized],
 )
-def patch_camera(camera_id: int, body: CameraSettingsIn, appliance: ApplianceDep) -> CameraOut:
+def patch_camera(
+    camera_id: int,
+    body: CameraSettingsIn,
+    appliance: ApplianceDep,
+    persist: Annotated[
+        bool, Query(description="Also keep them in the state folder: applied again at the next start.")
+    ] = False,
+) -> CameraOut:
     settings = body.model_dump(exclude_none=True)
-    return CameraOut.model_validate(appliance.capture.update_camera(camera_id, settings))
+    return CameraOut.model_validate(appliance.capture.update_camera(camera_id, settings, persist))
 
 
 @router.get(

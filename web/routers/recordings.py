@@ -1,4 +1,4 @@
-"""`/recordings`: start a take, stop it, list, get, download, delete and export takes."""
+"""`/recordings`: start a take, stop it, list, get, rename, download, delete and export takes."""
 
 from __future__ import annotations
 
@@ -65,6 +65,17 @@ def stop_take(take_id: str, appliance: ApplianceDep) -> TakeOut:
 def download_take(take_id: str, appliance: ApplianceDep) -> FileResponse:
     path = appliance.takes.file(take_id)
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+
+@router.patch(
+    "/{take_id}",
+    summary="Rename a take",
+    response_model=TakeOut,
+    responses=_404_409,
+    dependencies=[Authorized],
+)
+def rename_take(take_id: str, body: TakeIn, appliance: ApplianceDep) -> TakeOut:
+    return TakeOut.model_validate(appliance.takes.rename(take_id, body.name))
 
 
 @router.delete(

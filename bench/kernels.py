@@ -1,0 +1,81 @@
+"""Benchmark: each compiled kernel (`mvcap.kernels`, numba) against its NumPy reference, µs per call.
+
+    .venv/bin/python bench/kernels.py [--repeats 5]
+
+Detection of one 752×480 mock frame (8 paper cameras, walk scene), undistortion of 8 cameras × 25 blobs (a
+radial k1, k2 rig), the 8-view triangulation of 25 points (DLT + one Gauss–Newton step; weighted, with the
+covariance, as `nview` calls it) and the α-β filter's predict + update for 25 markers. CPU time per call
+(`time.process_time`), median of `--repeats` runs; the figures for docs/DEVELOPING.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.mock import MockRenderer
+from fusion.filter import AlphaBetaFilter
+from mvcap import kernels
+from mvcap.detection import detect_blobs
+from mvcap.geometry import Camera, RigTriangulator, Undistorter
+from mvcap.presets import make_preset
+from mvcap.world import get_scene
+
+
+def _per_call_us(fn: Callable[[], object], n: int, repeats: int) -> float:
+    runs = []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        for _ in range(n):
+            fn()
+        runs.append((time.process_time() - t0) / n * 1e6)
+    return float(np.median(runs))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    print(f"warm-up (load or compile every kernel): {kernels.warm_up():.2f} s")
+    rig = make_preset("paper")
+    scene = get_scene("walk")
+    renderer = MockRenderer(rig, scene, seed=0)
+    images = [renderer.render(c, k) for k in range(100, 130) for c in range(len(rig.cameras))]
+    it = iter(range(10**9))
+    lens = [
+        Camera(c.name, c.id, c.image_size, c.K, np.array([-0.2, 0.05, 0, 0, 0]), c.R, c.t_mm)
+        for c in rig.cameras
+    ]
+    und = Undistorter(lens)
+    p = scene.positions_mm[100]
+    uv = [c.project(p) for c in lens]
+    tri = RigTriangulator(lens)
+    grid = np.stack(uv)
+    cams = tri.dlt
+    xy = np.stack([c.undistort(u) for c, u in zip(lens, uv, strict=True)])  # (C, N, 2)
+    coef = cams.coefficients(np.transpose(xy, (1, 0, 2)))
+    w = np.ones((len(p), len(lens)))
+    filt = AlphaBetaFilter(len(p))
+    seen = np.ones(len(p), bool)
+    cases: list[tuple[str, Callable[[], object], int]] = [
+        ("detection, one 752×480 frame", lambda: detect_blobs(images[next(it) % len(images)], 0, 0, 0), 200),
+        ("undistortion, 8 cameras × 25 blobs", lambda: und.normalized(uv), 2000),
+        ("triangulation, 25 points × 8 views, + Gauss–Newton", lambda: tri.triangulate(grid, True), 2000),
+        ("triangulation weighted + covariance (nview)", lambda: cams.solve_weighted(coef, w, 1e-9), 2000),
+        ("α-β filter predict + update, 25 markers", lambda: (filt.predict(), filt.update(p, seen)), 2000),
+    ]
+    print("| kernel | NumPy reference µs | numba µs | speed-up |")
+    print("|---|---|---|---|")
+    for name, fn, n in cases:
+        with kernels.use("numpy"):
+            ref = _per_call_us(fn, n, args.repeats)
+        with kernels.use("numba"):
+            out = _per_call_us(fn, n, args.repeats)
+        print(f"| {name} | {ref:.1f} | {out:.1f} | {ref / out:.1f}× |")
+
+
+if __name__ == "__main__":
+    main()

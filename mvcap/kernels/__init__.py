@@ -1,0 +1,400 @@
+"""The compiled hot path: typed wrappers of the numba kernels, and the choice between them and NumPy.
+
+Owns which backend runs the per-frame-set work and the typed entry points the stages call:
+- detection of one frame (`detect_frame`: components, the batched blobs, what the slow path measures);
+- undistortion of many cameras' points (`undistort`, Newton per point);
+- the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
+- the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`).
+The NumPy implementations in `mvcap.detection`, `mvcap.geometry` and `fusion.filter` stay the reference: each
+of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds the two equal.
+
+Backend: `MVCAP_KERNELS=numpy|numba` (default numba when it imports, else numpy). JIT compilation never happens
+in the live path: the kernels are compiled with `cache=True` into `cache_dir()` (`NUMBA_CACHE_DIR`, else under
+the virtual environment, else `$XDG_CACHE_HOME/mvcap/numba`) and `warm_up()` loads or compiles every one of
+them; the appliance calls it at start and `./dev` at install. Not here: the algorithms' logic (the callers).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import os
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from mvcap.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("numpy", "numba")
+ENV = "MVCAP_KERNELS"
+
+
+def cache_dir() -> Path:
+    """Where numba keeps the compiled kernels: `NUMBA_CACHE_DIR`, else `<venv>/var/cache/mvcap-numba` in a
+    virtual environment, else `$XDG_CACHE_HOME/mvcap/numba` (default `~/.cache/mvcap/numba`)."""
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    if env:
+        return Path(env)
+    if sys.prefix != sys.base_prefix and os.access(sys.prefix, os.W_OK):
+        return Path(sys.prefix) / "var" / "cache" / "mvcap-numba"
+    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(xdg) / "mvcap" / "numba"
+
+
+os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_dir()))  # read by numba at its import, below
+
+
+def _initial_backend() -> str:
+    want = os.environ.get(ENV, "").strip().lower()
+    if want and want not in BACKENDS:
+        raise ConfigError(
+            f"{ENV}={want!r}: choose one of {', '.join(BACKENDS)} (or leave it unset for numba)"
+        )
+    if want == "numpy":
+        return "numpy"
+    if importlib.util.find_spec("numba") is None:
+        if want == "numba":
+            raise ConfigError(f"{ENV}=numba but numba is not installed: pip install 'numba>=0.68,<0.69'")
+        return "numpy"
+    return "numba"
+
+
+_backend = _initial_backend()
+_warm = False  # set by `warm_up`: until then the NumPy reference runs, so nothing compiles in the live path
+_warm_lock = threading.Lock()
+_warm_thread: threading.Thread | None = None
+_jit: Any = None  # mvcap.kernels._numba, imported on first use (numba's import takes a few hundred ms)
+
+
+def backend() -> str:
+    """The backend in use: "numba" or "numpy"."""
+    return _backend
+
+
+def active() -> bool:
+    """True when the compiled kernels run (the callers then skip their NumPy reference): the numba backend,
+    once `warm_up` has loaded every kernel. Before that the reference runs; the results are the same."""
+    return _warm and _backend == "numba"
+
+
+def set_backend(name: str) -> None:
+    """Switch the backend for this process ("numpy" or "numba"); ConfigError naming the choices otherwise."""
+    global _backend  # noqa: PLW0603  (one process-wide switch, as the environment variable sets it)
+    if name not in BACKENDS:
+        raise ConfigError(f"kernel backend {name!r}: choose one of {', '.join(BACKENDS)}")
+    if name == "numba" and importlib.util.find_spec("numba") is None:
+        raise ConfigError("kernel backend numba: numba is not installed: pip install 'numba>=0.68,<0.69'")
+    _backend = name
+
+
+@contextlib.contextmanager
+def use(name: str) -> Iterator[None]:
+    """Run a block with backend `name`, then restore the previous one (tests and the benchmark compare)."""
+    before = _backend
+    set_backend(name)
+    try:
+        yield
+    finally:
+        set_backend(before)
+
+
+def _k() -> Any:
+    global _jit  # noqa: PLW0603  (a lazy import)
+    if _jit is None:
+        from numba.core import config
+
+        config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # type: ignore[attr-defined]  # if imported before us
+        from mvcap.kernels import _numba
+
+        _jit = _numba
+    return _jit
+
+
+# -- detection ----------------------------------------------------------------------------------------------
+class DetectedFrame(NamedTuple):
+    """`detect_frame`'s result. `cols` (13, K) x, y, area, roundness, peak, merged, central second moments
+    xx, xy, yy (px²), peak count (1: a merged blob's are the caller's to count), window corner x, y and
+    `mvcap.detection._box_masks` row of the batched blobs kept;
+    `boxes` (N, 4) x0, y0, x1, y1 (inclusive) of every component; `slow` (S,) the components the slow path
+    measures, `crowded` (S,) each; `runs` (M, 3) y, x0, x1 and `label` (M,) their component; `floor` the
+    weight floor (grey level)."""
+
+    cols: FloatArray
+    boxes: IntArray
+    slow: IntArray
+    crowded: BoolArray
+    runs: NDArray[np.int32]
+    label: NDArray[np.int32]
+    floor: int
+    nested: bool
+
+
+def detect_frame(
+    img: NDArray[np.uint8],
+    threshold: int,
+    background: float | None,
+    noise_sigma: float | None,
+    floor_sigmas: float,
+    roi_pad_px: int,
+    areas_px: tuple[float, float],
+    elongations: tuple[float, float, float, float],
+) -> DetectedFrame:
+    """Threshold, 8-connected components, the weight floor and the batched path's moments of a C-contiguous
+    (H, W) uint8 frame in one pass (`mvcap.detection`'s `_prepare`, `_select` and `_fast_blobs`). `areas_px`
+    min, max; `elongations` max, merge, split, max split. `runs` is a view of this thread's buffer: valid until
+    the thread's next call."""
+    fixed = background is not None and noise_sigma is not None
+    bg = np.nan if background is None else float(background)
+    sigma = np.nan if noise_sigma is None else float(noise_sigma)
+    height, width = img.shape
+    words = img[:, : width - width % 8].view(np.uint64) if width % 8 == 0 and width else None
+    if words is None or not words.flags.aligned:  # bytes only, in an array of the type warm_up loaded
+        words = np.zeros((height, 0), np.uint64)
+        words.flags.writeable = img.flags.writeable
+    args = (int(threshold), fixed, bg, sigma, float(floor_sigmas), int(roi_pad_px),
+            float(areas_px[0]), float(areas_px[1]), *(float(e) for e in elongations))  # fmt: skip
+    buf = _RUNS.buf
+    out = _k().detect(img, words, buf, *args)
+    if not len(out[4]) and len(buf) < height * (
+        width // 2 + 1
+    ):  # more runs than the buffer: every one fits now
+        buf = _RUNS.buf = np.empty((height * (width // 2 + 1), 3), np.int32)
+        out = _k().detect(img, words, buf, *args)
+    cols, boxes, slow, crowded, runs, label, floor, nested = out
+    return DetectedFrame(cols, boxes, slow, crowded, runs, label, int(floor), bool(nested))
+
+
+class _RunsBuffer(threading.local):
+    """Per-thread buffer of a frame's runs (y, x0, x1), reused frame to frame; grown when a frame needs it."""
+
+    def __init__(self) -> None:
+        self.buf: NDArray[np.int32] = np.empty((8192, 3), np.int32)
+
+
+_RUNS = _RunsBuffer()
+
+
+def component_mask(frame: DetectedFrame, component: int) -> NDArray[np.uint8]:
+    """(h, w) uint8 of one component's box: 255 on its pixels (for its contour, as cv2.findContours traces)."""
+    x0, y0, x1, y1 = (int(v) for v in frame.boxes[component])
+    mask: NDArray[np.uint8] = _k().component_mask(
+        frame.runs, frame.label, int(component), x0, y0, x1 - x0 + 1, y1 - y0 + 1
+    )
+    return mask
+
+
+# -- undistortion ---------------------------------------------------------------------------------------------
+def undistort(
+    xd: FloatArray, yd: FloatArray, cam: IntArray, dist: FloatArray, general: bool, min_iter: int
+) -> FloatArray | None:
+    """Ideal normalised (x, y) (2, M) of the distorted normalised x_d, y_d (M,) (finite) of the cameras `cam`
+    (M,) with OpenCV coefficients `dist` (C, 8); Newton per point, convergence tested from iteration `min_iter`
+    on (`general`: the 2-D Newton of a model with tangential or rational terms). None if some point did not
+    converge (the caller then takes its reference path)."""
+    out = np.empty((2, len(xd)))
+    ok = _k().undistort(
+        np.ascontiguousarray(xd, dtype=np.float64),
+        np.ascontiguousarray(yd, dtype=np.float64),
+        np.ascontiguousarray(cam, dtype=np.int64),
+        np.ascontiguousarray(dist, dtype=np.float64),
+        bool(general),
+        int(min_iter),
+        out,
+    )
+    return out if ok else None
+
+
+# -- triangulation ------------------------------------------------------------------------------------------
+_NO_WEIGHTS = np.zeros((0, 0))
+_NO_COV = np.zeros((0, 3, 3))
+
+
+def triangulate(
+    constants: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    coef: FloatArray,
+    conditioning: tuple[float, FloatArray],
+    refine: bool,
+    weights: FloatArray | None = None,
+    ridge: float = 0.0,
+) -> tuple[FloatArray, FloatArray | None]:
+    """Points (N, 3) mm from the coefficients (5, V, N) of `mvcap.geometry.Triangulator`, whose `constants`
+    are its DLT (10, 5V) and Gauss–Newton hess (6, 5V), grad (3, 4V) and rows (3V, 4), and `conditioning` its
+    spread (mm) and centre (3,) mm. `refine`: one Gauss–Newton step; with `weights` (N, V) (1/px²) a weighted
+    one, and then the covariances (N, 3, 3) mm² too (`ridge` on the conditioned diagonal)."""
+    dlt, hess_c, grad_c, rows = constants
+    spread, centre = conditioning
+    n = coef.shape[2]
+    out = np.empty((n, 3))
+    mode = 0 if not refine else 1 if weights is None else 2
+    cov = np.empty((n, 3, 3)) if mode == 2 else _NO_COV
+    w = np.ascontiguousarray(weights, dtype=np.float64) if weights is not None else _NO_WEIGHTS
+    _k().triangulate(
+        dlt,
+        np.ascontiguousarray(coef),
+        w,
+        hess_c,
+        grad_c,
+        rows,
+        mode,
+        float(ridge),
+        float(spread),
+        centre,
+        out,
+        cov,
+    )
+    return out, (cov if mode == 2 else None)
+
+
+# -- the α-β filter ------------------------------------------------------------------------------------------
+def ab_predict(
+    state: tuple[FloatArray, ...], dt_s: float, use_acceleration: bool
+) -> tuple[FloatArray, FloatArray]:
+    """Eqs. (2), (3): new p̂, Δp̂ (n, 3) from `state` p, v̂, â, Δp, Δv, Δa (n, 3) each."""
+    p = state[0]
+    p_hat, dp_hat = np.empty_like(p), np.empty_like(p)
+    _k().ab_predict(*state, float(dt_s), bool(use_acceleration), p_hat, dp_hat)
+    return p_hat, dp_hat
+
+
+def ab_update(
+    measured_mm: FloatArray,
+    is_measured: BoolArray,
+    target_mm_s: FloatArray,
+    gains: tuple[float, float, float, float, float],
+    state: tuple[FloatArray, ...],
+    counters: tuple[IntArray, IntArray],
+) -> None:
+    """Eqs. (3)–(7) in place: `gains` α, β, Δt s, v̂ decay, â decay; `state` p, p̂, Δp, Δp̂, v, v̂, Δv, a, â,
+    Δa, p_last (n, 3) each; `counters` frames since the last measurement and measurements (n,) each."""
+    _k().ab_update(
+        np.ascontiguousarray(measured_mm, dtype=np.float64),
+        np.ascontiguousarray(is_measured, dtype=np.bool_),
+        np.ascontiguousarray(target_mm_s, dtype=np.float64),
+        *(float(g) for g in gains),
+        *state,
+        *counters,
+    )
+
+
+# -- start-up ------------------------------------------------------------------------------------------------
+def warm_up_in_background(name: str = "mvcap-kernels-warm-up") -> threading.Thread | None:
+    """`warm_up` on a daemon thread, so that a service starts at once on the reference and switches to the
+    kernels when they are loaded. Once per process: None if it runs or ran already, or with NumPy."""
+    global _warm_thread  # noqa: PLW0603  (one warm-up per process)
+    if _warm or _warm_thread is not None or _backend != "numba":  # the per-frame-set call's fast path
+        return None
+    with _warm_lock:
+        if _backend != "numba" or _warm or _warm_thread is not None:
+            return None
+        _warm_thread = threading.Thread(target=warm_up, name=name, daemon=True)
+        _warm_thread.start()
+        return _warm_thread
+
+
+def warm_up() -> float:
+    """Load (or compile, on a fresh machine) every kernel with the argument types the live path passes, then
+    switch the callers to them (`active`), so that no JIT compilation ever happens later. Returns the seconds
+    it took; 0 with the NumPy backend. A kernel that cannot load (no writable cache, a numba error) is logged
+    and this process stays on the NumPy reference: same results, slower."""
+    global _warm, _backend  # noqa: PLW0603  (the process-wide switch `active` reads)
+    if _backend != "numba":
+        return 0.0
+    t0 = time.monotonic_ns()
+    with _warm_lock:
+        if not _warm:
+            try:
+                _load_every_kernel()
+            except Exception as err:  # any numba failure: the reference is always there
+                log.warning(
+                    "compiled kernels unavailable (%s: %s); the NumPy reference runs", type(err).__name__, err
+                )
+                _backend = "numpy"
+                return 0.0
+            _warm = True
+            with contextlib.suppress(OSError):  # a read-only cache: later starts compile in the background
+                if not is_cached():
+                    _stamp_file().write_text(_stamp())
+    return (time.monotonic_ns() - t0) / 1e9
+
+
+def _stamp() -> str:
+    """What the cache was compiled from: this source, numba's version and Python's (numba's own index says the
+    same per kernel, but only once numba has been imported and the kernel loaded)."""
+    import hashlib
+    from importlib.metadata import version
+
+    digest = hashlib.sha256(Path(__file__).with_name("_numba.py").read_bytes()).hexdigest()[:16]
+    return f"{digest} numba {version('numba')} python {sys.version_info[0]}.{sys.version_info[1]}"
+
+
+def _stamp_file() -> Path:
+    return cache_dir() / "mvcap-kernels.stamp"
+
+
+def is_cached() -> bool:
+    """True when `cache_dir()` holds every kernel compiled from the present source (`warm_up` wrote its stamp)
+    and numba can use it (it needs to write there): loading then takes about a second, compiling a minute."""
+    try:
+        return os.access(cache_dir(), os.W_OK) and _stamp_file().read_text() == _stamp()
+    except OSError:
+        return False
+
+
+def warm_up_before_live() -> None:
+    """The live path's start (a capture node, the fusion thread), before frames flow: load cached kernels now;
+    with no usable cache, compile on a background thread instead and run the reference meanwhile, so that a
+    minute of compiling never holds up capture or the watchdog (`./dev` fills the cache at install)."""
+    if _backend != "numba" or _warm:
+        return
+    if is_cached():
+        warm_up()
+        return
+    log.warning(
+        "compiled kernels not in the cache %s: compiling in the background; the NumPy reference runs until then",
+        cache_dir(),
+    )
+    warm_up_in_background()
+
+
+def _load_every_kernel() -> None:
+    for width in (32, 36):  # a width of 8k px (scanned 8 px a word) and one not (byte by byte)
+        img = np.zeros((32, width), np.uint8)
+        img[10:13, 10:13] = 200
+        img[20:30, 2:5] = 200
+        frame = detect_frame(img, 60, None, None, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
+        img.flags.writeable = False  # frames in shared memory or from a replay are read-only: their own type
+        detect_frame(img, 60, 10.0, 2.0, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
+        component_mask(frame, 0)
+    xy = np.zeros(2)
+    cam = np.zeros(2, np.int64)
+    for general in (False, True):
+        undistort(xy, xy, cam, np.zeros((1, 8)), general, 1)
+    consts = (np.zeros((10, 10)), np.zeros((6, 10)), np.zeros((3, 8)), np.zeros((6, 4)))
+    coef = np.zeros((5, 2, 1))
+    for refine, w in ((False, None), (True, None), (True, np.zeros((1, 2)))):
+        triangulate(consts, coef, (1.0, np.zeros(3)), refine, w, 0.0)
+    z = np.zeros((1, 3))
+    state = tuple(z.copy() for _ in range(6))
+    ab_predict(state, 0.01, True)
+    counters = (np.zeros(1, np.int64), np.zeros(1, np.int64))
+    ab_update(
+        z,
+        np.ones(1, np.bool_),
+        np.zeros(3),
+        (0.5, 0.5, 0.01, 1.0, 1.0),
+        tuple(z.copy() for _ in range(11)),
+        counters,
+    )

@@ -1,0 +1,552 @@
+"""The compiled kernels themselves: numba `@njit` functions on plain arrays and scalars, nothing else.
+
+Each mirrors one NumPy reference (named in its docstring) operation for operation, so that the two agree to
+rounding; `mvcap.kernels` wraps them with types and picks the backend. Compiled with `cache=True` into the
+cache directory `mvcap.kernels` sets before numba is imported, and `nogil=True` so that threads run them in
+parallel. Untyped for mypy (numba has no stubs): only `mvcap.kernels` calls these.
+"""
+
+# mypy: ignore-errors
+# ruff: noqa: PLR0915, C901, SIM110  (kernels: long loops, spelled out for the compiler)
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+# -- detection (reference: mvcap.detection._prepare/_select/_fast_blobs) --------------------------------------
+_HALF = 6
+_WINDOW = 2 * _HALF + 1
+
+
+@njit(**_JIT)
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
+_HIGH = np.uint64(0x8080808080808080)
+_ONES = np.uint64(0x0101010101010101)
+_ZERO = np.uint64(0)
+
+
+@njit(**_JIT)
+def _row_hit(words, y, add, high_only):
+    """Whether row y of `words` holds a byte > threshold: 8 bytes a word, no carry between bytes, OR-reduced
+    over the row without an early exit (so that it vectorises)."""
+    acc = _ZERO
+    if high_only:
+        for wi in range(words.shape[1]):
+            word = words[y, wi]
+            acc |= ((word & _LOW7) + add) & word
+    else:
+        for wi in range(words.shape[1]):
+            word = words[y, wi]
+            acc |= ((word & _LOW7) + add) | word
+    return (acc & _HIGH) != _ZERO
+
+
+@njit(**_JIT)
+def _tail_hit(row, start, threshold):
+    for x in range(start, row.shape[0]):
+        if row[x] > threshold:
+            return True
+    return False
+
+
+@njit(**_JIT)
+def _row_runs(row, words, y, threshold, add, high_only, runs, n):
+    """Append row y's runs of bytes > threshold to `runs` (cap, 3) from index n, skipping the words (8 bytes)
+    without one; returns the new count, or −1 when `runs` is full."""
+    W = row.shape[0]
+    n_words = words.shape[1]
+    in_run = False
+    x0 = 0
+    for wi in range(n_words + 1):
+        if wi < n_words:
+            word = words[y, wi]
+            hit = ((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word
+            lo, hi = 8 * wi, 8 * wi + 8
+            if (hit & _HIGH) == _ZERO:
+                if in_run:  # a run ends at the word's edge
+                    if n == runs.shape[0]:
+                        return -1
+                    runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, lo - 1
+                    n += 1
+                    in_run = False
+                continue
+        else:
+            lo, hi = 8 * n_words, W  # the bytes past the last whole word
+        for x in range(lo, hi):
+            if row[x] > threshold:
+                if not in_run:
+                    in_run = True
+                    x0 = x
+            elif in_run:
+                if n == runs.shape[0]:
+                    return -1
+                runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, x - 1
+                n += 1
+                in_run = False
+    if in_run:
+        if n == runs.shape[0]:
+            return -1
+        runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, W - 1
+        n += 1
+    return n
+
+
+@njit(**_JIT)
+def _runs(img, words, threshold, runs):
+    """Runs (M, 3) y, x0, x1 (inclusive) of pixels > threshold in raster order into `runs` (cap, 3), each
+    run's component label (M,) 0..N−1 (8-connected, in order of first appearance), and N; M = −1 if `runs`
+    is too small. `words` (H, W/8) uint64: the same rows 8 pixels a word (or (H, 0): bytes only), tested 8 at
+    once for a byte > threshold to skip dark rows."""
+    H, W = img.shape
+    n_words = words.shape[1]
+    add = np.uint64(127 - (threshold & 127)) * _ONES
+    high_only = threshold >= 128  # then a byte needs its top bit set as well as low 7 bits > threshold − 128
+    tail = 8 * n_words < W
+    parent = np.empty(runs.shape[0], np.int32)
+    n = 0
+    prev_lo = prev_hi = 0
+    for y in range(H):
+        if not _row_hit(words, y, add, high_only) and not (
+            tail and _tail_hit(img[y], 8 * n_words, threshold)
+        ):
+            prev_lo = prev_hi = n
+            continue
+        cur_lo = n
+        n = _row_runs(img[y], words, y, threshold, add, high_only, runs, n)
+        if n < 0:
+            return runs[:0], parent[:0], -1
+        for i in range(cur_lo, n):
+            parent[i] = i
+        # 8-connectivity with the previous row's runs: overlap with one pixel of slack either side
+        j = prev_lo
+        for i in range(cur_lo, n):
+            a0, a1 = runs[i, 1], runs[i, 2]
+            while j < prev_hi and runs[j, 2] + 1 < a0:
+                j += 1
+            k = j
+            while k < prev_hi and runs[k, 1] <= a1 + 1:
+                ri, rk = _find(parent, i), _find(parent, k)
+                if ri != rk:
+                    if ri < rk:
+                        parent[rk] = ri
+                    else:
+                        parent[ri] = rk
+                k += 1
+        prev_lo, prev_hi = cur_lo, n
+    label = np.empty(n, np.int32)
+    root_label = np.full(n, -1, np.int32)
+    n_comp = 0
+    for i in range(n):
+        r = _find(parent, i)
+        if root_label[r] < 0:
+            root_label[r] = n_comp
+            n_comp += 1
+        label[i] = root_label[r]
+    return runs[:n], label, n_comp
+
+
+@njit(**_JIT)
+def _floor_level(img, threshold, bg_fixed, bg, sigma, floor_sigmas):
+    """`mvcap.detection._floor`: background + floor_sigmas · noise over every 8th pixel, below threshold."""
+    if not bg_fixed:
+        s = 0
+        s2 = 0
+        count = 0
+        H, W = img.shape
+        for y in range(0, H, 8):
+            for x in range(0, W, 8):
+                v = np.int64(img[y, x])
+                s += v
+                s2 += v * v
+                count += 1
+        mean = s / count
+        var = max(s2 / count - mean * mean, 0.0)
+        if math.isnan(bg):
+            bg = mean
+        if math.isnan(sigma):
+            sigma = math.sqrt(var)
+    return int(min(threshold - 1, np.rint(bg + floor_sigmas * sigma)))
+
+
+@njit(**_JIT)
+def detect(
+    img,
+    words,
+    runs_buf,
+    threshold,
+    bg_fixed,
+    bg,
+    sigma,
+    floor_sigmas,
+    pad,
+    min_area,
+    max_area,
+    max_elongation,
+    merge_elongation,
+    split_elongation,
+    max_split_elongation,
+):
+    """One frame: components, the batched path's blobs and what the slow path must measure.
+
+    Returns cols (13, K) x, y, area, roundness, peak, merged, central moments xx, xy, yy, peak count (1),
+    window corner x, y and `_box_masks` row of the batched blobs kept; boxes (N, 4) x0, y0, x1,
+    y1 of every component; slow (S,) components for `mvcap.detection._one_blob` and crowded (S,) each; the runs
+    and their labels (to rebuild a slow blob's contour); the weight floor; whether a box lies strictly inside
+    another (a blob in a ring's hole: the reference's external contours never see it)."""
+    H, W = img.shape
+    runs, label, n = _runs(img, words, threshold, runs_buf)
+    if n < 0:  # more runs than the buffer holds: the caller retries with a bigger one
+        return (
+            np.empty((13, 0)),
+            np.empty((0, 4), np.int64),
+            np.empty(0, np.int64),
+            np.empty(0, np.bool_),
+            runs,
+            label,
+            -1,
+            False,
+        )
+    floor = _floor_level(img, threshold, bg_fixed, bg, sigma, floor_sigmas)
+    boxes = np.empty((n, 4), np.int64)
+    boxes[:, 0] = W
+    boxes[:, 1] = H
+    boxes[:, 2] = -1
+    boxes[:, 3] = -1
+    for r in range(runs.shape[0]):
+        c = label[r]
+        boxes[c, 0] = min(boxes[c, 0], runs[r, 1])
+        boxes[c, 1] = min(boxes[c, 1], runs[r, 0])
+        boxes[c, 2] = max(boxes[c, 2], runs[r, 2])
+        boxes[c, 3] = max(boxes[c, 3], runs[r, 0])
+    fit = max(_WINDOW - 2 * pad, 0) if min(W, H) >= _WINDOW else 0
+    inside_x, inside_y = 2 * (W - _WINDOW) + 1, 2 * (H - _WINDOW) + 1
+    cols = np.empty((13, n))
+    slow = np.empty(n, np.int64)
+    crowded = np.zeros(n, np.bool_)
+    k = 0
+    s = 0
+    nested = False  # a box strictly inside another: the component may sit in the other's hole
+    for i in range(n):
+        x0, y0, x1, y1 = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
+        for j in range(n):
+            if boxes[j, 0] < x0 and boxes[j, 1] < y0 and boxes[j, 2] > x1 and boxes[j, 3] > y1:
+                nested = True
+        w, h = x1 - x0 + 1, y1 - y0 + 1
+        if w * h < min_area:  # `big`: the box must hold min_area_px
+            continue
+        reach = 0  # boxes reaching into this one padded by pad (itself included)
+        for j in range(n):
+            if (
+                boxes[j, 0] < x1 + 1 + pad
+                and boxes[j, 1] < y1 + 1 + pad
+                and boxes[j, 2] + 1 > x0 - pad
+                and boxes[j, 3] + 1 > y0 - pad
+            ):
+                reach += 1
+        crowd = reach > 1
+        q0, q1 = x0 + x1 + 1 - 2 * _HALF, y0 + y1 + 1 - 2 * _HALF
+        fits = 0 <= q0 <= inside_x and 0 <= q1 <= inside_y and w <= fit and h <= fit
+        if crowd or not fits:
+            slow[s] = i
+            crowded[s] = crowd
+            s += 1
+            continue
+        cx, cy = q0 >> 1, q1 >> 1  # the window's corner
+        m00 = m10 = m01 = m20 = m11 = m02 = 0
+        area = 0
+        peak = 0
+        for yy in range(y0 - pad, y1 + pad + 1):
+            wy = yy - cy
+            for xx in range(x0 - pad, x1 + pad + 1):
+                v = np.int64(img[yy, xx])
+                wt = min(max(v - floor, 0), 255)  # cv2.subtract: saturated
+                wx = xx - cx
+                m00 += wt
+                m10 += wt * wx
+                m01 += wt * wy
+                m20 += wt * wx * wx
+                m11 += wt * wx * wy
+                m02 += wt * wy * wy
+                if v > threshold:
+                    area += 1
+                peak = max(peak, v)
+        f00, f10, f01 = float(m00), float(m10), float(m01)
+        # `_roundness`: m00 · (μ20, μ11, μ02), exact integers
+        c20 = f00 * float(m20) - f10 * f10
+        c11 = f00 * float(m11) - f10 * f01
+        c02 = f00 * float(m02) - f01 * f01
+        trace, diff = c20 + c02, math.hypot(c20 - c02, 2.0 * c11)
+        roundness = math.sqrt((max(trace - diff, 0.0) + 1e-300) / (trace + diff + 1e-300))
+        ok = min_area <= area <= max_area and roundness * max_elongation >= 1.0
+        if not ok:
+            continue
+        merged = roundness * merge_elongation < 1.0
+        if merged and roundness * split_elongation <= 1.0 and roundness * max_split_elongation >= 1.0:
+            slow[s] = i  # two touching discs: the split path
+            crowded[s] = False
+            s += 1
+            continue
+        mx, my = f10 / f00, f01 / f00  # in window coordinates, as the reference divides
+        cols[0, k] = mx + cx
+        cols[1, k] = my + cy
+        cols[2, k] = area
+        cols[3, k] = roundness
+        cols[4, k] = peak
+        cols[5, k] = 1.0 if merged else 0.0
+        cols[6, k] = float(m20) / f00 - mx * mx  # central second moments, px²
+        cols[7, k] = float(m11) / f00 - mx * my
+        cols[8, k] = float(m02) / f00 - my * my
+        cols[9, k] = 1.0  # peak count: the caller counts a merged blob's peaks
+        cols[10, k], cols[11, k], cols[12, k] = cx, cy, w + (_WINDOW + 1) * h
+        k += 1
+    return cols[:, :k].copy(), boxes, slow[:s].copy(), crowded[:s].copy(), runs, label, floor, nested
+
+
+@njit(**_JIT)
+def component_mask(runs, label, component, x0, y0, w, h):
+    """(h, w) uint8: 255 on the pixels of `component`, its box's corner at (x0, y0)."""
+    mask = np.zeros((h, w), np.uint8)
+    for r in range(runs.shape[0]):
+        if label[r] == component:
+            mask[runs[r, 0] - y0, runs[r, 1] - x0 : runs[r, 2] - x0 + 1] = 255
+    return mask
+
+
+# -- undistortion (reference: mvcap.geometry._undistort_radial / _undistort_general) -------------------------
+_STEP_TOL = 1e-6
+_MAX_ITER = 30
+
+
+@njit(**_JIT)
+def undistort(xd, yd, cam, dist, general, min_iter, out):
+    """Ideal normalised (x, y) into `out` (2, M) of distorted normalised x_d, y_d (M,) of cameras `cam` (M,)
+    with OpenCV coefficients `dist` (C, 8) k1 k2 p1 p2 k3 k4 k5 k6, by Newton per point (1-D on the scale for
+    a radial model, 2-D when `general`). Returns False if a point did not converge."""
+    for i in range(xd.shape[0]):
+        c = cam[i]
+        k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+        k4, k5, k6 = dist[c, 5], dist[c, 6], dist[c, 7]
+        u, v = xd[i], yd[i]
+        done = False
+        if not general:
+            rho = u * u + v * v
+            s = 1.0 / (((k3 * rho + k2) * rho + k1) * rho + 1.0)
+            for it in range(1, _MAX_ITER + 1):
+                q = s * s * rho
+                step = (((k3 * q + k2) * q + k1) * q + 1.0) * s - 1.0
+                step /= ((7.0 * k3 * q + 5.0 * k2) * q + 3.0 * k1) * q + 1.0
+                s -= step
+                if it >= min_iter and abs(step) <= _STEP_TOL:
+                    done = True
+                    break
+            out[0, i] = u * s
+            out[1, i] = v * s
+        else:
+            r2 = u * u + v * v
+            g = (((k3 * r2 + k2) * r2 + k1) * r2 + 1.0) / (((k6 * r2 + k5) * r2 + k4) * r2 + 1.0)
+            x2, y2, xy = u * u, v * v, u * v
+            tx = (3.0 * x2 + y2) * p2 + 2.0 * xy * p1
+            ty = (x2 + 3.0 * y2) * p1 + 2.0 * xy * p2
+            x, y = (u - tx) / g, (v - ty) / g
+            for it in range(1, _MAX_ITER + 1):
+                x2, y2, xy = x * x, y * y, x * y
+                q = x2 + y2
+                num = ((k3 * q + k2) * q + k1) * q + 1.0
+                den = ((k6 * q + k5) * q + k4) * q + 1.0
+                g = num / den
+                dg2 = (
+                    (6.0 * k3 * q + 4.0 * k2) * q + 2.0 * k1 - g * ((6.0 * k6 * q + 4.0 * k5) * q + 2.0 * k4)
+                )
+                dg2 /= den
+                tx = (3.0 * x2 + y2) * p2 + 2.0 * xy * p1
+                ty = (x2 + 3.0 * y2) * p1 + 2.0 * xy * p2
+                ex, ey = u - x * g - tx, v - y * g - ty
+                j11 = x2 * dg2 + g + (2.0 * p1 * y + 6.0 * p2 * x)
+                j22 = y2 * dg2 + g + (6.0 * p1 * y + 2.0 * p2 * x)
+                j12 = xy * dg2 + (2.0 * p1 * x + 2.0 * p2 * y)
+                det = j11 * j22 - j12 * j12
+                dx = (j22 * ex - j12 * ey) / det
+                dy = (j11 * ey - j12 * ex) / det
+                x += dx
+                y += dy
+                if it >= min_iter and abs(dx) <= _STEP_TOL and abs(dy) <= _STEP_TOL:
+                    done = True
+                    break
+            out[0, i] = x
+            out[1, i] = y
+        if not done:
+            return False
+    return True
+
+
+# -- N-view triangulation (reference: mvcap.geometry.Triangulator.solve / solve_weighted) -------------------
+# The cofactors of a symmetric 3×3 stored as m00 m01 m02 m11 m12 m22 (geometry._COF) and their 3×3 layout.
+_C0 = (3, 2, 1, 0, 1, 0)
+_C1 = (5, 4, 4, 5, 2, 3)
+_C2 = (4, 1, 2, 2, 0, 1)
+_C3 = (4, 5, 3, 2, 4, 1)
+_ADJ = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
+
+
+@njit(**_JIT)
+def _cofactors(S, cof):
+    """Cofactors (6,) of a symmetric 3×3 `S` (6,) (its adjugate) and its determinant."""
+    for j in range(6):
+        cof[j] = S[_C0[j]] * S[_C1[j]] - S[_C2[j]] * S[_C3[j]]
+    return S[0] * cof[0] + S[1] * cof[1] + S[2] * cof[2]
+
+
+@njit(**_JIT)
+def _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad):
+    """`Triangulator._gauss_newton_system` for point n at the conditioned X (3,): Σ JᵀJ into `hess` (6,), Σ Jᵀr
+    into `grad` (3,), each view's share times `weights[n, v]` when weights has columns."""
+    V = coef.shape[1]
+    hess[:] = 0.0
+    grad[:] = 0.0
+    weighted = weights.shape[1] > 0
+    for v in range(V):
+        pr0 = rows[v, 0] * X[0] + rows[v, 1] * X[1] + rows[v, 2] * X[2] + rows[v, 3]
+        pr1 = rows[V + v, 0] * X[0] + rows[V + v, 1] * X[1] + rows[V + v, 2] * X[2] + rows[V + v, 3]
+        pr2 = rows[2 * V + v, 0] * X[0] + rows[2 * V + v, 1] * X[1] + rows[2 * V + v, 2] * X[2]
+        pr2 += rows[2 * V + v, 3]
+        iw = coef[4, v, n] / pr2
+        xh, yh = pr0 * iw, pr1 * iw
+        h4 = iw * iw
+        if weighted:
+            h4 *= weights[n, v]
+        h2, h3 = xh * h4, yh * h4
+        h0, h1 = xh * h2, yh * h3
+        g0 = (coef[2, v, n] - xh) * iw
+        g1 = (coef[3, v, n] - yh) * iw
+        if weighted:
+            g0 *= weights[n, v]
+            g1 *= weights[n, v]
+        g2, g3 = xh * g0, yh * g1
+        for r in range(6):
+            hess[r] += (
+                hess_c[r, v] * h0
+                + hess_c[r, V + v] * h1
+                + hess_c[r, 2 * V + v] * h2
+                + hess_c[r, 3 * V + v] * h3
+                + hess_c[r, 4 * V + v] * h4
+            )
+        for r in range(3):
+            grad[r] += grad_c[r, v] * g0 + grad_c[r, V + v] * g1 + grad_c[r, 2 * V + v] * g2
+            grad[r] += grad_c[r, 3 * V + v] * g3
+
+
+@njit(**_JIT)
+def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, centre, out, cov):
+    """Points into `out` (N, 3) mm from the coefficients (5, V, N): the conditioned DLT, then (mode 1) one
+    Gauss–Newton step, or (mode 2) one weighted by `weights` (N, V) with the covariance into `cov` (N, 3, 3)
+    (`ridge` added to the diagonal in the conditioned frame); mode 0 the DLT alone. NaN where fewer than two
+    views see a point."""
+    V, N = coef.shape[1], coef.shape[2]
+    S = np.empty(10)
+    cof = np.empty(6)
+    X = np.empty(3)
+    hess = np.empty(6)
+    grad = np.empty(3)
+    for n in range(N):
+        S[:] = 0.0
+        for k in range(5):
+            for v in range(V):
+                c = coef[k, v, n]
+                if c != 0.0:
+                    for r in range(10):
+                        S[r] += dlt[r, k * V + v] * c
+        det = _cofactors(S, cof)
+        if S[9] < 1.5:
+            det = np.nan
+        for i in range(3):
+            X[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
+        if mode > 0:
+            _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad)
+            if mode == 2:
+                hess[0] += ridge
+                hess[3] += ridge
+                hess[5] += ridge
+            det = _cofactors(hess, cof)
+            for i in range(3):
+                X[i] += (
+                    cof[_ADJ[i][0]] * grad[0] + cof[_ADJ[i][1]] * grad[1] + cof[_ADJ[i][2]] * grad[2]
+                ) / det
+            if mode == 2:
+                s2 = spread * spread
+                for i in range(3):
+                    for j in range(3):
+                        cov[n, i, j] = cof[_ADJ[i][j]] / det * s2
+        for i in range(3):
+            out[n, i] = X[i] * spread + centre[i]
+
+
+# -- the α-β filter (reference: fusion.filter.AlphaBetaFilter, Eqs. 2–7) ------------------------------------
+
+
+@njit(**_JIT)
+def ab_predict(p, v_hat, a_hat, dp, dv, da, dt, use_acc, p_hat, dp_hat):
+    """Eqs. (2), (3) into p_hat, dp_hat (n, 3): p̂ = p + v̂ Δt + ½ â Δt², Δp̂ = Δp + Δv Δt + ½ Δa Δt²."""
+    for i in range(p.shape[0]):
+        for j in range(3):
+            acc = a_hat[i, j] if use_acc else 0.0
+            dacc = da[i, j] if use_acc else 0.0
+            p_hat[i, j] = p[i, j] + v_hat[i, j] * dt + 0.5 * acc * dt * dt
+            dp_hat[i, j] = dp[i, j] + dv[i, j] * dt + 0.5 * dacc * dt * dt
+
+
+@njit(**_JIT)
+def ab_update(
+    meas, is_measured, target, alpha, beta, dt, v_decay, a_decay,
+    p, p_hat, dp, dp_hat, v, v_hat, dv, a, a_hat, da, p_last, frames_since, n_measured,
+):  # fmt: skip
+    """Eqs. (3)–(7) in place for every marker: measured again (Eqs. 4–7, Δp = |p − p̂|), measured for the first
+    time (v = a = 0), or only predicted (p = p̂, Δp = Δp̂, v̂ and â damped towards `target` and zero)."""
+    for i in range(p.shape[0]):
+        m = is_measured[i] and np.isfinite(meas[i, 0]) and np.isfinite(meas[i, 1]) and np.isfinite(meas[i, 2])
+        acquired = np.isfinite(p[i, 0])
+        if m and n_measured[i] > 0:
+            elapsed = float(frames_since[i] + 1) * dt
+            p_hat_ok = np.isfinite(p_hat[i, 0])
+            for j in range(3):
+                v_new = (meas[i, j] - p_last[i, j]) / elapsed
+                vh = alpha * v_new + (1 - alpha) * v_hat[i, j]  # Eq. (4)
+                dv_new = alpha * abs(vh - v_new) + (1 - alpha) * dv[i, j]  # Eq. (5)
+                a_new = (vh - v_hat[i, j]) / elapsed if n_measured[i] >= 2 else 0.0
+                ah = beta * a_new + (1 - beta) * a_hat[i, j]  # Eq. (6)
+                da_new = beta * abs(ah - a_new) + (1 - beta) * da[i, j]  # Eq. (7)
+                if p_hat_ok:
+                    dp[i, j] = abs(meas[i, j] - p_hat[i, j])
+                v[i, j], v_hat[i, j], dv[i, j] = v_new, vh, dv_new
+                a[i, j], a_hat[i, j], da[i, j] = a_new, ah, da_new
+        elif m:
+            for j in range(3):
+                v[i, j] = v_hat[i, j] = a[i, j] = a_hat[i, j] = dp[i, j] = dv[i, j] = da[i, j] = 0.0
+        if m:
+            for j in range(3):
+                p[i, j] = meas[i, j]
+                p_last[i, j] = meas[i, j]
+            frames_since[i] = 0
+            n_measured[i] += 1
+        elif acquired:
+            for j in range(3):
+                p[i, j] = p_hat[i, j]
+                dp[i, j] = dp_hat[i, j]
+                v_new = target[j] + (v_hat[i, j] - target[j]) * v_decay
+                a_new = a_hat[i, j] * a_decay
+                dv[i, j] = dv[i, j] + abs(v_new - v_hat[i, j])
+                da[i, j] = da[i, j] + abs(a_new - a_hat[i, j])
+                v_hat[i, j] = v_new
+                a_hat[i, j] = a_new
+            frames_since[i] += 1

@@ -1,0 +1,283 @@
+"""The compiled kernels (`mvcap.kernels`, numba) give what their NumPy references give.
+
+Same blobs (centroids, areas, shapes) from mock, crowded and real frames; the same undistorted points and
+triangulated positions (within 1e-6 mm) on a real rig; the same α-β filter states; and whole takes tracked
+with the same IDs and positions within 1e-6 mm, by both fusion modes, on mock and on real 2D data.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.offline import load_rig_auto_pairs, npz_frames
+from drivers.mock import MockRenderer
+from fusion.filter import AlphaBetaFilter, FilterConfig
+from fusion.tracker import Tracker
+from mvcap import kernels
+from mvcap.detection import DetectionConfig, FrameSetDetector, detect_blobs
+from mvcap.errors import ConfigError
+from mvcap.geometry import Camera, RigTriangulator, Triangulator, Undistorter
+from mvcap.messages import Blobs2D, FusedFrame
+from mvcap.presets import make_preset
+from mvcap.world import get_scene
+
+pytestmark = pytest.mark.skipif(kernels.backend() != "numba", reason="numba backend not available")
+
+DATA = Path(__file__).parent / "data"
+BTS = DATA / "bts_gait9"
+T = TypeVar("T")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _warm() -> None:
+    kernels.warm_up()
+
+
+def both(fn: Callable[[], T]) -> tuple[T, T]:
+    """fn() with the NumPy reference, then with the compiled kernels."""
+    with kernels.use("numpy"):
+        ref = fn()
+    with kernels.use("numba"):
+        out = fn()
+    return ref, out
+
+
+def assert_same_blobs(ref: Blobs2D, out: Blobs2D) -> None:
+    assert len(ref) == len(out)
+    np.testing.assert_array_equal(out.xy_px, ref.xy_px)  # the same centroids, to the bit
+    np.testing.assert_array_equal(out.area_px, ref.area_px)
+    np.testing.assert_array_equal(out.merged, ref.merged)
+    np.testing.assert_array_equal(out.peak, ref.peak)
+    np.testing.assert_allclose(out.roundness, ref.roundness, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.moments_px2, ref.moments_px2, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(out.peak_count, ref.peak_count)
+
+
+def test_detection_gives_the_references_centroids_on_mock_frames_with_ghosts_and_reflections() -> None:
+    rig = make_preset("paper")
+    renderer = MockRenderer(rig, get_scene("walk"), seed=3, ghosts_per_frame=4.0, static_reflections=3)
+    n_blobs = n_merged = 0
+    for k in range(0, 240, 12):
+        for c in range(len(rig.cameras)):
+            img = renderer.render(c, k)
+            ref, out = both(lambda img=img, c=c, k=k: detect_blobs(img, c, k, 0))  # type: ignore[misc]
+            assert_same_blobs(ref, out)
+            n_blobs += len(ref)
+            n_merged += int(ref.merged.sum())
+    assert n_blobs > 2000 and n_merged > 0  # the batched, crowded and merged paths were all taken
+
+
+def test_detection_same_on_crowded_touching_and_border_blobs() -> None:
+    img = np.full((120, 200), 12, np.uint8)
+    rng = np.random.default_rng(0)
+    img += rng.integers(0, 6, img.shape, dtype=np.uint8)
+    for x, y, r in [
+        (10, 10, 3),
+        (17, 10, 3),
+        (60, 60, 4),
+        (66, 62, 4),
+        (0, 50, 3),
+        (199, 119, 3),
+        (120, 30, 12),
+    ]:
+        cv2.circle(img, (x, y), r, 230, -1)
+    img[90:93, 150:152] = 255  # a 6 px blob
+    img[100, 20] = 255  # a hot pixel (too small)
+    cfg = DetectionConfig(max_area_px=1000)
+    ref, out = both(lambda: detect_blobs(img, 1, 2, 3, cfg))
+    assert_same_blobs(ref, out)
+    assert len(ref) >= 6
+
+
+def test_detection_same_on_real_camera_images() -> None:
+    """OpenCV's real chessboard photographs: the white squares and glints make large, touching, irregular
+    blobs (the slow path), the kind a real lens and sensor give."""
+    cfg = DetectionConfig(threshold=200, max_area_px=5000, max_elongation=10.0, merge_elongation=1.2)
+    seen = 0
+    for path in sorted((DATA / "calib" / "opencv_stereo_chessboard_9x6").glob("*.jpg"))[:8]:
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        ref, out = both(lambda img=img: detect_blobs(img, 0, 0, 0, cfg))  # type: ignore[misc]
+        assert_same_blobs(ref, out)
+        seen += len(ref)
+    assert seen > 0
+
+
+def test_frame_set_detector_and_read_only_frames_give_the_same_blobs() -> None:
+    rig = make_preset("paper")
+    renderer = MockRenderer(rig, get_scene("walk"), seed=0)
+    images = [renderer.render(c, 50) for c in range(len(rig.cameras))]
+    for img in images:
+        img.flags.writeable = False  # as frames in shared memory or a replay buffer are
+    ids = [c.id for c in rig.cameras]
+    with FrameSetDetector(2) as det:
+        ref, out = both(lambda: det.detect(images, ids, 50, 0))
+    for r, o in zip(ref, out, strict=True):
+        assert_same_blobs(r, o)
+
+
+def _bts_rig_and_points() -> tuple[list[Camera], list[np.ndarray]]:
+    rig = load_rig_auto_pairs(BTS / "calibration.json", 0)
+    frames, _, _ = npz_frames(BTS / "detections_2d.npz")
+    index = {c.id: i for i, c in enumerate(rig.cameras)}
+    per_cam: list[list[np.ndarray]] = [[np.zeros((0, 2))] for _ in rig.cameras]
+    for _, blobs in frames:
+        for b in blobs:
+            per_cam[index[b.camera_id]].append(b.xy_px)
+    return list(rig.cameras), [np.concatenate(p) for p in per_cam]
+
+
+def test_undistortion_same_points_on_a_real_rig_and_a_strong_tangential_rational_lens() -> None:
+    cams, uv = _bts_rig_and_points()
+    und = Undistorter(cams)
+    ref, out = both(lambda: und.normalized(uv))
+    for r, o in zip(ref, out, strict=True):
+        np.testing.assert_allclose(o, r, rtol=0, atol=1e-10)  # normalised units: ≪ 1e-6 px
+    lens = make_preset("paper").cameras[0]
+    dist = np.array([-0.3, 0.12, 0.002, -0.001, -0.02, 0.05, 0.01, 0.002])
+    cam = Camera(lens.name, lens.id, lens.image_size, lens.K, dist, lens.R, lens.t_mm)
+    grid = np.stack(np.meshgrid(np.linspace(0, 751, 40), np.linspace(0, 479, 30)), -1).reshape(1, -1, 2)
+    grid[0, 5] = np.nan
+    und2 = Undistorter([cam])
+    ref2, out2 = both(lambda: und2.grid(grid))
+    np.testing.assert_allclose(out2, ref2, rtol=0, atol=1e-9)
+    assert np.isnan(out2[0, 5]).all()
+
+
+def test_triangulation_same_positions_within_1e6_mm_on_real_data() -> None:
+    rig = load_rig_auto_pairs(BTS / "calibration.json", 0)
+    tri = RigTriangulator(rig.cameras)
+    truth = np.load(BTS / "tracks_3d.npz")
+    pts_mm = np.asarray(truth[next(iter(truth.keys()))], dtype=np.float64).reshape(-1, 3)
+    pts_mm = pts_mm[np.isfinite(pts_mm).all(axis=1)][:400] * 1000.0  # vendor 3D is in metres
+    uv = np.stack([c.project(pts_mm) for c in rig.cameras])  # (C, N, 2)
+    uv[0, ::3] = np.nan
+    uv[1:6, ::7] = np.nan  # some points seen by fewer than two cameras: NaN from both
+    uv += np.random.default_rng(0).normal(0, 0.3, uv.shape)
+    for refine in (False, True):
+        ref, out = both(lambda refine=refine: tri.triangulate(uv, refine))  # type: ignore[misc]
+        np.testing.assert_array_equal(np.isnan(out), np.isnan(ref))
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6)
+    P = np.stack([c.P for c in rig.cameras])
+    dlt = Triangulator(P)
+    ideal = np.stack([c.undistort_px(u) for c, u in zip(rig.cameras, uv, strict=True)])
+    coef = dlt.coefficients(np.transpose(ideal, (1, 0, 2)))
+    w = np.random.default_rng(1).uniform(0.5, 4.0, (coef.shape[2], len(rig.cameras))) * coef[4].T
+    (x_ref, cov_ref), (x_out, cov_out) = both(lambda: dlt.solve_weighted(coef, w, 1e-9))
+    np.testing.assert_allclose(x_out, x_ref, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(cov_out, cov_ref, rtol=1e-7, atol=1e-9)
+
+
+def test_alpha_beta_filter_same_states_through_measured_predicted_and_new_markers() -> None:
+    rng = np.random.default_rng(2)
+    cfg = FilterConfig(alpha=0.6, beta=0.3, rate_hz=240.0, coast_v_decay=0.97, coast_a_decay=0.9)
+
+    def run() -> list[np.ndarray]:
+        f = AlphaBetaFilter(12, cfg)
+        out = []
+        for k in range(200):
+            p_hat = f.predict()
+            meas = 100.0 * np.sin(0.01 * k + np.arange(36).reshape(12, 3)) + rng.normal(0, 0.2, (12, 3))
+            seen = rng.random(12) > 0.3
+            seen[k % 12 : k % 12 + 2] = k < 20  # two markers acquired late
+            meas[3] = np.nan if k % 17 == 0 else meas[3]
+            dp = f.update(meas, seen, np.array([5.0, -2.0, np.nan]))
+            out += [p_hat.copy(), dp.copy(), f.v_hat.copy(), f.a_hat.copy(), f.dv.copy(), f.da.copy()]
+        return out
+
+    rng_state = rng.bit_generator.state
+    ref = run()
+    rng.bit_generator.state = rng_state
+    with kernels.use("numba"):
+        out = run()
+    for r, o in zip(ref, out, strict=True):
+        np.testing.assert_allclose(o, r, rtol=1e-12, atol=1e-9, equal_nan=True)
+
+
+def _track(mode: str, rig_blobs: tuple[object, list[str], list[list[Blobs2D]], float]) -> list[FusedFrame]:
+    rig, labels, sets, rate = rig_blobs
+    tracker = Tracker(rig, labels, mode=mode, rate_hz=rate)  # type: ignore[arg-type]
+    return [tracker.step(b, b[0].frame_index, b[0].t_ns) for b in sets]
+
+
+def _mock_take() -> tuple[object, list[str], list[list[Blobs2D]], float]:
+    rig = make_preset("paper")
+    scene = get_scene("walk")
+    renderer = MockRenderer(rig, scene, seed=0, ghosts_per_frame=1.0)
+    with kernels.use("numpy"):  # the same blobs into both trackers
+        sets = [[detect_blobs(renderer.render(c, f), cam.id, f, round(f / scene.rate_hz * 1e9))
+                 for c, cam in enumerate(rig.cameras)] for f in range(60, 180)]  # fmt: skip
+    return rig, list(scene.labels), sets, scene.rate_hz
+
+
+def _bts_take() -> tuple[object, list[str], list[list[Blobs2D]], float]:
+    rig = load_rig_auto_pairs(BTS / "calibration.json", 0)
+    frames, rate, labels = npz_frames(BTS / "detections_2d.npz")
+    return rig, labels, [b for _, b in frames], rate
+
+
+@pytest.mark.parametrize("mode", ["nview", "paper"])
+@pytest.mark.parametrize("take", [_mock_take, _bts_take], ids=["mock", "bts_gait9"])
+def test_whole_take_same_ids_and_positions_within_1e6_mm(
+    mode: str, take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]]
+) -> None:
+    data = take()
+    ref, out = both(lambda: _track(mode, data))
+    assert sum(len(f) for f in ref) > 0
+    for r, o in zip(ref, out, strict=True):
+        np.testing.assert_array_equal(o.ids, r.ids)
+        np.testing.assert_array_equal(o.marker_class, r.marker_class)
+        np.testing.assert_allclose(o.p_mm, r.p_mm, rtol=0, atol=1e-6, equal_nan=True)
+
+
+def test_backend_is_chosen_by_environment_and_a_bad_name_is_refused() -> None:
+    code = "from mvcap import kernels; print(kernels.backend())"
+    env = {**os.environ, "MVCAP_KERNELS": "numpy"}
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert res.stdout.strip() == "numpy"
+    env["MVCAP_KERNELS"] = "fortran"
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    assert res.returncode != 0 and "MVCAP_KERNELS='fortran'" in res.stderr and "numba" in res.stderr
+    with pytest.raises(ConfigError, match="choose one of numpy, numba"):
+        kernels.set_backend("cuda")
+
+
+def test_the_reference_runs_until_the_background_warm_up_has_loaded_every_kernel() -> None:
+    """A service starts at once on the NumPy reference and switches when the kernels are loaded: nothing
+    compiles while frames flow."""
+    code = (
+        "from mvcap import kernels\n"
+        "assert not kernels.active()\n"
+        "t = kernels.warm_up_in_background()\n"
+        "assert kernels.warm_up_in_background() is None  # once per process\n"
+        "t.join(600)\n"
+        "assert kernels.active()\n"
+        "from mvcap.kernels import _numba\n"
+        "print(sum(len(getattr(_numba, k).signatures) for k in ('detect', 'undistort', 'triangulate', 'ab_update')))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MVCAP_KERNELS"}
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert int(res.stdout) >= 5  # every live argument type loaded up front (detect: writable and read-only)
+
+
+def test_odd_widths_and_unaligned_buffers_detect_the_same_and_compile_nothing_new() -> None:
+    from mvcap.kernels import _numba
+
+    before = len(_numba.detect.signatures)
+    rig = make_preset("paper")
+    frame = MockRenderer(rig, get_scene("walk"), seed=0).render(2, 80)
+    raw = np.frombuffer(b"\0" + frame.tobytes(), np.uint8)[1:].reshape(frame.shape)  # 1 byte off: unaligned
+    for img in (frame[:, :747].copy(), raw, frame[1:, :]):
+        ref, out = both(lambda img=img: detect_blobs(img, 0, 0, 0))  # type: ignore[misc]
+        assert_same_blobs(ref, out)
+        assert len(ref) > 0
+    assert len(_numba.detect.signatures) == before  # no JIT compilation after the warm-up

@@ -1,0 +1,381 @@
+"""The operator's page in a real headless Chromium against a real `mvcap run` (capture-node processes, mock
+cameras filming a wand wave with static reflections): the technician masks the reflections, runs the wand
+calibration and applies it, records a take, replays it with the timeline and downloads its C3D; a wrong token
+and an unreachable API say so. Screenshots of each screen go to docs/img/."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests import test_browser
+from tests.test_browser import CHROMEDRIVER, CHROMIUM, chromium_options, recording_frames
+from tests.test_e2e import mvcap_run
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.slow,
+    pytest.mark.e2e,
+    pytest.mark.skipif(
+        CHROMIUM is None or CHROMEDRIVER is None, reason="chromium / chromedriver not installed"
+    ),
+]
+
+LOADED_S = 120.0
+"""How long to wait for the live system: on a machine shared with other work, rates drop to a few Hz."""
+
+
+def wait_until(pred: Any, timeout_s: float = LOADED_S, what: str = "condition") -> Any:
+    return test_browser.wait_until(pred, max(timeout_s, LOADED_S), what)
+
+
+IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
+CAMERAS = 4
+REFLECTIONS = 3
+
+
+def _config(tmp: Path, token: str | None = None) -> Path:
+    lines = [
+        "schema_version = 1",
+        'rig = "paper"',
+        'scene = "wand"',
+        "[capture]",
+        "fps_hz = 30.0",
+        "[recording]",
+        f'folder = "{tmp / "takes"}"',
+        "min_free_mb = 1.0",
+        "[server]",
+        'host = "127.0.0.1"',
+    ]
+    if token:
+        lines.append(f'token = "{token}"')
+    for i in range(CAMERAS):
+        lines += ["[[cameras]]", f'url = "mock://paper/{i}"', "[cameras.options]",
+                  f"static_reflections = {REFLECTIONS}"]  # fmt: skip
+    path = tmp / "mvcap.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture
+def page(tmp_path: Path) -> Iterator[tuple[Any, Path]]:
+    """Chromium with downloads going to tmp_path/downloads."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    downloads = tmp_path / "downloads"
+    downloads.mkdir()
+    opts = chromium_options(tmp_path / "chromium-profile", "1440,1000")
+    opts.add_experimental_option(
+        "prefs", {"download.default_directory": str(downloads), "download.prompt_for_download": False}
+    )
+    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
+    driver.execute_cdp_cmd("Page.setDownloadBehavior", {"behavior": "allow", "downloadPath": str(downloads)})
+    driver.set_page_load_timeout(30)
+    try:
+        yield driver, downloads
+    finally:
+        driver.quit()
+
+
+def _by_id(driver: Any, element_id: str) -> Any:
+    from selenium.webdriver.common.by import By
+
+    return driver.find_element(By.ID, element_id)
+
+
+def _shot(driver: Any, name: str) -> None:
+    IMG.mkdir(parents=True, exist_ok=True)
+    driver.save_screenshot(str(IMG / name))
+
+
+def _blobs_inside_masks(driver: Any) -> int:
+    """Live blobs (as the page holds them) inside a masked disc of their camera: the page's own state."""
+    return int(
+        driver.execute_script(
+            """
+            let n = 0;
+            rig.cameras.forEach((cam, i) => {
+              const b = blobsByCamera.get(cam.id);
+              if (!b) return;
+              for (const [x, y] of b.xy) for (const [dx, dy, r] of masks[i] || [])
+                if ((x - dx) ** 2 + (y - dy) ** 2 <= r * r) n += 1;
+            });
+            return n;"""
+        )
+    )
+
+
+REPROJECTION_JS = """
+let worst = 0, n = 0;
+rig.cameras.forEach((cam) => {
+  const b = blobsByCamera.get(cam.id);
+  if (!b) return;
+  for (const m of markers) {
+    const uv = camProject(cam, m.p);
+    if (!uv) continue;
+    let best = Infinity;
+    for (const [x, y] of b.xy) best = Math.min(best, Math.hypot(x - uv[0], y - uv[1]));
+    if (best < 50) { worst = Math.max(worst, best); n += 1; }
+  }
+});
+return [worst, n];"""
+"""The worst distance (px) from a fused marker's reprojection to its nearest blob, and how many were compared."""
+
+
+def _mask_reflections(driver: Any, base: str) -> None:
+    from selenium.webdriver.common.by import By
+
+    _by_id(driver, "tab-cameras").click()
+    wait_until(
+        lambda: len(driver.find_elements(By.CSS_SELECTOR, ".cam-view")) == CAMERAS, what="camera views"
+    )
+    wait_until(
+        lambda: all(int(f.get_attribute("data-blobs")) > 0 for f in driver.find_elements(By.CSS_SELECTOR, ".cam-view")),
+        what="blobs in every camera view",
+    )  # fmt: skip
+    _by_id(driver, "mask-frames").clear()
+    _by_id(driver, "mask-frames").send_keys("45")
+    _by_id(driver, "mask-learn").click()
+    state = _by_id(driver, "mask-state")
+    wait_until(lambda: state.get_attribute("data-state") == "done", 60, what="static reflections masked")
+    wait_until(lambda: int(state.get_attribute("data-discs")) == CAMERAS * REFLECTIONS, what="discs shown")
+    masks = httpx.get(f"{base}/api/v1/masks", timeout=5).json()
+    assert [len(c["discs_px"]) for c in masks["cameras"]] == [REFLECTIONS] * CAMERAS
+    # Detection in the capture nodes applies them: from now on no blob falls inside a disc.
+    frames = int(_by_id(driver, "live").get_attribute("data-frames"))
+    wait_until(lambda: int(_by_id(driver, "live").get_attribute("data-frames")) > frames + 10, what="frames")
+    for _ in range(5):
+        assert _blobs_inside_masks(driver) == 0
+        frames = int(_by_id(driver, "live").get_attribute("data-frames"))
+        wait_until(
+            lambda f=frames: int(_by_id(driver, "live").get_attribute("data-frames")) > f, what="frame"
+        )
+    wait_until(lambda: all(f.get_attribute("data-discs") == str(REFLECTIONS)
+                           for f in driver.find_elements(By.CSS_SELECTOR, ".cam-view")), what="discs drawn")  # fmt: skip
+    _shot(driver, "operator-cameras.png")
+
+
+def _edit_mask_and_settings(driver: Any, base: str) -> None:
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    view = driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]')
+    view.send_keys(Keys.ENTER)  # the keyboard enlarges it
+    detail = _by_id(driver, "camera-detail")
+    wait_until(lambda: detail.is_displayed() and detail.get_attribute("data-camera") == "1", what="enlarged")
+    canvas = _by_id(driver, "detail-view")
+    ActionChains(driver).move_to_element_with_offset(canvas, -100, -60).click().perform()
+
+    def discs() -> int:
+        return len(httpx.get(f"{base}/api/v1/cameras/1/mask", timeout=5).json()["discs_px"])
+
+    wait_until(lambda: discs() == REFLECTIONS + 1, what="a disc added by a click")
+    ActionChains(driver).key_down(Keys.SHIFT).move_to_element_with_offset(canvas, -100, -60).click().key_up(
+        Keys.SHIFT
+    ).perform()
+    wait_until(lambda: discs() == REFLECTIONS, what="the disc removed by a shift-click")
+
+    exposure = _by_id(driver, "setting-exposure_us")
+    exposure.clear()
+    exposure.send_keys("800")
+    exposure.send_keys(Keys.ENTER)  # submits the form
+    msg = _by_id(driver, "settings-msg")
+    wait_until(lambda: msg.get_attribute("data-ok") == "true", what="exposure applied")
+    cam = httpx.get(f"{base}/api/v1/cameras/1", timeout=5).json()
+    assert cam["settings"]["exposure_us"] == 800.0
+    exposure.clear()
+    exposure.send_keys("5000000")  # within the API's bounds (Aravis takes 10 s), beyond the mock camera's 1 s
+    _by_id(driver, "settings-form").submit()
+    wait_until(lambda: msg.get_attribute("data-ok") == "false", what="out-of-range refused")
+    assert "exposure_us" in msg.text and "camera 1" in msg.text
+    _shot(driver, "operator-camera-detail.png")
+    _by_id(driver, "detail-close").click()
+
+
+def _calibrate(driver: Any, base: str) -> None:
+    from selenium.webdriver.common.by import By
+
+    _by_id(driver, "tab-calibration").click()
+    state = _by_id(driver, "cal-state")
+    _by_id(driver, "cal-start").click()
+    wait_until(lambda: state.get_attribute("data-state") == "capturing", what="capturing")
+    wait_until(lambda: int(state.get_attribute("data-samples")) >= 150, 90, what="150 wand samples")
+    wait_until(  # every camera's heat map shows where the wand went in its image
+        lambda: len(figs := driver.find_elements(By.CSS_SELECTOR, ".coverage-cam")) == CAMERAS
+        and all(int(f.get_attribute("data-samples")) > 0 and float(f.get_attribute("data-fraction")) > 0 for f in figs),
+        what="coverage maps",
+    )  # fmt: skip
+    _shot(driver, "operator-calibration-coverage.png")
+    _by_id(driver, "cal-stop").click()
+    wait_until(lambda: state.get_attribute("data-state") == "captured", what="captured")
+    _by_id(driver, "cal-solve").click()
+    wait_until(lambda: state.get_attribute("data-state") in ("solved", "failed"), 240, what="solved")
+    assert state.get_attribute("data-state") == "solved", state.text
+    report = _by_id(driver, "cal-report")
+    wait_until(lambda: report.get_attribute("data-status") in ("pass", "warn", "fail"), what="report")
+    rows = report.find_elements(By.CSS_SELECTOR, "tr[data-camera]")
+    assert len(rows) == CAMERAS
+    assert report.find_elements(By.CSS_SELECTOR, "tr[data-pair]")
+    _shot(driver, "operator-calibration-report.png")
+    _by_id(driver, "cal-apply").click()
+    wait_until(lambda: state.get_attribute("data-applied") == "true", what="applied")
+    assert "applied" in state.text
+
+
+def _record(driver: Any, base: str) -> str:
+    from selenium.webdriver.common.by import By
+
+    name = _by_id(driver, "take-name")
+    name.clear()
+    name.send_keys("wand take")
+    button = _by_id(driver, "record")
+    button.click()
+    wait_until(lambda: button.get_attribute("data-recording") == "true", what="recording")
+    wait_until(lambda: recording_frames(base) >= 60, 60, what="60 frames recorded")
+    button.click()
+    wait_until(lambda: button.get_attribute("data-recording") == "false", what="stopped")
+    item = wait_until(
+        lambda: (li := driver.find_elements(By.CSS_SELECTOR, "#takes li"))
+        and li[0].get_attribute("data-state") == "finished" and li[0],
+        what="the finished take",
+    )  # fmt: skip
+    return str(item.get_attribute("data-take-id"))
+
+
+def _replay(driver: Any, take_id: str) -> None:
+    from selenium.webdriver.common.keys import Keys
+
+    _click_take_button(driver, take_id, ".//button[contains(., 'Replay')]")
+    bar = _by_id(driver, "replay")
+    wait_until(lambda: bar.is_displayed() and bar.get_attribute("data-take") == take_id, what="replay shown")
+    assert _by_id(driver, "live").get_attribute("data-mode") == "replay"
+    wait_until(lambda: int(bar.get_attribute("data-markers")) == 3, what="the wand's 3 markers replayed")
+    _by_id(driver, "replay-play").click()  # pause
+    scrub = _by_id(driver, "replay-scrub")
+    scrub.send_keys(Keys.HOME)
+    wait_until(lambda: bar.get_attribute("data-index") == "0", what="the first frame")
+    first = int(bar.get_attribute("data-frame"))
+    for _ in range(20):
+        scrub.send_keys(Keys.ARROW_RIGHT)
+    wait_until(lambda: bar.get_attribute("data-index") == "20", what="scrubbed 20 frames on")
+    assert int(bar.get_attribute("data-frame")) > first
+    trail_points = driver.execute_script(
+        "let n = 0; for (const p of trails.values()) n += p.length; return n;"
+    )
+    assert trail_points > 3 * 10  # a second of trails behind each marker
+    _shot(driver, "operator-replay.png")
+
+
+def _click_take_button(driver: Any, take_id: str, selector: str) -> None:
+    """Click one of the take's buttons (the list is redrawn every few seconds: find it afresh until it works)."""
+    from selenium.webdriver.common.by import By
+
+    def click() -> bool:
+        item = driver.find_element(By.CSS_SELECTOR, f'#takes li[data-take-id="{take_id}"]')
+        how = By.XPATH if selector.startswith(".//") else By.CSS_SELECTOR
+        item.find_element(how, selector).click()
+        return True
+
+    wait_until(click, what=f"the take's {selector}")
+
+
+def _download_c3d(driver: Any, take_id: str, downloads: Path) -> None:
+    import ezc3d
+
+    _click_take_button(driver, take_id, "button.export-c3d")
+    path = downloads / f"{take_id}.c3d"
+    wait_until(lambda: path.is_file() and path.stat().st_size > 0, 30, what="the C3D downloaded")
+    c3d = ezc3d.c3d(str(path))
+    assert c3d["header"]["points"]["last_frame"] - c3d["header"]["points"]["first_frame"] + 1 >= 60
+    labels = c3d["parameters"]["POINT"]["LABELS"]["value"]
+    assert len(labels) >= 3
+
+
+def _rename_and_delete(driver: Any, base: str, take_id: str) -> None:
+
+    _click_take_button(driver, take_id, ".//button[contains(., 'Rename')]")
+    alert = wait_until(lambda: driver.switch_to.alert, what="the rename prompt")
+    alert.send_keys("calibrated wand")
+    alert.accept()
+    wait_until(lambda: httpx.get(f"{base}/api/v1/recordings/{take_id}", timeout=5).json()["name"] == "calibrated wand",
+               what="renamed")  # fmt: skip
+    _click_take_button(driver, take_id, ".//button[contains(., 'Delete')]")
+    wait_until(lambda: driver.switch_to.alert, what="the delete confirmation").accept()
+    wait_until(
+        lambda: httpx.get(f"{base}/api/v1/recordings/{take_id}", timeout=5).status_code == 404, what="deleted"
+    )
+
+
+def test_operator_masks_calibrates_records_replays_and_downloads(
+    page: tuple[Any, Path], tmp_path: Path
+) -> None:
+    driver, downloads = page
+    with mvcap_run(_config(tmp_path)) as (_proc, base):
+        driver.get(base + "/")
+        live = _by_id(driver, "live")
+        wait_until(lambda: int(live.get_attribute("data-frames")) >= 20, 30, what="live frames")
+        wait_until(lambda: int(live.get_attribute("data-markers")) >= 3, what="the wand's markers fused")
+        wait_until(
+            lambda: (
+                driver.execute_script("let n = 0; for (const p of trails.values()) n += p.length; return n;")
+                > 30
+            ),
+            what="trails behind the markers",
+        )
+        _shot(driver, "operator-live.png")
+
+        _mask_reflections(driver, base)
+        _edit_mask_and_settings(driver, base)
+        _calibrate(driver, base)
+        take_id = _record(driver, base)
+        _replay(driver, take_id)
+        _download_c3d(driver, take_id, downloads)
+        _rename_and_delete(driver, base, take_id)
+        assert not _by_id(driver, "api-banner").is_displayed()
+        # Back to live: a marker reprojected by the applied rig lands on its blob in every camera that sees it
+        # (the page draws both; checked in its own state).
+        _by_id(driver, "replay-exit").click()
+        assert _by_id(driver, "live").get_attribute("data-mode") == "live"
+        worst_px, n = wait_until(
+            lambda: (r := driver.execute_script(REPROJECTION_JS))[1] > 0 and r,
+            what="live markers reprojected",
+        )
+        assert worst_px < 3.0 and not math.isnan(worst_px), (worst_px, n)
+
+
+def test_wrong_token_and_unreachable_api_are_shown(page: tuple[Any, Path], tmp_path: Path) -> None:
+    driver, _downloads = page
+    with mvcap_run(_config(tmp_path, token="s3cret-token")) as (proc, base):
+        driver.get(base + "/")
+        wait_until(
+            lambda: _by_id(driver, "state").text not in ("", "connecting…"),
+            what="the page reading the status",
+        )
+        _by_id(driver, "token").send_keys("wrong")
+        _by_id(driver, "record").click()
+        banner = _by_id(driver, "api-banner")
+        wait_until(lambda: banner.is_displayed() and "token is wrong" in banner.text, what="token message")
+        _shot(driver, "operator-token-wrong.png")
+        token = _by_id(driver, "token")
+        token.clear()
+        token.send_keys("s3cret-token")
+        driver.execute_script("document.getElementById('token').dispatchEvent(new Event('change'))")
+        _by_id(driver, "record").click()
+        wait_until(
+            lambda: _by_id(driver, "record").get_attribute("data-recording") == "true", what="recording"
+        )
+        _by_id(driver, "record").click()
+        wait_until(
+            lambda: _by_id(driver, "record").get_attribute("data-recording") == "false", what="stopped"
+        )
+        proc.kill()  # the appliance gone at once (its capture nodes follow when their pipe closes)
+        proc.wait(20)
+        wait_until(lambda: banner.is_displayed() and "API unreachable" in banner.text, what="unreachable")
+        assert _by_id(driver, "state").text == "unreachable"
