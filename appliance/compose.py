@@ -90,7 +90,8 @@ def default_tracker(config: AppConfig, setup: TrackingSetup) -> Fuser:
 def default_writer_factory(path: Path, meta: dict[str, Any], setup: TrackingSetup) -> Writer:
     """A take's MCAP writer (`appliance.recording.RecordingWriter`) for the setup in use at its start, dated by
     the monotonic → Unix-epoch offset read as it opens (the sensor times are monotonic)."""
-    from appliance.recording import RecordingWriter, monotonic_epoch_offset_ns
+    from appliance.clock import monotonic_epoch_offset_ns
+    from appliance.recording import RecordingWriter
 
     return RecordingWriter(
         path, setup.rig, list(setup.labels), setup.marker_diameter_mm, meta, foxglove=True,

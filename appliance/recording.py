@@ -40,15 +40,6 @@ TOPIC_BODY_PREFIX = "/rigid_body/"  # one channel per rigid body: /rigid_body/<n
 CLOCK_METADATA = "mvcap.clock"  # {"epoch_offset_ns": ..., "sensor_clock": ...}
 
 
-def monotonic_epoch_offset_ns() -> int:
-    """Unix-epoch ns − monotonic ns now (the wall clock read between two monotonic reads, their midpoint):
-    what a live take adds to its sensor times (the host's monotonic clock) to date them."""
-    before = time.monotonic_ns()
-    wall = time.time_ns()
-    after = time.monotonic_ns()
-    return wall - (before + after) // 2
-
-
 _NUM_OR_NULL: dict[str, Any] = {"type": ["number", "null"]}
 _VEC3: dict[str, Any] = {"type": "array", "items": _NUM_OR_NULL, "minItems": 3, "maxItems": 3}
 SCHEMAS: dict[str, dict[str, Any]] = {

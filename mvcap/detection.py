@@ -537,10 +537,8 @@ def detect_blobs(
     img = _checked(image, camera_id)
     if mask is not None:
         img = mask.apply(img)
-    if kernels.active():  # the compiled path (mvcap.kernels.detect); this module's code is its reference
-        from mvcap.kernels.detect import detect_compiled
-
-        return detect_compiled(img, cfg, camera_id, frame_index, t_ns)
+    if kernels.active():  # the compiled path (`_detect_compiled`); this module's code is its reference
+        return _detect_compiled(img, cfg, camera_id, frame_index, t_ns)
     return _finish(img, _prepare(img, cfg), cfg, camera_id, frame_index, t_ns)
 
 
@@ -619,10 +617,9 @@ class FrameSetDetector:
         imgs = [_checked(img, cid) for img, cid in zip(images, ids, strict=True)]
         cfg = self.config
         if kernels.active():  # the compiled path, whose kernel runs GIL-free: whole frames shared out
-            from mvcap.kernels.detect import detect_compiled
 
             def compiled(run: range) -> list[Blobs2D]:
-                return [detect_compiled(imgs[i], cfg, ids[i], frames[i], times[i]) for i in run]
+                return [_detect_compiled(imgs[i], cfg, ids[i], frames[i], times[i]) for i in run]
 
             return self._shared_out(compiled, n)
         k = self.n_threads
@@ -665,3 +662,67 @@ class FrameSetDetector:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# -- the compiled path (mvcap.kernels.detect_frame), with this module's code as its reference ------------------
+# The kernel does threshold, 8-connected components, weight floor and the batched blobs' moments in one pass
+# (GIL released); a crowded, large or merged blob is measured by `_one_blob` exactly as the reference measures
+# it, on the contour cv2.findContours traces around that component alone (the reference's RETR_EXTERNAL one).
+# A blob inside a ring's hole is its own component to the kernel but unseen by external contours, so a frame
+# where a component's box lies strictly inside another's goes to the reference whole (markers make none).
+# tests/test_kernels.py compares the two on mock, crowded and real frames.
+
+
+def _detect_compiled(
+    img: ImageU8, cfg: DetectionConfig, camera_id: int, frame_index: int, t_ns: int
+) -> Blobs2D:
+    """Blobs of a checked (H, W) C-contiguous uint8 frame, as `mvcap.detection.detect_blobs` finds them."""
+    frame = kernels.detect_frame(
+        img,
+        cfg.threshold,
+        cfg.background,
+        cfg.noise_sigma,
+        cfg.floor_sigmas,
+        cfg.roi_pad_px,
+        (cfg.min_area_px, cfg.max_area_px),
+        (cfg.max_elongation, cfg.merge_elongation, cfg.split_elongation, cfg.max_split_elongation),
+    )
+    if frame.nested:  # maybe a blob in a ring's hole, which external contours do not see: the reference
+        return _finish(img, _prepare(img, cfg), cfg, camera_id, frame_index, t_ns)
+    cols = frame.cols[:10]
+    merged = frame.cols[5] > 0.5
+    if merged.any():  # their peaks, counted by the reference on the same window weights
+        cols[9, merged] = _compiled_peak_counts(img, cfg, frame.floor, frame.cols[10:13, merged])
+    if len(frame.slow):
+        cols = np.concatenate([cols, _slow_blobs(img, cfg, frame)], axis=1)
+    return _blobs(cols, camera_id, frame_index, t_ns)
+
+
+def _slow_blobs(img: ImageU8, cfg: DetectionConfig, frame: kernels.DetectedFrame) -> FloatArray:
+    """Columns (10, K) of the slow path's blobs, measured by the reference's `_one_blob`."""
+    boxes = frame.boxes[frame.slow]  # (S, 4) x0, y0, x1, y1
+    contours = []
+    for k, comp in enumerate(frame.slow.tolist()):
+        found, _ = cv2.findContours(
+            kernels.component_mask(frame, comp),
+            cv2.RETR_EXTERNAL,
+            cv2.CHAIN_APPROX_SIMPLE,
+            offset=(int(boxes[k, 0]), int(boxes[k, 1])),
+        )
+        contours.append(found[0])
+    rows, _ = _select_tables(img.shape[1], img.shape[0], cfg.roi_pad_px)
+    box5 = np.concatenate([boxes, np.ones((len(boxes), 1), np.int64)], axis=1)
+    f = _Frame(img, contours, rows @ box5.T, frame.floor, cfg)
+    singles: list[_Row] = []
+    for k in range(len(boxes)):
+        _one_blob(f, k, bool(frame.crowded[k]), singles)
+    return np.array(singles, dtype=np.float64).T if singles else _NONE
+
+
+def _compiled_peak_counts(img: ImageU8, cfg: DetectionConfig, floor: int, where: FloatArray) -> FloatArray:
+    """`mvcap.detection._peak_counts` of batched blobs given their window corner x, y and mask row (3, K)."""
+    corner, mask_row = where[:2].astype(np.int64), where[2].astype(np.int64)
+    width = img.shape[1]
+    flat = img.ravel()[(corner[0] + width * corner[1])[:, None] + _window_offsets(width)]
+    weights = cv2.subtract(flat, floor) * _box_masks(cfg.roi_pad_px)[mask_row]  # type: ignore[call-overload]
+    return _peak_counts(weights.reshape(-1, _WINDOW, _WINDOW))

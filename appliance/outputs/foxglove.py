@@ -30,9 +30,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from appliance.bus import Subscription
+from appliance.clock import monotonic_epoch_offset_ns
 from appliance.config import FoxgloveConfig
 from appliance.pipeline import LiveFrame
-from appliance.recording import monotonic_epoch_offset_ns
 from appliance.tracking_setup import TrackingSetup
 from mvcap.geometry import Rig
 from mvcap.messages import BodyStatus, FusedFrame, RigidBodyPose
