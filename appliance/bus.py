@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import threading
 from collections import deque
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -100,6 +101,7 @@ class Bus(Generic[T]):
 
     def __init__(self, default_maxsize: int = 64) -> None:
         self._subs: tuple[Subscription[T], ...] = ()
+        self._listeners: tuple[Callable[[T], None], ...] = ()
         self._lock = threading.Lock()
         self.default_maxsize = default_maxsize
         self.published = 0
@@ -114,6 +116,20 @@ class Bus(Generic[T]):
         with self._lock:
             self._subs = (*self._subs, sub)
         return sub
+
+    def listen(self, fn: Callable[[T], None]) -> Callable[[], None]:
+        """Call `fn(item)` in every `publish`, on the publishing thread, just before the queues are filled (a
+        queue's reader, once woken, takes the GIL): for an output that writes each item out at once, with no
+        thread of its own to wake (the QTM RT server). `fn` must be quick and must neither block nor raise.
+        Returns the function that stops the calls."""
+        with self._lock:
+            self._listeners = (*self._listeners, fn)
+
+        def stop() -> None:
+            with self._lock:
+                self._listeners = tuple(f for f in self._listeners if f is not fn)
+
+        return stop
 
     def _unsubscribe(self, sub: Subscription[T]) -> None:
         with self._lock:
@@ -130,5 +146,7 @@ class Bus(Generic[T]):
 
     def publish(self, item: T) -> None:
         self.published += 1
+        for fn in self._listeners:  # first: waking a queue's reader hands it the GIL
+            fn(item)
         for sub in self._subs:  # a snapshot tuple: subscribing concurrently is safe
             sub._put(item)

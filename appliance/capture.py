@@ -17,8 +17,8 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
-from dataclasses import dataclass, field
-from typing import Any, Protocol, TypedDict
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Protocol, TypedDict
 
 from drivers.base import (
     CAMERA_SETTINGS,
@@ -31,12 +31,42 @@ from drivers.base import (
 )
 from mvcap.messages import Blobs2D, Frame
 
+if TYPE_CHECKING:
+    from mvcap.detection import DetectionConfig
+
 log = logging.getLogger(__name__)
 
 Opener = CameraOpener
 """opener(url, options, context) -> an open camera (`drivers.registry.open_camera`, or a test double)."""
 Detector = Callable[[int, Frame, int], Blobs2D]
 """detector(camera_index, frame, frame_index) -> the frame's blobs."""
+
+DETECTION_SETTINGS: dict[str, SettingRange] = {"threshold": SettingRange(1, 254, "grey levels")}
+"""Camera settings that are ours, not the device's: kept and reported with the camera's settings (PATCH, persist)
+but never sent to the driver; detection reads them (`CameraWorker.threshold`, `DetectionByCamera`)."""
+
+
+def device_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """The part of `settings` the driver takes (all but `DETECTION_SETTINGS`)."""
+    return {k: v for k, v in settings.items() if k not in DETECTION_SETTINGS}
+
+
+class DetectionByCamera:
+    """The `DetectionConfig` of one camera's frames: `[detection]`'s with the camera's own `threshold` setting
+    (None = `[detection]`'s). One config per threshold value, made once: a lookup per frame."""
+
+    def __init__(self, base: DetectionConfig) -> None:
+        self.base = base
+        self._by_threshold: dict[int, DetectionConfig] = {base.threshold: base}
+
+    def config(self, threshold: int | None) -> DetectionConfig:
+        if threshold is None:
+            return self.base
+        cfg = self._by_threshold.get(threshold)
+        if cfg is None:
+            cfg = self._by_threshold[threshold] = replace(self.base, threshold=int(threshold))
+        return cfg
+
 
 _FPS_WINDOW_NS = 500_000_000
 
@@ -368,6 +398,12 @@ class CameraWorker(threading.Thread):
     def stop(self) -> None:
         self._stop_event.set()
 
+    @property
+    def threshold(self) -> int | None:
+        """This camera's detection threshold setting (None = `[detection]`'s), read by its detector per frame."""
+        t = self.settings.get("threshold")
+        return None if t is None else int(t)
+
     def request_settings(self, settings: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
         """Apply settings in the capture thread (which owns the device); returns what the device reports.
         While disconnected the settings are stored and applied on reconnect."""
@@ -436,7 +472,8 @@ class CameraWorker(threading.Thread):
     def _drop_out_of_range(self, ranges: dict[str, SettingRange]) -> None:
         """Stored settings (from the config file, or checked against another backend's bounds before the device
         first opened) that the device's own ranges refuse are dropped and logged; the camera runs without them."""
-        for key in [k for k in self.settings if k in CAMERA_SETTINGS]:
+        ranges = ranges | DETECTION_SETTINGS
+        for key in [k for k in self.settings if k in CAMERA_SETTINGS or k in DETECTION_SETTINGS]:
             problems = check_settings(f"camera {self.index} ({self.url})", ranges, {key: self.settings[key]})
             if problems:
                 del self.settings[key]
@@ -445,14 +482,15 @@ class CameraWorker(threading.Thread):
     def _apply_stored(self, device: CameraDevice) -> None:
         """Apply the stored settings; if the device refuses them, each one it refuses alone is dropped (and
         logged), so a value the device does not take never keeps the camera from running."""
-        if not self.settings:
+        stored = device_settings(self.settings)
+        if not stored:
             return
         try:
-            device.apply_settings(dict(self.settings))
+            device.apply_settings(stored)
             return
         except Exception as err:  # find which ones, below
-            self._log.warning("camera %d: stored settings %s refused (%s)", self.index, self.settings, err)
-        for key, value in list(self.settings.items()):
+            self._log.warning("camera %d: stored settings %s refused (%s)", self.index, stored, err)
+        for key, value in stored.items():
             try:
                 device.apply_settings({key: value})
             except Exception as err:  # this one: drop it
@@ -486,7 +524,8 @@ class CameraWorker(threading.Thread):
             assert self._device is not None
             before = self._reported
             try:
-                reported = self._device.apply_settings(req.settings)
+                to_device = device_settings(req.settings)  # a threshold alone: nothing for the device
+                reported = self._device.apply_settings(to_device) if to_device else dict(before)
                 self._reported = dict(reported)
                 self.settings.update(req.settings)
                 req.result.set_result(reported)
@@ -637,7 +676,8 @@ class CaptureSystem:
         self.specs = list(cameras)
         self.fps_hz = fps_hz
         self._opener = opener
-        self._detector = detector
+        self.detector = detector
+        """Blob detection in the capture threads (None = in the fusion thread); read at `start()`."""
         self._worker_kwargs: WorkerOptions = {
             "grab_timeout_s": grab_timeout_s,
             "failures_before_reconnect": failures_before_reconnect,
@@ -683,7 +723,7 @@ class CaptureSystem:
                 self._opener,
                 self.assembler.add,
                 self.assembler.set_expected,
-                self._detector,
+                self.detector,
                 **self._worker_kwargs,
                 context=spec.context,
             )
@@ -717,6 +757,13 @@ class CaptureSystem:
 
     def settings(self, index: int) -> dict[str, Any]:
         return dict(self.workers[index].settings) if self.workers else dict(self._settings[index])
+
+    def threshold(self, index: int) -> int | None:
+        """Camera `index`'s detection threshold setting (None = `[detection]`'s), for a detector per frame."""
+        if self.workers:
+            return self.workers[index].threshold
+        t = self._settings[index].get("threshold")
+        return None if t is None else int(t)
 
     def latest(self, index: int) -> Frame | None:
         return self.workers[index].latest if self.workers else None

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from appliance.capture import Capture
+from appliance.capture import DETECTION_SETTINGS, Capture
 from appliance.pipeline import Pipeline
 from appliance.tracking_setup import ActiveSetup
 from drivers.base import SettingRange, check_settings
@@ -202,11 +202,12 @@ class CaptureService:
         )
 
     def setting_ranges(self, i: int) -> dict[str, SettingRange]:
-        """What camera `i` accepts: as it reported when it last opened, else its backend's option bounds."""
+        """What camera `i` accepts: as it reported when it last opened, else its backend's option bounds; and the
+        detection threshold, which every camera takes (detection is ours: `appliance.capture.DETECTION_SETTINGS`)."""
         reported = self._capture.metrics(i).setting_ranges
-        if reported is not None:
-            return dict(reported)
-        return camera_setting_ranges(self._capture.specs[i].url.partition("://")[0])
+        if reported is None:
+            reported = camera_setting_ranges(self._capture.specs[i].url.partition("://")[0])
+        return dict(reported) | DETECTION_SETTINGS
 
     def cameras(self) -> tuple[CameraStatus, ...]:
         return tuple(self._camera(i) for i in range(len(self._capture.specs)))

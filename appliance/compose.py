@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from appliance import sdnotify
 from appliance.bus import Bus
 from appliance.calibration_service import CalibrationService
-from appliance.capture import CameraSpec, Capture, CaptureSystem, Detector, Opener
+from appliance.capture import CameraSpec, Capture, CaptureSystem, DetectionByCamera, Detector, Opener
 from appliance.capture_service import CaptureService
 from appliance.cluster.centre import ClusterCapture
 from appliance.config import AppConfig
@@ -48,19 +48,26 @@ log = logging.getLogger(__name__)
 __all__ = ["Appliance", "build_appliance", "default_detector", "default_tracker", "default_writer_factory"]
 
 
-def default_detector(config: AppConfig, setup: TrackingSetup, masks: MaskSet | None = None) -> Detector:
+def default_detector(
+    config: AppConfig,
+    setup: TrackingSetup,
+    masks: MaskSet | None = None,
+    thresholds: Callable[[int], int | None] | None = None,
+) -> Detector:
     """Blob detection with the config's `[detection]` settings, camera ids from the rig, each camera's
-    reflection mask from `masks` (read per frame, so a new mask applies from the next frame)."""
+    reflection mask from `masks` and its threshold setting from `thresholds(camera_index)` (both read per frame,
+    so a change applies from the next frame)."""
     from mvcap.detection import DetectionConfig, detect_blobs
 
-    det_cfg = DetectionConfig(**config.detection.as_kwargs())
+    by_camera = DetectionByCamera(DetectionConfig(**config.detection.as_kwargs()))
     camera_ids = [cam.id for cam in setup.rig.cameras]
     mask_set = masks or MaskSet(len(camera_ids))
+    threshold = thresholds or (lambda _i: None)
 
     def detect(camera_index: int, frame: Frame, frame_index: int) -> Blobs2D:
         return detect_blobs(
-            frame.image, camera_ids[camera_index], frame_index, frame.t_sensor_ns, det_cfg,
-            mask_set.get(camera_index),
+            frame.image, camera_ids[camera_index], frame_index, frame.t_sensor_ns,
+            by_camera.config(threshold(camera_index)), mask_set.get(camera_index),
         )  # fmt: skip
 
     return detect
@@ -119,11 +126,14 @@ def build_capture(
     saved = load_saved_settings(
         config.recording.resolved_state_folder() / SETTINGS_FILE, [c.url for c in config.cameras]
     )  # kept with PATCH /cameras/{id}?persist=true: over the config's
+    from mvcap.detection import DetectionConfig
+
+    threshold = DetectionConfig(**config.detection.as_kwargs()).threshold  # each camera's own from here
     specs = [
         CameraSpec(
             c.url,
             c.backend_options(),
-            {**c.settings.model_dump(exclude_none=True), **saved[i]},
+            {"threshold": threshold, **c.settings.model_dump(exclude_none=True), **saved[i]},
             CaptureContext(camera_index=i, fps_hz=cap.fps_hz, scene=config.scene, seed=config.seed),
         )
         for i, c in enumerate(config.cameras)
@@ -144,13 +154,11 @@ def build_capture(
                 f"config: capture.workers: 'process' runs the cameras in capture-node processes, which cannot "
                 f"use an injected {' and '.join(injected)}; set capture.workers = 'threads'"
             )
-        from appliance.nodes import ProcessCapture
+        from appliance.cluster.local import LocalCluster
+        from appliance.nodes import NodeProcessOptions, ProcessCapture
 
-        return ProcessCapture(
-            specs,
-            cap.fps_hz,
-            [cam.id for cam in setup.rig.cameras],
-            config.detection.as_kwargs(),
+        node_capture = LocalCluster if cap.transport == "zenoh" else ProcessCapture
+        options = NodeProcessOptions(
             deadline_ms=cap.set_deadline_ms,
             queue_size=cap.queue_size,
             switch_interval_s=cap.gil_switch_interval_us / 1e6,
@@ -160,14 +168,14 @@ def build_capture(
             failures_before_reconnect=cap.failures_before_reconnect,
             backoff_s=cap.reconnect_backoff_s,
             backoff_max_s=cap.reconnect_backoff_max_s,
-            masks=masks,
         )
-    in_capture = cap.detect_in_capture_threads
-    return CaptureSystem(
+        camera_ids = [cam.id for cam in setup.rig.cameras]
+        return node_capture(specs, cap.fps_hz, camera_ids, config.detection.as_kwargs(), options, masks)
+    system = CaptureSystem(
         specs,
         cap.fps_hz,
         opener or open_camera,
-        (detector or default_detector(config, setup, masks)) if in_capture else None,
+        None,
         deadline_ms=cap.set_deadline_ms,
         queue_size=cap.queue_size,
         grab_timeout_s=cap.grab_timeout_s,
@@ -175,6 +183,9 @@ def build_capture(
         backoff_s=cap.reconnect_backoff_s,
         backoff_max_s=cap.reconnect_backoff_max_s,
     )
+    if cap.detect_in_capture_threads:
+        system.detector = detector or default_detector(config, setup, masks, system.threshold)
+    return system
 
 
 def _unsynchronised_reason(config: AppConfig) -> str:
@@ -239,8 +250,12 @@ class Appliance:
         self._trigger.start()
         if self.config.capture.autostart:
             self.capture.start()
-        # while the capture nodes start (they load their own): loading holds this process's GIL for a second
-        kernels.warm_up_before_live()
+        # In the background while the capture nodes start (they load their own); fusion runs the NumPy reference
+        # until then: waiting here held up the server, and so the first fused frame set, by a second or more.
+        if kernels.is_cached():
+            kernels.warm_up_in_background()
+        else:
+            kernels.warm_up_before_live()  # says that it compiles, in the background
         if self.config.capture.autostart and not self.capture.wait_first_attempts(open_timeout_s):
             log.warning("not every camera answered within %.0f s; continuing", open_timeout_s)
         for output in self._outputs:  # QTM RT, OSC, Foxglove (appliance.outputs), when configured
@@ -290,13 +305,14 @@ def build_appliance(
         or config.capture.workers == "process"
         or config.capture.detect_in_capture_threads
     )
+    thresholds = capture.threshold if isinstance(capture, CaptureSystem) else None  # nodes detect themselves
     bus: Bus[LiveFrame] = Bus(config.server.live_queue_size)
     bodies = BodyStage(rate_hz=config.capture.fps_hz)  # rigid bodies after fusion; defined below
     pipeline = Pipeline(
         capture.assembler,
         tracker or default_tracker(config, current),
         bus.publish,
-        None if detects_in_capture else (detector or default_detector(config, current, mask_set)),
+        None if detects_in_capture else (detector or default_detector(config, current, mask_set, thresholds)),
         max_set_age_ns=config.capture.max_set_age_ns(),
         deadline_ns=round(config.capture.set_deadline_ms * 1e6),
         bodies=bodies,

@@ -64,6 +64,14 @@ class CameraSettings(_Section):
         ge=0.0,
         le=48.0,
     )
+    threshold: int | None = Field(
+        default=None,
+        title="Detection threshold",
+        description="Grey level a pixel of this camera must exceed to belong to a blob; unset = [detection] "
+        "threshold.",
+        ge=1,
+        le=254,
+    )
 
 
 class CameraConfig(_Section):
@@ -196,6 +204,12 @@ class CaptureConfig(_Section):
         title="Capture workers",
         description="'process': the camera threads and blob detection run in a capture-node child process (a "
         "second core); 'threads': everything in this process (one GIL).",
+    )
+    transport: Literal["pipe", "zenoh"] = Field(
+        default="pipe",
+        title="Capture-node transport",
+        description="How capture-node processes (workers = 'process') reach this one: 'pipe' (multiprocessing "
+        "pipes) or 'zenoh' (the cluster's node and centre code, `mvcap node`'s, over Zenoh on a local Unix socket).",
     )
     gil_switch_interval_us: float = Field(
         default=200.0,

@@ -7,7 +7,7 @@ drop-oldest queues (`appliance.bus`), building a frame's JSON (`appliance.pipeli
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,6 +53,11 @@ class LiveService:
     def subscribe(self, maxsize: int | None = None) -> Subscription[LiveFrame]:
         """A bounded drop-oldest queue of every fused frame from now on; close it when done."""
         return self._bus.subscribe(maxsize)
+
+    def listen(self, fn: Callable[[LiveFrame], None]) -> Callable[[], None]:
+        """Call `fn` with every fused frame on the pipeline thread as it is published (`Bus.listen`; it must
+        not block); call the returned function to stop."""
+        return self._bus.listen(fn)
 
     def latest_markers(self) -> LatestMarkers:
         live = self._pipeline.latest

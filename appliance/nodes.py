@@ -1,18 +1,20 @@
 """Capture nodes: the cameras and their blob detection in child processes, so that they use every core.
 
-The paper's architecture puts detection on capture nodes and sends only 2D blobs to the fusion centre; here a
-node is a `multiprocessing` (spawn) child on the same machine. In one Python process, rendering and detecting
-8 cameras and fusing them share one GIL (measured: ~100 fused sets/s at most on this 2-core box); with nodes,
-the main process only assembles frame sets and fuses.
+The paper's architecture puts detection on capture nodes and sends only 2D blobs to the fusion centre. In one
+Python process, rendering and detecting 8 cameras and fusing them share one GIL (measured: ~100 fused sets/s at
+most on this 2-core box); with nodes, the main process only assembles frame sets and fuses.
 
-Owns `ProcessCapture` (the `appliance.capture.Capture` interface backed by `nodes` node processes, each hosting a
+Owns the capture node's core, the one every node runs, on one host or in a cluster: `CaptureNode` (one
+`CameraWorker` thread per camera that only grabs, detection threads with each camera's mask and threshold, a
+metrics thread, JPEG encoded in the node) writing to a `NodeSink`, and `serve_commands` answering a
+`CommandSource`; the messages (frames as packed bytes: `pack_frame`, `unpack_batch`; every other message a
+typed `NodeEvent` or `NodeCommand`). And the pipe transport of one host (`capture.transport = "pipe"`):
+`ProcessCapture` (the `appliance.capture.Capture` interface backed by `nodes` node processes, each hosting a
 contiguous share of the cameras: starts them, feeds their blobs into one `FrameSetAssembler` from a receiver
-thread per node, mirrors the per-camera metrics, routes settings and JPEG preview requests to the camera's node,
-restarts a node with backoff if it dies), the wire (frames as packed bytes: `pack_frame`, `unpack_batch`; every
-other message a typed `NodeEvent` or `NodeCommand`) and `node_main` (the child: one `CameraWorker` thread per
-camera that only grabs, one detection thread, JPEG encoded in the child).
-Cameras in different nodes share one trigger epoch (`CaptureContext.trigger_epoch_ns`). NOT here: assembly or
-fusion."""
+thread per node, mirrors the per-camera metrics, routes settings, masks and JPEG preview requests to the
+camera's node, restarts a node with backoff if it dies), `PipeSink` and `node_main` (the child). The Zenoh
+transport, one host's and a cluster's, is `appliance.cluster`. Cameras in different nodes share one trigger
+epoch (`CaptureContext.trigger_epoch_ns`). NOT here: assembly or fusion."""
 
 from __future__ import annotations
 
@@ -30,7 +32,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
-from typing import TYPE_CHECKING, Any, assert_never
+from typing import TYPE_CHECKING, Any, Protocol, assert_never
 
 import numpy as np
 
@@ -39,6 +41,7 @@ from appliance.capture import (
     CameraSpec,
     CameraWorker,
     CapturedFrame,
+    DetectionByCamera,
     FrameSetAssembler,
     WorkerOptions,
     encode_jpeg,
@@ -197,10 +200,13 @@ def pack_frame(index: int, frame: Frame, blobs: Blobs2D, t_detected_ns: int) -> 
     return head + blobs.to_bytes()
 
 
-def unpack_batch(data: bytes, camera_ids: tuple[int, ...]) -> list[CapturedFrame]:
-    """The frames of one `_BATCH_TAG` message: each a 4-byte length, then `pack_frame` bytes."""
-    out, pos, view = [], 1, memoryview(data)
-    while pos < len(data):
+def unpack_batch(
+    data: bytes | memoryview, camera_ids: tuple[int, ...], start: int = 0
+) -> list[CapturedFrame]:
+    """The frames of one batch from `start` on (the bytes a `NodeSink` gets in `frames`): each a 4-byte length,
+    then `pack_frame` bytes."""
+    out, pos, view = [], start, memoryview(data)
+    while pos < len(view):
         (n,) = _LENGTH.unpack_from(data, pos)
         out.append(unpack_frame(view[pos + _LENGTH.size : pos + _LENGTH.size + n], camera_ids))
         pos += _LENGTH.size + n
@@ -214,19 +220,56 @@ def unpack_frame(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> Captu
     return CapturedFrame(i, frame, blobs, t_det)
 
 
-class _Node:
-    """The child's side: camera threads that only grab, `detect_threads` detection threads (`node:detect-k`,
-    pulling frames in arrival order), a metrics thread. One detector per core, not per camera: 8 threads
-    detecting at once cost 2.7× the CPU of one (measured). Bounded: when detection falls behind, the oldest
-    frame is dropped and counted."""
+class NodeSink(Protocol):
+    """Where a capture node's messages go: the pipe to its parent (`PipeSink`) or Zenoh
+    (`appliance.cluster.node`). Either may raise `OSError` once nobody reads any more."""
 
-    def __init__(self, setup: NodeSetup, data: Connection) -> None:
+    def frames(self, batch: bytes) -> None:
+        """The detected frames of one frame set (or part of one): length-prefixed `pack_frame` bytes."""
+
+    def event(self, event: NodeEvent) -> None:
+        """Anything else the node tells: camera state, reports, detection drops, replies."""
+
+    def close(self) -> None: ...
+
+
+class PipeSink:
+    """`NodeSink` on a pipe to the parent process: `_BATCH_TAG` + a batch, or `_EVENT_TAG` + a pickled event
+    (never across a host: `appliance.cluster.wire` is the network's encoding)."""
+
+    def __init__(self, conn: Connection) -> None:
+        self._conn = conn
+
+    def frames(self, batch: bytes) -> None:
+        self._conn.send_bytes(_BATCH_TAG + batch)
+
+    def event(self, event: NodeEvent) -> None:
+        self._conn.send_bytes(encode_event(event))
+
+    def close(self) -> None:
+        self._conn.close()
+
+
+class CommandSource(Protocol):
+    """Where a capture node's commands come from: `recv()` blocks for the next one, `EOFError` when it ends."""
+
+    def recv(self) -> NodeCommand: ...
+
+
+class CaptureNode:
+    """A capture node's core, the same on one host (a child process: its bytes on a pipe, or on Zenoh) and in a
+    cluster (`mvcap node`: on Zenoh): camera threads that only grab, `detect_threads` detection threads
+    (`node:detect-k`, pulling frames in arrival order), a metrics thread; every message goes out through one
+    `NodeSink`. One detector per core, not per camera: 8 threads detecting at once cost 2.7× the CPU of one
+    (measured). Bounded: when detection falls behind, the oldest frame is dropped and counted."""
+
+    def __init__(self, setup: NodeSetup, sink: NodeSink) -> None:
         from drivers.registry import open_camera
         from mvcap.detection import DetectionConfig, ReflectionMask
 
         self.setup = setup
-        self._data = data
-        self._det_cfg = DetectionConfig(**setup.detection)
+        self._sink = sink
+        self._det_cfg = DetectionByCamera(DetectionConfig(**setup.detection))  # + each camera's threshold
         self.masks: list[ReflectionMask | None] = [None] * len(setup.specs)
         for i, discs in enumerate(setup.masks):
             self.masks[i] = ReflectionMask(discs) if discs else None
@@ -258,15 +301,18 @@ class _Node:
         ]
 
     def send(self, event: NodeEvent) -> None:
-        self.send_bytes(encode_event(event))
+        self._send(self._sink.event, event)
 
-    def send_bytes(self, data: bytes) -> None:
-        """Send to the main process; once it is gone (SIGKILL, crash) drop silently and stop the node."""
+    def send_frames(self, batch: bytes) -> None:
+        self._send(self._sink.frames, batch)
+
+    def _send(self, how: Callable[[Any], None], what: Any) -> None:
+        """Hand over to the sink; once nobody reads (the parent SIGKILLed, crashed) drop silently and stop."""
         with self._send_lock:
             if self.parent_gone:
                 return
             try:
-                self._data.send_bytes(data)
+                how(what)
             except OSError:  # BrokenPipeError, ConnectionResetError: nobody reads any more
                 self.parent_gone = True
                 self.stop.set()
@@ -300,7 +346,8 @@ class _Node:
             k = f.trigger_seq if f.trigger_seq >= 0 else f.driver_seq
             t_start = time.monotonic_ns()
             mask = self.masks[cf.camera_index]
-            b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, self._det_cfg, mask)
+            cfg = self._det_cfg.config(self.workers[cf.camera_index].threshold)
+            b = detect_blobs(f.image, ids[cf.camera_index], k, f.t_sensor_ns, cfg, mask)
             t_done = time.monotonic_ns()
             packed = pack_frame(cf.camera_index, f, b, t_done)
             self.detect_busy_ns += t_done - t_start
@@ -308,7 +355,7 @@ class _Node:
             with self._ready:  # more of this frame set already waiting: send them together (one wake-up)
                 more = bool(self._pending) and self._pending[0].frame.trigger_seq == f.trigger_seq >= 0
             if not more:
-                self.send_bytes(_BATCH_TAG + b"".join(batch))
+                self.send_frames(b"".join(batch))
                 batch = []
 
     def report_loop(self) -> None:
@@ -342,7 +389,7 @@ class _Node:
         for t in self._detect_threads:
             t.join(3.0)
         self.send(FinalReport(tuple(self.report(w) for w in self.workers)))
-        self._data.close()
+        self._sink.close()
 
 
 def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
@@ -358,20 +405,18 @@ def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
     from mvcap import kernels
 
     kernels.warm_up_before_live()  # before the cameras stream: loading the kernels holds the GIL for about a second
-    node = _Node(setup, data)
+    node = CaptureNode(setup, PipeSink(data))
     node.start()
     try:
-        _serve_commands(commands, node.workers, node.send, node.masks)
+        serve_commands(commands, node)
     finally:
         node.close()
 
 
-def _serve_commands(
-    commands: Connection,
-    workers: list[CameraWorker],
-    send: Callable[[NodeEvent], None],
-    masks: list[Any] | None = None,
-) -> None:
+def serve_commands(commands: CommandSource, node: CaptureNode) -> None:
+    """Answer `commands` (settings, previews, masks) on `node`'s cameras until `StopNode` or the source ends
+    (`EOFError`); each gets a `Reply`, an exception as its text."""
+    workers, send, masks = node.workers, node.send, node.masks
     while True:
         try:
             cmd: NodeCommand = commands.recv()
@@ -390,8 +435,7 @@ def _serve_commands(
                 case SetMask(_, camera, discs):
                     from mvcap.detection import ReflectionMask
 
-                    if masks is not None:
-                        masks[camera] = ReflectionMask(discs) if discs else None
+                    masks[camera] = ReflectionMask(discs) if discs else None
                     value = None
                 case _:
                     assert_never(cmd)
@@ -415,6 +459,35 @@ class _Link:
     detect_busy_ns: int = 0
 
 
+@dataclass(frozen=True)
+class NodeProcessOptions:
+    """How a single host's capture-node processes run, whatever carries their frames (`ProcessCapture` over
+    pipes, `appliance.cluster.local.LocalCluster` over Zenoh): `[capture]`'s settings."""
+
+    deadline_ms: float = 25.0  # a frame set waits this long for its last frame
+    queue_size: int = 2  # frame sets waiting for fusion (drop-oldest)
+    switch_interval_s: float = 0.0002  # each node's sys.setswitchinterval
+    restart_backoff_s: float = 1.0  # the first restart of a node that died; doubled each time, up to 30 s
+    detect_threads: int = 1
+    nodes: int = 1
+    grab_timeout_s: float = 1.0
+    failures_before_reconnect: int = 3
+    backoff_s: float = 0.5  # a camera's reconnect backoff
+    backoff_max_s: float = 10.0
+
+    def worker_kwargs(self) -> WorkerOptions:
+        return {
+            "grab_timeout_s": self.grab_timeout_s,
+            "failures_before_reconnect": self.failures_before_reconnect,
+            "backoff_s": self.backoff_s,
+            "backoff_max_s": self.backoff_max_s,
+        }
+
+    def restart_delay_s(self, restarts: int) -> float:
+        """Delay before restarting a node that has died `restarts` times."""
+        return min(self.restart_backoff_s * 2.0 ** min(restarts - 1, 5), 30.0)
+
+
 def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
     """Contiguous camera ranges [lo, hi) of `n_nodes` nodes (at least one camera each)."""
     n = max(1, min(n_nodes, n_cameras))
@@ -433,33 +506,20 @@ class ProcessCapture:
         fps_hz: float,
         camera_ids: list[int],
         detection: dict[str, Any],
-        deadline_ms: float = 25.0,
-        queue_size: int = 2,
-        switch_interval_s: float = 0.0002,
-        restart_backoff_s: float = 1.0,
-        detect_threads: int = 1,
-        nodes: int = 1,
-        grab_timeout_s: float = 1.0,
-        failures_before_reconnect: int = 3,
-        backoff_s: float = 0.5,
-        backoff_max_s: float = 10.0,
+        options: NodeProcessOptions | None = None,
         masks: MaskSet | None = None,
     ) -> None:
+        opt = options or NodeProcessOptions()
         self.specs = list(cameras)
         self.fps_hz = fps_hz
         self._camera_ids = tuple(camera_ids)
         self._detection = dict(detection)
-        self._worker_kwargs: WorkerOptions = {
-            "grab_timeout_s": grab_timeout_s,
-            "failures_before_reconnect": failures_before_reconnect,
-            "backoff_s": backoff_s,
-            "backoff_max_s": backoff_max_s,
-        }
-        self._switch_s = switch_interval_s
-        self._detect_threads = detect_threads
-        self._restart_backoff_s = restart_backoff_s
+        self._options = opt
+        self._worker_kwargs = opt.worker_kwargs()
+        self._switch_s = opt.switch_interval_s
+        self._detect_threads = opt.detect_threads
         self.assembler = FrameSetAssembler(
-            len(self.specs), int(1e9 / fps_hz), int(deadline_ms * 1e6), queue_size=queue_size
+            len(self.specs), int(1e9 / fps_hz), int(opt.deadline_ms * 1e6), queue_size=opt.queue_size
         )
         self._metrics = [CameraMetrics() for _ in self.specs]
         self._settings = [dict(s.settings) for s in self.specs]
@@ -468,7 +528,7 @@ class ProcessCapture:
         self._replies: dict[int, tuple[Future[ReplyValue], str]] = {}
         self._req_ids = itertools.count()
         self._lock = threading.Lock()
-        self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), nodes)]
+        self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), opt.nodes)]
         self._epoch_ns = 0
         self._running = False
         self._masks = masks
@@ -492,6 +552,11 @@ class ProcessCapture:
     def node_restarts(self) -> int:
         """Times a node process died and was restarted."""
         return sum(link.restarts for link in self._links)
+
+    @property
+    def node_processes(self) -> tuple[BaseProcess | None, ...]:
+        """Each node's process while it runs (None between a death and its restart)."""
+        return tuple(link.proc for link in self._links)
 
     @property
     def detect_dropped(self) -> int:
@@ -550,7 +615,7 @@ class ProcessCapture:
                 except (EOFError, OSError):
                     break
                 if data[:1] == _BATCH_TAG:
-                    for cf in unpack_batch(data, ids):
+                    for cf in unpack_batch(data, ids, 1):
                         self.assembler.add(replace(cf, camera_index=cf.camera_index + link.lo))
                 else:
                     self._handle(link, decode_event(data))
@@ -613,7 +678,7 @@ class ProcessCapture:
         link.restarts += 1
         for i in range(link.lo, link.hi):
             self._reconnect_base[i] = self._metrics[i].reconnects + 1
-        delay = min(self._restart_backoff_s * 2 ** min(link.restarts - 1, 5), 30.0)
+        delay = self._options.restart_delay_s(link.restarts)
         timer = threading.Timer(delay, self._respawn, args=(link,))
         timer.daemon = True
         timer.start()

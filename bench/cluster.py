@@ -11,6 +11,7 @@ test itself assigns, torn down on exit; `available()` says whether this machine 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import subprocess
@@ -22,6 +23,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
+from appliance.recording import RecordingReader
 from bench.harness import MvcapRun, free_port, mvcap_command, stop_process
 
 NODE_RE = "mvcap: node "
@@ -43,10 +45,19 @@ def cluster_config(
     capture: dict[str, Any] | None = None,
     node_timeout_ms: float = 1000.0,
     node_endpoints: dict[str, str] | None = None,
+    rig: str = "paper",
+    url: str = "mock://paper/{i}",
 ) -> str:
-    """A TOML config: `cameras` mock cameras of the paper rig split over `nodes` nodes n0, n1, ... (or, with
-    `cluster=False`, the same cameras on one host)."""
-    lines = ["schema_version = 1", 'rig = "paper"', 'scene = "walk"', "[capture]", f"fps_hz = {fps_hz}"]
+    """A TOML config: `cameras` cameras (`url` with `{i}` the camera index: mock cameras of the paper rig by
+    default) of `rig` split over `nodes` nodes n0, n1, ... (or, with `cluster=False`, the same cameras on one
+    host)."""
+    lines = [
+        "schema_version = 1",
+        f"rig = {json.dumps(rig)}",
+        'scene = "walk"',
+        "[capture]",
+        f"fps_hz = {fps_hz}",
+    ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in (capture or {}).items()]
     lines += ["[recording]", f'folder = "{folder}"', "[server]", f"port = {port}"]
     if cluster:
@@ -65,7 +76,7 @@ def cluster_config(
     if camera_options:
         opts = "options = { " + ", ".join(f"{k} = {json.dumps(v)}" for k, v in camera_options.items()) + " }"
     for i in range(cameras):
-        lines += ["[[cameras]]", f'url = "mock://paper/{i}"'] + ([opts] if opts else [])
+        lines += ["[[cameras]]", f"url = {json.dumps(url.format(i=i))}"] + ([opts] if opts else [])
     return "\n".join(lines) + "\n"
 
 
@@ -256,10 +267,16 @@ def centre(config: Path, work: Path, name: str = "centre", env: dict[str, str] |
     return MvcapRun(config, work / f"{name}.log", port=free_port(), env=env)
 
 
-# -- the bench scenario -----------------------------------------------------------------------------------------
+# -- the bench scenarios ----------------------------------------------------------------------------------------
 CLUSTER_NODES = 4
 CLUSTER_CAMERAS = 8
 CLUSTER_FPS = 30.0
+SCALE_CAMERAS = 32
+SCALE_FPS = 120.0
+SCALE_REPLAY_FRAMES = 24
+NODE_ENV = {"MVCAP_KERNELS": "numpy"}
+"""The bench's nodes detect with the NumPy reference: no numba to load at each start (seconds under load), which
+is most of a node's start-up; what is measured (publish → in its set at the centre) does not include detection."""
 
 
 def _window_counts(status: dict[str, Any]) -> int:
@@ -267,30 +284,74 @@ def _window_counts(status: dict[str, Any]) -> int:
     return int(sum(n["lost_messages"] + n["late_frames"] + n["detect_dropped"] for n in nodes))
 
 
-def _p99_transit_ms(status: dict[str, Any]) -> float | None:
-    values = [n["transit_p99_ms"] for n in status["cluster"]["nodes"] if n["transit_p99_ms"] is not None]
+def _p99_transit_ms(status: dict[str, Any], names: Sequence[str] | None = None) -> float | None:
+    values = [
+        n["transit_p99_ms"]
+        for n in status["cluster"]["nodes"]
+        if n["transit_p99_ms"] is not None and (names is None or n["name"] in names)
+    ]
     return max(values) if values else None
 
 
-def run_cluster_bench(window_s: float, work: Path, say: Any = print) -> dict[str, Any]:
-    """`CLUSTER_NODES` `mvcap node` processes with `CLUSTER_CAMERAS` mock cameras in all and a centre: in network
-    namespaces when this machine allows it, else on loopback. Measures, over `window_s`: the p99 time from a node
-    publishing a frame set to the centre receiving it (one machine: one clock), the frames dropped on the way
-    (lost + late + detection), and, after one node is killed and started again, how long from its
-    "running" line until the centre has it back (`node_kill_recovery_s`) and how long until the centre noticed
-    the kill (`node_kill_detected_s`)."""
+def _take(url: str, name: str) -> str:
+    req = urllib.request.Request(
+        url + "/api/v1/recordings", json.dumps({"name": name}).encode(), {"Content-Type": "application/json"}
+    )
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return str(json.loads(r.read())["id"])
+
+
+def _stop_take(url: str, take: str) -> None:
+    req = urllib.request.Request(
+        f"{url}/api/v1/recordings/{take}/stop", b"{}", {"Content-Type": "application/json"}
+    )
+    urllib.request.urlopen(req, timeout=30).close()
+
+
+def kill_gap(framesets: Sequence[dict[str, Any]], t_kill_ns: int, period_ns: int) -> dict[str, Any]:
+    """How fusion went on across a node's death at `t_kill_ns` (one clock: one machine), from a take's frame
+    sets: the largest step in trigger numbers among the sets exposed from one period before the kill to 1 s
+    after it (1 = not one frame period lost), and how many of those sets lacked the dead node's cameras."""
+    near = [d for d in framesets if t_kill_ns - period_ns <= d["t_exposure_ns"] <= t_kill_ns + 1_000_000_000]
+    frames = sorted(d["frame"] for d in near)
+    steps = [b - a for a, b in itertools.pairwise(frames)]
+    return {
+        "kill_max_trigger_step": max(steps, default=None),
+        "kill_sets_without_node": sum(bool(d["missing"]) for d in near),
+        "kill_sets_seen": len(near),
+    }
+
+
+def run_cluster_bench(
+    window_s: float,
+    work: Path,
+    say: Any = print,
+    scale_window_s: float | None = None,
+    n_nodes: int = CLUSTER_NODES,
+) -> dict[str, Any]:
+    """`n_nodes` `mvcap node` processes (`--quick`: 2, whose start-up is most of its time) with `CLUSTER_CAMERAS` mock cameras in all and a centre: half the
+    nodes in network namespaces when this machine allows it (the rest, or all without namespaces, on this
+    host's own addresses). Measures, over `window_s`: the p99 added latency, a node's publishing (its
+    `CLOCK_MONOTONIC` in the message header) to the centre having put the frames in their frame sets (the same
+    clock: one machine), for the nodes across namespaces and on the same host; the frames dropped on the way
+    (lost + late + detection); then a node killed while a take records: whether fusion went on within one frame
+    period (the take's trigger numbers), how long until the centre noticed, and, once it is started again,
+    from its "running" line until the centre has it back (`node_kill_recovery_s`). With `scale_window_s`, also
+    `scale`: `SCALE_CAMERAS` replay cameras over 4 nodes at `SCALE_FPS` for that long (`run_scale_bench`)."""
     ok, why = Namespaces.available()
-    names = [f"n{k}" for k in range(CLUSTER_NODES)]
-    result: dict[str, Any] = {"nodes": CLUSTER_NODES, "cameras": CLUSTER_CAMERAS, "namespaces": ok}
+    names = [f"n{k}" for k in range(n_nodes)]
+    in_ns = n_nodes // 2 if ok else 0
+    result: dict[str, Any] = {"nodes": n_nodes, "cameras": CLUSTER_CAMERAS, "namespaces": ok}
     if not ok:
         result["namespaces_unavailable"] = why
+    t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
-        ns = stack.enter_context(Namespaces(CLUSTER_NODES, f"b{os.getpid() % 1000}")) if ok else None
+        ns = stack.enter_context(Namespaces(in_ns, f"b{os.getpid() % 1000}")) if ok else None
         host = ns.centre_address if ns is not None else "127.0.0.1"
         config = work / "cluster.toml"
         config.write_text(
             cluster_config(
-                nodes=CLUSTER_NODES,
+                nodes=n_nodes,
                 cameras=CLUSTER_CAMERAS,
                 fps_hz=CLUSTER_FPS,
                 endpoint=f"tcp/{host}:{free_port()}",
@@ -298,54 +359,262 @@ def run_cluster_bench(window_s: float, work: Path, say: Any = print) -> dict[str
                 node_timeout_ms=300,
             )
         )
-        netns = [h.netns for h in ns.hosts] if ns is not None else []
-        say(
-            f"cluster: {CLUSTER_NODES} nodes, {CLUSTER_CAMERAS} cameras, {'namespaces' if ok else 'loopback'}"
-        )
+        netns: list[str | None] = [h.netns for h in ns.hosts] if ns is not None else []
+        netns += [None] * (n_nodes - len(netns))
+        say(f"cluster: {n_nodes} nodes ({in_ns} in network namespaces), {CLUSTER_CAMERAS} cameras")
         nodes = stack.enter_context(
             running(
-                [
-                    NodeRun(config, n, work / f"node-{n}.log", netns[k] if netns else None)
-                    for k, n in enumerate(names)
-                ]
+                [NodeRun(config, n, work / f"node-{n}.log", netns[k], NODE_ENV) for k, n in enumerate(names)]
             )
         )
-        run = stack.enter_context(centre(config, work, "cluster-centre"))  # starts while the nodes start
+        run = stack.enter_context(
+            centre(config, work, "cluster-centre", NODE_ENV)
+        )  # starts while the nodes do
         for node in nodes:
             node.wait_running()
         url = run.url + "/api/v1/status"
         wait_for(
             lambda: set(node_states(get_json(url)).values()) == {"connected"}, 60, "every node connected"
         )
-        time.sleep(2.0)  # warm-up: the first sets after the nodes joined
+        result["startup_s"] = round(time.monotonic() - t0, 2)
+        time.sleep(0.5)  # warm-up: the first sets after the nodes joined
         before = get_json(url)
         time.sleep(window_s)
         after = get_json(url)
         result["p99_added_ms"] = _p99_transit_ms(after)
+        result["p99_added_namespaces_ms"] = _p99_transit_ms(after, names[:in_ns]) if in_ns else None
+        result["p99_added_same_host_ms"] = _p99_transit_ms(after, names[in_ns:])
+        result["added_latency_definition"] = (
+            "node's CLOCK_MONOTONIC when it publishes a frame set → the centre's, once those frames are in their "
+            "frame sets (p99 over the last 5 s, worst node)"
+        )
         result["dropped"] = _window_counts(after) - _window_counts(before)
         result["sets_dropped"] = after["capture"]["dropped_sets"] - before["capture"]["dropped_sets"]
         result["fused_per_s"] = round(
             (after["pipeline"]["fused"] - before["pipeline"]["fused"]) / window_s, 1
         )
-        victim = len(nodes) - 1
+        victim = 0  # in a namespace when there are any
+        take = _take(run.url, "node kill")
+        time.sleep(0.5)
         t_kill = time.monotonic()
+        t_kill_ns = time.monotonic_ns()
         nodes[victim].kill()
         wait_for(
             lambda: node_states(get_json(url))[names[victim]] != "connected", 20, "the kill noticed", 0.01
         )
         result["node_kill_detected_s"] = round(time.monotonic() - t_kill, 3)
+        # the take goes on through the node's restart (seconds), which covers the second after the kill
         t_spawn = time.monotonic()
-        nodes[victim] = NodeRun(
-            config, names[victim], work / "node-again.log", netns[victim] if netns else None
-        )
+        nodes[victim] = NodeRun(config, names[victim], work / "node-again.log", netns[victim], NODE_ENV)
         nodes[victim].wait_running()
         t_ready = time.monotonic()
         wait_for(lambda: node_states(get_json(url))[names[victim]] == "connected", 30, "the node back", 0.01)
         t_back = time.monotonic()
+        _stop_take(run.url, take)
         result["node_kill_recovery_s"] = round(max(0.0, t_back - t_ready), 3)  # from its "running" line
-        result["node_restart_s"] = round(
-            t_back - t_spawn, 3
-        )  # from spawning the process (Python start-up too)
+        result["node_restart_s"] = round(t_back - t_spawn, 3)  # from spawning it (Python's start-up too)
+        sets = list(RecordingReader(work / "cluster-takes" / f"{take}.mcap").framesets())
+        result.update(kill_gap(sets, t_kill_ns, round(1e9 / CLUSTER_FPS)))
         result["window_s"] = window_s
         result["fps_hz"] = CLUSTER_FPS
+    result["scenario_s"] = round(time.monotonic() - t0, 1)
+    if scale_window_s is not None:
+        result["scale"] = run_scale_bench(scale_window_s, work, say)
     return result
+
+
+def run_scale_bench(window_s: float, work: Path, say: Any = print) -> dict[str, Any]:
+    """`SCALE_CAMERAS` replay cameras (`drivers.replay`: frames rendered once, served from memory at the trigger
+    rate) on a ring rig over 4 `mvcap node` processes at `SCALE_FPS`, a centre on this host: over `window_s`,
+    the frame sets dropped (fusion behind), incomplete (a camera's frame late or lost) and fused, the frames
+    lost on the way, and the added latency p99."""
+    from bench.offline import ring_rig
+    from mvcap.rigfile import save_rig
+
+    rig = work / f"ring{SCALE_CAMERAS}.json"
+    save_rig(ring_rig(SCALE_CAMERAS), rig)
+    config = work / "scale.toml"
+    config.write_text(
+        cluster_config(
+            nodes=CLUSTER_NODES,
+            cameras=SCALE_CAMERAS,
+            fps_hz=SCALE_FPS,
+            endpoint=f"tcp/127.0.0.1:{free_port()}",
+            folder=work / "scale-takes",
+            rig=str(rig),
+            url="replay://mock/" + str(rig) + "/{i}",
+            camera_options={"frames": SCALE_REPLAY_FRAMES},
+        )
+    )
+    say(f"cluster scale: {SCALE_CAMERAS} replay cameras over {CLUSTER_NODES} nodes at {SCALE_FPS:g} fps, "
+        f"{window_s:g} s")  # fmt: skip
+    names = [f"n{k}" for k in range(CLUSTER_NODES)]
+    out: dict[str, Any] = {"nodes": CLUSTER_NODES, "cameras": SCALE_CAMERAS, "fps_hz": SCALE_FPS}
+    with contextlib.ExitStack() as stack:
+        nodes = stack.enter_context(running([NodeRun(config, n, work / f"scale-{n}.log") for n in names]))
+        run = stack.enter_context(centre(config, work, "scale-centre"))
+        for node in nodes:
+            node.wait_running()
+        url = run.url + "/api/v1/status"
+        wait_for(
+            lambda: set(node_states(get_json(url)).values()) == {"connected"}, 120, "every node connected"
+        )
+        time.sleep(3.0)  # warm-up
+        before = get_json(url)
+        time.sleep(window_s)
+        after = get_json(url)
+    cap_a, cap_b = after["capture"], before["capture"]
+    out.update(
+        window_s=window_s,
+        sets=cap_a["sets"] - cap_b["sets"],
+        sets_dropped=cap_a["dropped_sets"] - cap_b["dropped_sets"],
+        incomplete_sets=cap_a["incomplete_sets"] - cap_b["incomplete_sets"],
+        fused_per_s=round((after["pipeline"]["fused"] - before["pipeline"]["fused"]) / window_s, 1),
+        frames_dropped=_window_counts(after) - _window_counts(before),
+        p99_added_ms=_p99_transit_ms(after),
+        load_average=[round(x, 2) for x in os.getloadavg()],
+    )
+    return out
+
+
+# -- one host's hand-over: pipe or Zenoh ------------------------------------------------------------------------
+HANDOVER_CAMERAS = 8
+HANDOVER_BLOBS = 25
+HANDOVER_FPS = 120.0
+
+
+def _handover_batch(k: int, rng: Any) -> bytes:
+    """Frame set `k` as a node's batch: `HANDOVER_CAMERAS` packed frames of `HANDOVER_BLOBS` blobs each."""
+    import numpy as np
+
+    from appliance.nodes import pack_frame
+    from mvcap.messages import Blobs2D, Frame
+
+    image = np.zeros((0, 0), np.uint8)
+    t_ns = k * round(1e9 / HANDOVER_FPS)
+    parts = []
+    for c in range(HANDOVER_CAMERAS):
+        n = HANDOVER_BLOBS
+        b = Blobs2D(c, k, t_ns, rng.random((n, 2)) * 700, rng.random(n), rng.random(n))
+        packed = pack_frame(c, Frame(c, k, k, t_ns, t_ns, image, 800.0), b, t_ns)
+        parts.append(len(packed).to_bytes(4, "little") + packed)
+    return b"".join(parts)
+
+
+def _handover_node(transport: str, target: Any, n_sets: int, cpu_file: str) -> None:
+    """The sending side (a spawned child): `n_sets` batches at `HANDOVER_FPS`, on the pipe `target` (a tag, the
+    send time, the batch) or as Zenoh node n0 of the cluster `target` (the wire's header carries the send time);
+    the CPU time of its sending loop (s, start-up excluded) written to `cpu_file`."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    send: Any
+    if transport == "pipe":
+
+        def send(batch: bytes) -> None:
+            target.send_bytes(b"B" + time.monotonic_ns().to_bytes(8, "little") + batch)
+
+    else:
+        from appliance.cluster import wire
+        from appliance.cluster.node import Publisher
+        from appliance.cluster.session import open_session
+
+        session = open_session(target, "node", "n0")
+        pub = Publisher(session, target.rig, "n0")
+        time.sleep(1.0)  # connected before the first set
+
+        def send(batch: bytes) -> None:
+            pub.put(wire.Kind.FRAMES, wire.encode(pub.header(wire.Kind.FRAMES), batch))
+
+    _handover_batch(0, rng)  # imports done
+    cpu0, t0 = time.process_time(), time.monotonic()
+    for k in range(n_sets):
+        time.sleep(max(0.0, t0 + k / HANDOVER_FPS - time.monotonic()))
+        send(_handover_batch(k, rng))
+    Path(cpu_file).write_text(str(time.process_time() - cpu0))
+    if transport == "pipe":
+        target.close()
+    else:
+        time.sleep(0.5)
+        session.close()
+
+
+def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
+    """One host's node → fusion-process hand-over alone: a child sends `n_sets` frame sets (8 cameras × 25
+    blobs) at 120 Hz over `transport` ("pipe": `appliance.nodes`' pipe and receive path; "zenoh": a Zenoh node
+    on a Unix socket into `appliance.cluster.centre.ClusterCapture`, as `capture.transport = "zenoh"` runs), into
+    a `FrameSetAssembler`. CPU time per set of the receiving process and of the child, and the added latency."""
+    import multiprocessing as mp
+    import resource
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    from appliance.capture import CameraSpec, FrameSetAssembler
+    from appliance.cluster.centre import ClusterCapture
+    from appliance.config import ClusterConfig, ClusterNodeConfig
+    from appliance.nodes import unpack_batch
+
+    ctx = mp.get_context("spawn")
+    ids = tuple(range(HANDOVER_CAMERAS))
+    added_ns: list[int] = []
+    folder = tempfile.mkdtemp(prefix="mvcap-handover-")
+    cpu_file = os.path.join(folder, "node-cpu")
+    try:
+        if transport == "pipe":
+            assembler = FrameSetAssembler(HANDOVER_CAMERAS, round(1e9 / HANDOVER_FPS), 25_000_000, 4096)
+            rx, tx = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_handover_node, args=(transport, tx, n_sets, cpu_file))
+            proc.start()
+            tx.close()
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
+            while True:
+                try:
+                    data = rx.recv_bytes()
+                except EOFError:
+                    break
+                t_sent_ns = int.from_bytes(data[1:9], "little")
+                for cf in unpack_batch(data, ids, 9):
+                    assembler.add(cf)
+                added_ns.append(time.monotonic_ns() - t_sent_ns)
+            proc.join()
+        else:
+            cluster = ClusterConfig(
+                rig="handover",
+                endpoint=f"unixsock-stream/{folder}/zenoh.sock",
+                nodes=[ClusterNodeConfig(name="n0", cameras=list(ids))],
+            )
+            specs = [CameraSpec(f"mock://paper/{i}", {}, {}) for i in ids]
+            capture = ClusterCapture(specs, HANDOVER_FPS, list(ids), cluster, queue_size=4096)
+            capture.start()
+            proc = ctx.Process(target=_handover_node, args=(transport, cluster, n_sets, cpu_file))
+            proc.start()
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
+            proc.join()
+            added_ns = capture.transit_ns()["n0"]
+            capture.stop()
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        node_cpu_s = float(Path(cpu_file).read_text())
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    got = max(len(added_ns), 1)
+    added_ms = np.asarray(added_ns, dtype=np.float64) / 1e6
+    return {
+        "transport": transport,
+        "sets_sent": n_sets,
+        "sets_received": len(added_ns),
+        "receiver_cpu_us_per_set": round((r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime) * 1e6 / got),
+        "node_cpu_us_per_set": round(node_cpu_s * 1e6 / n_sets),  # its sending loop (all its threads)
+        "added_p50_ms": round(float(np.percentile(added_ms, 50)), 3) if added_ns else None,
+        "added_p99_ms": round(float(np.percentile(added_ms, 99)), 3) if added_ns else None,
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+if __name__ == "__main__":  # python -m bench.cluster handover [pipe|zenoh]: one host's hand-over, both ways
+    import sys
+
+    if sys.argv[1:2] == ["handover"]:
+        for transport in sys.argv[2:] or ["pipe", "zenoh"]:
+            print(json.dumps(run_handover_bench(transport)), flush=True)

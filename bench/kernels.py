@@ -4,7 +4,8 @@
 
 Detection of one 752×480 mock frame (8 paper cameras, walk scene), undistortion of 8 cameras × 25 blobs (a
 radial k1, k2 rig), the 8-view triangulation of 25 points (DLT + one Gauss–Newton step; weighted, with the
-covariance, as `nview` calls it) and the α-β filter's predict + update for 25 markers. CPU time per call
+covariance, as `nview` calls it), the α-β filter's predict + update for 25 markers and `nview`'s gating and
+assignment (Steps 2–3) of 25 tracked markers in 8 cameras. CPU time per call
 (`time.process_time`), median of `--repeats` runs; the figures for docs/DEVELOPING.md.
 """
 
@@ -13,16 +14,19 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from drivers.mock import MockRenderer
 from fusion.filter import AlphaBetaFilter
+from fusion.tracker import Tracker
 from mvcap import kernels
 from mvcap.detection import detect_blobs
-from mvcap.geometry import Camera, RigTriangulator, Undistorter
+from mvcap.geometry import Camera, Rig, RigTriangulator, Undistorter
 from mvcap.presets import make_preset
-from mvcap.world import get_scene
+from mvcap.world import Scene, get_scene
 
 
 def _per_call_us(fn: Callable[[], object], n: int, repeats: int) -> float:
@@ -60,12 +64,14 @@ def main() -> None:
     w = np.ones((len(p), len(lens)))
     filt = AlphaBetaFilter(len(p))
     seen = np.ones(len(p), bool)
+    assign_2d = _gating_case(rig, scene, images)
     cases: list[tuple[str, Callable[[], object], int]] = [
         ("detection, one 752×480 frame", lambda: detect_blobs(images[next(it) % len(images)], 0, 0, 0), 200),
         ("undistortion, 8 cameras × 25 blobs", lambda: und.normalized(uv), 2000),
         ("triangulation, 25 points × 8 views, + Gauss–Newton", lambda: tri.triangulate(grid, True), 2000),
         ("triangulation weighted + covariance (nview)", lambda: cams.solve_weighted(coef, w, 1e-9), 2000),
         ("α-β filter predict + update, 25 markers", lambda: (filt.predict(), filt.update(p, seen)), 2000),
+        ("nview gating + assignment, 25 markers × 8 cameras (`_assign_2d`)", assign_2d, 2000),
     ]
     print("| kernel | NumPy reference µs | numba µs | speed-up |")
     print("|---|---|---|---|")
@@ -75,6 +81,28 @@ def main() -> None:
         with kernels.use("numba"):
             out = _per_call_us(fn, n, args.repeats)
         print(f"| {name} | {ref:.1f} | {out:.1f} | {ref / out:.1f}× |")
+
+
+def _gating_case(rig: Rig, scene: Scene, images: list[NDArray[np.uint8]]) -> Callable[[], object]:
+    """`nview`'s Steps 2–3 on the last of 30 walk frame sets, its state as the tracker left it."""
+    n_cam = len(rig.cameras)
+    tracker = Tracker(rig, tuple(scene.labels), mode="nview", rate_hz=scene.rate_hz)
+    mode: Any = tracker.mode
+    assign_2d = mode._assign_2d
+    last: list[tuple[object, object]] = []
+
+    def keep(fr: object, tracked: object) -> object:
+        last[:] = [(fr, tracked)]
+        return assign_2d(fr, tracked)
+
+    mode._assign_2d = keep
+    for k in range(len(images) // n_cam):
+        f = 100 + k
+        t_ns = round(f / scene.rate_hz * 1e9)
+        blobs = [detect_blobs(images[k * n_cam + c], cam.id, f, t_ns) for c, cam in enumerate(rig.cameras)]
+        tracker.step(blobs, f, t_ns)
+    fr, tracked = last[0]
+    return lambda: assign_2d(fr, tracked)
 
 
 if __name__ == "__main__":

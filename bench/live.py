@@ -9,8 +9,9 @@ last frame of the set arrived, detected, fused, sent) and the client's own recei
 frame sets (`/api/v1/status`: fusion-queue drops and sets too old to fuse, incomplete sets, camera drops, and the
 frames the client never saw), the server's CPU (/proc/PID/stat) and RSS (/proc/PID/status). With
 `LiveSetup.qtm_rt`, a Qualisys client (`qtm-rt` 3.1.0, `QtmClient`) streams 3D and 6D from the appliance's
-`[qtm_rt]` server beside the WebSocket client: its receive times, joined by frame number with the WebSocket's
-stamps, give the QTM stream's latency and its latency added over the WebSocket, and the frames it missed.
+`[qtm_rt]` server beside the WebSocket client, in a process of its own: its receive times, joined by frame
+number with the WebSocket's stamps, give the QTM stream's latency and its latency added over the WebSocket, and
+the frames it missed; the server's log gives the CPU time it spent packing and writing each QTM frame.
 Optionally keeps running to sample RSS for the memory check. `cpu_hogs` saturates the machine for the overload run. NOT here:
 offline figures (`bench.offline`), starting and stopping the server (`bench.harness`).
 """
@@ -21,6 +22,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -199,59 +201,109 @@ class LiveClient(threading.Thread):
         )
 
 
-class QtmClient(threading.Thread):
-    """The Qualisys client `qtm-rt` (its asyncio connection, on this thread's own loop) streaming every frame's
-    3D and 6D from the appliance's QTM RT server; keeps (frame number, receive time) while `recording`."""
+class QtmClient:
+    """The Qualisys client `qtm-rt` 3.1.0 streaming every frame's 3D and 6D from the appliance's QTM RT server,
+    in a process of its own (`python -m bench.qtm_rt_stream --client PORT`): with its own GIL, neither client's
+    work delays the other's receipt, and CLOCK_MONOTONIC is system-wide, so its receive times compare with the
+    WebSocket client's. Keeps (frame number, receive time) of the frames received while `recording`;
+    `finish()` ends the process and collects them."""
 
     def __init__(self, port: int) -> None:
-        super().__init__(name="bench-qtm", daemon=True)
         self.port = port
         self.frames: list[tuple[int, int]] = []  # (frame number, monotonic ns when qtm-rt handed it over)
         self.total = 0
-        self.recording = False
+        self.cpu_us_per_frame: float | None = None  # the client process's CPU time per frame streamed
         self.error: str | None = None
         self.connected = threading.Event()
-        self._stop_event = threading.Event()
+        self._windows: list[list[int]] = []  # [on, off] monotonic ns of each recording span
+        self._result: dict[str, Any] | None = None
+        self._proc: subprocess.Popen[str] | None = None
+        self._reader: threading.Thread | None = None
+
+    @property
+    def recording(self) -> bool:
+        return bool(self._windows) and len(self._windows[-1]) == 1
+
+    @recording.setter
+    def recording(self, on: bool) -> None:
+        now = time.monotonic_ns()
+        if on and not self.recording:
+            self._windows.append([now])
+        elif not on and self.recording:
+            self._windows[-1].append(now)
+
+    def start(self) -> None:
+        cmd = [sys.executable, "-m", "bench.qtm_rt_stream", "--client", str(self.port)]
+        root = Path(__file__).resolve().parent.parent  # the checkout bench/ sits in
+        self._proc = subprocess.Popen(
+            cmd, cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1
+        )
+        self._reader = threading.Thread(target=self._read, name="bench-qtm", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self._proc is not None and self._proc.stdout is not None
+        for line in self._proc.stdout:
+            if line.startswith("ready"):
+                self.connected.set()
+            elif line.startswith("error"):
+                self.error = line[len("error ") :].strip()
+            elif line.startswith("{"):
+                self._result = json.loads(line)
+        if self.error is None and self._result is None:
+            self.error = f"the qtm-rt client process exited ({self._proc.wait()}) without a result"
+        self.connected.set()
 
     def stop(self) -> None:
-        self._stop_event.set()
+        proc = self._proc
+        if proc is not None and proc.stdin is not None and not proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                proc.stdin.write("stop\n")
+                proc.stdin.close()
 
-    def _on_packet(self, packet: Any) -> None:
-        now = time.monotonic_ns()
-        self.total += 1
-        if self.recording:
-            self.frames.append((int(packet.framenumber), now))
-
-    def run(self) -> None:
-        import asyncio
-
+    def join(self, timeout_s: float = 10.0) -> None:
+        proc = self._proc
+        if proc is None:
+            return
         try:
-            asyncio.run(self._session())
-        except Exception as err:  # reported in the result; the server may have died
-            self.error = f"{type(err).__name__}: {err}"
-        finally:
-            self.connected.set()
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+        if self._reader is not None:
+            self._reader.join(timeout_s)
 
-    async def _session(self) -> None:
-        import asyncio
+    def finish(self, timeout_s: float = 10.0) -> None:
+        """Stop the client process and keep the frames received inside the recording spans."""
+        self.recording = False
+        self.stop()
+        self.join(timeout_s)
+        res = self._result or {}
+        got = [(int(f), int(t)) for f, t in res.get("frames", [])]
+        self.frames = [(f, t) for f, t in got if any(w[0] <= t <= w[-1] for w in self._windows)]
+        self.total = int(res.get("total", 0))
+        if self.total:
+            self.cpu_us_per_frame = round(int(res.get("cpu_ns", 0)) / self.total / 1e3, 1)
 
-        import qtm_rt
 
-        conn = None
-        for _ in range(10):  # a loaded machine may answer late: retry (qtm-rt returns None or times out)
-            with contextlib.suppress(TimeoutError, OSError):
-                conn = await qtm_rt.connect("127.0.0.1", port=self.port, version="1.25", timeout=5)
-            if conn is not None:
-                break
-            await asyncio.sleep(0.5)
-        if conn is None:
-            raise LiveBenchError(f"qtm-rt could not connect to the QTM RT server on port {self.port}")
-        await conn.stream_frames("allframes", ["3d", "6d"], self._on_packet)
-        self.connected.set()
-        while not self._stop_event.is_set():
-            await asyncio.sleep(0.1)
-        await conn.stream_frames_stop()
-        conn.disconnect()
+_QTM_CPU_RE = re.compile(
+    r"qtm-rt: client \d+ streamed .*took p50 ([\d.]+) µs, p99 ([\d.]+) µs CPU \(last (\d+)"
+)
+
+
+def qtm_server_cpu_us(server: MvcapRun, timeout_s: float = 5.0) -> dict[str, float] | None:
+    """The CPU time the server's pipeline thread spent packing and writing a frame to its QTM clients (p50,
+    p99 µs over its last frames), from the line `outputs.qtm_rt` logs when a client stops streaming."""
+    end = time.monotonic() + timeout_s
+    while True:
+        found = _QTM_CPU_RE.findall(server.log_text())
+        if found or time.monotonic() >= end:
+            break
+        time.sleep(0.1)
+    if not found:
+        return None
+    p50, p99, n = found[-1]
+    return {"p50": float(p50), "p99": float(p99), "frames": int(n)}
 
 
 def free_tcp_port() -> int:
@@ -350,7 +402,14 @@ def _window(
     dropped = delta["dropped_sets"] + delta["stale"]  # from the fusion queue, or too old when their turn came
     latency = _latency(client.got.stamps)
     headline = latency["set_complete_to_sent"]
-    qtm_result = None if qtm is None else qtm_stream_result(qtm.frames, frames, client.got.stamps)
+    qtm_result = None
+    if qtm is not None:  # the qtm-rt process ends here: its frames, then the server's CPU line
+        qtm.finish()
+        if qtm.error:
+            raise LiveBenchError(f"qtm-rt client failed: {qtm.error}")
+        qtm_result = qtm_stream_result(qtm.frames, frames, client.got.stamps)
+        qtm_result["client_cpu_us_per_frame"] = qtm.cpu_us_per_frame
+        qtm_result["server_pack_write_cpu_us"] = qtm_server_cpu_us(server)
     return {
         "qtm_rt": qtm_result,
         "latency_definition": "frame set complete (its last frame grabbed) → WebSocket message serialised to send",

@@ -50,6 +50,9 @@ TARGETS = {
     "detection_ms_per_frame": 0.08,
     "overload_frame_periods": 3.0,  # p99 ≤ this many frame periods + processing (the quiet run's p50)
     "qtm_rt_added_p99_ms": 0.5,  # the QTM RT stream's p99 latency added over the WebSocket's (issue 15)
+    "labelling_ms_per_set": 0.2,  # marker-set labelling + 4 rigid bodies per frame set (issue 14)
+    "cluster_added_same_host_p99_ms": 0.5,  # node -> centre (issue 16)
+    "cluster_added_namespaces_p99_ms": 1.0,
 }
 
 
@@ -746,6 +749,8 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         )
     rows.extend(_live_rows(result))
     rows.extend(qtm_rt_rows(result))
+    rows.extend(_cluster_rows(result))
+    rows.extend(_labelling_rows(result))
     rows.extend(_peer_rows(result))
     mem = result.get("memory") or {}
     if mem.get("samples"):
@@ -849,6 +854,12 @@ def qtm_rt_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         )
         target = TARGETS["qtm_rt_added_p99_ms"]
         verdict = _miss(added["p99"], target, False)
+        cpu = q.get("server_pack_write_cpu_us") or {}
+        cpu_text = (
+            f"; server packs and writes a frame in p50 {cpu['p50']:.0f}, p99 {cpu['p99']:.0f} µs CPU"
+            if cpu
+            else ""
+        )
         if q["missing_vs_ws"]:
             verdict += f"; {q['missing_vs_ws']} frames the WebSocket had were missing (target 0)"
         rows.append(
@@ -857,14 +868,59 @@ def qtm_rt_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "added over the WebSocket, p99",
                 "target": f"added ≤ {target:g}, 0 missing",
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g} (WebSocket client p50 {ws['p50']:.3g}, "
-                f"p99 {ws['p99']:.3g}); added p50 {added['p50']:.3g}, p99 {added['p99']:.3g}",
+                f"p99 {ws['p99']:.3g}); added p50 {added['p50']:.3g}, p99 {added['p99']:.3g}{cpu_text}",
                 "verdict": verdict,
                 "bound": f"{q['frames_compared']} frames compared, {q['missing_vs_ws']} missing, "
-                f"{q['extra_vs_ws']} extra; both clients read the same bus, each with its own queue, and "
-                "qtm-rt parses every packet in Python on an asyncio loop",
+                f"{q['extra_vs_ws']} extra; qtm-rt in a process of its own; the server writes each QTM frame in "
+                "the bus's fan-out, before the WebSocket sender is woken, so on a quiet machine the QTM stream "
+                "adds at most that CPU time; on a loaded one, both clients wait for a core",
             }
         )
     return rows
+
+
+def _cluster_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The node -> centre added latency of `bench.cluster` (issue 16), same host and across namespaces."""
+    c = result.get("cluster") or {}
+    rows = []
+    for key, where, target in (
+        ("p99_added_same_host_ms", "same host", TARGETS["cluster_added_same_host_p99_ms"]),
+        ("p99_added_namespaces_ms", "across network namespaces", TARGETS["cluster_added_namespaces_p99_ms"]),
+    ):
+        v = c.get(key)
+        if v is None:
+            continue
+        rows.append(
+            {
+                "figure": f"cluster, node → centre added latency, {where}, p99 (ms)",
+                "target": f"≤ {target:g}",
+                "measured": f"{v:.3g}",
+                "verdict": _miss(float(v), target, False),
+                "bound": f"{c.get('nodes', '?')} nodes, {c.get('cameras', '?')} cameras over Zenoh: the node's "
+                "publish time to the frames sitting in their sets at the centre; Python's per-message decoding "
+                "and assembly at the centre (docs/deployment.md)",
+            }
+        )
+    return rows
+
+
+def _labelling_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """Labelling + rigid bodies per frame set (`bench.labelling`, issue 14)."""
+    v = result.get("labelling") or {}
+    if "ms_per_set" not in v:
+        return []
+    target = TARGETS["labelling_ms_per_set"]
+    return [
+        {
+            "figure": "labelling (41-marker subject) + 4 rigid bodies per frame set (CPU ms)",
+            "target": f"≤ {target:g}",
+            "measured": f"{v['ms_per_set']:.3g} (labelling {v['labelling_ms_per_set']:.3g}, bodies "
+            f"{v['bodies_ms_per_set']:.3g}); labels {v['labels_correct']:.2%} correct, {v['labels_wrong']:.2%} wrong",
+            "verdict": _miss(float(v["ms_per_set"]), target, False),
+            "bound": "both stages are many small NumPy calls per frame set (fits per segment and per body); "
+            "meeting it needs them batched or compiled as mvcap.kernels",
+        }
+    ]
 
 
 def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:

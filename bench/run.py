@@ -161,12 +161,36 @@ def _cluster(level: BenchLevel) -> dict[str, Any]:
     from bench.cluster import run_cluster_bench
     from bench.harness import ServerStartError
 
-    window_s = 20.0 if level.name == "full" else 5.0  # ≥ the 5 s the status's transit p99 covers
+    full = level.name == "full"
+    window_s = 20.0 if full else 5.0  # ≥ the 5 s the status's transit p99 covers
     with tempfile.TemporaryDirectory(prefix="mvcap-bench-cluster-") as tmp:
-        try:
-            return run_cluster_bench(window_s, Path(tmp), say)
+        try:  # full: 4 nodes and the 60 s scale run (32 replay cameras, 120 fps); quick: 2 nodes, ≤ 20 s
+            return run_cluster_bench(window_s, Path(tmp), say, 60.0 if full else None, 4 if full else 2)
         except (OSError, TimeoutError, RuntimeError, ServerStartError) as err:  # a result, not a crash
             return {"error": f"{type(err).__name__}: {err}"}
+
+
+def _page(level: BenchLevel) -> dict[str, Any]:
+    """The operator page at 240 fps input in headless Chromium (`bench.page_smoothness`); full level only: it
+    takes ~40 s (two 10 s windows, start-up, the browser)."""
+    if level.name != "full":
+        return {"skipped": "full level only (~40 s)"}
+    from bench.harness import ServerStartError
+    from bench.page_smoothness import PageBenchError, measure
+
+    say("page: the operator page in headless Chromium, 8 replay cameras at 240 fps")
+    try:
+        return measure()
+    except (PageBenchError, ServerStartError, OSError, ImportError) as err:  # no browser here: a result
+        return {"error": f"{type(err).__name__}: {err}"}
+
+
+def _labelling(level: BenchLevel) -> dict[str, Any]:
+    """Marker-set labelling + 4 rigid bodies per frame set, CPU ms (`bench.labelling`); ~2 s, every level."""
+    from bench.labelling import run_labelling_bench
+
+    say("labelling: a 41-marker subject labelled + 4 rigid bodies, CPU ms per frame set")
+    return run_labelling_bench(120 if level.name == "smoke" else 570)
 
 
 def run_bench(req: BenchRequest) -> tuple[Path, Path]:
@@ -211,6 +235,8 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
         "memory": lr.memory,
         "overload": lr.overload,
         "cluster": cluster,
+        "page_smoothness": _page(level) if req.live else {"skipped": "--no-live"},
+        "labelling": _labelling(level),
         "startup_s": lr.startup_s,
         "detection_ms_per_frame": offline["detection_ms_per_frame"],
         "scaling": scaling,

@@ -26,7 +26,7 @@ from urllib.parse import unquote
 
 import numpy as np
 
-from drivers.base import CameraDevice, CameraInfo, CaptureContext, SettingRange
+from drivers.base import CameraDevice, CameraInfo, CaptureContext, SettingRange, trigger_set_rate
 from drivers.config import AravisCameraConfig, camera_setting_ranges, validate_options, with_context
 from mvcap.errors import ConfigError, DeviceNotFoundError, DeviceTimeoutError, DriverError
 from mvcap.messages import Frame
@@ -197,8 +197,14 @@ class AravisCamera:
 
     @property
     def setting_ranges(self) -> dict[str, SettingRange]:
-        """ExposureTime and Gain limits as the camera reports them (read once at open)."""
-        return dict(self._ranges)
+        """ExposureTime, Gain and (free-running) AcquisitionFrameRate limits as the camera reports them (read once
+        at open); with TriggerMode on the frame rate is the trigger's, read-only."""
+        ranges = dict(self._ranges)
+        if self.config.trigger_mode == "on":
+            fps = float(_safe(self._cam.get_frame_rate) or self.config.fps or 0.0) if self._cam else 0.0
+            why = f"TriggerMode on ({self.config.trigger_source}): the trigger box's rate, [capture] fps_hz"
+            ranges["fps_hz"] = trigger_set_rate(fps, why)
+        return ranges
 
     def stats(self) -> dict[str, int]:
         """frames, bad_buffers, missing_frames (frame-id gaps), timeouts, time_backwards, and stream counters."""
@@ -279,6 +285,8 @@ class AravisCamera:
 
     def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
         """Change exposure_us, gain_db, fps, trigger_mode ("on"/"off"), trigger_source while streaming."""
+        if "fps_hz" in settings:  # the API's name (`drivers.base.CAMERA_SETTINGS`) for the option `fps`
+            settings = {k: v for k, v in settings.items() if k != "fps_hz"} | {"fps": settings["fps_hz"]}
         merged = self.config.model_dump() | settings
         new = validate_options(AravisCameraConfig, self.url, merged)
         unknown = set(settings) - {"exposure_us", "gain_db", "fps", "trigger_mode", "trigger_source"}
@@ -300,6 +308,7 @@ class AravisCamera:
             "exposure_us": _safe(cam.get_exposure_time),
             "gain_db": _safe(cam.get_gain),
             "fps": _safe(cam.get_frame_rate),
+            "fps_hz": _safe(cam.get_frame_rate),
             "trigger_mode": (_safe(lambda: cam.get_string("TriggerMode")) or "off").lower(),
             "trigger_source": _safe(cam.get_trigger_source),
             "pixel_format": _safe(cam.get_pixel_format_as_string),
@@ -343,6 +352,7 @@ def _device_ranges(cam: Any) -> dict[str, SettingRange]:
     features = {
         "exposure_us": (cam.is_exposure_time_available, cam.get_exposure_time_bounds),
         "gain_db": (cam.is_gain_available, cam.get_gain_bounds),
+        "fps_hz": (cam.is_frame_rate_available, cam.get_frame_rate_bounds),
     }
     out: dict[str, SettingRange] = {}
     for name, (available, bounds) in features.items():

@@ -69,19 +69,23 @@ class CameraInfo:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
-CAMERA_SETTINGS = ("exposure_us", "gain_db")
-"""The numeric camera settings the appliance changes while it runs (the API's PATCH /cameras/{id})."""
+CAMERA_SETTINGS = ("exposure_us", "gain_db", "fps_hz")
+"""The numeric camera settings the appliance changes while it runs (the API's PATCH /cameras/{id}). `fps_hz` only
+where the camera free-runs at its own rate; a triggered one reports it `read_only`."""
 
 
 @dataclass(frozen=True)
 class SettingRange:
     """The values a camera accepts for one numeric setting: `min`..`max`, `max` included, `min` unless
-    `min_exclusive`. `unit` is how the value is counted (µs, dB, or the driver's own units)."""
+    `min_exclusive`. `unit` is how the value is counted (µs, dB, or the driver's own units). `read_only`: why the
+    camera takes no value for it (e.g. the frame rate of a triggered camera: set by the trigger); `min` = `max` =
+    the value in force."""
 
     min: float
     max: float
     unit: str
     min_exclusive: bool = False
+    read_only: str | None = None
 
     def describe(self) -> str:
         low = f"more than {self.min:g}" if self.min_exclusive else f"{self.min:g}"
@@ -90,6 +94,11 @@ class SettingRange:
     def contains(self, value: float) -> bool:
         above = value > self.min if self.min_exclusive else value >= self.min
         return above and value <= self.max
+
+
+def trigger_set_rate(fps_hz: float, reason: str) -> SettingRange:
+    """The `fps_hz` entry of a camera whose frames come at a trigger's rate, not its own: read-only, with why."""
+    return SettingRange(fps_hz, fps_hz, "Hz", read_only=f"set by the trigger: {reason}")
 
 
 def check_settings(
@@ -102,8 +111,10 @@ def check_settings(
     for name, value in settings.items():
         r = ranges.get(name)
         if r is None:
-            known = ", ".join(sorted(ranges)) or "none"
+            known = ", ".join(sorted(k for k, v in ranges.items() if v.read_only is None)) or "none"
             problems.append(f"{name}: {device} has no adjustable {name} (adjustable: {known})")
+        elif r.read_only is not None:
+            problems.append(f"{name}: read-only on {device}: {r.read_only}")
         elif isinstance(value, bool) or not isinstance(value, int | float):
             problems.append(f"{name}: must be a number ({r.describe()}), not {type(value).__name__}")
         elif not r.contains(float(value)):

@@ -368,6 +368,7 @@ _SETTING_FIELDS: dict[str, dict[str, tuple[type[BaseModel], str, str]]] = {
     "aravis": {
         "exposure_us": (AravisCameraConfig, "exposure_us", "µs"),
         "gain_db": (AravisCameraConfig, "gain_db", "dB"),
+        "fps_hz": (AravisCameraConfig, "fps", "Hz"),  # free-running only: triggered, the trigger's (read-only)
     },
 }  # fmt: skip
 

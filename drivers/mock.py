@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from drivers.base import CameraInfo, CaptureContext, SettingRange
+from drivers.base import CameraInfo, CaptureContext, SettingRange, trigger_set_rate
 from drivers.config import MockCameraConfig, camera_setting_ranges, with_capture_context, with_context
 from drivers.schedule import TriggerSchedule
 from mvcap.errors import ConfigError, DriverError, MvcapError
@@ -204,6 +204,21 @@ class MockRenderer:
             self._truth_at(camera_index, k)
         self.render(camera_index, 0)
 
+    def prepare_live(self, camera_index: int) -> threading.Thread:
+        """`prepare` for a live camera: the first block of truth and the stamps now, the rest of the scene on a
+        daemon thread, so that the camera streams within a second (the whole scene's truth costs 0.2–0.4 s of
+        CPU per camera, 2 s for 8 at start-up). A frame whose block is not there yet computes it (~15 ms)."""
+        self._truth_at(camera_index, 0)
+        self.render(camera_index, 0)
+
+        def fill() -> None:
+            for k in range(TRUTH_BLOCK_FRAMES, self.scene.n_frames, TRUTH_BLOCK_FRAMES):
+                self._truth_at(camera_index, k)
+
+        thread = threading.Thread(target=fill, name=f"mock-truth:{camera_index}", daemon=True)
+        thread.start()
+        return thread
+
     def truth_px(self, camera_index: int, scene_frame: int) -> FloatArray:
         """(M, 2) distorted pixel positions of the markers, NaN where this camera cannot see them."""
         return np.array(self._truth_at(camera_index, scene_frame)[0], dtype=np.float64)
@@ -360,8 +375,9 @@ class MockCamera:
 
     @property
     def setting_ranges(self) -> dict[str, SettingRange]:
-        """The bounds of `MockCameraConfig` (the mock's "device" limits)."""
-        return camera_setting_ranges("mock")
+        """The bounds of `MockCameraConfig` (the mock's "device" limits); the frame rate is the trigger's."""
+        why = "a mock camera exposes on the rig's software trigger schedule ([capture] fps_hz; restart to change)"
+        return camera_setting_ranges("mock") | {"fps_hz": trigger_set_rate(self._fps, why)}
 
     def _settings(self) -> dict[str, Any]:
         r = self._renderer
@@ -477,7 +493,7 @@ def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) ->
         marker_peak=config.marker_peak,
         gain_db=config.gain_db,
     )
-    renderer.prepare(index)
+    renderer.prepare_live(index)
     return MockCamera(url, renderer, index, config)
 
 

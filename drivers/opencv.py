@@ -192,8 +192,9 @@ class OpenCVCamera:
 
     @property
     def setting_ranges(self) -> dict[str, SettingRange]:
-        """The options' bounds of this backend (OpenCV's videoio reports no control limits); none for a file."""
-        return camera_setting_ranges(self.backend)
+        """The options' bounds of this backend (OpenCV's videoio reports no control limits); none for a file. No
+        frame rate: OpenCV changes it only on a re-open."""
+        return {k: r for k, r in camera_setting_ranges(self.backend).items() if k != "fps_hz"}
 
     def apply_settings(self, settings: dict[str, Any]) -> dict[str, Any]:
         """Change exposure_us, gain, trigger_mode while open (size, fps and FOURCC need a re-open).

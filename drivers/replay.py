@@ -29,7 +29,7 @@ from urllib.parse import unquote, urlsplit
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.base import CameraInfo, CaptureContext, SettingRange
+from drivers.base import CameraInfo, CaptureContext, SettingRange, trigger_set_rate
 from drivers.config import MockCameraConfig, ReplayCameraConfig, with_capture_context, with_context
 from drivers.schedule import TriggerSchedule
 from mvcap.errors import ConfigError, DeviceNotFoundError, DriverError, MvcapError
@@ -100,8 +100,9 @@ class ReplayCamera:
 
     @property
     def setting_ranges(self) -> dict[str, SettingRange]:
-        """None: held frames have neither exposure nor gain to change."""
-        return {}
+        """Held frames have neither exposure nor gain to change; the frame rate is the trigger's."""
+        why = "a replay camera serves its frames on the rig's software trigger schedule ([capture] fps_hz)"
+        return {"fps_hz": trigger_set_rate(self._fps, why)}
 
     def _settings(self) -> dict[str, Any]:
         return {"fps": self._fps, "frames": len(self.frames), "loop": self._config.loop}

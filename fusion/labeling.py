@@ -7,14 +7,17 @@ and writes the labels on the frame's `labels` (unlabelled rows keep the tracker'
 
 Method, per frame set (measured rows only; predicted rows keep their ID's label but are no evidence):
 1. Check: every labelled track is tested against its labelled rigid partners (pairs whose learned distance SD is
-   below `rigid_sd_mm`); a track that breaks more of them than it keeps for `strikes` frames loses its label.
+   below `rigid_sd_mm`); a track that breaks more of them than it keeps for `strikes` frames loses its label;
+   two labelled tracks that fit far better swapped (the tracker exchanged their IDs) exchange labels (`_swap`).
 2. Grow: each free label (held by no track seen now) × each unlabelled track is scored by its distances to the
    labelled tracks over the rigid pairs; a pair is taken when it agrees with 2 or more partners, breaks none, and
    is the only plausible track for the label and the only plausible label for the track (the margin test).
 3. Seed: a segment none of whose markers is labelled is searched whole: track triples matching its widest
    triangle up to scale (0.8–1.25), a proper similarity fit of its template predicting the rest, hypotheses
    costed by fit residual, markers missing and (planar or 3-marker segments, while the subject stands as in
-   the take learned) the world's up; the best is taken only when no other hypothesis comes within `margin`.
+   the take learned) the world's up; the best is taken only when no other hypothesis comes within `margin`
+   (rivals counted more widely than winners: `_unique_winner`). A 2-marker segment is seeded from its labelled
+   neighbours as a pair of tracks (`_seed_pair`).
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
 use the median of those known. A label once given sticks to its ID; a label whose track has gone is free for a
 new ID that fits it (re-labelling from the neighbours after an ID change). Never a guess: when two hypotheses
@@ -61,7 +64,19 @@ class LabellingConfig:
     up_deg: float = 30.0  # cost unit of the up's angle
     strikes: int = 3  # frames of broken rigid pairs before a label is taken off its track
     seed_every: int = 3  # frames between whole-segment searches while segments are missing
+    seed_eager: bool = True  # search every frame while under half the tracks seen are labelled
+    seed_pairs: bool = True  # label 2-marker segments from their neighbours as pairs of tracks
+    flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
+    rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
+    rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
     seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
+    seed_max_cost: float = (
+        4.0  # a whole-segment hypothesis costing more than this is no hypothesis, even alone
+    )
+    seed_soft_ratio: float = 3.0  # ... nor one breaking more than 1 in this many of its stable pairs kept
+    lever_rel: float = 0.1  # a neighbourhood's prediction gate grows by this share of its distance to them
+    swap_ratio: float = 0.7  # two labelled tracks swap labels when swapped they cost under this share of now
+    swap_gain: float = 8.0  # ... and this much less (capped squared residuals, in tolerances: 2 pairs broken)
 
 
 class Labeller:
@@ -141,7 +156,11 @@ class Labeller:
         if not free or labelled.all():
             return
         key = (frozenset(ids[~labelled].tolist()), frozenset(free))
-        periodic = self._frames % self.config.seed_every == 0
+        # Whole segments are searched from the first frame on, every frame while under half the tracks seen
+        # carry a label (a subject walking in), then every `seed_every` frames.
+        periodic = self._frames % self.config.seed_every == 1 or (
+            self.config.seed_eager and 2 * int(labelled.sum()) < ids.size
+        )
         if key == self._last_key and not periodic:
             return  # nothing changed since the last attempt: try again at the next period
         self._last_key = key
@@ -196,12 +215,53 @@ class Labeller:
         # A track breaking its own segment, or a whole segment sitting where its neighbours say it is not.
         suspect = ((h_bad >= 1) & (h_bad > h_good)) | ((s_bad >= 3) & (s_bad > 2 * s_good + h_good))
         self._strikes = np.where(suspect, self._strikes + 1, 0)
+        if (h_bad > 0).any():
+            self._swap(marks, where, np.flatnonzero(h_bad > 0))
         for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
             track = self.holder.get(mark)
             if track is not None:
                 self._unlabel(track)
         if self._frames % 10 == 1:
             self._update_scales(marks, np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2))
+
+    def _costs(self, x: FloatArray, cand: IntArray, where: FloatArray, skip: IntArray) -> FloatArray:
+        """Cost (X, K) of positions `x` (X, 3) as markers `cand` (K,): the sum over their rigid pairs to the
+        labelled markers `where` (M, 3; NaN none), those in `skip` left out, of min(residual / tolerance, 3)²."""
+        ok = np.all(np.isfinite(where), axis=1)
+        ok[skip] = False
+        k = np.flatnonzero(ok)
+        d = np.linalg.norm(x[:, None, :] - where[k][None, :, :], axis=2)  # (X, P)
+        expect, tol = self._expect[np.ix_(cand, k)], self._tol[np.ix_(cand, k)]  # (K, P)
+        res = np.minimum(np.abs(d[:, None, :] - expect[None, :, :]) / tol[None, :, :], 3.0) ** 2
+        return np.asarray(np.where(self.rigid[np.ix_(cand, k)][None, :, :], res, 0.0).sum(axis=2))
+
+    def _swap(self, marks: IntArray, where: FloatArray, bad: IntArray) -> None:
+        """Two labelled tracks the tracker swapped (an ID taking its neighbour's blob after an occlusion): each
+        track breaking a segment pair is tried as each labelled marker of its segment or near it; when the two
+        fit far better swapped than as labelled, their labels change places (both rigid fits say so: no
+        guess)."""
+        c = self.config
+        done: set[int] = set()
+        for a in bad.tolist():
+            if a in done or a not in self.holder:
+                continue
+            near = self.hard[a] | (self.soft[a] & (self.d_mm[a] < 300.0))
+            cand = np.flatnonzero(near & np.all(np.isfinite(where), axis=1))
+            cand = np.array([b for b in cand.tolist() if b not in done and b in self.holder], dtype=np.int64)
+            if not cand.size:
+                continue
+            for b in cand.tolist():
+                pair = np.array([a, b], dtype=np.int64)
+                cost = self._costs(where[pair], pair, where, pair)  # (2 positions, 2 markers)
+                now, swapped = cost[0, 0] + cost[1, 1], cost[0, 1] + cost[1, 0]
+                if now - swapped > c.swap_gain and swapped < c.swap_ratio * now:
+                    ta, tb = self.holder[a], self.holder[b]
+                    self._assign(ta, b)
+                    self._assign(tb, a)
+                    self._strikes[pair] = 0
+                    where[pair] = where[pair[::-1]]
+                    done.update((a, b))
+                    break
 
     def _update_scales(self, marks: IntArray, dist: FloatArray) -> None:
         seg = self.seg_of[marks]
@@ -292,7 +352,10 @@ class Labeller:
                 continue
             pred = scale * template[0] @ r.T + t
             dist = np.linalg.norm(q - pred, axis=1)
-            gate = c.tol_mm + 2.0 * rms
+            # A marker far from the partners fitted (a toe from the shank) is predicted less well: its gate
+            # grows with that lever; the runner-up must still be a gate further than the nearest.
+            lever = float(np.min(np.linalg.norm(dst - pred, axis=1)))
+            gate = c.tol_mm + 2.0 * rms + c.lever_rel * lever
             order = np.argsort(dist)
             if dist[order[0]] > gate or (dist.size > 1 and dist[order[1]] < dist[order[0]] + gate):
                 continue
@@ -311,9 +374,18 @@ class Labeller:
         found = False
         for s in order:
             idx = self._seg_idx[s]
-            if idx.size < 3 or held.intersection(idx.tolist()):
+            if idx.size < 2 or held.intersection(idx.tolist()):
                 continue
             rows, marks, free_rows = self._split(ids)
+            if idx.size == 2:
+                if (
+                    self.config.seed_pairs
+                    and rows.size
+                    and self._seed_pair(s, ids, p, rows, marks, free_rows)
+                ):
+                    held.update(idx.tolist())
+                    found = True
+                continue
             if free_rows.size < 3:
                 break
             if idx.size == 3 and not rows.size:
@@ -338,6 +410,42 @@ class Labeller:
                 found = True
         return found
 
+    def _seed_pair(
+        self, s: int, ids: IntArray, p: FloatArray, rows: IntArray, marks: IntArray, free_rows: IntArray
+    ) -> bool:
+        """A 2-marker segment (a toe and its foot marker, a knee and its shin) from its neighbours: every
+        ordered pair of unlabelled tracks costed by its stable pairs to the labelled tracks and by its own
+        distance; the best taken when it fits (each pair within tolerance on average) and the runner-up (the
+        same tracks swapped among them) costs `margin` × more. True when labelled."""
+        c, idx = self.config, self._seg_idx[s]
+        if free_rows.size < 1:
+            return False
+        where = np.full((len(self.names), 3), np.nan)
+        where[marks] = p[rows]
+        q = p[free_rows]
+        cost = self._costs(q, idx, where, np.zeros(0, dtype=np.int64))  # (U, 2)
+        k = np.flatnonzero(np.all(np.isfinite(where), axis=1))
+        n_pairs = self.rigid[np.ix_(idx, k)].sum(axis=1)  # (2,)
+        if (n_pairs < 3).any():
+            return False
+        d = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
+        a, b = int(idx[0]), int(idx[1])
+        own = np.minimum(np.abs(d - self._expect[a, b]) / self._tol[a, b], 3.0) ** 2
+        total = cost[:, 0][:, None] + cost[:, 1][None, :] + 3.0 * own  # (U as a, U as b)
+        np.fill_diagonal(total, np.inf)
+        flat = np.argsort(total, axis=None)[:2]
+        if total.size < 2 or not np.isfinite(total.flat[flat[0]]):
+            return False
+        ua, ub = np.unravel_index(flat[0], total.shape)
+        best, runner = float(total.flat[flat[0]]), float(total.flat[flat[1]])
+        if best > float(n_pairs.sum()) * 0.5 or own[ua, ub] > 1.0:
+            return False  # no pair of tracks fits it
+        if runner < c.margin * best + 2.0:
+            return False  # two fit alike: unlabelled rather than a guess
+        self._assign(int(ids[free_rows[ua]]), a)
+        self._assign(int(ids[free_rows[ub]]), b)
+        return True
+
     def _scale_range(self) -> tuple[float, float]:
         c = self.config
         known = self.seg_scale[np.isfinite(self.seg_scale)]
@@ -360,20 +468,28 @@ class Labeller:
         triples = _triangle_matches(template, self._bases[s], q, c.seed_tol_mm, lo, hi)
         if triples.size == 0:
             return None
-        mappings, scales = _predict(template, base, q, triples, 2.0 * c.fit_rms_mm)
+        mappings, scales, close = _predict(template, base, q, triples, 2.0 * c.fit_rms_mm)
         need = k if k <= 4 else k - 1  # a 5+ marker segment may miss one marker, no more
-        keep = ((mappings >= 0).sum(axis=1) >= need) & (scales >= lo) & (scales <= hi)
+        found = (mappings >= 0).sum(axis=1)
+        # One marker short of `need`: a rival, never a winner (the same shape beside, one marker just outside).
+        short = min(need - 1, 3) if k > 3 and c.rival_short else need
+        # ... and only when a track lies near the marker missing: the shape nearly whole, not a stray triangle.
+        whole = np.all((mappings >= 0) | close, axis=1)
+        keep = ((found >= need) | ((found >= short) & whole)) & (scales >= lo) & (scales <= hi)
         use_up = bool(np.isfinite(seg.up_spread_deg) and seg.up_spread_deg < c.up_spread_deg)
         planar = k == 3 or float(np.linalg.svd(template - template.mean(axis=0), compute_uv=False)[2]) < 15.0
         soft = self.soft[np.ix_(idx, anchor_marks)] if anchor_marks.size else np.zeros((k, 0), dtype=bool)
-        hyps: list[tuple[float, IntArray, float]] = []
+        hyps: list[tuple[float, IntArray, float, bool]] = []
         for mapping in mappings[keep]:
             got = mapping >= 0
             r, t, scale = kabsch(template[got], q[mapping[got]], scale=True)
             fit = scale * template[got] @ r.T + t - q[mapping[got]]
             rms = float(np.sqrt(np.mean(np.sum(fit**2, axis=1))))
-            if rms > c.fit_rms_mm * scale or not lo <= scale <= hi:
+            if rms > c.rival_rms * c.fit_rms_mm * scale or not lo <= scale <= hi:
                 continue
+            # A fit just over the RMS bound is no winner, but still a rival: the same shape beside the winner
+            # (a twin, a mirror) must not lose only by the noise of one frame.
+            poor = rms > c.fit_rms_mm * scale or int(got.sum()) < need
             cost = rms / (c.fit_rms_mm * scale) + float((~got).sum())
             angle = 180.0
             if use_up and planar:
@@ -387,27 +503,42 @@ class Labeller:
                 if s_bad > s_ok:
                     continue
                 cost += s_bad + 0.5 * max(0, 2 - s_ok)
-            elif k == 3 and angle > c.up_deg:
-                continue  # nothing to confirm a bare triangle: its neighbours, or standing as it stood
-            hyps.append((cost, mapping, scale))
+                poor = poor or c.seed_soft_ratio * s_bad > s_ok
+            elif (planar if c.flat_needs_up else k == 3) and angle > c.up_deg:
+                # Nothing to confirm a flat segment (a triangle, a head's four markers), whose mirror image fits
+                # it as well turned over: its neighbours, or standing as it stood.
+                continue
+            # Fits, but badly (hands held at the hips are not a pelvis): a rival still, never the winner.
+            hyps.append((cost, mapping, scale, poor or cost > c.seed_max_cost))
         if not hyps:
             return None
-        hyps.sort(key=lambda h: h[0])
-        best = hyps[0]
-        for other in hyps[1:]:
-            if other[0] >= best[0] + c.margin:
-                break
-            if not np.array_equal(other[1], best[1]):
-                return None  # two hypotheses fit alike: leave the segment unlabelled
-        return best[1], best[2]
+        return _unique_winner(hyps, c.margin, need)
+
+
+def _unique_winner(
+    hyps: list[tuple[float, IntArray, float, bool]], margin: float, need: int
+) -> tuple[IntArray, float] | None:
+    """The least-cost hypothesis (cost, mapping, scale, poor) when no rival comes within `margin` of it and it
+    is not `poor` (a rival only: a fit just over a bound, a marker short); else None (unlabelled, no guess)."""
+    hyps.sort(key=lambda h: h[0])
+    best = hyps[0]
+    for other in hyps[1:]:
+        if other[0] >= best[0] + margin:
+            break
+        o, b = other[1], best[1]
+        if int((o >= 0).sum()) < need and np.intersect1d(o[o >= 0], b[b >= 0]).size:
+            continue  # one marker short: a rival only as the same shape on other tracks (a twin)
+        if not np.all((o == b) | (o < 0) | (b < 0)):  # a subset of the winner is no rival
+            return None  # two hypotheses fit alike: leave the segment unlabelled
+    return None if best[3] else (best[1], best[2])
 
 
 def _predict(
     template: FloatArray, base: IntArray, q: FloatArray, triples: IntArray, gate_mm: float
-) -> tuple[IntArray, FloatArray]:
+) -> tuple[IntArray, FloatArray, NDArray[np.bool_]]:
     """For each base-triangle match (T, 3): the similarity fit of the template's base onto it (proper rotation,
     batched Kabsch–Umeyama), the track nearest each predicted marker within `gate_mm`·scale (one track per
-    marker; -1 none), as mappings (T, k), and the scales (T,)."""
+    marker; -1 none), as mappings (T, k), the scales (T,), and where a track lies within 2 × the gate (T, k)."""
     src = template[base]
     dst = q[triples]  # (T, 3, 3)
     cs, cd = src.mean(axis=0), dst.mean(axis=1)
@@ -418,7 +549,9 @@ def _predict(
     pred = scale[:, None, None] * np.einsum("kj,tij->tki", template, r) + t[:, None, :]  # (T, k, 3)
     dist = np.linalg.norm(pred[:, :, None, :] - q[None, None, :, :], axis=3)  # (T, k, U)
     near = np.argmin(dist, axis=2)
-    ok = np.take_along_axis(dist, near[..., None], axis=2)[..., 0] < gate_mm * scale[:, None]
+    nearest = np.take_along_axis(dist, near[..., None], axis=2)[..., 0]
+    ok = nearest < gate_mm * scale[:, None]
+    close = nearest < 2.0 * gate_mm * scale[:, None]  # a track near, if not inside the gate
     mapping = np.where(ok, near, -1).astype(np.int64)
     mapping[:, base] = triples
     for t_i in range(mapping.shape[0]):  # one track per marker: a doubly used track is no match for either
@@ -428,7 +561,7 @@ def _predict(
             dup = row == v
             dup[base] = False
             row[dup] = -1
-    return mapping, scale
+    return mapping, scale, close
 
 
 def _robust_fit(

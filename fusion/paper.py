@@ -21,7 +21,8 @@ The paper leaves these open; the choices (also in docs/fusion.md):
   increasing distance (Hungarian), and waits up to `wait_frames` while two candidates are within `ambiguity_mm`;
 - the space-time constraint (§III.B.1): a subsystem track whose position leaves the gate max(ε1, ε2) around the
   marker's prediction loses its global ID and is treated as new (this corrects a subsystem's ID swap); and
-  two IDs whose tracks stand at one place (within ε1) are one marker: the ID with the nearer prediction keeps it.
+  two IDs whose tracks stand at one place (within ε1) are one marker: the ID with the nearer prediction keeps it;
+  and a subsystem holds each ID on one local track only (`_one_row_per_id`, before Step 2 and in Step 9).
 
 Not here: 2D tracking and triangulation in the subsystems (`fusion.subsystem`), the filter (`fusion.filter`).
 """
@@ -226,6 +227,7 @@ class PaperFusion:
         cleared = idx[far]
         rows.gid[cleared] = -1
         self._cleared = cleared  # may join a marker in Steps 5–6 but not take a free ID
+        _one_row_per_id(rows, p_hat)
         self._one_marker_one_id(rows, p_hat)
 
     def _one_marker_one_id(self, rows: _Rows, p_hat: FloatArray) -> None:
@@ -514,6 +516,7 @@ class PaperFusion:
         """Step 9: feed the global IDs and fused positions back to every subsystem (classes 4 and 5 are the
         ones that change anything there: new tracks get their ID, occluded tracks the position to carry on).
         Tracks that lost their ID get -1, invalid ones `GHOST_ID`."""
+        _one_row_per_id(rows, self.filter.p)
         gid_all = rows.gid
         named = gid_all >= 0
         # Fused (or predicted) position of every row's marker, NaN for rows without an ID.
@@ -535,6 +538,41 @@ class PaperFusion:
         self._stats["local_rows"] = int(gid_all.size)
         self._stats["used_rows"] = int(np.count_nonzero(rows.used))
         return out
+
+
+def _one_row_per_id(rows: _Rows, ref_mm: FloatArray) -> None:
+    """A subsystem holds each global ID on one local track only (§III.B.1: one marker, one track).
+
+    When a marker comes back as a new track and Step 6 gives it the ID, the track that carried the ID through the
+    occlusion (class 5) still holds it; a subsystem's wrong match can also leave two tracks with one ID. The
+    track nearest `ref_mm` (the prediction, or in Step 9 the fused position) keeps the ID; a track with no 3D
+    position loses to one with a position; between two without, the older one (smaller local ID) keeps it.
+    The others lose the ID and are new again, so two points are never averaged into one marker.
+    """
+    idx = (rows.gid >= 0).nonzero()[0]
+    if idx.size < 2:
+        return
+    g = rows.gid.take(idx)
+    key = rows.sub.take(idx) * (int(g.max()) + 1) + g
+    order = np.argsort(key, kind="stable")
+    k = key.take(order)
+    dup = k[1:] == k[:-1]
+    if not dup.any():
+        return
+    for start in np.unique(np.flatnonzero(dup)):
+        if start > 0 and k[start - 1] == k[start]:
+            continue  # inside a run already handled
+        stop = start + 1
+        while stop < k.size and k[stop] == k[start]:
+            stop += 1
+        run = idx.take(order[start:stop])
+        gid = int(rows.gid[run[0]])
+        d = np.linalg.norm(rows.p.take(run, axis=0) - ref_mm[gid], axis=1) if gid < ref_mm.shape[0] else None
+        if d is None or not np.isfinite(d).any():
+            keep = run[np.argmin(rows.local_id.take(run))]
+        else:
+            keep = run[np.nanargmin(d)]
+        rows.gid[run[run != keep]] = -1
 
 
 def _sums_by_id(ids: IntArray, p: FloatArray, n: int) -> FloatArray:

@@ -33,7 +33,10 @@ rows and predicted rows are ignored):
 
 **Filter**: constant velocity on SE(3), an α-β filter on position and on rotation: predict p + v·dt and
 exp(ω·dt)·R; correct with the position residual and the rotation-vector residual log(R_meas · R_predᵀ).
-The pose reported when measured is the fit itself (no filter lag); the filter gives velocity and prediction.
+The position reported when measured is the fit itself (no filter lag). The rotation reported is the filter's, with
+a scalar Kalman gain per fit (`_rotation_gain`): `alpha_rotation` for a fit on every marker, less for a fit whose
+markers hold the rotation less well (3 of 4, a thin triangle: R ∝ tr(J⁻¹) of their lever arms), so the one
+marker missing does not make the rotation jitter; the filter also gives velocity and prediction.
 
 **Two similar bodies never swap**, for two reasons. While tracked, each body only takes markers inside its own
 prediction gate (a few mm), and the tracked bodies go first, so a neighbour's markers are not on offer. When a
@@ -149,6 +152,16 @@ def matrix_from_quat(q: FloatArray) -> FloatArray:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def _rotation_variance(body_mm: FloatArray) -> float:
+    """tr(J⁻¹) of markers (K, 3), J = Σ (|b|² I − b bᵀ), b about their centroid: a rigid fit's rotation variance
+    per unit marker variance (rad² / mm²), summed over the three axes; large for few, close or collinear
+    markers."""
+    b = body_mm - body_mm.mean(axis=0)
+    j = float(np.einsum("ki,ki->", b, b)) * np.eye(3) - b.T @ b
+    w = np.linalg.eigvalsh(j)
+    return float(np.sum(1.0 / np.maximum(w, 1e-6)))
 
 
 def _pairwise(p: FloatArray) -> FloatArray:
@@ -348,7 +361,8 @@ class RigidTrackerOptions:
     lies this close to where the pose puts it. `gate_mm`: the prediction gate of a tracked body, widened by
     `gate_growth_mm` per frame coasted, up to `max_gate_mm`. `max_rms_mm`: a fit with a larger RMS residual is
     refused. `max_coast_frames`: frames a body is predicted without markers before it is lost (then only the
-    search finds it). `alpha`, `beta`: the α-β gains of the SE(3) filter.
+    search finds it). `alpha`, `beta`: the α-β gains of the SE(3) filter. `alpha_rotation`: its rotation gain for
+    a fit on every marker (1: the fit's rotation as measured), the gain of a fit on fewer following from it.
     """
 
     distance_tol_mm: float = DEFAULT_DISTANCE_TOL_MM
@@ -360,6 +374,7 @@ class RigidTrackerOptions:
     max_coast_frames: int = 30
     alpha: float = 0.8
     beta: float = 0.3
+    alpha_rotation: float = 0.85
 
 
 @dataclass
@@ -387,7 +402,7 @@ class _Track:
 
     def correct(
         self, p_m: FloatArray, r_m: FloatArray, pred: tuple[FloatArray, FloatArray], dt_s: float, alpha: float,
-        beta: float,
+        beta: float, alpha_r: float,
     ) -> None:  # fmt: skip
         """The α-β update on SE(3): position residual and rotation-vector residual log(R_m R_predᵀ)."""
         p_pred, r_pred = pred
@@ -395,9 +410,10 @@ class _Track:
         rp = [pm[0] - pp[0], pm[1] - pp[1], pm[2] - pp[2]]
         rr = rotvec_log(r_m @ r_pred.T).tolist()
         # a second sight, or back from coasting: the whole residual (velocity from the jump)
-        a, b = (1.0, 1.0) if self.updates == 1 or self.coast > 0 else (alpha, beta)
+        first = self.updates == 1 or self.coast > 0
+        a, b, ar = (1.0, 1.0, 1.0) if first else (alpha, beta, alpha_r)
         self.p = np.array([pp[0] + a * rp[0], pp[1] + a * rp[1], pp[2] + a * rp[2]])
-        self.r = rotvec_exp((a * rr[0], a * rr[1], a * rr[2])) @ r_pred
+        self.r = rotvec_exp((ar * rr[0], ar * rr[1], ar * rr[2])) @ r_pred
         if dt_s > 0:
             k = b / dt_s
             self.v = [self.v[i] + k * rp[i] for i in range(3)]
@@ -445,6 +461,7 @@ class RigidBodyTracker:
         self._models: list[_Model] = []
         self._tracks: dict[str, _Track] = {}
         self._weights: FloatArray | None = None  # this frame's point weights (`step`)
+        self._gains: dict[tuple[str | int, ...], float] = {}  # rotation gain per body and marker subset
         self.set_bodies(bodies)
 
     @property
@@ -455,6 +472,7 @@ class RigidBodyTracker:
         names = [b.name for b in bodies]
         if len(set(names)) != len(names):
             raise ConfigError(f"rigid bodies: names must be unique, got {', '.join(names)}")
+        self._gains.clear()
         lim = SIMILARITY_FACTOR * self.options.distance_tol_mm
         old = {m.body.name: m.body for m in self._models}
         models = []
@@ -605,14 +623,35 @@ class RigidBodyTracker:
         if tr is None or searched:  # found by its geometry: a new track (its old velocity explains nothing)
             tr = _Track(fit.t.copy(), fit.r.copy())
         else:
-            tr.correct(fit.t, fit.r, pred or tr.predict(dt_s), dt_s, o.alpha, o.beta)
+            pred = pred or tr.predict(dt_s)
+            alpha_r = self._rotation_gain(model, fit)
+            tr.correct(fit.t, fit.r, pred, dt_s, o.alpha, o.beta, alpha_r)
             tr.coast = 0
         tr.t_ns, tr.frame = t_ns, fused.frame_index
         self._tracks[name] = tr
+        # The rotation reported is the filter's: the fit blended with the prediction (position: the fit).
+        r_out = tr.r
         return RigidBodyPose(
-            name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(fit.r), np.array(tr.v),
+            name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, quat_from_matrix(r_out), np.array(tr.v),
             np.array(tr.w), fit.rms_mm, ids[fit.point_idx], fit.body_idx,
         )  # fmt: skip
+
+    def _rotation_gain(self, model: _Model, fit: _Fit) -> float:
+        """The filter's rotation gain for this fit, a scalar Kalman gain P / (P + R): R, the fit's rotation
+        variance, ∝ tr(J⁻¹) with J = Σ (|b|² I − b bᵀ) over the markers used (b about their centroid: the
+        inertia of the lever arms); P is set so that a fit with every marker gets `alpha_rotation`. A fit on
+        3 markers of 4, or on a short or thin triangle, so leans more on the prediction; a well-spread fit
+        barely at all (a real turn is not smoothed away)."""
+        a_full = self.options.alpha_rotation
+        if a_full >= 1.0 or fit.body_idx.size == model.body.n_markers:
+            return a_full
+        key = (model.body.name, *fit.body_idx.tolist())
+        gain = self._gains.get(key)
+        if gain is None:  # once per body and subset of its markers
+            r_fit = _rotation_variance(model.body.markers_mm[fit.body_idx])
+            p_prior = _rotation_variance(model.body.markers_mm) * a_full / (1.0 - a_full)
+            gain = self._gains[key] = p_prior / (p_prior + r_fit)
+        return gain
 
     def _weighted(self, model: _Model, fit: _Fit, points: FloatArray) -> _Fit:
         """The fit's matches refitted with each point weighted by its residual (module docstring, 4.): the

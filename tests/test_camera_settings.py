@@ -43,7 +43,8 @@ def _camera(c: TestClient, i: int) -> dict[str, Any]:
 
 def test_cameras_report_their_ranges_and_the_schema_carries_every_backends_bounds(client: TestClient) -> None:
     ranges = client.get("/api/v1/cameras").json()[0]["setting_ranges"]
-    assert ranges["gain_db"] == {"min": -12.0, "max": 24.0, "unit": "dB", "min_exclusive": False}
+    gain = {"min": -12.0, "max": 24.0, "unit": "dB", "min_exclusive": False, "read_only": None}
+    assert ranges["gain_db"] == gain
     assert ranges["exposure_us"]["max"] == 1e6 and ranges["exposure_us"]["min_exclusive"] is True
     schema = client.get("/openapi.json").json()["components"]["schemas"]["CameraSettingsIn"]["properties"]
     assert schema["gain_db"]["maximum"] >= 48.0 and schema["gain_db"]["minimum"] <= -12.0  # mock and Aravis

@@ -18,6 +18,7 @@ import pytest
 
 from appliance.bus import Bus
 from appliance.capture import CameraSpec, CapturedFrame, CaptureSystem, FrameSetAssembler
+from appliance.nodes import NodeProcessOptions
 from drivers.base import CameraInfo, SettingRange
 from mvcap.errors import DeviceNotFoundError, DeviceTimeoutError
 from mvcap.messages import Blobs2D, Frame
@@ -310,12 +311,26 @@ def test_bus_close_releases_a_waiting_reader(closed_first: bool) -> None:
         assert sub.get_blocking(5) is None
 
 
-@pytest.mark.slow  # node processes start and are killed and restarted
-def test_capture_node_process_delivers_blobs_previews_settings_and_survives_being_killed() -> None:
+def _node_capture(transport: str) -> Any:
+    """The capture-node class of `capture.transport`: pipes, or the cluster's node and centre over Zenoh."""
+    from appliance.cluster.local import LocalCluster
     from appliance.nodes import ProcessCapture
 
+    return LocalCluster if transport == "zenoh" else ProcessCapture
+
+
+TRANSPORTS = pytest.mark.parametrize("transport", ["pipe", "zenoh"])
+
+
+@pytest.mark.slow  # node processes start and are killed and restarted
+@TRANSPORTS
+def test_capture_node_process_delivers_blobs_previews_settings_and_survives_being_killed(
+    transport: str,
+) -> None:
     specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(2)]
-    pc = ProcessCapture(specs, 30.0, [0, 1], {}, deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2)
+    pc = _node_capture(transport)(
+        specs, 30.0, [0, 1], {}, NodeProcessOptions(deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2)
+    )
     pc.start()
     try:
         assert pc.wait_first_attempts(60)
@@ -331,7 +346,7 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
         wait_until(lambda: pc.metrics(0).fps_hz > 0, 5.0, "camera 0 reporting its frame rate", poll_s=0.1)
         assert pc.metrics(0).connected and pc.metrics(0).fps_hz > 0
 
-        proc = pc._links[0].proc
+        proc = pc.node_processes[0]
         assert proc is not None
         proc.kill()  # the node dies: the supervisor restarts it, sets flow again
         wait_until(
@@ -348,15 +363,16 @@ def test_capture_node_process_delivers_blobs_previews_settings_and_survives_bein
 
 
 @pytest.mark.slow  # node processes start
-def test_capture_nodes_that_do_not_stop_in_time_are_killed_not_waited_for() -> None:
+@TRANSPORTS
+def test_capture_nodes_that_do_not_stop_in_time_are_killed_not_waited_for(transport: str) -> None:
     """A node ignores SIGTERM (systemd signals the whole group; the parent decides): a late node must be
     SIGKILLed, so `stop` ends within its budget and leaves no node behind (R11: terminate() only waited)."""
-    from appliance.nodes import ProcessCapture
-
     specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(4)]
-    pc = ProcessCapture(specs, 30.0, [0, 1, 2, 3], {}, deadline_ms=100.0, queue_size=64, nodes=2)
+    pc = _node_capture(transport)(
+        specs, 30.0, [0, 1, 2, 3], {}, NodeProcessOptions(deadline_ms=100.0, queue_size=64, nodes=2)
+    )
     pc.start()
-    procs = [link.proc for link in pc._links]
+    procs = list(pc.node_processes)
     try:
         assert pc.wait_first_attempts(60)
         for proc in procs:  # what SIGTERM to the process group does to a node: nothing
@@ -372,6 +388,13 @@ def test_capture_nodes_that_do_not_stop_in_time_are_killed_not_waited_for() -> N
     assert took_s < 0.5, f"stop took {took_s:.2f} s: it waited for late nodes instead of killing them"
 
 
+def _drain(pc: Any) -> None:
+    """Drop the sets already assembled, as a client that starts reading now. Not `assembler.clear()`: that forgets
+    which triggers were emitted, so a frame of one still on its way from the other node opens a set of its own."""
+    while pc.assembler.get(0.0) is not None:
+        pass
+
+
 def _sets_complete(pc: Any, n: int = 5) -> bool:
     """Whether every camera is connected and the next `n` frame sets (each waited for up to 1 s) are complete."""
     if not all(pc.metrics(i).connected for i in range(len(pc.specs))):
@@ -381,21 +404,29 @@ def _sets_complete(pc: Any, n: int = 5) -> bool:
 
 
 @pytest.mark.slow  # node processes start and are killed and restarted
-def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_their_cameras() -> None:
+@TRANSPORTS
+def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_their_cameras(
+    transport: str,
+) -> None:
     """4 mock cameras over 2 node processes: complete sets of one trigger index, previews and settings per camera,
     and a killed node restarts while the other keeps delivering."""
-    from appliance.nodes import ProcessCapture, split_cameras
+    from appliance.nodes import split_cameras
 
     assert split_cameras(4, 2) == [(0, 2), (2, 4)] and split_cameras(1, 2) == [(0, 1)]
     specs = [CameraSpec(f"mock://paper/{i}", {"fps": 30.0, "scene": "walk"}, {}) for i in range(4)]
-    pc = ProcessCapture(specs, 30.0, [0, 1, 2, 3], {}, deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2,
-                        nodes=2)  # fmt: skip
+    pc = _node_capture(transport)(
+        specs,
+        30.0,
+        [0, 1, 2, 3],
+        {},
+        NodeProcessOptions(deadline_ms=100.0, queue_size=64, restart_backoff_s=0.2, nodes=2),
+    )
     pc.start()
     try:
         assert pc.wait_first_attempts(60)
         # the second node may start its cameras a little later: wait for a complete set before counting
         wait_until(lambda: _sets_complete(pc), 30.0, "complete frame sets from both nodes", poll_s=0.0)
-        pc.assembler.clear()
+        _drain(pc)
         sets = [s for s in (pc.assembler.get(5.0) for _ in range(10)) if s is not None]
         done = [s for s in sets if s.complete]
         assert len(done) >= 9, f"only {len(done)} of {len(sets)} sets complete: the nodes' triggers disagree"
@@ -408,7 +439,7 @@ def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_thei
         assert pc.apply_settings(2, {"exposure_us": 600.0})["exposure_us"] == 600.0
         assert pc.settings(2)["exposure_us"] == 600.0 and pc.settings(1).get("exposure_us") != 600.0
 
-        proc = pc._links[1].proc
+        proc = pc.node_processes[1]
         assert proc is not None
         proc.kill()
         wait_until(
@@ -416,9 +447,41 @@ def test_two_capture_nodes_share_one_trigger_schedule_and_route_requests_to_thei
         )
         assert pc.node_restarts == 1 and pc.metrics(0).connected
         wait_until(lambda: _sets_complete(pc), 30.0, "complete frame sets after the restart", poll_s=0.0)
-        pc.assembler.clear()
+        _drain(pc)
         after = [s for s in (pc.assembler.get(5.0) for _ in range(5)) if s is not None]
         assert sum(s.complete for s in after) >= 4  # the restarted node rejoins the same schedule
     finally:
         pc.stop()
     assert not pc.running and not any(pc.metrics(i).connected for i in range(4))
+
+
+@pytest.mark.slow  # node processes start
+def test_on_the_zenoh_transport_the_appliance_fuses_previews_and_each_camera_keeps_its_own_threshold(
+    tmp_path: Any,
+) -> None:
+    """`capture.transport = "zenoh"`: the single host's nodes are the cluster's node code, reached over Zenoh;
+    through the REST API and the live stream the appliance works as on pipes: fused frames, a preview, and a
+    threshold set on one camera reaching that camera's detection inside its node (and no other camera's)."""
+    from fastapi.testclient import TestClient
+
+    from appliance.compose import build_appliance
+    from tests.test_api import make_config
+    from web.app import create_app
+
+    config = make_config(tmp_path, capture={"workers": "process", "transport": "zenoh", "nodes": 2})
+    with TestClient(create_app(build_appliance(config)), base_url="http://127.0.0.1") as c:
+
+        def blobs() -> list[int]:
+            ids = [cam["id"] for cam in c.get("/api/v1/rig").json()["rig"]["cameras"]][:2]
+            with c.websocket_connect("ws://127.0.0.1/api/v1/live?blobs=true") as ws:
+                last = [ws.receive_json() for _ in range(6)][-1]
+            by_id = {b["camera"]: len(b["xy_px"]) for b in last["blobs"]}
+            return [by_id.get(i, 0) for i in ids]
+
+        wait_until(lambda: min(blobs()) > 0, 60.0, "blobs from both nodes' cameras")
+        assert c.get("/api/v1/status").json()["pipeline"]["fused"] > 0
+        r = c.get("/api/v1/cameras/1/image")
+        assert r.status_code == 200 and r.content[:2] == b"\xff\xd8", r.text
+        r = c.patch("/api/v1/cameras/1", json={"threshold": 250})  # above the mock markers' peak (235)
+        assert r.status_code == 200 and r.json()["settings"]["threshold"] == 250, r.text
+        wait_until(lambda: (b := blobs())[1] == 0 and b[0] > 0, 30.0, "camera 1 alone blind")

@@ -54,7 +54,7 @@ def _frames_message(blobs: list[Blobs2D], seq: int = 1) -> bytes:
         packed = pack_frame(i, f, b, b.t_ns + 9)
         parts.append(len(packed).to_bytes(4, "little") + packed)
     header = wire.Header(wire.Kind.FRAMES, 42, seq, 123)
-    return wire.encode(header, wire.frames_body(b"B" + b"".join(parts)))
+    return wire.encode(header, b"".join(parts))
 
 
 def test_frames_cross_the_wire_exactly_with_trigger_seq_and_sensor_time() -> None:
@@ -84,6 +84,21 @@ def test_events_cross_the_wire_as_json_not_pickle() -> None:
     assert wire.event_from_payload(payload) == event
     dropped = DetectDropped(4, 99)
     assert wire.event_from_payload(wire.event_payload(dropped)) == dropped
+
+
+def test_commands_cross_the_wire_settings_previews_and_masks() -> None:
+    from appliance.nodes import ApplySettings, EncodeJpeg, SetMask
+
+    for cmd in (
+        ApplySettings(1, 0, {"exposure_us": 700.0, "threshold": 90}),
+        EncodeJpeg(2, 1, 70),
+        SetMask(3, 1, ((10.0, 20.5, 4.0), (300.0, 200.0, 12.0))),
+        SetMask(4, 0, ()),
+    ):
+        msg = wire.encode_json(wire.Header(wire.Kind.COMMAND, 9, cmd.req_id, 0), wire.command_payload(cmd))
+        assert wire.command_from_payload(wire.decode_json(msg)[0]) == cmd
+    with pytest.raises(wire.WireError, match="command 'SetMask'"):
+        wire.command_from_payload({"type": "SetMask", "req_id": 5, "camera": 0, "discs": [[1.0, 2.0]]})
 
 
 def test_a_message_of_another_wire_version_is_refused_naming_both_versions() -> None:

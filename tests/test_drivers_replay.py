@@ -124,7 +124,8 @@ def test_bad_urls_and_settings_say_what_to_do(tmp_path: Path) -> None:
     cam = _open("replay://mock/paper/0", frames=2)
     with pytest.raises(ConfigError, match="takes no settings"):
         cam.apply_settings({"exposure_us": 500})
-    assert cam.setting_ranges == {}
+    assert list(cam.setting_ranges) == ["fps_hz"]  # neither exposure nor gain; the rate is the trigger's
+    assert (cam.setting_ranges["fps_hz"].read_only or "").startswith("set by the trigger")
     assert camera_sync_source("replay://mock/paper/0") == "software-schedule"
 
 

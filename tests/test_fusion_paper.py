@@ -195,3 +195,44 @@ def test_epipolar_distance_without_a_line_is_never_a_match() -> None:
         d = epipolar_distance_px(sub.E, xl, np.zeros((2, 2)), sub.focal_px)
     assert (d[0] > 1e6).all()
     assert np.isfinite(d[1]).all() and (d[1] < 1e6).all()
+
+
+def _tracks(
+    sub: int, frame: int, rows: list[tuple[int, int, tuple[float, float, float], int]]
+) -> LocalTracks:
+    """rows: (local id, global id, position mm, state in both cameras)."""
+    return LocalTracks(
+        subsystem_id=sub,
+        cameras=(2 * sub, 2 * sub + 1),
+        frame_index=frame,
+        t_ns=0,
+        local_id=np.array([r[0] for r in rows]),
+        global_id=np.array([r[1] for r in rows]),
+        state=np.array([[r[3], r[3]] for r in rows], dtype=np.int8),
+        uv_px=np.full((len(rows), 2, 2), np.nan),
+        p_mm=np.array([r[2] for r in rows], dtype=float),
+        residual_mm=np.full(len(rows), 0.5),
+    )
+
+
+def test_a_subsystem_never_holds_one_global_id_on_two_tracks() -> None:
+    """A marker back after an occlusion as a new track takes its ID; the track that carried the ID through the
+    occlusion must give it up, and two tracks of one subsystem with one ID are not averaged into one marker."""
+    fusion = get_mode("paper", rig=make_preset("paper"), labels=["m"], rate_hz=30.0)
+    here = (500.0, 0.0, 1000.0)
+    for frame in range(3):
+        _, feedback = fusion.fuse([_tracks(0, frame, [(1, 0 if frame else -1, here, 1)])], frame, 0)
+    nan = (np.nan, np.nan, np.nan)
+    # Frame 3: the old track is occluded (no 3D), a new track at the marker's place has no ID yet.
+    _, feedback = fusion.fuse(
+        [_tracks(0, 3, [(1, 0, nan, int(TrackState.OCCLUDED)), (2, -1, here, 1)])], 3, 0
+    )
+    gids = dict(zip(feedback[0].local_id.tolist(), feedback[0].global_id.tolist(), strict=True))
+    assert gids[2] == 0
+    assert gids[1] != 0
+    # Frame 4: a subsystem's wrong match left the ID on two visible tracks 60 mm apart: the one nearer the
+    # prediction keeps it, and the fused position is that track's, not the mean of the two.
+    far = (500.0, 0.0, 1060.0)
+    frame, feedback = fusion.fuse([_tracks(0, 4, [(2, 0, here, 1), (3, 0, far, 1)])], 4, 0)
+    np.testing.assert_allclose(frame.p_mm[0], here, atol=1.0)
+    assert sorted(feedback[0].global_id.tolist()).count(0) == 1

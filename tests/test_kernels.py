@@ -12,7 +12,7 @@ import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -236,6 +236,54 @@ def test_whole_take_same_ids_and_positions_within_1e6_mm(
         np.testing.assert_array_equal(o.ids, r.ids)
         np.testing.assert_array_equal(o.marker_class, r.marker_class)
         np.testing.assert_allclose(o.p_mm, r.p_mm, rtol=0, atol=1e-6, equal_nan=True)
+
+
+def _dense_take() -> tuple[object, list[str], list[list[Blobs2D]], float]:
+    """A crowded cluster of markers with ghosts: many gates shared, cameras left to the Hungarian method."""
+    rig = make_preset("paper")
+    scene = get_scene("dense")
+    renderer = MockRenderer(rig, scene, seed=1, ghosts_per_frame=3.0)
+    with kernels.use("numpy"):
+        sets = [[detect_blobs(renderer.render(c, f), cam.id, f, round(f / scene.rate_hz * 1e9))
+                 for c, cam in enumerate(rig.cameras)] for f in range(0, 90)]  # fmt: skip
+    return rig, list(scene.labels), sets, scene.rate_hz
+
+
+@pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])
+def test_gating_and_assignment_give_the_references_blob_for_every_marker_and_camera(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    rig, labels, sets, rate = take()
+    tracker = Tracker(rig, labels, mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode = tracker.mode
+    assign_2d = mode._assign_2d  # type: ignore[attr-defined]
+    seen = {"pairs": 0, "contested": 0}
+
+    def checked(fr: object, tracked: np.ndarray) -> np.ndarray:
+        ref, out = both(lambda: assign_2d(fr, tracked))
+        np.testing.assert_array_equal(out, ref)  # the same blob of every marker in every camera
+        seen["pairs"] += int((ref >= 0).sum())
+        seen["contested"] += int(_gated(mode, fr, tracked).left.size)
+        return np.asarray(ref)
+
+    mode._assign_2d = checked  # type: ignore[attr-defined]
+    with kernels.use("numpy"):  # one state, the reference's; each frame set's assignment checked both ways
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["pairs"] > 0
+    if take is _dense_take:
+        assert seen["contested"] > 0  # the Hungarian cases were reached too
+
+
+def _gated(m: Any, fr: Any, tracked: np.ndarray) -> kernels.GatedEdges:
+    """`gate_assign` on what `_assign_2d` builds for these tracked markers (before its Hungarian step)."""
+    cfg = m.config
+    uv_pred, JT, z = m.cams.project_kc(m.x[tracked, :3], jacobian=True)
+    MT = m.P[tracked, :3, :3] @ JT
+    var = m.sigma_px**2 + cfg.gate_floor_px**2
+    return kernels.gate_assign(
+        fr.uv, uv_pred, MT, JT, z, var, cfg.gate_chi2, cfg.max_gate_px, cfg.min_depth_mm
+    )
 
 
 def test_backend_is_chosen_by_environment_and_a_bad_name_is_refused() -> None:

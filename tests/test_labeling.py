@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -139,3 +140,32 @@ def test_simulate_with_a_markerset_records_named_markers(cmu_set: MarkerSet, tmp
     assert main(["evaluate", str(out), "--truth", truth, "--labels", "--json", str(js)]) == 0
     labels = json.loads(js.read_text())["labels"]
     assert labels["correct"] > 0.7 and labels["wrong"] < 0.01
+
+
+def test_two_ids_the_tracker_swaps_do_not_keep_each_others_labels(cmu_set: MarkerSet) -> None:
+    """A tracker swapping two neighbours' IDs (a finger and a wrist marker, as nview did on 85_02 after the
+    finger's occlusion): the labels change places with them within 3 frames, never held wrong for more."""
+    scene = get_scene(f"c3d:{CMU}")
+    frames = fused_frames(scene.positions_mm, first=LEARN_FRAMES)
+    a, b = scene.labels.index("Male:RFIN"), scene.labels.index("Male:RWRB")
+    swapped = []
+    for f in frames:
+        if 100 <= f.frame_index - LEARN_FRAMES < 160:  # for 60 frames, the two IDs sit on each other's marker
+            truth = scene.positions_mm[f.frame_index]
+            ra = int(np.argmin(np.linalg.norm(f.p_mm - truth[a], axis=1)))
+            rb = int(np.argmin(np.linalg.norm(f.p_mm - truth[b], axis=1)))
+            ids = f.ids.copy()
+            ids[ra], ids[rb] = f.ids[rb], f.ids[ra]
+            f = replace(f, ids=ids)
+        swapped.append(f)
+    score = score_labels(label_all(cmu_set, swapped), scene.positions_mm, scene.labels)
+    assert score.wrong_runs_over_5 == 0 and score.longest_wrong_run <= 3, score.table()
+
+
+def test_the_two_marker_segments_are_labelled_within_half_a_second(cmu_set: MarkerSet) -> None:
+    """Toe and foot, knee and shin (segments of 2 markers, which no triangle seeds) are labelled from their
+    labelled neighbours as pairs of tracks, within 60 frames of the subject coming into view."""
+    scene = get_scene(f"c3d:{CMU}")
+    out = label_all(cmu_set, fused_frames(scene.positions_mm[: LEARN_FRAMES + 60], first=LEARN_FRAMES))
+    have = set(out[-1].labels)
+    assert {"Male:LTOE", "Male:LMT5", "Male:RKNE", "Male:RSHN"} <= have, sorted(have)

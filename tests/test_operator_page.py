@@ -1,7 +1,9 @@
 """The operator's page in a real headless Chromium against a real `mvcap run` (capture-node processes, mock
 cameras filming a wand wave with static reflections): the technician masks the reflections, runs the wand
 calibration and applies it, records a take, replays it with the timeline and downloads its C3D; a wrong token
-and an unreachable API say so. Screenshots of each screen go to docs/img/."""
+and an unreachable API say so. A take of a tracked drone replays with the body's axes drawn at the frame shown;
+a camera's detection threshold and (on Aravis's fake camera, free-running) frame rate are set from the page, and
+a mock camera's frame rate shows as the trigger's. Screenshots of each screen go to docs/img/."""
 
 from __future__ import annotations
 
@@ -340,9 +342,10 @@ def test_operator_masks_calibrates_records_replays_and_downloads(
         _rename_and_delete(driver, base, take_id)
         assert not _by_id(driver, "api-banner").is_displayed()
         # Back to live: a marker reprojected by the applied rig lands on its blob in every camera that sees it
-        # (the page draws both; checked in its own state).
+        # (the camera views draw both; checked in the page's own state).
         _by_id(driver, "replay-exit").click()
         assert _by_id(driver, "live").get_attribute("data-mode") == "live"
+        _by_id(driver, "tab-cameras").click()  # the page asks for blobs only while the camera views show
         worst_px, n = wait_until(
             lambda: (r := driver.execute_script(REPROJECTION_JS))[1] > 0 and r,
             what="live markers reprojected",
@@ -379,3 +382,168 @@ def test_wrong_token_and_unreachable_api_are_shown(page: tuple[Any, Path], tmp_p
         proc.wait(20)
         wait_until(lambda: banner.is_displayed() and "API unreachable" in banner.text, what="unreachable")
         assert _by_id(driver, "state").text == "unreachable"
+
+
+DRONE_CAMERAS = 4
+
+
+def _drone_config(tmp: Path) -> Path:
+    from mvcap.world.bodies import DRONE_MM
+
+    lines = ["schema_version = 1", 'rig = "paper"', 'scene = "drone"', "[capture]", "fps_hz = 30.0",
+             "[recording]", f'folder = "{tmp / "takes"}"', "min_free_mb = 1.0", "[server]", 'host = "127.0.0.1"',
+             "[[rigid_bodies]]", 'name = "drone"', f"markers_mm = {DRONE_MM.tolist()}"]  # fmt: skip
+    for i in range(DRONE_CAMERAS):
+        lines += ["[[cameras]]", f'url = "mock://paper/{i}"']
+    path = tmp / "mvcap.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+AXES_JS = """
+const f = replay.frames[replay.index], cv = document.getElementById("view");
+const drawn = window.mvcapPage.bodies.find((b) => b.name === "drone");
+const pose = (f.bodies || []).find((b) => b.name === "drone");
+if (!drawn || !pose) return null;
+const o = project(pose.p, cv.width, cv.height), tip = rotate(pose.q, [AXIS_MM, 0, 0]);
+const x = project([pose.p[0] + tip[0], pose.p[1] + tip[1], pose.p[2] + tip[2]], cv.width, cv.height);
+// pixel evidence: the body's red x axis along the segment from 40 % to 95 % of its length
+const ctx = cv.getContext("2d");
+let red = 0;
+for (let k = 40; k <= 95; k += 5) {
+  const u = Math.round(o[0] + (x[0] - o[0]) * k / 100), v = Math.round(o[1] + (x[1] - o[1]) * k / 100);
+  const d = ctx.getImageData(u - 1, v - 1, 3, 3).data;
+  for (let j = 0; j < d.length; j += 4) if (d[j] > 200 && d[j + 1] < 140 && d[j + 2] < 140) { red += 1; break; }
+}
+return {drawn_frame: drawn.frame, frame: f.frame, origin_px: Math.hypot(drawn.origin[0] - o[0], drawn.origin[1] - o[1]),
+        x_tip_px: Math.hypot(drawn.axes[0][0] - x[0], drawn.axes[0][1] - x[1]), red_samples: red, p: pose.p};"""
+"""Where the page drew the drone's axes against where the shown replay frame's pose puts them, and red pixels on
+the canvas along its x axis."""
+
+
+def _axes_at(driver: Any, index: int) -> dict[str, Any]:
+    from selenium.webdriver.common.keys import Keys
+
+    bar, scrub = _by_id(driver, "replay"), _by_id(driver, "replay-scrub")
+    scrub.send_keys(Keys.HOME)
+    for _ in range(index):
+        scrub.send_keys(Keys.ARROW_RIGHT)
+    wait_until(lambda: bar.get_attribute("data-index") == str(index), what=f"replay frame {index}")
+
+    def drawn_here() -> dict[str, Any] | None:  # the next display refresh draws the frame shown
+        r: dict[str, Any] | None = driver.execute_script(AXES_JS)
+        return r if r and r["drawn_frame"] == r["frame"] else None
+
+    return dict(wait_until(drawn_here, 10, what=f"the drone's axes drawn at replay frame {index}"))
+
+
+def test_a_take_of_a_drone_replays_with_its_axes_and_settings_are_set_from_the_page(
+    page: tuple[Any, Path], tmp_path: Path
+) -> None:
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    driver, _downloads = page
+    with mvcap_run(_drone_config(tmp_path)) as (_proc, base):
+        driver.get(base + "/")
+        live = _by_id(driver, "live")
+        wait_until(lambda: int(live.get_attribute("data-bodies") or 0) >= 1, what="the drone tracked live")
+        take_id = _record(driver, base)
+        _click_take_button(driver, take_id, ".//button[contains(., 'Replay')]")
+        bar = _by_id(driver, "replay")
+        wait_until(lambda: bar.get_attribute("data-take") == take_id, what="replay shown")
+        _by_id(driver, "replay-play").click()  # pause
+        first, later = _axes_at(driver, 5), _axes_at(driver, 40)
+        for at in (first, later):
+            assert at["origin_px"] < 0.5 and at["x_tip_px"] < 0.5, at  # drawn at the shown frame's pose
+            assert at["red_samples"] >= 8, at  # and on the canvas: the red x axis
+        assert (
+            math.dist(first["p"], later["p"]) > 20.0
+        )  # the drone moved: a different pose, drawn where it is
+        for _ in range(8):  # the keyboard zooms in on the drone for the screenshot
+            _by_id(driver, "view").send_keys("+")
+        draws = driver.execute_script("return window.mvcapPage.draws")
+        wait_until(lambda: driver.execute_script("return window.mvcapPage.draws") > draws + 2, what="redrawn")
+        _shot(driver, "operator-replay-rigid-body.png")
+        _by_id(driver, "replay-exit").click()
+
+        # The Cameras screen: camera 1's threshold from the keyboard, the mock's frame rate read-only (the trigger's).
+        _by_id(driver, "tab-cameras").click()
+        wait_until(
+            lambda: len(driver.find_elements(By.CSS_SELECTOR, ".cam-view")) == DRONE_CAMERAS, what="views"
+        )
+        view = driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]')
+        wait_until(lambda: int(view.get_attribute("data-blobs")) > 0, what="camera 1's blobs")
+        view.send_keys(Keys.ENTER)
+        rate = wait_until(lambda: _by_id(driver, "setting-fps_hz"), what="the frame rate field")
+        assert rate.get_attribute("readonly") is not None and rate.get_attribute("value") == "30"
+        assert "read-only: set by the trigger" in _by_id(driver, "setting-fps_hz-hint").text
+        threshold = _by_id(driver, "setting-threshold")
+        assert threshold.get_attribute("value") == "60"
+        threshold.clear()
+        threshold.send_keys("250")  # above the mock markers' peak grey level: camera 1 finds no blob
+        threshold.send_keys(Keys.ENTER)
+        msg = _by_id(driver, "settings-msg")
+        wait_until(lambda: msg.get_attribute("data-ok") == "true", what="threshold applied")
+        assert httpx.get(f"{base}/api/v1/cameras/1", timeout=5).json()["settings"]["threshold"] == 250
+        other = driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="0"]')
+        wait_until(lambda: view.get_attribute("data-blobs") == "0" and int(other.get_attribute("data-blobs")) > 0,
+                   what="camera 1 blind, camera 0 not")  # fmt: skip
+        _shot(driver, "operator-camera-settings.png")
+
+
+@pytest.mark.aravis
+def test_the_aravis_fake_cameras_frame_rate_is_set_from_the_page(
+    page: tuple[Any, Path], tmp_path: Path
+) -> None:
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+
+    from tests.test_camera_settings import _require_aravis
+
+    _require_aravis()
+    driver, _downloads = page
+    config = _config(tmp_path).read_text().replace('scene = "wand"', 'scene = "walk"').split("[[cameras]]")[0]
+    config += '[[cameras]]\nurl = "mock://paper/0"\n[[cameras]]\nurl = "aravis://Fake_1"\n'
+    config += "[cameras.options]\nwidth = 64\nheight = 48\nfps = 40.0\n"
+    (tmp_path / "mvcap.toml").write_text(config)
+    with mvcap_run(tmp_path / "mvcap.toml") as (_proc, base):
+        driver.get(base + "/")
+        _by_id(driver, "tab-cameras").click()
+        view = wait_until(
+            lambda: driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]'), what="view"
+        )
+        seen: list[dict[str, Any]] = []
+
+        def streaming() -> (
+            bool
+        ):  # open and delivering frames; the measured rate on a loaded CI machine may lag
+            cam = httpx.get(f"{base}/api/v1/cameras/1", timeout=5).json()
+            seen[:] = [cam]
+            return bool(cam["connected"]) and cam["frames"] > 20
+
+        try:
+            wait_until(streaming, what="the fake camera streaming")
+        except AssertionError as err:
+            raise AssertionError(f"{err}; last seen: {seen}") from err
+        wait_until(  # the page's status poll brings the ranges as the open camera reports them
+            lambda: (
+                driver.execute_script("return cameras[1] && cameras[1].setting_ranges.fps_hz.max") == 1000
+            ),
+            what="the fake camera's own frame-rate range on the page",
+        )
+        view.send_keys(Keys.ENTER)
+        rate = wait_until(lambda: _by_id(driver, "setting-fps_hz"), what="the frame rate field")
+        assert rate.get_attribute("readonly") is None
+        assert "0.1 … 1000 Hz" in _by_id(driver, "setting-fps_hz-hint").text
+        rate.clear()
+        rate.send_keys("8")
+        _by_id(driver, "settings-persist").send_keys(Keys.SPACE)  # keep after restart, from the keyboard
+        rate.send_keys(Keys.ENTER)
+        msg = _by_id(driver, "settings-msg")
+        wait_until(lambda: msg.get_attribute("data-ok") == "true", what="frame rate applied")
+        assert "(kept)" in msg.text
+        wait_until(lambda: 5.0 < httpx.get(f"{base}/api/v1/cameras/1", timeout=5).json()["fps_hz"] < 11.0,
+                   what="the fake camera at 8 Hz")  # fmt: skip
+    saved = (tmp_path / "state" / "camera-settings.json").read_text()
+    assert '"fps_hz": 8.0' in saved

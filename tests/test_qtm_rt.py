@@ -241,6 +241,43 @@ def test_frequency_divisor_and_the_udp_stream(appliance: Appliance) -> None:
     udp.close()
 
 
+def test_a_client_that_stops_reading_loses_frames_and_the_others_do_not(tmp_path: Path) -> None:
+    """A TCP client that asks for every frame and never reads: once the kernel's buffers and its own
+    `send_buffer_bytes` are full (the kernel's is bounded by it too), its frames are dropped and counted, while a
+    qtm-rt client beside it gets every frame the server sends it (frames are written non-blocking)."""
+    data = _config(tmp_path, fps_hz=240.0, send_buffer_bytes=4096).model_dump(exclude_unset=True)
+    data["cameras"] = [{"url": f"replay://mock/paper/{i}", "options": {"frames": 24}} for i in range(4)]
+    app = build_appliance(parse_config(data, "test"))
+    app.start()
+    stalled = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        server = _server(app)
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connecting: a small window
+        stalled.connect(("127.0.0.1", server.port))
+        stalled.sendall(wire.text_packet(wire.PacketType.COMMAND, "StreamFrames AllFrames All"))
+
+        def stats(client_id: int) -> Any:
+            return next(c for c in server.clients() if c.client_id == client_id)
+
+        async def session() -> None:
+            got: list[int] = []
+            conn = await qtm_rt.connect("127.0.0.1", port=server.port, timeout=5)
+            assert conn is not None
+            await conn.stream_frames("allframes", ["3d"], lambda p: got.append(p.framenumber))
+            await wait_until_async(lambda: stats(1).dropped >= 10, 60.0, "the stalled client losing frames")
+            n_at_drops = len(got)
+            await wait_until_async(lambda: len(got) >= n_at_drops + 30, 30.0, "qtm-rt frames after the drops")
+            assert stats(2).dropped == 0 and stats(1).dropped >= 10
+            await wait_until_async(lambda: stats(2).sent <= len(got), 5.0, "qtm-rt receiving what was sent")
+            await conn.stream_frames_stop()
+            conn.disconnect()
+
+        run(session(), 120.0)
+    finally:
+        stalled.close()
+        app.close()
+
+
 def test_discovery_finds_the_server(tmp_path: Path) -> None:
     app = build_appliance(_config(tmp_path, discovery=True, discovery_port=wire.DISCOVERY_PORT))
     try:

@@ -329,3 +329,38 @@ def test_a_marker_its_cameras_disagree_on_barely_moves_the_pose() -> None:
     rot_u, pos_u = pose_error(np.full(4, 0.03))  # the same residual everywhere: the plain fit
     assert rot_w < 0.1 and pos_w < 0.3
     assert rot_u > 3 * rot_w and pos_u > 2 * pos_w
+
+
+def test_with_a_marker_missing_the_rotation_leans_on_the_filter_and_a_turn_still_is_not_lagged() -> None:
+    """The drone flown on 3 of its 4 markers (marker 1 hidden throughout): the rotation of a 3-marker fit is
+    noisier, so the filter's rotation gain for it is lower (`_rotation_gain`); the rotation RMS then stays under
+    the 0.2° target where the raw fits (`alpha_rotation=1`) do not, and with every marker seen the reported
+    rotation follows the figure-eight's turns as closely as the raw fits do."""
+    from fusion.rigid import RigidTrackerOptions
+
+    scene = get_scene("drone")
+    truth = scene_bodies(scene)[0]
+    definition = scene_body_definitions(scene)[0]
+    cols = list(truth.marker_indices)
+
+    def rot_rms(alpha_rotation: float, hide: int | None) -> float:
+        rng = np.random.default_rng(3)
+        tracker = RigidBodyTracker(
+            [definition], scene.rate_hz, RigidTrackerOptions(alpha_rotation=alpha_rotation)
+        )
+        err = []
+        for f in range(0, 600):
+            p = scene.positions_mm[f, cols]
+            keep = [k for k in range(len(cols)) if k != hide and np.isfinite(p[k]).all()]
+            pts = p[keep] + rng.normal(0.0, 0.3, (len(keep), 3))
+            pose = tracker.step(_fused(f, pts), round(f / scene.rate_hz * 1e9))[0]
+            if pose.measured and f > 10:
+                r_t, _ = _truth_pose(definition, truth, f)
+                err.append(
+                    math.degrees(float(np.linalg.norm(rotvec_log(matrix_from_quat(pose.q_xyzw) @ r_t.T))))
+                )
+        return float(np.sqrt(np.mean(np.square(err))))
+
+    raw3, filtered3 = rot_rms(1.0, hide=1), rot_rms(0.85, hide=1)
+    assert filtered3 < 0.8 * raw3, (filtered3, raw3)
+    assert rot_rms(0.85, hide=None) <= 1.05 * rot_rms(1.0, hide=None)  # no lag bought for it

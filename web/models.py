@@ -203,8 +203,13 @@ class SettingRangeOut(_Out):
 
     min: float = Field(description="Lowest value (included unless min_exclusive).")
     max: float = Field(description="Highest value, included.")
-    unit: str = Field(description="µs, dB, or the driver's own units (V4L2 gain).")
+    unit: str = Field(description="µs, dB, Hz, grey levels, or the driver's own units (V4L2 gain).")
     min_exclusive: bool = Field(description="The lowest value itself is not accepted.")
+    read_only: str | None = Field(
+        None,
+        description="Why this camera takes no value for it (min = max = the value in force), e.g. the frame "
+        "rate of a triggered camera: 'set by the trigger: ...'; null = adjustable.",
+    )
 
 
 class CameraOut(_Out):
@@ -224,8 +229,9 @@ class CameraOut(_Out):
     image_size: list[int] = Field(description="[width, height] px.")
     settings: dict[str, SettingValue] = Field(description="Settings applied to the camera.")
     setting_ranges: dict[str, SettingRangeOut] = Field(
-        description="What PATCH accepts for this camera, per setting (exposure_us, gain_db), as the device "
-        "reports it (before it first opens: its backend's bounds). A setting left out cannot be changed."
+        description="What PATCH accepts for this camera, per setting (exposure_us, gain_db, fps_hz, threshold), "
+        "as the device reports it (before it first opens: its backend's bounds); threshold (detection's) on every "
+        "camera. A setting left out, or read_only, cannot be changed."
     )
 
 
@@ -262,6 +268,22 @@ class CameraSettingsIn(_In):
         le=_BOUNDS["gain_db"].max,
         strict=True,
         description="Analogue gain, dB (V4L2: driver units; this camera's range: GET /cameras, setting_ranges).",
+    )
+    fps_hz: float | None = Field(
+        None,
+        gt=_BOUNDS["fps_hz"].min,
+        le=_BOUNDS["fps_hz"].max,
+        strict=True,
+        description="Frame rate, Hz, of a free-running camera (Aravis); read-only where the trigger sets it "
+        "(mock, replay, triggered cameras: setting_ranges.fps_hz.read_only says why).",
+    )
+    threshold: int | None = Field(
+        None,
+        ge=1,
+        le=254,
+        strict=True,
+        description="Detection threshold of this camera's frames, grey levels (every camera; [detection] "
+        "threshold until set).",
     )
 
     @model_validator(mode="before")

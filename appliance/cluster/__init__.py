@@ -2,4 +2,5 @@
 
 `wire` (the versioned messages), `session` (a Zenoh session from `[cluster]`), `node` (`mvcap node`: the
 cameras and detection of one host, published), `centre` (`ClusterCapture`: the `Capture` of `mvcap run` with
-`[cluster]`, assembling the nodes' frames by trigger sequence)."""
+`[cluster]`, assembling the nodes' frames by trigger sequence), `local` (`LocalCluster`: one host's capture-node
+processes on the same node and centre code, `capture.transport = "zenoh"`)."""

@@ -40,6 +40,7 @@ from appliance.nodes import (
     FirstAttemptDone,
     NodeEvent,
     ReplyValue,
+    SetMask,
 )
 from mvcap.errors import DriverError
 
@@ -136,6 +137,7 @@ class ClusterCapture:
         self._metrics = [CameraMetrics() for _ in self.specs]
         self._settings = [dict(s.settings) for s in self.specs]
         self._first_attempt = [threading.Event() for _ in self.specs]
+        self._reconnect_base = [0] * len(self.specs)  # a node's restart counts as its cameras' reconnect
         self._replies: dict[int, tuple[Future[ReplyValue], str]] = {}
         self._req_ids = itertools.count(1)
         self._lock = threading.Lock()  # remotes' state and the assembler's late count
@@ -169,6 +171,9 @@ class ClusterCapture:
         if self._session is not None:
             return
         self.assembler.clear()
+        with self._lock:  # the first session heard from after a start is no restart
+            for r in self._remotes.values():
+                r.session = 0
         c = self.cluster
         session = open_session(c, "centre")
         self._stop.clear()
@@ -215,6 +220,11 @@ class ClusterCapture:
             self._replies.pop(req_id, None)
             fut.set_exception(DriverError("cluster", "capture stopped"))
 
+    def expect_first_attempts(self, indices: range) -> None:
+        """The cameras `indices` are (re)starting on their node: `wait_first_attempts` waits for them again."""
+        for i in indices:
+            self._first_attempt[i].clear()
+
     def wait_first_attempts(self, timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
         return all(e.wait(max(0.0, end - time.monotonic())) for e in self._first_attempt)
@@ -234,6 +244,10 @@ class ClusterCapture:
             raise DriverError(self.specs[index].url, "capture node answered settings with something else")
         self._settings[index].update(settings)
         return result
+
+    def set_mask(self, index: int, discs: tuple[tuple[float, float, float], ...]) -> None:
+        """Detect camera `index`'s frames on its node with these reflection-mask discs (x, y, radius px)."""
+        self._request(index, lambda req_id, camera: SetMask(req_id, camera, discs))
 
     def jpeg(self, index: int, quality: int = 80) -> bytes | None:
         if not self.running:
@@ -341,6 +355,8 @@ class ClusterCapture:
             if remote.session != header.session:
                 if remote.session != 0:
                     remote.restarts += 1
+                    for i in remote.indices:
+                        self._reconnect_base[i] = self._metrics[i].reconnects + 1
                     log.info("cluster: node %s restarted (new session)", remote.name)
                 remote.session = header.session
                 remote.last_frames_seq = 0
@@ -375,7 +391,6 @@ class ClusterCapture:
         self._alive(remote, header)
 
     def _on_frames(self, sample: Any) -> None:
-        now = time.monotonic_ns()
         got = self._remote_for(sample)
         if got is None or not self.running:
             return
@@ -392,25 +407,27 @@ class ClusterCapture:
             if remote.last_frames_seq and header.seq > remote.last_frames_seq + 1:
                 remote.lost += header.seq - remote.last_frames_seq - 1
             remote.last_frames_seq = max(remote.last_frames_seq, header.seq)
-            remote.transit_ns.append((now, now - header.t_sent_ns))
             a = self.assembler.metrics
             for cf in frames:
                 before = a.late_frames
                 self.assembler.add(replace(cf, camera_index=remote.indices[cf.camera_index]))
                 remote.late += a.late_frames - before
                 remote.newest_trigger = max(remote.newest_trigger, cf.frame.trigger_seq)
+            now = time.monotonic_ns()  # added latency: the node's publishing → its frames in their sets here
+            remote.transit_ns.append((now, now - header.t_sent_ns))
 
     def _on_event(self, sample: Any) -> None:
         got = self._remote_for(sample)
         if got is None:
             return
         remote, header, data = got
-        self._alive(remote, header)
         try:
             event = wire.event_from_payload(wire.decode_json(data)[0])
         except wire.WireError as err:
             log.warning("cluster: node %s sent an event that does not decode: %s", remote.name, err)
             return
+        if not isinstance(event, FinalReport):  # a stopping node's goodbye (it may overtake its token's end)
+            self._alive(remote, header)
         self._handle(remote, event)
 
     def _handle(self, remote: _Remote, event: NodeEvent) -> None:
@@ -418,7 +435,7 @@ class ClusterCapture:
         match event:
             case CameraConnected(camera, connected, reconnects):
                 m = self._metrics[idx[camera]]
-                m.connected, m.reconnects = connected, reconnects
+                m.connected, m.reconnects = connected, reconnects + self._reconnect_base[idx[camera]]
                 self.assembler.set_expected(idx[camera], connected and remote.connected)
             case FirstAttemptDone(camera):
                 self._first_attempt[idx[camera]].set()
@@ -434,6 +451,7 @@ class ClusterCapture:
 
     def _mirror(self, remote: _Remote, report: CameraReport) -> None:
         i = remote.indices[report.camera]
+        report.metrics.reconnects += self._reconnect_base[i]
         self._metrics[i] = report.metrics
         if not remote.connected:
             self._metrics[i].connected = False
@@ -506,7 +524,7 @@ class ClusterCapture:
 
     # -- requests --------------------------------------------------------------------------------------------
     def _request(
-        self, index: int, command: Callable[[int, int], ApplySettings | EncodeJpeg], timeout_s: float = 3.0
+        self, index: int, command: Callable[[int, int], wire.Command], timeout_s: float = 3.0
     ) -> ReplyValue:
         remote = next(r for r in self._remotes.values() if index in r.indices)
         pub = self._command_pubs.get(remote.name)

@@ -1,37 +1,40 @@
 """`mvcap node`: one host's cameras and their blob detection, published to the fusion centre over Zenoh.
 
-Owns `run_node`: the cameras `[cluster] nodes` gives this node, run by the same capture-node code as a
-single-host capture node (`appliance.nodes`: one `CameraWorker` thread per camera that only grabs, detection
-threads, a bounded drop-oldest queue between them), with its bytes going to Zenoh instead of a pipe:
-blobs on `mvcap/<rig>/node/<node>/blobs` (stamped with trigger sequence and sensor time, `pack_frame`),
-events and replies beside them, a hello every `heartbeat_ms` and a liveliness token; commands from the centre
-(camera settings, previews) on `.../commands`. Publishing never blocks a capture or detection thread (Zenoh
-drops under congestion; the centre counts the gap). The node runs whether or not a centre listens: a centre
-that restarts picks it up from its next message. NOT here: the wire layout (`appliance.cluster.wire`),
-assembly and fusion (the centre).
+Owns `serve_node`: a capture node's cameras run by the one capture-node core (`appliance.nodes.CaptureNode`:
+one `CameraWorker` thread per camera that only grabs, detection threads, a bounded drop-oldest queue between
+them), its messages going to Zenoh (`_ZenohSink`): blobs on `mvcap/<rig>/node/<node>/blobs` (stamped with
+trigger sequence and sensor time, `pack_frame`), events and replies beside them, a hello every `heartbeat_ms`
+and a liveliness token; commands from the centre (camera settings, previews, masks) on `.../commands`.
+`run_node` is `mvcap node` (the node of a config's `[cluster]`), `local_node_main` a single host's node process
+(`appliance.cluster.local`). Publishing never blocks a capture or detection thread (Zenoh drops under
+congestion; the centre counts the gap). The node runs whether or not a centre listens: a centre that restarts
+picks it up from its next message. NOT here: the wire layout (`appliance.cluster.wire`), assembly and fusion
+(the centre).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 from appliance.capture import CameraSpec, WorkerOptions
 from appliance.cluster import wire
 from appliance.cluster.session import open_session
 from appliance.config import AppConfig, ClusterConfig
 from appliance.nodes import (
+    CaptureNode,
+    NodeCommand,
+    NodeEvent,
     NodeSetup,
     Reply,
     StopNode,
-    _Node,
-    _serve_commands,
-    decode_event,
+    serve_commands,
 )
 from mvcap.errors import ConfigError
 
@@ -102,7 +105,7 @@ def node_setup(config: AppConfig, name: str) -> NodeSetup:
     )
 
 
-class _Publisher:
+class Publisher:
     """The node's side of the wire: one session id per run, one sequence counter per kind, header and body."""
 
     def __init__(self, session: Any, rig: str, node: str) -> None:
@@ -149,21 +152,15 @@ class _Publisher:
 
 
 class _ZenohSink:
-    """The capture node's `send_bytes` target: a frame batch → FRAMES, a node event → EVENT or REPLY (JSON).
+    """The capture node's `NodeSink` on Zenoh: a frame batch → FRAMES, a node event → EVENT or REPLY (JSON)."""
 
-    The capture-node code pickles events for its pipe; they are unpickled here, in the same process, and never
-    leave it as pickle."""
-
-    def __init__(self, pub: _Publisher) -> None:
+    def __init__(self, pub: Publisher) -> None:
         self._pub = pub
 
-    def send_bytes(self, data: bytes) -> None:
-        if data[:1] == b"B":
-            self._pub.put(
-                wire.Kind.FRAMES, wire.encode(self._pub.header(wire.Kind.FRAMES), wire.frames_body(data))
-            )
-            return
-        event = decode_event(data)
+    def frames(self, batch: bytes) -> None:
+        self._pub.put(wire.Kind.FRAMES, wire.encode(self._pub.header(wire.Kind.FRAMES), batch))
+
+    def event(self, event: NodeEvent) -> None:
         if isinstance(event, Reply):
             self._pub.put(wire.Kind.REPLY, wire.reply_message(self._pub.header(wire.Kind.REPLY), event))
         else:
@@ -179,7 +176,7 @@ class _Commands:
 
     def __init__(self, node: str) -> None:
         self._node = node
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=64)
+        self._queue: queue.Queue[NodeCommand] = queue.Queue(maxsize=64)
         self._refused: set[int] = set()
 
     def on_sample(self, sample: Any) -> None:
@@ -200,22 +197,22 @@ class _Commands:
         except queue.Full:
             log.warning("node %s: command queue full; dropping %s", self._node, type(cmd).__name__)
 
-    def recv(self) -> Any:
+    def recv(self) -> NodeCommand:
         return self._queue.get()
 
     def stop(self) -> None:
         self._queue.put(StopNode())
 
 
-def _hello(config: AppConfig, name: str, setup: NodeSetup) -> dict[str, Any]:
+def _hello(cluster: ClusterConfig, name: str, setup: NodeSetup, fps_hz: float) -> dict[str, Any]:
     return {
         "node": name,
-        "rig": _cluster(config).rig,
+        "rig": cluster.rig,
         "wire_version": wire.WIRE_VERSION,
-        "cameras": list(_cluster(config).node_named(name).cameras),
+        "cameras": list(cluster.node_named(name).cameras),
         "camera_ids": list(setup.camera_ids),
         "urls": [s.url for s in setup.specs],
-        "fps_hz": config.capture.fps_hz,
+        "fps_hz": fps_hz,
         "pid": os.getpid(),
     }
 
@@ -229,18 +226,31 @@ def run_node(
 ) -> None:
     """Run node `name` of `config` until `stop` is set. `on_ready(cameras connected)` once every camera tried
     to open (systemd READY=1)."""
+    serve_node(_cluster(config), name, node_setup(config, name), config.capture.fps_hz, stop, on_ready,
+               open_timeout_s)  # fmt: skip
+
+
+def serve_node(
+    cluster: ClusterConfig,
+    name: str,
+    setup: NodeSetup,
+    fps_hz: float,
+    stop: threading.Event,
+    on_ready: Callable[[int], None] | None = None,
+    open_timeout_s: float = 15.0,
+) -> None:
+    """Run the capture node `name` of `cluster` with `setup`'s cameras until `stop` is set: the one node code of
+    `mvcap node` and of a single host's capture nodes (`appliance.cluster.local`)."""
     from mvcap import kernels
 
-    cluster = _cluster(config)
-    setup = node_setup(config, name)
-    kernels.warm_up_before_live()  # before the cameras stream (as a local capture node does)
+    kernels.warm_up_before_live()  # before the cameras stream: loading the kernels holds the GIL for about a second
     session = open_session(cluster, "node", name)
-    pub = _Publisher(session, cluster.rig, name)
+    pub = Publisher(session, cluster.rig, name)
     commands = _Commands(name)
     sub = session.declare_subscriber(wire.node_key(cluster.rig, name, wire.Kind.COMMAND), commands.on_sample)
     token = session.liveliness().declare_token(wire.liveliness_key(cluster.rig, name))
-    node = _Node(setup, cast("Connection", _ZenohSink(pub)))  # a ByteSink: send_bytes + close
-    hello = _hello(config, name, setup)
+    node = CaptureNode(setup, _ZenohSink(pub))
+    hello = _hello(cluster, name, setup, fps_hz)
     heartbeat_s = cluster.heartbeat_ms / 1e3
 
     def beat() -> None:
@@ -254,16 +264,7 @@ def run_node(
     pub.put(wire.Kind.HELLO, wire.encode_json(pub.header(wire.Kind.HELLO), hello))
     beats = threading.Thread(target=beat, name="node:heartbeat", daemon=True)
     beats.start()
-    served = threading.Thread(
-        target=_serve_commands,
-        args=(
-            cast("Connection", commands),
-            node.workers,
-            node.send,
-        ),
-        name="node:commands",
-        daemon=True,
-    )
+    served = threading.Thread(target=serve_commands, args=(commands, node), name="node:commands", daemon=True)
     served.start()
     try:
         end = time.monotonic() + open_timeout_s
@@ -283,3 +284,33 @@ def run_node(
         pub.close()
         session.close()
         log.info("node %s stopped", name)
+
+
+def local_node_main(
+    setup: NodeSetup, cluster: ClusterConfig, name: str, fps_hz: float, lifeline: Connection
+) -> None:
+    """Entry point of a single host's capture-node process (`appliance.cluster.local.LocalCluster`): the same
+    node as `mvcap node`, on Zenoh to the centre in the parent. The parent decides when the node stops:
+    SIGTERM and SIGINT (systemd and Ctrl-C signal the whole group) are ignored; the node stops when the parent
+    closes `lifeline` (or dies), which carries nothing else."""
+    import signal
+    import sys
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.setswitchinterval(setup.switch_interval_s)
+    stop = threading.Event()
+
+    def watch() -> None:
+        with contextlib.suppress(EOFError, OSError):
+            lifeline.recv_bytes()
+        stop.set()
+
+    threading.Thread(target=watch, name="node:lifeline", daemon=True).start()
+    serve_node(cluster, name, setup, fps_hz, stop)
+    # Its final report is sent and its session closed: exit now. The interpreter's own exit (Zenoh's runtime
+    # torn down at exit) measured over a second here, which the parent's stop budget (1.5 s) cannot wait for.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

@@ -15,7 +15,7 @@ import enum
 import json
 import struct
 from dataclasses import asdict, dataclass
-from typing import Any, cast
+from typing import Any
 
 from appliance.capture import CameraMetrics, CapturedFrame
 from appliance.nodes import (
@@ -29,6 +29,7 @@ from appliance.nodes import (
     NodeEvent,
     Reply,
     ReplyValue,
+    SetMask,
     unpack_batch,
 )
 from drivers.base import CameraInfo, SettingRange
@@ -148,17 +149,10 @@ def decode_json(data: bytes | memoryview) -> tuple[dict[str, Any], bytes]:
 
 
 # -- frames ---------------------------------------------------------------------------------------------------
-def frames_body(batch: bytes) -> bytes:
-    """The body of a FRAMES message from a capture node's batch (`appliance.nodes`: a tag byte, then the
-    length-prefixed packed frames): the tag is dropped."""
-    return batch[1:]
-
-
 def decode_frames(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> list[CapturedFrame]:
     """The frames of a FRAMES message; `camera_index` is the node's own index (into `camera_ids`)."""
     try:
-        body = memoryview(data)[HEADER.size - 1 :]  # unpack_batch skips one tag byte
-        return unpack_batch(cast(bytes, body), camera_ids)  # it reads through the buffer protocol
+        return unpack_batch(data, camera_ids, HEADER.size)
     except (struct.error, ValueError, IndexError) as err:
         raise WireError(f"frames do not decode: {err}") from err
 
@@ -204,7 +198,7 @@ def event_from_payload(d: dict[str, Any]) -> NodeEvent:
 
 
 # -- commands and replies ---------------------------------------------------------------------------------------
-Command = ApplySettings | EncodeJpeg
+Command = ApplySettings | EncodeJpeg | SetMask
 
 
 def command_payload(cmd: Command) -> dict[str, Any]:
@@ -218,6 +212,9 @@ def command_from_payload(d: dict[str, Any]) -> Command:
             return ApplySettings(int(d["req_id"]), int(d["camera"]), dict(d["settings"]))
         if kind == "EncodeJpeg":
             return EncodeJpeg(int(d["req_id"]), int(d["camera"]), int(d["quality"]))
+        if kind == "SetMask":
+            discs = tuple((float(x), float(y), float(r)) for x, y, r in d["discs"])
+            return SetMask(int(d["req_id"]), int(d["camera"]), discs)
     except (KeyError, TypeError, ValueError) as err:
         raise WireError(f"command {kind!r}: {err!r}") from err
     raise WireError(f"unknown command {kind!r}")

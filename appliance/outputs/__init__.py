@@ -1,9 +1,11 @@
-"""Outputs to the tools studios already run, each fed by the live bus (`appliance.bus`) on its own thread.
+"""Outputs to the tools studios already run, each fed by the live bus (`appliance.bus`).
 
 `qtm_rt` (the Qualisys real-time protocol server: TCP, UDP discovery and the UDP stream; its wire format in
 `qtm_rt_wire`), `osc` (one OSC bundle per frame over UDP) and `foxglove` (Foxglove's well-known schemas, in
-takes and on a live Foxglove WebSocket). Each reads its own bounded drop-oldest subscription, so a slow output
-or a slow client loses frames (counted) but never slows the pipeline. NOT here: building or choosing them
+takes and on a live Foxglove WebSocket). OSC and Foxglove read their own bounded drop-oldest subscription on a
+thread of their own; the QTM RT server writes each frame in the bus's fan-out (`LiveService.listen`),
+non-blocking, into a bounded buffer per client. So a slow output or a slow client loses frames (counted) but
+never slows the pipeline. NOT here: building or choosing them
 (`appliance.compose`), their settings (`appliance.config`), the REST API and mvcap's own WebSocket (`web`).
 """
 
@@ -50,7 +52,7 @@ def build_outputs(
             QtmRtServer(
                 config.qtm_rt,
                 config.server.host,
-                subscribe=live.subscribe,
+                listen=live.listen,
                 latest=lambda: pipeline.latest,
                 info=lambda: measurement_info(setup.current, config.capture.fps_hz, bodies()),
                 rig=lambda: setup.current.rig,

@@ -1,22 +1,29 @@
 """The Qualisys real-time protocol server (QTM RT 1.25): every QTM client (the `qtm-rt` Python SDK, the Unity,
 Unreal and MotionBuilder plugins, mocap4ros2_qualisys, libmotioncapture) reads mvcap as if it were QTM.
 
-Owns `QtmRtServer`: one thread (`qtm-rt`) running an asyncio loop with the TCP command server, the UDP
-discovery responder and the UDP stream socket. Commands (case-insensitive): Version, QTMVersion, ByteOrder,
-GetState, GetParameters (General, 3D, 6D), GetCurrentFrame, StreamFrames (AllFrames, Frequency:n,
-FrequencyDivisor:n, UDP[:address]:port; Stop), TakeControl / ReleaseControl (the `[server] token` is the
-password), New / Close (start / stop capture), Start / Stop (start / stop a take), Save (a take is saved when
-it stops), Quit. State changes (capture, takes — also those started over REST) go to every client as events.
+Owns `QtmRtServer`: one thread (`qtm-rt`) running an asyncio loop with the TCP command server and the UDP
+discovery responder; the frames are written from the pipeline thread. Commands (case-insensitive): Version,
+QTMVersion, ByteOrder, GetState, GetParameters (General, 3D, 6D), GetCurrentFrame, StreamFrames (AllFrames,
+Frequency:n, FrequencyDivisor:n, UDP[:address]:port; Stop), TakeControl / ReleaseControl (the `[server] token`
+is the password), New / Close (start / stop capture), Start / Stop (start / stop a take), Save (a take is saved
+when it stops), Quit. State changes (capture, takes — also those started over REST) go to every client as
+events.
 
-Frames come from a bounded drop-oldest bus subscription held only while a client streams; each frame's
-components are encoded once and shared; a TCP client whose send buffer is full loses frames (counted), so
-no client slows the pipeline or the others. Blocking calls into the take and capture services run on the
-loop's executor. NOT here: the bytes and the XML (`outputs.qtm_rt_wire`), what a take is (`take_service`).
+Frames are written in the bus's fan-out step (`LiveService.listen`, held only while a client streams), on the
+pipeline thread, just before the WebSocket clients' queues are filled: no thread has to be woken for them, so a
+QTM client gets a frame no later than a WebSocket client. Each frame is packed once (the 3DRes residuals only
+when a client asks for them) and its components shared by every client; the writes are non-blocking
+(TCP_NODELAY): bytes the kernel does not take wait in the client's own buffer, which the loop drains, and a
+client whose buffer is full loses frames (counted), so no client slows the pipeline or the others. Every write
+to a client (replies, events, frames) goes through its one `_Writer`, so packets never interleave. Blocking
+calls into the take and capture services run on the loop's executor. NOT here: the bytes and the XML
+(`outputs.qtm_rt_wire`), what a take is (`take_service`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import logging
 import math
@@ -30,7 +37,6 @@ from typing import cast
 
 import numpy as np
 
-from appliance.bus import Subscription
 from appliance.capture_service import CaptureService
 from appliance.config import QtmRtConfig
 from appliance.outputs import qtm_rt_wire as wire
@@ -48,6 +54,8 @@ log = logging.getLogger(__name__)
 
 _MAX_COMMAND_BYTES = 1 << 20
 _POLL_S = 0.1  # how often capture and take state are checked for events
+_CPU_WINDOW = 4096  # frames whose packing and writing CPU time is kept (`QtmRtServer.pack_write_cpu_ns`)
+_RESIDUAL_COMPONENTS = frozenset({wire.Component.C3D_RES, wire.Component.C3D_NO_LABELS_RES})
 _ALL_COMPONENTS = tuple(wire.COMPONENT_NAMES.values())
 
 
@@ -88,18 +96,100 @@ class ClientStats:
     commands: int = 0
 
 
+class _Writer:
+    """Every write to one TCP client, from the loop thread (replies, events) and the pipeline thread (frames).
+
+    Owns a duplicate of the connection's socket, non-blocking with TCP_NODELAY and a kernel send buffer of
+    `limit_bytes` (asyncio's transport only reads). A write goes straight to the kernel; what the kernel does
+    not take waits in `pending`, in order, and the loop sends it when the socket is writable. A droppable write
+    (a frame) that would take `pending` beyond `limit_bytes` is refused instead; a packet is never cut.
+    """
+
+    def __init__(self, sock: socket.socket, loop: asyncio.AbstractEventLoop, limit_bytes: int) -> None:
+        self._sock = sock.dup()
+        self._sock.setblocking(False)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # the kernel's share of a slow reader's backlog is bounded too (autotuning would let it grow to MBs)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, limit_bytes)
+        self._loop = loop
+        self._limit = limit_bytes
+        self._lock = threading.Lock()
+        self._pending = bytearray()
+        self._watching = False  # the loop waits for the socket to be writable
+        self._closed = False
+
+    def write(self, data: bytes, *, droppable: bool = False) -> bool:
+        """Send `data` (or queue what the kernel does not take); False if refused (full, or closed)."""
+        with self._lock:
+            if self._closed:
+                return False
+            if self._pending:
+                if droppable and len(self._pending) + len(data) > self._limit:
+                    return False
+                self._pending += data
+                return True
+            try:
+                n = self._sock.send(data)
+            except BlockingIOError:
+                n = 0
+            except OSError:  # the peer went away: the reading side sees it and closes the client
+                return False
+            if n < len(data):
+                self._pending += memoryview(data)[n:]
+                if not self._watching:
+                    self._watching = True
+                    self._loop.call_soon_threadsafe(self._watch)
+            return True
+
+    def _watch(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._loop.add_writer(self._sock.fileno(), self._drain)
+
+    def _drain(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                n = self._sock.send(self._pending)
+            except BlockingIOError:
+                return
+            except OSError:
+                n = len(self._pending)
+            del self._pending[:n]
+            if not self._pending:
+                self._loop.remove_writer(self._sock.fileno())
+                self._watching = False
+
+    def close(self) -> None:
+        """Send what the kernel takes of `pending` now, then close (loop thread)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            if self._watching:
+                self._loop.remove_writer(self._sock.fileno())
+            with contextlib.suppress(OSError):
+                self._sock.send(self._pending)
+            self._sock.close()
+
+
 @dataclass
 class _Client:
     server: QtmRtServer
     transport: asyncio.Transport
+    writer: _Writer
     stats: ClientStats
     version: str = wire.PROTOCOL_VERSION
     stream: _Stream | None = None
     buffer: bytearray = field(default_factory=bytearray)
 
     def send(self, data: bytes) -> None:
-        if not self.transport.is_closing():
-            self.transport.write(data)
+        self.writer.write(data)
+
+    def close(self) -> None:
+        self.writer.close()
+        self.transport.close()
 
 
 class _Protocol(asyncio.Protocol):
@@ -120,7 +210,7 @@ class _Protocol(asyncio.Protocol):
             packets = wire.split_packets(client.buffer, _MAX_COMMAND_BYTES)
         except ValueError as err:
             log.warning("qtm-rt client %s: %s; closing", client.stats.peer, err)
-            client.transport.close()
+            client.close()
             return
         for ptype, payload in packets:
             self._server._on_packet(client, ptype, payload)
@@ -160,7 +250,7 @@ class QtmRtServer:
         config: QtmRtConfig,
         host: str,
         *,
-        subscribe: Callable[[int], Subscription[LiveFrame]],
+        listen: Callable[[Callable[[LiveFrame], None]], Callable[[], None]],
         latest: Callable[[], LiveFrame | None],
         info: Callable[[], wire.MeasurementInfo],
         rig: Callable[[], Rig],
@@ -170,7 +260,6 @@ class QtmRtServer:
     ) -> None:
         self._config = config
         self._host = config.host or host
-        self._subscribe = subscribe
         self._latest = latest
         self._info = info
         self._rig = rig
@@ -187,13 +276,17 @@ class QtmRtServer:
         self._clients: dict[int, _Client] = {}
         self._next_id = 1
         self._master: int | None = None
-        self._sub: Subscription[LiveFrame] | None = None
-        self._udp: asyncio.DatagramTransport | None = None
+        self._listen = listen
+        self._unlisten: Callable[[], None] | None = None
+        self._streaming: tuple[_Client, ...] = ()  # read by the pipeline thread; replaced, never changed
+        self._udp: socket.socket | None = None
         self._last_take: str | None = None
         self._control_busy = 0
         self._seen = (False, False)  # (capture running, take recording) as last announced
         self.closed_clients: deque[ClientStats] = deque(maxlen=100)  # the last connections' counters
         self.frames_encoded = 0
+        self.pack_write_cpu_ns: deque[int] = deque(maxlen=_CPU_WINDOW)  # per frame, on the pipeline thread
+        self._failed = False
 
     # -- lifecycle ---------------------------------------------------------------------------------------
     def start(self, timeout_s: float = 5.0) -> None:
@@ -245,26 +338,24 @@ class QtmRtServer:
                 server.close()
                 raise
             discovery, _ = await loop.create_datagram_endpoint(lambda: _Discovery(self), sock=sock)
-        self._udp, _ = await loop.create_datagram_endpoint(asyncio.DatagramProtocol, family=socket.AF_INET)
+        self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the UDP stream (pipeline thread)
+        self._udp.setblocking(False)
         log.info("qtm-rt: QTM RT %s server on %s:%d", wire.PROTOCOL_VERSION, self._host, self.port)
         self._ready.set()
-        tasks = [
-            asyncio.create_task(self._fanout(), name="qtm-rt-fanout"),
-            asyncio.create_task(self._watch()),
-        ]
+        tasks = [asyncio.create_task(self._watch(), name="qtm-rt-events")]
         try:
             await self._stop.wait()
         finally:
             for t in tasks:
                 t.cancel()
+            self._stop_listening()
             for c in list(self._clients.values()):
                 c.send(wire.event_packet(wire.Event.QTM_SHUTTING_DOWN))
-                c.transport.close()
+                c.close()
             server.close()
             if discovery is not None:
                 discovery.close()
             self._udp.close()
-            self._unsubscribe()
             await asyncio.sleep(0)
 
     # -- connections -------------------------------------------------------------------------------------
@@ -275,8 +366,9 @@ class QtmRtServer:
             transport.write(wire.text_packet(wire.PacketType.ERROR, "Connection refused: too many clients"))
             transport.close()
             return None
-        transport.set_write_buffer_limits(high=self._config.send_buffer_bytes)
-        client = _Client(self, transport, ClientStats(self._next_id, name))
+        sock = transport.get_extra_info("socket")
+        writer = _Writer(sock, asyncio.get_running_loop(), self._config.send_buffer_bytes)
+        client = _Client(self, transport, writer, ClientStats(self._next_id, name))
         self._next_id += 1
         self._clients[client.stats.client_id] = client
         client.send(wire.text_packet(wire.PacketType.COMMAND, "QTM RT Interface connected"))
@@ -285,6 +377,9 @@ class QtmRtServer:
 
     def _disconnected(self, client: _Client) -> None:
         self._clients.pop(client.stats.client_id, None)
+        client.writer.close()
+        if client.stream is not None:
+            self._log_stream_end(client)
         if self._master == client.stats.client_id:
             self._master = None
         self.closed_clients.append(client.stats)
@@ -298,43 +393,90 @@ class QtmRtServer:
 
     # -- streaming ---------------------------------------------------------------------------------------
     def _update_subscription(self) -> None:
-        streaming = any(c.stream is not None for c in self._clients.values())
-        if streaming and self._sub is None:
-            self._sub = self._subscribe(256)
-        elif not streaming:
-            self._unsubscribe()
+        """Listen to the bus while a client streams; `_streaming` is what the pipeline thread writes to."""
+        self._streaming = tuple(c for c in self._clients.values() if c.stream is not None)
+        if self._streaming and self._unlisten is None:
+            self._unlisten = self._listen(self._on_frame)
+        elif not self._streaming:
+            self._stop_listening()
 
-    def _unsubscribe(self) -> None:
-        sub, self._sub = self._sub, None
-        if sub is not None:
-            sub.close()
+    def _stop_listening(self) -> None:
+        self._streaming = ()
+        unlisten, self._unlisten = self._unlisten, None
+        if unlisten is not None:
+            unlisten()
 
-    async def _fanout(self) -> None:
-        while True:
-            sub = self._sub
-            if sub is None:
-                await asyncio.sleep(0.05)
+    def _on_frame(self, live: LiveFrame) -> None:
+        """On the pipeline thread, in the bus's fan-out: pack the frame once and write it to every streaming
+        client, never blocking (a full client loses it, counted)."""
+        clients = self._streaming
+        if not clients:
+            return
+        t0_ns = time.thread_time_ns()
+        try:
+            self._write_frame(live, clients)
+        except Exception:  # the pipeline thread must go on: said once, then counted as not sent
+            if not self._failed:
+                self._failed = True
+                log.exception("qtm-rt: packing frame %d failed", live.frame_index)
+            return
+        self.pack_write_cpu_ns.append(time.thread_time_ns() - t0_ns)
+
+    def _write_frame(self, live: LiveFrame, clients: tuple[_Client, ...]) -> None:
+        frame: wire.QtmFrame | None = None
+        cache: dict[wire.Component, bytes] = {}
+        t_ns = int(live.timestamps_ns.get("exposure", 0))
+        for client in clients:
+            stream = client.stream
+            if stream is None or not stream.wants(live.frame_index & 0xFFFFFFFF, t_ns):
                 continue
-            live = await sub.get(0.5)
-            if live is None:
-                continue
-            frame = qtm_frame_of(live, self._rig())
-            self.frames_encoded += 1
-            cache: dict[wire.Component, bytes] = {}
-            t_ns = frame.timestamp_us * 1000
-            for client in list(self._clients.values()):
-                stream = client.stream
-                if stream is None or not stream.wants(frame.frame_number, t_ns):
-                    continue
-                data = wire.data_packet(frame, stream.components, cache)
-                if stream.udp is not None and self._udp is not None:
-                    self._udp.sendto(data, stream.udp)
-                    client.stats.sent += 1
-                elif client.transport.get_write_buffer_size() + len(data) > self._config.send_buffer_bytes:
-                    client.stats.dropped += 1
-                else:
-                    client.send(data)
-                    client.stats.sent += 1
+            if frame is None:
+                residuals = any(
+                    c.stream is not None and _RESIDUAL_COMPONENTS & set(c.stream.components) for c in clients
+                )
+                frame = qtm_frame_of(live, self._rig(), residuals=residuals)
+                self.frames_encoded += 1
+            data = wire.data_packet(frame, stream.components, cache)
+            if stream.udp is not None:
+                sent = self._send_udp(data, stream.udp)
+            else:
+                sent = client.writer.write(data, droppable=True)
+            if sent:
+                client.stats.sent += 1
+            else:
+                client.stats.dropped += 1
+
+    def _send_udp(self, data: bytes, target: tuple[str, int]) -> bool:
+        udp = self._udp
+        if udp is None:
+            return False
+        try:
+            udp.sendto(data, target)
+        except OSError:  # buffer full, or no route: this datagram is lost
+            return False
+        return True
+
+    def pack_write_cpu_us(self) -> tuple[float, float, int]:
+        """(p50, p99, frames) of the CPU time the pipeline thread spent packing and writing a frame to every
+        streaming client, in µs, over the last frames."""
+        a = np.asarray(self.pack_write_cpu_ns, dtype=np.float64) / 1e3
+        if a.size == 0:
+            return math.nan, math.nan, 0
+        p50, p99 = np.percentile(a, [50, 99])
+        return float(p50), float(p99), int(a.size)
+
+    def _log_stream_end(self, client: _Client) -> None:
+        p50, p99, n = self.pack_write_cpu_us()
+        log.info(
+            "qtm-rt: client %d streamed %d frames (%d dropped); packing and writing a frame took "
+            "p50 %.1f µs, p99 %.1f µs CPU (last %d frames)",
+            client.stats.client_id,
+            client.stats.sent,
+            client.stats.dropped,
+            p50,
+            p99,
+            n,
+        )
 
     def _state_event(self) -> wire.Event:
         if self._takes.recording:
@@ -397,7 +539,7 @@ class QtmRtServer:
         if reply is not None:
             client.send(reply)
         if cmd == "quit":
-            client.transport.close()
+            client.close()
 
     async def _dispatch(self, client: _Client, cmd: str, args: list[str]) -> bytes | None:  # noqa: C901, PLR0912 - one branch per command
         text = wire.PacketType.COMMAND
@@ -422,7 +564,8 @@ class QtmRtServer:
             live = self._latest()
             if live is None or not self._capture.running:
                 return wire.no_more_data_packet()
-            return wire.data_packet(qtm_frame_of(live, self._rig()), components)
+            frame = qtm_frame_of(live, self._rig(), residuals=bool(_RESIDUAL_COMPONENTS & set(components)))
+            return wire.data_packet(frame, components)
         if cmd == "streamframes":
             return self._stream_frames(client, args)
         if cmd == "takecontrol":
@@ -447,6 +590,8 @@ class QtmRtServer:
 
     def _stream_frames(self, client: _Client, args: list[str]) -> bytes | None:
         if args and args[0].lower() == "stop":
+            if client.stream is not None:
+                self._log_stream_end(client)
             client.stream = None
             self._update_subscription()
             return None
@@ -540,12 +685,16 @@ def body_pose(pose: RigidBodyPose) -> wire.RigidBodyPose:
     return wire.RigidBodyPose(pose.name, (x, y, z), matrix_from_quat(pose.q_xyzw), residual)
 
 
-def qtm_frame_of(live: LiveFrame, rig: Rig) -> wire.QtmFrame:
+def qtm_frame_of(live: LiveFrame, rig: Rig, *, residuals: bool = True) -> wire.QtmFrame:
     """The `QtmFrame` of a live frame, with the positions the WebSocket sends (rounded to 0.01 mm) and its
-    rigid bodies (in definition order, as The_6D lists them)."""
+    rigid bodies (in definition order, as The_6D lists them); the markers' residuals only when `residuals`
+    (the 3DRes components; NaN otherwise)."""
     f = live.fused
-    p = np.round(f.p_mm, 2).astype(np.float32)
-    residual = marker_residual_mm(f, rig).astype(np.float32)
+    p = f.p_mm.round(2).astype(np.float32)  # as the WebSocket rounds (`np.round`)
+    if residuals:
+        residual = marker_residual_mm(f, rig).astype(np.float32)
+    else:
+        residual = np.full(len(f), np.nan, dtype=np.float32)
     return wire.qtm_frame(
         live.frame_index,
         int(live.timestamps_ns.get("exposure", 0)),

@@ -192,23 +192,28 @@ def qtm_frame(
 ) -> QtmFrame:
     """A `QtmFrame` from a fused frame's rows: `p_mm` (n, 3) with NaN rows not acquired (already rounded as
     the WebSocket sends them), `residual_mm` (n,). Rows below `len(labels)` are the labelled markers."""
+    p_mm = np.asarray(p_mm, dtype=np.float32)
+    residual_mm = np.asarray(residual_mm, dtype=np.float32)
     n_lab = min(len(labels), p_mm.shape[0])
-    rest = p_mm[n_lab:]
-    seen = np.flatnonzero(np.all(np.isfinite(rest), axis=1))
-    labelled = np.full((len(labels), 3), np.nan, dtype=np.float32)
-    labelled[:n_lab] = p_mm[:n_lab]
-    lab_res = np.full(len(labels), -1.0, dtype=np.float32)
-    lab_res[:n_lab] = np.where(np.all(np.isfinite(p_mm[:n_lab]), axis=1), residual_mm[:n_lab], -1.0)
+    # (n,), with ndarray methods in one pass: this runs on the pipeline thread for every frame
+    finite = np.asarray(np.isfinite(p_mm).all(axis=1))
+    lab_res = np.where(finite[:n_lab], residual_mm[:n_lab], np.float32(-1.0))
+    labelled = p_mm[:n_lab]
+    if n_lab < len(labels):  # labels beyond the rows: not seen
+        pad = len(labels) - n_lab
+        labelled = np.concatenate([labelled, np.full((pad, 3), np.nan, dtype=np.float32)])
+        lab_res = np.concatenate([lab_res, np.full(pad, -1.0, dtype=np.float32)])
+    seen = np.flatnonzero(finite[n_lab:]) + n_lab
     cameras = int(stats.get("cameras", 0))
     return QtmFrame(
         frame_number=frame_index & 0xFFFFFFFF,
         timestamp_us=t_exposure_ns // 1000,
         labels=tuple(labels),
         labelled_mm=labelled,
-        labelled_residual_mm=lab_res,
-        unlabelled_mm=np.ascontiguousarray(rest[seen], dtype=np.float32),
-        unlabelled_ids=np.asarray(ids[n_lab:][seen], dtype=np.int32),
-        unlabelled_residual_mm=np.asarray(residual_mm[n_lab:][seen], dtype=np.float32),
+        labelled_residual_mm=lab_res.astype(np.float32, copy=False),
+        unlabelled_mm=p_mm[seen],
+        unlabelled_ids=np.asarray(ids)[seen].astype(np.int32),
+        unlabelled_residual_mm=residual_mm[seen],
         drop_rate=_per_mille(len(stats.get("missing", ())), cameras),
         out_of_sync_rate=_per_mille(len(stats.get("late", ())), cameras),
         bodies=tuple(bodies),
@@ -243,7 +248,7 @@ def encode_component(f: QtmFrame, ctype: Component) -> bytes:
         pts = f.labelled_mm
         if ctype == Component.C3D_RES:
             pts = np.column_stack([pts, f.labelled_residual_mm]).astype(np.float32)
-        return _component(ctype, _rates_3d(f, len(f.labels)) + pts.astype("<f4").tobytes())
+        return _component(ctype, _rates_3d(f, len(f.labels)) + np.ascontiguousarray(pts, "<f4").tobytes())
     if ctype in (Component.C3D_NO_LABELS, Component.C3D_NO_LABELS_RES):
         m = f.unlabelled_mm.shape[0]
         fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("id", "<i4")]

@@ -2,7 +2,8 @@
 
 Owns the gating searches (`gate_px`: blobs within each prediction's pixel radius; `nearest_blob`: a point's
 nearest free blob per camera), both exact and by a sorted sweep beyond `_DENSE_LIMIT` triples, and
-`assign_sparse`, the Hungarian assignment per camera of the gated pairs. Not here: the gates' sizes (the mode's
+`assign_sparse`, the Hungarian assignment per camera of the gated pairs (the NumPy reference of
+`mvcap.kernels.gate_assign`, which leaves its Hungarian cases to `hungarian_cameras`). Not here: the gates' sizes (the mode's
 `_assign_2d` builds them from the filter's covariance), triangulation.
 """
 
@@ -41,13 +42,31 @@ def assign_sparse(
             best = e[np.argmin(cost[e])]  # what the Hungarian method picks, ties to the first
             out[row[best], cam[best]] = col[best]
             continue
-        rows, cols = np.unique(re), np.unique(ce)
-        sub = np.full((rows.size, cols.size), BIG)
-        sub[np.searchsorted(rows, re), np.searchsorted(cols, ce)] = cost[e]
-        r, c = linear_sum_assignment(sub)
-        ok = sub[r, c] < BIG
-        out[rows[r[ok]], cam[e[0]]] = cols[c[ok]]
+        _hungarian(cam, row, col, cost, e, out)
     return out
+
+
+def hungarian_cameras(
+    cam: IntArray, row: IntArray, col: IntArray, cost: FloatArray, left: IntArray, out: IntArray
+) -> None:
+    """The Hungarian method on the edges `left` of `assign_sparse`'s edges (by camera, each camera's in edge
+    order) that `mvcap.kernels.gate_assign` left to it, into out (n_row, n_cam)."""
+    if left.size:
+        for e in np.split(left, np.flatnonzero(np.diff(cam[left])) + 1):
+            _hungarian(cam, row, col, cost, e, out)
+
+
+def _hungarian(
+    cam: IntArray, row: IntArray, col: IntArray, cost: FloatArray, e: IntArray, out: IntArray
+) -> None:
+    """One camera's conflicting edges e (in (row, col) order) assigned by the Hungarian method."""
+    re, ce = row[e], col[e]
+    rows, cols = np.unique(re), np.unique(ce)
+    sub = np.full((rows.size, cols.size), BIG)
+    sub[np.searchsorted(rows, re), np.searchsorted(cols, ce)] = cost[e]
+    r, c = linear_sum_assignment(sub)
+    ok = sub[r, c] < BIG
+    out[rows[r[ok]], cam[e[0]]] = cols[c[ok]]
 
 
 # Beyond this many (query, camera, blob) distances a frame's gating sorts the blobs instead (`_near_pairs`).

@@ -15,9 +15,10 @@ from numpy.typing import NDArray
 from fusion.nview.births import Births
 from fusion.nview.blobs import Frame, blob_keys, lookup
 from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray, expand
-from fusion.nview.gating import assign_sparse, gate_px
+from fusion.nview.gating import assign_sparse, gate_px, hungarian_cameras
 from fusion.nview.views import camera_mask, consistent, rms_residual, take_views, triangulate_views
 from fusion.subsystem import GHOST_ID
+from mvcap import kernels
 from mvcap.errors import ConfigError
 from mvcap.messages import Blobs2D, Feedback, FusedFrame, LocalTracks
 
@@ -114,6 +115,13 @@ class NViewFusion(Births):
         # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
         MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
         var = self.sigma_px**2 + cfg.gate_floor_px**2
+        self._uv_pred, self._uv_rows = uv_pred, tracked
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            k = kernels.gate_assign(
+                fr.uv, uv_pred, MT, JT, z, var, cfg.gate_chi2, cfg.max_gate_px, cfg.min_depth_mm
+            )
+            hungarian_cameras(k.cams, k.rows, k.cols, k.costs, k.left, k.assign)
+            return k.assign
         p = MT * JT
         ad = (p[:, 0] + p[:, 1] + p[:, 2] + var).reshape(n_t, n_cam, 2)
         q = MT[:, :, 0::2] * JT[:, :, 1::2]  # (T, 3, C)
@@ -130,7 +138,6 @@ class NViewFusion(Births):
         d2 = (de * ex * ex - 2.0 * be * ex * ey + ae * ey * ey) / dete  # rᵀ S⁻¹ r
         g = d2 <= cfg.gate_chi2
         cost = d2[g] + np.log(dete[g])
-        self._uv_pred, self._uv_rows = uv_pred, tracked
         return assign_sparse(cam[g], row[g], (e % n_blob)[g], cost, n_cam, n_t, n_blob)
 
     def _share_merged(self, fr: Frame, tracked: IntArray, assign: IntArray, uv: FloatArray) -> None:

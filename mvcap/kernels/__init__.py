@@ -4,9 +4,11 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - detection of one frame (`detect_frame`: components, the batched blobs, what the slow path measures);
 - undistortion of many cameras' points (`undistort`, Newton per point);
 - the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
+- `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`);
 - the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`).
-The NumPy implementations in `mvcap.detection`, `mvcap.geometry` and `fusion.filter` stay the reference: each
-of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds the two equal.
+The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview` and `fusion.filter` stay the
+reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
+the two equal.
 
 Backend: `MVCAP_KERNELS=numpy|numba` (default numba when it imports, else numpy). JIT compilation never happens
 in the live path: the kernels are compiled with `cache=True` into `cache_dir()` (`NUMBA_CACHE_DIR`, else under
@@ -258,6 +260,52 @@ def triangulate(
     return out, (cov if mode == 2 else None)
 
 
+# -- gating and assignment -----------------------------------------------------------------------------------
+class GatedEdges(NamedTuple):
+    """`gate_assign`'s result: the gated (marker row, camera, blob) edges (E,) each and their costs
+    d² + log det S (E,), in (row, camera, blob) order; the assignment (T, C) (-1 = none) of every camera the
+    kernel settled; and `left`, the edges (indices) of the cameras left for the Hungarian method."""
+
+    rows: IntArray
+    cams: IntArray
+    cols: IntArray
+    costs: FloatArray
+    assign: IntArray
+    left: IntArray
+
+
+def gate_assign(
+    uv: FloatArray,
+    pred: FloatArray,
+    MT: FloatArray,
+    JT: FloatArray,
+    z: FloatArray,
+    var: float,
+    gate_chi2: float,
+    max_gate_px: float,
+    min_depth_mm: float,
+) -> GatedEdges:
+    """Steps 2–3 of `nview` (`fusion.nview.mode._assign_2d` and `gating.assign_sparse`): gate blobs uv (C, B, 2)
+    px to the predictions pred (T, C, 2) px by S = J P Jᵀ + var·I (MT = P Jᵀ and JT = Jᵀ (T, 3, 2C), z (T, C)
+    depths mm): |r|² ≤ min(chi2·λmax(S), max_gate_px²) in front of the camera, then d² = rᵀ S⁻¹ r ≤ chi2;
+    and assign per camera the edges without conflict, or whose conflict is one marker or one blob."""
+    n_t, n_cam = z.shape
+    rows, cams, cols, costs = _k().gate_edges(
+        np.ascontiguousarray(uv, dtype=np.float64),
+        np.ascontiguousarray(pred, dtype=np.float64),
+        np.ascontiguousarray(MT, dtype=np.float64),
+        np.ascontiguousarray(JT, dtype=np.float64),
+        np.ascontiguousarray(z, dtype=np.float64),
+        float(var),
+        float(gate_chi2),
+        float(max_gate_px) ** 2,
+        float(min_depth_mm),
+    )
+    assign = np.empty((n_t, n_cam), np.int64)
+    left = _k().assign_edges(rows, cams, cols, costs, n_cam, n_t, uv.shape[1], assign)
+    return GatedEdges(rows, cams, cols, costs, assign, left)
+
+
 # -- the α-β filter ------------------------------------------------------------------------------------------
 def ab_predict(
     state: tuple[FloatArray, ...], dt_s: float, use_acceleration: bool
@@ -386,6 +434,9 @@ def _load_every_kernel() -> None:
     coef = np.zeros((5, 2, 1))
     for refine, w in ((False, None), (True, None), (True, np.zeros((1, 2)))):
         triangulate(consts, coef, (1.0, np.zeros(3)), refine, w, 0.0)
+    uv = np.array([[[1.0, 1.0], [1.2, 1.0], [np.nan, np.nan]]])  # (1, 3, 2): a conflict, a NaN blob
+    JT = np.ones((2, 3, 2))
+    gate_assign(uv, np.ones((2, 1, 2)), JT, JT, np.full((2, 1), 10.0), 1.0, 9.0, 5.0, 1.0)
     z = np.zeros((1, 3))
     state = tuple(z.copy() for _ in range(6))
     ab_predict(state, 0.01, True)

@@ -550,3 +550,167 @@ def ab_update(
                 v_hat[i, j] = v_new
                 a_hat[i, j] = a_new
             frames_since[i] += 1
+
+
+# -- gating and assignment (reference: fusion.nview.mode._assign_2d, fusion.nview.gating) ------------------
+
+
+@njit(**_JIT)
+def _gate_query(uv, c, order, start, stop, pu, pv, lim, hit_b, hit_x, hit_y):
+    """The blobs of camera c within the squared radius lim of (pu, pv), ascending by blob index: their count,
+    into hit_b, hit_x, hit_y (offsets blob − prediction). Candidates by a binary search of the camera's blobs
+    sorted along u (`order[start:stop]`), each then tested exactly, as `gating.gate_px` tests it."""
+    r = math.sqrt(lim) * (1.0 + 1e-9) + 1e-6
+    lo, hi = start, stop
+    while lo < hi:  # first blob with u ≥ pu − r
+        mid = (lo + hi) // 2
+        if uv[c, order[mid], 0] < pu - r:
+            lo = mid + 1
+        else:
+            hi = mid
+    n = 0
+    for k in range(lo, stop):
+        b = order[k]
+        if uv[c, b, 0] > pu + r:
+            break
+        rx = uv[c, b, 0] - pu
+        ry = uv[c, b, 1] - pv
+        if rx * rx + ry * ry <= lim:
+            j = n  # insertion by blob index: the reference's flat (T, C, B) order
+            while j > 0 and hit_b[j - 1] > b:
+                hit_b[j], hit_x[j], hit_y[j] = hit_b[j - 1], hit_x[j - 1], hit_y[j - 1]
+                j -= 1
+            hit_b[j], hit_x[j], hit_y[j] = b, rx, ry
+            n += 1
+    return n
+
+
+@njit(**_JIT)
+def _gate_covariance(MT, JT, t, c, var):
+    """S = J P Jᵀ + var·I of marker t in camera c by its entries a, b, d, as `_assign_2d` sums them."""
+    a = MT[t, 0, 2 * c] * JT[t, 0, 2 * c] + MT[t, 1, 2 * c] * JT[t, 1, 2 * c]
+    a = a + MT[t, 2, 2 * c] * JT[t, 2, 2 * c] + var
+    d = MT[t, 0, 2 * c + 1] * JT[t, 0, 2 * c + 1] + MT[t, 1, 2 * c + 1] * JT[t, 1, 2 * c + 1]
+    d = d + MT[t, 2, 2 * c + 1] * JT[t, 2, 2 * c + 1] + var
+    b = MT[t, 0, 2 * c] * JT[t, 0, 2 * c + 1] + MT[t, 1, 2 * c] * JT[t, 1, 2 * c + 1]
+    b = b + MT[t, 2, 2 * c] * JT[t, 2, 2 * c + 1]
+    return a, b, d
+
+
+@njit(**_JIT)
+def gate_edges(uv, pred, MT, JT, z, var, chi2, max_gate_sq, min_depth):
+    """Steps 2–3's gate: the (marker, camera, blob) triples with |r|² within chi2·λmax(S) (and `max_gate_sq`,
+    the marker in front of the camera) and Mahalanobis d² = rᵀ S⁻¹ r ≤ chi2, in (marker, camera, blob) order:
+    rows, cameras, blobs (E,) and costs d² + log det S (E,). uv (C, B, 2) blobs, pred (T, C, 2) predictions,
+    MT = P Jᵀ and JT = Jᵀ (T, 3, 2C), z (T, C) depths mm."""
+    n_t, n_cam = z.shape
+    n_blob = uv.shape[1]
+    order = np.empty((n_cam, n_blob), np.int64)
+    count = np.zeros(n_cam, np.int64)
+    for c in range(n_cam):  # each camera's finite blobs sorted along u
+        keys = np.empty(n_blob)
+        idx = np.empty(n_blob, np.int64)
+        m = 0
+        for b in range(n_blob):
+            if np.isfinite(uv[c, b, 0]) and np.isfinite(uv[c, b, 1]):
+                keys[m] = uv[c, b, 0]
+                idx[m] = b
+                m += 1
+        srt = np.argsort(keys[:m])
+        for k in range(m):
+            order[c, k] = idx[srt[k]]
+        count[c] = m
+    cap = 64
+    rows = np.empty(cap, np.int64)
+    cams = np.empty(cap, np.int64)
+    cols = np.empty(cap, np.int64)
+    costs = np.empty(cap)
+    hit_b = np.empty(n_blob, np.int64)
+    hit_x = np.empty(n_blob)
+    hit_y = np.empty(n_blob)
+    n_e = 0
+    for t in range(n_t):
+        for c in range(n_cam):
+            a, b, d = _gate_covariance(MT, JT, t, c, var)
+            det = a * d - b * b
+            half = 0.5 * (a + d)
+            lam = half + math.sqrt(max(half * half - det, 0.0))  # λmax(S)
+            lim = chi2 * lam * (1.0 + 1e-9)
+            if not lim <= max_gate_sq and not np.isnan(lim):  # np.minimum, NaN kept
+                lim = max_gate_sq
+            if not z[t, c] > min_depth:
+                lim = -1.0
+            pu, pv = pred[t, c, 0], pred[t, c, 1]
+            if not (lim >= 0.0 and np.isfinite(pu) and np.isfinite(pv)):
+                continue
+            n = _gate_query(uv, c, order[c], 0, count[c], pu, pv, lim, hit_b, hit_x, hit_y)
+            for k in range(n):
+                ex, ey = hit_x[k], hit_y[k]
+                d2 = (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det
+                if not d2 <= chi2:
+                    continue
+                if n_e == cap:
+                    cap *= 2
+                    rows, cams = _grow(rows, cap), _grow(cams, cap)
+                    cols, costs = _grow(cols, cap), _grow(costs, cap)
+                rows[n_e], cams[n_e], cols[n_e] = t, c, hit_b[k]
+                costs[n_e] = d2 + np.log(det)
+                n_e += 1
+    return rows[:n_e], cams[:n_e], cols[:n_e], costs[:n_e]
+
+
+@njit(**_JIT)
+def _grow(a, cap):
+    out = np.empty(cap, a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+@njit(**_JIT)
+def assign_edges(rows, cams, cols, costs, n_cam, n_row, n_col, out):
+    """`gating.assign_sparse` on the gated edges (E,) in (row, camera, col) order, into out (n_row, n_cam)
+    (-1 = none): an edge alone on its row and its blob in its camera is taken; a camera's conflicting edges
+    that share one row or one blob go to the cheapest (the first of equals, as `np.argmin`). Returns the
+    edges (indices) of the cameras left for the Hungarian method, by camera, each in edge order."""
+    out[:] = -1
+    n_e = len(rows)
+    row_deg = np.zeros(n_row * n_cam, np.int64)
+    col_deg = np.zeros(n_cam * n_col, np.int64)
+    for k in range(n_e):
+        row_deg[rows[k] * n_cam + cams[k]] += 1
+        col_deg[cams[k] * n_col + cols[k]] += 1
+    hard = np.empty(n_e, np.int64)
+    n_h = 0
+    for k in range(n_e):
+        if row_deg[rows[k] * n_cam + cams[k]] == 1 and col_deg[cams[k] * n_col + cols[k]] == 1:
+            out[rows[k], cams[k]] = cols[k]
+        else:
+            hard[n_h] = k
+            n_h += 1
+    left = np.empty(n_h, np.int64)
+    n_left = 0
+    mine = np.empty(n_h, np.int64)
+    for c in range(n_cam):
+        m = 0
+        for i in range(n_h):
+            if cams[hard[i]] == c:
+                mine[m] = hard[i]
+                m += 1
+        if m == 0:
+            continue
+        one_row, one_col = True, True
+        for i in range(1, m):
+            one_row = one_row and rows[mine[i]] == rows[mine[0]]
+            one_col = one_col and cols[mine[i]] == cols[mine[0]]
+        if one_row or one_col:
+            best = mine[0]
+            for i in range(1, m):  # np.argmin: the first minimum, or the first NaN
+                if np.isnan(costs[best]):
+                    break
+                if costs[mine[i]] < costs[best] or np.isnan(costs[mine[i]]):
+                    best = mine[i]
+            out[rows[best], c] = cols[best]
+        else:
+            left[n_left : n_left + m] = mine[:m]
+            n_left += m
+    return left[:n_left]

@@ -22,13 +22,16 @@ Not here: tracking (`fusion.rigid`), scoring (`appliance.evaluation`), the walk 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from mvcap.world import Scene, register_scene
 from mvcap.world.actor import DURATION_S, MARKER_DIAMETER_MM, WALK_RATE_HZ, actor_scene
+
+if TYPE_CHECKING:  # scipy.spatial costs a capture node a second of start-up: imported where a scene needs it
+    from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
@@ -85,6 +88,8 @@ def _figure_eight(t_s: FloatArray, mirror: float = 1.0, dz_mm: float = 0.0) -> t
     yaw = np.arctan2(fwd[:, 1], fwd[:, 0])
     roll = -np.arctan2(np.einsum("fi,fi->f", a, left), GRAVITY_MM_S2)
     pitch = np.arctan2(np.einsum("fi,fi->f", a, fwd), GRAVITY_MM_S2)
+    from scipy.spatial.transform import Rotation
+
     return p, Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1))
 
 
@@ -171,6 +176,8 @@ def walk_prop_scene(arg: str = "", seed: int = 0) -> Scene:
     z = up - np.einsum("fi,i->f", x, up)[:, None] * x
     z /= np.linalg.norm(z, axis=1, keepdims=True)
     y = np.cross(z, x)
+    from scipy.spatial.transform import Rotation
+
     rot = Rotation.from_matrix(np.stack([x, y, z], axis=2))
     origin = forearm[:, 1] + 90.0 * x - 40.0 * z  # in the fist, below the wrist marker
     prop = _place(PROP_MM, origin, rot)

@@ -25,7 +25,7 @@ def get_camera(camera_id: int, appliance: ApplianceDep) -> CameraOut:
 
 @router.patch(
     "/{camera_id}",
-    summary="Change exposure or gain",
+    summary="Change exposure, gain, frame rate (free-running cameras) or detection threshold",
     response_model=CameraOut,
     responses={
         **_ERRORS,

@@ -25,6 +25,13 @@ let hover = null;                  // mouse position over the 3D view
 let replay = null;                 // {take, frames, rate_hz, index, playing, t0}
 const thumbs = new Map();          // camera index -> HTMLImageElement (last greyscale frame)
 let thumbTurn = 0;
+// What the page did, for the browser test and bench/page_smoothness.py (cheap: a few counters and a ring of times).
+const pageStats = {
+  draws: 0, drawTimes: new Float64Array(4096),  // requestAnimationFrame draws and their times, ms (ring)
+  drawBusyMs: 0, messages: 0, messageBusyMs: 0,  // time spent drawing / parsing and taking in messages
+  bodies: [],                                    // the rigid bodies the last draw drew: {name, frame, origin, axes}
+};
+window.mvcapPage = pageStats;
 
 // ---- requests and errors ----------------------------------------------------------------------------------
 function headers(json) {
@@ -200,26 +207,37 @@ function rotate(q, v) {  // v rotated by the unit quaternion q = [x, y, z, w]
 
 function drawBodies(ctx, w, h) {  // each rigid body: three short lines along its axes at its pose
   ctx.lineWidth = 3;
+  const drawn = [];
   for (const b of bodies) {
     if (!b.p || !b.q) continue;
     const o = project(b.p, w, h);
     if (!o) continue;
     ctx.globalAlpha = b.status === undefined || b.status === "measured" ? 1.0 : 0.4;
+    const ends = [];
     for (let k = 0; k < 3; k++) {
       const axis = [0, 0, 0];
       axis[k] = AXIS_MM;
       const d = rotate(b.q, axis);
+      const tip = [b.p[0] + d[0], b.p[1] + d[1], b.p[2] + d[2]];
       ctx.strokeStyle = AXIS_COLOURS[k];
-      line(ctx, b.p, [b.p[0] + d[0], b.p[1] + d[1], b.p[2] + d[2]], w, h);
+      line(ctx, b.p, tip, w, h);
+      const s = project(tip, w, h);
+      ends.push(s ? [s[0], s[1]] : null);
     }
+    drawn.push({ name: b.name, frame: replay ? replay.frames[replay.index].frame : Number($("live").dataset.frame),
+                 origin: [o[0], o[1]], axes: ends });
     ctx.globalAlpha = 1.0;
     ctx.fillStyle = "#c9d1d9";
     ctx.fillText(b.name, o[0] + 6, o[1] - 6);
   }
   ctx.lineWidth = 1;
+  pageStats.bodies = drawn;
 }
 
-function draw(now) {  // at the display's rate, whatever the WebSocket's
+function draw(now) {  // at the display's rate, whatever the WebSocket's: from the latest message only
+  const t0 = performance.now();
+  pageStats.drawTimes[pageStats.draws % pageStats.drawTimes.length] = now;
+  pageStats.draws += 1;
   const cv = $("view");
   const ctx = cv.getContext("2d");
   const w = cv.width, h = cv.height;
@@ -249,6 +267,7 @@ function draw(now) {  // at the display's rate, whatever the WebSocket's
   }
   if ($("hover-label").textContent !== label) $("hover-label").textContent = label;
   if (!$("screen-cameras").hidden) drawCameraViews();
+  pageStats.drawBusyMs += performance.now() - t0;
   requestAnimationFrame(draw);
 }
 
@@ -327,15 +346,35 @@ function base64url(text) {
 }
 
 let ws = null;
+// Every camera's blobs are most of a message and of what it costs the appliance to send (halving its fused rate
+// at 240 fps on a loaded 2-core machine: bench/page_smoothness.py): asked for only while the camera views show.
+function wantBlobs() { return !$("screen-cameras").hidden; }
+
+function syncLiveBlobs() {  // on a screen change: the stream again, with or without blobs, at once
+  if (!ws || ws.mvcapBlobs === wantBlobs()) return;
+  const old = ws;
+  old.onclose = null;
+  old.close();
+  connectLive();
+}
+
 function connectLive() {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   // with a token the WebSocket carries it as a subprotocol (a browser cannot set its headers)
   const token = $("token").value.trim();
   const protocols = token ? ["mvcap.v1", "mvcap.bearer." + base64url(token)] : [];
-  ws = new WebSocket(`${proto}//${location.host}${API}/live?decimation=2&blobs=true`, protocols);
+  const blobs = wantBlobs();
+  if (!blobs) blobsByCamera = new Map();
+  ws = new WebSocket(`${proto}//${location.host}${API}/live?decimation=2&blobs=${blobs}`, protocols);
+  ws.mvcapBlobs = blobs;
   let opened = false;
   ws.onopen = () => { opened = true; $("ws-state").textContent = "WebSocket open"; };
-  ws.onmessage = (ev) => onFrame(JSON.parse(ev.data));
+  ws.onmessage = (ev) => {  // only takes the message in: drawing is draw()'s, at the display's rate
+    const t0 = performance.now();
+    onFrame(JSON.parse(ev.data));
+    pageStats.messages += 1;
+    pageStats.messageBusyMs += performance.now() - t0;
+  };
   ws.onclose = () => {
     $("ws-state").textContent = opened ? "WebSocket closed, reconnecting…" : "WebSocket refused, retrying…";
     setTimeout(connectLive, 1000);
@@ -458,33 +497,42 @@ function openDetail(i) {
   cv.width = c.image_size[0]; cv.height = c.image_size[1];
   renderSettings(c);
   refreshThumb(i);
-  api("GET", "/config").then((cfg) => {
-    const thr = cfg.detection.threshold;
-    $("detection-info").textContent = `detection threshold ${thr === null ? "60 (default)" : thr} · frame rate ` +
-      `${cfg.capture.fps_hz} Hz: for every camera, set in the config ([detection] threshold, [capture] fps_hz)`;
-  }).catch(() => {});
+  $("detection-info").textContent = `measured ${c.fps_hz} Hz · threshold: the grey level a pixel must exceed ` +
+    "to be part of a blob (this camera's detection)";
   cv.focus();
 }
 
-function renderSettings(c) {  // one number field per setting the driver reports a range for
+const SETTING_LABELS = { exposure_us: "exposure µs", gain_db: "gain dB", fps_hz: "frame rate Hz",
+  threshold: "threshold" };
+
+function renderSettings(c) {  // one number field per setting the camera reports a range for; read-only ones say why
   const fields = $("settings-fields");
   const ranges = c.setting_ranges || {};
   fields.replaceChildren(...Object.keys(ranges).map((key) => {
     const r = ranges[key];
     const label = document.createElement("label");
-    label.textContent = key + " ";
+    label.textContent = (SETTING_LABELS[key] || key) + " ";
     const input = document.createElement("input");
     input.type = "number";
     input.name = key;
     input.id = "setting-" + key;
     if (r.min !== null && r.min !== undefined) input.min = r.min;
     if (r.max !== null && r.max !== undefined) input.max = r.max;
-    input.step = "any";
-    const v = c.settings[key];
+    input.step = key === "threshold" ? "1" : "any";
+    const v = r.read_only ? r.min : c.settings[key];
     input.value = v === null || v === undefined ? "" : String(v);
     const hint = document.createElement("span");
     hint.className = "dim";
-    hint.textContent = ` ${r.min ?? "–"} … ${r.max ?? "–"}`;
+    hint.id = "setting-" + key + "-hint";
+    input.setAttribute("aria-describedby", hint.id);
+    if (r.read_only) {  // still focusable (and read by a screen reader), never sent
+      input.readOnly = true;
+      input.dataset.readOnly = "true";
+      hint.textContent = ` read-only: ${r.read_only}`;
+      hint.className = "dim read-only";
+    } else {
+      hint.textContent = ` ${r.min ?? "–"} … ${r.max ?? "–"} ${r.unit || ""}`;
+    }
     label.append(input, hint);
     return label;
   }));
@@ -497,6 +545,7 @@ async function onSettings(ev) {
   if (i === null) return;
   const body = {};
   for (const input of $("settings-fields").querySelectorAll("input")) {
+    if (input.readOnly) continue;
     if (input.value !== "" && Number(input.value) !== cameras[i].settings[input.name]) body[input.name] = Number(input.value);
   }
   const msg = $("settings-msg");
@@ -944,6 +993,7 @@ function selectTab(id) {
   }
   if (id === "tab-cameras") { refreshMasks(); thumbTick(); }
   if (id === "tab-calibration") refreshCalibration();
+  syncLiveBlobs();
 }
 
 function setupTabs() {
