@@ -414,8 +414,8 @@ class NodeOut(_Out):
         description="How far its newest frame trails the newest node's, in trigger time, ms."
     )
     transit_p99_ms: float | None = Field(
-        description="p99 publish → receive time over the last 5 s of frame messages, ms (meaningful when node and centre share a "
-        "clock: one machine, or PTP)."
+        description="p99 added latency over the last 5 s of frame messages, ms: the node's publish time to its frames "
+        "sitting in their frame sets here (meaningful when node and centre share a clock: one machine, or PTP)."
     )
     dropped: int = Field(description="Frames lost on the way: lost messages + late frames + detection drops.")
     lost_messages: int = Field(description="Frame messages that never arrived (sequence gaps).")
