@@ -132,13 +132,14 @@ def _score(rig_path: Path, obs_csv: Path) -> tuple[dict[str, float], dict[str, f
 
 @pytest.mark.slow
 def test_videos_command_beats_caliscope_and_repeats(tmp_path: Path) -> None:
-    """`mvcap calibrate videos` on the four videos: a rig `load_rig` reads, ≥ 10 % better than caliscope's on
-    both figures, progress per camera, and the same rig again on a second run."""
+    """`mvcap calibrate videos` on the four videos, as the issue writes the command (no options): a rig
+    `load_rig` reads, ≥ 10 % better than caliscope's on both figures, progress per camera, and the same rig again
+    on a second run."""
     runs = []
     for n in range(2):
         out, report, obs = tmp_path / f"rig{n}.json", tmp_path / f"report{n}.json", tmp_path / f"obs{n}.csv"
         r = _mvcap(
-            "calibrate", "videos", "--board", str(BOARD), "--videos", str(VIDEOS), "--refine-intrinsics",
+            "calibrate", "videos", "--board", str(BOARD), "--videos", str(VIDEOS),
             "--out", str(out), "--report", str(report), "--observations", str(obs),
         )  # fmt: skip
         assert r.returncode in (0, 1), r.stderr  # 1: the report fails its mocap limits (see the report)

@@ -346,6 +346,9 @@ def test_operator_masks_calibrates_records_replays_and_downloads(
         _by_id(driver, "replay-exit").click()
         assert _by_id(driver, "live").get_attribute("data-mode") == "live"
         _by_id(driver, "tab-cameras").click()  # the page asks for blobs only while the camera views show
+        live = _by_id(driver, "live")
+        since = int(live.get_attribute("data-frames"))
+        wait_until(lambda: int(live.get_attribute("data-frames")) >= since + 2, what="live frames with blobs")
         worst_px, n = wait_until(
             lambda: (r := driver.execute_script(REPROJECTION_JS))[1] > 0 and r,
             what="live markers reprojected",

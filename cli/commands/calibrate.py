@@ -94,7 +94,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--videos", required=True, help="folder with one video (or image folder) per camera")
     p.add_argument("--timestamps", help="caliscope timestamps.csv (default: the folder's, else frame index)")
-    p.add_argument("--refine-intrinsics", action="store_true", help="also refine fx, fy, cx, cy and k1..k3")
+    p.add_argument(
+        "--refine-intrinsics",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="refine every camera's fx, fy, cx, cy and k1..k3 with the rig (default; the intrinsics come from "
+        "these same videos); --no-refine-intrinsics keeps them as each camera's own calibration gave them",
+    )
     p.add_argument(
         "--max-views", type=positive_int, default=40, help="board views used for each camera's intrinsics"
     )

@@ -978,6 +978,8 @@ function setupReplay() {
   $("replay-exit").addEventListener("click", () => {
     replay = null;
     trails.clear();
+    markers = [];  // the take's frame is not drawn against the live blobs: live markers come with the next message
+    bodies = [];
     $("replay").hidden = true;
     $("live").dataset.mode = "live";
   });
