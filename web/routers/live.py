@@ -56,6 +56,7 @@ async def live(
             log.info(
                 "live client %s dropped: a frame waited over %.1f s to be sent", _client(websocket), stall_s
             )
+            sub.close(stalled=True)  # counted at once: the closing handshake below may wait CLOSE_WAIT_S
             with contextlib.suppress(Exception):
                 async with asyncio.timeout(CLOSE_WAIT_S):
                     await websocket.close(
