@@ -15,7 +15,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Protocol, TypedDict
@@ -217,33 +217,47 @@ class FrameSetAssembler:
         return key
 
     def _is_full(self, p: _Pending) -> bool:
-        return all(p.frames[i] is not None or not self._expected[i] for i in range(self.n_cameras))
+        return all(f is not None or not e for f, e in zip(p.frames, self._expected, strict=True))
 
     def add(self, cf: CapturedFrame) -> None:
+        self.add_many((cf,))
+
+    def add_many(self, frames: Iterable[CapturedFrame]) -> int:
+        """Add frames (a node's batch) under one lock; return how many frames were counted late meanwhile.
+        The fusion thread waiting in `get` is woken only when a set is ready or a new one starts its deadline:
+        a wake-up per frame would have it contend for the lock and the GIL with the receiving thread."""
         now = time.monotonic_ns()
         with self._cond:
-            key = self._key_for(cf)
-            if key is None:
-                self.metrics.late_frames += 1
-                return
-            p = self._pending.get(key)
-            if p is None:
-                p = _Pending(key, now, cf.frame.t_host_ns, [None] * self.n_cameras, [0] * self.n_cameras)
-                self._pending[key] = p
-            if p.frames[cf.camera_index] is not None:
-                self.metrics.duplicate_frames += 1
-                return
-            p.frames[cf.camera_index] = cf
-            p.arrivals_ns[cf.camera_index] = now
-            p.n += 1
-            if self._is_full(p):
-                # A camera that delivered this set will not deliver an older one: flush those first, in order.
-                for older in [k for k in self._pending if k < key]:
-                    self._emit(older)
-                self._emit(key)
-            while len(self._pending) > self.max_pending:
-                self._emit(min(self._pending))
-            self._cond.notify_all()
+            late_before = self.metrics.late_frames
+            changed = False
+            for cf in frames:
+                key = self._key_for(cf)
+                if key is None:
+                    self.metrics.late_frames += 1
+                    continue
+                p = self._pending.get(key)
+                if p is None:
+                    p = _Pending(key, now, cf.frame.t_host_ns, [None] * self.n_cameras, [0] * self.n_cameras)
+                    self._pending[key] = p
+                    changed = True  # a new deadline for `get` to wait for
+                if p.frames[cf.camera_index] is not None:
+                    self.metrics.duplicate_frames += 1
+                    continue
+                p.frames[cf.camera_index] = cf
+                p.arrivals_ns[cf.camera_index] = now
+                p.n += 1
+                if self._is_full(p):
+                    # A camera that delivered this set will not deliver an older one: flush those first, in order.
+                    for older in [k for k in self._pending if k < key]:
+                        self._emit(older)
+                    self._emit(key)
+                    changed = True
+                while len(self._pending) > self.max_pending:
+                    self._emit(min(self._pending))
+                    changed = True
+            if changed:
+                self._cond.notify_all()
+            return self.metrics.late_frames - late_before
 
     def _emit(self, key: int) -> None:
         p = self._pending.pop(key)

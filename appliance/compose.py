@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -235,6 +236,8 @@ class Appliance:
         self._trigger = trigger
         self._store = store
         self._outputs = tuple(outputs)
+        self._starting: threading.Thread | None = None
+        self._start_error: BaseException | None = None
 
     @property
     def token(self) -> str | None:
@@ -242,18 +245,42 @@ class Appliance:
         t = self.config.server.token
         return t.get_secret_value() if t is not None else None
 
+    def start_in_background(self, open_timeout_s: float = 15.0) -> None:
+        """`start` on a thread now, so that the cameras open and the first frame sets fuse while the caller goes
+        on (`mvcap run` imports the web server meanwhile); the next `start()` waits for it and raises its error."""
+
+        def run() -> None:
+            try:
+                self._start(open_timeout_s)
+            except BaseException as err:  # handed to `start()`, which raises it
+                self._start_error = err
+
+        self._starting = threading.Thread(target=run, name="appliance-start", daemon=True)
+        self._starting.start()
+
     def start(self, open_timeout_s: float = 15.0) -> None:
-        """Open everything; READY=1 goes to systemd once every camera tried to open."""
+        """Open everything; READY=1 goes to systemd once every camera tried to open. After
+        `start_in_background`, waits for that start instead (and raises what it raised)."""
+        starting, self._starting = self._starting, None
+        if starting is None:
+            self._start(open_timeout_s)
+            return
+        starting.join()
+        err, self._start_error = self._start_error, None
+        if err is not None:
+            raise err
+
+    def _start(self, open_timeout_s: float) -> None:
         self._store.ensure()
         self._store.mark_interrupted(active=set())
         self._pipeline.start()
         self._trigger.start()
         if self.config.capture.autostart:
             self.capture.start()
-        # In the background while the capture nodes start (they load their own); fusion runs the NumPy reference
-        # until then: waiting here held up the server, and so the first fused frame set, by a second or more.
+        # In the background once the first frame set is fused (the capture nodes load their own); fusion runs the
+        # NumPy reference until then: loading them (a second of CPU) at start held up the first fused frame set.
         if kernels.is_cached():
-            kernels.warm_up_in_background()
+            self._warm_up_after_first_set()
         else:
             kernels.warm_up_before_live()  # says that it compiles, in the background
         if self.config.capture.autostart and not self.capture.wait_first_attempts(open_timeout_s):
@@ -263,8 +290,23 @@ class Appliance:
         n = len(self.config.cameras)
         sdnotify.notify(f"READY=1\nSTATUS={self.capture.connected_count()}/{n} cameras connected")
 
+    def _warm_up_after_first_set(self, wait_s: float = 5.0) -> None:
+        """Load the cached kernels on a thread once the first frame set is fused, or after `wait_s`."""
+        pipeline = self._pipeline
+
+        def run() -> None:
+            end = time.monotonic() + wait_s
+            while pipeline.metrics.fused == 0 and time.monotonic() < end:
+                time.sleep(0.02)
+            kernels.warm_up()
+
+        threading.Thread(target=run, name="mvcap-kernels-warm-up", daemon=True).start()
+
     def close(self) -> None:
         """Finalise the take, stop capture and the pipeline. Safe to call twice."""
+        starting = self._starting
+        if starting is not None:  # a `start_in_background` still opening the cameras: let it finish first
+            starting.join()
         sdnotify.notify("STOPPING=1")
         for output in self._outputs:
             output.close()

@@ -253,16 +253,22 @@ def load_truth_labels(spec: str, seed: int = 0) -> tuple[str, ...]:
 
 
 def evaluate_labels(
-    recording: str | Path, truth_spec: str, gate_mm: float = 30.0, first_frame: int = 0, seed: int = 0
+    recording: str | Path,
+    truth_spec: str,
+    gate_mm: float = 30.0,
+    first_frame: int = 0,
+    seed: int = 0,
+    cut_jumps_mm: float = 0.0,
 ) -> Any:
     """The labels of a recording's fused tracks against named truth (`fusion.labeling.score_labels`): shares
-    of fused samples correctly, wrongly and not labelled, from frame `first_frame` on."""
+    of fused samples correctly, wrongly and not labelled, from frame `first_frame` on (`cut_jumps_mm` > 0: each
+    truth label only up to its first jump)."""
     from appliance.recording import RecordingReader
     from fusion.labeling import score_labels
 
     truth = load_truth(truth_spec, seed)
     names = load_truth_labels(truth_spec, seed)
-    return score_labels(RecordingReader(recording).fused(), truth, names, gate_mm, first_frame)
+    return score_labels(RecordingReader(recording).fused(), truth, names, gate_mm, first_frame, cut_jumps_mm)
 
 
 def uncertain_moments(recording: str | Path) -> list[tuple[int, int, int, str]]:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import itertools
 import logging
-import multiprocessing as mp
 import pickle
 import struct
 import threading
@@ -36,6 +35,7 @@ from typing import TYPE_CHECKING, Any, Protocol, assert_never
 
 import numpy as np
 
+from appliance import node_server
 from appliance.capture import (
     CameraMetrics,
     CameraSpec,
@@ -201,23 +201,29 @@ def pack_frame(index: int, frame: Frame, blobs: Blobs2D, t_detected_ns: int) -> 
 
 
 def unpack_batch(
-    data: bytes | memoryview, camera_ids: tuple[int, ...], start: int = 0
+    data: bytes | memoryview,
+    camera_ids: tuple[int, ...],
+    start: int = 0,
+    indices: tuple[int, ...] | None = None,
 ) -> list[CapturedFrame]:
     """The frames of one batch from `start` on (the bytes a `NodeSink` gets in `frames`): each a 4-byte length,
-    then `pack_frame` bytes."""
+    then `pack_frame` bytes. `camera_index` is the node's own index, or `indices[it]` when given (the receiver's
+    index: no `replace` per frame on the hot path)."""
     out, pos, view = [], start, memoryview(data)
     while pos < len(view):
         (n,) = _LENGTH.unpack_from(data, pos)
-        out.append(unpack_frame(view[pos + _LENGTH.size : pos + _LENGTH.size + n], camera_ids))
+        out.append(unpack_frame(view[pos + _LENGTH.size : pos + _LENGTH.size + n], camera_ids, indices))
         pos += _LENGTH.size + n
     return out
 
 
-def unpack_frame(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> CapturedFrame:
+def unpack_frame(
+    data: bytes | memoryview, camera_ids: tuple[int, ...], indices: tuple[int, ...] | None = None
+) -> CapturedFrame:
     i, dseq, tseq, t_sensor, t_host, exp_us, t_det = _FRAME_HEAD.unpack_from(data)
     blobs = Blobs2D.from_bytes(data, _FRAME_HEAD.size)
     frame = Frame(camera_ids[i], dseq, tseq, t_sensor, t_host, _NO_IMAGE, exp_us)
-    return CapturedFrame(i, frame, blobs, t_det)
+    return CapturedFrame(i if indices is None else indices[i], frame, blobs, t_det)
 
 
 class NodeSink(Protocol):
@@ -574,6 +580,7 @@ class ProcessCapture:
         self.assembler.clear()
         self._running = True
         self._epoch_ns = time.monotonic_ns()
+        node_server.prestart()  # `mvcap run` started it at once; a no-op then
         for link in self._links:
             self._spawn(link)
 
@@ -586,7 +593,7 @@ class ProcessCapture:
         return tuple(replace(s, context=replace(s.context, trigger_epoch_ns=self._epoch_ns)) for s in specs)
 
     def _spawn(self, link: _Link) -> None:
-        ctx = mp.get_context("spawn")
+        ctx = node_server.node_context()  # forked ready from the fork server, else spawned
         data_rx, data_tx = ctx.Pipe(duplex=False)
         cmd_rx, cmd_tx = ctx.Pipe(duplex=False)
         setup = NodeSetup(self._node_specs(link), self._camera_ids[link.lo : link.hi], self._detection,
@@ -608,6 +615,7 @@ class ProcessCapture:
 
     def _receive(self, link: _Link, conn: Connection) -> None:
         ids = self._camera_ids[link.lo : link.hi]
+        indices = tuple(range(link.lo, link.hi))
         try:
             while True:
                 try:
@@ -615,8 +623,7 @@ class ProcessCapture:
                 except (EOFError, OSError):
                     break
                 if data[:1] == _BATCH_TAG:
-                    for cf in unpack_batch(data, ids, 1):
-                        self.assembler.add(replace(cf, camera_index=cf.camera_index + link.lo))
+                    self.assembler.add_many(unpack_batch(data, ids, 1, indices))
                 else:
                     self._handle(link, decode_event(data))
         finally:

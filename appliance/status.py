@@ -42,13 +42,18 @@ def _proc_ticks(pid: int | str) -> tuple[int, int]:
 
 
 def _children_ticks(pid: int) -> dict[int, int]:
-    """CPU ticks of every live child of `pid` (the capture nodes), from /proc; {} where /proc is missing."""
-    out: dict[int, int] = {}
+    """CPU ticks of every live descendant of `pid` (the capture nodes, children of their fork server: see
+    `appliance.node_server`), from /proc; {} where /proc is missing."""
+    procs: dict[int, tuple[int, int]] = {}
     for entry in Path("/proc").glob("[0-9]*"):
         with contextlib.suppress(OSError, ValueError, IndexError):  # ended meanwhile, or not a process
-            ticks, parent = _proc_ticks(entry.name)
-            if parent == pid:
-                out[int(entry.name)] = ticks
+            procs[int(entry.name)] = _proc_ticks(entry.name)
+    out: dict[int, int] = {}
+    parents = {pid}
+    while parents:
+        found = {p: ticks for p, (ticks, parent) in procs.items() if parent in parents and p not in out}
+        out.update(found)
+        parents = set(found)
     return out
 
 

@@ -559,6 +559,7 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     ids = tuple(range(HANDOVER_CAMERAS))
     added_ns: list[int] = []
+    split_ns: list[tuple[int, int]] = []
     folder = tempfile.mkdtemp(prefix="mvcap-handover-")
     cpu_file = os.path.join(folder, "node-cpu")
     try:
@@ -574,10 +575,12 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
                     data = rx.recv_bytes()
                 except EOFError:
                     break
+                t_rx_ns = time.monotonic_ns()
                 t_sent_ns = int.from_bytes(data[1:9], "little")
-                for cf in unpack_batch(data, ids, 9):
-                    assembler.add(cf)
-                added_ns.append(time.monotonic_ns() - t_sent_ns)
+                assembler.add_many(unpack_batch(data, ids, 9, ids))  # as `ProcessCapture._receive`
+                t_in_ns = time.monotonic_ns()
+                added_ns.append(t_in_ns - t_sent_ns)
+                split_ns.append((t_rx_ns - t_sent_ns, t_in_ns - t_rx_ns))
             proc.join()
         else:
             cluster = ClusterConfig(
@@ -593,6 +596,7 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
             r0 = resource.getrusage(resource.RUSAGE_SELF)
             proc.join()
             added_ns = capture.transit_ns()["n0"]
+            split_ns = capture.transit_split_ns()["n0"]
             capture.stop()
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         node_cpu_s = float(Path(cpu_file).read_text())
@@ -600,14 +604,25 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
         shutil.rmtree(folder, ignore_errors=True)
     got = max(len(added_ns), 1)
     added_ms = np.asarray(added_ns, dtype=np.float64) / 1e6
+    split_ms = np.asarray(split_ns, dtype=np.float64).reshape(-1, 2) / 1e6
+
+    def pct(values: Any, q: float) -> float | None:
+        return round(float(np.percentile(values, q)), 3) if len(values) else None
+
     return {
         "transport": transport,
         "sets_sent": n_sets,
         "sets_received": len(added_ns),
         "receiver_cpu_us_per_set": round((r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime) * 1e6 / got),
         "node_cpu_us_per_set": round(node_cpu_s * 1e6 / n_sets),  # its sending loop (all its threads)
-        "added_p50_ms": round(float(np.percentile(added_ms, 50)), 3) if added_ns else None,
-        "added_p99_ms": round(float(np.percentile(added_ms, 99)), 3) if added_ns else None,
+        "added_p50_ms": pct(added_ms, 50),
+        "added_p99_ms": pct(added_ms, 99),
+        # the hops: sent → the receiving thread has the message (the wire, its threads, the receiver's GIL), then
+        # → its frames decoded and in their sets
+        "wire_p50_ms": pct(split_ms[:, 0], 50),
+        "wire_p99_ms": pct(split_ms[:, 0], 99),
+        "assemble_p50_ms": pct(split_ms[:, 1], 50),
+        "assemble_p99_ms": pct(split_ms[:, 1], 99),
         "load_average": [round(x, 2) for x in os.getloadavg()],
     }
 

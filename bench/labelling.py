@@ -8,7 +8,9 @@ n unknown gives them (rows in any order, 0.5 mm noise on the subject, 0.2 mm on 
 (`tests/data/c3d/85_02.c3d`, its set learned on its first 2 s, labelled over the rest) and 4 bodies flying the
 `drone` scene's figure-eight, 1.5 m apart, of 4 markers each at 1, 1.25, 1.5 and 1.75 × the drone's size
 (57 fused markers a frame set). Only the stages are timed (`time.process_time`), not the making of the frames;
-the labels are scored too, so a fast wrong labeller shows.
+the labels are scored too, so a fast wrong labeller shows. The stages run as the appliance runs them: with the
+compiled kernels (`mvcap.kernels`, loaded before the clock starts; `--kernels numpy` times the NumPy reference,
+which gives the same labels and poses to rounding).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from scipy.spatial.transform import Rotation
 from fusion.labeling import Labeller, score_labels
 from fusion.markerset import learn_markerset
 from fusion.rigid import RigidBodyTracker, define_body
+from mvcap import kernels
 from mvcap.messages import FusedFrame
 from mvcap.world import get_scene
 from mvcap.world.bodies import scene_bodies
@@ -76,8 +79,15 @@ def _frames(subject_mm: FloatArray, bodies_mm: FloatArray, first: int, seed: int
     return out
 
 
-def run_labelling_bench(frames: int = 570) -> dict[str, Any]:
-    """Labelling and 4 rigid bodies per frame set, CPU ms; the labels' score beside."""
+def run_labelling_bench(frames: int = 570, backend: str | None = None) -> dict[str, Any]:
+    """Labelling and 4 rigid bodies per frame set, CPU ms; the labels' score beside. `backend` "numpy" or
+    "numba" (default: the process's, `MVCAP_KERNELS`), its kernels loaded before the clock starts."""
+    with kernels.use(backend or kernels.backend()):
+        kernels.warm_up()
+        return _run(frames)
+
+
+def _run(frames: int) -> dict[str, Any]:
     scene = get_scene(f"c3d:{CMU}")
     last = min(LEARN_FRAMES + frames, scene.n_frames)
     markerset = learn_markerset(scene.positions_mm[:LEARN_FRAMES], scene.labels, name="cmu41")
@@ -109,14 +119,16 @@ def run_labelling_bench(frames: int = 570) -> dict[str, Any]:
         "labels_wrong": score.wrong,
         "bodies_measured_share": measured / (n * len(defs)),
         "clock": "process_time (CPU)",
+        "kernels": "numba" if kernels.active() else "numpy",
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=570, help="frame sets after the 240 learned (default 570)")
+    ap.add_argument("--kernels", choices=kernels.BACKENDS, help="numba (compiled) or numpy (the reference)")
     args = ap.parse_args()
-    print(json.dumps(run_labelling_bench(args.frames), indent=2))
+    print(json.dumps(run_labelling_bench(args.frames, args.kernels), indent=2))
 
 
 if __name__ == "__main__":

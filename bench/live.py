@@ -203,14 +203,16 @@ class LiveClient(threading.Thread):
 
 class QtmClient:
     """The Qualisys client `qtm-rt` 3.1.0 streaming every frame's 3D and 6D from the appliance's QTM RT server,
-    in a process of its own (`python -m bench.qtm_rt_stream --client PORT`): with its own GIL, neither client's
-    work delays the other's receipt, and CLOCK_MONOTONIC is system-wide, so its receive times compare with the
-    WebSocket client's. Keeps (frame number, receive time) of the frames received while `recording`;
-    `finish()` ends the process and collects them."""
+    in a process of its own (`python -m bench.qtm_rt_stream --client PORT`), with a paired WebSocket client on
+    `ws_url` in the same event loop (a wait for a core delays both receipts alike). CLOCK_MONOTONIC is
+    system-wide, so its receive times also compare with the bench's own WebSocket client's. Keeps (frame number,
+    receive time) of the frames received while `recording`; `finish()` ends the process and collects them."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, ws_url: str | None = None) -> None:
         self.port = port
+        self.ws_url = ws_url  # the paired WebSocket client, in the qtm-rt client's event loop
         self.frames: list[tuple[int, int]] = []  # (frame number, monotonic ns when qtm-rt handed it over)
+        self.ws_frames: list[tuple[int, int]] = []  # the paired client's (frame number, monotonic ns)
         self.total = 0
         self.cpu_us_per_frame: float | None = None  # the client process's CPU time per frame streamed
         self.error: str | None = None
@@ -234,6 +236,8 @@ class QtmClient:
 
     def start(self) -> None:
         cmd = [sys.executable, "-m", "bench.qtm_rt_stream", "--client", str(self.port)]
+        if self.ws_url is not None:
+            cmd += ["--ws", self.ws_url]
         root = Path(__file__).resolve().parent.parent  # the checkout bench/ sits in
         self._proc = subprocess.Popen(
             cmd, cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1
@@ -281,6 +285,8 @@ class QtmClient:
         res = self._result or {}
         got = [(int(f), int(t)) for f, t in res.get("frames", [])]
         self.frames = [(f, t) for f, t in got if any(w[0] <= t <= w[-1] for w in self._windows)]
+        ws = [(int(f), int(t)) for f, t in res.get("ws_frames", [])]
+        self.ws_frames = [(f, t) for f, t in ws if any(w[0] <= t <= w[-1] for w in self._windows)]
         self.total = int(res.get("total", 0))
         if self.total:
             self.cpu_us_per_frame = round(int(res.get("cpu_ns", 0)) / self.total / 1e3, 1)
@@ -315,13 +321,25 @@ def free_tcp_port() -> int:
         return int(sock.getsockname()[1])
 
 
+def _added_ms(a_ns: NDArray[np.int64]) -> dict[str, float]:
+    return {
+        "p50": round(float(np.percentile(a_ns, 50)) / 1e6, 3),
+        "p99": round(float(np.percentile(a_ns, 99)) / 1e6, 3),
+        "max": round(float(a_ns.max()) / 1e6, 3),
+    }
+
+
 def qtm_stream_result(
-    qtm: Sequence[tuple[int, int]], ws_frames: Sequence[int], ws_stamps: Sequence[tuple[int, ...]]
+    qtm: Sequence[tuple[int, int]],
+    ws_frames: Sequence[int],
+    ws_stamps: Sequence[tuple[int, ...]],
+    paired_ws: Sequence[tuple[int, int]] = (),
 ) -> dict[str, Any]:
     """The QTM stream against the WebSocket over one window, frame by frame: latency from the frame set
     complete (the WebSocket message's grab stamp) to qtm-rt's receipt, latency added over the WebSocket
-    (qtm-rt's receipt − the WebSocket client's), and the frames one client had and the other did not (within
-    the span both were recording)."""
+    (qtm-rt's receipt − the paired WebSocket client's, in qtm-rt's process; without one, − the bench's client's),
+    the same against the bench's client (`added_over_separate_ws_ms`), and the frames one client had and the
+    other did not (within the span both were recording)."""
     ws = {f: st for f, st in zip(ws_frames, ws_stamps, strict=True)}
     got = dict(qtm)
     both = sorted(set(got) & set(ws))
@@ -331,18 +349,24 @@ def qtm_stream_result(
     grab = np.array([ws[f][1] for f in both], dtype=np.int64)
     ws_recv = np.array([ws[f][5] for f in both], dtype=np.int64)
     qtm_recv = np.array([got[f] for f in both], dtype=np.int64)
-    added = qtm_recv - ws_recv
+    separate = qtm_recv - ws_recv
+    paired = dict(paired_ws)
+    pair = sorted(set(got) & set(paired))
+    added = np.array([got[f] - paired[f] for f in pair], dtype=np.int64) if pair else separate
     return {
         "latency_definition": "frame set complete (its last frame grabbed) → qtm-rt's on_packet",
         "frames": len(got),
         "frames_compared": len(both),
         "set_complete_to_qtm_received": percentiles_ms(qtm_recv - grab),
         "set_complete_to_ws_received": percentiles_ms(ws_recv - grab),
-        "added_over_ws_ms": {
-            "p50": round(float(np.percentile(added, 50)) / 1e6, 3),
-            "p99": round(float(np.percentile(added, 99)) / 1e6, 3),
-            "max": round(float(added.max()) / 1e6, 3),
-        },
+        "added_definition": (
+            "qtm-rt's receipt − a WebSocket client's on the same event loop, per frame"
+            if pair
+            else "qtm-rt's receipt − the bench's WebSocket client's (another process), per frame"
+        ),
+        "added_over_ws_ms": _added_ms(added),
+        "added_frames_compared": len(pair) if pair else len(both),
+        "added_over_separate_ws_ms": _added_ms(separate),
         "missing_vs_ws": sum(1 for f in ws if lo <= f <= hi and f not in got),
         "extra_vs_ws": sum(1 for f in got if lo <= f <= hi and f not in ws),
         "frame_number_gaps": int(max(got) - min(got) + 1 - len(got)),
@@ -382,6 +406,7 @@ def _window(
     """Measure for `seconds` with the client(s) recording; deltas of the status counters over the window."""
     pid = server.proc.pid
     nodes = child_pids(pid)
+    nodes += [g for c in nodes for g in child_pids(c)]  # the capture nodes are children of their fork server
     node0 = _children_ticks(nodes)
     st0, ticks0, t0, rss0 = server.status(), cpu_ticks(pid), time.monotonic(), rss_mb(pid)
     client.got.recording = True
@@ -407,7 +432,7 @@ def _window(
         qtm.finish()
         if qtm.error:
             raise LiveBenchError(f"qtm-rt client failed: {qtm.error}")
-        qtm_result = qtm_stream_result(qtm.frames, frames, client.got.stamps)
+        qtm_result = qtm_stream_result(qtm.frames, frames, client.got.stamps, qtm.ws_frames)
         qtm_result["client_cpu_us_per_frame"] = qtm.cpu_us_per_frame
         qtm_result["server_pack_write_cpu_us"] = qtm_server_cpu_us(server)
     return {
@@ -547,7 +572,7 @@ def live_session(
         if client.got.error:
             raise LiveBenchError(f"WebSocket client could not connect: {client.got.error}")
         if qtm_port is not None:
-            qtm = QtmClient(qtm_port)
+            qtm = QtmClient(qtm_port, server.url.replace("http://", "ws://") + "/api/v1/live")
             qtm.start()
             qtm.connected.wait(15)
             if qtm.error:

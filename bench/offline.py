@@ -771,7 +771,8 @@ def live_label(key: str, v: dict[str, Any]) -> str:
     """How a live run is named in the report: `120` → "live 120 fps (8 mock cameras rendering)",
     `replay_240_16cam` → "live replay 240 fps, 16 cameras"."""
     if key.startswith("replay_"):
-        return f"live replay {v.get('fps', 240):g} fps, {v.get('cameras', '?')} cameras"
+        qtm = " + a qtm-rt client and its paired WebSocket client" if v.get("qtm_rt") else ""
+        return f"live replay {v.get('fps', 240):g} fps, {v.get('cameras', '?')} cameras{qtm}"
     return (
         f"live {key} fps ({v.get('cameras', 8)} mock cameras rendering)"
         if key[:1].isdigit()
@@ -810,7 +811,7 @@ def _live_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
             continue
         lat = v["latency_ms"]["set_complete_to_sent"]
         fps = float(v.get("fps", key if key[:1].isdigit() else 240))
-        target = TARGETS["live_p99_ms_240"] if fps == 240.0 else None
+        target = TARGETS["live_p99_ms_240"] if fps == 240.0 and not v.get("qtm_rt") else None
         replay = v.get("source") == "replay"
         what = (
             f"{v.get('cameras', 8)} replay cameras serving frames from memory + detection"
@@ -852,11 +853,12 @@ def qtm_rt_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
             q["set_complete_to_ws_received"],
             q["added_over_ws_ms"],
         )
+        sep = q.get("added_over_separate_ws_ms") or added
         target = TARGETS["qtm_rt_added_p99_ms"]
         verdict = _miss(added["p99"], target, False)
         cpu = q.get("server_pack_write_cpu_us") or {}
         cpu_text = (
-            f"; server packs and writes a frame in p50 {cpu['p50']:.0f}, p99 {cpu['p99']:.0f} µs CPU"
+            f"; the server packs and writes a frame in p50 {cpu['p50']:.0f}, p99 {cpu['p99']:.0f} µs CPU"
             if cpu
             else ""
         )
@@ -868,12 +870,13 @@ def qtm_rt_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "added over the WebSocket, p99",
                 "target": f"added ≤ {target:g}, 0 missing",
                 "measured": f"p50 {lat['p50']:.3g}, p99 {lat['p99']:.3g} (WebSocket client p50 {ws['p50']:.3g}, "
-                f"p99 {ws['p99']:.3g}); added p50 {added['p50']:.3g}, p99 {added['p99']:.3g}{cpu_text}",
+                f"p99 {ws['p99']:.3g}); added p50 {added['p50']:.3g}, p99 {added['p99']:.3g} (against the "
+                f"WebSocket client of another process: p99 {sep['p99']:.3g}){cpu_text}",
                 "verdict": verdict,
                 "bound": f"{q['frames_compared']} frames compared, {q['missing_vs_ws']} missing, "
-                f"{q['extra_vs_ws']} extra; qtm-rt in a process of its own; the server writes each QTM frame in "
-                "the bus's fan-out, before the WebSocket sender is woken, so on a quiet machine the QTM stream "
-                "adds at most that CPU time; on a loaded one, both clients wait for a core",
+                f"{q['extra_vs_ws']} extra; added = {q.get('added_definition', 'qtm-rt − WebSocket receipt')} "
+                "(a wait for a core delays both receipts alike); the server writes each QTM frame in the bus's "
+                "fan-out, before the WebSocket sender is woken",
             }
         )
     return rows

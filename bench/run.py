@@ -128,8 +128,13 @@ def _live(level: BenchLevel, work: Path) -> LiveResults:
     for n, rig in ((8, "paper"), (16, str(rig16))):
         key = f"replay_{REPLAY_FPS:g}_{n}cam"
         say(f"live replay {REPLAY_FPS:g} fps, {n} cameras ({level.replay_frames} frames each held in memory)")
-        setup = LiveSetup(key, "replay", n, rig, level.replay_frames, qtm_rt=n == 8)  # + a qtm-rt client
-        _session(out.live, key, REPLAY_FPS, level, work, setup)
+        _session(
+            out.live, key, REPLAY_FPS, level, work, LiveSetup(key, "replay", n, rig, level.replay_frames)
+        )
+    key = f"replay_{REPLAY_FPS:g}_8cam_qtm"  # its own run: the QTM clients' work stays out of the rows above
+    say(f"live replay {REPLAY_FPS:g} fps, 8 cameras, with a qtm-rt client and its paired WebSocket client")
+    setup = LiveSetup(key, "replay", 8, "paper", level.replay_frames, qtm_rt=True)
+    _session(out.live, key, REPLAY_FPS, level, work, setup)
     say(f"overload: live replay {REPLAY_FPS:g} fps, 8 cameras, with {OVERLOAD_HOGS} busy-loop processes")
     overload: dict[str, Any] = {}
     bound_s = (

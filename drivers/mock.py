@@ -53,6 +53,7 @@ REFERENCE_EXPOSURE_US = 1000.0  # `marker_peak` is the brightness at this exposu
 NOISE_BANK_SIZE = 8
 NOISE_PAD_PX = 32
 TRUTH_BLOCK_FRAMES = 128  # truth (visibility + projection) is computed per block of scene frames
+FILL_DELAY_S = 1.0  # a live camera computes the rest of its scene's truth after its first frames
 MAX_LAG_FRAMES = 4  # a real camera's buffer: a consumer further behind loses the oldest frames
 DEFAULT_FPS = 240.0  # without a capture's rate or an `fps` option
 DEFAULT_SCENE = "walk"
@@ -72,17 +73,30 @@ def _stamps(diameter_q: int, level: int) -> ImageU8:
     half = math.ceil(radius + 3 * PSF_SIGMA_PX + 1)
     grid = np.arange(-half, half + 1, dtype=np.float64)
     sup = (np.arange(4) + 0.5) / 4 - 0.5
-    pts = (grid[:, None] + sup[None, :]).ravel()  # (S*4,)
-    offsets = (np.arange(SUBPIXEL) + 0.5) / SUBPIXEL - 0.5
-    size = grid.size
-    out = np.empty((SUBPIXEL, SUBPIXEL, size, size), dtype=np.uint8)
-    for iy, oy in enumerate(offsets):
-        dy2 = (pts - oy) ** 2
-        for ix, ox in enumerate(offsets):
-            rho = np.sqrt(dy2[:, None] + ((pts - ox) ** 2)[None, :])
-            val = 0.5 * erfc((rho - radius) / (math.sqrt(2) * PSF_SIGMA_PX))
-            pix = val.reshape(size, 4, size, 4).mean(axis=(1, 3))
-            out[iy, ix] = np.round(level * pix).astype(np.uint8)
+    pts = (grid[:, None] + sup[None, :]).ravel()  # (S*4,), symmetric about 0
+    offsets = (np.arange(SUBPIXEL) + 0.5) / SUBPIXEL - 0.5  # symmetric about 0
+    size, n, m = grid.size, SUBPIXEL, SUBPIXEL // 2
+    d2 = [(pts - o) ** 2 for o in offsets]
+    # The samples of offset (n-1-iy, ix) are those of (iy, ix) upside down, of (ix, iy) their transpose, to
+    # the bit (the same sums of the same squares): erfc is evaluated for one eighth of the offsets.
+    base = {
+        (iy, ix): 0.5
+        * erfc((np.sqrt(d2[iy][:, None] + d2[ix][None, :]) - radius) / (math.sqrt(2) * PSF_SIGMA_PX))
+        for iy in range(m)
+        for ix in range(iy, m)
+    }
+    out = np.empty((n, n, size, size), dtype=np.uint8)
+    row = np.empty((n, 4 * size, 4 * size))
+    for iy in range(n):
+        by = min(iy, n - 1 - iy)
+        for ix in range(n):
+            bx = min(ix, n - 1 - ix)
+            v = base[by, bx] if by <= bx else base[bx, by].T
+            row[ix] = v[:: -1 if by != iy else 1, :: -1 if bx != ix else 1]
+        # each pixel's 4×4 samples summed in the order of `.mean(axis=(1, 3))` (x within a row, then the rows)
+        sums = row.reshape(n, size, 4, size, 4).sum(axis=4)
+        pix = (((sums[:, :, 0] + sums[:, :, 1]) + sums[:, :, 2]) + sums[:, :, 3]) / 16
+        out[iy] = np.round(level * pix).astype(np.uint8)
     out.setflags(write=False)
     return out
 
@@ -206,12 +220,14 @@ class MockRenderer:
 
     def prepare_live(self, camera_index: int) -> threading.Thread:
         """`prepare` for a live camera: the first block of truth and the stamps now, the rest of the scene on a
-        daemon thread, so that the camera streams within a second (the whole scene's truth costs 0.2–0.4 s of
-        CPU per camera, 2 s for 8 at start-up). A frame whose block is not there yet computes it (~15 ms)."""
+        daemon thread from `FILL_DELAY_S` on, so that the camera streams within a second (the whole scene's
+        truth costs 0.2–0.4 s of CPU per camera, 2 s for 8, which at once would hold up the first frame sets).
+        A frame whose block is not there yet computes it (~15 ms)."""
         self._truth_at(camera_index, 0)
         self.render(camera_index, 0)
 
         def fill() -> None:
+            time.sleep(FILL_DELAY_S)
             for k in range(TRUTH_BLOCK_FRAMES, self.scene.n_frames, TRUTH_BLOCK_FRAMES):
                 self._truth_at(camera_index, k)
 

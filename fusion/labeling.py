@@ -22,6 +22,8 @@ Scale: each segment's scale is estimated from its labelled tracks (a new subject
 use the median of those known. A label once given sticks to its ID; a label whose track has gone is free for a
 new ID that fits it (re-labelling from the neighbours after an ID change). Never a guess: when two hypotheses
 fit alike, the markers stay unlabelled.
+The check's pair counts and the swap's costs run compiled once `mvcap.kernels` is loaded (`label_check`,
+`pair_costs`; the NumPy code here is their reference, the same labels to the bit).
 NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file (`fusion.markerset`).
 """
 
@@ -36,12 +38,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.markerset import MarkerSet
+from mvcap import kernels
 from mvcap.geometry import kabsch, proper_rotation
 from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, MarkerClass
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 _UP = {"x": 0, "y": 1, "z": 2}
+_SOFT_BAD = 3  # a whole segment is suspect when it breaks this many stable pairs across (and most of them)
+_COMPILED_MAX_MARKERS = (
+    130  # the compiled swap costs sum as NumPy does up to 128 terms (`_numba_post._sum_row`)
+)
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,7 @@ class LabellingConfig:
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
     seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
+    seed_passes: int = 3  # whole-segment searches per frame while each one labels a segment
     seed_max_cost: float = (
         4.0  # a whole-segment hypothesis costing more than this is no hypothesis, even alone
     )
@@ -138,20 +146,22 @@ class Labeller:
         self._frames += 1
         if rows.size:
             self._label(ids[rows], p[rows])
-        names = list(fused.labels) if len(fused.labels) == len(ids) else [f"ID{i}" for i in ids.tolist()]
-        for r, i in enumerate(ids.tolist()):
-            lab = self.label_of.get(int(i))
-            if lab is not None:
-                names[r] = self.names[lab]
+        id_list = ids.tolist()
+        old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in id_list]
+        get, marker = self.label_of.get, self.names
+        names = tuple(
+            [name if (m := get(i)) is None else marker[m] for i, name in zip(id_list, old, strict=True)]
+        )
         self.last_ns = time.perf_counter_ns() - t0
-        return replace(fused, labels=tuple(names))
+        return replace(fused, labels=names)
 
     def _label(self, ids: IntArray, p: FloatArray) -> None:
-        labelled = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
+        id_list = ids.tolist()
+        labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
         if labelled.any():
             self._check(ids[labelled], p[labelled])
-            labelled = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
-        present = set(ids.tolist())
+            labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
+        present = set(id_list)
         free = [m for m in range(len(self.names)) if self.holder.get(m) not in present]
         if not free or labelled.all():
             return
@@ -166,7 +176,11 @@ class Labeller:
         self._last_key = key
         self._predict_from_neighbours(ids, p)
         self._grow(ids, p)
-        if periodic and self._seed(ids, p):
+        # A segment seeded narrows the scale range and anchors its neighbours: search the rest again at once
+        # (a subject walking in is labelled in this frame, not over the next ones).
+        for _ in range(self.config.seed_passes if periodic else 0):
+            if not self._seed(ids, p):
+                break
             self._grow(ids, p)
 
     # --- 1. check ------------------------------------------------------------------------------------------
@@ -189,32 +203,45 @@ class Labeller:
         sd = np.where(np.isfinite(self.sd_mm), self.sd_mm, 0.0)
         self._expect = 0.5 * (s[:, None] + s[None, :]) * self.d_mm
         self._tol = c.tol_mm + c.tol_sd * sd + rel * self.d_mm
+        # the same per edge, for the check of every frame (`_check`)
+        self._edge_expect = self._expect[self._edge_a, self._edge_b]
+        self._edge_gate = 1.5 * self._tol[self._edge_a, self._edge_b]
 
     def _tolerance(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Expected distances (A, B), their tolerances and the rigid mask of markers `a` × `b`."""
         ix = np.ix_(a, b)
         return self._expect[ix], self._tol[ix], self.rigid[ix]
 
-    def _check(self, ids: IntArray, p: FloatArray) -> None:
+    def _check_counts(self, where: FloatArray) -> IntArray:
+        """`_check`'s NumPy reference (`mvcap.kernels.label_check` the compiled one): per marker the rigid pairs
+        (edges) to the labelled `where` (M, 3) kept and broken; the strikes of the suspects grow, others go to 0.
+        Returns each marker's segment pairs broken (M,)."""
         m = len(self.names)
-        marks = np.array([self.label_of[int(i)] for i in ids.tolist()], dtype=np.int64)
-        where = np.full((m, 3), np.nan)
-        where[marks] = p
         a, b, hard = self._edge_a, self._edge_b, self._edge_hard
         diff = where[a] - where[b]
         dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         seen = np.isfinite(dist)
-        off = seen & (np.abs(dist - self._expect[a, b]) > 1.5 * self._tol[a, b])
-        ok = seen & ~off
-
-        def count(mask: NDArray[np.bool_]) -> IntArray:
-            return np.bincount(a[mask], minlength=m) + np.bincount(b[mask], minlength=m)
-
-        h_bad, h_good = count(off & hard), count(ok & hard)
-        s_bad, s_good = count(off & ~hard), count(ok & ~hard)
+        off = np.abs(dist - self._edge_expect) > self._edge_gate  # NaN (unseen): False
+        # Per marker, its seen edges counted by kind (one bincount): kept or broken, across or inside a segment.
+        kind = (2 * off + hard)[seen] * m
+        counts = np.bincount(np.concatenate([kind + a[seen], kind + b[seen]]), minlength=4 * m).reshape(4, m)
+        s_good, h_good, s_bad, h_bad = counts[0], counts[1], counts[2], counts[3]
         # A track breaking its own segment, or a whole segment sitting where its neighbours say it is not.
-        suspect = ((h_bad >= 1) & (h_bad > h_good)) | ((s_bad >= 3) & (s_bad > 2 * s_good + h_good))
+        suspect = ((h_bad >= 1) & (h_bad > h_good)) | ((s_bad >= _SOFT_BAD) & (s_bad > 2 * s_good + h_good))
         self._strikes = np.where(suspect, self._strikes + 1, 0)
+        return np.asarray(h_bad, dtype=np.int64)
+
+    def _check(self, ids: IntArray, p: FloatArray) -> None:
+        m = len(self.names)
+        marks = np.array([self.label_of[i] for i in ids.tolist()], dtype=np.int64)
+        where = np.full((m, 3), np.nan)
+        where[marks] = p
+        a, b, hard = self._edge_a, self._edge_b, self._edge_hard
+        if kernels.active():  # the same counts and strikes, compiled
+            edges = (a, b, hard, self._edge_expect, self._edge_gate)
+            h_bad = kernels.label_check(where, edges, self._strikes, _SOFT_BAD)
+        else:
+            h_bad = self._check_counts(where)
         if (h_bad > 0).any():
             self._swap(marks, where, np.flatnonzero(h_bad > 0))
         for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
@@ -235,6 +262,29 @@ class Labeller:
         res = np.minimum(np.abs(d[:, None, :] - expect[None, :, :]) / tol[None, :, :], 3.0) ** 2
         return np.asarray(np.where(self.rigid[np.ix_(cand, k)][None, :, :], res, 0.0).sum(axis=2))
 
+    def _pair_costs(self, a: int, cand: IntArray, where: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """`_costs` of each pair (a, b), b in `cand` (n,), as labelled and swapped, for all b at once: the costs
+        (n,) of the two tracks as they are labelled (a as a, b as b) and as swapped (a as b, b as a), each
+        against the labelled markers but a and b; the same sums as `_costs` pair by pair (the same bits)."""
+        if kernels.active() and len(self.names) <= _COMPILED_MAX_MARKERS:
+            return kernels.pair_costs(a, cand, where, (self._expect, self._tol, self.rigid))
+        lab = np.flatnonzero(np.all(np.isfinite(where), axis=1))
+        keep = (lab[None, :] != a) & (lab[None, :] != cand[:, None])  # (n, P): the partners of each pair
+        k = np.broadcast_to(lab, keep.shape)[keep].reshape(cand.size, -1)  # (n, P − 2), ascending
+        d_a = np.linalg.norm(where[a] - where[k], axis=2)  # (n, P − 2): track a to the partners
+        d_b = np.linalg.norm(where[cand][:, None, :] - where[k], axis=2)  # track b
+        col = cand[:, None]
+        e_a, t_a, r_a = self._expect[a][k], self._tol[a][k], self.rigid[a][k]  # as marker a
+        e_b, t_b, r_b = self._expect[col, k], self._tol[col, k], self.rigid[col, k]  # as marker b
+
+        def cost(d: FloatArray, e: FloatArray, t: FloatArray, r: NDArray[np.bool_]) -> FloatArray:
+            res = np.minimum(np.abs(d - e) / t, 3.0) ** 2
+            return np.asarray(np.where(r, res, 0.0).sum(axis=1))
+
+        now = cost(d_a, e_a, t_a, r_a) + cost(d_b, e_b, t_b, r_b)
+        swapped = cost(d_a, e_b, t_b, r_b) + cost(d_b, e_a, t_a, r_a)
+        return now, swapped
+
     def _swap(self, marks: IntArray, where: FloatArray, bad: IntArray) -> None:
         """Two labelled tracks the tracker swapped (an ID taking its neighbour's blob after an occlusion): each
         track breaking a segment pair is tried as each labelled marker of its segment or near it; when the two
@@ -250,10 +300,10 @@ class Labeller:
             cand = np.array([b for b in cand.tolist() if b not in done and b in self.holder], dtype=np.int64)
             if not cand.size:
                 continue
-            for b in cand.tolist():
+            now_all, swapped_all = self._pair_costs(a, cand, where)
+            for n, b in enumerate(cand.tolist()):
                 pair = np.array([a, b], dtype=np.int64)
-                cost = self._costs(where[pair], pair, where, pair)  # (2 positions, 2 markers)
-                now, swapped = cost[0, 0] + cost[1, 1], cost[0, 1] + cost[1, 0]
+                now, swapped = now_all[n], swapped_all[n]
                 if now - swapped > c.swap_gain and swapped < c.swap_ratio * now:
                     ta, tb = self.holder[a], self.holder[b]
                     self._assign(ta, b)
@@ -269,12 +319,18 @@ class Labeller:
         good = self.hard[np.ix_(marks, marks)] & (np.abs(dist - expect) <= tol)
         same = good & (seg[:, None] == seg[None, :]) & (seg[:, None] >= 0)
         d = self.d_mm[np.ix_(marks, marks)]
-        for s in np.unique(seg[seg >= 0]).tolist():
-            pick = same & (seg[:, None] == s) & (d > 30.0)
-            if pick.any():
-                ratio = float(np.median(dist[pick] / d[pick]))
-                old = self.seg_scale[s]
-                self.seg_scale[s] = ratio if not np.isfinite(old) else 0.7 * old + 0.3 * ratio
+        # Per segment, the median of its good pairs' ratios measured / learned (all segments at once: sorted by
+        # segment then ratio, the middle one or the mean of the middle two, as `np.median`).
+        gi, gj = np.nonzero(same & (d > 30.0))
+        if gi.size:
+            group, ratio = seg[gi], dist[gi, gj] / d[gi, gj]
+            order = np.lexsort((ratio, group))
+            group, ratio = group[order], ratio[order]
+            segs, first, count = np.unique(group, return_index=True, return_counts=True)
+            mid = first + count // 2
+            median = np.where(count % 2 == 1, ratio[mid], (ratio[mid - 1] + ratio[mid]) / 2.0)
+            old = self.seg_scale[segs]
+            self.seg_scale[segs] = np.where(np.isfinite(old), 0.7 * old + 0.3 * median, median)
         self._refresh()
 
     def _unlabel(self, track_id: int) -> None:
@@ -611,24 +667,27 @@ def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:
 def _triangle_matches(
     template: FloatArray, base: tuple[int, int, int], q: FloatArray, tol_mm: float, lo: float, hi: float
 ) -> IntArray:
-    """Track triples (T, 3) whose distances match the template's base triangle up to one scale."""
+    """Track triples (T, 3) whose distances match the template's base triangle up to one scale in [lo, hi]
+    (the triangle's mean side ratio; each side within the shape tolerance of it, so a subject near a bound is
+    not lost to one side's noise)."""
     a, b, e = base
     d1 = float(np.linalg.norm(template[a] - template[b]))
     d2 = float(np.linalg.norm(template[b] - template[e]))
     d3 = float(np.linalg.norm(template[e] - template[a]))
+    eps = tol_mm / np.array([d1, d2, d3])  # shape tolerance: tol_mm on each side
     dist = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
     r1, r2, r3 = dist / d1, dist / d2, dist / d3
-    m1 = (r1 >= lo) & (r1 <= hi)
-    m2 = (r2 >= lo) & (r2 <= hi)
-    m3 = (r3 >= lo) & (r3 <= hi)
+    m1 = (r1 >= lo - eps[0]) & (r1 <= hi + eps[0])
+    m2 = (r2 >= lo - eps[1]) & (r2 <= hi + eps[1])
+    m3 = (r3 >= lo - eps[2]) & (r3 <= hi + eps[2])
     cand = m1[:, :, None] & m2[None, :, :] & m3.T[:, None, :]  # (a, b, c)
     ia, ib, ic = np.nonzero(cand)
     if ia.size == 0:
         return np.zeros((0, 3), dtype=np.int64)
     x1, x2, x3 = r1[ia, ib], r2[ib, ic], r3[ic, ia]
     mean = (x1 + x2 + x3) / 3.0
-    eps = tol_mm / np.array([d1, d2, d3])  # shape tolerance: tol_mm on each side
     keep = (np.abs(x1 - mean) < eps[0]) & (np.abs(x2 - mean) < eps[1]) & (np.abs(x3 - mean) < eps[2])
+    keep &= (mean >= lo) & (mean <= hi)
     return np.stack([ia[keep], ib[keep], ic[keep]], axis=1).astype(np.int64)
 
 
@@ -686,19 +745,34 @@ class LabelScore:
         )
 
 
+def _until_first_jump(truth_mm: FloatArray, first_frame: int, jump_mm: float) -> FloatArray:
+    """Truth (F, M, 3) with each marker made a gap from its first one-frame step over `jump_mm` after
+    `first_frame` on."""
+    out = np.array(truth_mm, dtype=np.float64)
+    step = np.linalg.norm(np.diff(out[first_frame:], axis=0), axis=2)  # (F - first - 1, M), NaN across gaps
+    for m in np.flatnonzero(np.any(step > jump_mm, axis=0)).tolist():
+        out[first_frame + 1 + int(np.argmax(step[:, m] > jump_mm)) :, m] = np.nan
+    return out
+
+
 def score_labels(
     frames: Iterable[FusedFrame],
     truth_mm: FloatArray,
     truth_labels: tuple[str, ...] | list[str],
     gate_mm: float = 30.0,
     first_frame: int = 0,
+    cut_jumps_mm: float = 0.0,
 ) -> LabelScore:
     """Score the labels of fused frames against truth (F, M, 3) mm (frame index = truth row) named
     `truth_labels`: each measured fused sample is matched to the nearest truth marker within `gate_mm` (one
-    sample per truth marker, Hungarian). Frames before `first_frame` are not scored."""
+    sample per truth marker, Hungarian). Frames before `first_frame` are not scored. `cut_jumps_mm` > 0: a truth
+    label is scored only up to its first one-frame step over this from `first_frame` on (a vendor's label moved
+    to another physical marker there, so it no longer names the marker it named before)."""
     from scipy.optimize import linear_sum_assignment
 
     names = [str(s) for s in truth_labels]
+    if cut_jumps_mm > 0:
+        truth_mm = _until_first_jump(truth_mm, max(first_frame, 0), cut_jumps_mm)
     correct = wrong = unlabelled = ghosts = 0
     run: dict[int, int] = {}
     runs_over, longest = 0, 0

@@ -5,8 +5,9 @@ typical pairwise distances and spread; optional `JointLink`s between segments; t
 of every marker pair), the versioned JSON file (`format: "mvcap-markerset"`, `schema_version` 1; `load_markerset`
 and `save_markerset`, whose errors name the file and the field) and `learn_markerset`, which finds the segments in
 a labelled take by clustering the markers whose pairwise distances stay near-constant (complete linkage on the
-distances' standard deviation). NOT here: labelling fused tracks with a set (`fusion.labeling`), reading take
-files (`cli.commands.markerset` through `mvcap.world` and `appliance.recording`).
+distances' standard deviation), leaving out the samples where a label sat on another marker (`pair_statistics`).
+NOT here: labelling fused tracks with a set (`fusion.labeling`), reading take files (`cli.commands.markerset`
+through `mvcap.world` and `appliance.recording`).
 
 File layout (mm): `markers` [names], `up_axis`, `pairs` {`distance_mm`, `spread_mm`}: (M, M) mean and SD of each
 pair's distance over the frames where both are seen (null: never together), `segments` [{`name`, `markers`,
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +43,10 @@ NEIGHBOURS = 5  # partners kept per marker for its neighbourhood
 NEIGHBOUR_SD_MM = 15.0  # partners vary less than this (distance SD) over the take
 NEIGHBOUR_PER_MM = 0.03  # ranking partners: SD + this × distance
 MIN_TOGETHER = 0.5  # a pair seen together in fewer than this share of the frames is not measured
+OUTLIER_SD = 4.0  # a pair's distance this many robust SDs off its median is a mislabelled sample ...
+OUTLIER_MIN_MM = 10.0  # ... and at least this far off
+OUTLIER_SHARE = 0.1  # ... when such samples are at most this share of the pair's (more: the pair varies)
+OUTLIER_STEP_MM = 15.0  # a pair's distance stepping this much in one frame: a label moved to another marker
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +107,13 @@ class MarkerSet:
 
 
 def pair_statistics(positions_mm: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Mean, SD and co-presence share (each (M, M)) of every pair's distance over frames (F, M, 3), NaN gaps."""
+    """Mean, SD and co-presence share (each (M, M)) of every pair's distance over frames (F, M, 3), NaN gaps.
+
+    Robust to mislabelled samples (a vendor's label on another marker for some frames): a stretch of a pair's
+    distances, begun at a gap or a one-frame step, whose mean lies further than `OUTLIER_SD` robust SDs
+    (1.4826 × MAD, at least `OUTLIER_MIN_MM`) from their median is left out of its mean and SD, when such
+    stretches hold at most `OUTLIER_SHARE` of its samples (more: the pair varies) and the pair is near-rigid
+    (robust SD under `NEIGHBOUR_SD_MM`: only then does a label on another marker stand out from motion)."""
     f_count, m, _ = positions_mm.shape
     seen = np.all(np.isfinite(positions_mm), axis=2)  # (F, M)
     p = np.where(seen[..., None], positions_mm, 0.0)
@@ -111,6 +123,7 @@ def pair_statistics(positions_mm: FloatArray) -> tuple[FloatArray, FloatArray, F
     for i in range(m):
         d = np.linalg.norm(p[:, i : i + 1, :] - p, axis=2)  # (F, M)
         ok = seen[:, i : i + 1] & seen
+        ok &= _inliers(np.where(ok, d, np.nan))
         cnt = ok.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
             mu = np.where(ok, d, 0.0).sum(axis=0) / cnt
@@ -120,6 +133,51 @@ def pair_statistics(positions_mm: FloatArray) -> tuple[FloatArray, FloatArray, F
     np.fill_diagonal(mean, 0.0)
     np.fill_diagonal(sd, 0.0)
     return mean, sd, together
+
+
+def _inliers(d: FloatArray) -> NDArray[np.bool_]:
+    """Per column of distances (F, P), NaN unseen: the samples kept (see `pair_statistics`). The series is cut
+    into stretches at gaps and at one-frame steps over `OUTLIER_STEP_MM`; a stretch whose mean lies off the
+    median is a label on another marker (a vendor's label jumps there and back). A marker moving smoothly
+    changes a distance without such a step, so a pair's genuine variation is kept, however rare."""
+    f_count, p_count = d.shape
+    seen = np.isfinite(d)
+    if not seen.any():
+        return seen
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: never seen together
+        med = np.nanmedian(d, axis=0)
+        robust_sd = 1.4826 * np.nanmedian(np.abs(d - med), axis=0)
+    step = np.abs(np.diff(d, axis=0))
+    start = seen.copy()
+    start[1:] &= ~seen[:-1] | ~(step <= OUTLIER_STEP_MM)
+    piece = np.cumsum(start, axis=0) + (f_count + 1) * np.arange(p_count)  # stretch ids, unique per column
+    flat, w = piece[seen], d[seen]
+    total = np.bincount(flat, weights=w, minlength=(f_count + 1) * p_count)
+    count = np.maximum(np.bincount(flat, minlength=(f_count + 1) * p_count), 1)
+    off = np.abs(total / count - np.repeat(med, f_count + 1)) > np.repeat(
+        np.maximum(OUTLIER_SD * robust_sd, OUTLIER_MIN_MM), f_count + 1
+    )
+    far = seen & off[piece]
+    trim = (far.sum(axis=0) <= OUTLIER_SHARE * seen.sum(axis=0)) & (robust_sd < NEIGHBOUR_SD_MM)
+    out = seen.copy()
+    out[:, trim] &= ~far[:, trim]
+    return out
+
+
+def _clean_frames(
+    positions_mm: FloatArray, group: list[int], mean: FloatArray, sd: FloatArray
+) -> NDArray[np.bool_]:
+    """Frames (F,) where every marker of `group` is seen and every pair of them lies within the outlier bound
+    of its (robust) mean: the frames a mean shape is learned from, mislabelled ones left out."""
+    x = positions_mm[:, group]  # (F, k, 3)
+    ok = np.all(np.isfinite(x), axis=(1, 2))
+    d = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=3)  # (F, k, k)
+    ix = np.ix_(group, group)
+    bound = np.maximum(OUTLIER_SD * np.nan_to_num(sd[ix], nan=np.inf), OUTLIER_MIN_MM)
+    with np.errstate(invalid="ignore"):
+        off = np.abs(d - mean[ix]) > bound
+    return np.asarray(ok & ~np.any(off, axis=(1, 2)))
 
 
 def _template(frames_mm: FloatArray, up: FloatArray) -> tuple[FloatArray, FloatArray, float]:
@@ -174,7 +232,9 @@ def learn_markerset(
 
     Segments: complete-linkage clusters of the pair-distance SD (`segment_sd_mm`); each keeps its Procrustes
     mean shape. Joints: for two segments, the pair of markers between them with the smallest distance SD, when
-    below `joint_sd_mm`. Markers in no segment still carry their pair statistics."""
+    below `joint_sd_mm`. Markers in no segment still carry their pair statistics. Mislabelled samples are left
+    out of the distances and the mean shapes (`pair_statistics`, `_clean_frames`): a vendor's label on another
+    marker for some frames must not break a segment apart."""
     labels = tuple(str(s) for s in labels)
     if positions_mm.ndim != 3 or positions_mm.shape[1:] != (len(labels), 3):
         raise ValueError(f"positions (F, M, 3) must match the {len(labels)} labels, got {positions_mm.shape}")
@@ -184,10 +244,9 @@ def learn_markerset(
     unmeasured = together < MIN_TOGETHER
     np.fill_diagonal(unmeasured, False)
     mean[unmeasured], sd[unmeasured] = np.nan, np.nan
-    seen = np.all(np.isfinite(positions_mm), axis=2)
     segments: list[Segment] = []
     for group in _clusters(sd, together, segment_sd_mm):
-        full = np.all(seen[:, group], axis=1)
+        full = _clean_frames(positions_mm, group, mean, sd)
         if not full.any():
             continue
         up = np.eye(3)[{"x": 0, "y": 1, "z": 2}.get(up_axis, 2)]
@@ -204,16 +263,12 @@ def learn_markerset(
             )
         )
     joints = _joints(segments, labels, mean, sd, joint_sd_mm)
-    hoods = _neighbourhoods(positions_mm, labels, mean, sd, seen)
+    hoods = _neighbourhoods(positions_mm, labels, mean, sd)
     return MarkerSet(name, labels, tuple(segments), mean, sd, joints, up_axis, dict(meta or {}), hoods)
 
 
 def _neighbourhoods(
-    positions_mm: FloatArray,
-    labels: tuple[str, ...],
-    mean: FloatArray,
-    sd: FloatArray,
-    seen: NDArray[np.bool_],
+    positions_mm: FloatArray, labels: tuple[str, ...], mean: FloatArray, sd: FloatArray
 ) -> tuple[Neighbourhood, ...]:
     out: list[Neighbourhood] = []
     up = np.array([0.0, 0.0, 1.0])
@@ -225,7 +280,7 @@ def _neighbourhoods(
         if len(partners) < 3:
             continue
         group = [i, *partners]
-        full = np.all(seen[:, group], axis=1)
+        full = _clean_frames(positions_mm, group, mean, sd)
         if full.sum() < 2:
             continue
         template, _up, _spread = _template(positions_mm[full][:, group], up)

@@ -19,7 +19,9 @@ rows and predicted rows are ignored):
    body's pairwise distances (within `distance_tol_mm`; the marker breaking most distances is dropped until they
    do, so a ghost next to a marker or a wrong neighbour is cut out); ≥ 3 left → Kabsch fit; one marker far worse
    than the others is then dropped. The clean case (every marker matched, RMS ≤ `FAST_ACCEPT` × the tolerance)
-   runs for all tracked bodies at once: one distance matrix and one batched SVD per frame set.
+   runs for all tracked bodies at once: one distance matrix and one batched SVD per frame set; compiled, with
+   the filter's correction of those bodies, once `mvcap.kernels` is loaded (`rigid_gate`, `rigid_correct`; the
+   NumPy code here is their reference, the same poses to 1e-14 mm).
 2. *Search* (no track, or the gate failed): correspondences from the geometry alone. For each triangle of the
    body, every triple of unused fused markers whose three distances match its sides (within `distance_tol_mm`)
    is a hypothesis; its Kabsch pose is scored by how many body markers then land within `inlier_mm` of a fused
@@ -58,6 +60,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from mvcap import kernels
 from mvcap.errors import ConfigError
 from mvcap.geometry import kabsch, proper_rotation
 from mvcap.messages import BodyStatus, FusedFrame, MarkerClass, RigidBodyPose
@@ -524,12 +527,60 @@ class RigidBodyTracker:
         order = sorted(range(len(self._models)), key=lambda i: self._priority(self._models[i].body.name))
         timing = {i: self._timing(self._models[i], fused, t_ns) for i in order}
         fast = self._batch_gated(timing, points)
+        compiled = kernels.active()
+        if compiled and len(fast) == len(order):  # every body in step 1's clean case (the usual frame set)
+            taken = [j for i in order for j in fast[i][0].point_idx.tolist()]
+            if len(set(taken)) == len(taken):  # no point wanted by two: each body takes its own in turn
+                every = [(i, self._weighted(self._models[i], fast[i][0], points), fast[i][1]) for i in order]
+                poses = self._correct_quick(every, timing, fused, t_ns, ids)
+                return tuple(poses[m.body.name] for m in self._models)
+        quick: list[tuple[int, _Fit, tuple[FloatArray, FloatArray]]] = []
         for i in order:
             model = self._models[i]
-            poses[model.body.name] = self._step_body(
-                model, fused, t_ns, points, ids, used, timing[i], fast.get(i)
-            )
+            f = fast.get(i)
+            if compiled and f is not None and not used[f[0].point_idx].any():
+                used[f[0].point_idx] = True  # step 1's clean case: filtered below, all bodies at once
+                quick.append((i, self._weighted(model, f[0], points), f[1]))
+                continue
+            poses[model.body.name] = self._step_body(model, fused, t_ns, points, ids, used, timing[i], f)
+        if quick:
+            poses.update(self._correct_quick(quick, timing, fused, t_ns, ids))
         return tuple(poses[m.body.name] for m in self._models)
+
+    def _correct_quick(
+        self,
+        quick: list[tuple[int, _Fit, tuple[FloatArray, FloatArray]]],
+        timing: dict[int, tuple[float, float] | None],
+        fused: FusedFrame,
+        t_ns: int,
+        ids: IntArray,
+    ) -> dict[str, RigidBodyPose]:
+        """`_step_body` of the bodies in step 1's clean case (their fit `_Fit` and prediction), with the
+        compiled filter correction (`mvcap.kernels.rigid_correct`, the reference `_Track.correct`) for all."""
+        o = self.options
+        models = [self._models[i] for i, _, _ in quick]
+        tracks = [self._tracks[m.body.name] for m in models]
+        fits = [f for _, f, _ in quick]
+        first = np.array([t.updates == 1 or t.coast > 0 for t in tracks])
+        gain = np.array([self._rotation_gain(m, f) for m, f in zip(models, fits, strict=True)])
+        gains = (np.where(first, 1.0, o.alpha), np.where(first, 1.0, o.beta), np.where(first, 1.0, gain))
+        v, w = np.array([t.v for t in tracks]), np.array([t.w for t in tracks])
+        p, r, q = kernels.rigid_correct(
+            (np.array([f.t for f in fits]), np.array([f.r for f in fits])),
+            (np.array([pr[0] for _, _, pr in quick]), np.array([pr[1] for _, _, pr in quick])),
+            (v, w), np.array([timing[i][0] for i, _, _ in quick]), gains,  # type: ignore[index]
+        )  # fmt: skip
+        out = {}
+        for n, (model, tr, fit) in enumerate(zip(models, tracks, fits, strict=True)):
+            tr.p, tr.r, tr.v, tr.w = p[n], r[n], v[n].tolist(), w[n].tolist()
+            tr.updates += 1
+            tr.coast, tr.t_ns, tr.frame = 0, t_ns, fused.frame_index
+            name = model.body.name
+            out[name] = RigidBodyPose(
+                name, fused.frame_index, t_ns, BodyStatus.MEASURED, fit.t, q[n], v[n], w[n], fit.rms_mm,
+                ids[fit.point_idx], fit.body_idx,
+            )  # fmt: skip
+        return out
 
     def _timing(self, model: _Model, fused: FusedFrame, t_ns: int) -> tuple[float, float] | None:
         """(dt s since the body's last fit, its gate mm), or None for a body with no track."""
@@ -558,25 +609,22 @@ class RigidBodyTracker:
         tracks = [self._tracks[self._models[i].body.name] for i in alive]
         dt = np.array([timing[i][0] for i in alive])  # type: ignore[index]
         gate = np.array([timing[i][1] for i in alive])  # type: ignore[index]
-        p_pred = np.array([t.p for t in tracks]) + np.array([t.v for t in tracks]) * dt[:, None]
-        r_pred = _exp_batch(np.array([t.w for t in tracks]) * dt[:, None]) @ np.array([t.r for t in tracks])
-        where = np.einsum("bij,bkj->bki", r_pred, bt.far[idx]) + p_pred[:, None, :]  # (B, Kmax, 3)
-        diff = where[:, :, None, :] - points[None, None, :, :]
-        d2 = np.einsum("bkni,bkni->bkn", diff, diff)
-        nearest = np.argmin(d2, axis=2)  # (B, Kmax)
-        dk = d2.min(axis=2)
-        real = bt.real[idx]
-        full = ((dk < (gate * gate)[:, None]) | ~real).all(axis=1)
-        if not full.any():
-            return {}
-        q = points[nearest]  # (B, Kmax, 3); pad rows hold some point, weighted out below
+        state = (np.array([t.p for t in tracks]), np.array([t.r for t in tracks]))
+        speed = (np.array([t.v for t in tracks]), np.array([t.w for t in tracks]))
+        fast_rms = FAST_ACCEPT * self.options.distance_tol_mm
+        if kernels.active():
+            every = alive == list(range(len(self._models)))
+            rows = slice(None) if every else idx  # every body tracked, in order: the batch as it is, uncopied
+            g = kernels.rigid_gate(
+                points, (bt.far[rows], bt.centred[rows], bt.centroid[rows], bt.centred_sq[rows], bt.n_markers[rows]),
+                (*state, *speed), dt, gate, fast_rms,
+            )  # fmt: skip
+            good, nearest, r, t, rms, p_pred, r_pred = g
+        else:
+            good, nearest, r, t, rms, p_pred, r_pred = self._gate_reference(
+                idx, points, state, speed, dt, gate, fast_rms
+            )
         k = bt.count[idx]
-        cq = np.einsum("bk,bki->bi", real, q) / k[:, None]
-        r, sv = proper_rotation(np.einsum("bki,bkj->bij", bt.centred[idx], q))
-        q2 = np.einsum("bk,bki,bki->b", real, q, q) - k * np.einsum("bi,bi->b", cq, cq)
-        rms = np.sqrt(np.maximum(q2 + bt.centred_sq[idx] - 2.0 * sv.sum(axis=1), 0.0) / k)
-        t = cq - np.einsum("bij,bj->bi", r, bt.centroid[idx])
-        good = full & (rms <= FAST_ACCEPT * self.options.distance_tol_mm)
         out = {}
         for b in np.flatnonzero(good).tolist():
             i = alive[b]
@@ -586,6 +634,41 @@ class RigidBodyTracker:
                 continue  # two markers on one point: the careful way
             out[i] = (_Fit(r[b], t[b], float(rms[b]), self._models[i].rows, jj), (p_pred[b], r_pred[b]))
         return out
+
+    def _gate_reference(
+        self,
+        idx: IntArray,
+        points: FloatArray,
+        state: tuple[FloatArray, FloatArray],
+        speed: tuple[FloatArray, FloatArray],
+        dt: FloatArray,
+        gate: FloatArray,
+        fast_rms: float,
+    ) -> tuple[NDArray[np.bool_], IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """`_batch_gated`'s NumPy reference (`mvcap.kernels.rigid_gate` the compiled one) for the tracked bodies
+        `idx` (B,) with poses `state` p (B, 3), R (B, 3, 3) and `speed` v (B, 3), ω (B, 3): good (B,), nearest
+        (B, Kmax), the fits R (B, 3, 3), t (B, 3), RMS (B,) and the predictions p (B, 3), R (B, 3, 3)."""
+        bt = self._batch
+        p_pred = state[0] + speed[0] * dt[:, None]
+        r_pred = _exp_batch(speed[1] * dt[:, None]) @ state[1]
+        where = np.einsum("bij,bkj->bki", r_pred, bt.far[idx]) + p_pred[:, None, :]  # (B, Kmax, 3)
+        diff = where[:, :, None, :] - points[None, None, :, :]
+        d2 = np.einsum("bkni,bkni->bkn", diff, diff)
+        nearest = np.argmin(d2, axis=2)  # (B, Kmax)
+        dk = d2.min(axis=2)
+        real = bt.real[idx]
+        full = ((dk < (gate * gate)[:, None]) | ~real).all(axis=1)
+        if not full.any():
+            return full, nearest, r_pred, p_pred, np.full(idx.size, np.inf), p_pred, r_pred
+        q = points[nearest]  # (B, Kmax, 3); pad rows hold some point, weighted out below
+        k = bt.count[idx]
+        cq = np.einsum("bk,bki->bi", real, q) / k[:, None]
+        r, sv = proper_rotation(np.einsum("bki,bkj->bij", bt.centred[idx], q))
+        q2 = np.einsum("bk,bki,bki->b", real, q, q) - k * np.einsum("bi,bi->b", cq, cq)
+        rms = np.sqrt(np.maximum(q2 + bt.centred_sq[idx] - 2.0 * sv.sum(axis=1), 0.0) / k)
+        t = cq - np.einsum("bij,bj->bi", r, bt.centroid[idx])
+        good = full & (rms <= fast_rms)
+        return good, nearest, r, t, rms, p_pred, r_pred
 
     def _priority(self, name: str) -> int:
         tr = self._tracks.get(name)
@@ -877,6 +960,7 @@ class _Batch:
     centred_sq: FloatArray
     count: FloatArray
     real: NDArray[np.bool_]
+    n_markers: IntArray  # `count` as integers (the compiled gate's)
 
     @classmethod
     def of(cls, models: Sequence[_Model]) -> _Batch:
@@ -893,7 +977,7 @@ class _Batch:
         centroid = np.array([m.centroid for m in models]).reshape(n, 3)
         centred_sq = np.array([m.centred_sq for m in models], dtype=np.float64)
         count = np.array([m.body.n_markers for m in models], dtype=np.float64)
-        return cls(far, centred, centroid, centred_sq, count, real)
+        return cls(far, centred, centroid, centred_sq, count, real, count.astype(np.int64))
 
 
 def _exp_batch(w: FloatArray) -> FloatArray:

@@ -35,15 +35,17 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
         assert key in result, key
     assert "paper" in result["offline_framesets_per_s"]
     assert result["offline_framesets_per_s"]["paper"]["median"] > 0
-    for run in ("120", "240", "replay_240_8cam", "replay_240_16cam"):
+    for run in ("120", "240", "replay_240_8cam", "replay_240_16cam", "replay_240_8cam_qtm"):
         live = result["live"][run]
         assert "error" not in live, live
         assert {"p50_ms", "p99_ms", "dropped"} <= set(live)
         assert live["messages"] > 0
     assert result["live"]["replay_240_16cam"]["cameras"] == 16
     assert result["live"]["replay_240_8cam"]["source"] == "replay"
-    qtm = result["live"]["replay_240_8cam"]["qtm_rt"]  # a qtm-rt client beside the WebSocket one
+    assert not result["live"]["replay_240_8cam"]["qtm_rt"]  # the QTM clients have a run of their own
+    qtm = result["live"]["replay_240_8cam_qtm"]["qtm_rt"]  # a qtm-rt client beside the WebSocket ones
     assert qtm["frames_compared"] > 0 and qtm["missing_vs_ws"] == 0
+    assert qtm["added_frames_compared"] > 0 and "same event loop" in qtm["added_definition"]
     assert {"p50", "p99"} <= set(qtm["set_complete_to_qtm_received"]) and "p99" in qtm["added_over_ws_ms"]
     overload = result["overload"]
     assert "error" not in overload, overload

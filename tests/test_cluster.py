@@ -74,6 +74,25 @@ def test_frames_cross_the_wire_exactly_with_trigger_seq_and_sensor_time() -> Non
         np.testing.assert_array_equal(cf.blobs.xy_px, b.xy_px)  # bit for bit, no rounding
 
 
+def test_a_nodes_frames_land_in_their_set_at_the_centres_camera_indices_and_a_late_batch_is_counted() -> None:
+    from appliance.capture import FrameSetAssembler
+
+    rng = np.random.default_rng(4)
+    blobs = [Blobs2D(cam, 1000, 5_000_000_000, rng.random((4, 2)) * 700) for cam in (3, 4, 5)]
+    msg = _frames_message(blobs)
+    frames = wire.decode_frames(msg, (3, 4, 5), (5, 6, 7))  # this node runs the rig's cameras 5, 6 and 7
+    assembler = FrameSetAssembler(8, 8_333_333, 25_000_000, queue_size=4)
+    for i in range(5):  # the other node is down: its cameras are not waited for
+        assembler.set_expected(i, False)
+    assert assembler.add_many(frames) == 0
+    fs = assembler.get(timeout_s=1.0)
+    assert fs is not None and fs.index == 1000 and fs.missing == (0, 1, 2, 3, 4)
+    got = [fs.frames[i] for i in (5, 6, 7)]
+    assert [cf.frame.camera_id for cf in got if cf is not None] == [3, 4, 5]
+    assert assembler.add_many(frames) == 3  # the same trigger again: its set is gone, every frame late
+    assert assembler.metrics.late_frames == 3
+
+
 def test_events_cross_the_wire_as_json_not_pickle() -> None:
     info = CameraInfo("mock://paper/0", "mock", "s0", (752, 480), settings={"exposure_us": 800.0})
     metrics = CameraMetrics(True, 10, 120.0, 1, 2, 0, None, info, {"gain_db": SettingRange(0, 24, "dB")})

@@ -265,3 +265,57 @@ def test_epipolar_pruning_keeps_every_ray_intersection(
     assert len(every[0]) > 1000
     for a, b in zip(every, pruned, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_with_a_prior_the_view_dropped_is_the_one_whose_removal_fits_best() -> None:
+    # Three views, camera 5's blob a neighbour's 8 px off: the fit of all three is pulled so that camera 0
+    # reprojects worst. Dropping it (no prior) leaves cameras 1 + 5, which agree (two views always nearly do)
+    # 50 mm off in depth; with a prior, leave-one-out drops camera 5 (dense_ring, frame 12: a newborn thrown
+    # onto its neighbour; the tracker's `refit_far`).
+    rig = make_preset("ring")
+    cams = CameraStack.of(rig.cameras)
+    X = np.array([[100.0, -50.0, 900.0]])
+    uv, _, _ = cams.project(X)
+    uv = uv.transpose(1, 0, 2).copy()  # (1, C, 2)
+    uv[0, 5] += (0.0, 8.0)
+    used = np.zeros((1, len(rig.cameras)), dtype=bool)
+    used[0, [0, 1, 5]] = True
+    w = np.ones(used.shape)
+    thr = np.full(used.shape, 3.0)
+    worst = triangulate_views(cams, uv, used, w, thr, min_keep=2)
+    assert worst.used[0].tolist() == [i in (1, 5) for i in range(len(rig.cameras))]
+    assert np.linalg.norm(worst.X[0] - X[0]) > 20.0
+    vague = (X + 30.0, np.eye(3)[None] / 1000.0**2)  # a prediction 52 mm off, σ 1 m: the fit decides
+    res = triangulate_views(cams, uv, used, w, thr, min_keep=2, prior=vague)
+    assert res.used[0].tolist() == [i in (0, 1) for i in range(len(rig.cameras))]
+    np.testing.assert_allclose(res.X[0], X[0], atol=1e-6)
+    # A prediction (the prior: position, inverse covariance) where cameras 1 + 5 meet picks that fit instead:
+    # of two fits nearly as good, the one nearer the prediction.
+    pair = triangulate_views(cams, uv, used & (np.arange(used.shape[1]) != 0), w, thr, min_keep=2)
+    prior = (pair.X.copy(), np.eye(3)[None] / 2.0**2)
+    near = triangulate_views(cams, uv, used, w, thr, min_keep=2, prior=prior)
+    assert near.used[0].tolist() == [i in (1, 5) for i in range(len(rig.cameras))]
+    assert np.linalg.norm(near.X[0] - X[0]) > 20.0
+
+
+def test_a_newborn_next_to_a_touching_neighbour_keeps_its_id(tmp_path: Path) -> None:
+    # dense: truth markers 18 and 43 are 29 mm apart (their blobs touch); 43 is tracked from frame 1, 18 is
+    # born at frame 11 from two halves of a split blob. At frame 12 its three views are those halves' one and
+    # a neighbour's blob: dropping the view reprojecting worst threw it 65 mm off and the two tracks exchanged
+    # at frame 14; `refit_far` (on by default) drops the neighbour's blob instead.
+    rec, out = tmp_path / "dense.mcap", tmp_path / "dense_nview.mcap"
+    assert main(["simulate", "--scene", "dense", "--rig", "ring", "--frames", "21", "--out", str(rec)]) == 0
+    assert main(["process", "--detections", str(rec), "--out", str(out)]) == 0
+    truth = get_scene("dense").positions_mm
+    frames, points, _cls, _labels, _ = fused_arrays(out, include_predicted=True)
+    row = {int(f): k for k, f in enumerate(frames)}
+
+    def nearest(frame: int, marker: int) -> tuple[int, float]:
+        d = np.linalg.norm(points[row[frame]] - truth[frame, marker], axis=1)
+        return int(np.nanargmin(d)), float(np.nanmin(d))
+
+    for marker in (18, 43):
+        track, _ = nearest(11, marker)
+        for frame in (12, 14, 20):
+            now, dist = nearest(frame, marker)
+            assert now == track and dist < 10.0, (marker, frame, dist)

@@ -27,9 +27,12 @@ def cmu_set() -> MarkerSet:
     return learn_markerset(scene.positions_mm[:LEARN_FRAMES], scene.labels, name="cmu41")
 
 
-def fused_frames(positions_mm: np.ndarray, seed: int = 0, first: int = 0) -> list[FusedFrame]:
+def fused_frames(
+    positions_mm: np.ndarray, seed: int = 0, first: int = 0, *, swap: bool = False
+) -> list[FusedFrame]:
     """What a tracker with n unknown gives: rows in any order, 0.5 mm noise, a ghost per frame, and every 60
-    frames one marker hidden for 10 frames that comes back under a new ID."""
+    frames one marker hidden for 10 frames that comes back under a new ID; `swap`: two neighbours' IDs swapped
+    for 40 frames."""
     rng = np.random.default_rng(seed)
     n_frames, m, _ = positions_mm.shape
     ids = np.arange(m)
@@ -48,6 +51,8 @@ def fused_frames(positions_mm: np.ndarray, seed: int = 0, first: int = 0) -> lis
             if np.all(np.isfinite(positions_mm[f, k])):
                 rows.append(int(ids[k]))
                 pos.append(positions_mm[f, k] + rng.normal(0.0, 0.5, 3))
+        if swap and 100 <= f - first < 140 and len(rows) > 20:
+            rows[3], rows[4] = rows[4], rows[3]
         rows.append(10**6)
         pos.append(positions_mm[f, rng.integers(m)] + rng.normal(0.0, 300.0, 3))  # a ghost
         order = rng.permutation(len(rows))
@@ -169,3 +174,41 @@ def test_the_two_marker_segments_are_labelled_within_half_a_second(cmu_set: Mark
     out = label_all(cmu_set, fused_frames(scene.positions_mm[: LEARN_FRAMES + 60], first=LEARN_FRAMES))
     have = set(out[-1].labels)
     assert {"Male:LTOE", "Male:LMT5", "Male:RKNE", "Male:RSHN"} <= have, sorted(have)
+
+
+def test_score_labels_can_stop_scoring_a_truth_label_where_it_jumps_to_another_marker() -> None:
+    """A vendor's label that jumps to another marker (gait9) no longer names the marker the labeller follows."""
+    truth = np.array([[[0.0, 0, 0], [100.0, 0, 0]]] * 4)
+    truth[2:, 0] = [100.0, 0, 0]  # from frame 2 the vendor's A sits on B's marker ...
+    truth[2:, 1] = [0.0, 0, 0]  # ... and B on A's: the two labels exchanged
+    frames = [
+        FusedFrame(
+            f,
+            np.array([1, 2]),
+            ("A", "B"),
+            np.array([[1.0, 0, 0], [101.0, 0, 0]]),
+            np.zeros((2, 3)),
+            np.zeros((2, 3)),
+            np.zeros((2, 3)),
+            np.ones(2, dtype=np.int8),
+            np.ones(2, dtype=np.int16),
+        )
+        for f in range(4)
+    ]
+    raw = score_labels(frames, truth, ("A", "B"))
+    assert raw.samples == 8 and raw.correct == pytest.approx(0.5) and raw.wrong == pytest.approx(0.5)
+    cut = score_labels(frames, truth, ("A", "B"), cut_jumps_mm=30.0)
+    assert cut.samples == 4 and cut.correct == 1.0 and cut.ghost_labelled == 4  # frames 2-3 are not scored
+    late = score_labels(frames, truth, ("A", "B"), first_frame=2, cut_jumps_mm=30.0)
+    assert late.samples == 4 and late.wrong == 1.0  # no jump after frame 2: the labels are scored as they are
+
+
+def test_a_smaller_subject_is_labelled_within_a_few_frames_of_coming_into_view(cmu_set: MarkerSet) -> None:
+    """The ×0.85 subject's segments fit near the lower scale bound: a base triangle is matched on its mean side
+    ratio, and a segment labelled at once narrows the scale for the others in the same frame (it took 21 frames
+    when each side had to pass the bound alone and one search ran per frame)."""
+    scene = get_scene(f"subject:{CMU}?scale=0.85&start=400")
+    out = label_all(cmu_set, fused_frames(scene.positions_mm[:60]))
+    first = next(k for k, f in enumerate(out) if sum(lab in cmu_set.markers for lab in f.labels) >= 40)
+    assert first <= 8, first
+    assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0

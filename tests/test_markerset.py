@@ -102,3 +102,56 @@ def test_a_rescaled_subject_scales_every_segment_and_starts_later() -> None:
 def test_a_bad_subject_option_is_refused(query: str) -> None:
     with pytest.raises(ConfigError):
         get_scene(f"subject:{CMU}?{query}")
+
+
+GAIT9_FIRST_HALF = DATA / "bts_gait9" / "tracks_3d_first_half.npz"
+
+
+def test_a_label_put_on_another_marker_for_some_frames_does_not_break_its_segment(cmu_set: MarkerSet) -> None:
+    scene = get_scene(f"c3d:{CMU}")
+    take = scene.positions_mm[:240].copy()
+    a, b = scene.labels.index("Male:LFHD"), scene.labels.index("Male:LTOE")
+    take[50:62, a] = take[50:62, b]  # the LFHD label on the toe for 12 frames, as a vendor's label jumps ...
+    take[149, a] = np.nan
+    take[150:156, a] = take[150:156, b]  # ... and after a gap
+    d = np.linalg.norm(take[:, a] - take[:, scene.labels.index("Male:RFHD")], axis=1)
+    assert np.nanstd(d) > 100.0  # plain statistics would see no rigid head at all
+    learned = learn_markerset(take, scene.labels)
+    assert [s.markers for s in learned.segments] == [s.markers for s in cmu_set.segments]
+    head = next(s for s in learned.segments if "Male:LFHD" in s.markers)
+    clean = next(s for s in cmu_set.segments if "Male:LFHD" in s.markers)
+    assert np.nanmax(head.spread_mm) < 6.0
+    np.testing.assert_allclose(head.distance_mm, clean.distance_mm, atol=0.5)
+    np.testing.assert_allclose(
+        head.template_mm, clean.template_mm, atol=0.5
+    )  # the mislabelled frames left out
+
+
+def test_a_clean_take_keeps_every_pair_as_it_varies(cmu_set: MarkerSet) -> None:
+    """Mislabelled samples are left out; a pair that genuinely moves, however briefly, keeps its spread."""
+    take = get_scene(f"c3d:{CMU}").positions_mm[:240]
+    d = np.linalg.norm(take[:, :, None, :] - take[:, None, :, :], axis=3)  # (F, M, M)
+    plain_sd, plain_mean = np.nanstd(d, axis=0, ddof=1), np.nanmean(d, axis=0)
+    used = plain_sd < 15.0  # every pair a segment, a neighbourhood or the labeller's rigid pairs can use
+    np.testing.assert_allclose(cmu_set.spread_mm[used], plain_sd[used], atol=0.05)
+    np.testing.assert_allclose(cmu_set.distance_mm[used], plain_mean[used], atol=0.05)
+    np.testing.assert_allclose(cmu_set.spread_mm, plain_sd, atol=0.5)  # loose pairs: trimmed, barely
+
+
+def test_learning_gait9_from_the_vendors_jumping_labels_finds_its_knees_and_feet() -> None:
+    """The vendor's labels on the real BTS gait take move between markers (issue 12): the set learned from its
+    first half still holds each knee's and foot's markers together, within the segment threshold."""
+    from appliance.offline import labelled_take
+
+    take, labels, _rate, _up = labelled_take(GAIT9_FIRST_HALF)
+    learned = learn_markerset(take, labels, name="gait9")
+    segments = [set(s.markers) for s in learned.segments]
+    assert {
+        "l knee 1",
+        "l knee 2",
+    } in segments  # their distance SD is 23 mm over the vendor's labels, 2 without
+    assert {"r knee 1", "r knee 2", "r bar 2", "r mall", "Mk20"} in segments
+    assert {"l mall", "l met", "Mk23", "Mk29"} in segments
+    assert sum(len(s) for s in segments) >= 29  # (26 before: the right foot's markers were in no segment)
+    for seg in learned.segments:
+        assert np.nanmax(seg.spread_mm) < 6.0

@@ -21,7 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -102,8 +102,8 @@ class _Remote:
     detect_dropped: int = 0
     busy_ns: int = 0
     restarts: int = 0
-    transit_ns: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=_TRANSIT_WINDOW))
-    """(received at, publish → receive) ns of recent frame messages."""
+    transit_ns: deque[tuple[int, int, int]] = field(default_factory=lambda: deque(maxlen=_TRANSIT_WINDOW))
+    """(in their sets at, publish → in their sets, publish → Zenoh's callback) ns of recent frame messages."""
 
 
 class ClusterCapture:
@@ -283,7 +283,7 @@ class ClusterCapture:
         else:
             state = "disconnected" if r.seen else "never seen"
         transit = None
-        recent = [d for t, d in r.transit_ns if now_ns - t < _TRANSIT_WINDOW_NS]
+        recent = [d for t, d, _w in r.transit_ns if now_ns - t < _TRANSIT_WINDOW_NS]
         if recent:
             transit = round(float(np.percentile(np.asarray(recent, dtype=np.int64), 99)) / 1e6, 3)
         lag = (
@@ -308,9 +308,16 @@ class ClusterCapture:
         )
 
     def transit_ns(self) -> dict[str, list[int]]:
-        """Per node, the recent publish → receive times, ns (comparable where node and centre share a clock)."""
+        """Per node, the recent publish → in their frame sets times, ns (comparable where node and centre share a
+        clock)."""
         with self._lock:
-            return {name: [d for _t, d in r.transit_ns] for name, r in self._remotes.items()}
+            return {name: [d for _t, d, _w in r.transit_ns] for name, r in self._remotes.items()}
+
+    def transit_split_ns(self) -> dict[str, list[tuple[int, int]]]:
+        """Per node, the recent (publish → Zenoh's callback here, callback → in their frame sets) ns: the wire
+        with its threads and this process's GIL, then decoding and assembly."""
+        with self._lock:
+            return {name: [(w, d - w) for _t, d, w in r.transit_ns] for name, r in self._remotes.items()}
 
     # -- receiving -------------------------------------------------------------------------------------------
     def _remote_for(self, sample: Any) -> tuple[_Remote, wire.Header, bytes] | None:
@@ -391,13 +398,14 @@ class ClusterCapture:
         self._alive(remote, header)
 
     def _on_frames(self, sample: Any) -> None:
+        t_rx_ns = time.monotonic_ns()
         got = self._remote_for(sample)
         if got is None or not self.running:
             return
         remote, header, data = got
         self._alive(remote, header)
         try:
-            frames = wire.decode_frames(data, remote.camera_ids)
+            frames = wire.decode_frames(data, remote.camera_ids, remote.indices)
         except wire.WireError as err:
             log.warning("cluster: node %s sent frames that do not decode: %s", remote.name, err)
             return
@@ -407,14 +415,11 @@ class ClusterCapture:
             if remote.last_frames_seq and header.seq > remote.last_frames_seq + 1:
                 remote.lost += header.seq - remote.last_frames_seq - 1
             remote.last_frames_seq = max(remote.last_frames_seq, header.seq)
-            a = self.assembler.metrics
-            for cf in frames:
-                before = a.late_frames
-                self.assembler.add(replace(cf, camera_index=remote.indices[cf.camera_index]))
-                remote.late += a.late_frames - before
-                remote.newest_trigger = max(remote.newest_trigger, cf.frame.trigger_seq)
+            remote.late += self.assembler.add_many(frames)  # one lock, one wake-up of fusion at most
+            if frames:
+                remote.newest_trigger = max(remote.newest_trigger, *(cf.frame.trigger_seq for cf in frames))
             now = time.monotonic_ns()  # added latency: the node's publishing → its frames in their sets here
-            remote.transit_ns.append((now, now - header.t_sent_ns))
+            remote.transit_ns.append((now, now - header.t_sent_ns, t_rx_ns - header.t_sent_ns))
 
     def _on_event(self, sample: Any) -> None:
         got = self._remote_for(sample)

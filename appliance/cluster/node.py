@@ -15,6 +15,7 @@ picks it up from its next message. NOT here: the wire layout (`appliance.cluster
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import queue
@@ -270,6 +271,7 @@ def serve_node(
         end = time.monotonic() + open_timeout_s
         for w in node.workers:
             w.first_attempt.wait(max(0.0, end - time.monotonic()))
+        gc.freeze()  # start-up's objects live on: full collections (tens of ms, GIL held) no longer walk them
         if on_ready is not None:
             on_ready(sum(w.metrics.connected for w in node.workers))
         stop.wait()

@@ -19,6 +19,14 @@ log = logging.getLogger(__name__)
 
 Role = Literal["centre", "node"]
 _RETRY = "{period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2}"
+_SHM_THRESHOLD = "transport/shared_memory/transport_optimization/message_size_threshold"
+_TRANSPORT: dict[str, tuple[Any, Any]] = {
+    # A frame batch (8 cameras × 25 blobs: 15 kB) goes inline, not through a shared-memory buffer: the same
+    # latency on one host, 30-70 µs less CPU per message at the sender (a bare publisher and subscriber on this
+    # 2-core machine); larger messages (previews) still take shared memory where both ends share a host. Zenoh's
+    # `lowlatency` transport is not used: it does not fragment, so a message over 64 KiB between hosts is lost.
+    _SHM_THRESHOLD: (3072, 65536),
+}
 
 
 def zenoh_config(cluster: ClusterConfig, role: Role, node: str | None = None) -> Any:
@@ -51,6 +59,9 @@ def zenoh_config(cluster: ClusterConfig, role: Role, node: str | None = None) ->
             conf.insert_json5(key, value)
         except zenoh.ZError as err:
             raise ConfigError(f"cluster: Zenoh refuses {key} = {value} ({err})") from err
+    for key, (default, value) in _TRANSPORT.items():
+        if json.loads(conf.get_json(key)) == default:  # Zenoh's default: not set by `zenoh_config`
+            conf.insert_json5(key, json.dumps(value))
     return conf
 
 

@@ -149,10 +149,13 @@ def decode_json(data: bytes | memoryview) -> tuple[dict[str, Any], bytes]:
 
 
 # -- frames ---------------------------------------------------------------------------------------------------
-def decode_frames(data: bytes | memoryview, camera_ids: tuple[int, ...]) -> list[CapturedFrame]:
-    """The frames of a FRAMES message; `camera_index` is the node's own index (into `camera_ids`)."""
+def decode_frames(
+    data: bytes | memoryview, camera_ids: tuple[int, ...], indices: tuple[int, ...] | None = None
+) -> list[CapturedFrame]:
+    """The frames of a FRAMES message; `camera_index` is the node's own index (into `camera_ids`), or the
+    centre's (`indices[node's index]`) when `indices` is given."""
     try:
-        return unpack_batch(data, camera_ids, HEADER.size)
+        return unpack_batch(data, camera_ids, HEADER.size, indices)
     except (struct.error, ValueError, IndexError) as err:
         raise WireError(f"frames do not decode: {err}") from err
 

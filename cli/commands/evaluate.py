@@ -33,7 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--cut-jumps-mm", type=positive_float, default=None,
         help="cut a truth label into separate identities wherever it jumps more than this in one frame "
-        "(vendor labels that move between markers, e.g. 30 for BTS)",
+        "(vendor labels that move between markers, e.g. 30 for BTS); with --labels, a truth label's name is "
+        "scored only up to its first such jump after --labels-from",
     )  # fmt: skip
     p.add_argument(
         "--labels", action="store_true",
@@ -73,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     if args.labels:
         from appliance.evaluation import evaluate_labels
 
-        label_score = evaluate_labels(args.recording, args.truth, args.gate_mm, args.labels_from)
+        label_score = evaluate_labels(
+            args.recording, args.truth, args.gate_mm, args.labels_from, cut_jumps_mm=args.cut_jumps_mm or 0.0
+        )
         print(label_score.table())  # noqa: T201 - CLI output
     bodies = recorded_body_scores(args.recording, args.truth)
     if bodies:

@@ -8,6 +8,7 @@ finalise the take being recorded before exiting. Under systemd, READY=1 follows 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import sys
 
@@ -44,15 +45,20 @@ def _check_port_free(host: str, port: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from appliance.compose import build_appliance
     from appliance.config import default_config, load_config
-    from appliance.takes import TakeStore
     from mvcap.errors import ConfigError
-    from web.server import serve
 
     config = load_config(args.config) if args.config else default_config()
     config = config.with_server(args.host, args.port)
     source = args.config or "embedded default config"
+    cap = config.capture
+    if cap.workers == "process" and cap.transport == "pipe" and config.cluster is None:
+        from appliance import node_server
+
+        node_server.prestart()  # the capture nodes' fork server loads their modules while this one imports
+    from appliance.compose import build_appliance
+    from appliance.takes import TakeStore
+
     try:
         # A busy port, a recordings folder that cannot be made or a rig the fusion refuses is the config's fault:
         # say so in one line before any camera or the server starts (and before the folder is made).
@@ -62,11 +68,20 @@ def run(args: argparse.Namespace) -> int:
         appliance = build_appliance(config)
     except ConfigError as err:
         raise ConfigError(f"{source}: {err}") from err
+    appliance.start_in_background()  # the cameras open while the web server is imported; the lifespan waits for it
+    from web.server import serve
 
     def announce(url: str) -> None:
         print(f"mvcap: serving {len(config.cameras)} cameras on {url}", flush=True)  # noqa: T201 - the URL is the command's output
+        # What start-up made lives as long as the process: a full collection no longer walks it (12-110 ms with
+        # the GIL held, measured in a cluster centre: every thread, frame sets too, stalls that long).
+        gc.freeze()
 
-    if not serve(appliance, announce):
+    try:
+        served = serve(appliance, announce)
+    finally:
+        appliance.close()  # a no-op once the lifespan closed it; else (no server) it stops the cameras started above
+    if not served:
         return 1
     sys.stdout.flush()
     return 0

@@ -20,6 +20,11 @@ class NViewConfig:
         0.5  # a marker with no blob shares a merged blob its prediction lies within this many of the blob's
         # radii of (0 = off)
     )
+    # A newborn's fix that outlier rejection put outside its prediction's gate is fitted again, dropping the
+    # view whose removal fits best with the prediction as a prior (dense_ring 13 → 11 switches; cmu85_ring's
+    # RMSE 1.13 → 1.14 mm as a sample 32 mm off, a false positive, is now 25 mm off, a match;
+    # docs/fusion-modes.md step 4)
+    refit_far: bool = True
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius

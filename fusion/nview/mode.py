@@ -16,10 +16,11 @@ from fusion.nview.births import Births
 from fusion.nview.blobs import Frame, blob_keys, lookup
 from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray, expand
 from fusion.nview.gating import assign_sparse, gate_px, hungarian_cameras
-from fusion.nview.views import camera_mask, consistent, rms_residual, take_views, triangulate_views
+from fusion.nview.views import Views, camera_mask, consistent, rms_residual, take_views, triangulate_views
 from fusion.subsystem import GHOST_ID
 from mvcap import kernels
 from mvcap.errors import ConfigError
+from mvcap.geometry import inv3
 from mvcap.messages import Blobs2D, Feedback, FusedFrame, LocalTracks
 
 
@@ -82,6 +83,8 @@ class NViewFusion(Births):
             has = assign >= 0
         w, thr = self._weights(fr, assign)
         res = triangulate_views(self.cams, uv, has, w, thr, cfg.min_views)
+        if cfg.refit_far:
+            self._refit_far(tracked, uv, has, w, thr, res)
         ok = consistent(res, thr, cfg.min_views)
         self._adapt_sigma(res, ok, w, fr.any_merged)
         ok &= self._rigid_agrees(tracked, res.X)
@@ -98,6 +101,42 @@ class NViewFusion(Births):
         measured[idx] = True
         self._stats["rejected_views"] = int(has.sum() - res.used.sum())
         return measured
+
+    def _refit_far(
+        self, tracked: IntArray, uv: FloatArray, has: BoolArray, w: FloatArray, thr: FloatArray, res: Views
+    ) -> None:
+        """A fix whose outlier rejection dropped views and landed outside its prediction's gate (d² on P⁻ >
+        `gate_chi2`) is fitted again dropping, each round, the view whose removal leaves the least χ² + d² to
+        the prediction (`triangulate_views` with a prior), and kept if that fit is consistent and inside the
+        gate: dropping the view that reprojects worst can drop a right one (an outlier pulls the fit towards
+        itself) and leave a wrong pair that agrees tens of mm off in depth (dense_ring, frame 12: a newborn
+        thrown onto its neighbour). Edits `res` in place."""
+        cfg = self.config
+        self._stats["refit"] = 0
+        # Only a marker whose velocity is still unknown (a newborn, or one re-initialised): a wrong pair throws it
+        # far, and its prediction is all there is to tell; an established track's drift is the data's to correct
+        vel_var = np.trace(self.P[tracked, 3:, 3:], axis1=1, axis2=2) / 3.0
+        young = vel_var > (0.5 * cfg.init_vel_sigma_mm_s) ** 2
+        dropped = np.flatnonzero(np.any(has & ~res.used, axis=1) & np.isfinite(res.X[:, 0]) & young)
+        if dropped.size == 0:
+            return
+        Pinv = inv3(self.P[tracked[dropped], :3, :3] + self._calib_cov)
+        x = self.x[tracked[dropped], :3]
+        dx = res.X[dropped] - x
+        far = np.einsum("ki,kij,kj->k", dx, Pinv, dx) > cfg.gate_chi2
+        if not far.any():
+            return
+        rows = dropped[far]
+        alt = triangulate_views(
+            self.cams, uv[rows], has[rows], w[rows], thr[rows], cfg.min_views, (x[far], Pinv[far])
+        )
+        da = alt.X - x[far]
+        good = consistent(alt, thr[rows], cfg.min_views)
+        good &= np.einsum("ki,kij,kj->k", da, Pinv[far], da) <= cfg.gate_chi2
+        good &= alt.n_views >= res.n_views[rows]  # never fewer views: a track gone astray keeps no wrong pair
+        r, g = rows[good], np.flatnonzero(good)
+        res.X[r], res.used[r], res.err[r], res.cov[r] = alt.X[g], alt.used[g], alt.err[g], alt.cov[g]
+        self._stats["refit"] = int(g.size)
 
     def _assign_2d(self, fr: Frame, tracked: IntArray) -> IntArray:
         """Steps 2–3: blob of every tracked marker (T) in every camera, (T, C), -1 = none.

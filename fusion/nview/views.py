@@ -47,15 +47,24 @@ def solve_points(cams: CameraStack, uv: FloatArray, used: BoolArray, w: FloatArr
 
 
 def triangulate_views(
-    cams: CameraStack, uv: FloatArray, used: BoolArray, w: FloatArray, thr_px: FloatArray, min_keep: int
+    cams: CameraStack,
+    uv: FloatArray,
+    used: BoolArray,
+    w: FloatArray,
+    thr_px: FloatArray,
+    min_keep: int,
+    prior: tuple[FloatArray, FloatArray] | None = None,
 ) -> Views:
     """N-view triangulation with outlier rejection of points (K) seen in views uv (K, C, 2), `used` (K, C),
     weighted by the views' inverse variances `w` (K, C), 1/px².
 
-    Drops the worst view of a point while its reprojection error exceeds its threshold `thr_px` (K, C) and more
-    than `min_keep`
-    views remain (§V: the wrong position is eliminated). A point whose views still disagree keeps them; the
-    caller rejects it by `consistent`.
+    While a point has a view reprojecting beyond its threshold `thr_px` (K, C) and more than `min_keep` views
+    remain, one view is dropped (§V: the wrong position is eliminated): the one reprojecting worst, or, given
+    a `prior` (the predictions (K, 3) mm and their inverse covariances (K, 3, 3)), the one whose removal leaves
+    the best fit, χ² = Σ w·err² of the views kept + the Mahalanobis d² of the point to the prior (an outlier
+    pulls the fit of all views towards itself, so the worst reprojection may be a right view, and of three
+    views any two agree: the outlier's pair then triangulates tens of mm off in depth). A point whose views
+    still disagree keeps them; the caller rejects it by `consistent`.
     """
     used = used & np.isfinite(uv[..., 0]) & np.isfinite(uv[..., 1])
     res = solve_points(cams, uv, used, w)
@@ -65,11 +74,35 @@ def triangulate_views(
         if not redo.any():
             break
         rows = np.flatnonzero(redo)
-        worst = np.nanargmax(ratio[rows], axis=1)
-        res.used[rows, worst] = False
-        sub = solve_points(cams, uv[rows], res.used[rows], w[rows])
+        if prior is None:  # the view reprojecting worst
+            worst = np.nanargmax(ratio[rows], axis=1)
+            res.used[rows, worst] = False
+            sub = solve_points(cams, uv[rows], res.used[rows], w[rows])
+        else:
+            sub = _drop_best(cams, uv[rows], res.used[rows], w[rows], (prior[0][rows], prior[1][rows]))
         res.X[rows], res.used[rows], res.err[rows], res.cov[rows] = sub.X, sub.used, sub.err, sub.cov
     return res
+
+
+def _drop_best(
+    cams: CameraStack,
+    uv: FloatArray,
+    used: BoolArray,
+    w: FloatArray,
+    prior: tuple[FloatArray, FloatArray],
+) -> Views:
+    """Points (R) re-solved without one of their used views each: the view whose removal leaves the least
+    χ² = Σ w·err² + d² to the prior, every removal tried (leave-one-out, in one batch)."""
+    r, c = np.nonzero(used)  # every (point, view) that may go, by point
+    keep = used[r].copy()
+    keep[np.arange(r.size), c] = False
+    sub = solve_points(cams, uv[r], keep, w[r])
+    dx = sub.X - prior[0][r]
+    chi2 = np.where(keep, w[r] * sub.err**2, 0.0).sum(axis=1) + np.einsum("ki,kij,kj->k", dx, prior[1][r], dx)
+    chi2 = np.where(np.isfinite(chi2), chi2, np.inf)
+    order = np.lexsort((chi2, r))  # by point, least χ² first (ties: the lower camera, as `nonzero` lists)
+    first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
+    return take_views(sub, first)
 
 
 def worst_ratio(res: Views, thr_px: FloatArray) -> FloatArray:

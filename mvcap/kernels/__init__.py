@@ -5,9 +5,11 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - undistortion of many cameras' points (`undistort`, Newton per point);
 - the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
 - `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`);
-- the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`).
-The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview` and `fusion.filter` stay the
-reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
+- the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`);
+- the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
+  (`rigid_gate`, `rigid_correct`), the labeller's rigid-pair check and swap costs (`label_check`, `pair_costs`).
+The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview`, `fusion.filter`,
+`fusion.rigid` and `fusion.labeling` stay the reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
 the two equal.
 
 Backend: `MVCAP_KERNELS=numpy|numba` (default numba when it imports, else numpy). JIT compilation never happens
@@ -79,6 +81,7 @@ _warm = False  # set by `warm_up`: until then the NumPy reference runs, so nothi
 _warm_lock = threading.Lock()
 _warm_thread: threading.Thread | None = None
 _jit: Any = None  # mvcap.kernels._numba, imported on first use (numba's import takes a few hundred ms)
+_jit_post: Any = None  # mvcap.kernels._numba_post (rigid bodies, labelling), likewise
 
 
 def backend() -> str:
@@ -123,6 +126,16 @@ def _k() -> Any:
 
         _jit = _numba
     return _jit
+
+
+def _kp() -> Any:
+    global _jit_post  # noqa: PLW0603  (a lazy import)
+    if _jit_post is None:
+        _k()  # numba's cache directory set first
+        from mvcap.kernels import _numba_post
+
+        _jit_post = _numba_post
+    return _jit_post
 
 
 # -- detection ----------------------------------------------------------------------------------------------
@@ -337,6 +350,85 @@ def ab_update(
     )
 
 
+# -- rigid bodies ------------------------------------------------------------------------------------------
+class RigidGate(NamedTuple):
+    """`rigid_gate`'s result, per body (B,): `good` (every marker's nearest point inside the gate, RMS within
+    the bound), `nearest` (B, Kmax) point rows, the fit `r` (B, 3, 3), `t` (B, 3) mm and `rms_mm` (B,), and the
+    prediction `p_pred` (B, 3) mm, `r_pred` (B, 3, 3)."""
+
+    good: BoolArray
+    nearest: IntArray
+    r: FloatArray
+    t: FloatArray
+    rms_mm: FloatArray
+    p_pred: FloatArray
+    r_pred: FloatArray
+
+
+def rigid_gate(
+    points_mm: FloatArray,
+    bodies: tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray],
+    state: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    dt_s: FloatArray,
+    gate_mm: FloatArray,
+    fast_rms_mm: float,
+) -> RigidGate:
+    """Step 1 of `fusion.rigid` for every tracked body at once (`RigidBodyTracker._batch_gated`): points (N, 3)
+    mm; `bodies` far (B, Kmax, 3), centred (B, Kmax, 3), centroid (B, 3), centred_sq (B,), count (B,) (the
+    padded definitions); `state` p (B, 3), R (B, 3, 3), v (B, 3), ω (B, 3) of the tracks; dt_s (B,), gate_mm
+    (B,)."""
+    far, centred, centroid, centred_sq, count = bodies
+    p, r, v, w = state
+    out = _kp().rigid_gate(
+        np.ascontiguousarray(points_mm, dtype=np.float64), far, centred, centroid, centred_sq, count,
+        p, r, v, w, dt_s, gate_mm, float(fast_rms_mm),
+    )  # fmt: skip
+    return RigidGate(*out)
+
+
+def rigid_correct(
+    measured: tuple[FloatArray, FloatArray],
+    predicted: tuple[FloatArray, FloatArray],
+    speed: tuple[FloatArray, FloatArray],
+    dt_s: FloatArray,
+    gains: tuple[FloatArray, FloatArray, FloatArray],
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """`fusion.rigid._Track.correct` and `quat_from_matrix` for bodies (B,): `measured` and `predicted` poses
+    p (B, 3) mm, R (B, 3, 3); `speed` v (B, 3) mm/s, ω (B, 3) rad/s, updated in place; dt_s (B,); `gains` α, β,
+    α_rotation (B,) each. Returns the filter's p (B, 3), R (B, 3, 3) and R's quaternion (x, y, z, w) (B, 4)."""
+    n = dt_s.shape[0]
+    p_out, r_out, q_out = np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 4))
+    _kp().rigid_correct(*measured, *predicted, *speed, dt_s, *gains, p_out, r_out, q_out)
+    return p_out, r_out, q_out
+
+
+# -- labelling ---------------------------------------------------------------------------------------------
+def label_check(
+    where_mm: FloatArray,
+    edges: tuple[IntArray, IntArray, BoolArray, FloatArray, FloatArray],
+    strikes: IntArray,
+    min_bad_soft: int,
+) -> IntArray:
+    """`fusion.labeling.Labeller._check`'s counts and strikes: labelled positions `where_mm` (M, 3) (NaN none);
+    `edges` a, b (E,), inside a segment (E,), expected distance and gate (E,) mm; `strikes` (M,) updated in
+    place (a suspect marker's grow by one, others go to 0). Returns each marker's segment pairs broken (M,)."""
+    a, b, hard, expect, gate = edges
+    h_bad: IntArray = _kp().label_check(where_mm, a, b, hard, expect, gate, strikes, int(min_bad_soft))
+    return h_bad
+
+
+def pair_costs(
+    a: int, cand: IntArray, where_mm: FloatArray, tables: tuple[FloatArray, FloatArray, BoolArray]
+) -> tuple[FloatArray, FloatArray]:
+    """`fusion.labeling.Labeller._pair_costs`: the costs (n,) of tracks a and b, b in `cand` (n,), as labelled
+    and swapped; `tables` the expected distances, tolerances and rigid mask (M, M)."""
+    expect, tol, rigid = tables
+    now, swapped = _kp().pair_costs(
+        int(a), np.ascontiguousarray(cand, dtype=np.int64), where_mm, expect, tol, rigid
+    )
+    return now, swapped
+
+
 # -- start-up ------------------------------------------------------------------------------------------------
 def warm_up_in_background(name: str = "mvcap-kernels-warm-up") -> threading.Thread | None:
     """`warm_up` on a daemon thread, so that a service starts at once on the reference and switches to the
@@ -384,7 +476,8 @@ def _stamp() -> str:
     import hashlib
     from importlib.metadata import version
 
-    digest = hashlib.sha256(Path(__file__).with_name("_numba.py").read_bytes()).hexdigest()[:16]
+    sources = b"".join(Path(__file__).with_name(f).read_bytes() for f in ("_numba.py", "_numba_post.py"))
+    digest = hashlib.sha256(sources).hexdigest()[:16]
     return f"{digest} numba {version('numba')} python {sys.version_info[0]}.{sys.version_info[1]}"
 
 
@@ -449,3 +542,11 @@ def _load_every_kernel() -> None:
         tuple(z.copy() for _ in range(11)),
         counters,
     )
+    body = (np.ones((1, 3, 3)), np.zeros((1, 3, 3)), np.zeros((1, 3)), np.zeros(1), np.full(1, 3, np.int64))
+    track = (np.zeros((1, 3)), np.eye(3)[None].copy(), np.zeros((1, 3)), np.zeros((1, 3)))
+    rigid_gate(np.ones((3, 3)), body, track, np.zeros(1), np.ones(1), 0.5)
+    ones = np.ones(1)
+    rigid_correct(track[:2], track[:2], (np.zeros((1, 3)), np.zeros((1, 3))), ones, (ones, ones, ones))
+    where, pair = np.zeros((2, 3)), np.zeros(1, np.int64)
+    label_check(where, (pair, pair + 1, np.ones(1, np.bool_), ones, ones), np.zeros(2, np.int64), 3)
+    pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))

@@ -1,0 +1,165 @@
+"""The compiled kernels of the post-fusion stages (`mvcap.kernels`: rigid bodies, marker-set labelling) give what
+their NumPy references give: the same labels to the bit, the same body poses within rounding (1e-9 mm), through
+occlusions, new IDs, swapped IDs, ghosts and bodies found again from 3 markers."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from appliance.offline import scene_body_definitions
+from fusion.labeling import Labeller
+from fusion.markerset import MarkerSet, learn_markerset
+from fusion.rigid import RigidBodyTracker
+from mvcap import kernels
+from mvcap.messages import FusedFrame, MarkerClass, RigidBodyPose
+from mvcap.world import get_scene
+from tests.test_labeling import fused_frames
+
+pytestmark = pytest.mark.skipif(kernels.backend() != "numba", reason="numba backend not available")
+
+CMU = Path(__file__).parent / "data" / "c3d" / "85_02.c3d"
+LEARN_FRAMES = 240
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _warm() -> None:
+    kernels.warm_up()
+
+
+@pytest.fixture(scope="module")
+def cmu_set() -> MarkerSet:
+    scene = get_scene(f"c3d:{CMU}")
+    return learn_markerset(scene.positions_mm[:LEARN_FRAMES], scene.labels, name="cmu41")
+
+
+def _fused(frame: int, p_mm: np.ndarray, ids: np.ndarray) -> FusedFrame:
+    n = p_mm.shape[0]
+    z = np.zeros((n, 3))
+    cls = np.full(n, MarkerClass.SUBSYSTEM, dtype=np.int8)
+    return FusedFrame(frame, ids, (), p_mm, z, z, z, cls, np.ones(n, dtype=np.int16))
+
+
+def test_labels_and_segment_scales_are_the_references_to_the_bit(cmu_set: MarkerSet) -> None:
+    scene = get_scene(f"subject:{CMU}?scale=1.1&start=300")  # a new subject: seeds, scales, swaps, strikes
+    frames = fused_frames(scene.positions_mm[:260], swap=True)
+
+    def run() -> tuple[list[tuple[str, ...]], list[np.ndarray]]:
+        labeller = Labeller(cmu_set)
+        labels, scales = [], []
+        for f in frames:
+            labels.append(labeller.step(f).labels)
+            scales.append(labeller.seg_scale.copy())
+        return labels, scales
+
+    with kernels.use("numpy"):
+        ref = run()
+    out = run()
+    assert sum(lab in cmu_set.markers for lab in ref[0][-1]) >= 35  # the subject is labelled
+    assert out[0] == ref[0]
+    for r, o in zip(ref[1], out[1], strict=True):
+        np.testing.assert_array_equal(o, r)
+
+
+def test_check_counts_and_swap_costs_are_the_references_to_the_bit(cmu_set: MarkerSet) -> None:
+    scene = get_scene(f"c3d:{CMU}")
+    labeller = Labeller(cmu_set)
+    rng = np.random.default_rng(4)
+    m = len(cmu_set.markers)
+    for f in range(LEARN_FRAMES, LEARN_FRAMES + 200, 5):
+        where = scene.positions_mm[f] + rng.normal(0.0, 2.0, (m, 3))
+        where[rng.random(m) < 0.15] = np.nan  # markers not labelled now
+        where[rng.integers(m)] += rng.normal(0.0, 40.0, 3)  # one far off: broken pairs
+        strikes = rng.integers(0, 3, m)
+        labeller._strikes = strikes.copy()
+        h_ref = labeller._check_counts(where)
+        strikes_out = strikes.copy()
+        edges = (
+            labeller._edge_a,
+            labeller._edge_b,
+            labeller._edge_hard,
+            labeller._edge_expect,
+            labeller._edge_gate,
+        )
+        h_out = kernels.label_check(where, edges, strikes_out, 3)
+        np.testing.assert_array_equal(h_out, h_ref)
+        np.testing.assert_array_equal(strikes_out, labeller._strikes)
+        seen = np.flatnonzero(np.all(np.isfinite(where), axis=1))
+        a, cand = int(seen[0]), seen[1:]
+        with kernels.use("numpy"):
+            now_ref, swapped_ref = labeller._pair_costs(a, cand, where)
+        now, swapped = kernels.pair_costs(a, cand, where, (labeller._expect, labeller._tol, labeller.rigid))
+        np.testing.assert_array_equal(now, now_ref)  # the same sums, to the bit
+        np.testing.assert_array_equal(swapped, swapped_ref)
+
+
+def _poses(scene_name: str, frames: range, seed: int) -> list[tuple[RigidBodyPose, ...]]:
+    scene = get_scene(scene_name)
+    rng = np.random.default_rng(seed)
+    clutter = rng.uniform([-1200, -1200, 0], [1200, 1200, 1800], (25, 3))
+    tracker = RigidBodyTracker(scene_body_definitions(scene), scene.rate_hz)
+    out = []
+    for f in frames:
+        p = scene.positions_mm[f]
+        p = p[np.isfinite(p).all(axis=1)]
+        p = np.concatenate([p + rng.normal(0.0, 0.15, p.shape), clutter])
+        frame = _fused(f, p, rng.permutation(p.shape[0]).astype(np.int64))
+        # the cameras' agreement on each marker: a marker now and then 10× worse (its blobs merged in a view)
+        residual_px = np.where(rng.random(p.shape[0]) < 0.05, 0.3, 0.03)
+        out.append(tracker.step(replace(frame, residual_px=residual_px), round(f / scene.rate_hz * 1e9)))
+    return out
+
+
+@pytest.mark.parametrize(("scene_name", "frames"), [("drone", range(500, 1500)), ("twins", range(900, 1200))])
+def test_body_poses_are_the_references_within_rounding(scene_name: str, frames: range) -> None:
+    """The drone take holds a full occlusion, a return on 3 markers, a missing marker and a ghost next to it;
+    the twins cross after an occlusion."""
+    with kernels.use("numpy"):
+        ref = _poses(scene_name, frames, 1)
+    out = _poses(scene_name, frames, 1)
+    measured = 0
+    for r_set, o_set in zip(ref, out, strict=True):
+        for r, o in zip(r_set, o_set, strict=True):
+            assert (o.status, o.marker_ids.tolist(), o.body_markers.tolist()) == (
+                r.status, r.marker_ids.tolist(), r.body_markers.tolist()
+            )  # fmt: skip
+            np.testing.assert_allclose(o.p_mm, r.p_mm, rtol=0, atol=1e-9, equal_nan=True)
+            np.testing.assert_allclose(o.q_xyzw, r.q_xyzw, rtol=0, atol=1e-12, equal_nan=True)
+            np.testing.assert_allclose(o.v_mm_s, r.v_mm_s, rtol=0, atol=1e-6, equal_nan=True)
+            np.testing.assert_allclose(o.w_rad_s, r.w_rad_s, rtol=0, atol=1e-9, equal_nan=True)
+            measured += r.measured
+    assert measured > 0.8 * len(frames)
+
+
+def test_the_compiled_gate_is_the_reference_on_a_tracked_body() -> None:
+    scene = get_scene("drone")
+    tracker = RigidBodyTracker(scene_body_definitions(scene), scene.rate_hz)
+    for f in range(100, 110):
+        p = scene.positions_mm[f]
+        tracker.step(
+            _fused(f, p[np.isfinite(p).all(axis=1)], np.arange(4, dtype=np.int64)), round(f / 120 * 1e9)
+        )
+    track = next(iter(tracker._tracks.values()))
+    p = scene.positions_mm[110]
+    points = p[np.isfinite(p).all(axis=1)] + np.random.default_rng(0).normal(0.0, 0.2, (4, 3))
+    idx = np.zeros(1, dtype=np.int64)
+    state = (np.array([track.p]), np.array([track.r]))
+    speed = (np.array([track.v]), np.array([track.w]))
+    dt, gate = np.full(1, 1 / 120), np.full(1, 10.0)
+    ref = tracker._gate_reference(idx, points, state, speed, dt, gate, 0.5)
+    bt = tracker._batch
+    out = kernels.rigid_gate(
+        points,
+        (bt.far, bt.centred, bt.centroid, bt.centred_sq, bt.n_markers),
+        (*state, *speed),
+        dt,
+        gate,
+        0.5,
+    )
+    assert bool(out.good[0]) and bool(ref[0][0])
+    np.testing.assert_array_equal(out.nearest, ref[1])
+    for o, r in zip(out[2:], ref[2:], strict=True):
+        np.testing.assert_allclose(o, r, rtol=0, atol=1e-9)
