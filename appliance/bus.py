@@ -54,23 +54,47 @@ class Subscription(Generic[T]):
 
     async def get(self, timeout_s: float | None = None) -> T | None:
         """The next item, or None after `timeout_s` (or when closed)."""
-        loop = asyncio.get_running_loop()
+        items = await self._wait(timeout_s, 1)
+        return items[0] if items else None
+
+    async def get_all(self, timeout_s: float | None = None) -> list[T]:
+        """Every queued item, oldest first, once there is one: one wake-up for a burst, so a reader that was
+        busy sending catches up in a single step. Empty after `timeout_s`, or at once when closed."""
+        return await self._wait(timeout_s, None)
+
+    async def _wait(self, timeout_s: float | None, n: int | None) -> list[T]:
+        """Up to `n` items (None: all) once one is queued. A bare future woken by `_put` (and by a
+        `call_later` timer only when `timeout_s` is given): `asyncio.wait_for` added a second future, a timer
+        and two loop iterations to every item."""
         with self._cond:
-            if self._items:
-                return self._items.popleft()
-            if self.closed:
-                return None
-            fut: asyncio.Future[None] = loop.create_future()
-            self._waiter = (loop, fut)
+            if not self._items:
+                if self.closed:
+                    return []
+                loop = asyncio.get_running_loop()
+                fut: asyncio.Future[None] = loop.create_future()
+                self._waiter = (loop, fut)
+            else:
+                return self._pop(n)
+        timer = None if timeout_s is None else loop.call_later(timeout_s, _wake, fut)
         try:
-            await asyncio.wait_for(fut, timeout_s)
-        except TimeoutError:
-            pass
+            await fut
         finally:
+            if timer is not None:
+                timer.cancel()
             with self._cond:
                 if self._waiter is not None and self._waiter[1] is fut:
                     self._waiter = None
-        return self.get_nowait()
+        with self._cond:
+            return self._pop(n)
+
+    def _pop(self, n: int | None) -> list[T]:
+        """Pop up to `n` items (None: all), oldest first; the caller holds `_cond`."""
+        items = self._items
+        if n is None or n >= len(items):
+            out = list(items)
+            items.clear()
+            return out
+        return [items.popleft() for _ in range(n)]
 
     def close(self, *, stalled: bool = False) -> None:
         """Unsubscribe. `stalled`: the reader is being dropped for not keeping up (`Bus.stalled_disconnects`)."""

@@ -39,6 +39,7 @@ from appliance.take_service import TakeService, WriterFactory
 from appliance.takes import TakeStore, Writer
 from appliance.tracking_setup import ActiveSetup, TrackingSetup, build_setup
 from appliance.trigger_monitor import TriggerMonitor
+from fusion import assignment
 from mvcap import kernels
 from mvcap.errors import ConfigError
 from mvcap.geometry import Rig
@@ -238,6 +239,7 @@ class Appliance:
         self._outputs = tuple(outputs)
         self._starting: threading.Thread | None = None
         self._start_error: BaseException | None = None
+        self._started = threading.Event()  # `start()` returned: the web server's lifespan goes on to serve
 
     @property
     def token(self) -> str | None:
@@ -262,13 +264,16 @@ class Appliance:
         """Open everything; READY=1 goes to systemd once every camera tried to open. After
         `start_in_background`, waits for that start instead (and raises what it raised)."""
         starting, self._starting = self._starting, None
-        if starting is None:
-            self._start(open_timeout_s)
-            return
-        starting.join()
-        err, self._start_error = self._start_error, None
-        if err is not None:
-            raise err
+        try:
+            if starting is None:
+                self._start(open_timeout_s)
+                return
+            starting.join()
+            err, self._start_error = self._start_error, None
+            if err is not None:
+                raise err
+        finally:
+            self._started.set()
 
     def _start(self, open_timeout_s: float) -> None:
         self._store.ensure()
@@ -277,8 +282,12 @@ class Appliance:
         self._trigger.start()
         if self.config.capture.autostart:
             self.capture.start()
-        # In the background once the first frame set is fused (the capture nodes load their own); fusion runs the
-        # NumPy reference until then: loading them (a second of CPU) at start held up the first fused frame set.
+            # Imported while the cameras open, on a thread (not holding up READY=1 and the server): the first
+            # sets' births need it (~0.5 s of CPU), and the fusion thread waits for it there.
+            threading.Thread(target=assignment.load, name="mvcap-import-assignment", daemon=True).start()
+        # In the background once the first frame set is fused and the server serves (the capture nodes load their
+        # own); fusion runs the NumPy reference until then: loading them (a second of CPU) at start held up the
+        # first fused frame set, and then the server's URL.
         if kernels.is_cached():
             self._warm_up_after_first_set()
         else:
@@ -291,12 +300,13 @@ class Appliance:
         sdnotify.notify(f"READY=1\nSTATUS={self.capture.connected_count()}/{n} cameras connected")
 
     def _warm_up_after_first_set(self, wait_s: float = 5.0) -> None:
-        """Load the cached kernels on a thread once the first frame set is fused, or after `wait_s`."""
-        pipeline = self._pipeline
+        """Load the cached kernels on a thread once the first frame set is fused and `start()` has returned, or
+        after `wait_s`."""
+        pipeline, started = self._pipeline, self._started
 
         def run() -> None:
             end = time.monotonic() + wait_s
-            while pipeline.metrics.fused == 0 and time.monotonic() < end:
+            while (pipeline.metrics.fused == 0 or not started.is_set()) and time.monotonic() < end:
                 time.sleep(0.02)
             kernels.warm_up()
 

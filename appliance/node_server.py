@@ -4,13 +4,13 @@ Owns `node_context()`, the multiprocessing context `ProcessCapture` starts its n
 A node started with "spawn" re-imports everything (numpy, the node's modules, numba and its kernels, scipy for
 the mock's stamps) in every child: about 2 s of CPU each, twice with two nodes, on the path from start to the
 first fused frame set. With "forkserver" one server process pays it once, in parallel with the main process's
-own imports (`prestart`, before FastAPI is imported), and every node, a restarted one too, is forked from it
-ready. The server is single-threaded (the kernels load only from the cache, never compile, here), so nothing
-is forked mid-lock. Where the platform has no fork server, the nodes are spawned as before.
+own imports (`prestart`, which `mvcap run` calls before it validates its config), and every node, a restarted
+one too, is forked from it ready. The server is single-threaded (the kernels load only from the cache, never
+compile, here), so nothing is forked mid-lock. Where the platform has no fork server, the nodes are spawned as before.
 
-Importing this module is the server's preload (`multiprocessing.set_forkserver_preload`): it imports the node's
-modules and loads the cached kernels. Nothing else imports it. NOT here: the nodes themselves
-(`appliance.nodes`).
+The server's preload (`multiprocessing.set_forkserver_preload`) is `_PRELOAD`: this module first, whose import
+in the server loads the cached kernels, then the node's modules by name. NOT here: the nodes themselves
+(`appliance.nodes`, which starts them in `node_context()`).
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ _PARENT_ENV = "_MVCAP_NODE_SERVER_PARENT"
 """Set to the main process's pid while it starts the server: the preload then knows it runs in the server."""
 
 
+_PRELOAD = (__name__, "appliance.nodes", "drivers.mock", "mvcap.detection")
+"""What the server imports, in order: this module (its `_preload`), the node's modules, the default backend."""
+
 _unavailable: str | None = None
 """Why the fork server could not start (no usable temporary directory for its socket): the nodes are spawned."""
 
@@ -36,7 +39,7 @@ def node_context() -> ForkServerContext | SpawnContext:
     if _unavailable is not None or "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])  # only read when the server starts
+    ctx.set_forkserver_preload(list(_PRELOAD))  # only read when the server starts
     return ctx
 
 
@@ -60,16 +63,13 @@ def prestart() -> None:
 
 
 def _preload() -> None:
-    """In the server: what each node would import, and the kernels when they are cached (compiling is left to
-    each node's own background thread: a thread here would be forked with it)."""
+    """In the server, before the rest of `_PRELOAD`: the kernels when they are cached (compiling is left to each
+    node's own background thread: a thread here would be forked with it)."""
     # systemd and Ctrl-C signal the whole process group; the server ends when the main process does (its
     # alive pipe closes), so a restart of a node during shutdown still finds it.
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     import scipy.special  # noqa: F401  (the mock's blob stamps)
 
-    import appliance.nodes  # noqa: F401  (the node's modules)
-    import drivers.mock  # noqa: F401  (the default backend)
-    import mvcap.detection  # noqa: F401
     from mvcap import kernels
 
     if kernels.is_cached():

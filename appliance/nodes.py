@@ -26,7 +26,7 @@ import struct
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
@@ -500,7 +500,62 @@ def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
     return [(n_cameras * k // n, n_cameras * (k + 1) // n) for k in range(n)]
 
 
-class ProcessCapture:
+class NodeHost:
+    """What the single-host captures with node processes share (`ProcessCapture` over pipes,
+    `appliance.cluster.local.LocalCluster` over Zenoh): the cameras, detection settings and options the nodes
+    start with, the shared trigger epoch, and each node's `NodeSetup`."""
+
+    def __init__(
+        self,
+        cameras: list[CameraSpec],
+        fps_hz: float,
+        camera_ids: list[int],
+        detection: dict[str, Any],
+        options: NodeProcessOptions | None,
+        masks: MaskSet | None,
+    ) -> None:
+        self.specs = list(cameras)
+        self.fps_hz = fps_hz
+        self._camera_ids = tuple(camera_ids)
+        self._detection = dict(detection)
+        self._options = options or NodeProcessOptions()
+        self._masks = masks
+        self._epoch_ns = 0  # the trigger epoch the nodes share, set at each start
+
+    def _watch_masks(self) -> None:
+        """Hand mask changes to `_send_mask` (once the subclass is ready to send)."""
+        if self._masks is not None:
+            self._masks.on_change(self._send_mask)
+
+    def _send_mask(self, index: int, discs: tuple[tuple[float, float, float], ...]) -> None:
+        raise NotImplementedError
+
+    def _node_setup(
+        self, lo: int, hi: int, settings: Sequence[dict[str, Any]], *, shared_epoch: bool = True
+    ) -> NodeSetup:
+        """The setup of the node hosting cameras `lo` to `hi` − 1: their specs (each told the shared trigger
+        epoch in its capture context when `shared_epoch`: a backend that keeps its own trigger schedule, the
+        mock, uses it unless its options set one, so a restarted node keeps the numbering), current `settings`
+        and reflection masks."""
+        specs = tuple(self.specs[lo:hi])
+        if shared_epoch:
+            specs = tuple(
+                replace(s, context=replace(s.context, trigger_epoch_ns=self._epoch_ns)) for s in specs
+            )
+        opt, masks = self._options, self._masks
+        return NodeSetup(
+            specs,
+            self._camera_ids[lo:hi],
+            self._detection,
+            opt.worker_kwargs(),
+            tuple(settings),
+            opt.switch_interval_s,
+            opt.detect_threads,
+            tuple(masks.discs(i) for i in range(lo, hi)) if masks is not None else (),
+        )
+
+
+class ProcessCapture(NodeHost):
     """`Capture` backed by `nodes` capture-node processes, each hosting a contiguous share of the cameras.
 
     Each node has its own GIL, so rendering/grabbing and detection spread over the cores. Cameras in
@@ -515,15 +570,8 @@ class ProcessCapture:
         options: NodeProcessOptions | None = None,
         masks: MaskSet | None = None,
     ) -> None:
-        opt = options or NodeProcessOptions()
-        self.specs = list(cameras)
-        self.fps_hz = fps_hz
-        self._camera_ids = tuple(camera_ids)
-        self._detection = dict(detection)
-        self._options = opt
-        self._worker_kwargs = opt.worker_kwargs()
-        self._switch_s = opt.switch_interval_s
-        self._detect_threads = opt.detect_threads
+        super().__init__(cameras, fps_hz, camera_ids, detection, options, masks)
+        opt = self._options
         self.assembler = FrameSetAssembler(
             len(self.specs), int(1e9 / fps_hz), int(opt.deadline_ms * 1e6), queue_size=opt.queue_size
         )
@@ -535,11 +583,8 @@ class ProcessCapture:
         self._req_ids = itertools.count()
         self._lock = threading.Lock()
         self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), opt.nodes)]
-        self._epoch_ns = 0
         self._running = False
-        self._masks = masks
-        if masks is not None:
-            masks.on_change(self._send_mask)
+        self._watch_masks()
 
     def _send_mask(self, index: int, discs: tuple[tuple[float, float, float], ...]) -> None:
         """Tell the camera's node its new reflection mask (a node (re)started later gets it in its setup)."""
@@ -584,22 +629,12 @@ class ProcessCapture:
         for link in self._links:
             self._spawn(link)
 
-    def _node_specs(self, link: _Link) -> tuple[CameraSpec, ...]:
-        """The link's camera specs, each told the shared trigger epoch in its capture context (a backend that
-        keeps its own trigger schedule, the mock, uses it unless its options set one)."""
-        specs = self.specs[link.lo : link.hi]
-        if len(self._links) == 1:
-            return tuple(specs)
-        return tuple(replace(s, context=replace(s.context, trigger_epoch_ns=self._epoch_ns)) for s in specs)
-
     def _spawn(self, link: _Link) -> None:
         ctx = node_server.node_context()  # forked ready from the fork server, else spawned
         data_rx, data_tx = ctx.Pipe(duplex=False)
         cmd_rx, cmd_tx = ctx.Pipe(duplex=False)
-        setup = NodeSetup(self._node_specs(link), self._camera_ids[link.lo : link.hi], self._detection,
-                          self._worker_kwargs, tuple(self._settings[link.lo : link.hi]), self._switch_s,
-                          self._detect_threads,
-                          tuple(self._masks.discs(i) for i in range(link.lo, link.hi)) if self._masks else ())  # fmt: skip
+        settings = self._settings[link.lo : link.hi]
+        setup = self._node_setup(link.lo, link.hi, settings, shared_epoch=len(self._links) > 1)
         name = "mvcap-node" if len(self._links) == 1 else f"mvcap-node-{link.lo}"
         proc = ctx.Process(target=node_main, args=(setup, data_tx, cmd_rx), name=name, daemon=True)
         proc.start()
@@ -637,6 +672,8 @@ class ProcessCapture:
                 self._metrics[lo + camera].connected = connected
                 self._metrics[lo + camera].reconnects = reconnects + self._reconnect_base[lo + camera]
                 self.assembler.set_expected(lo + camera, connected)
+                if connected:  # its first attempt is done: not waiting for the next report (up to 0.25 s)
+                    self._first_attempt[lo + camera].set()
             case DetectDropped(frames, busy_ns):
                 link.dropped = frames
                 link.detect_busy_ns = busy_ns

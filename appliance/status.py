@@ -25,7 +25,8 @@ from appliance.pipeline import STAGES, THREAD_STAGES, LiveFrame, Pipeline
 from appliance.take_service import RecordingStatus, TakeService
 from appliance.tracking_setup import ActiveSetup
 from appliance.trigger_monitor import TriggerMonitor, TriggerStatus
-from mvcap import __version__
+from fusion import assignment
+from mvcap import __version__, kernels
 
 STALLED_AFTER_NS = 5_000_000_000
 """The fusion thread counts as stalled when it has not looped for this long."""
@@ -257,6 +258,9 @@ class PipelineStatus:
     alive: bool
     max_sets_behind: int
     stale_sets: int
+    warm: (
+        bool  # what start-up leaves to the background is loaded: the compiled kernels, the assignment solver
+    )
 
 
 @dataclass(frozen=True)
@@ -378,6 +382,7 @@ class StatusService:
                 self._pipeline.is_alive(),
                 p.max_sets_behind,
                 p.stale,
+                (kernels.active() or kernels.backend() != "numba") and assignment.loaded(),
             ),
             trigger=self._trigger.status(self._unsynchronised_reason),
             cameras=cameras,

@@ -377,7 +377,9 @@ def run_cluster_bench(
             lambda: set(node_states(get_json(url)).values()) == {"connected"}, 60, "every node connected"
         )
         result["startup_s"] = round(time.monotonic() - t0, 2)
-        time.sleep(0.5)  # warm-up: the first sets after the nodes joined
+        # warm-up, as the live runs have: the first sets after the nodes joined, and the centre loading its
+        # kernels and the assignment solver in the background once the first set is fused (appliance.compose)
+        time.sleep(3.0)
         before = get_json(url)
         time.sleep(window_s)
         after = get_json(url)

@@ -78,7 +78,9 @@ class BenchLevel:
 
 LEVELS = {
     "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5, 0.02, 8),
-    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 1.0, 0.1, 0.5, 50, 0.1, 24),
+    # quick: a 3 s warm-up, as full: the first seconds after the first fused set load the kernels and the
+    # assignment solver in the background (appliance.compose); start-up is its own row
+    "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 3.0, 0.1, 0.5, 50, 0.1, 24),
     "full": BenchLevel("full", 7, 30, 240, 30, 100, 3, 60.0, 3.0, 10.0, 10.0, 100, 0.3),
 }
 

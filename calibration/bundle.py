@@ -13,16 +13,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
 
 from calibration.wand import WandSpec
 from mvcap.errors import CalibrationError
 from mvcap.geometry import Camera, FloatArray, Rig, RigTriangulator, distort_opencv, triangulate_dlt
+
+# scipy.optimize and scipy.sparse are imported where a bundle adjustment runs: importing them costs ~0.5 s of
+# CPU, which the live appliance's start does not need.
+if TYPE_CHECKING:
+    from scipy.sparse import coo_matrix
 
 Progress = Callable[[float, str], None]
 """progress(fraction in [0, 1] of this solve, message)."""
@@ -198,6 +201,8 @@ class _Problem:
             cols_l.append(np.repeat(self.n_pose + self.n_intr + 5 * fslot + j, 2))
         r, c = np.concatenate(rows_l), np.concatenate(cols_l)
         n_cols = self.n_pose + self.n_intr + 5 * self.frames.size
+        from scipy.sparse import coo_matrix
+
         return coo_matrix((np.ones(r.size), (r, c)), shape=(2 * n_obs, n_cols))
 
     def rig_from(self, x: FloatArray) -> Rig:
@@ -226,6 +231,8 @@ def _solve(
             rms = float(np.sqrt(2 * float(intermediate_result.cost) / max(1, n_res)))
             frac = min(0.99, iteration[0] / problem.opts.max_nfev)
             progress(frac, f"{label}: iteration {iteration[0]}, robust RMS {rms:.3f} px")
+
+    from scipy.optimize import least_squares
 
     res = least_squares(
         problem.residuals,

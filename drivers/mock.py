@@ -353,6 +353,9 @@ def _camera_index(url: str, rig: Rig, camera: str) -> int:
     )
 
 
+_OPEN_LOCK = threading.Lock()
+
+
 @lru_cache(maxsize=8)
 def _shared_scene(spec: str, seed: int) -> Scene:
     return get_scene(spec, seed)
@@ -490,26 +493,29 @@ def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) ->
     config = with_context(config, url, {"fps": DEFAULT_FPS, "scene": DEFAULT_SCENE, "seed": 0})
     seed = config.seed or 0
     rig_spec, camera = _split_url(url)
-    try:
-        scene = _shared_scene(config.scene or DEFAULT_SCENE, seed)
-        rig = resolve_rig(rig_spec, scene)
-    except MvcapError as err:
-        raise ConfigError(f"camera URL {url!r}: {err}") from err
-    index = _camera_index(url, rig, camera)
-    renderer = MockRenderer(
-        rig,
-        scene,
-        seed=seed,
-        noise_sigma=config.noise_sigma,
-        ghosts_per_frame=config.ghosts_per_frame,
-        drop_prob=config.drop_prob,
-        static_reflections=config.static_reflections,
-        exposure_us=config.exposure_us,
-        background=config.background,
-        marker_peak=config.marker_peak,
-        gain_db=config.gain_db,
-    )
-    renderer.prepare_live(index)
+    # One camera at a time: cameras opening at once (a node's camera threads) would each compute the scene,
+    # noise bank and stamps they share (4 threads: twice the CPU of opening one after another, at start).
+    with _OPEN_LOCK:
+        try:
+            scene = _shared_scene(config.scene or DEFAULT_SCENE, seed)
+            rig = resolve_rig(rig_spec, scene)
+        except MvcapError as err:
+            raise ConfigError(f"camera URL {url!r}: {err}") from err
+        index = _camera_index(url, rig, camera)
+        renderer = MockRenderer(
+            rig,
+            scene,
+            seed=seed,
+            noise_sigma=config.noise_sigma,
+            ghosts_per_frame=config.ghosts_per_frame,
+            drop_prob=config.drop_prob,
+            static_reflections=config.static_reflections,
+            exposure_us=config.exposure_us,
+            background=config.background,
+            marker_peak=config.marker_peak,
+            gain_db=config.gain_db,
+        )
+        renderer.prepare_live(index)
     return MockCamera(url, renderer, index, config)
 
 

@@ -16,7 +16,9 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    triangle up to scale (0.8–1.25), a proper similarity fit of its template predicting the rest, hypotheses
    costed by fit residual, markers missing and (planar or 3-marker segments, while the subject stands as in
    the take learned) the world's up; the best is taken only when no other hypothesis comes within `margin`
-   (rivals counted more widely than winners: `_unique_winner`). A 2-marker segment is seeded from its labelled
+   (rivals counted more widely than winners: `_unique_winner`). A 4-marker segment may be seeded from 3,
+   searched from each of its 4 triangles (so a placement turned by one marker meets the right one as a rival)
+   and taken only when its labelled neighbours confirm it. A 2-marker segment is seeded from its labelled
    neighbours as a pair of tracks (`_seed_pair`).
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
 use the median of those known. A label once given sticks to its ID; a label whose track has gone is free for a
@@ -76,6 +78,7 @@ class LabellingConfig:
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
+    seed_three_of_four: bool = True  # a 4-marker segment may be seeded from 3 (every triangle its base)
     seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
     seed_passes: int = 3  # whole-segment searches per frame while each one labels a segment
     seed_max_cost: float = (
@@ -115,6 +118,19 @@ class Labeller:
         self.up = np.eye(3)[_UP.get(ms.up_axis, 2)]
         self._seg_idx = [np.array([ms.index(n) for n in seg.markers], dtype=np.int64) for seg in ms.segments]
         self._bases = [_widest_triangle(seg.template_mm) for seg in ms.segments]
+        # A 4-marker segment seen 3 of 4 is searched from each of its triangles: the placement missing any one
+        # marker is proposed, so a ring's 3 markers turned by one marker meet the right placement as a rival.
+        self._seed_bases = [
+            _all_triangles(4) if len(seg.markers) == 4 and c.seed_three_of_four else [base]
+            for seg, base in zip(ms.segments, self._bases, strict=True)
+        ]
+        # ... and its 4th marker, seen later, is predicted from the 3 by the segment's own (rigid) shape.
+        self._seg_hoods: list[tuple[int, IntArray, FloatArray]] = []
+        for seg, idx in zip(ms.segments, self._seg_idx, strict=True):
+            if len(seg.markers) == 4 and c.seed_three_of_four:
+                for j, mark in enumerate(idx.tolist()):
+                    order = [j] + [i for i in range(4) if i != j]
+                    self._seg_hoods.append((mark, idx[order[1:]], seg.template_mm[order]))
         self._hoods = {
             ms.index(h.marker): (np.array([ms.index(n) for n in h.partners], dtype=np.int64), h.template_mm)
             for h in ms.neighbourhoods
@@ -392,7 +408,9 @@ class Labeller:
         where = {int(m): int(r) for m, r in zip(marks.tolist(), rows.tolist(), strict=True)}
         q = p[free_rows]
         claims: dict[int, list[int]] = {}
-        for mark, (partners, template) in self._hoods.items():
+        hoods = [(m, h[0], h[1]) for m, h in self._hoods.items()] + self._seg_hoods
+        chosen: dict[int, set[int]] = {}  # marker -> the tracks its neighbourhood or segment predicts
+        for mark, partners, template in hoods:
             if mark in where:
                 continue
             have = [k for k, m in enumerate(partners.tolist()) if m in where]
@@ -415,7 +433,10 @@ class Labeller:
             order = np.argsort(dist)
             if dist[order[0]] > gate or (dist.size > 1 and dist[order[1]] < dist[order[0]] + gate):
                 continue
-            claims.setdefault(int(order[0]), []).append(mark)
+            chosen.setdefault(mark, set()).add(int(order[0]))
+        for mark, tracks in chosen.items():
+            if len(tracks) == 1:  # two predictions onto two tracks: neither
+                claims.setdefault(next(iter(tracks)), []).append(mark)
         for u, wanted in claims.items():
             if len(wanted) == 1:  # two labels predicted onto one track: neither
                 self._assign(int(ids[free_rows[u]]), wanted[0])
@@ -510,6 +531,29 @@ class Labeller:
             return max(c.scale_min, 0.9 * med), min(c.scale_max, 1.1 * med)
         return c.scale_min, c.scale_max
 
+    def _placements(
+        self, s: int, q: FloatArray, lo: float, hi: float
+    ) -> tuple[IntArray, FloatArray, NDArray[np.bool_]] | None:
+        """Segment `s`'s placements on the tracks `q` from each of its base triangles (`_predict`: mappings,
+        scales, tracks near), each placement once; None when no triangle matches."""
+        c, template = self.config, self.markerset.segments[s].template_mm
+        found_by: list[tuple[IntArray, FloatArray, NDArray[np.bool_]]] = []
+        for tri in self._seed_bases[s]:
+            triples = _triangle_matches(template, tri, q, c.seed_tol_mm, lo, hi)
+            if triples.size:
+                base = np.array(tri, dtype=np.int64)
+                found_by.append(_predict(template, base, q, triples, 2.0 * c.fit_rms_mm))
+        if not found_by:
+            return None
+        mappings = np.concatenate([f[0] for f in found_by])
+        scales = np.concatenate([f[1] for f in found_by])
+        close = np.concatenate([f[2] for f in found_by])
+        if len(found_by) > 1:  # the same placement found from two of its triangles: once
+            _u, first = np.unique(mappings, axis=0, return_index=True)
+            first = np.sort(first)
+            mappings, scales, close = mappings[first], scales[first], close[first]
+        return mappings, scales, close
+
     def _seed_segment(
         self, s: int, q: FloatArray, anchor_marks: IntArray, anchors: FloatArray
     ) -> tuple[IntArray, float] | None:
@@ -519,13 +563,14 @@ class Labeller:
         c, seg = self.config, self.markerset.segments[s]
         template, idx = seg.template_mm, self._seg_idx[s]
         k = template.shape[0]
-        base = np.array(self._bases[s], dtype=np.int64)
         lo, hi = self._scale_range()
-        triples = _triangle_matches(template, self._bases[s], q, c.seed_tol_mm, lo, hi)
-        if triples.size == 0:
+        placed = self._placements(s, q, lo, hi)
+        if placed is None:
             return None
-        mappings, scales, close = _predict(template, base, q, triples, 2.0 * c.fit_rms_mm)
-        need = k if k <= 4 else k - 1  # a 5+ marker segment may miss one marker, no more
+        mappings, scales, close = placed
+        three = len(self._seed_bases[s]) > 1
+        # A 5+ marker segment may miss one marker, no more; a 4-marker one may when all its triangles were tried.
+        need = k - 1 if k > 4 or three else k
         found = (mappings >= 0).sum(axis=1)
         # One marker short of `need`: a rival, never a winner (the same shape beside, one marker just outside).
         short = min(need - 1, 3) if k > 3 and c.rival_short else need
@@ -536,7 +581,7 @@ class Labeller:
         planar = k == 3 or float(np.linalg.svd(template - template.mean(axis=0), compute_uv=False)[2]) < 15.0
         soft = self.soft[np.ix_(idx, anchor_marks)] if anchor_marks.size else np.zeros((k, 0), dtype=bool)
         hyps: list[tuple[float, IntArray, float, bool]] = []
-        for mapping in mappings[keep]:
+        for mapping, near, nearly in zip(mappings[keep], close[keep], whole[keep], strict=True):
             got = mapping >= 0
             r, t, scale = kabsch(template[got], q[mapping[got]], scale=True)
             fit = scale * template[got] @ r.T + t - q[mapping[got]]
@@ -546,6 +591,12 @@ class Labeller:
             # A fit just over the RMS bound is no winner, but still a rival: the same shape beside the winner
             # (a twin, a mirror) must not lose only by the noise of one frame.
             poor = rms > c.fit_rms_mm * scale or int(got.sum()) < need
+            # One of 4 missing: a triangle, which another triangle of the body may match (a hand, a foot): a
+            # winner only confirmed by its labelled neighbours and with no free track near the marker missing;
+            # unconfirmed, a rival only when a track lies near the marker missing (the old 4-of-4 rule).
+            short_four = three and int(got.sum()) < k
+            poor = poor or (short_four and bool((near & ~got).any()))
+            s_ok = s_bad = 0
             cost = rms / (c.fit_rms_mm * scale) + float((~got).sum())
             angle = 180.0
             if use_up and planar:
@@ -564,25 +615,32 @@ class Labeller:
                 # Nothing to confirm a flat segment (a triangle, a head's four markers), whose mirror image fits
                 # it as well turned over: its neighbours, or standing as it stood.
                 continue
+            if short_four and (s_ok < 2 or s_bad > 0):
+                if not nearly:
+                    continue  # a stray triangle (as when 4 of 4 are needed): no hypothesis, no rival
+                poor = True
             # Fits, but badly (hands held at the hips are not a pelvis): a rival still, never the winner.
             hyps.append((cost, mapping, scale, poor or cost > c.seed_max_cost))
         if not hyps:
             return None
-        return _unique_winner(hyps, c.margin, need)
+        return _unique_winner(hyps, c.margin, need, k if three else 0)
 
 
 def _unique_winner(
-    hyps: list[tuple[float, IntArray, float, bool]], margin: float, need: int
+    hyps: list[tuple[float, IntArray, float, bool]], margin: float, need: int, whole: int = 0
 ) -> tuple[IntArray, float] | None:
     """The least-cost hypothesis (cost, mapping, scale, poor) when no rival comes within `margin` of it and it
-    is not `poor` (a rival only: a fit just over a bound, a marker short); else None (unlabelled, no guess)."""
+    is not `poor` (a rival only: a fit just over a bound, a marker short); else None (unlabelled, no guess).
+    `whole` > 0: a winner with all `whole` markers found has, as a short rival, only a twin (other tracks), as
+    when `need` is `whole`; a short winner meets every other placement."""
     hyps.sort(key=lambda h: h[0])
     best = hyps[0]
+    twin_below = whole if whole and int((best[1] >= 0).sum()) >= whole else need
     for other in hyps[1:]:
         if other[0] >= best[0] + margin:
             break
         o, b = other[1], best[1]
-        if int((o >= 0).sum()) < need and np.intersect1d(o[o >= 0], b[b >= 0]).size:
+        if int((o >= 0).sum()) < twin_below and np.intersect1d(o[o >= 0], b[b >= 0]).size:
             continue  # one marker short: a rival only as the same shape on other tracks (a twin)
         if not np.all((o == b) | (o < 0) | (b < 0)):  # a subset of the winner is no rival
             return None  # two hypotheses fit alike: leave the segment unlabelled
@@ -662,6 +720,11 @@ def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:
                 if x > area:
                     best, area = (a, b, c), x
     return best
+
+
+def _all_triangles(k: int) -> list[tuple[int, int, int]]:
+    """Every triangle (a < b < c) of `k` markers."""
+    return [(a, b, c) for a in range(k) for b in range(a + 1, k) for c in range(b + 1, k)]
 
 
 def _triangle_matches(

@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
+from fusion.assignment import linear_sum_assignment
 from mvcap.geometry import Rig, midpoint_two_rays
 from mvcap.messages import Blobs2D, Feedback, LocalTracks, TrackState
 

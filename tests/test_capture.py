@@ -299,6 +299,24 @@ def test_bus_wakes_an_asyncio_reader_from_another_thread() -> None:
     assert asyncio.run(main()) == ["hello", None]
 
 
+def test_bus_asyncio_reader_that_fell_behind_gets_the_burst_in_order_and_close_ends_its_wait() -> None:
+    bus: Bus[int] = Bus(default_maxsize=4)
+
+    async def main() -> tuple[list[int], list[int], list[int]]:
+        sub = bus.subscribe()
+        for i in range(6):  # the reader was busy sending: the oldest two are dropped, the rest kept in order
+            bus.publish(i)
+        burst = await sub.get_all(timeout_s=5)
+        threading.Timer(0.05, bus.publish, args=(6,)).start()
+        woken = await sub.get_all(timeout_s=5)
+        threading.Timer(0.05, sub.close).start()
+        async with asyncio.timeout(5):  # no timeout of its own: only the close can end this wait
+            after_close = await sub.get_all()
+        return burst, woken, after_close
+
+    assert asyncio.run(main()) == ([2, 3, 4, 5], [6], [])
+
+
 @pytest.mark.parametrize("closed_first", [True, False])
 def test_bus_close_releases_a_waiting_reader(closed_first: bool) -> None:
     bus: Bus[int] = Bus()

@@ -405,6 +405,13 @@ def test_a_node_behind_a_20_ms_1_percent_loss_link_stays_in_and_the_take_reads(t
                 take = _take(run, "lossy link")
                 _fusing_on(run, "through the relay")
                 _fusing_on(run, "through the relay, longer")
+                # until the 1 % loss has cost n1 something (about one datagram in a hundred: not a fixed time)
+                wait_until(
+                    lambda: relay.forwarded > 300 and relay.dropped > 0,
+                    60,
+                    "n1's datagrams relayed, some lost",
+                )
+                _fusing_on(run, "through the relay, after a loss")
                 httpx.post(f"{run.url}/api/v1/recordings/{take}/stop", json={}, timeout=30).raise_for_status()
                 s = _status(run)
         finally:

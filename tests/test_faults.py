@@ -159,8 +159,14 @@ async def _websocket_load(server: MvcapRun) -> dict[str, Any]:
             return bool((await live())["clients"] >= HEALTHY_CLIENTS + STALLED_CLIENTS)
 
         await wait_until_async(all_connected, 60.0, "every client connected", poll_s=0.2)
-        # Warm-up: every healthy client receiving (a few frames each, so the queues are past their start).
+        # Warm-up: every healthy client receiving (a few frames each, so the queues are past their start), and
+        # what start-up loads in the background (kernels, solver: tens of MB) loaded.
         await wait_until_async(lambda: min(counts) >= 3, 60.0, "every healthy client receiving", poll_s=0.2)
+
+        async def warm() -> bool:
+            return bool((await http.get("/api/v1/status")).json()["pipeline"]["warm"])
+
+        await wait_until_async(warm, 60.0, "the background loads done", poll_s=0.2)
         start, counts0, rss0 = await live(), list(counts), rss_kb(server.pid)
         await asyncio.sleep(LOAD_S)  # the load itself (not a wait for a condition)
         stop, counts1, rss1 = await live(), list(counts), rss_kb(server.pid)

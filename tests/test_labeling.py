@@ -212,3 +212,24 @@ def test_a_smaller_subject_is_labelled_within_a_few_frames_of_coming_into_view(c
     first = next(k for k, f in enumerate(out) if sum(lab in cmu_set.markers for lab in f.labels) >= 40)
     assert first <= 8, first
     assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0
+
+
+@pytest.mark.parametrize(
+    ("scene_spec", "first", "hidden"),
+    [(f"c3d:{CMU}", LEARN_FRAMES, "RBHD"), (f"subject:{CMU}?scale=1.15&start=300", 0, "LFHD")],
+)
+def test_a_four_marker_segment_seen_three_of_four_is_labelled_never_turned(
+    cmu_set: MarkerSet, scene_spec: str, first: int, hidden: str
+) -> None:
+    """A head whose 4th marker is never seen is labelled from its 3 (every triangle of the segment tried, so
+    the head turned by one marker meets the right placement as a rival, and loses); no label is wrong."""
+    scene = get_scene(scene_spec)
+    positions = np.array(scene.positions_mm[: first + 200])
+    positions[:, scene.labels.index(f"Male:{hidden}")] = np.nan
+    out = label_all(cmu_set, fused_frames(positions, first=first))
+    score = score_labels(out, positions, scene.labels)
+    assert score.wrong == 0.0, score.table()
+    head = {f"Male:{n}" for n in ("LFHD", "RFHD", "LBHD", "RBHD")} - {f"Male:{hidden}"}
+    late = out[30:]
+    seen = sum(lab in head for f in late for lab in f.labels)
+    assert seen >= 0.9 * 3 * len(late)  # the 3 head markers seen carry their labels from frame 30 on

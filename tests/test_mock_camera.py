@@ -171,3 +171,17 @@ def test_options_are_validated() -> None:
         open_camera("mock://paper/0", {"scene": "dance"})
     schema = MockCameraConfig.model_json_schema()
     assert all("description" in p for p in schema["properties"].values())
+
+
+def test_cameras_opened_at_once_on_threads_give_the_frames_they_give_opened_one_by_one() -> None:
+    """A capture node opens its cameras on a thread each; they share the scene, noise bank and blob stamps."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    urls = [f"mock://paper/{i}" for i in range(4)]
+    with ThreadPoolExecutor(len(urls)) as pool:
+        together = list(pool.map(lambda url: _open(url, seed=7), urls))
+    alone = [_open(url, seed=7) for url in urls]
+    for a, b in zip(together, alone, strict=True):
+        for _ in range(3):
+            fa, fb = a.grab(), b.grab()
+            assert fa.camera_id == fb.camera_id and np.array_equal(fa.image, fb.image)

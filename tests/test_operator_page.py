@@ -8,6 +8,7 @@ a mock camera's frame rate shows as the trigger's. Screenshots of each screen go
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -365,9 +366,19 @@ def test_wrong_token_and_unreachable_api_are_shown(page: tuple[Any, Path], tmp_p
             what="the page reading the status",
         )
         _by_id(driver, "token").send_keys("wrong")
-        _by_id(driver, "record").click()
+        driver.execute_script("document.getElementById('token').dispatchEvent(new Event('change'))")
         banner = _by_id(driver, "api-banner")
-        wait_until(lambda: banner.is_displayed() and "token is wrong" in banner.text, what="token message")
+        clicked = [0.0]
+
+        def told_wrong() -> bool:
+            if banner.is_displayed() and "token is wrong" in banner.text:
+                return True
+            if time.monotonic() - clicked[0] > 5.0:  # as an operator would: no answer yet, click again (a 401
+                _by_id(driver, "record").click()  # starts no take, however often)
+                clicked[0] = time.monotonic()
+            return False
+
+        wait_until(told_wrong, what="token message")
         _shot(driver, "operator-token-wrong.png")
         token = _by_id(driver, "token")
         token.clear()

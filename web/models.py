@@ -161,6 +161,10 @@ class PipelineOut(_Out):
         description="Frame sets dropped unfused because they were older than capture.max_set_age_ms when fusion's "
         "turn came (the machine is overloaded)."
     )
+    warm: bool = Field(
+        description="What start-up leaves to the background is loaded (the compiled kernels, the assignment "
+        "solver): until then fusion runs its NumPy reference, with the same results, slower."
+    )
 
 
 class TriggerGapOut(_Out):

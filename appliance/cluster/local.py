@@ -21,7 +21,7 @@ import tempfile
 import threading
 import time
 import weakref
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 from typing import TYPE_CHECKING, Any
@@ -30,7 +30,7 @@ from appliance.capture import CameraMetrics, CameraSpec, FrameSetAssembler
 from appliance.cluster.centre import ClusterCapture, ClusterStatus
 from appliance.cluster.node import local_node_main
 from appliance.config import ClusterConfig, ClusterNodeConfig
-from appliance.nodes import NodeProcessOptions, NodeSetup, split_cameras
+from appliance.nodes import NodeHost, NodeProcessOptions, NodeSetup, split_cameras
 from mvcap.errors import DriverError
 
 if TYPE_CHECKING:
@@ -53,7 +53,7 @@ class _Child:
     restarts: int = 0
 
 
-class LocalCluster:
+class LocalCluster(NodeHost):
     """`Capture` backed by capture-node processes on this host, speaking Zenoh to a centre in this process."""
 
     def __init__(
@@ -65,15 +65,8 @@ class LocalCluster:
         options: NodeProcessOptions | None = None,
         masks: MaskSet | None = None,
     ) -> None:
-        opt = options or NodeProcessOptions()
-        self.specs = list(cameras)
-        self.fps_hz = fps_hz
-        self._camera_ids = tuple(camera_ids)
-        self._detection = dict(detection)
-        self._options = opt
-        self._worker_kwargs = opt.worker_kwargs()
-        self._switch_s = opt.switch_interval_s
-        self._detect_threads = opt.detect_threads
+        super().__init__(cameras, fps_hz, camera_ids, detection, options, masks)
+        opt = self._options
         self._children = [
             _Child(f"n{k}", lo, hi) for k, (lo, hi) in enumerate(split_cameras(len(self.specs), opt.nodes))
         ]
@@ -97,11 +90,8 @@ class LocalCluster:
         self.assembler: FrameSetAssembler = self._centre.assembler
         self._lock = threading.Lock()
         self._running = False
-        self._epoch_ns = 0
         self._watcher: threading.Thread | None = None
-        self._masks = masks
-        if masks is not None:
-            masks.on_change(self._send_mask)
+        self._watch_masks()
 
     # -- Capture ---------------------------------------------------------------------------------------------
     @property
@@ -143,22 +133,9 @@ class LocalCluster:
         self._watcher.start()
 
     def _setup(self, child: _Child) -> NodeSetup:
-        """What the child runs: its cameras (on the shared trigger epoch, so a restarted node keeps the
-        numbering), their current settings and reflection masks."""
-        specs = tuple(
-            replace(s, context=replace(s.context, trigger_epoch_ns=self._epoch_ns))
-            for s in self.specs[child.lo : child.hi]
-        )
-        masks = self._masks
-        return NodeSetup(
-            specs,
-            self._camera_ids[child.lo : child.hi],
-            self._detection,
-            self._worker_kwargs,
-            tuple(self._centre.settings(i) for i in range(child.lo, child.hi)),
-            self._switch_s,
-            self._detect_threads,
-            tuple(masks.discs(i) for i in range(child.lo, child.hi)) if masks is not None else (),
+        """What the child runs: its cameras on the shared trigger epoch, their current settings and masks."""
+        return self._node_setup(
+            child.lo, child.hi, [self._centre.settings(i) for i in range(child.lo, child.hi)]
         )
 
     def _spawn(self, child: _Child) -> None:

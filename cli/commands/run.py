@@ -11,6 +11,7 @@ import argparse
 import gc
 import logging
 import sys
+from typing import Any
 
 NAME = "run"
 HELP = "run the live appliance (cameras, fusion, recording, REST/WebSocket API, web page)"
@@ -44,7 +45,39 @@ def _check_port_free(host: str, port: int) -> None:
             ) from err
 
 
+def _runs_local_nodes(data: dict[str, Any]) -> bool:
+    """Whether config TOML data runs the cameras in capture-node processes on pipes on this host (the fork
+    server's nodes): `capture.workers`, `capture.transport` and `[cluster]` as `AppConfig` reads them."""
+    cap = data.get("capture", {})
+    if not isinstance(cap, dict) or "cluster" in data:
+        return False
+    return bool(cap.get("workers", "process") == "process" and cap.get("transport", "pipe") == "pipe")
+
+
+def _prestart_node_server(config_file: str | None) -> None:
+    """Start the capture nodes' fork server at once, read from the file's raw TOML (tomllib only), so that it
+    loads their modules while this process imports the config's validation (~0.3 s of CPU off the way to the
+    first fused frame set). A file that cannot be read starts nothing here: `load_config` says what is wrong."""
+    import tomllib
+    from importlib import resources
+    from pathlib import Path
+
+    try:
+        if config_file is None:  # the embedded default, appliance.config's DEFAULT_CONFIG_NAME
+            text = resources.files("appliance").joinpath("default.toml").read_text(encoding="utf-8")
+        else:
+            text = Path(config_file).read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return
+    if _runs_local_nodes(data):
+        from appliance import node_server
+
+        node_server.prestart()
+
+
 def run(args: argparse.Namespace) -> int:
+    _prestart_node_server(args.config)  # the fork server loads the nodes' modules while this process imports
     from appliance.config import default_config, load_config
     from mvcap.errors import ConfigError
 
@@ -55,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if cap.workers == "process" and cap.transport == "pipe" and config.cluster is None:
         from appliance import node_server
 
-        node_server.prestart()  # the capture nodes' fork server loads their modules while this one imports
+        node_server.prestart()  # a no-op once started above (else the raw TOML could not be read there)
     from appliance.compose import build_appliance
     from appliance.takes import TakeStore
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
+from fusion.assignment import linear_sum_assignment
 from fusion.nview.blobs import Frame
 from fusion.nview.candidates import pair_candidates, select_disjoint
 from fusion.nview.common import BIG, INF, NEW, BoolArray, FloatArray, IntArray, norm3

@@ -10,8 +10,8 @@ nearest free blob per camera), both exact and by a sorted sweep beyond `_DENSE_L
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from fusion.assignment import linear_sum_assignment
 from fusion.nview.common import BIG, INF, BoolArray, FloatArray, IntArray, expand
 
 

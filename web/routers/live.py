@@ -31,8 +31,31 @@ CLOSE_WAIT_S = 1.0
 """How long the handler waits for the close frame to be handed to the server."""
 
 
-class _Stalled(Exception):
-    """The client left a frame unsent for the stall limit."""
+class _StallWatch:
+    """Detects a frame left unsent for `stall_s` with one timer per connection, not one per frame.
+
+    The sender stamps `since` (loop time) as each frame's send begins and clears it once its burst is sent; the
+    timer, re-armed for `since + stall_s` (or `stall_s` from now while idle), sets `stalled` when that frame is
+    still unsent. A per-frame `asyncio.timeout` made and cancelled a timer handle for every message."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, stall_s: float) -> None:
+        self.since: float | None = None
+        self.stalled: asyncio.Future[None] = loop.create_future()
+        self._loop = loop
+        self._stall_s = stall_s
+        self._timer = loop.call_later(stall_s, self._check)
+
+    def _check(self) -> None:
+        since, now = self.since, self._loop.time()
+        if since is not None and now - since >= self._stall_s:
+            if not self.stalled.done():
+                self.stalled.set_result(None)
+            return
+        self._timer = self._loop.call_at((now if since is None else since) + self._stall_s, self._check)
+
+    def stop(self) -> None:
+        self._timer.cancel()
+        self.stalled.cancel()
 
 
 @router.websocket("/live")
@@ -46,23 +69,27 @@ async def live(
     await websocket.accept(subprotocol=accepted_subprotocol(websocket.scope))
     stall_s = appliance.config.server.live_stall_s
     sub = appliance.live.subscribe(queue or None)
-    sender = asyncio.create_task(_send_frames(websocket, sub, decimation, blobs, stall_s))
+    watch = _StallWatch(asyncio.get_running_loop(), stall_s)
+    sender = asyncio.create_task(_send_frames(websocket, sub, decimation, blobs, watch))
     watcher = asyncio.create_task(_until_disconnect(websocket))
     stalled = False
     try:
-        done, _ = await asyncio.wait((sender, watcher), return_when=asyncio.FIRST_COMPLETED)
-        stalled = sender in done and isinstance(sender.exception(), _Stalled)
+        done, _ = await asyncio.wait((sender, watcher, watch.stalled), return_when=asyncio.FIRST_COMPLETED)
+        stalled = watch.stalled in done
         if stalled:
             log.info(
                 "live client %s dropped: a frame waited over %.1f s to be sent", _client(websocket), stall_s
             )
             sub.close(stalled=True)  # counted at once: the closing handshake below may wait CLOSE_WAIT_S
+            sender.cancel()  # its send, blocked behind the unread backlog, ends before the close goes out
+            await asyncio.wait((sender,))
             with contextlib.suppress(Exception):
                 async with asyncio.timeout(CLOSE_WAIT_S):
                     await websocket.close(
                         STALLED_CLOSE_CODE, f"not reading: a frame waited over {stall_s:g} s to be sent"
                     )
     finally:
+        watch.stop()
         for task in (sender, watcher):
             task.cancel()
         sub.close(stalled=stalled)
@@ -70,24 +97,24 @@ async def live(
         await asyncio.wait((sender, watcher))
         for task in (sender, watcher):
             err = None if task.cancelled() else task.exception()
-            if err is not None and not isinstance(err, _Stalled):
+            if err is not None:
                 log.error("live client %s failed: %s", _client(websocket), err, exc_info=err)
 
 
 async def _send_frames(
-    websocket: WebSocket, sub: Subscription[LiveFrame], decimation: int, blobs: bool, stall_s: float
+    websocket: WebSocket, sub: Subscription[LiveFrame], decimation: int, blobs: bool, watch: _StallWatch
 ) -> None:
-    """Send frames until the client goes away (returns) or leaves one unsent for `stall_s` (`_Stalled`)."""
+    """Send frames, in order, until the client goes away or the subscription closes (returns). One wake-up
+    takes every queued frame (`get_all`), so a sender that fell behind catches up without a wake per frame."""
+    loop = asyncio.get_running_loop()
     try:
-        while True:
-            frame = await sub.get(timeout_s=1.0)
-            if frame is None or frame.frame_index % decimation:
-                continue
-            try:
-                async with asyncio.timeout(stall_s):
-                    await websocket.send_text(frame.to_json(include_blobs=blobs))
-            except TimeoutError as err:
-                raise _Stalled from err
+        while frames := await sub.get_all():
+            for frame in frames:
+                if frame.frame_index % decimation:
+                    continue
+                watch.since = loop.time()
+                await websocket.send_text(frame.to_json(include_blobs=blobs))
+            watch.since = None
     except (WebSocketDisconnect, RuntimeError, OSError):
         return  # the client left (or the server closed the connection)
 
