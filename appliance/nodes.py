@@ -500,6 +500,16 @@ def split_cameras(n_cameras: int, n_nodes: int) -> list[tuple[int, int]]:
     return [(n_cameras * k // n, n_cameras * (k + 1) // n) for k in range(n)]
 
 
+class _NodeRecord(Protocol):
+    """What `NodeHost` reads of each node's bookkeeping (`_Link` here, `LocalCluster`'s `_Child`)."""
+
+    @property
+    def proc(self) -> BaseProcess | None: ...
+
+    @property
+    def restarts(self) -> int: ...
+
+
 class NodeHost:
     """What the single-host captures with node processes share (`ProcessCapture` over pipes,
     `appliance.cluster.local.LocalCluster` over Zenoh): the cameras, detection settings and options the nodes
@@ -521,6 +531,24 @@ class NodeHost:
         self._options = options or NodeProcessOptions()
         self._masks = masks
         self._epoch_ns = 0  # the trigger epoch the nodes share, set at each start
+        self._running = False
+
+    def _node_records(self) -> Sequence[_NodeRecord]:
+        raise NotImplementedError
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    @property
+    def node_restarts(self) -> int:
+        """Times a node process died and was restarted."""
+        return sum(n.restarts for n in self._node_records())
+
+    @property
+    def node_processes(self) -> tuple[BaseProcess | None, ...]:
+        """Each node's process while it runs (None between a death and its restart)."""
+        return tuple(n.proc for n in self._node_records())
 
     def _watch_masks(self) -> None:
         """Hand mask changes to `_send_mask` (once the subclass is ready to send)."""
@@ -583,7 +611,6 @@ class ProcessCapture(NodeHost):
         self._req_ids = itertools.count()
         self._lock = threading.Lock()
         self._links = [_Link(lo, hi) for lo, hi in split_cameras(len(self.specs), opt.nodes)]
-        self._running = False
         self._watch_masks()
 
     def _send_mask(self, index: int, discs: tuple[tuple[float, float, float], ...]) -> None:
@@ -595,19 +622,8 @@ class ProcessCapture(NodeHost):
         except (DriverError, TimeoutError) as err:  # a node restarting gets the mask in its setup
             log.warning("camera %d: reflection mask not sent to its node (%s)", index, err)
 
-    @property
-    def running(self) -> bool:
-        return self._running
-
-    @property
-    def node_restarts(self) -> int:
-        """Times a node process died and was restarted."""
-        return sum(link.restarts for link in self._links)
-
-    @property
-    def node_processes(self) -> tuple[BaseProcess | None, ...]:
-        """Each node's process while it runs (None between a death and its restart)."""
-        return tuple(link.proc for link in self._links)
+    def _node_records(self) -> Sequence[_Link]:
+        return self._links
 
     @property
     def detect_dropped(self) -> int:

@@ -21,6 +21,7 @@ import tempfile
 import threading
 import time
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
@@ -89,24 +90,12 @@ class LocalCluster(NodeHost):
         )
         self.assembler: FrameSetAssembler = self._centre.assembler
         self._lock = threading.Lock()
-        self._running = False
         self._watcher: threading.Thread | None = None
         self._watch_masks()
 
     # -- Capture ---------------------------------------------------------------------------------------------
-    @property
-    def running(self) -> bool:
-        return self._running
-
-    @property
-    def node_restarts(self) -> int:
-        """Times a node process died and was restarted."""
-        return sum(c.restarts for c in self._children)
-
-    @property
-    def node_processes(self) -> tuple[BaseProcess | None, ...]:
-        """Each node's process while it runs (None between a death and its restart)."""
-        return tuple(c.proc for c in self._children)
+    def _node_records(self) -> Sequence[_Child]:
+        return self._children
 
     @property
     def detect_dropped(self) -> int:
