@@ -106,8 +106,16 @@ class SharedFrameDetector:
                 child.close()
                 self._conns.append(parent)
                 self._procs.append(proc)
-            for conn in self._conns:
-                conn.recv()  # "ready": attached and warmed up
+            for i, conn in enumerate(self._conns):
+                try:
+                    conn.recv()  # "ready": attached and warmed up
+                except EOFError:
+                    self._procs[i].join(timeout=5)
+                    raise RuntimeError(
+                        f"SharedFrameDetector: detection worker {i} ended before it was ready (exit code "
+                        f"{self._procs[i].exitcode}); its error is on stderr. A script that starts workers "
+                        "needs its main code under `if __name__ == '__main__':` (they are spawned)"
+                    ) from None
         except BaseException:
             self.close()
             raise

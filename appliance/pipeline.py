@@ -76,6 +76,10 @@ class LatencyWindow:
         }
 
 
+_QUOTED: dict[str, str] = {}  # marker label → its JSON string (labels repeat frame after frame)
+_QUOTED_MAX = 4096
+
+
 def _rows(a: NDArray[np.float64], decimals: int) -> list[Any]:
     return np.round(a, decimals).tolist()  # type: ignore[no-any-return]
 
@@ -128,8 +132,8 @@ class LiveFrame:
     def frame_index(self) -> int:
         return self.fused.frame_index
 
-    def markers(self) -> list[MarkerJson]:
-        """Acquired markers: id, label, p (mm), v (mm/s), class."""
+    def _marker_rows(self) -> list[tuple[int, str, list[float], list[float], int]]:
+        """(id, label, p mm, v mm/s, class) of each acquired marker, rounded as the live view sends them."""
         f = self.fused
         ok = np.flatnonzero(np.all(np.isfinite(f.p_mm), axis=1))
         p = _rows(f.p_mm[ok], 2)
@@ -138,15 +142,32 @@ class LiveFrame:
         cls = f.marker_class[ok].tolist()
         labels = f.labels
         return [
-            {
-                "id": ids[j],
-                "label": labels[i] if i < len(labels) else str(ids[j]),
-                "p": p[j],
-                "v": v[j],
-                "class": cls[j],
-            }
+            (ids[j], labels[i] if i < len(labels) else str(ids[j]), p[j], v[j], cls[j])
             for j, i in enumerate(ok.tolist())
         ]
+
+    def markers(self) -> list[MarkerJson]:
+        """Acquired markers: id, label, p (mm), v (mm/s), class."""
+        return [
+            {"id": i, "label": name, "p": p, "v": v, "class": c} for i, name, p, v, c in self._marker_rows()
+        ]
+
+    def markers_json(self) -> str:
+        """`json.dumps(self.markers(), separators=(",", ":"))`, the same text, written directly (a quarter of
+        the time: at 240 fps the dicts and the encoder were a tenth of the main process's GIL time). The
+        floats are `markers()`' own (np.round, finite), written by repr as json writes them."""
+        quoted = _QUOTED
+        parts = []
+        for i, name, (x, y, z), (a, b, c), k in self._marker_rows():
+            q = quoted.get(name)
+            if q is None:
+                q = json.dumps(name)
+                if len(quoted) < _QUOTED_MAX:  # bounded: IDs without a label are new names for ever
+                    quoted[name] = q
+            parts.append(
+                f'{{"id":{i},"label":{q},"p":[{x!r},{y!r},{z!r}],"v":[{a!r},{b!r},{c!r}],"class":{k}}}'
+            )
+        return "[" + ",".join(parts) + "]"
 
     def to_json(self, include_blobs: bool = False) -> str:
         with self._lock:
@@ -156,15 +177,13 @@ class LiveFrame:
             first = not self._json
             if first:
                 self.timestamps_ns["sent"] = time.monotonic_ns()
-            msg: dict[str, Any] = {
-                "frame": self.frame_index,
-                "markers": self.markers(),
+            rest: dict[str, Any] = {
                 "bodies": [body_json(b) for b in self.bodies],
                 "timestamps_ns": self.timestamps_ns,
                 "set": {k: self.stats[k] for k in ("cameras", "missing", "spread_ns", "complete")},
             }
             if include_blobs:
-                msg["blobs"] = [
+                rest["blobs"] = [
                     {
                         "camera": b.camera_id,
                         "xy_px": _rows(b.xy_px, 2),
@@ -172,7 +191,9 @@ class LiveFrame:
                     }
                     for b in self.blobs
                 ]
-            text = json.dumps(msg, separators=(",", ":"))
+            # {"frame", "markers", then the rest}: the text json.dumps of the whole dict gives
+            tail = json.dumps(rest, separators=(",", ":"))
+            text = f'{{"frame":{self.frame_index},"markers":{self.markers_json()},{tail[1:]}'
             self._json[include_blobs] = text
         if first and self.on_sent is not None:
             self.on_sent(self)

@@ -57,6 +57,19 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _may_raise_priority() -> bool:
+    """Whether this process may lower a child's niceness below 0 (root, or CAP_SYS_NICE in its effective set)."""
+    if os.geteuid() == 0:
+        return True
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:"):
+                return bool(int(line.split()[1], 16) & (1 << 23))  # CAP_SYS_NICE
+    except OSError:
+        pass
+    return False
+
+
 class MvcapRun:
     """`mvcap run --config FILE [--port P]` as a subprocess; `url` (http://host:port, no slash) once it listens.
 
@@ -71,12 +84,20 @@ class MvcapRun:
         port: int | None = None,
         env: dict[str, str] | None = None,
         startup_timeout_s: float = STARTUP_TIMEOUT_S,
+        nice: int = 0,
     ) -> None:
         self.log_path = log_path
         self._log_file: IO[bytes] = log_path.open("wb")
         cmd = [*mvcap_command(), "run", "--config", str(config_path)]
         if port is not None:
             cmd += ["--port", str(port)]
+        # `nice`: the niceness the process starts with (and its capture nodes inherit), as a unit's Nice= sets
+        # it (coreutils' nice execs the command: the same pid); below 0 it needs root or CAP_SYS_NICE
+        if nice < 0 and not _may_raise_priority():
+            self._log_file.close()
+            raise PermissionError(f"mvcap run at niceness {nice} needs root or CAP_SYS_NICE")
+        if nice:
+            cmd = ["nice", "-n", str(nice), *cmd]
         self.proc = subprocess.Popen(
             cmd, stdout=self._log_file, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}
         )

@@ -8,7 +8,8 @@ n unknown gives them (rows in any order, 0.5 mm noise on the subject, 0.2 mm on 
 (`tests/data/c3d/85_02.c3d`, its set learned on its first 2 s, labelled over the rest) and 4 bodies flying the
 `drone` scene's figure-eight, 1.5 m apart, of 4 markers each at 1, 1.25, 1.5 and 1.75 × the drone's size
 (57 fused markers a frame set). Only the stages are timed (`time.process_time`), not the making of the frames;
-the labels are scored too, so a fast wrong labeller shows. The stages run as the appliance runs them: with the
+the mean over every set is the headline, beside it the first second's labelling (seeding the subject) and the
+mean after it (null in a run of a second or less). The labels are scored too, so a fast wrong labeller shows. The stages run as the appliance runs them: with the
 compiled kernels (`mvcap.kernels`, loaded before the clock starts; `--kernels numpy` times the NumPy reference,
 which gives the same labels and poses to rounding).
 """
@@ -39,6 +40,7 @@ LEARN_FRAMES = 240  # the first 2 s at 120 Hz
 RATE_HZ = 120.0
 BODY_SCALES = (1.0, 1.25, 1.5, 1.75)
 TARGET_MS = 0.2
+FIRST_SETS = 120  # the first second in view, when the labeller seeds the subject's segments
 SUBJECT_NOISE_MM = 0.5  # as tests/test_labeling.py: skin markers
 BODY_NOISE_MM = 0.2  # per axis: the mock's fused markers on `drone` (its position RMS 0.13-0.18 mm)
 
@@ -94,19 +96,25 @@ def _run(frames: int) -> dict[str, Any]:
     bodies_mm, defs = _bodies(last)
     fused = _frames(scene.positions_mm[:last], bodies_mm, LEARN_FRAMES)
     labeller, tracker = Labeller(markerset), RigidBodyTracker(defs, RATE_HZ)
-    labelled, t_label, t_bodies, measured = [], 0.0, 0.0, 0
-    for f in fused:
+    labelled, measured = [], 0
+    t_label, t_bodies = np.zeros(len(fused)), np.zeros(len(fused))
+    for i, f in enumerate(fused):
         t0 = time.process_time()
         out = labeller.step(f)
         t1 = time.process_time()
         poses = tracker.step(f, int(f.frame_index * 1e9 / RATE_HZ))
         t2 = time.process_time()
-        t_label, t_bodies = t_label + (t1 - t0), t_bodies + (t2 - t1)
+        t_label[i], t_bodies[i] = t1 - t0, t2 - t1
         measured += sum(p.measured for p in poses)
         labelled.append(out)
     n = max(len(fused), 1)
     score = score_labels(labelled, scene.positions_mm, scene.labels, first_frame=LEARN_FRAMES)
-    ms_label, ms_bodies = 1e3 * t_label / n, 1e3 * t_bodies / n
+    ms_label, ms_bodies = 1e3 * float(t_label.sum()) / n, 1e3 * float(t_bodies.sum()) / n
+    # After the first second: the subject labelled, what every later frame set costs (the seeding's search is
+    # the first second's; `process_time` ticks coarser than a set, so means, not per-set percentiles).
+    later = len(fused) > FIRST_SETS
+    steady_label = 1e3 * float(t_label[FIRST_SETS:].mean()) if later else None
+    steady_bodies = 1e3 * float(t_bodies[FIRST_SETS:].mean()) if later else None
     return {
         "frame_sets": len(fused),
         "markers_per_set": int(np.mean([len(f) for f in fused])) if fused else 0,
@@ -114,6 +122,13 @@ def _run(frames: int) -> dict[str, Any]:
         "ms_per_set": ms_label + ms_bodies,
         "labelling_ms_per_set": ms_label,
         "bodies_ms_per_set": ms_bodies,
+        "after_first_s_ms_per_set": steady_label + steady_bodies
+        if steady_label is not None and steady_bodies is not None
+        else None,
+        "after_first_s_labelling_ms_per_set": steady_label,
+        "after_first_s_bodies_ms_per_set": steady_bodies,
+        "first_s_labelling_ms_per_set": 1e3 * float(t_label[:FIRST_SETS].mean()) if fused else None,
+        "bodies_compiled_share": tracker.compiled_steps / n,
         "target_ms_per_set": TARGET_MS,
         "labels_correct": score.correct,
         "labels_wrong": score.wrong,

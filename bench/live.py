@@ -492,6 +492,15 @@ def _memory(server: MvcapRun, minutes: float, sample_s: float, fps: float) -> di
     }
 
 
+def unit_nice(unit: Path | None = None) -> int:
+    """The `Nice=` of the appliance's systemd unit (systemd/mvcap.service), 0 when it sets none."""
+    unit = unit or Path(__file__).resolve().parents[1] / "systemd" / "mvcap.service"
+    for line in unit.read_text(encoding="utf-8").splitlines():
+        if line.startswith("Nice="):
+            return int(line.split("=", 1)[1])
+    return 0
+
+
 @contextlib.contextmanager
 def cpu_hogs(n: int, seconds: float) -> Iterator[list[subprocess.Popen[bytes]]]:
     """`n` child processes that each keep one core busy (a Python busy loop) for at most `seconds`: the "machine
@@ -531,6 +540,7 @@ class LiveSetup:
     rig: str = "paper"
     replay_frames: int = 48
     qtm_rt: bool = False  # also run the QTM RT server and a `qtm-rt` client (`QtmClient`)
+    nice: int = 0  # the niceness `mvcap run` starts with (a systemd unit's Nice=)
 
 
 def live_session(
@@ -553,7 +563,7 @@ def live_session(
     )
     cfg.write_text(toml, encoding="utf-8")
     t_start = time.monotonic()
-    server = MvcapRun(cfg, work_dir / f"server_{setup.name}.log")
+    server = MvcapRun(cfg, work_dir / f"server_{setup.name}.log", nice=setup.nice)
     client: LiveClient | None = None
     qtm: QtmClient | None = None
     try:
@@ -562,6 +572,7 @@ def live_session(
             "fps": fps,
             "cameras": setup.n_cameras,
             "source": setup.source,
+            "nice": setup.nice,
             "startup_s": round(time.monotonic() - t_start, 2),
             "first_fused_s": _first_fused_s(server, t_start),
             "rss_start_mb": round(rss_mb(pid), 1),

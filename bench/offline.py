@@ -47,6 +47,7 @@ TARGETS = {
     "live_p99_ms_240": 3.0,
     "triangulation_speedup": 10.0,
     "startup_s": 3.0,
+    "default_run_cpu_percent": 50.0,  # the default `mvcap run` (8 mock cameras at 120 fps), of all the cores
     "detection_ms_per_frame": 0.08,
     "overload_frame_periods": 3.0,  # p99 ≤ this many frame periods + processing (the quiet run's p50)
     "qtm_rt_added_p99_ms": 0.5,  # the QTM RT stream's p99 latency added over the WebSocket's (issue 15)
@@ -79,7 +80,8 @@ class BenchLevel:
 LEVELS = {
     "smoke": BenchLevel("smoke", 2, 3, 10, 5, 4, 1, 1.5, 0.5, 0.02, 0.3, 5, 0.02, 8),
     # quick: a 3 s warm-up, as full: the first seconds after the first fused set load the kernels and the
-    # assignment solver in the background (appliance.compose); start-up is its own row
+    # assignment solver in the background (appliance.compose); start-up is its own row. Its 8 offline sets'
+    # 64 frames fit the L3 cache; full's 30 sets (240 frames, 87 MB) are read from DRAM (detection ~40 % slower)
     "quick": BenchLevel("quick", 3, 8, 60, 20, 20, 2, 5.0, 3.0, 0.1, 0.5, 50, 0.1, 24),
     "full": BenchLevel("full", 7, 30, 240, 30, 100, 3, 60.0, 3.0, 10.0, 10.0, 100, 0.3),
 }
@@ -922,8 +924,9 @@ def _labelling_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
             "measured": f"{v['ms_per_set']:.3g} (labelling {v['labelling_ms_per_set']:.3g}, bodies "
             f"{v['bodies_ms_per_set']:.3g}); labels {v['labels_correct']:.2%} correct, {v['labels_wrong']:.2%} wrong",
             "verdict": _miss(float(v["ms_per_set"]), target, False),
-            "bound": "both stages are many small NumPy calls per frame set (fits per segment and per body); "
-            "meeting it needs them batched or compiled as mvcap.kernels",
+            "bound": "the rigid bodies are one compiled call per usual frame set (kernels.rigid_track); the "
+            "labeller is still many small NumPy calls and dict look-ups per set, with its seeding search in the "
+            "first second in view and a scale update every 10th set",
         }
     ]
 
@@ -931,24 +934,28 @@ def _labelling_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
 def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     ov = result.get("overload") or {}
-    if ov:
-        quiet = (result.get("live") or {}).get("replay_240_8cam") or {}
-        processing = float(quiet.get("p50_ms") or 0.0)
-        limit = TARGETS["overload_frame_periods"] * float(ov["frame_period_ms"]) + processing
+    quiet = (result.get("live") or {}).get("replay_240_8cam") or {}
+    processing = float(quiet.get("p50_ms") or 0.0)
+    for run in (ov, ov.get("as_unit") or {}):
+        if not run:
+            continue
+        limit = TARGETS["overload_frame_periods"] * float(run["frame_period_ms"]) + processing
+        nice = int(run.get("nice", 0))
+        how = f", the appliance at the systemd unit's Nice={nice}" if nice else ", `mvcap run` at niceness 0"
         rows.append(
             {
-                "figure": f"overload: live replay 240 fps, 8 cameras, {ov.get('hogs', 2)} busy-loop processes "
-                "saturating the cores: fused sets' latency p99 (ms)",
+                "figure": f"overload: live replay 240 fps, 8 cameras, {run.get('hogs', 2)} busy-loop processes "
+                f"saturating the cores{how}: fused sets' latency p99 (ms)",
                 "target": f"≤ 3 frame periods + processing = {limit:.3g}",
-                "measured": "n/a" if "error" in ov else f"p50 {ov['p50_ms']:.3g}, p99 {ov['p99_ms']:.3g}",
-                "verdict": ov["error"] if "error" in ov else _miss(ov["p99_ms"], limit, False),
+                "measured": "n/a" if "error" in run else f"p50 {run['p50_ms']:.3g}, p99 {run['p99_ms']:.3g}",
+                "verdict": run["error"] if "error" in run else _miss(run["p99_ms"], limit, False),
                 "bound": "n/a"
-                if "error" in ov
-                else f"fused {ov['fused_per_s']:.0f} of 240 sets/s, {ov['dropped']} dropped from the fusion queue "
-                f"and {ov.get('stale', 0)} too old when their turn came (the queue holds 2 sets; a set grabbed more "
+                if "error" in run
+                else f"fused {run['fused_per_s']:.0f} of 240 sets/s, {run['dropped']} dropped from the fusion queue "
+                f"and {run.get('stale', 0)} too old when their turn came (the queue holds 2 sets; a set grabbed more "
                 "than 3 frame periods before fusion starts is dropped unfused), so what remains is serialising and "
                 "sending with the cores shared with the hogs (processing = the quiet run's p50)"
-                + _named_bottleneck(ov.get("run") or {}),
+                + _named_bottleneck(run.get("run") or {}),
             }
         )
     startup = result.get("startup_s")
@@ -961,8 +968,23 @@ def _overload_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
                 "verdict": "no fused frame (see live 120)"
                 if startup is None
                 else _miss(startup, TARGETS["startup_s"], False),
-                "bound": "interpreter and imports (numpy, scipy, OpenCV, FastAPI) in the main process and again in "
-                "each spawned capture node, then each mock camera's truth and blob stamps before its first frame",
+                "bound": "the capture node's fork server importing numpy and OpenCV and loading the cached kernels, "
+                "then each mock camera's truth and blob stamps before its first frame (scipy and the main "
+                "process's kernels load after the first fused set)",
+            }
+        )
+    cpu = result.get("default_run_cpu_percent")
+    if cpu:
+        rows.append(
+            {
+                "figure": "CPU of the default `mvcap run` (8 mock cameras rendering at 120 fps, one WebSocket "
+                "client), share of all the cores (%)",
+                "target": f"≤ {TARGETS['default_run_cpu_percent']:g}",
+                "measured": f"{cpu['machine_percent']:.1f} (the status said {cpu['status_machine_percent']:.1f})",
+                "verdict": _miss(cpu["machine_percent"], TARGETS["default_run_cpu_percent"], False),
+                "bound": f"capture nodes {cpu['nodes_percent_of_a_core']:.0f} % of a core (rendering, stamps, "
+                f"detection), main process {cpu['process_percent_of_a_core']:.0f} % (fusion, web), over "
+                f"{cpu['cores']} cores; `GET /status` shows it as `cpu`",
             }
         )
     det = result.get("detection_ms_per_frame") or {}

@@ -107,7 +107,7 @@ def _session(
 
 
 def _live(level: BenchLevel, work: Path) -> LiveResults:
-    from bench.live import LiveSetup, cpu_hogs
+    from bench.live import LiveSetup, unit_nice
     from bench.offline import ring_rig
     from mvcap.rigfile import save_rig
 
@@ -135,30 +135,42 @@ def _live(level: BenchLevel, work: Path) -> LiveResults:
     say(f"live replay {REPLAY_FPS:g} fps, 8 cameras, with a qtm-rt client and its paired WebSocket client")
     setup = LiveSetup(key, "replay", 8, "paper", level.replay_frames, qtm_rt=True)
     _session(out.live, key, REPLAY_FPS, level, work, setup)
-    say(f"overload: live replay {REPLAY_FPS:g} fps, 8 cameras, with {OVERLOAD_HOGS} busy-loop processes")
-    overload: dict[str, Any] = {}
+    out.overload = _overload(level, work, 0)
+    nice = unit_nice()
+    if nice:  # the service as installed: systemd/mvcap.service starts it at its Nice=
+        out.overload["as_unit"] = _overload(level, work, nice)
+    return out
+
+
+def _overload(level: BenchLevel, work: Path, nice: int) -> dict[str, Any]:
+    """The replay run at 240 fps with `OVERLOAD_HOGS` busy loops saturating the cores, `mvcap run` at `nice`."""
+    from bench.live import LiveSetup, cpu_hogs
+
+    how = f", the appliance at niceness {nice} (the systemd unit's Nice=)" if nice else ""
+    say(f"overload: live replay {REPLAY_FPS:g} fps, 8 cameras, with {OVERLOAD_HOGS} busy-loop processes{how}")
+    runs: dict[str, Any] = {}
     bound_s = (
         120.0 + level.live_warmup_s + level.live_s
     )  # start-up allowance + the window: the hogs end by then
     with cpu_hogs(OVERLOAD_HOGS, bound_s):
-        setup = LiveSetup("overload", "replay", 8, "paper", level.replay_frames)
-        res = _session(overload, "run", REPLAY_FPS, level, work, setup)
-    run = overload["run"]
+        setup = LiveSetup(f"overload{nice:+d}" if nice else "overload", "replay", 8, "paper", level.replay_frames,
+                          nice=nice)  # fmt: skip
+        res = _session(runs, "run", REPLAY_FPS, level, work, setup)
+    run = runs["run"]
     period_ms = round(1e3 / REPLAY_FPS, 3)
     if res is None:
-        out.overload = {"error": run["error"], "frame_period_ms": period_ms, "hogs": OVERLOAD_HOGS}
-    else:
-        out.overload = {
-            "p50_ms": run["p50_ms"],
-            "p99_ms": run["p99_ms"],
-            "frame_period_ms": period_ms,
-            "dropped": run["dropped"],
-            "stale": run["counters"].get("stale", 0),
-            "fused_per_s": run["fused_per_s"],
-            "hogs": OVERLOAD_HOGS,
-            "run": run,
-        }
-    return out
+        return {"error": run["error"], "frame_period_ms": period_ms, "hogs": OVERLOAD_HOGS, "nice": nice}
+    return {
+        "p50_ms": run["p50_ms"],
+        "p99_ms": run["p99_ms"],
+        "frame_period_ms": period_ms,
+        "dropped": run["dropped"],
+        "stale": run["counters"].get("stale", 0),
+        "fused_per_s": run["fused_per_s"],
+        "hogs": OVERLOAD_HOGS,
+        "nice": nice,
+        "run": run,
+    }
 
 
 def _cluster(level: BenchLevel) -> dict[str, Any]:
@@ -188,6 +200,25 @@ def _page(level: BenchLevel) -> dict[str, Any]:
         return measure()
     except (PageBenchError, ServerStartError, OSError, ImportError) as err:  # no browser here: a result
         return {"error": f"{type(err).__name__}: {err}"}
+
+
+def _default_run_cpu(live: dict[str, Any], machine: dict[str, Any]) -> dict[str, Any] | None:
+    """The live 120 fps run is the default `mvcap run` (`appliance/default.toml`: 8 mock cameras on `paper`,
+    walk, 120 fps) with one WebSocket client: its CPU, from /proc over the window, as a share of all the cores,
+    beside what its own status said (`GET /status` `cpu`)."""
+    v = live.get("120") or {}
+    if "server_cpu_percent" not in v:
+        return None
+    cores = int(machine.get("cores") or 1)
+    node, main = float(v.get("node_cpu_percent") or 0.0), float(v["server_cpu_percent"])
+    status = v.get("status_cpu") or {}
+    return {
+        "machine_percent": round((node + main) / cores, 1),
+        "status_machine_percent": float(status.get("machine_percent", float("nan"))),
+        "nodes_percent_of_a_core": node,
+        "process_percent_of_a_core": main,
+        "cores": cores,
+    }
 
 
 def _labelling(level: BenchLevel) -> dict[str, Any]:
@@ -243,6 +274,7 @@ def run_bench(req: BenchRequest) -> tuple[Path, Path]:
         "page_smoothness": _page(level) if req.live else {"skipped": "--no-live"},
         "labelling": _labelling(level),
         "startup_s": lr.startup_s,
+        "default_run_cpu_percent": _default_run_cpu(lr.live, machine),
         "detection_ms_per_frame": offline["detection_ms_per_frame"],
         "scaling": scaling,
         "peers": peers,

@@ -18,12 +18,16 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    the take learned) the world's up; the best is taken only when no other hypothesis comes within `margin`
    (rivals counted more widely than winners: `_unique_winner`). A 4-marker segment may be seeded from 3,
    searched from each of its 4 triangles (so a placement turned by one marker meets the right one as a rival)
-   and taken only when its labelled neighbours confirm it. A 2-marker segment is seeded from its labelled
-   neighbours as a pair of tracks (`_seed_pair`).
+   and taken only when its labelled neighbours confirm it, and when the same tracks turned onto another of its
+   triangles (unconfirmed) do not fit as well. A 5+ marker segment whose widest triangle is not seen is searched
+   from the widest triangle without each of its markers (a placement so found needs 3 stable pairs to labelled
+   neighbours). A 2-marker segment is seeded from its labelled neighbours as a pair of tracks (`_seed_pair`).
+   Each segment seeded, the neighbourhoods it completes predict their markers and the search runs again, in the
+   same frame.
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
-use the median of those known. A label once given sticks to its ID; a label whose track has gone is free for a
-new ID that fits it (re-labelling from the neighbours after an ID change). Never a guess: when two hypotheses
-fit alike, the markers stay unlabelled.
+use the median of those known; a segment pair's tolerance grows with its scale over 1. A label once given sticks
+to its ID; a label whose track has gone is free for a new ID that fits it (re-labelling from the neighbours after
+an ID change). Never a guess: when two hypotheses fit alike, the markers stay unlabelled.
 The check's pair counts and the swap's costs run compiled once `mvcap.kernels` is loaded (`label_check`,
 `pair_costs`; the NumPy code here is their reference, the same labels to the bit).
 NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file (`fusion.markerset`).
@@ -47,6 +51,7 @@ from mvcap.messages import Blobs2D, FusedFrame, LocalTracks, MarkerClass
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 _UP = {"x": 0, "y": 1, "z": 2}
+_PREDICTED = int(MarkerClass.PREDICTED)  # compared as an int: numpy compares an IntEnum with an array slowly
 _SOFT_BAD = 3  # a whole segment is suspect when it breaks this many stable pairs across (and most of them)
 _COMPILED_MAX_MARKERS = (
     130  # the compiled swap costs sum as NumPy does up to 128 terms (`_numba_post._sum_row`)
@@ -61,6 +66,7 @@ class LabellingConfig:
     tol_mm: float = 10.0  # distance tolerance of a rigid pair: tol_mm + tol_sd·SD + tol_rel·distance
     tol_sd: float = 3.0
     tol_rel: float = 0.05
+    tol_scales: bool = True  # the SD and relative parts of a tolerance grow with a segment's scale over 1
     soft_rel: float = 0.05  # further relative tolerance of pairs across segments
     soft_max_mm: float = 600.0  # pairs across segments further apart than this are no evidence
     unknown_scale_rel: float = 0.2  # extra relative tolerance while no segment scale is known
@@ -79,7 +85,11 @@ class LabellingConfig:
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
     seed_three_of_four: bool = True  # a 4-marker segment may be seeded from 3 (every triangle its base)
+    seed_any_missing: bool = True  # a 5+ marker segment is searched whichever one of its markers is hidden,
+    base_area_rel: float = 0.5  # ... from its triangles spanning this share of its widest one's area or more,
+    extra_confirm: int = 3  # ... found without its widest's markers, confirmed by this many stable pairs
     seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
+    seed_predict: bool = True  # a segment seeded, the neighbourhoods it completes predict in the same frame
     seed_passes: int = 3  # whole-segment searches per frame while each one labels a segment
     seed_max_cost: float = (
         4.0  # a whole-segment hypothesis costing more than this is no hypothesis, even alone
@@ -124,6 +134,12 @@ class Labeller:
             _all_triangles(4) if len(seg.markers) == 4 and c.seed_three_of_four else [base]
             for seg, base in zip(ms.segments, self._bases, strict=True)
         ]
+        # A 5+ marker segment, which may miss one marker, from the widest triangle without each of its markers:
+        # a torso whose widest triangle has a marker hidden is found in the first frame it is seen 5 of 6.
+        if c.seed_any_missing:
+            for s, seg in enumerate(ms.segments):
+                if len(seg.markers) > 4:
+                    self._seed_bases[s] = _widest_without_each(seg.template_mm, c.base_area_rel)
         # ... and its 4th marker, seen later, is predicted from the 3 by the segment's own (rigid) shape.
         self._seg_hoods: list[tuple[int, IntArray, FloatArray]] = []
         for seg, idx in zip(ms.segments, self._seg_idx, strict=True):
@@ -155,9 +171,9 @@ class Labeller:
         t0 = time.perf_counter_ns()
         ids = fused.ids.astype(np.int64)
         p = np.asarray(fused.p_mm, dtype=np.float64)
-        measured = np.all(np.isfinite(p), axis=1)
+        measured = np.isfinite(p).all(axis=1)
         if len(fused.marker_class) == len(ids):
-            measured &= fused.marker_class != MarkerClass.PREDICTED
+            measured &= fused.marker_class != _PREDICTED
         rows = np.flatnonzero(measured)
         self._frames += 1
         if rows.size:
@@ -173,9 +189,11 @@ class Labeller:
 
     def _label(self, ids: IntArray, p: FloatArray) -> None:
         id_list = ids.tolist()
-        labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
+        get = self.label_of.get
+        marks = np.array([get(i, -1) for i in id_list], dtype=np.int64)
+        labelled = marks >= 0
         if labelled.any():
-            self._check(ids[labelled], p[labelled])
+            self._check(ids[labelled], p[labelled], marks[labelled])
             labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
         present = set(id_list)
         free = [m for m in range(len(self.names)) if self.holder.get(m) not in present]
@@ -197,6 +215,8 @@ class Labeller:
         for _ in range(self.config.seed_passes if periodic else 0):
             if not self._seed(ids, p):
                 break
+            if self.config.seed_predict:
+                self._predict_from_neighbours(ids, p, grown_only=True)
             self._grow(ids, p)
 
     # --- 1. check ------------------------------------------------------------------------------------------
@@ -217,8 +237,13 @@ class Labeller:
         s, e = self._scale_of(np.arange(len(self.names)))
         rel = c.tol_rel + np.maximum.outer(e, e) + np.where(self.soft, c.soft_rel, 0.0)
         sd = np.where(np.isfinite(self.sd_mm), self.sd_mm, 0.0)
-        self._expect = 0.5 * (s[:, None] + s[None, :]) * self.d_mm
-        self._tol = c.tol_mm + c.tol_sd * sd + rel * self.d_mm
+        pair_scale = 0.5 * (s[:, None] + s[None, :])
+        self._expect = pair_scale * self.d_mm
+        # A segment pair's learned spread and relative tolerance grow with the subject (a ×1.15 subject's shoulder
+        # moves 15 % further on its upper arm); a smaller subject keeps the learned ones (never tighter than
+        # learned), and so do the pairs across segments (evidence, not law: wider, they confirm turned placements).
+        grow = np.where(self.hard, np.maximum(pair_scale, 1.0), 1.0) if c.tol_scales else 1.0
+        self._tol = c.tol_mm + grow * (c.tol_sd * sd + rel * self.d_mm)
         # the same per edge, for the check of every frame (`_check`)
         self._edge_expect = self._expect[self._edge_a, self._edge_b]
         self._edge_gate = 1.5 * self._tol[self._edge_a, self._edge_b]
@@ -247,9 +272,10 @@ class Labeller:
         self._strikes = np.where(suspect, self._strikes + 1, 0)
         return np.asarray(h_bad, dtype=np.int64)
 
-    def _check(self, ids: IntArray, p: FloatArray) -> None:
+    def _check(self, ids: IntArray, p: FloatArray, marks: IntArray | None = None) -> None:
         m = len(self.names)
-        marks = np.array([self.label_of[i] for i in ids.tolist()], dtype=np.int64)
+        if marks is None:  # the labels of `ids` (the caller's, when it has them)
+            marks = np.array([self.label_of[i] for i in ids.tolist()], dtype=np.int64)
         where = np.full((m, 3), np.nan)
         where[marks] = p
         a, b, hard = self._edge_a, self._edge_b, self._edge_hard
@@ -308,26 +334,26 @@ class Labeller:
         guess)."""
         c = self.config
         done: set[int] = set()
+        seen = np.isfinite(where).all(axis=1)  # a swap exchanges two seen rows: the same rows stay seen
         for a in bad.tolist():
             if a in done or a not in self.holder:
                 continue
             near = self.hard[a] | (self.soft[a] & (self.d_mm[a] < 300.0))
-            cand = np.flatnonzero(near & np.all(np.isfinite(where), axis=1))
+            cand = np.flatnonzero(near & seen)
             cand = np.array([b for b in cand.tolist() if b not in done and b in self.holder], dtype=np.int64)
             if not cand.size:
                 continue
             now_all, swapped_all = self._pair_costs(a, cand, where)
-            for n, b in enumerate(cand.tolist()):
+            fits = (now_all - swapped_all > c.swap_gain) & (swapped_all < c.swap_ratio * now_all)
+            for n in np.flatnonzero(fits)[:1].tolist():  # the first candidate that fits far better swapped
+                b = int(cand[n])
                 pair = np.array([a, b], dtype=np.int64)
-                now, swapped = now_all[n], swapped_all[n]
-                if now - swapped > c.swap_gain and swapped < c.swap_ratio * now:
-                    ta, tb = self.holder[a], self.holder[b]
-                    self._assign(ta, b)
-                    self._assign(tb, a)
-                    self._strikes[pair] = 0
-                    where[pair] = where[pair[::-1]]
-                    done.update((a, b))
-                    break
+                ta, tb = self.holder[a], self.holder[b]
+                self._assign(ta, b)
+                self._assign(tb, a)
+                self._strikes[pair] = 0
+                where[pair] = where[pair[::-1]]
+                done.update((a, b))
 
     def _update_scales(self, marks: IntArray, dist: FloatArray) -> None:
         seg = self.seg_of[marks]
@@ -397,21 +423,23 @@ class Labeller:
             for li, ui in hits.tolist():
                 self._assign(int(ids[free_rows[ui]]), int(free[li]))
 
-    def _predict_from_neighbours(self, ids: IntArray, p: FloatArray) -> None:
+    def _predict_from_neighbours(self, ids: IntArray, p: FloatArray, grown_only: bool = False) -> None:
         """Step 2a: a free label whose learned neighbourhood has 3 or more partners labelled now is predicted
         by a similarity fit of that neighbourhood (a proper rotation: mirror images differ) and given to the
-        one unlabelled track near the prediction, when no other track is nearly as near."""
+        one unlabelled track near the prediction, when no other track is nearly as near. `grown_only`: only
+        labels in no segment or in one with a marker labelled (a lone label would keep its segment unseeded)."""
         c = self.config
         rows, marks, free_rows = self._split(ids)
         if not rows.size or not free_rows.size:
             return
         where = {int(m): int(r) for m, r in zip(marks.tolist(), rows.tolist(), strict=True)}
+        started = set(self.seg_of[marks].tolist())
         q = p[free_rows]
         claims: dict[int, list[int]] = {}
         hoods = [(m, h[0], h[1]) for m, h in self._hoods.items()] + self._seg_hoods
         chosen: dict[int, set[int]] = {}  # marker -> the tracks its neighbourhood or segment predicts
         for mark, partners, template in hoods:
-            if mark in where:
+            if mark in where or (grown_only and self.seg_of[mark] >= 0 and self.seg_of[mark] not in started):
                 continue
             have = [k for k, m in enumerate(partners.tolist()) if m in where]
             if len(have) < 3:
@@ -537,8 +565,11 @@ class Labeller:
         """Segment `s`'s placements on the tracks `q` from each of its base triangles (`_predict`: mappings,
         scales, tracks near), each placement once; None when no triangle matches."""
         c, template = self.config, self.markerset.segments[s].template_mm
+        k = template.shape[0]
         found_by: list[tuple[IntArray, FloatArray, NDArray[np.bool_]]] = []
-        for tri in self._seed_bases[s]:
+        for n, tri in enumerate(self._seed_bases[s]):
+            if n and found_by and k > 4 and (found_by[0][0] >= 0).sum(axis=1).max() >= k - 1:
+                break  # a 5+ marker segment: its other triangles only when its widest one finds no placement
             triples = _triangle_matches(template, tri, q, c.seed_tol_mm, lo, hi)
             if triples.size:
                 base = np.array(tri, dtype=np.int64)
@@ -568,7 +599,7 @@ class Labeller:
         if placed is None:
             return None
         mappings, scales, close = placed
-        three = len(self._seed_bases[s]) > 1
+        three = k == 4 and len(self._seed_bases[s]) > 1
         # A 5+ marker segment may miss one marker, no more; a 4-marker one may when all its triangles were tried.
         need = k - 1 if k > 4 or three else k
         found = (mappings >= 0).sum(axis=1)
@@ -581,6 +612,8 @@ class Labeller:
         planar = k == 3 or float(np.linalg.svd(template - template.mean(axis=0), compute_uv=False)[2]) < 15.0
         soft = self.soft[np.ix_(idx, anchor_marks)] if anchor_marks.size else np.zeros((k, 0), dtype=bool)
         hyps: list[tuple[float, IntArray, float, bool]] = []
+        strays: list[tuple[float, IntArray]] = []
+        widest = list(self._bases[s])
         for mapping, near, nearly in zip(mappings[keep], close[keep], whole[keep], strict=True):
             got = mapping >= 0
             r, t, scale = kabsch(template[got], q[mapping[got]], scale=True)
@@ -594,7 +627,10 @@ class Labeller:
             # One of 4 missing: a triangle, which another triangle of the body may match (a hand, a foot): a
             # winner only confirmed by its labelled neighbours and with no free track near the marker missing;
             # unconfirmed, a rival only when a track lies near the marker missing (the old 4-of-4 rule).
-            short_four = three and int(got.sum()) < k
+            # ... and so is a larger segment found without a marker of its widest triangle (from its other
+            # triangles, which meet more placements: the other leg, a ghost beside a hidden marker).
+            extra = k > 4 and c.seed_any_missing and not bool(got[widest].all())
+            short_four = (three and int(got.sum()) < k) or extra
             poor = poor or (short_four and bool((near & ~got).any()))
             s_ok = s_bad = 0
             cost = rms / (c.fit_rms_mm * scale) + float((~got).sum())
@@ -615,15 +651,33 @@ class Labeller:
                 # Nothing to confirm a flat segment (a triangle, a head's four markers), whose mirror image fits
                 # it as well turned over: its neighbours, or standing as it stood.
                 continue
-            if short_four and (s_ok < 2 or s_bad > 0):
+            if short_four and (s_ok < (c.extra_confirm if extra else 2) or s_bad > 0):
                 if not nearly:
-                    continue  # a stray triangle (as when 4 of 4 are needed): no hypothesis, no rival
+                    # A stray triangle (as when 4 of 4 are needed): no hypothesis, and a rival only of a winner on
+                    # the same tracks (gait9's left foot: its 3 seen, unconfirmed, and the same tracks turned onto
+                    # another of its triangles, confirmed by chance: neither).
+                    strays.append((cost, mapping))
+                    continue
                 poor = True
             # Fits, but badly (hands held at the hips are not a pelvis): a rival still, never the winner.
             hyps.append((cost, mapping, scale, poor or cost > c.seed_max_cost))
         if not hyps:
             return None
-        return _unique_winner(hyps, c.margin, need, k if three else 0)
+        won = _unique_winner(hyps, c.margin, need, k if three else 0)  # (sorts `hyps`: the winner's first)
+        return None if won is None or _stray_rival(won[0], k, strays, hyps[0][0] + c.margin) else won
+
+
+def _stray_rival(best: IntArray, k: int, strays: list[tuple[float, IntArray]], below: float) -> bool:
+    """A short winner `best` (fewer than its segment's `k` markers found) meets every placement: True when one
+    of `strays` (cost, mapping) costs under `below` and places the segment on some of `best`'s tracks otherwise
+    (not a subset of it)."""
+    if int((best >= 0).sum()) >= k:
+        return False
+    for cost, other in strays:
+        shared = np.intersect1d(other[other >= 0], best[best >= 0]).size > 0
+        if cost < below and shared and not bool(np.all((other == best) | (other < 0) | (best < 0))):
+            return True
+    return False
 
 
 def _unique_winner(
@@ -720,6 +774,27 @@ def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:
                 if x > area:
                     best, area = (a, b, c), x
     return best
+
+
+def _triangle_area(template: FloatArray, tri: tuple[int, int, int]) -> float:
+    a, b, c = template[list(tri)]
+    return 0.5 * float(np.linalg.norm(np.cross(b - a, c - a)))
+
+
+def _widest_without_each(template: FloatArray, least: float) -> list[tuple[int, int, int]]:
+    """For each marker of `template` (K, 3), the widest triangle of the others when it spans `least` × the
+    widest triangle's area or more (a thin one, along a shank, fits its mirror image as well); each once, the
+    widest first."""
+    k = template.shape[0]
+    widest = _widest_triangle(template)
+    out: list[tuple[int, int, int]] = [widest]
+    bound = least * _triangle_area(template, widest)
+    for j in range(k):
+        rest = np.array([i for i in range(k) if i != j])
+        a, b, c = (int(rest[i]) for i in _widest_triangle(template[rest]))
+        if (a, b, c) not in out and _triangle_area(template, (a, b, c)) >= bound:
+            out.append((a, b, c))
+    return out
 
 
 def _all_triangles(k: int) -> list[tuple[int, int, int]]:

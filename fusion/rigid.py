@@ -21,7 +21,9 @@ rows and predicted rows are ignored):
    than the others is then dropped. The clean case (every marker matched, RMS ≤ `FAST_ACCEPT` × the tolerance)
    runs for all tracked bodies at once: one distance matrix and one batched SVD per frame set; compiled, with
    the filter's correction of those bodies, once `mvcap.kernels` is loaded (`rigid_gate`, `rigid_correct`; the
-   NumPy code here is their reference, the same poses to 1e-14 mm).
+   NumPy code here is their reference, the same poses to 1e-14 mm). The usual frame set (every body tracked
+   and in this clean case, on points of its own) is one compiled call from the fused rows to the filtered poses
+   (`kernels.rigid_track`, on the filter state kept in arrays, `_TrackStore`); any other takes the way above.
 2. *Search* (no track, or the gate failed): correspondences from the geometry alone. For each triangle of the
    body, every triple of unused fused markers whose three distances match its sides (within `distance_tol_mm`)
    is a hypothesis; its Kabsch pose is scored by how many body markers then land within `inlier_mm` of a fused
@@ -54,7 +56,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -80,6 +82,8 @@ WEIGHT_SPREAD = 2.0  # refit weighted only when the matched markers' weights dif
 _NAN3 = np.full(3, np.nan)
 _NAN4 = np.full(4, np.nan)
 _EMPTY = np.zeros(0, dtype=np.int64)
+_EMPTY_F = np.zeros(0)
+_PREDICTED = int(MarkerClass.PREDICTED)
 
 
 # --- SE(3) kernels ---------------------------------------------------------------------------------------------
@@ -380,20 +384,121 @@ class RigidTrackerOptions:
     alpha_rotation: float = 0.85
 
 
-@dataclass
-class _Track:
-    """One body's SE(3) filter state: position (3,) mm, rotation (3, 3), and in Python floats (the hot path is
-    3-vectors, cheaper as floats than as numpy calls) velocity [3] mm/s and angular velocity [3] rad/s in the
-    world frame; `coast` frames since the last fit, `t_ns`/`frame` of the last fit."""
+class _TrackStore:
+    """Every body's SE(3) filter state in arrays, row b for body b (what the compiled step updates in place,
+    `mvcap.kernels.rigid_track`): position `p` (B, 3) mm, rotation `r` (B, 3, 3), velocity `v` (B, 3) mm/s and
+    angular velocity `w` (B, 3) rad/s in the world frame, and `ints` (B, 5): alive (a track), frames coasted
+    since the last fit, updates, t_ns and frame index of the last fit."""
 
-    p: FloatArray
-    r: FloatArray
-    v: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    w: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    coast: int = 0
-    t_ns: int = 0
-    frame: int = 0
-    updates: int = 1
+    ALIVE, COAST, UPDATES, T_NS, FRAME = range(5)
+
+    def __init__(self, n: int) -> None:
+        self.p = np.zeros((n, 3))
+        self.r = np.tile(np.eye(3), (n, 1, 1))
+        self.v = np.zeros((n, 3))
+        self.w = np.zeros((n, 3))
+        self.ints = np.zeros((n, 5), dtype=np.int64)
+
+    def arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray]:
+        return self.p, self.r, self.v, self.w, self.ints
+
+    def track(self, b: int) -> _Track | None:
+        return _Track(self, b) if self.ints[b, self.ALIVE] else None
+
+    def start(self, b: int, p: FloatArray, r: FloatArray) -> _Track:
+        """A new track of body b at pose p, R: at rest, never coasted, one update."""
+        self.p[b], self.r[b], self.v[b], self.w[b] = p, r, 0.0, 0.0
+        self.ints[b] = (1, 0, 1, 0, 0)
+        return _Track(self, b)
+
+    def drop(self, b: int) -> None:
+        self.ints[b, self.ALIVE] = 0
+
+    def copy_row(self, other: _TrackStore, b_other: int, b: int) -> None:
+        self.p[b], self.r[b], self.v[b], self.w[b] = (
+            other.p[b_other],
+            other.r[b_other],
+            other.v[b_other],
+            other.w[b_other],
+        )
+        self.ints[b] = other.ints[b_other]
+
+
+class _Track:
+    """One body's SE(3) filter (`_TrackStore` row b): position `p` (3,) mm, rotation `r` (3, 3), velocity `v`
+    and angular velocity `w` (world frame) as Python floats [3] (the slow path's 3-vectors are cheaper as
+    floats than as numpy calls); `coast` frames since the last fit, `t_ns`/`frame` of the last fit."""
+
+    __slots__ = ("_b", "_s")
+
+    def __init__(self, store: _TrackStore, b: int) -> None:
+        self._s, self._b = store, b
+
+    @property
+    def p(self) -> FloatArray:
+        row: FloatArray = self._s.p[self._b]
+        return row
+
+    @p.setter
+    def p(self, value: FloatArray) -> None:
+        self._s.p[self._b] = value
+
+    @property
+    def r(self) -> FloatArray:
+        row: FloatArray = self._s.r[self._b]
+        return row
+
+    @r.setter
+    def r(self, value: FloatArray) -> None:
+        self._s.r[self._b] = value
+
+    @property
+    def v(self) -> list[float]:
+        return list(self._s.v[self._b].tolist())
+
+    @v.setter
+    def v(self, value: list[float]) -> None:
+        self._s.v[self._b] = value
+
+    @property
+    def w(self) -> list[float]:
+        return list(self._s.w[self._b].tolist())
+
+    @w.setter
+    def w(self, value: list[float]) -> None:
+        self._s.w[self._b] = value
+
+    @property
+    def coast(self) -> int:
+        return int(self._s.ints[self._b, _TrackStore.COAST])
+
+    @coast.setter
+    def coast(self, value: int) -> None:
+        self._s.ints[self._b, _TrackStore.COAST] = value
+
+    @property
+    def updates(self) -> int:
+        return int(self._s.ints[self._b, _TrackStore.UPDATES])
+
+    @updates.setter
+    def updates(self, value: int) -> None:
+        self._s.ints[self._b, _TrackStore.UPDATES] = value
+
+    @property
+    def t_ns(self) -> int:
+        return int(self._s.ints[self._b, _TrackStore.T_NS])
+
+    @t_ns.setter
+    def t_ns(self, value: int) -> None:
+        self._s.ints[self._b, _TrackStore.T_NS] = value
+
+    @property
+    def frame(self) -> int:
+        return int(self._s.ints[self._b, _TrackStore.FRAME])
+
+    @frame.setter
+    def frame(self, value: int) -> None:
+        self._s.ints[self._b, _TrackStore.FRAME] = value
 
     def predict(self, dt_s: float) -> tuple[FloatArray, FloatArray]:
         """Constant velocity: p + v·dt and exp(ω·dt)·R."""
@@ -435,6 +540,7 @@ class _Model:
     sides: FloatArray
     ambiguous: NDArray[np.bool_]
     rows: IntArray  # arange(K)
+    index: int  # its row in the tracker's `_TrackStore` and `_Batch`
     centroid: FloatArray  # (3,)
     centred: FloatArray  # (K, 3) markers − centroid
     centred_sq: float  # Σ |centred|²
@@ -462,7 +568,9 @@ class RigidBodyTracker:
         self.options = options or RigidTrackerOptions()
         self.rate_hz = rate_hz
         self._models: list[_Model] = []
-        self._tracks: dict[str, _Track] = {}
+        self._store = _TrackStore(0)
+        self.compiled_steps = 0  # frame sets done whole by `mvcap.kernels.rigid_track`
+        self._params: tuple[float, FloatArray] | None = None  # (rate_hz, `rigid_track`'s params)
         self._weights: FloatArray | None = None  # this frame's point weights (`step`)
         self._gains: dict[tuple[str | int, ...], float] = {}  # rotation gain per body and marker subset
         self.set_bodies(bodies)
@@ -477,9 +585,10 @@ class RigidBodyTracker:
             raise ConfigError(f"rigid bodies: names must be unique, got {', '.join(names)}")
         self._gains.clear()
         lim = SIMILARITY_FACTOR * self.options.distance_tol_mm
-        old = {m.body.name: m.body for m in self._models}
+        old = {m.body.name: m for m in self._models}
+        store = _TrackStore(len(bodies))
         models = []
-        for b in bodies:
+        for index, b in enumerate(bodies):
             tri, sides = _triangles(b)
             amb = _self_ambiguous(b, lim)
             s = _sorted_sides(sides)
@@ -491,27 +600,33 @@ class RigidBodyTracker:
             bc = b.markers_mm - cb
             models.append(
                 _Model(
-                    b, _pairwise(b.markers_mm), tri, sides, amb, np.arange(b.n_markers), cb, bc,
+                    b, _pairwise(b.markers_mm), tri, sides, amb, np.arange(b.n_markers), index, cb, bc,
                     float(np.einsum("ij,ij->", bc, bc)),
                 )
             )  # fmt: skip
             prev = old.get(b.name)
             if prev is not None and (
-                prev.markers_mm.shape != b.markers_mm.shape or not np.allclose(prev.markers_mm, b.markers_mm)
+                prev.body.markers_mm.shape == b.markers_mm.shape
+                and np.allclose(prev.body.markers_mm, b.markers_mm)
             ):
-                self._tracks.pop(b.name, None)
+                store.copy_row(self._store, prev.index, index)  # the same body: its track goes on
         self._models = models
-        self._tracks = {k: v for k, v in self._tracks.items() if k in set(names)}
+        self._names = [(m.body.name, m.body.n_markers, m.rows) for m in models]  # the poses' constants
+        self._store = store
         self._batch = _Batch.of(models)
 
     def reset(self) -> None:
-        self._tracks.clear()
+        self._store.ints[:, _TrackStore.ALIVE] = 0
 
     def step(self, fused: FusedFrame, t_ns: int = 0) -> tuple[RigidBodyPose, ...]:
         """Every body's pose for this frame, in definition order. `t_ns` is the frame set's sensor time (the
         tracker's); when 0 or not increasing, frame indices at `rate_hz` time the filter."""
         if not self._models:
             return ()
+        if kernels.active():  # the usual frame set whole, compiled (None: it is not one)
+            done = self._compiled_step(fused, t_ns)
+            if done is not None:
+                return done
         ok = np.isfinite(fused.p_mm).all(axis=1)
         ok &= (fused.marker_class != MarkerClass.PREDICTED) & (fused.marker_class != 0)
         rows = np.flatnonzero(ok)
@@ -524,7 +639,7 @@ class RigidBodyTracker:
             None if res_px is None else 1.0 / (RESIDUAL_FLOOR_PX**2 + np.nan_to_num(res_px, nan=0.0) ** 2)
         )
         poses: dict[str, RigidBodyPose] = {}
-        order = sorted(range(len(self._models)), key=lambda i: self._priority(self._models[i].body.name))
+        order = sorted(range(len(self._models)), key=self._priority)
         timing = {i: self._timing(self._models[i], fused, t_ns) for i in order}
         fast = self._batch_gated(timing, points)
         compiled = kernels.active()
@@ -547,6 +662,36 @@ class RigidBodyTracker:
             poses.update(self._correct_quick(quick, timing, fused, t_ns, ids))
         return tuple(poses[m.body.name] for m in self._models)
 
+    def _compiled_step(self, fused: FusedFrame, t_ns: int) -> tuple[RigidBodyPose, ...] | None:
+        """The usual frame set whole, compiled (`mvcap.kernels.rigid_track`: every body tracked and found in its
+        gate, step 1's clean case, then 4. Weighted and the filter): what `step`'s Python path gives, or None
+        (nothing changed) when the frame set needs it."""
+        o = self.options
+        if self._params is None or self._params[0] != self.rate_hz:
+            params = (self.rate_hz, o.gate_mm, o.gate_growth_mm, o.max_gate_mm, FAST_ACCEPT * o.distance_tol_mm,
+                      o.alpha, o.beta, o.alpha_rotation, RESIDUAL_FLOOR_PX**2, WEIGHT_SPREAD)  # fmt: skip
+            self._params = (self.rate_hz, np.array(params, dtype=np.float64))
+        res = fused.residual_px if len(fused.residual_px) == len(fused) else _EMPTY_F
+        bt = self._batch
+        clock = (int(t_ns), int(fused.frame_index), _PREDICTED)
+        out = kernels.rigid_track(
+            (fused.p_mm, fused.marker_class, res, fused.ids),
+            (bt.far, bt.centred, bt.centroid, bt.centred_sq, bt.n_markers), self._store.arrays(), clock,
+            self._params[1],
+        )  # fmt: skip
+        if out is None:
+            return None
+        self.compiled_steps += 1
+        frame = fused.frame_index
+        t, q, v, w, rms, marker_ids = out
+        measured = BodyStatus.MEASURED
+        return tuple(
+            RigidBodyPose(
+                name, frame, t_ns, measured, t[b], q[b], v[b], w[b], float(rms[b]), marker_ids[b, :k], rows
+            )
+            for b, (name, k, rows) in enumerate(self._names)
+        )
+
     def _correct_quick(
         self,
         quick: list[tuple[int, _Fit, tuple[FloatArray, FloatArray]]],
@@ -559,7 +704,7 @@ class RigidBodyTracker:
         compiled filter correction (`mvcap.kernels.rigid_correct`, the reference `_Track.correct`) for all."""
         o = self.options
         models = [self._models[i] for i, _, _ in quick]
-        tracks = [self._tracks[m.body.name] for m in models]
+        tracks = [_Track(self._store, m.index) for m in models]
         fits = [f for _, f, _ in quick]
         first = np.array([t.updates == 1 or t.coast > 0 for t in tracks])
         gain = np.array([self._rotation_gain(m, f) for m, f in zip(models, fits, strict=True)])
@@ -584,7 +729,7 @@ class RigidBodyTracker:
 
     def _timing(self, model: _Model, fused: FusedFrame, t_ns: int) -> tuple[float, float] | None:
         """(dt s since the body's last fit, its gate mm), or None for a body with no track."""
-        tr = self._tracks.get(model.body.name)
+        tr = self._store.track(model.index)
         if tr is None:
             return None
         o = self.options
@@ -606,11 +751,11 @@ class RigidBodyTracker:
             return {}
         bt = self._batch
         idx = np.asarray(alive)
-        tracks = [self._tracks[self._models[i].body.name] for i in alive]
+        st = self._store
         dt = np.array([timing[i][0] for i in alive])  # type: ignore[index]
         gate = np.array([timing[i][1] for i in alive])  # type: ignore[index]
-        state = (np.array([t.p for t in tracks]), np.array([t.r for t in tracks]))
-        speed = (np.array([t.v for t in tracks]), np.array([t.w for t in tracks]))
+        state = (st.p[idx], st.r[idx])
+        speed = (st.v[idx], st.w[idx])
         fast_rms = FAST_ACCEPT * self.options.distance_tol_mm
         if kernels.active():
             every = alive == list(range(len(self._models)))
@@ -670,8 +815,8 @@ class RigidBodyTracker:
         good = full & (rms <= fast_rms)
         return good, nearest, r, t, rms, p_pred, r_pred
 
-    def _priority(self, name: str) -> int:
-        tr = self._tracks.get(name)
+    def _priority(self, index: int) -> int:
+        tr = self._store.track(index)
         return tr.coast if tr is not None else 1 << 30
 
     def _step_body(
@@ -687,7 +832,7 @@ class RigidBodyTracker:
     ) -> RigidBodyPose:
         o = self.options
         name = model.body.name
-        tr = self._tracks.get(name)
+        tr = self._store.track(model.index)
         dt_s, gate = timing if timing is not None else (0.0, o.gate_mm)
         pred: tuple[FloatArray, FloatArray] | None = None
         fit: _Fit | None = None
@@ -700,18 +845,17 @@ class RigidBodyTracker:
         if searched:
             fit = self._search(model, pred, gate, points, used)
         if fit is None:
-            return self._unmeasured(name, tr, fused, t_ns, dt_s, pred)
+            return self._unmeasured(model, tr, fused, t_ns, dt_s, pred)
         used[fit.point_idx] = True
         fit = self._weighted(model, fit, points)
         if tr is None or searched:  # found by its geometry: a new track (its old velocity explains nothing)
-            tr = _Track(fit.t.copy(), fit.r.copy())
+            tr = self._store.start(model.index, fit.t, fit.r)
         else:
             pred = pred or tr.predict(dt_s)
             alpha_r = self._rotation_gain(model, fit)
             tr.correct(fit.t, fit.r, pred, dt_s, o.alpha, o.beta, alpha_r)
             tr.coast = 0
         tr.t_ns, tr.frame = t_ns, fused.frame_index
-        self._tracks[name] = tr
         # The rotation reported is the filter's: the fit blended with the prediction (position: the fit).
         r_out = tr.r
         return RigidBodyPose(
@@ -757,7 +901,7 @@ class RigidBodyTracker:
 
     def _unmeasured(
         self,
-        name: str,
+        model: _Model,
         tr: _Track | None,
         fused: FusedFrame,
         t_ns: int,
@@ -765,8 +909,9 @@ class RigidBodyTracker:
         pred: tuple[FloatArray, FloatArray] | None,
     ) -> RigidBodyPose:
         """A predicted pose while the body coasts (`max_coast_frames`), else lost (NaN, the track forgotten)."""
+        name = model.body.name
         if tr is None or pred is None or tr.coast + 1 > self.options.max_coast_frames:
-            self._tracks.pop(name, None)
+            self._store.drop(model.index)
             return RigidBodyPose(
                 name, fused.frame_index, t_ns, BodyStatus.LOST, _NAN3, _NAN4, _NAN3, _NAN3, math.nan, _EMPTY,
                 _EMPTY,

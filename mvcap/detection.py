@@ -12,8 +12,8 @@ clearly two (elongation ≥ `split_elongation`), split into two centroids along 
 pixel is never part of a blob.
 
 Not here: undistortion (`mvcap.geometry.Camera.undistort_px`), matching blobs to markers (`fusion`).
-Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid error at the default noise,
-≈ 0.18 ms per 752×480 frame on one core.
+Measured on the mock (see `bench/detect_render.py`): ≈ 0.02 px mean centroid error at the default noise; the
+time per 752×480 frame on one core is `mvcap bench`'s `detection_ms_per_frame` (the README's speed table).
 """
 
 from __future__ import annotations
@@ -145,11 +145,19 @@ def _floor(image: ImageU8, config: DetectionConfig) -> int:
     return int(min(config.threshold - 1, round(bg + config.floor_sigmas * sigma)))
 
 
+def _central(m: dict[str, float]) -> tuple[float, float, float]:
+    """μ20, μ11, μ02 from cv2's raw moments (exact integers), by one formula the compiled kernel repeats
+    (cv2's own central moments differ from it, and from one build to another, in the last bits)."""
+    cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    return m["m20"] - m["m10"] * cx, m["m11"] - m["m10"] * cy, m["m02"] - m["m01"] * cy
+
+
 def _shape(m: dict[str, float]) -> tuple[float, float]:
-    """Roundness (minor/major axis, 1 = round) and the major-axis angle (rad) from central moments."""
-    a, b, c = m["mu20"], m["mu11"], m["mu02"]
-    half_diff = math.hypot((a - c) / 2, b)
-    mean = (a + c) / 2
+    """Roundness (minor/major axis, 1 = round) and the major-axis angle (rad) from raw moments."""
+    a, b, c = _central(m)
+    half = 0.5 * (a - c)
+    half_diff = math.sqrt(half * half + b * b)
+    mean = 0.5 * (a + c)
     lam1, lam2 = mean + half_diff, max(mean - half_diff, 0.0)
     roundness = math.sqrt(lam2 / lam1) if lam1 > 0 else 1.0
     return roundness, 0.5 * math.atan2(2 * b, a - c)
@@ -212,7 +220,8 @@ def _shape_of(m: dict[str, float], weights: Any, merged: bool) -> tuple[float, f
     and weights (H, W); a blob round enough not to be flagged merged has one peak (two equal spots within 2σ,
     elongation < √2, make one)."""
     peaks = float(_peak_counts(np.asarray(weights, dtype=np.float64)[None])[0]) if merged else 1.0
-    return m["mu20"] / m["m00"], m["mu11"] / m["m00"], m["mu02"] / m["m00"], peaks
+    mu20, mu11, mu02 = _central(m)
+    return mu20 / m["m00"], mu11 / m["m00"], mu02 / m["m00"], peaks
 
 
 def _classify(
@@ -665,11 +674,13 @@ class FrameSetDetector:
 
 
 # -- the compiled path (mvcap.kernels.detect_frame), with this module's code as its reference ------------------
-# The kernel does threshold, 8-connected components, weight floor and the batched blobs' moments in one pass
-# (GIL released); a crowded, large or merged blob is measured by `_one_blob` exactly as the reference measures
-# it, on the contour cv2.findContours traces around that component alone (the reference's RETR_EXTERNAL one).
-# A blob inside a ring's hole is its own component to the kernel but unseen by external contours, so a frame
-# where a component's box lies strictly inside another's goes to the reference whole (markers make none).
+# The kernel does the whole frame in one GIL-free call: threshold (64 bytes tested at once to skip dark ones),
+# 8-connected components, weight floor, the batched blobs' moments and the slow path (`_one_blob`: a crowded
+# blob masked by its component's filled outer contour, dilated as cv2.dilate does; the split of two touching
+# discs; peak counts), then the sort. The slow path's central moments come from one formula in both (the
+# reference's `_central`), so even split halves agree to the bit. A blob inside a ring's hole is its own
+# component to the kernel but unseen by external contours, so a frame where a component's box lies strictly
+# inside another's goes to the reference whole (markers make none).
 # tests/test_kernels.py compares the two on mock, crowded and real frames.
 
 
@@ -689,40 +700,16 @@ def _detect_compiled(
     )
     if frame.nested:  # maybe a blob in a ring's hole, which external contours do not see: the reference
         return _finish(img, _prepare(img, cfg), cfg, camera_id, frame_index, t_ns)
-    cols = frame.cols[:10]
-    merged = frame.cols[5] > 0.5
-    if merged.any():  # their peaks, counted by the reference on the same window weights
-        cols[9, merged] = _compiled_peak_counts(img, cfg, frame.floor, frame.cols[10:13, merged])
-    if len(frame.slow):
-        cols = np.concatenate([cols, _slow_blobs(img, cfg, frame)], axis=1)
-    return _blobs(cols, camera_id, frame_index, t_ns)
-
-
-def _slow_blobs(img: ImageU8, cfg: DetectionConfig, frame: kernels.DetectedFrame) -> FloatArray:
-    """Columns (10, K) of the slow path's blobs, measured by the reference's `_one_blob`."""
-    boxes = frame.boxes[frame.slow]  # (S, 4) x0, y0, x1, y1
-    contours = []
-    for k, comp in enumerate(frame.slow.tolist()):
-        found, _ = cv2.findContours(
-            kernels.component_mask(frame, comp),
-            cv2.RETR_EXTERNAL,
-            cv2.CHAIN_APPROX_SIMPLE,
-            offset=(int(boxes[k, 0]), int(boxes[k, 1])),
-        )
-        contours.append(found[0])
-    rows, _ = _select_tables(img.shape[1], img.shape[0], cfg.roi_pad_px)
-    box5 = np.concatenate([boxes, np.ones((len(boxes), 1), np.int64)], axis=1)
-    f = _Frame(img, contours, rows @ box5.T, frame.floor, cfg)
-    singles: list[_Row] = []
-    for k in range(len(boxes)):
-        _one_blob(f, k, bool(frame.crowded[k]), singles)
-    return np.array(singles, dtype=np.float64).T if singles else _NONE
-
-
-def _compiled_peak_counts(img: ImageU8, cfg: DetectionConfig, floor: int, where: FloatArray) -> FloatArray:
-    """`mvcap.detection._peak_counts` of batched blobs given their window corner x, y and mask row (3, K)."""
-    corner, mask_row = where[:2].astype(np.int64), where[2].astype(np.int64)
-    width = img.shape[1]
-    flat = img.ravel()[(corner[0] + width * corner[1])[:, None] + _window_offsets(width)]
-    weights = cv2.subtract(flat, floor) * _box_masks(cfg.roi_pad_px)[mask_row]  # type: ignore[call-overload]
-    return _peak_counts(weights.reshape(-1, _WINDOW, _WINDOW))
+    return Blobs2D(
+        camera_id=camera_id,
+        frame_index=frame_index,
+        t_ns=t_ns,
+        xy_px=frame.xy_px,
+        area_px=frame.area_px,
+        radius_px=frame.radius_px,
+        roundness=frame.roundness,
+        peak=frame.peak,
+        merged=frame.merged,
+        moments_px2=frame.moments_px2,
+        peak_count=frame.peak_count,
+    )

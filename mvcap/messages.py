@@ -151,16 +151,17 @@ class Blobs2D:
         `moments_px2` columns and N uint8 `peak_count` (capped at 255). The body's length tells the format, so
         format 1 bytes from an older node still read. Exact (no rounding), unlike `to_dict`."""
         n = len(self)
-        cols = np.empty((9, n), dtype="<f8")
-        cols[0:2] = self.xy_px.reshape(n, 2).T
+        body = np.empty(_BYTES_V2 * n, np.uint8)  # filled in place: one buffer, one tobytes
+        first = body[: 48 * n].view("<f8").reshape(6, n)
+        first[0:2] = self.xy_px.reshape(n, 2).T
         for row, col in enumerate((self.area_px, self.radius_px, self.roundness, self.peak), start=2):
-            cols[row] = col if col.size == n else np.nan
-        cols[6:9] = self.moments_px2.reshape(n, 3).T if self.moments_px2.size == 3 * n else np.nan
-        merged = self.merged if self.merged.size == n else np.zeros(n, dtype=bool)
-        peaks = np.clip(self.peak_count, 0, 255) if self.peak_count.size == n else np.zeros(n)
-        head = _BLOBS_HEAD.pack(self.camera_id, self.frame_index, self.t_ns, n)
-        v1 = cols[:6].tobytes() + merged.astype(np.uint8).tobytes()
-        return head + v1 + cols[6:].tobytes() + peaks.astype(np.uint8).tobytes()
+            first[row] = col if col.size == n else np.nan
+        body[48 * n : 49 * n] = self.merged if self.merged.size == n else 0
+        second = body[49 * n : 73 * n].view("<f8").reshape(3, n)
+        second[:] = self.moments_px2.reshape(n, 3).T if self.moments_px2.size == 3 * n else np.nan
+        # capped to 0..255 (np.minimum/np.maximum: a third of np.clip's time on a few values)
+        body[73 * n :] = np.minimum(np.maximum(self.peak_count, 0), 255) if self.peak_count.size == n else 0
+        return _BLOBS_HEAD.pack(self.camera_id, self.frame_index, self.t_ns, n) + body.tobytes()
 
     @classmethod
     def from_bytes(cls, data: bytes | memoryview, offset: int = 0) -> Blobs2D:
@@ -176,15 +177,18 @@ class Blobs2D:
                 f"Blobs2D bytes: {n} blobs need {_BYTES_V2 * n} bytes after the header "
                 f"({_BYTES_V1 * n} in format 1), got {size}"
             )
-        cols = np.frombuffer(data, dtype="<f8", count=6 * n, offset=body).reshape(6, n).astype(np.float64)
+        first = np.frombuffer(data, dtype="<f8", count=6 * n, offset=body).reshape(6, n)
+        xy, cols = first[0:2].T.astype(np.float64, order="C"), first[2:6].astype(np.float64)  # copies
         merged = np.frombuffer(data, dtype=np.uint8, count=n, offset=body + 48 * n).astype(bool)
         if n and size == _BYTES_V2 * n:
-            moments = np.frombuffer(data, dtype="<f8", count=3 * n, offset=body + 49 * n).reshape(3, n).T
+            moments = np.frombuffer(data, dtype="<f8", count=3 * n, offset=body + 49 * n).reshape(3, n)
+            moments = moments.T.astype(np.float64, order="C")
             peaks = np.frombuffer(data, dtype=np.uint8, count=n, offset=body + 73 * n).astype(np.int64)
         else:  # format 1: no shape beyond the roundness
             moments, peaks = np.full((n, 3), np.nan), np.zeros(n, dtype=np.int64)
-        return cls(camera_id, frame_index, t_ns, np.ascontiguousarray(cols[0:2].T), cols[2], cols[3], cols[4],
-                   cols[5], merged, np.ascontiguousarray(moments, dtype=np.float64), peaks)  # fmt: skip
+        return cls(
+            camera_id, frame_index, t_ns, xy, cols[0], cols[1], cols[2], cols[3], merged, moments, peaks
+        )
 
 
 _BLOBS_HEAD = struct.Struct("<iqqI")

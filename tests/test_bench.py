@@ -7,6 +7,7 @@ and the files a user reads are there with their keys.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -51,7 +52,14 @@ def test_bench_smoke_writes_json_and_markdown(tmp_path: Path) -> None:
     assert "error" not in overload, overload
     assert {"p99_ms", "frame_period_ms"} <= set(overload) and overload["hogs"] == 2
     assert overload["frame_period_ms"] == pytest.approx(1000 / 240, abs=1e-3)
+    unit = overload["as_unit"]  # the same run with the appliance at its systemd unit's Nice= (-5)
+    assert unit["nice"] == -5 and unit["hogs"] == 2
+    assert "p99_ms" in unit if os.geteuid() == 0 else "CAP_SYS_NICE" in unit["error"]
+    assert "the systemd unit's Nice=-5" in (out / "bench.md").read_text()
     assert result["startup_s"] > 0
+    cpu = result["default_run_cpu_percent"]  # the default run's share of all the cores, beside its status's
+    assert 0 < cpu["machine_percent"] <= 100 and cpu["cores"] == result["machine"]["cores"]
+    assert "CPU of the default `mvcap run`" in (out / "bench.md").read_text()
     assert {"median", "min", "max"} <= set(result["detection_ms_per_frame"])
     assert result["detection_ms_per_frame"]["median"] > 0
     assert result["offline"]["kernels"] in ("numba", "numpy")  # and the NumPy reference measured beside it

@@ -4,6 +4,9 @@ path on both cores: the same blobs, in the same order, as detecting in one proce
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -51,3 +54,19 @@ def test_simulate_with_two_workers_records_the_same_take(tmp_path: Path) -> None
     np.testing.assert_array_equal(ca, cb)
     assert la == lb and len(fa) == 60
     np.testing.assert_array_equal(pa, pb)
+
+
+def test_a_script_without_a_main_guard_is_told_why_its_workers_ended(tmp_path: Path) -> None:
+    script = tmp_path / "no_guard.py"  # spawned workers re-import it, and its pool start fails in them
+    script.write_text(
+        "from appliance.detect_pool import SharedFrameDetector\n"
+        "with SharedFrameDetector([0], (8, 8), n_workers=1):\n"
+        "    pass\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    res = subprocess.run(
+        [sys.executable, str(script)], check=False, capture_output=True, text=True, timeout=120, env=env
+    )
+    assert res.returncode != 0
+    assert "detection worker 0 ended before it was ready" in res.stderr
+    assert "if __name__ == '__main__':" in res.stderr

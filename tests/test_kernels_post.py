@@ -96,7 +96,8 @@ def test_check_counts_and_swap_costs_are_the_references_to_the_bit(cmu_set: Mark
         np.testing.assert_array_equal(swapped, swapped_ref)
 
 
-def _poses(scene_name: str, frames: range, seed: int) -> list[tuple[RigidBodyPose, ...]]:
+def _poses(scene_name: str, frames: range, seed: int) -> tuple[list[tuple[RigidBodyPose, ...]], int]:
+    """Every frame's poses, and how many frame sets the compiled whole-set step (`kernels.rigid_track`) did."""
     scene = get_scene(scene_name)
     rng = np.random.default_rng(seed)
     clutter = rng.uniform([-1200, -1200, 0], [1200, 1200, 1800], (25, 3))
@@ -110,7 +111,7 @@ def _poses(scene_name: str, frames: range, seed: int) -> list[tuple[RigidBodyPos
         # the cameras' agreement on each marker: a marker now and then 10× worse (its blobs merged in a view)
         residual_px = np.where(rng.random(p.shape[0]) < 0.05, 0.3, 0.03)
         out.append(tracker.step(replace(frame, residual_px=residual_px), round(f / scene.rate_hz * 1e9)))
-    return out
+    return out, tracker.compiled_steps
 
 
 @pytest.mark.parametrize(("scene_name", "frames"), [("drone", range(500, 1500)), ("twins", range(900, 1200))])
@@ -118,8 +119,10 @@ def test_body_poses_are_the_references_within_rounding(scene_name: str, frames: 
     """The drone take holds a full occlusion, a return on 3 markers, a missing marker and a ghost next to it;
     the twins cross after an occlusion."""
     with kernels.use("numpy"):
-        ref = _poses(scene_name, frames, 1)
-    out = _poses(scene_name, frames, 1)
+        ref, none = _poses(scene_name, frames, 1)
+    out, whole = _poses(scene_name, frames, 1)
+    # the usual frame set in one compiled call (`kernels.rigid_track`), its weighted refits too
+    assert none == 0 and whole > 0.5 * len(frames)
     measured = 0
     for r_set, o_set in zip(ref, out, strict=True):
         for r, o in zip(r_set, o_set, strict=True):
@@ -142,7 +145,8 @@ def test_the_compiled_gate_is_the_reference_on_a_tracked_body() -> None:
         tracker.step(
             _fused(f, p[np.isfinite(p).all(axis=1)], np.arange(4, dtype=np.int64)), round(f / 120 * 1e9)
         )
-    track = next(iter(tracker._tracks.values()))
+    track = tracker._store.track(0)
+    assert track is not None
     p = scene.positions_mm[110]
     points = p[np.isfinite(p).all(axis=1)] + np.random.default_rng(0).normal(0.0, 0.2, (4, 3))
     idx = np.zeros(1, dtype=np.int64)
@@ -163,3 +167,72 @@ def test_the_compiled_gate_is_the_reference_on_a_tracked_body() -> None:
     np.testing.assert_array_equal(out.nearest, ref[1])
     for o, r in zip(out[2:], ref[2:], strict=True):
         np.testing.assert_allclose(o, r, rtol=0, atol=1e-9)
+
+
+def test_the_compiled_kabsch_rotation_is_lapacks_on_planar_reflected_and_thin_bodies() -> None:
+    """The whole-set step's SVD (one-sided Jacobi, `_numba_post._proper_rotation`) gives the rotation and cross
+    term of `mvcap.geometry.proper_rotation` (LAPACK), on 4-marker bodies flat, mirrored or long and thin."""
+    from mvcap.geometry import proper_rotation
+    from mvcap.kernels import _numba_post
+
+    rng = np.random.default_rng(7)
+    for i in range(600):
+        body = rng.normal(0.0, 60.0, (4, 3)) * [1.0, 1.0, (1.0, 0.0, 1e-6, 1.0)[i % 4]]
+        body *= [1.0, (1.0, 1.0, 1.0, 0.1)[i % 4], 1.0]  # the last kind: thin
+        body -= body.mean(axis=0)
+        r_true, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        fused = body @ r_true.T + rng.normal(0.0, 0.2, (4, 3)) + rng.normal(0.0, 1500.0, 3)
+        h = body.T @ fused  # uncentred, as the tracker forms it
+        r_ref, sv = proper_rotation(h)
+        r = np.empty((3, 3))
+        cross = _numba_post._proper_rotation(h, r)
+        np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), rtol=0, atol=1e-14)
+        assert np.linalg.det(r) > 0
+        assert abs(cross - sv.sum()) <= 1e-14 * abs(sv).sum()
+
+
+def test_bodies_of_different_sizes_are_the_references_whole_set_step_included() -> None:
+    """A 4-marker and a 6-marker body (the batch padded to 6), 25 clutter markers and a marker now and then
+    missing: the same poses, marker IDs and body markers as the NumPy reference, most sets in one call."""
+    from fusion.rigid import define_body
+    from mvcap.world.bodies import DRONE_MM
+
+    wand = np.vstack([DRONE_MM * 1.5, [[40.0, 95.0, 30.0], [-70.0, -20.0, 55.0]]])
+    defs = [define_body("drone", DRONE_MM), define_body("wand", wand)]
+    rng = np.random.default_rng(3)
+    clutter = rng.uniform([-1200, -1200, 0], [1200, 1200, 1800], (25, 3))
+
+    def run() -> tuple[list[tuple[RigidBodyPose, ...]], int]:
+        noise = np.random.default_rng(11)
+        tracker = RigidBodyTracker(defs, 120.0)
+        out = []
+        for f in range(300):
+            turn = 0.01 * f
+            rot = np.array(
+                [[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0, 0, 1.0]]
+            )
+            drone = defs[0].markers_mm @ rot.T + [3.0 * f, 0.0, 1000.0]
+            wand_at = defs[1].markers_mm @ rot + [-500.0, 2.0 * f, 1300.0]
+            if f % 37 == 5:
+                wand_at = wand_at[1:]  # a marker of the wand hidden this frame
+            p = np.vstack([drone, wand_at, clutter])
+            p = p + noise.normal(0.0, 0.15, p.shape)
+            order = noise.permutation(p.shape[0])
+            out.append(tracker.step(_fused(f, p[order], order.astype(np.int64)), round(f / 120 * 1e9)))
+        return out, tracker.compiled_steps
+
+    with kernels.use("numpy"):
+        ref, _ = run()
+    out, whole = run()
+    assert whole > 250
+    for r_set, o_set in zip(ref, out, strict=True):
+        for r, o in zip(r_set, o_set, strict=True):
+            assert r.measured
+            assert (o.status, o.marker_ids.tolist(), o.body_markers.tolist()) == (
+                r.status, r.marker_ids.tolist(), r.body_markers.tolist()
+            )  # fmt: skip
+            np.testing.assert_allclose(o.p_mm, r.p_mm, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(o.q_xyzw, r.q_xyzw, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(o.v_mm_s, r.v_mm_s, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(o.w_rad_s, r.w_rad_s, rtol=0, atol=1e-9)

@@ -233,3 +233,41 @@ def test_a_four_marker_segment_seen_three_of_four_is_labelled_never_turned(
     late = out[30:]
     seen = sum(lab in head for f in late for lab in f.labels)
     assert seen >= 0.9 * 3 * len(late)  # the 3 head markers seen carry their labels from frame 30 on
+
+
+@pytest.mark.parametrize("hidden", ["RWRB", "T10"])
+def test_a_segment_whose_widest_triangle_has_a_hidden_marker_is_labelled_at_once(
+    cmu_set: MarkerSet, hidden: str
+) -> None:
+    """The tracker gives a subject coming into view without some markers: a 5- or 6-marker segment (the right arm,
+    the torso) missing a marker of its widest triangle is found from its other triangles, so the ×0.85 subject
+    carries 40 of its 41 labels within 5 frames, none wrong (it stayed unlabelled for the whole 60 frames
+    when only the widest triangle was searched)."""
+    scene = get_scene(f"subject:{CMU}?scale=0.85&start=400")
+    positions = np.array(scene.positions_mm[:60])
+    positions[:, scene.labels.index(f"Male:{hidden}")] = np.nan
+    out = label_all(cmu_set, fused_frames(positions, seed=1))
+    first = next(
+        (k for k, f in enumerate(out) if sum(lab in cmu_set.markers for lab in f.labels) >= 40), None
+    )
+    assert first is not None and first <= 5, first
+    assert score_labels(out, positions, scene.labels).wrong == 0.0
+
+
+def test_a_larger_subjects_shoulder_keeps_its_label_as_its_arm_moves(cmu_set: MarkerSet) -> None:
+    """The ×1.15 subject's shoulder marker moves 15 % further on its upper arm than the subject learned: its
+    segment's tolerances grow with the segment's scale, so LSHO keeps its label (it lost it for 25 of
+    frames 152-301 through the mock when they did not)."""
+    scene = get_scene(f"subject:{CMU}?scale=1.15&start=300")
+    out = label_all(cmu_set, fused_frames(scene.positions_mm))
+    k = scene.labels.index("Male:LSHO")
+    held = seen = 0
+    for f in out[30:]:
+        truth = scene.positions_mm[f.frame_index, k]
+        if np.all(np.isfinite(truth)):
+            d = np.linalg.norm(f.p_mm - truth, axis=1)
+            r = int(np.argmin(d))
+            seen += int(d[r] < 30.0)
+            held += int(d[r] < 30.0 and f.labels[r] == "Male:LSHO")
+    assert seen > 400 and held >= 0.99 * seen, (held, seen)
+    assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0

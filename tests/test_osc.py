@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_server import ThreadingOSCUDPServer
+from pythonosc.osc_server import BlockingOSCUDPServer
 
 from appliance.compose import build_appliance
 from appliance.config import OscConfig, parse_config
@@ -66,7 +66,7 @@ def test_the_target_must_be_host_and_port() -> None:
 
 
 @pytest.fixture
-def osc_server() -> Iterator[tuple[ThreadingOSCUDPServer, dict[int, dict[str, tuple[float, ...]]]]]:
+def osc_server() -> Iterator[tuple[BlockingOSCUDPServer, dict[int, dict[str, tuple[float, ...]]]]]:
     frames: dict[int, dict[str, tuple[float, ...]]] = {}
     current: list[int] = []
     lock = threading.Lock()
@@ -83,7 +83,9 @@ def osc_server() -> Iterator[tuple[ThreadingOSCUDPServer, dict[int, dict[str, tu
     d = Dispatcher()
     d.map("/mvcap/frame", on_frame)
     d.map("/mvcap/marker/*", on_marker)
-    server = ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+    # one thread, datagrams in order: a bundle's frame message and its markers are never interleaved with the
+    # next bundle's (a threading server handled each datagram on its own thread, and `current` raced)
+    server = BlockingOSCUDPServer(("127.0.0.1", 0), d)
     t = threading.Thread(target=server.serve_forever, name="osc-server", daemon=True)
     t.start()
     try:
@@ -95,7 +97,7 @@ def osc_server() -> Iterator[tuple[ThreadingOSCUDPServer, dict[int, dict[str, tu
 
 @pytest.mark.slow
 def test_no_bundle_is_lost_at_the_live_rate(
-    tmp_path: Path, osc_server: tuple[ThreadingOSCUDPServer, dict[int, dict[str, tuple[float, ...]]]]
+    tmp_path: Path, osc_server: tuple[BlockingOSCUDPServer, dict[int, dict[str, tuple[float, ...]]]]
 ) -> None:
     server, frames = osc_server
     host, port = str(server.server_address[0]), int(server.server_address[1])

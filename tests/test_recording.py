@@ -166,3 +166,33 @@ def test_live_and_offline_frame_sets_share_one_time_rule(tmp_path: Path) -> None
     assert [k for k, _, _ in times["/fusion/tracks"]] == list(range(5))
     framesets = list(RecordingReader(offline).framesets())
     assert [s["frame_index"] for s in framesets] == list(range(5)) and framesets[0]["t_sensor_ns"] == 0
+
+
+def test_the_live_message_is_the_text_json_writes_for_its_markers() -> None:
+    """`LiveFrame.to_json` writes the markers itself (fast): the text must be json.dumps' own, labels with
+    quotes and non-ASCII included, an unlabelled ID named by its number, NaN rows left out."""
+    rng = np.random.default_rng(3)
+    p = rng.normal(0, 800, (5, 3))
+    p[3] = np.nan
+    v = rng.normal(0, 900, (5, 3))
+    v[1, 2] = np.nan  # a velocity not known yet: 0
+    cls = np.array([1, 2, 3, 0, 5], dtype=np.int8)
+    fused = FusedFrame(7, np.array([4, 9, 11, 12, 30]), ('LK"NE', "épaule", "A"), p, v, v, v, cls,
+                       np.ones(5, dtype=np.int16))  # fmt: skip
+    stats: FrameSetStats = {"frame": 7, "cameras": 2, "missing": [1], "late": [], "spread_ns": 7,
+                            "complete": False, "t_exposure_ns": 1, "t_grab_ns": 2}  # fmt: skip
+    blobs = (Blobs2D(0, 7, 1, np.array([[1.234, 2.0]]), radius_px=np.array([1.5])),)
+    for with_blobs in (False, True):
+        live = LiveFrame(fused, blobs, (), stats, {"exposure": 1})
+        text = live.to_json(with_blobs)
+        expected: dict[str, object] = {
+            "frame": 7,
+            "markers": live.markers(),
+            "bodies": [],
+            "timestamps_ns": live.timestamps_ns,
+            "set": {"cameras": 2, "missing": [1], "spread_ns": 7, "complete": False},
+        }
+        if with_blobs:
+            expected["blobs"] = [{"camera": 0, "xy_px": [[1.23, 2.0]], "radius_px": [1.5]}]
+        assert text == json.dumps(expected, separators=(",", ":"))
+        assert [m["label"] for m in json.loads(text)["markers"]] == ['LK"NE', "épaule", "A", "30"]

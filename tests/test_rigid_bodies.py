@@ -191,6 +191,31 @@ def test_a_ghost_inside_the_gate_is_cut_out_by_the_body_distances() -> None:
     assert sorted(pose.body_markers.tolist()) == [0, 2, 3]
 
 
+def test_defining_another_body_keeps_the_tracked_ones_moving_on() -> None:
+    """A body defined (or redefined) while others are tracked: the others keep their filter (their velocity,
+    no restart from rest), whatever their new order; a body whose geometry changed starts again."""
+    drone = define_body("drone", DRONE_MM)
+    prop = define_body("prop", DRONE_MM * 1.6)
+    tracker = RigidBodyTracker([drone, prop], 120.0)
+
+    def markers(f: int) -> FloatArray:
+        rot = Rotation.from_rotvec([0.0, 0.0, 0.01 * f]).as_matrix()
+        at = [np.array([2.0 * f, 0.0, 1000.0]), np.array([-800.0, 1.0 * f, 1200.0])]
+        return np.concatenate([b.markers_mm @ rot.T + p for b, p in zip((drone, prop), at, strict=True)])
+
+    for f in range(30):
+        tracker.step(_fused(f, markers(f)), round(f / 120 * 1e9))
+    bigger = define_body("drone", DRONE_MM * 1.2)  # redefined: another geometry
+    tracker.set_bodies([prop, bigger])
+    prop_pose, drone_pose = tracker.step(_fused(30, markers(30)), round(30 / 120 * 1e9))
+    assert prop_pose.name == "prop" and prop_pose.measured
+    np.testing.assert_allclose(prop_pose.v_mm_s, [0.0, 120.0, 0.0], atol=1.0)  # 1 mm a frame, still known
+    assert (
+        drone_pose.name == "drone"
+    )  # its old track forgotten, and its old markers do not fit its new geometry
+    assert drone_pose.status == BodyStatus.LOST
+
+
 def test_poses_go_to_mcap_one_channel_per_body_and_to_csv(tmp_path: Path) -> None:
     rig: Rig = make_preset("paper")
     body = define_body("wand", DRONE_MM)
@@ -239,7 +264,14 @@ def test_rest_defines_a_body_from_a_sphere_and_the_live_feed_carries_its_pose(tm
     app = create_app(build_appliance(_config(tmp_path)))
     with TestClient(app, base_url="http://127.0.0.1") as c:
         assert c.get("/api/v1/rigid-bodies").json()["definitions"] == []
-        ms = wait_until(lambda: _measured_markers(c), 30.0, "four measured drone markers")
+        seen: list[frozenset[int]] = []
+
+        def settled() -> list[Any]:  # as an operator would: the prop in view, its markers steady, then define
+            ms = _measured_markers(c)
+            seen.append(frozenset(m["id"] for m in ms))
+            return ms if len(seen) >= 10 and len(set(seen[-10:])) == 1 and seen[-1] else []
+
+        ms = wait_until(settled, 30.0, "four drone markers measured steadily for 10 polls")
         centre = np.mean([m["p"] for m in ms], axis=0).tolist()
         r = c.post("/api/v1/rigid-bodies", json={"name": "drone", "centre_mm": centre, "radius_mm": 250.0})
         assert r.status_code == 201, r.text

@@ -154,6 +154,11 @@ class Births(ReIdentification):
         pred = self._uv_pred[np.isin(self._uv_rows, np.flatnonzero(weak))]  # (W, C, 2)
         d2 = ((fr.uv[None] - pred[:, :, None]) ** 2).sum(axis=3)  # (W, C, B)
         near = np.any(d2 <= self.config.max_gate_px**2, axis=0)
+        # A better point needs ≥ `acquire_views` cameras with such a blob (its views are among them): the
+        # usual case, a marker seen by two cameras only, stops here (the rescue was ~9 % of the live fusion).
+        near &= self._free_blobs(fr, weak)
+        if np.count_nonzero(near.any(axis=1)) < self.config.acquire_views:
+            return
         cand, blob = self._candidates(fr, weak, near)
         if len(cand.X) == 0:
             return

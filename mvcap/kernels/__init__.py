@@ -1,13 +1,14 @@
 """The compiled hot path: typed wrappers of the numba kernels, and the choice between them and NumPy.
 
 Owns which backend runs the per-frame-set work and the typed entry points the stages call:
-- detection of one frame (`detect_frame`: components, the batched blobs, what the slow path measures);
+- detection of one frame (`detect_frame`: components and every blob, the batched and the slow path's);
 - undistortion of many cameras' points (`undistort`, Newton per point);
 - the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
 - `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`);
 - the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`);
 - the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
-  (`rigid_gate`, `rigid_correct`), the labeller's rigid-pair check and swap costs (`label_check`, `pair_costs`).
+  (`rigid_gate`, `rigid_correct`; the usual frame set whole: `rigid_track`), the labeller's rigid-pair check
+  and swap costs (`label_check`, `pair_costs`).
 The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview`, `fusion.filter`,
 `fusion.rigid` and `fusion.labeling` stay the reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
 the two equal.
@@ -140,19 +141,19 @@ def _kp() -> Any:
 
 # -- detection ----------------------------------------------------------------------------------------------
 class DetectedFrame(NamedTuple):
-    """`detect_frame`'s result. `cols` (13, K) x, y, area, roundness, peak, merged, central second moments
-    xx, xy, yy (px²), peak count (1: a merged blob's are the caller's to count), window corner x, y and
-    `mvcap.detection._box_masks` row of the batched blobs kept;
-    `boxes` (N, 4) x0, y0, x1, y1 (inclusive) of every component; `slow` (S,) the components the slow path
-    measures, `crowded` (S,) each; `runs` (M, 3) y, x0, x1 and `label` (M,) their component; `floor` the
-    weight floor (grey level)."""
+    """`detect_frame`'s result: the blobs sorted by y then x, as `mvcap.messages.Blobs2D` holds them (`xy_px`
+    (K, 2), `moments_px2` (K, 3), the rest (K,)); `floor` the weight floor (grey level); `nested` whether a
+    blob's box lies strictly inside another's (it may sit in the other's hole, which external contours never
+    see: the caller runs the reference)."""
 
-    cols: FloatArray
-    boxes: IntArray
-    slow: IntArray
-    crowded: BoolArray
-    runs: NDArray[np.int32]
-    label: NDArray[np.int32]
+    xy_px: FloatArray
+    area_px: FloatArray
+    radius_px: FloatArray
+    roundness: FloatArray
+    peak: FloatArray
+    merged: BoolArray
+    moments_px2: FloatArray
+    peak_count: IntArray
     floor: int
     nested: bool
 
@@ -167,10 +168,10 @@ def detect_frame(
     areas_px: tuple[float, float],
     elongations: tuple[float, float, float, float],
 ) -> DetectedFrame:
-    """Threshold, 8-connected components, the weight floor and the batched path's moments of a C-contiguous
-    (H, W) uint8 frame in one pass (`mvcap.detection`'s `_prepare`, `_select` and `_fast_blobs`). `areas_px`
-    min, max; `elongations` max, merge, split, max split. `runs` is a view of this thread's buffer: valid until
-    the thread's next call."""
+    """The blobs of a C-contiguous (H, W) uint8 frame in one call (`mvcap.detection`'s `_prepare`,
+    `_select`, `_fast_blobs` and `_one_blob`): threshold, 8-connected components, the weight floor, the batched
+    blobs on fixed windows and the slow path's on their own ROI. `areas_px` min, max; `elongations` max,
+    merge, split, max split."""
     fixed = background is not None and noise_sigma is not None
     bg = np.nan if background is None else float(background)
     sigma = np.nan if noise_sigma is None else float(noise_sigma)
@@ -179,17 +180,19 @@ def detect_frame(
     if words is None or not words.flags.aligned:  # bytes only, in an array of the type warm_up loaded
         words = np.zeros((height, 0), np.uint64)
         words.flags.writeable = img.flags.writeable
-    args = (int(threshold), fixed, bg, sigma, float(floor_sigmas), int(roi_pad_px),
-            float(areas_px[0]), float(areas_px[1]), *(float(e) for e in elongations))  # fmt: skip
+    cfg = _DETECT_CFG.get((areas_px, elongations))
+    if cfg is None:
+        cfg = _DETECT_CFG[(areas_px, elongations)] = np.array([*areas_px, *elongations], np.float64)
+    args = (int(threshold), fixed, bg, sigma, float(floor_sigmas), int(roi_pad_px), cfg)
     buf = _RUNS.buf
     out = _k().detect(img, words, buf, *args)
-    if not len(out[4]) and len(buf) < height * (
-        width // 2 + 1
-    ):  # more runs than the buffer: every one fits now
+    if not out[10]:  # more runs than the buffer: every one fits in the bigger one
         buf = _RUNS.buf = np.empty((height * (width // 2 + 1), 3), np.int32)
         out = _k().detect(img, words, buf, *args)
-    cols, boxes, slow, crowded, runs, label, floor, nested = out
-    return DetectedFrame(cols, boxes, slow, crowded, runs, label, int(floor), bool(nested))
+    return DetectedFrame(*out[:10])
+
+
+_DETECT_CFG: dict[tuple[tuple[float, float], tuple[float, float, float, float]], FloatArray] = {}
 
 
 class _RunsBuffer(threading.local):
@@ -200,15 +203,6 @@ class _RunsBuffer(threading.local):
 
 
 _RUNS = _RunsBuffer()
-
-
-def component_mask(frame: DetectedFrame, component: int) -> NDArray[np.uint8]:
-    """(h, w) uint8 of one component's box: 255 on its pixels (for its contour, as cv2.findContours traces)."""
-    x0, y0, x1, y1 = (int(v) for v in frame.boxes[component])
-    mask: NDArray[np.uint8] = _k().component_mask(
-        frame.runs, frame.label, int(component), x0, y0, x1 - x0 + 1, y1 - y0 + 1
-    )
-    return mask
 
 
 # -- undistortion ---------------------------------------------------------------------------------------------
@@ -402,6 +396,57 @@ def rigid_correct(
     return p_out, r_out, q_out
 
 
+class RigidTracked(NamedTuple):
+    """`rigid_track`'s result, per body (B,): the fit's position `t_mm` (B, 3), the filter's rotation
+    `q_xyzw` (B, 4), velocities `v_mm_s`, `w_rad_s` (B, 3), `rms_mm` (B,) and the fused `marker_ids` (B, Kmax)
+    used (-1 past a body's markers)."""
+
+    t_mm: FloatArray
+    q_xyzw: FloatArray
+    v_mm_s: FloatArray
+    w_rad_s: FloatArray
+    rms_mm: FloatArray
+    marker_ids: IntArray
+
+
+def _own(a: NDArray[Any], dtype: np.dtype[Any]) -> NDArray[Any]:
+    """`a` as the C-contiguous, writable array of `dtype` the kernels were loaded with (a copy only if not:
+    another layout would compile another specialisation in the live path)."""
+    if a.dtype is dtype:
+        flags = a.flags
+        if flags.c_contiguous and flags.writeable:
+            return a
+    return np.array(a, dtype=dtype, order="C")
+
+
+_F64, _I64, _I8 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.int8)
+
+
+def rigid_track(
+    fused: tuple[FloatArray, NDArray[np.int8], FloatArray, IntArray],
+    bodies: tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray],
+    state: tuple[FloatArray, FloatArray, FloatArray, FloatArray, IntArray],
+    clock: tuple[int, int, int],
+    params: FloatArray,
+) -> RigidTracked | None:
+    """`fusion.rigid.RigidBodyTracker.step`'s usual frame set in one call: every body tracked and found in its
+    gate on points of its own, each fit clean; then the weighted refit and the SE(3) filter's correction, the
+    `state` updated in place. None (the state untouched) when the frame set needs the body-by-body way.
+    `fused` p (N, 3) mm, class (N,), residual px (N,) (or (0,)), IDs (N,); `bodies` `rigid_gate`'s; `state`
+    p (B, 3), R (B, 3, 3), v (B, 3), ω (B, 3), and (B, 5) alive, coast, updates, t_ns, frame of the last fit;
+    `clock` t_ns, frame index, predicted class; `params` (10,) (`mvcap.kernels._numba_post.rigid_track`)."""
+    p, cls, res, ids = fused
+    far = bodies[0]
+    n_b, k_max = far.shape[0], far.shape[1]
+    out = (np.empty((n_b, 3)), np.empty((n_b, 4)), np.empty((n_b, 3)), np.empty((n_b, 3)), np.empty(n_b),
+           np.empty((n_b, k_max), np.int64))  # fmt: skip
+    ok = _kp().rigid_track(
+        _own(p, _F64), _own(cls, _I8), _own(res, _F64), _own(ids, _I64), *bodies, *state,
+        *clock, params, *out,
+    )  # fmt: skip
+    return RigidTracked(*out) if ok else None
+
+
 # -- labelling ---------------------------------------------------------------------------------------------
 def label_check(
     where_mm: FloatArray,
@@ -515,10 +560,9 @@ def _load_every_kernel() -> None:
         img = np.zeros((32, width), np.uint8)
         img[10:13, 10:13] = 200
         img[20:30, 2:5] = 200
-        frame = detect_frame(img, 60, None, None, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
+        detect_frame(img, 60, None, None, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
         img.flags.writeable = False  # frames in shared memory or from a replay are read-only: their own type
         detect_frame(img, 60, 10.0, 2.0, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
-        component_mask(frame, 0)
     xy = np.zeros(2)
     cam = np.zeros(2, np.int64)
     for general in (False, True):
@@ -547,6 +591,12 @@ def _load_every_kernel() -> None:
     rigid_gate(np.ones((3, 3)), body, track, np.zeros(1), np.ones(1), 0.5)
     ones = np.ones(1)
     rigid_correct(track[:2], track[:2], (np.zeros((1, 3)), np.zeros((1, 3))), ones, (ones, ones, ones))
+    fused = (np.ones((3, 3)), np.ones(3, np.int8), np.ones(3), np.arange(3, dtype=np.int64))
+    no_weights = (*fused[:2], np.zeros(0), fused[3])
+    params = np.array([120.0, 10.0, 5.0, 60.0, 0.5, 0.8, 0.3, 0.85, 0.0025, 2.0])
+    for f in (fused, no_weights):
+        p, r, v, w = (a.copy() for a in track)
+        rigid_track(f, body, (p, r, v, w, np.array([[1, 0, 1, 0, 0]], np.int64)), (1, 1, 2), params)
     where, pair = np.zeros((2, 3)), np.zeros(1, np.int64)
     label_check(where, (pair, pair + 1, np.ones(1, np.bool_), ones, ones), np.zeros(2, np.int64), 3)
     pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))

@@ -7,7 +7,7 @@ parallel. Untyped for mypy (numba has no stubs): only `mvcap.kernels` calls thes
 """
 
 # mypy: ignore-errors
-# ruff: noqa: PLR0915, C901, SIM110  (kernels: long loops, spelled out for the compiler)
+# ruff: noqa: PLR0912, PLR0915, C901, SIM110  (kernels: long loops, spelled out for the compiler)
 
 from __future__ import annotations
 
@@ -62,44 +62,73 @@ def _tail_hit(row, start, threshold):
 
 
 @njit(**_JIT)
+def _close(runs, n, y, x0, x1):
+    """Append run (y, x0, x1) at index n; the new count, or −1 when `runs` is full."""
+    if n == runs.shape[0]:
+        return -1
+    runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, x1
+    return n + 1
+
+
+_CHUNK = 8  # words (64 bytes) tested together before any is looked at
+
+
+@njit(**_JIT)
+def _byte_runs(row, lo, hi, threshold, runs, n, y, in_run, x0):
+    """Bytes lo..hi−1 of row y, one by one, into `runs` (a run open at lo goes on): (n or −1 when full, whether a
+    run is open at hi, its start)."""
+    for x in range(lo, hi):
+        if row[x] > threshold:
+            if not in_run:
+                in_run = True
+                x0 = x
+        elif in_run:
+            n = _close(runs, n, y, x0, x - 1)
+            if n < 0:
+                return n, in_run, x0
+            in_run = False
+    return n, in_run, x0
+
+
+@njit(**_JIT)
 def _row_runs(row, words, y, threshold, add, high_only, runs, n):
-    """Append row y's runs of bytes > threshold to `runs` (cap, 3) from index n, skipping the words (8 bytes)
-    without one; returns the new count, or −1 when `runs` is full."""
+    """Append row y's runs of bytes > threshold to `runs` (cap, 3) from index n, skipping the chunks of 64
+    bytes and then the words (8 bytes) without one; returns the new count, or −1 when `runs` is full."""
     W = row.shape[0]
     n_words = words.shape[1]
     in_run = False
     x0 = 0
-    for wi in range(n_words + 1):
-        if wi < n_words:
+    for c0 in range(0, n_words, _CHUNK):
+        c1 = min(c0 + _CHUNK, n_words)
+        acc = _ZERO
+        for wi in range(c0, c1):
+            word = words[y, wi]
+            acc |= ((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word
+        if (acc & _HIGH) == _ZERO:
+            if in_run:  # a run ends at the chunk's edge
+                n = _close(runs, n, y, x0, 8 * c0 - 1)
+                if n < 0:
+                    return n
+                in_run = False
+            continue
+        for wi in range(c0, c1):
             word = words[y, wi]
             hit = ((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word
-            lo, hi = 8 * wi, 8 * wi + 8
             if (hit & _HIGH) == _ZERO:
                 if in_run:  # a run ends at the word's edge
-                    if n == runs.shape[0]:
-                        return -1
-                    runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, lo - 1
-                    n += 1
+                    n = _close(runs, n, y, x0, 8 * wi - 1)
+                    if n < 0:
+                        return n
                     in_run = False
                 continue
-        else:
-            lo, hi = 8 * n_words, W  # the bytes past the last whole word
-        for x in range(lo, hi):
-            if row[x] > threshold:
-                if not in_run:
-                    in_run = True
-                    x0 = x
-            elif in_run:
-                if n == runs.shape[0]:
-                    return -1
-                runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, x - 1
-                n += 1
-                in_run = False
+            n, in_run, x0 = _byte_runs(row, 8 * wi, 8 * wi + 8, threshold, runs, n, y, in_run, x0)
+            if n < 0:
+                return n
+    n, in_run, x0 = _byte_runs(row, 8 * n_words, W, threshold, runs, n, y, in_run, x0)  # past the last word
+    if n < 0:
+        return n
     if in_run:
-        if n == runs.shape[0]:
-            return -1
-        runs[n, 0], runs[n, 1], runs[n, 2] = y, x0, W - 1
-        n += 1
+        n = _close(runs, n, y, x0, W - 1)
     return n
 
 
@@ -180,42 +209,195 @@ def _floor_level(img, threshold, bg_fixed, bg, sigma, floor_sigmas):
     return int(min(threshold - 1, np.rint(bg + floor_sigmas * sigma)))
 
 
-@njit(**_JIT)
-def detect(
-    img,
-    words,
-    runs_buf,
-    threshold,
-    bg_fixed,
-    bg,
-    sigma,
-    floor_sigmas,
-    pad,
-    min_area,
-    max_area,
-    max_elongation,
-    merge_elongation,
-    split_elongation,
-    max_split_elongation,
-):
-    """One frame: components, the batched path's blobs and what the slow path must measure.
+_PEAK_SHARE = 0.5  # `mvcap.detection._PEAK_SHARE`, `_PEAK_RADIUS_PX`
+_PEAK_RADIUS = 2
 
-    Returns cols (13, K) x, y, area, roundness, peak, merged, central moments xx, xy, yy, peak count (1),
-    window corner x, y and `_box_masks` row of the batched blobs kept; boxes (N, 4) x0, y0, x1,
-    y1 of every component; slow (S,) components for `mvcap.detection._one_blob` and crowded (S,) each; the runs
-    and their labels (to rebuild a slow blob's contour); the weight floor; whether a box lies strictly inside
-    another (a blob in a ring's hole: the reference's external contours never see it)."""
+
+@njit(**_JIT)
+def _peaks(wt):
+    """`mvcap.detection._peak_counts` of one blob's weights (h, w): local maxima over a (5, 5) neighbourhood
+    in the top half of its range, ties to the first pixel in raster order."""
+    h, w = wt.shape
+    top = 0.0
+    for y in range(h):
+        for x in range(w):
+            top = max(top, wt[y, x])
+    count = 0
+    for y in range(h):
+        for x in range(w):
+            v0 = wt[y, x]
+            if not (v0 > 0 and v0 >= _PEAK_SHARE * top):
+                continue
+            v = v0 - (y * w + x) * 1e-6  # the reference's tie-break
+            peak = True
+            for yy in range(max(y - _PEAK_RADIUS, 0), min(y + _PEAK_RADIUS + 1, h)):
+                for xx in range(max(x - _PEAK_RADIUS, 0), min(x + _PEAK_RADIUS + 1, w)):
+                    if wt[yy, xx] - (yy * w + xx) * 1e-6 > v:
+                        peak = False
+            if peak:
+                count += 1
+    return count
+
+
+@njit(**_JIT)
+def _shape(m00, m10, m01, m20, m11, m02):
+    """`mvcap.detection._central` and `_shape`: μ20, μ11, μ02, roundness and the major axis's angle (rad)."""
+    cx, cy = m10 / m00, m01 / m00
+    a, b, c = m20 - m10 * cx, m11 - m10 * cy, m02 - m01 * cy
+    half = 0.5 * (a - c)
+    half_diff = math.sqrt(half * half + b * b)
+    mean = 0.5 * (a + c)
+    lam1, lam2 = mean + half_diff, max(mean - half_diff, 0.0)
+    roundness = math.sqrt(lam2 / lam1) if lam1 > 0 else 1.0
+    return a, b, c, roundness, 0.5 * math.atan2(2 * b, a - c)
+
+
+@njit(**_JIT)
+def _filled_mask(runs, label, comp, bx0, by0, w, h, x0, y0, rw, rh, grow):
+    """(rh, rw) 0/1 of the ROI with corner (x0, y0): the component's outer contour filled (its pixels and
+    its holes, as cv2.drawContours fills it) in its box (corner bx0, by0, w × h), dilated `grow` times by a
+    3 × 3 square (Chebyshev distance ≤ grow)."""
+    grid = np.zeros((h + 2, w + 2), np.uint8)  # 1: the component; 2: background reached from outside
+    for r in range(runs.shape[0]):
+        if label[r] == comp:
+            grid[runs[r, 0] - by0 + 1, runs[r, 1] - bx0 + 1 : runs[r, 2] - bx0 + 2] = 1
+    stack = np.empty((h + 2) * (w + 2), np.int64)
+    stack[0] = 0
+    grid[0, 0] = 2
+    top = 1
+    while top:  # 4-connected flood of the background from the frame around the box
+        top -= 1
+        y, x = divmod(stack[top], w + 2)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            yy, xx = y + dy, x + dx
+            if 0 <= yy < h + 2 and 0 <= xx < w + 2 and grid[yy, xx] == 0:
+                grid[yy, xx] = 2
+                stack[top] = yy * (w + 2) + xx
+                top += 1
+    rows = np.zeros((rh, rw), np.uint8)  # dilated along x, then along y
+    for y in range(h):
+        ry = y + by0 - y0
+        for x in range(w):
+            if grid[y + 1, x + 1] != 2:
+                rx = x + bx0 - x0
+                for xx in range(max(rx - grow, 0), min(rx + grow + 1, rw)):
+                    rows[ry, xx] = 1
+    mask = np.zeros((rh, rw), np.float64)
+    for y in range(rh):
+        for x in range(rw):
+            if rows[y, x]:
+                for yy in range(max(y - grow, 0), min(y + grow + 1, rh)):
+                    mask[yy, x] = 1.0
+    return mask
+
+
+@njit(**_JIT)
+def _slow_blob(img, runs, label, comp, box, crowd, floor, threshold, pad, cfg, out, k):
+    """`mvcap.detection._one_blob`: blob `comp` measured on its own padded ROI (masked by its filled, dilated
+    contour if crowded), split along its minor axis if it is two; its rows written to `out` from column k.
+    `cfg`: min and max area, max, merge, split and max split elongation. Returns the new column count."""
     H, W = img.shape
+    bx0, by0, bx1, by1 = box[0], box[1], box[2], box[3]
+    area = 0
+    for y in range(by0, by1 + 1):
+        for x in range(bx0, bx1 + 1):
+            if img[y, x] > threshold:
+                area += 1
+    if not cfg[0] <= area <= cfg[1]:
+        return k
+    x0, y0 = max(bx0 - pad, 0), max(by0 - pad, 0)
+    rw, rh = min(bx1 + pad + 1, W) - x0, min(by1 + pad + 1, H) - y0
+    wt = np.empty((rh, rw))
+    peak = 0
+    for y in range(rh):
+        for x in range(rw):
+            v = np.int64(img[y0 + y, x0 + x])
+            peak = max(peak, v)
+            wt[y, x] = min(max(v - floor, 0), 255)  # cv2.subtract: saturated
+    if crowd:
+        wt *= _filled_mask(
+            runs, label, comp, bx0, by0, bx1 - bx0 + 1, by1 - by0 + 1, x0, y0, rw, rh, max(pad, 1)
+        )
+    m00 = m10 = m01 = m20 = m11 = m02 = 0.0  # cv2.moments: sums of integers, exact
+    for y in range(rh):
+        for x in range(rw):
+            v = wt[y, x]
+            m00 += v
+            m10 += v * x
+            m01 += v * y
+            m20 += v * x * x
+            m11 += v * x * y
+            m02 += v * y * y
+    if m00 <= 0:
+        return k
+    cx, cy = m10 / m00, m01 / m00
+    mu20, mu11, mu02, roundness, angle = _shape(m00, m10, m01, m20, m11, m02)
+    if roundness * cfg[2] < 1.0:
+        return k
+    merged = roundness * cfg[3] < 1.0
+    peaks = _peaks(wt) if merged else 1
+    split = merged and roundness * cfg[4] <= 1.0 <= roundness * cfg[5]
+    if split:  # `mvcap.detection._split`: the halves either side of the minor axis
+        c, s = math.cos(angle), math.sin(angle)
+        t0 = x0a = y0a = t1 = x1a = y1a = 0.0
+        for y in range(rh):
+            for x in range(rw):
+                v = wt[y, x]
+                if (x - cx) * c + (y - cy) * s > 0:
+                    t0 += v
+                    x0a += v * x
+                    y0a += v * y
+                else:
+                    t1 += v
+                    x1a += v * x
+                    y1a += v * y
+        if t0 > 0 and t1 > 0:
+            centres = ((x0a / t0, y0a / t0), (x1a / t1, y1a / t1))
+        else:
+            centres = ((cx, cy), (np.nan, np.nan))
+    else:
+        centres = ((cx, cy), (np.nan, np.nan))
+    for px, py in centres:
+        if math.isnan(px):
+            continue
+        out[0, k], out[1, k] = x0 + px, y0 + py
+        out[2, k] = area / 2 if split else area
+        out[3, k] = roundness
+        out[4, k] = peak
+        out[5, k] = 1.0 if merged else 0.0
+        out[6, k], out[7, k], out[8, k] = mu20 / m00, mu11 / m00, mu02 / m00
+        out[9, k] = peaks
+        k += 1
+    return k
+
+
+@njit(**_JIT)
+def detect(img, words, runs_buf, threshold, bg_fixed, bg, sigma, floor_sigmas, pad, cfg):
+    """One frame's blobs, as `mvcap.detection.detect_blobs` finds them: components, the batched path on fixed
+    windows (`_fast_blobs`) and the slow path on each blob's own ROI (`_one_blob`). `cfg`: min and max area,
+    max, merge, split and max split elongation.
+
+    Returns the blobs sorted by y then x: xy (K, 2), area, radius, roundness, peak, merged, central second
+    moments (K, 3) xx, xy, yy (px²) and peak count; the weight floor; whether a box lies strictly inside
+    another (a blob in a ring's hole, which the reference's external contours never see: the caller
+    then runs the reference); False for the last when `runs_buf` was too small (the caller retries)."""
+    H, W = img.shape
+    min_area, max_area, max_elongation, merge_elongation = cfg[0], cfg[1], cfg[2], cfg[3]
+    split_elongation, max_split_elongation = cfg[4], cfg[5]
     runs, label, n = _runs(img, words, threshold, runs_buf)
-    if n < 0:  # more runs than the buffer holds: the caller retries with a bigger one
+    if n < 0:  # more runs than the buffer holds
+        e = np.empty(0)
         return (
-            np.empty((13, 0)),
-            np.empty((0, 4), np.int64),
-            np.empty(0, np.int64),
+            np.empty((0, 2)),
+            e,
+            e,
+            e,
+            e,
             np.empty(0, np.bool_),
-            runs,
-            label,
-            -1,
+            np.empty((0, 3)),
+            np.empty(0, np.int64),
+            0,
+            False,
             False,
         )
     floor = _floor_level(img, threshold, bg_fixed, bg, sigma, floor_sigmas)
@@ -232,9 +414,10 @@ def detect(
         boxes[c, 3] = max(boxes[c, 3], runs[r, 0])
     fit = max(_WINDOW - 2 * pad, 0) if min(W, H) >= _WINDOW else 0
     inside_x, inside_y = 2 * (W - _WINDOW) + 1, 2 * (H - _WINDOW) + 1
-    cols = np.empty((13, n))
+    cols = np.empty((10, 2 * n))  # a split blob gives two
     slow = np.empty(n, np.int64)
     crowded = np.zeros(n, np.bool_)
+    window = np.zeros((_WINDOW, _WINDOW))
     k = 0
     s = 0
     nested = False  # a box strictly inside another: the component may sit in the other's hole
@@ -308,20 +491,32 @@ def detect(
         cols[6, k] = float(m20) / f00 - mx * mx  # central second moments, px²
         cols[7, k] = float(m11) / f00 - mx * my
         cols[8, k] = float(m02) / f00 - my * my
-        cols[9, k] = 1.0  # peak count: the caller counts a merged blob's peaks
-        cols[10, k], cols[11, k], cols[12, k] = cx, cy, w + (_WINDOW + 1) * h
+        cols[9, k] = 1.0
+        if merged:  # its peaks, on the window's weights within its padded box (`_fast_blobs`)
+            window[:] = 0.0
+            for yy in range(y0 - pad, y1 + pad + 1):
+                for xx in range(x0 - pad, x1 + pad + 1):
+                    window[yy - cy, xx - cx] = min(max(np.int64(img[yy, xx]) - floor, 0), 255)
+            cols[9, k] = _peaks(window)
         k += 1
-    return cols[:, :k].copy(), boxes, slow[:s].copy(), crowded[:s].copy(), runs, label, floor, nested
-
-
-@njit(**_JIT)
-def component_mask(runs, label, component, x0, y0, w, h):
-    """(h, w) uint8: 255 on the pixels of `component`, its box's corner at (x0, y0)."""
-    mask = np.zeros((h, w), np.uint8)
-    for r in range(runs.shape[0]):
-        if label[r] == component:
-            mask[runs[r, 0] - y0, runs[r, 1] - x0 : runs[r, 2] - x0 + 1] = 255
-    return mask
+    for j in range(s):
+        k = _slow_blob(
+            img, runs, label, slow[j], boxes[slow[j]], crowded[j], floor, threshold, pad, cfg, cols, k
+        )
+    order = np.argsort(cols[0, :k], kind="mergesort")  # np.lexsort((x, y)): by y, then x
+    order = order[np.argsort(cols[1, :k][order], kind="mergesort")]
+    xy, mom = np.empty((k, 2)), np.empty((k, 3))
+    area, radius, roundness, peak = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
+    merged, peaks = np.empty(k, np.bool_), np.empty(k, np.int64)
+    for j in range(k):
+        o = order[j]
+        xy[j, 0], xy[j, 1] = cols[0, o], cols[1, o]
+        area[j] = cols[2, o]
+        radius[j] = math.sqrt(cols[2, o] / math.pi)
+        roundness[j], peak[j], merged[j] = cols[3, o], cols[4, o], cols[5, o] > 0.5
+        mom[j, 0], mom[j, 1], mom[j, 2] = cols[6, o], cols[7, o], cols[8, o]
+        peaks[j] = np.int64(cols[9, o])
+    return xy, area, radius, roundness, peak, merged, mom, peaks, floor, nested, True
 
 
 # -- undistortion (reference: mvcap.geometry._undistort_radial / _undistort_general) -------------------------

@@ -30,6 +30,7 @@ def _exp_rows(w, out):
     for b in range(n):
         th2[b] = w[b, 0] * w[b, 0] + w[b, 1] * w[b, 1] + w[b, 2] * w[b, 2]
         big = max(big, th2[b])
+    k = np.empty((3, 3))
     for b in range(n):
         t2 = th2[b]
         if big < 1e-2:
@@ -41,11 +42,171 @@ def _exp_rows(w, out):
             th = math.sqrt(t2)
             a, c = math.sin(th) / th, (1.0 - math.cos(th)) / t2
         x, y, z = w[b, 0], w[b, 1], w[b, 2]
-        k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        k[0, 0], k[0, 1], k[0, 2] = 0.0, -z, y
+        k[1, 0], k[1, 1], k[1, 2] = z, 0.0, -x
+        k[2, 0], k[2, 1], k[2, 2] = -y, x, 0.0
         for i in range(3):
             for j in range(3):
                 kk = k[i, 0] * k[0, j] + k[i, 1] * k[1, j] + k[i, 2] * k[2, j]
                 out[b, i, j] = (1.0 if i == j else 0.0) + a * k[i, j] + c * kk
+
+
+@njit(**_JIT)
+def _predict_rows(p, r, v, w, dt, p_pred, r_pred):
+    """`fusion.rigid._gate_reference`'s prediction of bodies (B,): p + v·dt and exp(ω·dt)·R (`_exp_rows`, the
+    series chosen for the whole batch)."""
+    n_b = p.shape[0]
+    rot = np.empty((n_b, 3, 3))
+    wdt = np.empty((n_b, 3))
+    for b in range(n_b):
+        for i in range(3):
+            wdt[b, i] = w[b, i] * dt[b]
+            p_pred[b, i] = p[b, i] + v[b, i] * dt[b]
+    _exp_rows(wdt, rot)
+    for b in range(n_b):
+        for i in range(3):
+            for j in range(3):
+                r_pred[b, i, j] = (
+                    rot[b, i, 0] * r[b, 0, j] + rot[b, i, 1] * r[b, 1, j] + rot[b, i, 2] * r[b, 2, j]
+                )
+
+
+@njit(**_JIT)
+def _proper_rotation(h, r_out):
+    """`mvcap.geometry.proper_rotation` of h (3, 3) into r_out (3, 3): R = V diag(1, 1, d) Uᵀ of H = U Σ Vᵀ,
+    d = det(U Vᵀ); returns the cross term tr(R H) = σ₁ + σ₂ + d·σ₃. The SVD by one-sided Jacobi (Hestenes:
+    plane rotations on the right until H V has orthogonal columns, U Σ): a few sweeps of 3 rotations, a tenth
+    of LAPACK's call on a 3 × 3; U's third column is u₁ × u₂, so a tiny σ₃ (a planar body) costs no accuracy.
+    The same R as LAPACK's to rounding wherever R is unique (σ₂ > σ₃); `_proper_rotation_lapack` below it."""
+    a = np.empty((3, 3))
+    v = np.zeros((3, 3))
+    for i in range(3):
+        v[i, i] = 1.0
+        for j in range(3):
+            a[i, j] = h[i, j]
+    for _sweep in range(30):
+        rotated = False
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            al = a[0, p] * a[0, p] + a[1, p] * a[1, p] + a[2, p] * a[2, p]
+            be = a[0, q] * a[0, q] + a[1, q] * a[1, q] + a[2, q] * a[2, q]
+            ga = a[0, p] * a[0, q] + a[1, p] * a[1, q] + a[2, p] * a[2, q]
+            if abs(ga) <= 1e-16 * math.sqrt(al * be):
+                continue
+            rotated = True
+            ze = (be - al) / (2.0 * ga)
+            t = math.copysign(1.0, ze) / (abs(ze) + math.sqrt(1.0 + ze * ze))
+            c = 1.0 / math.sqrt(1.0 + t * t)
+            s = c * t
+            for i in range(3):
+                x, y = a[i, p], a[i, q]
+                a[i, p], a[i, q] = c * x - s * y, s * x + c * y
+                x, y = v[i, p], v[i, q]
+                v[i, p], v[i, q] = c * x - s * y, s * x + c * y
+        if not rotated:
+            break
+    n0 = math.sqrt(a[0, 0] * a[0, 0] + a[1, 0] * a[1, 0] + a[2, 0] * a[2, 0])
+    n1 = math.sqrt(a[0, 1] * a[0, 1] + a[1, 1] * a[1, 1] + a[2, 1] * a[2, 1])
+    n2 = math.sqrt(a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2] + a[2, 2] * a[2, 2])
+    k3 = 0 if n0 <= n1 and n0 <= n2 else (1 if n1 <= n2 else 2)  # the smallest singular value's column
+    k1, k2 = (1, 2) if k3 == 0 else ((0, 2) if k3 == 1 else (0, 1))
+    s1, s2 = (n0, n1, n2)[k1], (n0, n1, n2)[k2]
+    if not s2 > 1e-200 * s1 or not np.isfinite(s1):
+        return _proper_rotation_lapack(h, r_out)  # rank 1 or worse (collinear points), or not finite
+    u1 = np.empty(3)
+    u2 = np.empty(3)
+    for i in range(3):
+        u1[i], u2[i] = a[i, k1] / s1, a[i, k2] / s2
+    u3x, u3y, u3z = (
+        u1[1] * u2[2] - u1[2] * u2[1],
+        u1[2] * u2[0] - u1[0] * u2[2],
+        u1[0] * u2[1] - u1[1] * u2[0],
+    )
+    s3 = u3x * a[0, k3] + u3y * a[1, k3] + u3z * a[2, k3]  # signed: H v₃ = s3 u₃
+    det_v = (
+        v[0, k1] * (v[1, k2] * v[2, k3] - v[2, k2] * v[1, k3])
+        - v[1, k1] * (v[0, k2] * v[2, k3] - v[2, k2] * v[0, k3])
+        + v[2, k1] * (v[0, k2] * v[1, k3] - v[1, k2] * v[0, k3])
+    )
+    d = 1.0 if det_v > 0 else -1.0  # det U = +1 by construction: d = det V
+    u3 = (u3x, u3y, u3z)
+    for i in range(3):
+        for j in range(3):
+            r_out[i, j] = v[i, k1] * u1[j] + v[i, k2] * u2[j] + d * v[i, k3] * u3[j]
+    return s1 + s2 + d * s3
+
+
+@njit(**_JIT)
+def _proper_rotation_lapack(h, r_out):
+    """`_proper_rotation` by LAPACK's SVD (as `mvcap.geometry.proper_rotation`): its degenerate cases."""
+    u, sv, vt = np.linalg.svd(h)
+    det = (
+        u[0, 0] * (u[1, 1] * u[2, 2] - u[1, 2] * u[2, 1])
+        - u[0, 1] * (u[1, 0] * u[2, 2] - u[1, 2] * u[2, 0])
+        + u[0, 2] * (u[1, 0] * u[2, 1] - u[1, 1] * u[2, 0])
+    ) * (
+        vt[0, 0] * (vt[1, 1] * vt[2, 2] - vt[1, 2] * vt[2, 1])
+        - vt[0, 1] * (vt[1, 0] * vt[2, 2] - vt[1, 2] * vt[2, 0])
+        + vt[0, 2] * (vt[1, 0] * vt[2, 1] - vt[1, 1] * vt[2, 0])
+    )  # det(U Vᵀ) = det U · det Vᵀ = ±1
+    d = 1.0 if det > 0 else (-1.0 if det < 0 else 0.0)
+    for i in range(3):
+        for j in range(3):
+            r_out[i, j] = vt[0, i] * u[j, 0] + vt[1, i] * u[j, 1] + d * vt[2, i] * u[j, 2]
+    return sv[0] + sv[1] + d * sv[2]
+
+
+@njit(**_JIT)
+def _gate_fit(b, points, cand, n_p, far, centred, centroid, centred_sq, count, p_pred, r_pred, gate, nearest, r_fit,
+              t_fit, rms, h):  # fmt: skip
+    """Body b of `rigid_gate`: its markers' nearest points among the points cand[:n_p] into nearest[b]; when
+    every marker has one inside the gate, the Kabsch fit on them into r_fit[b], t_fit[b], rms[b] and True."""
+    k_max = far.shape[1]
+    full = True
+    g2 = gate * gate
+    for k in range(k_max):
+        x = r_pred[b, 0, 0] * far[b, k, 0] + r_pred[b, 0, 1] * far[b, k, 1] + r_pred[b, 0, 2] * far[b, k, 2]
+        y = r_pred[b, 1, 0] * far[b, k, 0] + r_pred[b, 1, 1] * far[b, k, 1] + r_pred[b, 1, 2] * far[b, k, 2]
+        z = r_pred[b, 2, 0] * far[b, k, 0] + r_pred[b, 2, 1] * far[b, k, 1] + r_pred[b, 2, 2] * far[b, k, 2]
+        x, y, z = x + p_pred[b, 0], y + p_pred[b, 1], z + p_pred[b, 2]
+        best, arg = np.inf, 0
+        for c in range(n_p):
+            n = cand[c]
+            dx, dy, dz = x - points[n, 0], y - points[n, 1], z - points[n, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < best:
+                best, arg = d2, n
+        nearest[b, k] = arg
+        if k < count[b] and not best < g2:
+            full = False
+    if not full:
+        return False
+    kn = count[b]
+    cq = np.zeros(3)
+    q2 = 0.0
+    for i in range(3):
+        for j in range(3):
+            h[i, j] = 0.0
+    for k in range(k_max):
+        q = points[nearest[b, k]]
+        for i in range(3):
+            for j in range(3):
+                h[i, j] += centred[b, k, i] * q[j]
+        if k < kn:
+            for i in range(3):
+                cq[i] += q[i]
+            q2 += q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
+    for i in range(3):
+        cq[i] /= kn
+    cross = _proper_rotation(h, r_fit[b])
+    q2 -= kn * (cq[0] * cq[0] + cq[1] * cq[1] + cq[2] * cq[2])
+    rms[b] = math.sqrt(max(q2 + centred_sq[b] - 2.0 * cross, 0.0) / kn)
+    for i in range(3):
+        t_fit[b, i] = cq[i] - (
+            r_fit[b, i, 0] * centroid[b, 0]
+            + r_fit[b, i, 1] * centroid[b, 1]
+            + r_fit[b, i, 2] * centroid[b, 2]
+        )
+    return True
 
 
 @njit(**_JIT)
@@ -57,100 +218,19 @@ def rigid_gate(points, far, centred, centroid, centred_sq, count, p, r, v, w, dt
     marker in the gate and RMS ≤ `fast_rms`), nearest (B, Kmax), R (B, 3, 3), t (B, 3), rms (B,), p_pred
     (B, 3), r_pred (B, 3, 3)."""
     n_b, k_max = far.shape[0], far.shape[1]
-    n_p = points.shape[0]
-    rot = np.empty((n_b, 3, 3))
-    wdt = np.empty((n_b, 3))
-    p_pred = np.empty((n_b, 3))
-    for b in range(n_b):
-        for i in range(3):
-            wdt[b, i] = w[b, i] * dt[b]
-            p_pred[b, i] = p[b, i] + v[b, i] * dt[b]
-    _exp_rows(wdt, rot)
-    r_pred = np.empty((n_b, 3, 3))
-    for b in range(n_b):
-        for i in range(3):
-            for j in range(3):
-                r_pred[b, i, j] = (
-                    rot[b, i, 0] * r[b, 0, j] + rot[b, i, 1] * r[b, 1, j] + rot[b, i, 2] * r[b, 2, j]
-                )
+    p_pred, r_pred = np.empty((n_b, 3)), np.empty((n_b, 3, 3))
+    _predict_rows(p, r, v, w, dt, p_pred, r_pred)
     good = np.zeros(n_b, np.bool_)
     nearest = np.zeros((n_b, k_max), np.int64)
     r_fit = np.zeros((n_b, 3, 3))
     t_fit = np.zeros((n_b, 3))
     rms = np.full(n_b, np.inf)
     h = np.empty((3, 3))
+    every = np.arange(points.shape[0])
     for b in range(n_b):
-        full = True
-        g2 = gate[b] * gate[b]
-        for k in range(k_max):
-            x = (
-                r_pred[b, 0, 0] * far[b, k, 0]
-                + r_pred[b, 0, 1] * far[b, k, 1]
-                + r_pred[b, 0, 2] * far[b, k, 2]
-            )
-            y = (
-                r_pred[b, 1, 0] * far[b, k, 0]
-                + r_pred[b, 1, 1] * far[b, k, 1]
-                + r_pred[b, 1, 2] * far[b, k, 2]
-            )
-            z = (
-                r_pred[b, 2, 0] * far[b, k, 0]
-                + r_pred[b, 2, 1] * far[b, k, 1]
-                + r_pred[b, 2, 2] * far[b, k, 2]
-            )
-            x, y, z = x + p_pred[b, 0], y + p_pred[b, 1], z + p_pred[b, 2]
-            best, arg = np.inf, 0
-            for n in range(n_p):
-                dx, dy, dz = x - points[n, 0], y - points[n, 1], z - points[n, 2]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < best:
-                    best, arg = d2, n
-            nearest[b, k] = arg
-            if k < count[b] and not best < g2:
-                full = False
-        if not full:
-            continue
-        kn = count[b]
-        cq = np.zeros(3)
-        q2 = 0.0
-        for i in range(3):
-            for j in range(3):
-                h[i, j] = 0.0
-        for k in range(k_max):
-            q = points[nearest[b, k]]
-            for i in range(3):
-                for j in range(3):
-                    h[i, j] += centred[b, k, i] * q[j]
-            if k < kn:
-                for i in range(3):
-                    cq[i] += q[i]
-                q2 += q[0] * q[0] + q[1] * q[1] + q[2] * q[2]
-        for i in range(3):
-            cq[i] /= kn
-        u, sv, vt = np.linalg.svd(h)
-        det = (
-            u[0, 0] * (u[1, 1] * u[2, 2] - u[1, 2] * u[2, 1])
-            - u[0, 1] * (u[1, 0] * u[2, 2] - u[1, 2] * u[2, 0])
-            + u[0, 2] * (u[1, 0] * u[2, 1] - u[1, 1] * u[2, 0])
-        ) * (
-            vt[0, 0] * (vt[1, 1] * vt[2, 2] - vt[1, 2] * vt[2, 1])
-            - vt[0, 1] * (vt[1, 0] * vt[2, 2] - vt[1, 2] * vt[2, 0])
-            + vt[0, 2] * (vt[1, 0] * vt[2, 1] - vt[1, 1] * vt[2, 0])
-        )  # det(U Vᵀ) = det U · det Vᵀ = ±1
-        d = 1.0 if det > 0 else (-1.0 if det < 0 else 0.0)
-        for i in range(3):
-            for j in range(3):  # R = V diag(1, 1, d) Uᵀ
-                r_fit[b, i, j] = vt[0, i] * u[j, 0] + vt[1, i] * u[j, 1] + d * vt[2, i] * u[j, 2]
-        q2 -= kn * (cq[0] * cq[0] + cq[1] * cq[1] + cq[2] * cq[2])
-        cross = sv[0] + sv[1] + d * sv[2]
-        rms[b] = math.sqrt(max(q2 + centred_sq[b] - 2.0 * cross, 0.0) / kn)
-        for i in range(3):
-            t_fit[b, i] = cq[i] - (
-                r_fit[b, i, 0] * centroid[b, 0]
-                + r_fit[b, i, 1] * centroid[b, 1]
-                + r_fit[b, i, 2] * centroid[b, 2]
-            )
-        good[b] = rms[b] <= fast_rms
+        if _gate_fit(b, points, every, every.size, far, centred, centroid, centred_sq, count, p_pred, r_pred, gate[b],
+                     nearest, r_fit, t_fit, rms, h):  # fmt: skip
+            good[b] = rms[b] <= fast_rms
     return good, nearest, r_fit, t_fit, rms, p_pred, r_pred
 
 
@@ -231,33 +311,199 @@ def rigid_correct(p_m, r_m, p_pred, r_pred, v, w, dt, alpha, beta, alpha_r, p_ou
     position residual and the rotation-vector residual log(R_m R_predᵀ) (gains (B,) each: the whole residual
     for a second sight or after coasting, the caller's), velocities v, ω (B, 3) in place when dt > 0, into
     p_out (B, 3), r_out (B, 3, 3) and the reported rotation's quaternion q_out (B, 4)."""
-    rel = np.empty((3, 3))
-    rr = np.empty(3)
-    turn = np.empty((3, 3))
+    rel, rr, turn = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
     for b in range(p_m.shape[0]):
+        _correct_row(b, p_m, r_m, p_pred, r_pred, v, w, dt[b], alpha[b], beta[b], alpha_r[b], p_out, r_out, q_out,
+                     rel, rr, turn)  # fmt: skip
+
+
+@njit(**_JIT)
+def _correct_row(
+    b, p_m, r_m, p_pred, r_pred, v, w, dt, alpha, beta, alpha_r, p_out, r_out, q_out, rel, rr, turn
+):
+    """Body b of `rigid_correct` (rel, rr, turn: scratch (3, 3), (3,), (3, 3))."""
+    for i in range(3):
+        for j in range(3):
+            rel[i, j] = (
+                r_m[b, i, 0] * r_pred[b, j, 0]
+                + r_m[b, i, 1] * r_pred[b, j, 1]
+                + r_m[b, i, 2] * r_pred[b, j, 2]
+            )
+    _log3(rel, rr)
+    _exp3(alpha_r * rr[0], alpha_r * rr[1], alpha_r * rr[2], turn)
+    for i in range(3):
+        for j in range(3):
+            r_out[b, i, j] = (
+                turn[i, 0] * r_pred[b, 0, j] + turn[i, 1] * r_pred[b, 1, j] + turn[i, 2] * r_pred[b, 2, j]
+            )
+    k = beta / dt if dt > 0 else 0.0
+    for i in range(3):
+        rp = p_m[b, i] - p_pred[b, i]
+        p_out[b, i] = p_pred[b, i] + alpha * rp
+        if dt > 0:
+            v[b, i] = v[b, i] + k * rp
+            w[b, i] = w[b, i] + k * rr[i]
+    _quat3(r_out[b], q_out[b])
+
+
+@njit(**_JIT)
+def rigid_track(p_mm, cls, residual_px, ids, far, centred, centroid, centred_sq, count, st_p, st_r, st_v, st_w, st_i,
+                t_ns, frame, predicted, params, t_out, q_out, v_out, w_out, rms_out, ids_out):  # fmt: skip
+    """The usual frame set of `fusion.rigid.RigidBodyTracker.step` in one call (reference: its Python path,
+    `_batch_gated`, `_weighted`, `_correct_quick`): every body tracked, every body's markers each on its own
+    nearest point inside the gate, no point wanted by two bodies, every fit clean (RMS ≤ the fast bound). Then
+    each fit is refitted weighted when its points' weights differ (`_weighted`), the SE(3) filter corrected
+    (`_correct_row`) and the state updated in place; True. Otherwise False and nothing changed (the caller
+    takes the body-by-body way).
+
+    Fused rows: p_mm (N, 3), cls (N,) int8, residual_px (N,) (or (0,): no weights), ids (N,); the rows used
+    are finite, neither class 0 nor `predicted`. far, centred, centroid, centred_sq, count:
+    `rigid_gate`'s padded definitions. State per body (B,): p (B, 3), R (B, 3, 3), v, ω (B, 3), st_i
+    (B, 5) int64 alive, coast, updates, t_ns and frame of the last fit; this frame set's t_ns and frame index.
+    `params` (10,): rate Hz, gate mm, gate growth mm, max gate mm, fast RMS mm, α, β,
+    α_rotation, residual floor² px², weight spread. Out: fit t (B, 3), filter quaternion (B, 4), v, ω
+    (B, 3), RMS (B,), marker IDs (B, Kmax) (-1 past a body's markers)."""
+    n_b, k_max = far.shape[0], far.shape[1]
+    for b in range(n_b):
+        if st_i[b, 0] == 0:
+            return False
+    n = p_mm.shape[0]
+    rows = np.empty(n, np.int64)
+    m = 0
+    for j in range(n):
+        c = cls[j]
+        seen = np.isfinite(p_mm[j, 0]) and np.isfinite(p_mm[j, 1]) and np.isfinite(p_mm[j, 2])
+        if seen and c != predicted and c != 0:  # noqa: PLR1714  (plain comparisons for the compiler)
+            rows[m] = j
+            m += 1
+    if m < 3:
+        return False
+    points = np.empty((m, 3))
+    for j in range(m):
+        for i in range(3):
+            points[j, i] = p_mm[rows[j], i]
+    dt, gate = np.empty(n_b), np.empty(n_b)
+    for b in range(n_b):
+        last_ns, last_frame = st_i[b, 3], st_i[b, 4]
+        dt[b] = (t_ns - last_ns) / 1e9 if t_ns > last_ns > 0 else max(frame - last_frame, 1) / params[0]
+        gate[b] = min(params[1] + params[2] * st_i[b, 1], params[3])
+    p_pred, r_pred = np.empty((n_b, 3)), np.empty((n_b, 3, 3))
+    _predict_rows(st_p, st_r, st_v, st_w, dt, p_pred, r_pred)
+    nearest = np.zeros((n_b, k_max), np.int64)
+    r_fit, t_fit, rms = np.zeros((n_b, 3, 3)), np.zeros((n_b, 3)), np.full(n_b, np.inf)
+    h = np.empty((3, 3))
+    taken = np.zeros(m, np.bool_)
+    near = np.empty(m, np.int64)
+    for b in range(n_b):
+        n_near = _near_body(b, points, centred, centroid, count, p_pred, r_pred, gate[b], near)
+        if not _gate_fit(b, points, near, n_near, far, centred, centroid, centred_sq, count, p_pred, r_pred, gate[b],
+                         nearest, r_fit, t_fit, rms, h):  # fmt: skip
+            return False
+        if not rms[b] <= params[4]:
+            return False
+        for k in range(count[b]):
+            if taken[nearest[b, k]]:
+                return False  # two markers on one point, or a point two bodies want: the careful way
+            taken[nearest[b, k]] = True
+    weighted = residual_px.shape[0] == n
+    wk = np.empty(k_max)
+    for b in range(n_b):
+        if weighted:
+            _weighted_refit(b, points, rows, residual_px, far, count, nearest, params[8], params[9], r_fit, t_fit,
+                            rms, wk, h)  # fmt: skip
+    p_new, r_new = np.empty((n_b, 3)), np.empty((n_b, 3, 3))
+    rel, rr, turn = np.empty((3, 3)), np.empty(3), np.empty((3, 3))
+    for b in range(n_b):
+        first = st_i[b, 2] == 1 or st_i[b, 1] > 0  # a second sight, or back from coasting: the whole residual
+        a, be, ar = (1.0, 1.0, 1.0) if first else (params[5], params[6], params[7])
+        _correct_row(b, t_fit, r_fit, p_pred, r_pred, st_v, st_w, dt[b], a, be, ar, p_new, r_new, q_out, rel, rr,
+                     turn)  # fmt: skip
+        for i in range(3):
+            st_p[b, i] = p_new[b, i]
+            t_out[b, i] = t_fit[b, i]
+            v_out[b, i] = st_v[b, i]
+            w_out[b, i] = st_w[b, i]
+            for j in range(3):
+                st_r[b, i, j] = r_new[b, i, j]
+        st_i[b, 1] = 0
+        st_i[b, 2] += 1
+        st_i[b, 3] = t_ns
+        st_i[b, 4] = frame
+        rms_out[b] = rms[b]
+        for k in range(k_max):
+            ids_out[b, k] = ids[rows[nearest[b, k]]] if k < count[b] else -1
+    return True
+
+
+@njit(**_JIT)
+def _near_body(b, points, centred, centroid, count, p_pred, r_pred, gate, near):
+    """The points (into near, in order; their count returned) within the gate of body b's predicted bounding
+    sphere (centre: its centroid, radius: its farthest marker): the only ones any of its markers' gates holds,
+    so the nearest inside a gate is found among them alone, as among all."""
+    radius2 = 0.0
+    for k in range(count[b]):
+        radius2 = max(radius2, centred[b, k, 0] ** 2 + centred[b, k, 1] ** 2 + centred[b, k, 2] ** 2)
+    reach = math.sqrt(radius2) + gate + 1e-6  # mm; the margin: rounding never drops a point on the edge
+    c = np.empty(3)
+    for i in range(3):
+        c[i] = p_pred[b, i] + (
+            r_pred[b, i, 0] * centroid[b, 0]
+            + r_pred[b, i, 1] * centroid[b, 1]
+            + r_pred[b, i, 2] * centroid[b, 2]
+        )
+    n = 0
+    for j in range(points.shape[0]):
+        dx, dy, dz = points[j, 0] - c[0], points[j, 1] - c[1], points[j, 2] - c[2]
+        if dx * dx + dy * dy + dz * dz <= reach * reach:
+            near[n] = j
+            n += 1
+    return n
+
+
+@njit(**_JIT)
+def _weighted_refit(
+    b, points, rows, residual_px, far, count, nearest, floor2, spread, r_fit, t_fit, rms, wk, h
+):
+    """`fusion.rigid.RigidBodyTracker._weighted` of body b's fit: each point weighted 1 / (floor² + r²) (r its
+    residual px, NaN: 0); when the weights differ by more than `spread`, the weighted Kabsch fit into r_fit[b],
+    t_fit[b] and its unweighted RMS into rms[b]."""
+    kn = count[b]
+    lo, hi, total = np.inf, -np.inf, 0.0
+    for k in range(kn):
+        r = residual_px[rows[nearest[b, k]]]
+        if np.isnan(r):
+            r = 0.0
+        wk[k] = 1.0 / (floor2 + r * r)
+        lo, hi = min(lo, wk[k]), max(hi, wk[k])
+    if hi <= spread * lo:
+        return
+    total = _sum_row(wk, kn)
+    cb, cq = np.zeros(3), np.zeros(3)
+    for k in range(kn):
+        wk[k] = wk[k] / total
+        q = points[nearest[b, k]]
+        for i in range(3):
+            cb[i] += wk[k] * far[b, k, i]
+            cq[i] += wk[k] * q[i]
+    for i in range(3):
+        for j in range(3):
+            h[i, j] = 0.0
+    for k in range(kn):
+        q = points[nearest[b, k]]
         for i in range(3):
             for j in range(3):
-                rel[i, j] = (
-                    r_m[b, i, 0] * r_pred[b, j, 0]
-                    + r_m[b, i, 1] * r_pred[b, j, 1]
-                    + r_m[b, i, 2] * r_pred[b, j, 2]
-                )
-        _log3(rel, rr)
-        ar = alpha_r[b]
-        _exp3(ar * rr[0], ar * rr[1], ar * rr[2], turn)
+                h[i, j] += (far[b, k, i] - cb[i]) * ((q[j] - cq[j]) * wk[k])
+    _proper_rotation(h, r_fit[b])
+    for i in range(3):
+        t_fit[b, i] = cq[i] - (r_fit[b, i, 0] * cb[0] + r_fit[b, i, 1] * cb[1] + r_fit[b, i, 2] * cb[2])
+    d2 = 0.0
+    for k in range(kn):
+        q = points[nearest[b, k]]
         for i in range(3):
-            for j in range(3):
-                r_out[b, i, j] = (
-                    turn[i, 0] * r_pred[b, 0, j] + turn[i, 1] * r_pred[b, 1, j] + turn[i, 2] * r_pred[b, 2, j]
-                )
-        k = beta[b] / dt[b] if dt[b] > 0 else 0.0
-        for i in range(3):
-            rp = p_m[b, i] - p_pred[b, i]
-            p_out[b, i] = p_pred[b, i] + alpha[b] * rp
-            if dt[b] > 0:
-                v[b, i] = v[b, i] + k * rp
-                w[b, i] = w[b, i] + k * rr[i]
-        _quat3(r_out[b], q_out[b])
+            x = far[b, k, 0] * r_fit[b, i, 0] + far[b, k, 1] * r_fit[b, i, 1] + far[b, k, 2] * r_fit[b, i, 2]
+            e = q[i] - (x + t_fit[b, i])
+            d2 += e * e
+    rms[b] = math.sqrt(d2 / kn)
 
 
 # -- labelling (reference: fusion.labeling.Labeller._check, _pair_costs) ---------------------------------------

@@ -62,6 +62,8 @@ async function api(method, path, body) {
     });
   } catch (err) {
     banner("API unreachable: the appliance does not answer at " + location.host + " (is mvcap running?)");
+    $("state").textContent = "unreachable"; // whichever request finds it first, the pill agrees with the banner
+    $("state").className = "pill bad";
     throw new ApiError(0, "API unreachable");
   }
   const data = res.status === 204 ? null : await res.json().catch(() => null);
