@@ -153,8 +153,8 @@ class LiveFrame:
         ]
 
     def markers_json(self) -> str:
-        """`json.dumps(self.markers(), separators=(",", ":"))`, the same text, written directly (a quarter of
-        the time: at 240 fps the dicts and the encoder were a tenth of the main process's GIL time). The
+        """`json.dumps(self.markers(), separators=(",", ":"))`, the same text, written directly (2.75× faster:
+        at 240 fps the dicts and the encoder were a tenth of the main process's GIL time). The
         floats are `markers()`' own (np.round, finite), written by repr as json writes them."""
         quoted = _QUOTED
         parts = []

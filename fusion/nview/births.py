@@ -41,17 +41,13 @@ class Births(ReIdentification):
         free[k % free.shape[0], taken[k]] = False
         return free
 
-    def _candidates(
-        self, fr: Frame, weak: BoolArray | None = None, near: BoolArray | None = None
-    ) -> tuple[Views, IntArray]:
-        """Step 6a: N-view points built from free blobs (and the blobs of `weak` (n,) markers, which a better
-        supported point may take: `_prefer_more_views`; only those `near` (C, B) if given), each blob in one
-        point. → views, blob index (K, C)."""
+    def _candidates(self, fr: Frame, free: BoolArray | None = None) -> tuple[Views, IntArray]:
+        """Step 6a: N-view points built from the free blobs (C, B) (`_free_blobs` unless given: the rescue's
+        include a weak marker's own, only those near it), each blob in one point. → views, blob index (K, C)."""
         cfg = self.config
         n_cam, n_blob = fr.usable.shape
-        free = self._free_blobs(fr, weak)
-        if near is not None:
-            free &= near
+        if free is None:
+            free = self._free_blobs(fr)
         flat = np.flatnonzero(free)
         cam_of, b_of = np.divmod(flat, n_blob)  # in camera order
         if cam_of.size == 0 or cam_of[0] == cam_of[-1]:  # free blobs in fewer than two cameras: no ray pairs
@@ -156,10 +152,10 @@ class Births(ReIdentification):
         near = np.any(d2 <= self.config.max_gate_px**2, axis=0)
         # A better point needs ≥ `acquire_views` cameras with such a blob (its views are among them): the
         # usual case, a marker seen by two cameras only, stops here (the rescue was ~9 % of the live fusion).
-        near &= self._free_blobs(fr, weak)
+        near &= self._free_blobs(fr, weak)  # the blobs a weak marker's better point may use
         if np.count_nonzero(near.any(axis=1)) < self.config.acquire_views:
             return
-        cand, blob = self._candidates(fr, weak, near)
+        cand, blob = self._candidates(fr, near)
         if len(cand.X) == 0:
             return
         lender = self._lenders(fr, weak, blob)

@@ -142,7 +142,7 @@ def _kp() -> Any:
 # -- detection ----------------------------------------------------------------------------------------------
 class DetectedFrame(NamedTuple):
     """`detect_frame`'s result: the blobs sorted by y then x, as `mvcap.messages.Blobs2D` holds them (`xy_px`
-    (K, 2), `moments_px2` (K, 3), the rest (K,)); `floor` the weight floor (grey level); `nested` whether a
+    (K, 2), `moments_px2` (K, 3), the rest (K,)); `nested` whether a
     blob's box lies strictly inside another's (it may sit in the other's hole, which external contours never
     see: the caller runs the reference)."""
 
@@ -154,7 +154,6 @@ class DetectedFrame(NamedTuple):
     merged: BoolArray
     moments_px2: FloatArray
     peak_count: IntArray
-    floor: int
     nested: bool
 
 
@@ -186,10 +185,10 @@ def detect_frame(
     args = (int(threshold), fixed, bg, sigma, float(floor_sigmas), int(roi_pad_px), cfg)
     buf = _RUNS.buf
     out = _k().detect(img, words, buf, *args)
-    if not out[10]:  # more runs than the buffer: every one fits in the bigger one
+    if not out[9]:  # more runs than the buffer: every one fits in the bigger one
         buf = _RUNS.buf = np.empty((height * (width // 2 + 1), 3), np.int32)
         out = _k().detect(img, words, buf, *args)
-    return DetectedFrame(*out[:10])
+    return DetectedFrame(*out[:9])
 
 
 _DETECT_CFG: dict[tuple[tuple[float, float], tuple[float, float, float, float]], FloatArray] = {}

@@ -54,6 +54,12 @@ def _row_hit(words, y, add, high_only):
 
 
 @njit(**_JIT)
+def _hit(word, add, high_only):
+    """`word`'s 8 bytes with the top bit set where the byte is > threshold (`_row_hit`'s test, one word)."""
+    return (((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word) & _HIGH
+
+
+@njit(**_JIT)
 def _tail_hit(row, start, threshold):
     for x in range(start, row.shape[0]):
         if row[x] > threshold:
@@ -102,9 +108,8 @@ def _row_runs(row, words, y, threshold, add, high_only, runs, n):
         c1 = min(c0 + _CHUNK, n_words)
         acc = _ZERO
         for wi in range(c0, c1):
-            word = words[y, wi]
-            acc |= ((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word
-        if (acc & _HIGH) == _ZERO:
+            acc |= _hit(words[y, wi], add, high_only)
+        if acc == _ZERO:
             if in_run:  # a run ends at the chunk's edge
                 n = _close(runs, n, y, x0, 8 * c0 - 1)
                 if n < 0:
@@ -112,9 +117,7 @@ def _row_runs(row, words, y, threshold, add, high_only, runs, n):
                 in_run = False
             continue
         for wi in range(c0, c1):
-            word = words[y, wi]
-            hit = ((word & _LOW7) + add) & word if high_only else ((word & _LOW7) + add) | word
-            if (hit & _HIGH) == _ZERO:
+            if _hit(words[y, wi], add, high_only) == _ZERO:
                 if in_run:  # a run ends at the word's edge
                     n = _close(runs, n, y, x0, 8 * wi - 1)
                     if n < 0:
@@ -378,7 +381,7 @@ def detect(img, words, runs_buf, threshold, bg_fixed, bg, sigma, floor_sigmas, p
     max, merge, split and max split elongation.
 
     Returns the blobs sorted by y then x: xy (K, 2), area, radius, roundness, peak, merged, central second
-    moments (K, 3) xx, xy, yy (px²) and peak count; the weight floor; whether a box lies strictly inside
+    moments (K, 3) xx, xy, yy (px²) and peak count; whether a box lies strictly inside
     another (a blob in a ring's hole, which the reference's external contours never see: the caller
     then runs the reference); False for the last when `runs_buf` was too small (the caller retries)."""
     H, W = img.shape
@@ -396,7 +399,6 @@ def detect(img, words, runs_buf, threshold, bg_fixed, bg, sigma, floor_sigmas, p
             np.empty(0, np.bool_),
             np.empty((0, 3)),
             np.empty(0, np.int64),
-            0,
             False,
             False,
         )
@@ -516,7 +518,7 @@ def detect(img, words, runs_buf, threshold, bg_fixed, bg, sigma, floor_sigmas, p
         roundness[j], peak[j], merged[j] = cols[3, o], cols[4, o], cols[5, o] > 0.5
         mom[j, 0], mom[j, 1], mom[j, 2] = cols[6, o], cols[7, o], cols[8, o]
         peaks[j] = np.int64(cols[9, o])
-    return xy, area, radius, roundness, peak, merged, mom, peaks, floor, nested, True
+    return xy, area, radius, roundness, peak, merged, mom, peaks, nested, True
 
 
 # -- undistortion (reference: mvcap.geometry._undistort_radial / _undistort_general) -------------------------
