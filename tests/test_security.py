@@ -466,7 +466,15 @@ def test_the_page_with_a_token_reads_status_and_the_live_feed_when_reads_need_it
     with MvcapRun(config, tmp_path / "run.log") as run:
         driver.get(run.url + "/")
         assert (
-            wait_until(lambda: driver.find_element(By.ID, "state").text, 20, "status shown") == "token needed"
+            wait_until(  # the page says "connecting…" until its first status request is answered
+                lambda: (
+                    driver.find_element(By.ID, "state").text not in ("", "connecting…")
+                    and driver.find_element(By.ID, "state").text
+                ),
+                20,
+                "status shown",
+            )
+            == "token needed"
         )
         assert "token is missing" in driver.find_element(By.ID, "api-banner").text
         driver.execute_script("localStorage.setItem('mvcap-token', arguments[0]);", TOKEN)
