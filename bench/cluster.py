@@ -273,7 +273,10 @@ CLUSTER_CAMERAS = 8
 CLUSTER_FPS = 30.0
 SCALE_CAMERAS = 32
 SCALE_FPS = 120.0
-SCALE_REPLAY_FRAMES = 24
+SCALE_REPLAY_FRAMES = 120
+"""Frames each scale camera holds (1 s, 1.4 GB for 32 cameras): the replay loops back and forth, and at each turn
+every marker reverses at once, which no motion does (24 frames: 2.6 turns a second, the 32-camera fusion's p99
+7.2 ms a set offline; 120 frames: 4.0 ms)."""
 NODE_ENV = {"MVCAP_KERNELS": "numpy"}
 """The bench's nodes detect with the NumPy reference: no numba to load at each start (seconds under load), which
 is most of a node's start-up; what is measured (publish → in its set at the centre) does not include detection."""
@@ -629,9 +632,18 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
     }
 
 
-if __name__ == "__main__":  # python -m bench.cluster handover [pipe|zenoh]: one host's hand-over, both ways
+if __name__ == "__main__":
+    # python -m bench.cluster handover [pipe|zenoh]: one host's hand-over, both ways
+    # python -m bench.cluster scale [SECONDS]: the full level's 32 replay cameras over 4 nodes (default 60 s)
     import sys
+    import tempfile
 
     if sys.argv[1:2] == ["handover"]:
         for transport in sys.argv[2:] or ["pipe", "zenoh"]:
             print(json.dumps(run_handover_bench(transport)), flush=True)
+    elif sys.argv[1:2] == ["scale"]:
+        with tempfile.TemporaryDirectory(prefix="mvcap-scale-") as tmp:
+            seconds = float(sys.argv[2]) if len(sys.argv) > 2 else 60.0
+            print(json.dumps(run_scale_bench(seconds, Path(tmp))), flush=True)
+    else:
+        sys.exit("usage: python -m bench.cluster handover [pipe|zenoh] | scale [SECONDS]")

@@ -232,7 +232,12 @@ class MockCameraConfig(_DriverConfig):
         "this rate opens here.",
         ge=0,
     )
-    start_frame: int = Field(0, title="Start frame", description="Scene frame shown at trigger 0.", ge=0)
+    start_frame: int = Field(
+        0,
+        title="Start frame",
+        description="Scene frame shown at trigger 0 (a procedural scene, walk, is sampled at the camera's rate).",
+        ge=0,
+    )
     loop: bool = Field(True, title="Loop", description="Loop the scene; otherwise hold its last frame.")
     noise_sigma: float = Field(
         2.0, title="Noise σ (grey levels)", description="Sensor noise standard deviation.", ge=0, le=40
@@ -329,7 +334,10 @@ class ReplayCameraConfig(_DriverConfig):
         le=2**31 - 1,
     )
     start_frame: int = Field(
-        0, title="Start frame", description="Scene frame of a mock source's first held frame.", ge=0
+        0,
+        title="Start frame",
+        description="Scene frame of a mock source's first held frame (walk sampled at the replay's rate).",
+        ge=0,
     )
     realtime: bool = Field(
         default=True,

@@ -35,6 +35,7 @@ from pydantic import ValidationError
 from drivers.base import CameraInfo, CaptureContext, SettingRange, trigger_set_rate
 from drivers.config import MockCameraConfig, camera_setting_ranges, with_capture_context, with_context
 from drivers.schedule import TriggerSchedule
+from mvcap import kernels
 from mvcap.errors import ConfigError, DriverError, MvcapError
 from mvcap.geometry import Camera, Rig
 from mvcap.messages import Frame
@@ -44,6 +45,7 @@ from mvcap.world.visibility import VisibilityConfig, visibility
 
 FloatArray = NDArray[np.float64]
 ImageU8 = NDArray[np.uint8]
+IntArray = NDArray[np.int64]
 
 SUBPIXEL = 16  # stamps are pre-rendered on a 1/16 px grid
 PSF_SIGMA_PX = 0.6  # lens blur of the blob edge
@@ -286,10 +288,17 @@ class MockRenderer:
         img = self._noise(cam, camera_index, k)
         seen = np.isfinite(uv[:, 0])
         level = self.level
-        for (u, v), d in zip(uv[seen].tolist(), diameter[seen].tolist(), strict=True):
-            _draw(img, u, v, d, level)
-        for u, v, d in self.static_reflections_px(camera_index).tolist():
-            _draw(img, u, v, d, level)
+        static = self.static_reflections_px(camera_index)
+        if kernels.active():  # every marker and reflection in one compiled call: the same pixels
+            u = np.concatenate([uv[seen, 0], static[:, 0]])
+            v = np.concatenate([uv[seen, 1], static[:, 1]])
+            q, xi, yi, ix, iy = _stamp_indices(u, v, np.concatenate([diameter[seen], static[:, 2]]))
+            kernels.draw_stamps(img, _STAMP_BANKS.get(q, level), q, xi, yi, ix, iy, SUBPIXEL)
+        else:
+            for (u, v), d in zip(uv[seen].tolist(), diameter[seen].tolist(), strict=True):
+                _draw(img, u, v, d, level)
+            for u, v, d in static.tolist():
+                _draw(img, u, v, d, level)
         ghosts = self.ghosts(camera_index, k)
         for (u, v), d, streak in zip(
             ghosts.xy_px.tolist(), ghosts.diameter_px.tolist(), ghosts.elongated.tolist(), strict=True
@@ -302,6 +311,56 @@ class MockRenderer:
             else:
                 _draw(img, u, v, d, level)
         return img
+
+
+def _stamp_indices(
+    u: FloatArray, v: FloatArray, diameter_px: FloatArray
+) -> tuple[IntArray, IntArray, IntArray, IntArray, IntArray]:
+    """`_draw`'s arithmetic for many blobs at once: diameter bucket, centre pixel and sub-pixel offset (the same
+    integers: `np.rint` rounds half to even as `round` does)."""
+    q = np.rint(np.minimum(np.maximum(diameter_px, MIN_DIAMETER_PX), MAX_DIAMETER_PX) / DIAMETER_STEP_PX)
+    xf, yf = np.floor(u + 0.5), np.floor(v + 0.5)
+    ix = np.minimum(((u - xf + 0.5) * SUBPIXEL).astype(np.int64), SUBPIXEL - 1)
+    iy = np.minimum(((v - yf + 0.5) * SUBPIXEL).astype(np.int64), SUBPIXEL - 1)
+    return q.astype(np.int64), xf.astype(np.int64), yf.astype(np.int64), ix, iy
+
+
+class _StampBanks:
+    """Per brightness level, the `_stamps` of every diameter bucket used so far in one flat array, with each
+    bucket's offset and stamp size: what `kernels.draw_stamps` reads. Grown (under a lock) when a frame needs a
+    bucket not seen before; a bank handed out is never changed."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._banks: dict[int, tuple[NDArray[np.uint8], IntArray, IntArray]] = {}
+
+    def get(self, q: IntArray, level: int) -> tuple[NDArray[np.uint8], IntArray, IntArray]:
+        bank = self._banks.get(level)
+        if bank is not None and np.all(bank[2][q] > 0):
+            return bank
+        with self._lock:
+            flat, offset, size = self._banks.get(level) or (
+                np.zeros(0, np.uint8),
+                np.zeros(_N_BUCKETS, np.int64),
+                np.zeros(_N_BUCKETS, np.int64),
+            )
+            new = [b for b in np.unique(q).tolist() if size[b] == 0]
+            if new:
+                offset, size = offset.copy(), size.copy()
+                parts = [flat]
+                end = flat.size
+                for b in new:
+                    stamps = _stamps(b, level)
+                    offset[b], size[b] = end, stamps.shape[-1]
+                    parts.append(stamps.ravel())
+                    end += stamps.size
+                flat = np.concatenate(parts)
+                self._banks[level] = (flat, offset, size)
+            return self._banks[level]
+
+
+_N_BUCKETS = round(MAX_DIAMETER_PX / DIAMETER_STEP_PX) + 1
+_STAMP_BANKS = _StampBanks()
 
 
 def _draw(img: ImageU8, u: float, v: float, diameter_px: float, level: int) -> None:
@@ -357,8 +416,8 @@ _OPEN_LOCK = threading.Lock()
 
 
 @lru_cache(maxsize=8)
-def _shared_scene(spec: str, seed: int) -> Scene:
-    return get_scene(spec, seed)
+def _shared_scene(spec: str, seed: int, rate_hz: float) -> Scene:
+    return get_scene(spec, seed, rate_hz)
 
 
 # -- the device -----------------------------------------------------------------------------------------------
@@ -497,7 +556,7 @@ def open_camera(url: str, options: MockCameraConfig, context: CaptureContext) ->
     # noise bank and stamps they share (4 threads: twice the CPU of opening one after another, at start).
     with _OPEN_LOCK:
         try:
-            scene = _shared_scene(config.scene or DEFAULT_SCENE, seed)
+            scene = _shared_scene(config.scene or DEFAULT_SCENE, seed, config.fps or DEFAULT_FPS)
             rig = resolve_rig(rig_spec, scene)
         except MvcapError as err:
             raise ConfigError(f"camera URL {url!r}: {err}") from err

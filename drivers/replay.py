@@ -200,7 +200,7 @@ def _from_mock(url: str, rest: str, config: ReplayCameraConfig) -> ReplayCamera:
     fps = config.fps or DEFAULT_FPS
     seed = config.seed or 0
     try:
-        scene = get_scene(config.scene or DEFAULT_SCENE, seed)
+        scene = get_scene(config.scene or DEFAULT_SCENE, seed, fps)
         rig = resolve_rig(rig_spec, scene)
     except MvcapError as err:
         raise ConfigError(f"camera URL {url!r}: {err}") from err

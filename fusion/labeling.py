@@ -11,7 +11,10 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    two labelled tracks that fit far better swapped (the tracker exchanged their IDs) exchange labels (`_swap`).
 2. Grow: each free label (held by no track seen now) × each unlabelled track is scored by its distances to the
    labelled tracks over the rigid pairs; a pair is taken when it agrees with 2 or more partners, breaks none, and
-   is the only plausible track for the label and the only plausible label for the track (the margin test).
+   is the only plausible track for the label and the only plausible label for the track (the margin test), or,
+   for a label of no segment or of one already started, when every rival at the looser gate breaks the gate
+   and costs 1.5× + 2 more (`_dominant`), or when two labels × two tracks meet no other and one pairing fits,
+   the crossed one not or at 1.5× + 2 more (`_closed_pairs`: a wrist's two markers on a bent hand).
 3. Seed: a segment none of whose markers is labelled is searched whole: track triples matching its widest
    triangle up to scale (0.8–1.25), a proper similarity fit of its template predicting the rest, hypotheses
    costed by fit residual, markers missing and (planar or 3-marker segments, while the subject stands as in
@@ -21,15 +24,23 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    and taken only when its labelled neighbours confirm it, and when the same tracks turned onto another of its
    triangles (unconfirmed) do not fit as well. A 5+ marker segment whose widest triangle is not seen is searched
    from the widest triangle without each of its markers (a placement so found needs 3 stable pairs to labelled
-   neighbours). A 2-marker segment is seeded from its labelled neighbours as a pair of tracks (`_seed_pair`).
-   Each segment seeded, the neighbourhoods it completes predict their markers and the search runs again, in the
-   same frame.
+   neighbours). A 2-marker segment is seeded from its labelled neighbours as a pair of tracks (`_seed_pair`),
+   and so are two markers of a larger segment that no triangle places (`_seed_sub_pair`: a foot's heel and
+   ankle, its toes hidden), when every pair of its markers that fits agrees and the two tracks fit no other
+   pair of its markers nearly as well. Each segment seeded, the neighbourhoods it completes predict their
+   markers and the search runs again, in the same frame. A subject with no segment labelled and none deciding
+   alone (its first frame in view) is searched body-wide (`_seed_joint`): two segments' placements together, one
+   of them whole, 7 markers or more, at one scale, confirmed by 4 stable pairs between them, none broken, their
+   residuals within a half tolerance; the least-cost pair is taken when no other confirmed pair disagrees
+   within the margin.
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
 use the median of those known; a segment pair's tolerance grows with its scale over 1. A label once given sticks
 to its ID; a label whose track has gone is free for a new ID that fits it (re-labelling from the neighbours after
 an ID change). Never a guess: when two hypotheses fit alike, the markers stay unlabelled.
 The check's pair counts and the swap's costs run compiled once `mvcap.kernels` is loaded (`label_check`,
-`pair_costs`; the NumPy code here is their reference, the same labels to the bit).
+`pair_costs`; the NumPy code here is their reference, the same labels to the bit). The usual frame set (every
+track labelled, or every label held) costs the check alone; a segment's placements are fitted in one batched
+similarity fit (`_fit_placements`).
 NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file (`fusion.markerset`).
 """
 
@@ -81,12 +92,25 @@ class LabellingConfig:
     seed_every: int = 3  # frames between whole-segment searches while segments are missing
     seed_eager: bool = True  # search every frame while under half the tracks seen are labelled
     seed_pairs: bool = True  # label 2-marker segments from their neighbours as pairs of tracks
+    pair_anchors: int = 3  # ... each of the two with this many stable pairs to labelled tracks
+    seed_sub_pairs: bool = True  # ... and 2 markers of a larger segment that no triangle places
+    sub_pair_anchors: int = (
+        1  # ... each marker of that segment with this many stable pairs to labelled tracks
+    )
+    grow_pairs: bool = True  # grow takes two labels × two tracks that fit only as one of their two pairings
+    grow_dominant: bool = True  # ... and a label × track whose every rival fits far worse (`_dominant`),
+    dominant_mean: float = 0.1  # ... its mean min(z, 3)² over its pairs at most this
+    seed_joint: bool = True  # no segment labelled: two placed together (`_seed_joint`), ...
+    joint_short: int = 2  # ... each up to this many markers short, one of the two whole,
+    joint_confirm: int = 4  # ... confirmed by this many stable pairs between them, none broken,
+    joint_residual: float = 0.25  # ... their mean min(z, 3)² at most this (z: residual / tolerance),
+    joint_markers: int = 7  # ... placing this many markers between them, their scales within 10 %
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
     seed_three_of_four: bool = True  # a 4-marker segment may be seeded from 3 (every triangle its base)
     seed_any_missing: bool = True  # a 5+ marker segment is searched whichever one of its markers is hidden,
-    base_area_rel: float = 0.5  # ... from its triangles spanning this share of its widest one's area or more,
+    base_area_rel: float = 0.4  # ... from its triangles spanning this share of its widest one's area or more,
     extra_confirm: int = 3  # ... found without its widest's markers, confirmed by this many stable pairs
     seed_confirm: int = 1  # a segment is labelled when the same tracks win this many searches in a row
     seed_predict: bool = True  # a segment seeded, the neighbourhoods it completes predict in the same frame
@@ -125,6 +149,11 @@ class Labeller:
         edges = np.argwhere(np.triu(self.hard | self.soft, 1))
         self._edge_a, self._edge_b = edges[:, 0].astype(np.int64), edges[:, 1].astype(np.int64)
         self._edge_hard = self.hard[self._edge_a, self._edge_b]
+        # the pairs a segment's scale is read on (`_update_scales`)
+        scaled = np.argwhere(np.triu(self.hard & (self.d_mm > 30.0), 1))
+        self._scale_a, self._scale_b = scaled[:, 0].astype(np.int64), scaled[:, 1].astype(np.int64)
+        # the markers a track breaking a segment pair is tried as (`_swap`)
+        self._swap_near = self.hard | (self.soft & (self.d_mm < 300.0))
         self.up = np.eye(3)[_UP.get(ms.up_axis, 2)]
         self._seg_idx = [np.array([ms.index(n) for n in seg.markers], dtype=np.int64) for seg in ms.segments]
         self._bases = [_widest_triangle(seg.template_mm) for seg in ms.segments]
@@ -141,6 +170,13 @@ class Labeller:
                 if len(seg.markers) > 4:
                     self._seed_bases[s] = _widest_without_each(seg.template_mm, c.base_area_rel)
         # ... and its 4th marker, seen later, is predicted from the 3 by the segment's own (rigid) shape.
+        # a flat segment (a triangle, a head's four markers), whose mirror image fits it as well turned over
+        self._planar = [
+            len(seg.markers) <= 3
+            or float(np.linalg.svd(seg.template_mm - seg.template_mm.mean(axis=0), compute_uv=False)[2])
+            < 15.0
+            for seg in ms.segments
+        ]
         self._seg_hoods: list[tuple[int, IntArray, FloatArray]] = []
         for seg, idx in zip(ms.segments, self._seg_idx, strict=True):
             if len(seg.markers) == 4 and c.seed_three_of_four:
@@ -151,7 +187,13 @@ class Labeller:
             ms.index(h.marker): (np.array([ms.index(n) for n in h.partners], dtype=np.int64), h.template_mm)
             for h in ms.neighbourhoods
         }
+        # the constant parts of `_refresh`'s tolerances
+        self._soft_rel = np.where(self.soft, c.soft_rel, 0.0)
+        self._unseen = np.full((m, 3), np.nan)
+        self._sd_term = c.tol_sd * np.where(np.isfinite(self.sd_mm), self.sd_mm, 0.0)
         self._frames = 0
+        self._changes = 0  # counts every label given or taken off (`_assign`, `_unlabel`)
+        self._placed = False  # the last segment searched had a placement (`_seed_segment`)
         self.last_ns = 0
         self.reset()
 
@@ -169,15 +211,17 @@ class Labeller:
     def step(self, fused: FusedFrame) -> FusedFrame:
         """Label `fused` (a new frame with `labels` replaced); updates the ID → label map."""
         t0 = time.perf_counter_ns()
-        ids = fused.ids.astype(np.int64)
+        ids = np.asarray(fused.ids, dtype=np.int64)
         p = np.asarray(fused.p_mm, dtype=np.float64)
         measured = np.isfinite(p).all(axis=1)
         if len(fused.marker_class) == len(ids):
             measured &= fused.marker_class != _PREDICTED
-        rows = np.flatnonzero(measured)
         self._frames += 1
-        if rows.size:
-            self._label(ids[rows], p[rows])
+        if measured.all():  # the usual frame set: every row measured
+            if ids.size:
+                self._label(ids, p)
+        elif measured.any():
+            self._label(ids[measured], p[measured])
         id_list = ids.tolist()
         old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in id_list]
         get, marker = self.label_of.get, self.names
@@ -192,18 +236,27 @@ class Labeller:
         get = self.label_of.get
         marks = np.array([get(i, -1) for i in id_list], dtype=np.int64)
         labelled = marks >= 0
-        if labelled.any():
-            self._check(ids[labelled], p[labelled], marks[labelled])
-            labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
+        n_labelled = int(np.count_nonzero(labelled))
+        if n_labelled:
+            changes = self._changes
+            if n_labelled == ids.size:
+                self._check(ids, p, marks)
+            else:
+                self._check(ids[labelled], p[labelled], marks[labelled])
+            if self._changes != changes:  # a label taken off or swapped
+                labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
+                n_labelled = int(np.count_nonzero(labelled))
+        if n_labelled == ids.size or n_labelled == len(self.names):
+            return  # every track labelled, or every label held by a track seen now: nothing free
         present = set(id_list)
         free = [m for m in range(len(self.names)) if self.holder.get(m) not in present]
-        if not free or labelled.all():
+        if not free:
             return
         key = (frozenset(ids[~labelled].tolist()), frozenset(free))
         # Whole segments are searched from the first frame on, every frame while under half the tracks seen
         # carry a label (a subject walking in), then every `seed_every` frames.
         periodic = self._frames % self.config.seed_every == 1 or (
-            self.config.seed_eager and 2 * int(labelled.sum()) < ids.size
+            self.config.seed_eager and 2 * n_labelled < ids.size
         )
         if key == self._last_key and not periodic:
             return  # nothing changed since the last attempt: try again at the next period
@@ -225,7 +278,7 @@ class Labeller:
         """Per marker: its segment's scale (else the median of those known, else 1) and the extra relative
         tolerance (0 when its own segment's scale is known)."""
         known = self.seg_scale[np.isfinite(self.seg_scale)]
-        default = float(np.median(known)) if known.size else 1.0
+        default = _median(known) if known.size else 1.0
         seg = self.seg_of[marks]
         own = np.where(seg >= 0, self.seg_scale[np.maximum(seg, 0)], np.nan)
         extra = np.where(np.isfinite(own), 0.0, 0.03 if known.size else self.config.unknown_scale_rel)
@@ -235,18 +288,18 @@ class Labeller:
         """Expected distances and tolerances (M, M) of every pair for the present segment scales."""
         c = self.config
         s, e = self._scale_of(np.arange(len(self.names)))
-        rel = c.tol_rel + np.maximum.outer(e, e) + np.where(self.soft, c.soft_rel, 0.0)
-        sd = np.where(np.isfinite(self.sd_mm), self.sd_mm, 0.0)
+        rel = c.tol_rel + np.maximum.outer(e, e) + self._soft_rel
         pair_scale = 0.5 * (s[:, None] + s[None, :])
         self._expect = pair_scale * self.d_mm
         # A segment pair's learned spread and relative tolerance grow with the subject (a ×1.15 subject's shoulder
         # moves 15 % further on its upper arm); a smaller subject keeps the learned ones (never tighter than
         # learned), and so do the pairs across segments (evidence, not law: wider, they confirm turned placements).
         grow = np.where(self.hard, np.maximum(pair_scale, 1.0), 1.0) if c.tol_scales else 1.0
-        self._tol = c.tol_mm + grow * (c.tol_sd * sd + rel * self.d_mm)
+        self._tol = c.tol_mm + grow * (self._sd_term + rel * self.d_mm)
         # the same per edge, for the check of every frame (`_check`)
         self._edge_expect = self._expect[self._edge_a, self._edge_b]
         self._edge_gate = 1.5 * self._tol[self._edge_a, self._edge_b]
+        self._edges = (self._edge_a, self._edge_b, self._edge_hard, self._edge_expect, self._edge_gate)
 
     def _tolerance(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Expected distances (A, B), their tolerances and the rigid mask of markers `a` × `b`."""
@@ -273,25 +326,23 @@ class Labeller:
         return np.asarray(h_bad, dtype=np.int64)
 
     def _check(self, ids: IntArray, p: FloatArray, marks: IntArray | None = None) -> None:
-        m = len(self.names)
         if marks is None:  # the labels of `ids` (the caller's, when it has them)
             marks = np.array([self.label_of[i] for i in ids.tolist()], dtype=np.int64)
-        where = np.full((m, 3), np.nan)
+        where = self._unseen.copy()  # (M, 3) NaN: no track
         where[marks] = p
-        a, b, hard = self._edge_a, self._edge_b, self._edge_hard
         if kernels.active():  # the same counts and strikes, compiled
-            edges = (a, b, hard, self._edge_expect, self._edge_gate)
-            h_bad = kernels.label_check(where, edges, self._strikes, _SOFT_BAD)
+            h_bad = kernels.label_check(where, self._edges, self._strikes, _SOFT_BAD)
         else:
             h_bad = self._check_counts(where)
-        if (h_bad > 0).any():
-            self._swap(marks, where, np.flatnonzero(h_bad > 0))
-        for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
-            track = self.holder.get(mark)
-            if track is not None:
-                self._unlabel(track)
+        if h_bad.any():  # (counts: never negative)
+            self._swap(marks, where, np.flatnonzero(h_bad))
+        if self._strikes.max() >= self.config.strikes:
+            for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
+                track = self.holder.get(mark)
+                if track is not None:
+                    self._unlabel(track)
         if self._frames % 10 == 1:
-            self._update_scales(marks, np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2))
+            self._update_scales(marks, p)
 
     def _costs(self, x: FloatArray, cand: IntArray, where: FloatArray, skip: IntArray) -> FloatArray:
         """Cost (X, K) of positions `x` (X, 3) as markers `cand` (K,): the sum over their rigid pairs to the
@@ -338,9 +389,9 @@ class Labeller:
         for a in bad.tolist():
             if a in done or a not in self.holder:
                 continue
-            near = self.hard[a] | (self.soft[a] & (self.d_mm[a] < 300.0))
-            cand = np.flatnonzero(near & seen)
-            cand = np.array([b for b in cand.tolist() if b not in done and b in self.holder], dtype=np.int64)
+            cand = np.flatnonzero(self._swap_near[a] & seen)  # a seen marker is a labelled track's
+            if done:
+                cand = np.array([b for b in cand.tolist() if b not in done], dtype=np.int64)
             if not cand.size:
                 continue
             now_all, swapped_all = self._pair_costs(a, cand, where)
@@ -355,20 +406,22 @@ class Labeller:
                 where[pair] = where[pair[::-1]]
                 done.update((a, b))
 
-    def _update_scales(self, marks: IntArray, dist: FloatArray) -> None:
-        seg = self.seg_of[marks]
-        expect, tol, _rigid = self._tolerance(marks, marks)
-        good = self.hard[np.ix_(marks, marks)] & (np.abs(dist - expect) <= tol)
-        same = good & (seg[:, None] == seg[None, :]) & (seg[:, None] >= 0)
-        d = self.d_mm[np.ix_(marks, marks)]
-        # Per segment, the median of its good pairs' ratios measured / learned (all segments at once: sorted by
-        # segment then ratio, the middle one or the mean of the middle two, as `np.median`).
-        gi, gj = np.nonzero(same & (d > 30.0))
-        if gi.size:
-            group, ratio = seg[gi], dist[gi, gj] / d[gi, gj]
+    def _update_scales(self, marks: IntArray, p: FloatArray) -> None:
+        """Each segment's scale from its labelled tracks `p` (N, 3) of markers `marks` (N,): the median ratio
+        measured / learned of its pairs over 30 mm that keep their tolerance, smoothed (0.7 old, 0.3 new)."""
+        where = np.full((len(self.names), 3), np.nan)
+        where[marks] = p
+        a, b = self._scale_a, self._scale_b  # a segment's pairs over 30 mm, each once
+        dist = np.linalg.norm(where[a] - where[b], axis=1)
+        good = np.abs(dist - self._expect[a, b]) <= self._tol[a, b]  # NaN (a marker unlabelled): False
+        if good.any():
+            # Per segment, the median of its good pairs' ratios measured / learned (all segments at once: sorted
+            # by segment then ratio, the middle one or the mean of the middle two, as `np.median`).
+            group, ratio = self.seg_of[a[good]], dist[good] / self.d_mm[a[good], b[good]]
             order = np.lexsort((ratio, group))
             group, ratio = group[order], ratio[order]
-            segs, first, count = np.unique(group, return_index=True, return_counts=True)
+            first = np.flatnonzero(np.concatenate(([True], group[1:] != group[:-1])))  # each segment's run
+            segs, count = group[first], np.diff(np.append(first, group.size))
             mid = first + count // 2
             median = np.where(count % 2 == 1, ratio[mid], (ratio[mid - 1] + ratio[mid]) / 2.0)
             old = self.seg_scale[segs]
@@ -376,6 +429,7 @@ class Labeller:
         self._refresh()
 
     def _unlabel(self, track_id: int) -> None:
+        self._changes += 1
         m = self.label_of.pop(track_id, None)
         if m is not None:
             self._strikes[m] = 0
@@ -383,6 +437,7 @@ class Labeller:
                 del self.holder[m]
 
     def _assign(self, track_id: int, mark: int) -> None:
+        self._changes += 1
         old = self.holder.get(mark)
         if old is not None:
             self.label_of.pop(old, None)
@@ -417,6 +472,21 @@ class Labeller:
             loose = _plausible(res, hard, soft, 1.5)  # the margin: no rival may come even this close
             per_label, per_track = loose.sum(axis=1), loose.sum(axis=0)
             take = ok & (per_label[:, None] == 1) & (per_track[None, :] == 1)
+            if self.config.grow_pairs or self.config.grow_dominant:
+                # Only labels of no segment or of one started: a lone label would keep its segment from being
+                # searched whole (85_02 from frame 500: 15 % of its samples left unlabelled).
+                seg = self.seg_of[free]
+                started = (seg < 0) | np.isin(seg, self.seg_of[marks])
+                cost = np.where(hard | soft, np.minimum(res, 3.0) ** 2, 0.0).sum(axis=2)  # (L, U)
+                extra = np.zeros(take.shape, dtype=bool)
+                if self.config.grow_dominant:
+                    # ... agreeing closely on average with its pairs (a tenth of a tolerance² each)
+                    n_pairs = np.maximum((hard | soft).sum(axis=2), 1)  # (L, 1)
+                    close = cost <= self.config.dominant_mean * n_pairs
+                    extra |= _dominant(ok, loose, cost, self.config.margin) & close
+                if self.config.grow_pairs:
+                    extra |= _closed_pairs(ok, loose, per_label, per_track, cost, self.config.margin)
+                take |= extra & started[:, None]
             hits = np.argwhere(take)
             if not hits.size:
                 return
@@ -498,64 +568,251 @@ class Labeller:
             best = self._seed_segment(s, p[free_rows], marks, p[rows])
             if best is None:
                 self._pending.pop(s, None)
+                if (
+                    self.config.seed_sub_pairs
+                    and rows.size
+                    and not self._placed  # no triangle of it seen: its markers 2 or fewer
+                    and self._seed_sub_pair(s, ids, p, rows, marks, free_rows)
+                ):
+                    held.update(idx.tolist())
+                    found = True
                 continue
-            mapping, scale = best
-            tracks = tuple(int(ids[free_rows[u]]) if u >= 0 else -1 for u in mapping.tolist())
-            seen_before = self._pending.get(s, ((), 0))
-            times = seen_before[1] + 1 if seen_before[0] == tracks else 1
-            self._pending[s] = (tracks, times)
-            if times >= self.config.seed_confirm:  # the same tracks won this many searches in a row
-                del self._pending[s]
-                for k, u in enumerate(mapping.tolist()):
-                    if u >= 0:
-                        self._assign(int(ids[free_rows[u]]), int(idx[k]))
-                self.seg_scale[s] = scale
-                self._refresh()
+            if self._take_segment(s, ids, free_rows, best):
                 held.update(idx.tolist())
                 found = True
+        if not found and self.config.seed_joint and not held:
+            found = self._seed_joint(ids, p)
         return found
+
+    def _take_segment(self, s: int, ids: IntArray, free_rows: IntArray, best: tuple[IntArray, float]) -> bool:
+        """Segment `s`'s winning placement `best` (mapping onto `free_rows`, scale) labelled once the same tracks
+        have won `seed_confirm` searches in a row; True when labelled."""
+        mapping, scale = best
+        tracks = tuple(int(ids[free_rows[u]]) if u >= 0 else -1 for u in mapping.tolist())
+        seen_before = self._pending.get(s, ((), 0))
+        times = seen_before[1] + 1 if seen_before[0] == tracks else 1
+        self._pending[s] = (tracks, times)
+        if times < self.config.seed_confirm:
+            return False
+        del self._pending[s]
+        idx = self._seg_idx[s]
+        for k, u in enumerate(mapping.tolist()):
+            if u >= 0:
+                self._assign(int(ids[free_rows[u]]), int(idx[k]))
+        self.seg_scale[s] = scale
+        self._refresh()
+        return True
+
+    def _joint_candidates(self, s: int, q: FloatArray) -> tuple[IntArray, FloatArray, FloatArray] | None:
+        """Segment `s`'s placements on the unlabelled tracks `q` as `_seed_joint` takes them: each fitting
+        (proper similarity within the RMS bound), found `joint_short` markers short or fewer (3 at least),
+        its cost (fit RMS in bounds, markers missing, the up for a flat segment that keeps it): the mappings
+        (T, k), costs (T,) and scales (T,); None when there is none."""
+        c, seg = self.config, self.markerset.segments[s]
+        k = seg.template_mm.shape[0]
+        lo, hi = self._scale_range()
+        placed = self._placements(s, q, lo, hi)
+        if placed is None:
+            return None
+        mappings, scales, _close = placed
+        found = (mappings >= 0).sum(axis=1)
+        sel = mappings[(found >= max(3, k - c.joint_short)) & (scales >= lo) & (scales <= hi)]
+        if not sel.size:
+            return None
+        none = np.zeros(0, dtype=np.int64)
+        scale, rms, up, _ok, _bad, _has = self._fit_placements(s, sel, q, none, np.zeros((0, 3)))
+        n_got = (sel >= 0).sum(axis=1)
+        cost = rms / (c.fit_rms_mm * scale) + (k - n_got)
+        if np.isfinite(seg.up_spread_deg) and seg.up_spread_deg < c.up_spread_deg and self._planar[s]:
+            cost = cost + up / c.up_deg
+        fits = (rms <= c.fit_rms_mm * scale) & (scale >= lo) & (scale <= hi) & (cost <= c.seed_max_cost)
+        if not fits.any():
+            return None
+        return sel[fits], cost[fits], scale[fits]
+
+    def _seed_joint(self, ids: IntArray, p: FloatArray) -> bool:
+        """Step 3b, a body-wide hypothesis for a subject none of whose segments is labelled and none of which
+        decides alone (its first frame in view: the torso 4 of 6, the arm's 3-marker segment with no neighbour
+        labelled): two segments placed together, each a fit (`_joint_candidates`) on other tracks, one of them
+        whole, `joint_markers` markers or more at one scale, confirmed by `joint_confirm` or more stable pairs
+        between them, breaking none, their mean min(z, 3)² within `joint_residual`; costed by both fits and those
+        pairs' residuals. The least-cost pair is labelled when no other confirmed pair of placements (of any two
+        segments) within `margin` of it places a marker on another track or a track as another marker (a twin,
+        a turned arm: unlabelled). Two triangles alone (6 markers) are never enough: they fitted a pelvis and an
+        arm on the ×0.85 subject's chest and shoulder. True when labelled."""
+        c = self.config
+        cands: dict[int, tuple[IntArray, FloatArray, FloatArray]] = {}
+        for s, idx in enumerate(self._seg_idx):
+            if idx.size >= 3 and (got := self._joint_candidates(s, p)) is not None:
+                cands[s] = got
+        diff = p[:, None, :] - p[None, :, :]
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (U, U)
+        joints: list[tuple[float, int, int, IntArray, IntArray]] = []  # cost, s1, s2, mapping 1, mapping 2
+        segs = sorted(cands)
+        for i, s1 in enumerate(segs):
+            for s2 in segs[i + 1 :]:
+                i1, i2 = self._seg_idx[s1], self._seg_idx[s2]
+                soft = self.soft[np.ix_(i1, i2)]  # (k1, k2)
+                if int(soft.sum()) < c.joint_confirm:
+                    continue
+                (m1, c1, sc1), (m2, c2, sc2) = cands[s1], cands[s2]
+                expect, tol, _rigid = self._tolerance(i1, i2)
+                d = dist[
+                    np.maximum(m1, 0)[:, :, None, None], np.maximum(m2, 0)[None, None, :, :]
+                ]  # (T1,k1,T2,k2)
+                d = np.moveaxis(d, 2, 1)  # (T1, T2, k1, k2)
+                res = np.abs(d - expect) / tol
+                pair = soft & (m1 >= 0)[:, None, :, None] & (m2 >= 0)[None, :, None, :]
+                s_ok = (pair & (res < 1.0)).sum(axis=(2, 3))
+                s_bad = (pair & (res > 2.0)).sum(axis=(2, 3))
+                # the two placements on distinct tracks
+                shared = (m1[:, None, :, None] == m2[None, :, None, :]) & (m1 >= 0)[:, None, :, None]
+                # cost: the two fits' and their stable pairs' (Σ min(z, 3)², as the swap test)
+                across = np.where(pair, np.minimum(res, 3.0) ** 2, 0.0).sum(axis=(2, 3))
+                # one of the two whole, and the pairs between them agreeing closely (a quarter tolerance² each)
+                whole = np.all(m1 >= 0, axis=1)[:, None] | np.all(m2 >= 0, axis=1)[None, :]
+                ok = (s_ok >= c.joint_confirm) & (s_bad == 0) & ~shared.any(axis=(2, 3)) & whole
+                ok &= across <= c.joint_residual * np.maximum(pair.sum(axis=(2, 3)), 1)
+                # 7 markers or more between them (two triangles fit almost anything), at one scale (one body)
+                ok &= ((m1 >= 0).sum(axis=1)[:, None] + (m2 >= 0).sum(axis=1)[None, :]) >= c.joint_markers
+                ok &= np.abs(np.log(sc1[:, None] / sc2[None, :])) <= np.log(1.1)
+                for t1, t2 in np.argwhere(ok).tolist():
+                    joints.append((float(c1[t1] + c2[t2] + across[t1, t2]), s1, s2, m1[t1], m2[t2]))
+        if not joints:
+            return False
+        joints.sort(key=lambda j: j[0])
+        best = joints[0]
+        marks_of = self._joint_map(best)
+        for other in joints[1:]:
+            if other[0] >= best[0] + c.margin:
+                break
+            o = self._joint_map(other)
+            tracks_b, tracks_o = {u: m for m, u in marks_of.items()}, {u: m for m, u in o.items()}
+            if any(marks_of.get(m, u) != u for m, u in o.items()) or any(
+                tracks_b.get(u, m) != m for u, m in tracks_o.items()
+            ):
+                return False  # two body-wide hypotheses fit alike: unlabelled rather than a guess
+        for m, u in marks_of.items():
+            self._assign(int(ids[u]), m)
+        return True
+
+    def _joint_map(self, joint: tuple[float, int, int, IntArray, IntArray]) -> dict[int, int]:
+        """Marker → track row of a joint placement (`_seed_joint`)."""
+        _cost, s1, s2, m1, m2 = joint
+        out = {int(self._seg_idx[s1][k]): int(u) for k, u in enumerate(m1.tolist()) if u >= 0}
+        out.update({int(self._seg_idx[s2][k]): int(u) for k, u in enumerate(m2.tolist()) if u >= 0})
+        return out
 
     def _seed_pair(
         self, s: int, ids: IntArray, p: FloatArray, rows: IntArray, marks: IntArray, free_rows: IntArray
     ) -> bool:
-        """A 2-marker segment (a toe and its foot marker, a knee and its shin) from its neighbours: every
-        ordered pair of unlabelled tracks costed by its stable pairs to the labelled tracks and by its own
-        distance; the best taken when it fits (each pair within tolerance on average) and the runner-up (the
-        same tracks swapped among them) costs `margin` × more. True when labelled."""
-        c, idx = self.config, self._seg_idx[s]
-        if free_rows.size < 1:
+        """A 2-marker segment (a toe and its foot marker, a knee and its shin) from its neighbours
+        (`_best_pair`, each marker with 3 stable pairs to labelled tracks). True when labelled."""
+        idx = self._seg_idx[s]
+        got = self._best_pair(int(idx[0]), int(idx[1]), p, rows, marks, free_rows, self.config.pair_anchors)
+        if got is None:
             return False
+        self._assign(int(ids[free_rows[got[0]]]), int(idx[0]))
+        self._assign(int(ids[free_rows[got[1]]]), int(idx[1]))
+        return True
+
+    def _seed_sub_pair(
+        self, s: int, ids: IntArray, p: FloatArray, rows: IntArray, marks: IntArray, free_rows: IntArray
+    ) -> bool:
+        """A segment of 3+ markers that no triangle places (2 of a foot's 4 seen; with a triangle seen, the
+        segment is left to its whole search: labelled in part, it would not be searched whole) from its neighbours as a pair
+        of tracks: each of its rigid marker pairs (each marker with `sub_pair_anchors` stable pairs to labelled
+        tracks) tried as `_best_pair` and kept when its tracks fit no other pair of the segment's markers nearly
+        as well (`_refuted_otherwise`); labelled only when the pairs kept agree on the tracks (one label per
+        track, one track per label), else unlabelled. True when labelled."""
+        idx, c = self._seg_idx[s], self.config
+        if (self.rigid[np.ix_(idx, marks)].sum(axis=1) < c.sub_pair_anchors).any():
+            return False  # a marker of the segment that its neighbours cannot refute
+        where = np.full((len(self.names), 3), np.nan)
+        where[marks] = p[rows]
+        got: dict[int, int] = {}  # marker -> free row
+        for i in range(idx.size):
+            for j in range(i + 1, idx.size):
+                a, b = int(idx[i]), int(idx[j])
+                if not self.hard[a, b]:
+                    continue
+                pair = self._best_pair(a, b, p, rows, marks, free_rows, c.sub_pair_anchors)
+                if pair is None or not self._refuted_otherwise(i, j, free_rows[list(pair)], p, where, idx):
+                    continue
+                for mark, u in ((a, pair[0]), (b, pair[1])):
+                    if got.get(mark, u) != u:
+                        return False  # two pairs that fit disagree: unlabelled
+                    got[mark] = u
+        if not got or len(set(got.values())) < len(got):
+            return False
+        for mark, u in got.items():
+            self._assign(int(ids[free_rows[u]]), mark)
+        return True
+
+    def _refuted_otherwise(
+        self, i: int, j: int, rows2: IntArray, p: FloatArray, where: FloatArray, idx: IntArray
+    ) -> bool:
+        """The two tracks `rows2` placed as segment markers `idx[i]`, `idx[j]`: True when, as every other ordered
+        pair of the segment's markers, they cost (stable pairs to the labelled `where` and their own distance)
+        `margin` × as much plus 2 (a wrist's two markers sit alike to the forearm: with one hidden, the other's
+        track fits it as well)."""
+        c = self.config
+        cost = self._costs(p[rows2], idx, where, np.zeros(0, dtype=np.int64))  # (2, K)
+        d = float(np.linalg.norm(p[rows2[0]] - p[rows2[1]]))
+        ix = np.ix_(idx, idx)
+        own = np.minimum(np.abs(d - self._expect[ix]) / self._tol[ix], 3.0) ** 2
+        total = cost[0][:, None] + cost[1][None, :] + 3.0 * own  # (K as the first, K as the second)
+        np.fill_diagonal(total, np.inf)
+        best = float(total[i, j])
+        total[i, j] = np.inf
+        return float(total.min()) >= c.margin * best + 2.0
+
+    def _best_pair(
+        self,
+        a: int,
+        b: int,
+        p: FloatArray,
+        rows: IntArray,
+        marks: IntArray,
+        free_rows: IntArray,
+        anchors: int,
+    ) -> tuple[int, int] | None:
+        """Markers `a`, `b` (a rigid pair) placed on two unlabelled tracks: every ordered pair of them costed by
+        its stable pairs to the labelled tracks and by its own distance; the best (free-row indices) when each
+        marker has `anchors` stable pairs to labelled tracks, it fits (each pair within tolerance on average)
+        and the runner-up (the same tracks swapped among them) costs `margin` × more; else None."""
+        c = self.config
+        if free_rows.size < 2:
+            return None
+        idx = np.array([a, b], dtype=np.int64)
         where = np.full((len(self.names), 3), np.nan)
         where[marks] = p[rows]
         q = p[free_rows]
-        cost = self._costs(q, idx, where, np.zeros(0, dtype=np.int64))  # (U, 2)
         k = np.flatnonzero(np.all(np.isfinite(where), axis=1))
         n_pairs = self.rigid[np.ix_(idx, k)].sum(axis=1)  # (2,)
-        if (n_pairs < 3).any():
-            return False
+        if (n_pairs < anchors).any():
+            return None
+        cost = self._costs(q, idx, where, np.zeros(0, dtype=np.int64))  # (U, 2)
         d = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
-        a, b = int(idx[0]), int(idx[1])
         own = np.minimum(np.abs(d - self._expect[a, b]) / self._tol[a, b], 3.0) ** 2
         total = cost[:, 0][:, None] + cost[:, 1][None, :] + 3.0 * own  # (U as a, U as b)
         np.fill_diagonal(total, np.inf)
         flat = np.argsort(total, axis=None)[:2]
         if total.size < 2 or not np.isfinite(total.flat[flat[0]]):
-            return False
+            return None
         ua, ub = np.unravel_index(flat[0], total.shape)
         best, runner = float(total.flat[flat[0]]), float(total.flat[flat[1]])
         if best > float(n_pairs.sum()) * 0.5 or own[ua, ub] > 1.0:
-            return False  # no pair of tracks fits it
+            return None  # no pair of tracks fits it
         if runner < c.margin * best + 2.0:
-            return False  # two fit alike: unlabelled rather than a guess
-        self._assign(int(ids[free_rows[ua]]), a)
-        self._assign(int(ids[free_rows[ub]]), b)
-        return True
+            return None  # two fit alike: unlabelled rather than a guess
+        return int(ua), int(ub)
 
     def _scale_range(self) -> tuple[float, float]:
         c = self.config
         known = self.seg_scale[np.isfinite(self.seg_scale)]
         if known.size:
-            med = float(np.median(known))
+            med = _median(known)
             return max(c.scale_min, 0.9 * med), min(c.scale_max, 1.1 * med)
         return c.scale_min, c.scale_max
 
@@ -567,10 +824,12 @@ class Labeller:
         c, template = self.config, self.markerset.segments[s].template_mm
         k = template.shape[0]
         found_by: list[tuple[IntArray, FloatArray, NDArray[np.bool_]]] = []
+        diff = q[:, None, :] - q[None, :, :]
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))  # (U, U), once for every base triangle
         for n, tri in enumerate(self._seed_bases[s]):
             if n and found_by and k > 4 and (found_by[0][0] >= 0).sum(axis=1).max() >= k - 1:
                 break  # a 5+ marker segment: its other triangles only when its widest one finds no placement
-            triples = _triangle_matches(template, tri, q, c.seed_tol_mm, lo, hi)
+            triples = _triangle_matches(template, tri, dist, c.seed_tol_mm, lo, hi)
             if triples.size:
                 base = np.array(tri, dtype=np.int64)
                 found_by.append(_predict(template, base, q, triples, 2.0 * c.fit_rms_mm))
@@ -585,6 +844,45 @@ class Labeller:
             mappings, scales, close = mappings[first], scales[first], close[first]
         return mappings, scales, close
 
+    def _fit_placements(
+        self, s: int, sel: IntArray, q: FloatArray, anchor_marks: IntArray, anchors: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, IntArray, IntArray, NDArray[np.bool_]]:
+        """Every placement `sel` (T, k; -1 missing) of segment `s` on the tracks `q` fitted at once: the scale,
+        RMS (mm) and up's angle (deg) of its proper similarity fit (Umeyama over the markers it found), and its
+        stable pairs to the labelled tracks `anchors` (markers `anchor_marks`) kept (< 1 tolerance), broken
+        (> 2) and whether it has any."""
+        seg = self.markerset.segments[s]
+        template, idx = seg.template_mm, self._seg_idx[s]
+        got_all = sel >= 0  # (T, k)
+        w = got_all.astype(np.float64)[:, :, None]
+        n_got = got_all.sum(axis=1)
+        dst = q[np.maximum(sel, 0)] * w  # (T, k, 3), zero where not found
+        cs = (w * template[None]).sum(axis=1) / n_got[:, None]
+        cd = dst.sum(axis=1) / n_got[:, None]
+        a = (template[None] - cs[:, None, :]) * w
+        r_all, sv = proper_rotation(np.einsum("tki,tkj->tij", a, dst - cd[:, None, :] * w))
+        scale_all = sv.sum(axis=1) / np.maximum((a * a).sum(axis=(1, 2)), 1e-12)
+        t_all = cd - scale_all[:, None] * np.einsum("tij,tj->ti", r_all, cs)
+        fit_all = (
+            scale_all[:, None, None] * np.einsum("tij,kj->tki", r_all, template) + t_all[:, None, :]
+        ) * w - dst
+        rms_all = np.sqrt((fit_all**2).sum(axis=(1, 2)) / n_got)
+        up_all = np.degrees(
+            np.arccos(np.clip(np.einsum("tij,j->ti", r_all, seg.up_local) @ self.up, -1.0, 1.0))
+        )
+        if anchor_marks.size:
+            soft = self.soft[np.ix_(idx, anchor_marks)][None] & got_all[:, :, None]  # (T, k, A)
+            expect, tol, _rigid = self._tolerance(idx, anchor_marks)
+            dist = np.linalg.norm(q[np.maximum(sel, 0)][:, :, None, :] - anchors[None, None, :, :], axis=3)
+            res = np.abs(dist - expect[None]) / tol[None]
+            s_ok_all = (soft & (res < 1.0)).sum(axis=(1, 2))
+            s_bad_all = (soft & (res > 2.0)).sum(axis=(1, 2))
+            has_soft = soft.any(axis=(1, 2))
+        else:
+            s_ok_all = s_bad_all = np.zeros(sel.shape[0], dtype=np.int64)
+            has_soft = np.zeros(sel.shape[0], dtype=bool)
+        return scale_all, rms_all, up_all, s_ok_all, s_bad_all, has_soft
+
     def _seed_segment(
         self, s: int, q: FloatArray, anchor_marks: IntArray, anchors: FloatArray
     ) -> tuple[IntArray, float] | None:
@@ -592,10 +890,11 @@ class Labeller:
         unlabelled tracks `q` (U, 3), or None when none fits or two fit alike. Labelled tracks (`anchors` (A, 3)
         of markers `anchor_marks`) confirm or refute a hypothesis through the stable pairs across segments."""
         c, seg = self.config, self.markerset.segments[s]
-        template, idx = seg.template_mm, self._seg_idx[s]
+        template = seg.template_mm
         k = template.shape[0]
         lo, hi = self._scale_range()
         placed = self._placements(s, q, lo, hi)
+        self._placed = placed is not None  # (read by `_seed`: a segment placed by no triangle)
         if placed is None:
             return None
         mappings, scales, close = placed
@@ -609,40 +908,41 @@ class Labeller:
         whole = np.all((mappings >= 0) | close, axis=1)
         keep = ((found >= need) | ((found >= short) & whole)) & (scales >= lo) & (scales <= hi)
         use_up = bool(np.isfinite(seg.up_spread_deg) and seg.up_spread_deg < c.up_spread_deg)
-        planar = k == 3 or float(np.linalg.svd(template - template.mean(axis=0), compute_uv=False)[2]) < 15.0
-        soft = self.soft[np.ix_(idx, anchor_marks)] if anchor_marks.size else np.zeros((k, 0), dtype=bool)
+        planar = self._planar[s]
         hyps: list[tuple[float, IntArray, float, bool]] = []
         strays: list[tuple[float, IntArray]] = []
         widest = list(self._bases[s])
-        for mapping, near, nearly in zip(mappings[keep], close[keep], whole[keep], strict=True):
-            got = mapping >= 0
-            r, t, scale = kabsch(template[got], q[mapping[got]], scale=True)
-            fit = scale * template[got] @ r.T + t - q[mapping[got]]
-            rms = float(np.sqrt(np.mean(np.sum(fit**2, axis=1))))
+        sel = mappings[keep]
+        if not sel.size:
+            return None
+        scale_all, rms_all, up_all, s_ok_all, s_bad_all, has_soft = self._fit_placements(
+            s, sel, q, anchor_marks, anchors
+        )
+        got_all, n_got = sel >= 0, (sel >= 0).sum(axis=1)
+        for i, (mapping, near, nearly) in enumerate(zip(sel, close[keep], whole[keep], strict=True)):
+            got = got_all[i]
+            scale, rms = float(scale_all[i]), float(rms_all[i])
             if rms > c.rival_rms * c.fit_rms_mm * scale or not lo <= scale <= hi:
                 continue
             # A fit just over the RMS bound is no winner, but still a rival: the same shape beside the winner
             # (a twin, a mirror) must not lose only by the noise of one frame.
-            poor = rms > c.fit_rms_mm * scale or int(got.sum()) < need
+            poor = rms > c.fit_rms_mm * scale or int(n_got[i]) < need
             # One of 4 missing: a triangle, which another triangle of the body may match (a hand, a foot): a
             # winner only confirmed by its labelled neighbours and with no free track near the marker missing;
             # unconfirmed, a rival only when a track lies near the marker missing (the old 4-of-4 rule).
             # ... and so is a larger segment found without a marker of its widest triangle (from its other
             # triangles, which meet more placements: the other leg, a ghost beside a hidden marker).
             extra = k > 4 and c.seed_any_missing and not bool(got[widest].all())
-            short_four = (three and int(got.sum()) < k) or extra
+            short_four = (three and int(n_got[i]) < k) or extra
             poor = poor or (short_four and bool((near & ~got).any()))
             s_ok = s_bad = 0
-            cost = rms / (c.fit_rms_mm * scale) + float((~got).sum())
+            cost = rms / (c.fit_rms_mm * scale) + float(k - n_got[i])
             angle = 180.0
             if use_up and planar:
-                angle = float(np.degrees(np.arccos(np.clip(float((r @ seg.up_local) @ self.up), -1.0, 1.0))))
+                angle = float(up_all[i])
                 cost += angle / c.up_deg
-            if soft[got].any():
-                expect, tol, _rigid = self._tolerance(idx[got], anchor_marks)
-                dist = np.linalg.norm(q[mapping[got]][:, None, :] - anchors[None, :, :], axis=2)
-                res = np.abs(dist - expect) / tol
-                s_ok, s_bad = int((soft[got] & (res < 1.0)).sum()), int((soft[got] & (res > 2.0)).sum())
+            if has_soft[i]:
+                s_ok, s_bad = int(s_ok_all[i]), int(s_bad_all[i])
                 if s_bad > s_ok:
                     continue
                 cost += s_bad + 0.5 * max(0, 2 - s_ok)
@@ -665,6 +965,13 @@ class Labeller:
             return None
         won = _unique_winner(hyps, c.margin, need, k if three else 0)  # (sorts `hyps`: the winner's first)
         return None if won is None or _stray_rival(won[0], k, strays, hyps[0][0] + c.margin) else won
+
+
+def _median(x: FloatArray) -> float:
+    """`np.median` of a small 1-D array (the same value), without its overhead."""
+    v = np.sort(x)
+    n = v.size
+    return float(v[n // 2]) if n % 2 else float((v[n // 2 - 1] + v[n // 2]) / 2.0)
 
 
 def _stray_rival(best: IntArray, k: int, strays: list[tuple[float, IntArray]], below: float) -> bool:
@@ -722,13 +1029,12 @@ def _predict(
     close = nearest < 2.0 * gate_mm * scale[:, None]  # a track near, if not inside the gate
     mapping = np.where(ok, near, -1).astype(np.int64)
     mapping[:, base] = triples
-    for t_i in range(mapping.shape[0]):  # one track per marker: a doubly used track is no match for either
-        row = mapping[t_i]
-        vals, counts = np.unique(row[row >= 0], return_counts=True)
-        for v in vals[counts > 1].tolist():
-            dup = row == v
-            dup[base] = False
-            row[dup] = -1
+    # One track per marker: a track used twice in a placement is no match for either (its base markers kept).
+    same = (mapping[:, :, None] == mapping[:, None, :]) & (mapping[:, :, None] >= 0)  # (T, k, k)
+    same[:, np.arange(mapping.shape[1]), np.arange(mapping.shape[1])] = False
+    dup = same.any(axis=2)
+    dup[:, base] = False
+    mapping[dup] = -1
     return mapping, scale, close
 
 
@@ -759,6 +1065,60 @@ def _plausible(
     h_ok, h_bad = (hard & near).sum(axis=2), (hard & far).sum(axis=2)
     s_ok, s_bad = (soft & near).sum(axis=2), (soft & far).sum(axis=2)
     return np.asarray((h_bad == 0) & (s_bad <= s_ok) & (((h_ok >= 1) & (h_ok + s_ok >= 2)) | (s_ok >= 3)))
+
+
+def _dominant(
+    ok: NDArray[np.bool_], loose: NDArray[np.bool_], cost: FloatArray, margin: float
+) -> NDArray[np.bool_]:
+    """Grow's label × track pairs (L, U) that fit at the gate and whose every rival at the looser gate (another
+    track for the label, another label for the track) fits at the gate neither and costs `margin` × as much plus
+    2 (`cost` (L, U): Σ min(z, 3)² over the pairs to the labelled tracks): `RUPA` agreeing with 15 stable pairs
+    is not held back by `RTHI`, which breaks 3 of its 8 on that track but keeps 4 at the looser gate."""
+    bound = margin * cost + 2.0  # (L, U): what a rival must cost
+    # A rival's cost; one that fits at the gate is never outweighed (-inf); no rival (not loose): +inf.
+    rival = np.where(loose, np.where(ok, -np.inf, cost), np.inf)
+    out = np.zeros(ok.shape, dtype=bool)
+    for li, ui in np.argwhere(ok).tolist():
+        least = min(
+            float(np.delete(rival[li], ui).min(initial=np.inf)),
+            float(np.delete(rival[:, ui], li).min(initial=np.inf)),
+        )
+        out[li, ui] = least >= bound[li, ui]
+    return out
+
+
+def _closed_pairs(
+    ok: NDArray[np.bool_],
+    loose: NDArray[np.bool_],
+    per_label: IntArray,
+    per_track: IntArray,
+    cost: FloatArray,
+    margin: float,
+) -> NDArray[np.bool_]:
+    """Grow's two labels × two tracks that no other label or track comes near at the looser gate (a wrist's
+    two markers, 145 mm apart, each plausible for the other's track: their learned distances to the forearm
+    differ by 25 mm, about one tolerance): one pairing taken (L, U) when it fits both ways at the gate and the
+    crossed pairing is no pairing at the looser gate or costs (Σ min(z, 3)² over their pairs to the labelled
+    tracks) `margin` × as much plus 2 (as `_best_pair`); else none of them."""
+    take = np.zeros(ok.shape, dtype=bool)
+    for li in np.flatnonzero((per_label >= 1) & (per_label <= 2)).tolist():
+        tracks = np.flatnonzero(loose[li])
+        labels = np.flatnonzero(loose[:, tracks].any(axis=1))
+        if labels.size != 2 or tracks.size > 2 or li != int(labels[0]):
+            continue  # each block once, from its lower label
+        tracks = np.flatnonzero(loose[labels].any(axis=0))
+        if tracks.size != 2 or (per_track[tracks] > 2).any() or (per_label[labels] > 2).any():
+            continue  # not closed: another track or label comes near
+        (l1, l2), (u1, u2) = labels.tolist(), tracks.tolist()
+        straight = bool(loose[l1, u1] and loose[l2, u2])
+        crossed = bool(loose[l1, u2] and loose[l2, u1])
+        for (a, b), other, rival in (((u1, u2), crossed, (u2, u1)), ((u2, u1), straight, (u1, u2))):
+            if not (ok[l1, a] and ok[l2, b]):
+                continue
+            worse = float(cost[l1, rival[0]] + cost[l2, rival[1]])
+            if not other or worse >= margin * float(cost[l1, a] + cost[l2, b]) + 2.0:
+                take[l1, a] = take[l2, b] = True
+    return take
 
 
 def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:
@@ -803,25 +1163,26 @@ def _all_triangles(k: int) -> list[tuple[int, int, int]]:
 
 
 def _triangle_matches(
-    template: FloatArray, base: tuple[int, int, int], q: FloatArray, tol_mm: float, lo: float, hi: float
+    template: FloatArray, base: tuple[int, int, int], dist: FloatArray, tol_mm: float, lo: float, hi: float
 ) -> IntArray:
-    """Track triples (T, 3) whose distances match the template's base triangle up to one scale in [lo, hi]
-    (the triangle's mean side ratio; each side within the shape tolerance of it, so a subject near a bound is
-    not lost to one side's noise)."""
+    """Track triples (T, 3), in (a, b, c) order, whose distances (`dist` (U, U) between the tracks) match the
+    template's base triangle up to one scale in [lo, hi] (the triangle's mean side ratio; each side within the
+    shape tolerance of it, so a subject near a bound is not lost to one side's noise)."""
     a, b, e = base
     d1 = float(np.linalg.norm(template[a] - template[b]))
     d2 = float(np.linalg.norm(template[b] - template[e]))
     d3 = float(np.linalg.norm(template[e] - template[a]))
     eps = tol_mm / np.array([d1, d2, d3])  # shape tolerance: tol_mm on each side
-    dist = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
     r1, r2, r3 = dist / d1, dist / d2, dist / d3
     m1 = (r1 >= lo - eps[0]) & (r1 <= hi + eps[0])
     m2 = (r2 >= lo - eps[1]) & (r2 <= hi + eps[1])
     m3 = (r3 >= lo - eps[2]) & (r3 <= hi + eps[2])
-    cand = m1[:, :, None] & m2[None, :, :] & m3.T[:, None, :]  # (a, b, c)
-    ia, ib, ic = np.nonzero(cand)
-    if ia.size == 0:
+    # The pairs (a, b) matching the first side, then the c closing each (sparse: not the (U, U, U) cube).
+    ia, ib = np.nonzero(m1)
+    pi, ic = np.nonzero(m2[ib] & m3.T[ia])
+    if pi.size == 0:
         return np.zeros((0, 3), dtype=np.int64)
+    ia, ib = ia[pi], ib[pi]
     x1, x2, x3 = r1[ia, ib], r2[ib, ic], r3[ic, ia]
     mean = (x1 + x2 + x3) / 3.0
     keep = (np.abs(x1 - mean) < eps[0]) & (np.abs(x2 - mean) < eps[1]) & (np.abs(x3 - mean) < eps[2])

@@ -28,8 +28,8 @@ from mvcap.world import get_scene, resolve_rig
 from tests.waiting import wait_until
 
 
-def _renderer(seed: int = 0) -> tuple[MockRenderer, float]:
-    scene = get_scene("walk", seed)
+def _renderer(seed: int = 0, rate_hz: float | None = None) -> tuple[MockRenderer, float]:
+    scene = get_scene("walk", seed, rate_hz)  # at the camera's rate, as the replay samples the walk
     return MockRenderer(resolve_rig("paper", scene), scene, seed=seed), scene.rate_hz
 
 
@@ -41,7 +41,7 @@ def _open(url: str, fps: float = 240.0, **options: object) -> ReplayCamera:
 
 def test_frames_served_are_the_frames_the_mock_renders_and_loop_back_and_forth() -> None:
     cam = _open("replay://mock/paper/2", fps=240.0, frames=5, realtime=False)
-    renderer, scene_rate = _renderer()
+    renderer, scene_rate = _renderer(rate_hz=240.0)
     frames = [cam.grab() for _ in range(13)]
     held = [renderer.render(2, round(k * scene_rate / 240.0)) for k in range(5)]
     for k, f in enumerate(frames):

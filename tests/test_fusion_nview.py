@@ -9,6 +9,7 @@ from typing import cast
 import numpy as np
 import pytest
 
+import fusion.nview.births
 import fusion.nview.candidates
 import fusion.nview.gating
 from appliance.export import fused_arrays
@@ -16,7 +17,7 @@ from appliance.recording import TOPIC_FUSED, RecordingReader
 from bench.offline import moving_markers, ring_rig, synthetic_blobs
 from cli.main import main
 from fusion.modes import BlobFusionMode, get_mode, mode_names
-from fusion.nview.candidates import pair_candidates
+from fusion.nview.candidates import multi_pair_points, pair_candidates
 from fusion.nview.views import consistent, triangulate_views
 from fusion.subsystem import Subsystem
 from fusion.tracker import Tracker
@@ -267,6 +268,65 @@ def test_epipolar_pruning_keeps_every_ray_intersection(
         np.testing.assert_array_equal(a, b)
 
 
+def test_many_ray_pairs_keep_one_point_per_marker_and_drop_lone_crossings() -> None:
+    """A marker seen by m cameras makes m(m-1)/2 pair points within the triangulation noise; a chance crossing of
+    two rays is alone. Beyond `POINT_LIMIT` points acquisition keeps one point per small cell where >= 3 agree."""
+    rng = np.random.default_rng(3)
+    markers = rng.uniform(-800.0, 800.0, size=(20, 3))
+    markers[1] = markers[0] + (27.0, 0.0, 0.0)  # two markers a marker's width apart stay two
+    per_marker = [m + rng.normal(0.0, 0.3, size=(45, 3)) for m in markers]  # 10 cameras: 45 pairs
+    two_view = markers[2] + rng.normal(0.0, 0.3, size=(1, 3))  # seen by two cameras: one pair point
+    ghosts = rng.uniform(-900.0, 900.0, size=(300, 3))
+    X = np.vstack([*per_marker, two_view, ghosts])
+    gap = rng.uniform(0.0, 8.0, len(X))
+    keep = multi_pair_points(X, gap, 4.0)
+    assert np.all(np.diff(keep) > 0)  # in the input's order
+    kept = X[keep]
+    nearest = np.linalg.norm(kept[:, None] - markers[None], axis=2)
+    assert np.all(nearest.min(axis=1) < 5.0)  # no ghost survives
+    assert set(nearest.argmin(axis=1)) == set(range(20))  # every marker does
+    assert len(keep) <= 20 * 8  # one point per cell: at most the 8 cells a marker's cloud can straddle
+    for k in keep:  # each kept point is the smallest gap of its cell
+        same = np.all(np.floor(X / 4.0) == np.floor(X[k] / 4.0), axis=1)
+        assert gap[k] == gap[same].min()
+
+
+def test_32_cameras_acquire_every_marker_from_a_cold_start_through_the_thinned_pairs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """32 ring cameras, 25 walking markers, nothing tracked: the free blobs make ~5,000 ray-pair points (a cold
+    start took 90 ms a frame set, and a cluster centre fell behind for good). Thinned, every marker is found
+    within 4 frame sets, where the exhaustive acquisition puts it, under one ID each."""
+    rig = ring_rig(32)
+    scene = get_scene("walk", 0)
+    rate_hz = scene.rate_hz
+    frames = range(100, 106)
+    truth = scene.positions_mm[100:106]
+    blobs = synthetic_blobs(rig, truth, rate_hz)
+    calls: list[int] = []
+    original = multi_pair_points
+
+    def counted(X: np.ndarray, gap: np.ndarray, cell_mm: float) -> np.ndarray:
+        calls.append(len(X))
+        return original(X, gap, cell_mm)
+
+    monkeypatch.setattr(fusion.nview.births, "multi_pair_points", counted)
+    runs = {}
+    for limit in (fusion.nview.candidates.POINT_LIMIT, 10**12):
+        monkeypatch.setattr(fusion.nview.births, "POINT_LIMIT", limit)
+        tracker = Tracker(rig, [], mode="nview", rate_hz=rate_hz, marker_diameter_mm=25.0)
+        runs[limit] = [tracker.step(b, b[0].frame_index, b[0].t_ns) for b in blobs]
+    assert calls and calls[0] > fusion.nview.candidates.POINT_LIMIT  # the thinning ran on the cold start
+    thinned, exhaustive = runs[fusion.nview.candidates.POINT_LIMIT], runs[10**12]
+    for k in range(3, len(frames)):
+        a, b = thinned[k], exhaustive[k]
+        assert len(a.ids) == len(b.ids) == 25
+        d = np.linalg.norm(a.p_mm[:, None] - truth[k][None], axis=2)
+        assert len(set(d.argmin(axis=1).tolist())) == 25 and d.min(axis=1).max() < 2.0  # one ID per marker
+        near = np.linalg.norm(a.p_mm[:, None] - b.p_mm[None], axis=2).min(axis=1)
+        assert near.max() < 2.0
+
+
 def test_with_a_prior_the_view_dropped_is_the_one_whose_removal_fits_best() -> None:
     # Three views, camera 5's blob a neighbour's 8 px off: the fit of all three is pulled so that camera 0
     # reprojects worst. Dropping it (no prior) leaves cameras 1 + 5, which agree (two views always nearly do)
@@ -319,3 +379,25 @@ def test_a_newborn_next_to_a_touching_neighbour_keeps_its_id(tmp_path: Path) -> 
         for frame in (12, 14, 20):
             now, dist = nearest(frame, marker)
             assert now == track and dist < 10.0, (marker, frame, dist)
+
+
+def test_paper_scene_feet_keep_their_ids_through_the_second_stride(tmp_path: Path) -> None:
+    """Issue 12: paper_scene's feet, seen by two cameras at a time at 30 fps, are lost and found every stride.
+    From the second stride on each foot marker keeps one ID: a lost marker that never learnt rigid partners
+    (its brief visits) pays for the missing evidence when a birth takes a lost ID too, so a returning heel goes
+    back to its own slot (one partner agrees) rather than to the partnerless ankle's (frames 240, 272, 278
+    swapped before)."""
+    out = tmp_path / "paper.mcap"
+    args = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "300", "--mode", "nview"]
+    assert main([*args, "--out", str(out)]) == 0
+    scene = get_scene("paper")
+    frames, points, _cls, _, _ = fused_arrays(out, include_predicted=True)
+    later = frames >= 111  # the first stride's births and swaps are over
+    for name in ("LANK", "RANK", "LHEE", "RHEE", "RTOE"):
+        j = scene.labels.index(name)
+        dist = np.linalg.norm(points[later] - scene.positions_mm[frames[later], j][:, None], axis=2)
+        dist = np.where(np.isfinite(dist), dist, np.inf)  # (F, IDs): the output columns are the IDs
+        on = dist.min(axis=1) < 10.0
+        ids = set(dist.argmin(axis=1)[on].tolist())
+        assert on.sum() >= 5, name  # the marker is tracked in this stretch (the right ankle only briefly)
+        assert len(ids) == 1, f"{name} changed ID: output columns {sorted(ids)}"

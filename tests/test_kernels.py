@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from appliance.offline import load_rig_auto_pairs, npz_frames
-from drivers.mock import MockRenderer
+from drivers.mock import _STAMP_BANKS, SUBPIXEL, MockRenderer, _draw, _stamp_indices
 from fusion.filter import AlphaBetaFilter, FilterConfig
 from fusion.tracker import Tracker
 from mvcap import kernels
@@ -74,6 +74,31 @@ def test_detection_gives_the_references_centroids_on_mock_frames_with_ghosts_and
             n_blobs += len(ref)
             n_merged += int(ref.merged.sum())
     assert n_blobs > 2000 and n_merged > 0  # the batched, crowded and merged paths were all taken
+
+
+def test_mock_frames_drawn_by_the_kernel_are_the_references_to_the_pixel() -> None:
+    """The mock camera max-blends its blob stamps in one compiled call: the same image as one blob at a time,
+    for static reflections, ghosts, every camera of two rigs, and stamps cut by the image border."""
+    for preset, seed in (("paper", 0), ("ring", 5)):
+        rig = make_preset(preset)
+        renderer = MockRenderer(rig, get_scene("walk"), seed=seed, ghosts_per_frame=3.0, static_reflections=4)
+        for k in range(0, 2400, 97):
+            for c in range(len(rig.cameras)):
+                ref, out = both(lambda r=renderer, c=c, k=k: r.render(c, k))  # type: ignore[misc]
+                np.testing.assert_array_equal(out, ref)
+    rng = np.random.default_rng(0)
+    h, w = 480, 752
+    u = np.concatenate([[-9.0, -2.4, 0.0, 0.49, w - 0.5, w + 1.7, w + 30.0], rng.uniform(-20, w + 20, 200)])
+    v = np.concatenate([[-9.0, h - 0.51, 3.0, h + 2.2, -1.0, 240.0, 5.0], rng.uniform(-20, h + 20, 200)])
+    d = np.concatenate([[4.0, 12.0, 1.0, 80.0, 30.0, 6.13, 2.2], rng.uniform(0.5, 40.0, 200)])
+    ref = np.zeros((h, w), np.uint8)
+    for x, y, dd in zip(u.tolist(), v.tolist(), d.tolist(), strict=True):
+        _draw(ref, x, y, dd, 200)
+    out = np.zeros((h, w), np.uint8)
+    q, xi, yi, ix, iy = _stamp_indices(u, v, d)
+    kernels.draw_stamps(out, _STAMP_BANKS.get(q, 200), q, xi, yi, ix, iy, SUBPIXEL)
+    assert ref[0].any() and ref[:, -1].any()  # stamps cut by the border
+    np.testing.assert_array_equal(out, ref)
 
 
 def test_detection_same_on_crowded_touching_and_border_blobs() -> None:

@@ -271,3 +271,71 @@ def test_a_larger_subjects_shoulder_keeps_its_label_as_its_arm_moves(cmu_set: Ma
             held += int(d[r] < 30.0 and f.labels[r] == "Male:LSHO")
     assert seen > 400 and held >= 0.99 * seen, (held, seen)
     assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0
+
+
+# The markers the mock's `ring` rig gives of 85_02 in its first frame in view (frame 241): 25 of 41, no segment
+# whole enough to decide alone (the torso 4 of 6, the pelvis and the head 2 of 4, the right arm 3 of 5).
+FIRST_SEEN = [
+    "C7",
+    "LANK",
+    "LBHD",
+    "LELB",
+    "LFHD",
+    "LFIN",
+    "LFRM",
+    "LFWT",
+    "LKNE",
+    "LSHN",
+    "LSHO",
+    "LTHI",
+    "LTOE",
+    "LUPA",
+    "RANK",
+    "RELB",
+    "RFRM",
+    "RFWT",
+    "RHEE",
+    "RSHN",
+    "RSHO",
+    "RUPA",
+    "RWRB",
+    "STRN",
+    "T10",
+]
+
+
+def test_the_first_frame_in_view_is_labelled_from_two_segments_together(cmu_set: MarkerSet) -> None:
+    """The subject's first frame seen as the mock gives it: the torso 4 of 6 and the left arm's 3-marker
+    segment, neither enough alone, are placed together, confirmed by the stable pairs between them (it was
+    left wholly unlabelled); nothing is labelled wrong."""
+    scene = get_scene(f"c3d:{CMU}")
+    positions = np.array(scene.positions_mm[: LEARN_FRAMES + 20])
+    hidden = [k for k, name in enumerate(scene.labels) if name.removeprefix("Male:") not in FIRST_SEEN]
+    positions[LEARN_FRAMES, hidden] = np.nan
+    out = label_all(cmu_set, fused_frames(positions, first=LEARN_FRAMES))
+    first = {lab.removeprefix("Male:") for lab in out[0].labels if lab in cmu_set.markers}
+    assert {"STRN", "C7", "T10", "RSHO", "LSHO", "LUPA", "LELB"} <= first, sorted(first)
+    assert score_labels(out, positions, scene.labels).wrong == 0.0
+
+
+def test_two_markers_of_a_foot_seen_are_labelled_from_its_neighbours(cmu_set: MarkerSet) -> None:
+    """The right foot's heel and ankle seen without its toe markers (2 of its 4, no triangle to place it):
+    labelled as a pair of tracks by the shank and knee, from the first frame (they stayed unlabelled while the
+    toes were hidden)."""
+    scene = get_scene(f"c3d:{CMU}")
+    positions = np.array(scene.positions_mm[: LEARN_FRAMES + 30])
+    for name in ("Male:RMT5", "Male:RTOE"):
+        positions[LEARN_FRAMES : LEARN_FRAMES + 20, scene.labels.index(name)] = np.nan
+    out = label_all(cmu_set, fused_frames(positions, first=LEARN_FRAMES))
+    assert all({"Male:RANK", "Male:RHEE"} <= set(f.labels) for f in out[1:20])
+    assert score_labels(out, positions, scene.labels).wrong == 0.0
+
+
+def test_a_subject_seen_whole_carries_every_label_from_its_second_frame(cmu_set: MarkerSet) -> None:
+    """A bent hand fits its learned shape loosely, so its markers are each plausible for a neighbour's track:
+    the one pairing that fits (`LWRA` / `LFIN`, a wrist's two markers) and a label whose rivals fit far worse
+    are taken, and all 41 markers carry their labels from the second frame (39 before, 41 from frame 12)."""
+    scene = get_scene(f"c3d:{CMU}")
+    out = label_all(cmu_set, fused_frames(scene.positions_mm[: LEARN_FRAMES + 5], first=LEARN_FRAMES))
+    assert all(sum(lab in cmu_set.markers for lab in f.labels) == 41 for f in out[1:5])
+    assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +104,33 @@ def test_open_camera_gives_a_device_with_sequences_and_monotonic_time() -> None:
     cam.close()  # idempotent
     with pytest.raises(DriverError, match="closed"):
         cam.grab()
+
+
+def test_at_240_fps_the_walk_moves_every_frame_as_a_240_hz_camera_sees_it() -> None:
+    """The walk is a 120 Hz scene. A camera at 240 fps used to show each of its frames twice: a stop-and-go
+    no marker does, which cost the tracker ~40 % more per frame set. The procedural walk is now sampled at the
+    camera's rate: frame 2k is the 120 Hz camera's frame k, and frame 2k+1 lies between k and k+1."""
+
+    def centroids(cam: MockCamera, n: int) -> list[np.ndarray]:
+        out = []
+        for i in range(n):
+            f = cam.grab()
+            out.append(detect_blobs(f.image, 0, i, f.t_sensor_ns).xy_px)
+        cam.close()
+        return out
+
+    fast, slow = centroids(_open(fps=240.0), 6), centroids(_open(fps=120.0), 3)
+    for a, b in itertools.pairwise(fast):  # every frame moves
+        assert len(a) != len(b) or not np.allclose(a, b, atol=0.05)
+
+    def near(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return np.asarray(np.linalg.norm(p[:, None] - q[None], axis=2).min(axis=1))
+
+    for k in range(3):
+        assert np.median(near(fast[2 * k], slow[k])) < 0.05  # the same instant, up to the sensor noise
+    for k in range(2):
+        mid = near(fast[2 * k + 1], slow[k])  # half a 120 Hz step on: nearer to neither frame than halfway
+        assert np.median(mid) > 0.05 and np.median(near(fast[2 * k + 1], slow[k + 1])) > 0.05
 
 
 def test_cameras_share_one_schedule_per_fps() -> None:

@@ -37,7 +37,9 @@ cameras and blobs; only the de-duplication of new candidates loops, over candida
 The cost of a frame set grows about linearly with the markers n and the cameras C: beyond a few markers, blobs
 are gated by a sorted search instead of against every marker (`gating.gate_px`, `gating.nearest_blob`),
 acquisition's ray pairs are pruned by the epipolar constraint (`candidates.pair_candidates`), markers measured together share one snapshot;
-the results are the same as by the all-pairs way. The one O(n²) part left is the Welford update of the rigid-pair
+the results are the same as by the all-pairs way. Beyond `candidates.POINT_LIMIT` ray-pair points (many cameras
+with nothing tracked: 32 cameras' cold start makes ~5,000, 90 ms a frame set) acquisition keeps one per small
+cell where ≥ 3 pairs agree (`candidates.multi_pair_points`): 12 ms, the same markers a frame or two later. The one O(n²) part left is the Welford update of the rigid-pair
 statistics, n(n − 1)/2 pairs in a few passes over packed arrays.
 
 Modules, one job each: `config` (the options), `state` (every marker's arrays), `noise` (views' weights and

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from fusion.assignment import linear_sum_assignment
 from fusion.nview.blobs import Frame
-from fusion.nview.candidates import pair_candidates, select_disjoint
+from fusion.nview.candidates import POINT_LIMIT, multi_pair_points, pair_candidates, select_disjoint
 from fusion.nview.common import BIG, INF, NEW, BoolArray, FloatArray, IntArray, norm3
 from fusion.nview.gating import nearest_blob
 from fusion.nview.reid import ReIdentification
@@ -53,9 +53,11 @@ class Births(ReIdentification):
         if cam_of.size == 0 or cam_of[0] == cam_of[-1]:  # free blobs in fewer than two cameras: no ray pairs
             return no_views(n_cam), np.zeros((0, n_cam), dtype=np.int64)
         xn = (fr.uv[cam_of, b_of] - self.cams.c[cam_of]) / self.cams.f[cam_of]
-        X, _gap, _i, _j = pair_candidates(
+        X, gap, _i, _j = pair_candidates(
             self.cams, cam_of, xn, cfg.pair_gap_mm, self._min_sin, cfg.min_depth_mm
         )
+        if len(X) > POINT_LIMIT:
+            X = X[multi_pair_points(X, gap, cfg.pair_gap_mm / 2)]
         if len(X) == 0:
             return no_views(n_cam), np.zeros((0, n_cam), dtype=np.int64)
         # Support: the nearest free blob of every camera within `reproj_px` of the point's projection.
@@ -251,11 +253,10 @@ class Births(ReIdentification):
         diff = cand.X[None] - self.x[slots, None, :3]
         d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
         cfg = self.config
-        rig, n_rig, rig_ok = self._rigid_cost(slots, cand.X)
         # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
-        # prediction is poor), and a slot without them pays for the missing evidence (`rigid_missing_cost`).
-        missing = cfg.rigid_missing_cost * np.maximum(cfg.anchors - n_rig, 0)[:, None]
-        cost = np.minimum(d2, cfg.reacquire_chi2) + np.log(np.linalg.det(S)) + rig + missing
+        # prediction is poor), and a slot without them pays for the missing evidence (in `rig`).
+        rig, n_rig, rig_ok = self._rigid_cost(slots, cand.X)
+        cost = np.minimum(d2, cfg.reacquire_chi2) + np.log(np.linalg.det(S)) + rig
         coasting = self.since[slots] <= self._max_predict
         strong = cand.n_views >= cfg.acquire_views
         # Within the kinematic gate a coasting marker needs no partners' consent (its prediction is sharp);

@@ -1,8 +1,8 @@
 """Step 6a of `nview`: the geometry of new candidates, ray pairs of free blobs in different cameras.
 
 Owns `pair_candidates` (the paper's cross line of every pair of free blobs, by `mvcap.geometry.midpoint_two_rays`,
-pruned by the epipolar constraint beyond `_PAIR_LIMIT` pairs) and `select_disjoint` (each blob in one
-candidate). Not here: which candidates become or take back a marker (`fusion.nview.births`).
+pruned by the epipolar constraint beyond `_PAIR_LIMIT` pairs), `multi_pair_points` (beyond `POINT_LIMIT` of them,
+one per small cell where three or more pairs agree) and `select_disjoint` (each blob in one candidate). Not here: which candidates become or take back a marker (`fusion.nview.births`).
 """
 
 from __future__ import annotations
@@ -108,6 +108,34 @@ def _epipolar_angle(d: FloatArray, u: FloatArray, v: FloatArray) -> tuple[FloatA
     """Length s (E,) and angle φ (E,) in [0, π] of the components of directions d (E, 3) in the planes (u, v)."""
     x, y = dot3(d, u), dot3(d, v)
     return np.sqrt(x * x + y * y), np.mod(np.arctan2(y, x), np.pi)
+
+
+# Beyond this many ray-pair points (many cameras, many free blobs: a cold start of 32 cameras makes ~5,000),
+# acquisition keeps one point per `cell` where ≥ 3 pairs agree (`multi_pair_points`).
+POINT_LIMIT = 2_000
+
+
+def multi_pair_points(X: FloatArray, gap: FloatArray, cell_mm: float, min_pairs: int = 3) -> IntArray:
+    """Indices (ascending) of the smallest-gap point of each cell of side `cell_mm` whose 3×3×3 cells hold ≥
+    `min_pairs` of the points X (K, 3). A marker seen by m cameras makes m(m−1)/2 pair points within about the
+    triangulation noise of each other, so one per cell loses nothing of it; a chance crossing of two rays
+    (a ghost) is alone. Markers seen by two cameras only wait for a frame with fewer free blobs."""
+    q = np.floor(X / cell_mm).astype(np.int64)
+    q -= q.min(axis=0) - 1  # ≥ 1: the neighbours' keys stay ≥ 0 and distinct
+    span = q.max(axis=0) + 2
+    key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+    order = np.lexsort((gap, key))
+    ks = key[order]
+    first = np.ones(len(ks), dtype=bool)
+    first[1:] = ks[1:] != ks[:-1]
+    starts = np.flatnonzero(first)
+    cells, count = ks[starts], np.diff(np.append(starts, len(ks)))
+    step = np.array([-1, 0, 1])
+    off = ((step[:, None, None] * span[1] + step[None, :, None]) * span[2] + step[None, None, :]).ravel()
+    near = cells[:, None] + off[None, :]
+    pos = np.minimum(np.searchsorted(cells, near), len(cells) - 1)
+    n_near = np.where(cells[pos] == near, count[pos], 0).sum(axis=1)
+    return np.sort(order[starts][n_near >= min_pairs])
 
 
 def select_disjoint(blob_of: IntArray, score: FloatArray) -> IntArray:

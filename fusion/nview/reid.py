@@ -155,10 +155,15 @@ class ReIdentification(KalmanSteps):
         self, slots: IntArray, X: FloatArray, since: int = 0, *, paired: bool = False
     ) -> tuple[FloatArray, IntArray, BoolArray]:
         """Marker-set constraint of candidates X (K, 3) for slots (S): the cost Σ min(z², `rigid_z2_cap`) over each
-        slot's measured rigid partners, z = (|X − partner| − d̄)/σ, (S, K); the partner count (S,); and the test
-        (S, K) that most partners agree (median z² ≤ 9: one partner that only looked rigid may disagree).
+        slot's measured rigid partners, z = (|X − partner| − d̄)/σ, plus `rigid_missing_cost` for each of the
+        `anchors` partners not measured, (S, K); the partner count (S,); and the test (S, K) that most partners
+        agree (median z² ≤ 9: one partner that only looked rigid may disagree).
         Partners count when measured `since` frames ago (0: this frame). A candidate on the wrong segment fails.
         `paired`: X (S, 3) holds one candidate per slot, and the cost and test are (S, 1).
+
+        The missing partners' cost makes a slot whose partners agree win over one that never learnt any (a foot
+        marker seen in brief visits), in `_match_slots` and in a birth's pick of a lost ID alike: on paper_scene
+        a returning heel took the partnerless ankle's lost ID on the kinematic gate alone (13 → 4 switches).
         """
         cfg = self.config
         std, mean = self._pair_rows(slots)  # (S, n)
@@ -171,6 +176,6 @@ class ReIdentification(KalmanSteps):
         z2 = (d - mean[:, None, :]) ** 2 / var[:, None, :]  # (S, K, n)
         z2 = np.where(part[:, None, :], np.minimum(z2, cfg.rigid_z2_cap), np.nan)
         z2 = np.where((n_rig == 0)[:, None, None], 0.0, z2)  # no partner: no cost, no objection
-        cost = np.nansum(z2, axis=2)
+        cost = np.nansum(z2, axis=2) + cfg.rigid_missing_cost * np.maximum(cfg.anchors - n_rig, 0)[:, None]
         ok = nanmedian_last(z2) <= 9.0  # NaN (no value) fails
         return np.asarray(cost, dtype=np.float64), n_rig, np.asarray(ok, dtype=np.bool_)

@@ -6,6 +6,7 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
 - `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`);
 - the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`);
+- the mock camera's blob stamps, max-blended into its frame (`draw_stamps`; `drivers.mock`);
 - the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
   (`rigid_gate`, `rigid_correct`; the usual frame set whole: `rigid_track`), the labeller's rigid-pair check
   and swap costs (`label_check`, `pair_costs`).
@@ -554,6 +555,21 @@ def warm_up_before_live() -> None:
     warm_up_in_background()
 
 
+def draw_stamps(
+    img: NDArray[np.uint8],
+    bank: tuple[NDArray[np.uint8], IntArray, IntArray],
+    q: IntArray,
+    xi: IntArray,
+    yi: IntArray,
+    ix: IntArray,
+    iy: IntArray,
+    sub: int,
+) -> None:
+    """Max-blend blob stamps into `img` in place: `bank` = (flat stamps, offset and size per diameter bucket),
+    per blob its bucket q, centre pixel (xi, yi) and sub-pixel offset (ix, iy) of `sub` (`drivers.mock`)."""
+    _k().draw_stamps(img, *bank, q, xi, yi, ix, iy, int(sub))
+
+
 def _load_every_kernel() -> None:
     for width in (32, 36):  # a width of 8k px (scanned 8 px a word) and one not (byte by byte)
         img = np.zeros((32, width), np.uint8)
@@ -599,3 +615,14 @@ def _load_every_kernel() -> None:
     where, pair = np.zeros((2, 3)), np.zeros(1, np.int64)
     label_check(where, (pair, pair + 1, np.ones(1, np.bool_), ones, ones), np.zeros(2, np.int64), 3)
     pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))
+    one = np.ones(1, np.int64)
+    draw_stamps(
+        np.zeros((4, 4), np.uint8),
+        (np.ones(4, np.uint8), one * 0, one * 2),
+        one * 0,
+        one,
+        one,
+        one * 0,
+        one * 0,
+        1,
+    )

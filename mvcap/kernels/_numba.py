@@ -911,3 +911,23 @@ def assign_edges(rows, cams, cols, costs, n_cam, n_row, n_col, out):
             left[n_left : n_left + m] = mine[:m]
             n_left += m
     return left[:n_left]
+
+
+# -- the mock camera's blobs -----------------------------------------------------------------------------------
+@njit(**_JIT)
+def draw_stamps(img, flat, offset, size, q, xi, yi, ix, iy, sub):
+    """Max-blend one stamp per blob k into img (H, W) uint8, clipped at the borders (`drivers.mock._draw`):
+    stamp (iy, ix) of diameter bucket q is flat[offset[q] + (iy·sub + ix)·s² + r·s + c], s = size[q], its
+    centre pixel (s // 2, s // 2) at (xi, yi). A max is order-free: the same image as one blob at a time."""
+    h, w = img.shape
+    for k in range(q.size):
+        s = size[q[k]]
+        base = offset[q[k]] + (iy[k] * sub + ix[k]) * s * s
+        x0 = xi[k] - s // 2
+        y0 = yi[k] - s // 2
+        c0, c1 = max(0, -x0), min(s, w - x0)
+        for r in range(max(0, -y0), min(s, h - y0)):
+            row = base + r * s
+            for c in range(c0, c1):
+                v = flat[row + c]
+                img[y0 + r, x0 + c] = max(img[y0 + r, x0 + c], v)

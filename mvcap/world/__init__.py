@@ -68,18 +68,30 @@ class Scene:
 
 SceneFactory = Callable[[str, int], Scene]
 """factory(argument, seed) -> Scene; `argument` is what follows "name:" in the spec ("" if none)."""
+RateSceneFactory = Callable[[str, int, float], Scene]
+"""factory(argument, seed, rate_hz) -> the scene sampled at `rate_hz` (a procedural motion)."""
 
 _REGISTRY: dict[str, SceneFactory] = {}
+_AT_RATE: dict[str, RateSceneFactory] = {}
 
 
-def register_scene(name: str, factory: SceneFactory) -> None:
+def register_scene(name: str, factory: SceneFactory, at_rate: RateSceneFactory | None = None) -> None:
+    """`at_rate`: the same scene sampled at any rate, for a procedural motion (`get_scene(..., rate_hz=)`)."""
     _REGISTRY[name] = factory
+    if at_rate is not None:
+        _AT_RATE[name] = at_rate
 
 
-def get_scene(spec: str, seed: int = 0) -> Scene:
-    """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, `subject:PATH?scale=S&start=F`, ..."""
+def get_scene(spec: str, seed: int = 0, rate_hz: float | None = None) -> Scene:
+    """Build a scene from a spec: `walk`, `paper`, `c3d:PATH`, `trc:PATH`, `subject:PATH?scale=S&start=F`, ...
+
+    With `rate_hz`, a procedural scene (`walk`, `walk+prop`) is sampled at that rate, as a camera at that rate
+    sees it: at 240 Hz the actor moves every frame rather than holding each of its 120 Hz frames twice (a
+    stop-and-go that no marker does). Recorded scenes keep their own rate (a camera shows the nearest frame)."""
     _load_builtin()
     name, _, arg = spec.partition(":")
+    if rate_hz is not None and name in _AT_RATE:
+        return _AT_RATE[name](arg, seed, rate_hz)
     factory = _REGISTRY.get(name)
     if factory is None:
         raise ConfigError(

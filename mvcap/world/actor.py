@@ -251,9 +251,10 @@ def actor_scene(name: str, rate_hz: float, n_frames: int, start_s: float = 0.0) 
     )
 
 
-def walk_scene(arg: str = "", seed: int = 0) -> Scene:
-    """`walk`: 2400 frames at 120 Hz (20 s). The motion is deterministic; `seed` is for the renderer's noise."""
-    return actor_scene("walk", WALK_RATE_HZ, round(DURATION_S * WALK_RATE_HZ))
+def walk_scene(arg: str = "", seed: int = 0, rate_hz: float = WALK_RATE_HZ) -> Scene:
+    """`walk`: 20 s at 120 Hz (2400 frames), or at `rate_hz`. The motion is deterministic; `seed` is for the
+    renderer's noise."""
+    return actor_scene("walk", rate_hz, round(DURATION_S * rate_hz))
 
 
 def paper_scene(arg: str = "", seed: int = 0) -> Scene:
@@ -290,5 +291,5 @@ def paper_scene(arg: str = "", seed: int = 0) -> Scene:
     )
 
 
-register_scene("walk", walk_scene)
+register_scene("walk", walk_scene, walk_scene)
 register_scene("paper", paper_scene)

@@ -164,9 +164,9 @@ def twins_scene(arg: str = "", seed: int = 0) -> Scene:
     )
 
 
-def walk_prop_scene(arg: str = "", seed: int = 0) -> Scene:
-    """`walk+prop`: the walk actor with a 5-marker prop in the right hand, along the forearm."""
-    base = actor_scene("walk+prop", WALK_RATE_HZ, round(DURATION_S * WALK_RATE_HZ))
+def walk_prop_scene(arg: str = "", seed: int = 0, rate_hz: float = WALK_RATE_HZ) -> Scene:
+    """`walk+prop`: the walk actor with a 5-marker prop in the right hand, along the forearm (at `rate_hz`)."""
+    base = actor_scene("walk+prop", rate_hz, round(DURATION_S * rate_hz))
     assert base.capsules_mm is not None and base.normals is not None
     names = list(base.meta["capsule_names"])  # type: ignore[call-overload]
     forearm = base.capsules_mm[:, names.index("Rforearm")]  # (F, 2, 3): elbow, wrist
@@ -207,4 +207,4 @@ def prop_along(markers: FloatArray, origin: FloatArray, axis: FloatArray) -> Flo
 register_scene("drone", drone_scene)
 register_scene("figure8", drone_scene)
 register_scene("twins", twins_scene)
-register_scene("walk+prop", walk_prop_scene)
+register_scene("walk+prop", walk_prop_scene, walk_prop_scene)
