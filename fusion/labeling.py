@@ -24,7 +24,8 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    and taken only when its labelled neighbours confirm it, and when the same tracks turned onto another of its
    triangles (unconfirmed) do not fit as well. A 5+ marker segment whose widest triangle is not seen is searched
    from the widest triangle without each of its markers (a placement so found needs 3 stable pairs to labelled
-   neighbours). A 2-marker segment is seeded from its labelled neighbours as a pair of tracks (`_seed_pair`),
+   neighbours). A 2-marker segment is seeded from its labelled neighbours as a pair of tracks (`_seed_pair`;
+   tied with the same two tracks crossed, by a proper fit with 2 labelled partners rigid to both, `_chiral_pair`),
    and so are two markers of a larger segment that no triangle places (`_seed_sub_pair`: a foot's heel and
    ankle, its toes hidden), when every pair of its markers that fits agrees and the two tracks fit no other
    pair of its markers nearly as well. Each segment seeded, the neighbourhoods it completes predict their
@@ -93,6 +94,7 @@ class LabellingConfig:
     seed_eager: bool = True  # search every frame while under half the tracks seen are labelled
     seed_pairs: bool = True  # label 2-marker segments from their neighbours as pairs of tracks
     pair_anchors: int = 3  # ... each of the two with this many stable pairs to labelled tracks
+    pair_chirality: bool = True  # ... and tied with the same tracks crossed, told apart by a proper fit
     seed_sub_pairs: bool = True  # ... and 2 markers of a larger segment that no triangle places
     sub_pair_anchors: int = (
         1  # ... each marker of that segment with this many stable pairs to labelled tracks
@@ -561,17 +563,20 @@ class Labeller:
                     held.update(idx.tolist())
                     found = True
                 continue
-            if free_rows.size < 3:
+            if free_rows.size < 2:
                 break
             if idx.size == 3 and not rows.size:
                 continue  # a triangle alone is not enough: it needs labelled neighbours to confirm it
-            best = self._seed_segment(s, p[free_rows], marks, p[rows])
+            # 2 tracks free (the rest labelled in this frame): no triangle, but maybe 2 of its markers
+            best = self._seed_segment(s, p[free_rows], marks, p[rows]) if free_rows.size >= 3 else None
             if best is None:
                 self._pending.pop(s, None)
                 if (
                     self.config.seed_sub_pairs
                     and rows.size
-                    and not self._placed  # no triangle of it seen: its markers 2 or fewer
+                    and (
+                        free_rows.size < 3 or not self._placed
+                    )  # no triangle of it seen: its markers 2 or fewer
                     and self._seed_sub_pair(s, ids, p, rows, marks, free_rows)
                 ):
                     held.update(idx.tolist())
@@ -709,7 +714,16 @@ class Labeller:
         """A 2-marker segment (a toe and its foot marker, a knee and its shin) from its neighbours
         (`_best_pair`, each marker with 3 stable pairs to labelled tracks). True when labelled."""
         idx = self._seg_idx[s]
-        got = self._best_pair(int(idx[0]), int(idx[1]), p, rows, marks, free_rows, self.config.pair_anchors)
+        got = self._best_pair(
+            int(idx[0]),
+            int(idx[1]),
+            p,
+            rows,
+            marks,
+            free_rows,
+            self.config.pair_anchors,
+            self.config.pair_chirality,
+        )
         if got is None:
             return False
         self._assign(int(ids[free_rows[got[0]]]), int(idx[0]))
@@ -776,11 +790,13 @@ class Labeller:
         marks: IntArray,
         free_rows: IntArray,
         anchors: int,
+        chiral: bool = False,
     ) -> tuple[int, int] | None:
         """Markers `a`, `b` (a rigid pair) placed on two unlabelled tracks: every ordered pair of them costed by
         its stable pairs to the labelled tracks and by its own distance; the best (free-row indices) when each
         marker has `anchors` stable pairs to labelled tracks, it fits (each pair within tolerance on average)
-        and the runner-up (the same tracks swapped among them) costs `margin` × more; else None."""
+        and the runner-up (the same tracks swapped among them) costs `margin` × more, or (`chiral`) only those
+        two tracks crossed come near and `_chiral_pair` tells them apart; else None."""
         c = self.config
         if free_rows.size < 2:
             return None
@@ -805,8 +821,43 @@ class Labeller:
         if best > float(n_pairs.sum()) * 0.5 or own[ua, ub] > 1.0:
             return None  # no pair of tracks fits it
         if runner < c.margin * best + 2.0:
-            return None  # two fit alike: unlabelled rather than a guess
+            # The same two tracks crossed, alike in distances (a toe and its 5th metatarsal, 58 mm apart, 4-5 mm
+            # apart in their distances to the ankle and heel): told apart by their shape with the rigid partners
+            # labelled (a proper fit: a mirror image does not fit), when no other pair of tracks comes near.
+            others = total.copy()
+            others[ub, ua] = np.inf
+            others[ua, ub] = np.inf
+            if (
+                not chiral
+                or float(others.min()) < c.margin * best + 2.0
+                or not self._chiral_pair(a, b, q[ua], q[ub], where)
+            ):
+                return None  # two fit alike: unlabelled rather than a guess
         return int(ua), int(ub)
+
+    def _chiral_pair(self, a: int, b: int, qa: FloatArray, qb: FloatArray, where: FloatArray) -> bool:
+        """Tracks `qa`, `qb` as markers `a`, `b` rather than crossed, by a proper similarity fit of `a`'s learned
+        neighbourhood: `b` and 2 or more labelled partners rigid to both (`where`, NaN unlabelled) with the two
+        tracks; True when it fits (RMS within `fit_rms_mm`, scale in range) and the crossed one fits worse by
+        `margin` × + `tol_mm` (a flat or symmetric arrangement fits both: False)."""
+        c = self.config
+        hood = self._hoods.get(a)
+        if hood is None or b not in hood[0].tolist():
+            return False
+        partners, template = hood
+        seen = np.isfinite(where[partners]).all(axis=1)
+        both = seen & self.rigid[a, partners] & self.rigid[b, partners]
+        if int(np.count_nonzero(both)) < 2:
+            return False
+        src = np.vstack([template[0], template[1:][partners.tolist().index(b)], template[1:][both]])
+        lo, hi = self._scale_range()
+        rms: list[float] = []
+        for x, y in ((qa, qb), (qb, qa)):
+            dst = np.vstack([x, y, where[partners[both]]])
+            r, t, scale = kabsch(src, dst, scale=True)
+            err = np.linalg.norm(scale * src @ r.T + t - dst, axis=1)
+            rms.append(float(np.sqrt(np.mean(err**2))) if lo <= scale <= hi else np.inf)
+        return rms[0] <= c.fit_rms_mm and rms[1] >= c.margin * rms[0] + c.tol_mm
 
     def _scale_range(self) -> tuple[float, float]:
         c = self.config

@@ -339,3 +339,47 @@ def test_a_subject_seen_whole_carries_every_label_from_its_second_frame(cmu_set:
     out = label_all(cmu_set, fused_frames(scene.positions_mm[: LEARN_FRAMES + 5], first=LEARN_FRAMES))
     assert all(sum(lab in cmu_set.markers for lab in f.labels) == 41 for f in out[1:5])
     assert score_labels(out, scene.positions_mm, scene.labels).wrong == 0.0
+
+
+def test_a_toe_pair_alike_to_its_foot_is_told_apart_by_its_shape(cmu_set: MarkerSet) -> None:
+    """The left toe and 5th metatarsal (58 mm apart) come into view with the knee hidden: their distances to
+    the ankle and heel differ by 4-5 mm, so the pair fits crossed nearly as well; a proper fit with the ankle and
+    heel tells them apart (a mirror image does not fit), so both are labelled within 3 frames of appearing (it
+    took 11), never swapped."""
+    scene = get_scene(f"c3d:{CMU}")
+    start = 300
+    positions = np.array(scene.positions_mm[: start + 30])
+    positions[start:, scene.labels.index("Male:LKNE")] = np.nan
+    for name in ("Male:LTOE", "Male:LMT5"):
+        positions[start : start + 10, scene.labels.index(name)] = np.nan
+    out = label_all(cmu_set, fused_frames(positions, first=start))
+    assert all({"Male:LTOE", "Male:LMT5"} <= set(f.labels) for f in out[12:])
+    assert score_labels(out, positions, scene.labels).wrong == 0.0
+
+
+def test_a_foot_seen_two_of_four_is_labelled_when_its_two_tracks_are_the_only_free_ones(
+    cmu_set: MarkerSet,
+) -> None:
+    """Every other marker labelled, no ghost, the right heel and ankle come into view with the toes hidden:
+    two free tracks, no triangle, but the pair of them is placed by its neighbours at once (the search stopped
+    under 3 free tracks, and they stayed unlabelled)."""
+    scene = get_scene(f"c3d:{CMU}")
+    positions = np.array(scene.positions_mm[: LEARN_FRAMES + 30])
+    for name in ("Male:RMT5", "Male:RTOE"):
+        positions[LEARN_FRAMES:, scene.labels.index(name)] = np.nan
+    for name in ("Male:RANK", "Male:RHEE"):
+        positions[LEARN_FRAMES : LEARN_FRAMES + 5, scene.labels.index(name)] = np.nan
+    frames = []
+    for f in fused_frames(positions, first=LEARN_FRAMES):
+        keep = f.ids != 10**6  # no ghost
+        n = int(keep.sum())
+        frames.append(
+            replace(
+                f, ids=f.ids[keep], labels=tuple(np.array(f.labels)[keep]), p_mm=f.p_mm[keep],
+                v_mm_s=np.zeros((n, 3)), a_mm_s2=np.zeros((n, 3)), err_p_mm=np.zeros((n, 3)),
+                marker_class=f.marker_class[keep], n_sources=f.n_sources[keep],
+            )
+        )  # fmt: skip
+    out = label_all(cmu_set, frames)
+    assert all({"Male:RANK", "Male:RHEE"} <= set(f.labels) for f in out[6:])
+    assert score_labels(out, positions, scene.labels).wrong == 0.0
