@@ -424,6 +424,19 @@ class _TrackStore:
         self.ints[b] = other.ints[b_other]
 
 
+class _IntColumn:
+    """One column of `_TrackStore.ints`, read and written as an int attribute of a `_Track`."""
+
+    def __init__(self, column: int) -> None:
+        self._column = column
+
+    def __get__(self, track: _Track, owner: type[_Track] | None = None) -> int:
+        return int(track._s.ints[track._b, self._column])
+
+    def __set__(self, track: _Track, value: int) -> None:
+        track._s.ints[track._b, self._column] = value
+
+
 class _Track:
     """One body's SE(3) filter (`_TrackStore` row b): position `p` (3,) mm, rotation `r` (3, 3), velocity `v`
     and angular velocity `w` (world frame) as Python floats [3] (the slow path's 3-vectors are cheaper as
@@ -468,37 +481,10 @@ class _Track:
     def w(self, value: list[float]) -> None:
         self._s.w[self._b] = value
 
-    @property
-    def coast(self) -> int:
-        return int(self._s.ints[self._b, _TrackStore.COAST])
-
-    @coast.setter
-    def coast(self, value: int) -> None:
-        self._s.ints[self._b, _TrackStore.COAST] = value
-
-    @property
-    def updates(self) -> int:
-        return int(self._s.ints[self._b, _TrackStore.UPDATES])
-
-    @updates.setter
-    def updates(self, value: int) -> None:
-        self._s.ints[self._b, _TrackStore.UPDATES] = value
-
-    @property
-    def t_ns(self) -> int:
-        return int(self._s.ints[self._b, _TrackStore.T_NS])
-
-    @t_ns.setter
-    def t_ns(self, value: int) -> None:
-        self._s.ints[self._b, _TrackStore.T_NS] = value
-
-    @property
-    def frame(self) -> int:
-        return int(self._s.ints[self._b, _TrackStore.FRAME])
-
-    @frame.setter
-    def frame(self, value: int) -> None:
-        self._s.ints[self._b, _TrackStore.FRAME] = value
+    coast = _IntColumn(_TrackStore.COAST)
+    updates = _IntColumn(_TrackStore.UPDATES)
+    t_ns = _IntColumn(_TrackStore.T_NS)
+    frame = _IntColumn(_TrackStore.FRAME)
 
     def predict(self, dt_s: float) -> tuple[FloatArray, FloatArray]:
         """Constant velocity: p + v·dt and exp(ω·dt)·R."""
