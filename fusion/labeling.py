@@ -8,7 +8,9 @@ and writes the labels on the frame's `labels` (unlabelled rows keep the tracker'
 Method, per frame set (measured rows only; predicted rows keep their ID's label but are no evidence):
 1. Check: every labelled track is tested against its labelled rigid partners (pairs whose learned distance SD is
    below `rigid_sd_mm`); a track that breaks more of them than it keeps for `strikes` frames loses its label;
-   two labelled tracks that fit far better swapped (the tracker exchanged their IDs) exchange labels (`_swap`).
+   two labelled tracks that fit far better swapped (the tracker exchanged their IDs) exchange labels (`_swap`);
+   a segment whose labels permuted keep its shape (a flat head or pelvis, left and right exchanged: its mirror
+   image turned over) is relabelled so when its stable pairs to other segments fit far better (`_turn`).
 2. Grow: each free label (held by no track seen now) × each unlabelled track is scored by its distances to the
    labelled tracks over the rigid pairs; a pair is taken when it agrees with 2 or more partners, breaks none, and
    is the only plausible track for the label and the only plausible label for the track (the margin test), or,
@@ -47,6 +49,7 @@ NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file 
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -68,6 +71,7 @@ _SOFT_BAD = 3  # a whole segment is suspect when it breaks this many stable pair
 _COMPILED_MAX_MARKERS = (
     130  # the compiled swap costs sum as NumPy does up to 128 terms (`_numba_post._sum_row`)
 )
+_COMPILED_MAX_TERMS = 128  # ... and so do the compiled turn costs
 
 
 @dataclass(frozen=True)
@@ -124,6 +128,8 @@ class LabellingConfig:
     lever_rel: float = 0.1  # a neighbourhood's prediction gate grows by this share of its distance to them
     swap_ratio: float = 0.7  # two labelled tracks swap labels when swapped they cost under this share of now
     swap_gain: float = 8.0  # ... and this much less (capped squared residuals, in tolerances: 2 pairs broken)
+    turn_segments: bool = True  # a segment labelled as its mirror image (a flat head turned over) is turned
+    turn_tol_mm: float = 10.0  # ... its near-symmetries keep every distance inside it within this
 
 
 class Labeller:
@@ -179,6 +185,16 @@ class Labeller:
             < 15.0
             for seg in ms.segments
         ]
+        # Each segment's near-symmetries: its markers permuted with every distance inside it kept within
+        # `turn_tol_mm` (a head's four, left and right exchanged: its mirror image turned over), which only the
+        # pairs across segments tell apart (`_turn`).
+        self._symmetries: list[tuple[IntArray, IntArray, IntArray, NDArray[np.bool_]]] = []
+        for idx in self._seg_idx:
+            for perm in _symmetries(self.d_mm[np.ix_(idx, idx)], c.turn_tol_mm):
+                # the markers of other segments that a stable pair ties to it, as labelled or permuted
+                both = np.concatenate([idx, idx[perm]])  # (2k,)
+                near = np.flatnonzero(self.soft[both].any(axis=0))
+                self._symmetries.append((idx, both, near, self.soft[np.ix_(both, near)]))
         self._seg_hoods: list[tuple[int, IntArray, FloatArray]] = []
         for seg, idx in zip(ms.segments, self._seg_idx, strict=True):
             if len(seg.markers) == 4 and c.seed_three_of_four:
@@ -196,6 +212,7 @@ class Labeller:
         self._frames = 0
         self._changes = 0  # counts every label given or taken off (`_assign`, `_unlabel`)
         self._placed = False  # the last segment searched had a placement (`_seed_segment`)
+        self._turn_changes = -1  # `_changes` at the last `_turn`
         self.last_ns = 0
         self.reset()
 
@@ -338,6 +355,13 @@ class Labeller:
             h_bad = self._check_counts(where)
         if h_bad.any():  # (counts: never negative)
             self._swap(marks, where, np.flatnonzero(h_bad))
+        if (
+            self._symmetries
+            and self.config.turn_segments
+            and (self._frames % self.config.seed_every == 1 or self._changes != self._turn_changes)
+        ):
+            self._turn(where)  # periodically, and in the frame after labels changed
+            self._turn_changes = self._changes
         if self._strikes.max() >= self.config.strikes:
             for mark in np.flatnonzero(self._strikes >= self.config.strikes).tolist():
                 track = self.holder.get(mark)
@@ -407,6 +431,42 @@ class Labeller:
                 self._strikes[pair] = 0
                 where[pair] = where[pair[::-1]]
                 done.update((a, b))
+
+    def _turn(self, where: FloatArray) -> None:
+        """A labelled segment on its mirror image or otherwise permuted (its shape kept: a flat head seeded
+        turned over, its left and right exchanged, while the subject stood upside down): its labels permuted when
+        its stable pairs to the labelled tracks of other segments (`where` (M, 3), NaN none) fit far better so
+        (`swap_ratio`, `swap_gain`, as `_swap`)."""
+        c = self.config
+        for symmetry in self._symmetries:
+            idx, both, near, _soft = symmetry
+            k = idx.size
+            if kernels.active() and k * near.size <= _COMPILED_MAX_TERMS:
+                now, turned = kernels.turn_costs(where, symmetry, (self._expect, self._tol))
+            else:
+                now, turned = self._turn_costs(where, symmetry)
+            if now - turned > c.swap_gain and turned < c.swap_ratio * now:
+                x = where[idx]
+                seen = np.isfinite(x).all(axis=1)
+                tracks = [self.holder[int(m)] for m in idx[seen].tolist()]
+                for track, mark in zip(tracks, both[k:][seen].tolist(), strict=True):
+                    self._assign(track, int(mark))
+                self._strikes[idx] = 0
+                where[both[k:][seen]] = x[seen]
+
+    def _turn_costs(
+        self, where: FloatArray, symmetry: tuple[IntArray, IntArray, IntArray, NDArray[np.bool_]]
+    ) -> tuple[float, float]:
+        """`_turn`'s costs, the NumPy reference of `mvcap.kernels.turn_costs` (the same bits): a segment's stable
+        pairs to the labelled markers of other segments (Σ min(z, 3)²), as labelled and permuted."""
+        idx, both, near, soft = symmetry
+        x = where[idx]  # (k, 3): the segment's tracks, NaN unlabelled
+        d = np.linalg.norm(x[:, None, :] - where[near][None, :, :], axis=2)  # (k, P), NaN unlabelled
+        ix = np.ix_(both, near)
+        res = np.abs(np.concatenate([d, d]) - self._expect[ix]) / self._tol[ix]  # (2k, P): as is, permuted
+        cost = np.where(soft & np.isfinite(res), np.minimum(res, 3.0) ** 2, 0.0)
+        k = idx.size
+        return float(cost[:k].sum()), float(cost[k:].sum())
 
     def _update_scales(self, marks: IntArray, p: FloatArray) -> None:
         """Each segment's scale from its labelled tracks `p` (N, 3) of markers `marks` (N,): the median ratio
@@ -1170,6 +1230,20 @@ def _closed_pairs(
             if not other or worse >= margin * float(cost[l1, a] + cost[l2, b]) + 2.0:
                 take[l1, a] = take[l2, b] = True
     return take
+
+
+def _symmetries(d_mm: FloatArray, tol_mm: float) -> list[IntArray]:
+    """The permutations (not the identity) of a segment's 3 to 6 markers that keep every distance between them
+    (`d_mm` (k, k)) within `tol_mm`, each as the marker position each position takes."""
+    k = d_mm.shape[0]
+    if not 3 <= k <= 6:
+        return []
+    out = []
+    for perm in itertools.permutations(range(k)):
+        q = np.array(perm, dtype=np.int64)
+        if perm != tuple(range(k)) and np.all(np.abs(d_mm[np.ix_(q, q)] - d_mm) <= tol_mm):
+            out.append(q)
+    return out
 
 
 def _widest_triangle(template: FloatArray) -> tuple[int, int, int]:

@@ -401,3 +401,37 @@ def test_paper_scene_feet_keep_their_ids_through_the_second_stride(tmp_path: Pat
         ids = set(dist.argmin(axis=1)[on].tolist())
         assert on.sum() >= 5, name  # the marker is tracked in this stretch (the right ankle only briefly)
         assert len(ids) == 1, f"{name} changed ID: output columns {sorted(ids)}"
+
+
+def test_finger_and_wrist_sharing_blobs_in_most_views_keep_their_ids(tmp_path: Path) -> None:
+    """Issue 12 item 1: on 85_02 the right hand's RFIN and RWRB, ~50 mm apart, project within a few pixels of
+    each other in most ring cameras from frame ~600 (one blob, flagged merged in some views, a round unflagged
+    one in others). The blob one marker took at full weight, its centroid between the two, carried the other
+    off: the two IDs exchanged at 619 and back at 636–643 (they still do with `--option double_share=0`). Now
+    the taker's view of a blob both predictions fall in weighs as a merged one, the fix leans on the cameras
+    that see them apart, and each marker keeps its ID."""
+    c3d = DATA / "c3d" / "85_02.c3d"
+    spec = f"c3d:{c3d}"
+    out = tmp_path / "hand.mcap"
+    args = ["simulate", "--scene", spec, "--rig", "ring", "--start", "240", "--frames", "410"]
+    assert main([*args, "--out", str(out)]) == 0
+    scene = get_scene(spec)
+    fin, wrb = scene.labels.index("Male:RFIN"), scene.labels.index("Male:RWRB")
+    rig = RecordingReader(out).rig()
+    assert rig is not None
+    # The situation: in most of the 8 cameras the two markers are within a blob's width of each other.
+    p = scene.positions_mm[606, [fin, wrb]]
+    apart = [float(np.linalg.norm(np.subtract(*cam.project(p)))) for cam in rig.cameras]
+    assert sum(d < 6.0 for d in apart) >= 5, apart
+    frames, points, _cls, _, _ = fused_arrays(out, include_predicted=True)
+    near = (frames >= 598) & (frames <= 646)
+    owners = []
+    for j in (fin, wrb):
+        dist = np.linalg.norm(points[near] - scene.positions_mm[frames[near], j][:, None], axis=2)
+        dist = np.where(np.isfinite(dist), dist, np.inf)  # (F, IDs)
+        best = dist.min(axis=1)  # tracked all along; RFIN strays up to ~34 mm while seen in merged views only
+        assert best.max() < 40.0 and np.median(best) < 10.0, (scene.labels[j], best.max(), np.median(best))
+        ids = dist.argmin(axis=1)
+        assert len(set(ids.tolist())) == 1, f"{scene.labels[j]} changed ID: output columns {sorted(set(ids))}"
+        owners.append(int(ids[0]))
+    assert owners[0] != owners[1]

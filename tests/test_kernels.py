@@ -263,6 +263,71 @@ def test_whole_take_same_ids_and_positions_within_1e6_mm(
         np.testing.assert_allclose(o.p_mm, r.p_mm, rtol=0, atol=1e-6, equal_nan=True)
 
 
+@pytest.mark.parametrize("take", [_mock_take, _bts_take], ids=["mock", "bts_gait9"])
+def test_reidentification_pair_statistics_carry_and_marker_set_costs_are_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    """Each frame set's update of the pairs' distance statistics and every marker-set cost of a candidate (the
+    same bits), and the carry of the lost markers (`_follow_anchors`, Kabsch on their rigid partners measured
+    now: within 1e-6 mm), from one state, both ways; n unknown, as the appliance runs."""
+    rig, _labels, sets, rate = take()
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode = tracker.mode
+    carry = mode._carry  # type: ignore[attr-defined]
+    seen = {"lost": 0, "moved": 0, "pairs": 0, "costs": 0}
+
+    def checked(lost: np.ndarray, measured: np.ndarray) -> None:
+        before = mode.x.copy()  # type: ignore[attr-defined]
+
+        def run() -> np.ndarray:
+            mode.x[...] = before  # type: ignore[attr-defined]
+            carry(lost, measured)
+            return np.array(mode.x)  # type: ignore[attr-defined]
+
+        ref, out = both(run)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-6)
+        mode.x[...] = ref  # type: ignore[attr-defined]  # the reference's state goes on
+        seen["lost"] += lost.size
+        seen["moved"] += int(np.any(ref[lost, :3] != before[lost, :3], axis=1).sum())
+
+    stats = mode._pair_stats  # type: ignore[attr-defined]
+
+    def stats_checked(measured: np.ndarray) -> None:
+        names = ("pair_n", "pair_mean", "pair_m2")
+        before = [getattr(mode, a).copy() for a in names]
+
+        def run() -> list[np.ndarray]:
+            for a, v in zip(names, before, strict=True):
+                getattr(mode, a)[...] = v
+            stats(measured)
+            return [getattr(mode, a).copy() for a in names]
+
+        ref, out = both(run)
+        for r, o in zip(ref, out, strict=True):
+            np.testing.assert_array_equal(o, r)  # Welford's arithmetic, to the bit
+        seen["pairs"] += int((ref[0] != before[0]).sum())
+
+    rigid_cost = mode._rigid_cost  # type: ignore[attr-defined]
+
+    def cost_checked(
+        slots: np.ndarray, X: np.ndarray, since: int = 0, *, paired: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ref, out = both(lambda: rigid_cost(slots, X, since, paired=paired))
+        for r, o in zip(ref, out, strict=True):
+            np.testing.assert_array_equal(o, r)  # the marker-set costs, to the bit
+        seen["costs"] += int(ref[0].size)
+        cost, n_rig, ok = ref
+        return np.asarray(cost), np.asarray(n_rig), np.asarray(ok)
+
+    mode._carry = checked  # type: ignore[attr-defined]
+    mode._pair_stats = stats_checked  # type: ignore[attr-defined]
+    mode._rigid_cost = cost_checked  # type: ignore[attr-defined]
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["moved"] > 0 and seen["pairs"] > 0 and seen["costs"] > 0, seen  # each one ran
+
+
 def _dense_take() -> tuple[object, list[str], list[list[Blobs2D]], float]:
     """A crowded cluster of markers with ghosts: many gates shared, cameras left to the Hungarian method."""
     rig = make_preset("paper")
@@ -272,6 +337,34 @@ def _dense_take() -> tuple[object, list[str], list[list[Blobs2D]], float]:
         sets = [[detect_blobs(renderer.render(c, f), cam.id, f, round(f / scene.rate_hz * 1e9))
                  for c, cam in enumerate(rig.cameras)] for f in range(0, 90)]  # fmt: skip
     return rig, list(scene.labels), sets, scene.rate_hz
+
+
+@pytest.mark.parametrize("take", [_mock_take, _dense_take], ids=["mock", "dense"])
+def test_blobs_holding_two_markers_are_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    """`_double_blobs` (a blob one marker took, in which another marker without a blob in that camera predicts)
+    both ways from one state, every frame set: the same views."""
+    rig, _labels, sets, rate = take()
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode = tracker.mode
+    double_blobs = mode._double_blobs  # type: ignore[attr-defined]
+    seen = {"views": 0}
+
+    def checked(fr: object, assign: np.ndarray) -> np.ndarray | None:
+        ref, out = both(lambda: double_blobs(fr, assign))
+        assert (ref is None) == (out is None)
+        if ref is not None:
+            np.testing.assert_array_equal(out, ref)
+            seen["views"] += int(ref.sum())
+        return ref  # type: ignore[no-any-return]
+
+    mode._double_blobs = checked  # type: ignore[attr-defined]
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    if take is _dense_take:
+        assert seen["views"] > 0  # blobs holding two markers were met
 
 
 @pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])

@@ -94,6 +94,10 @@ def test_check_counts_and_swap_costs_are_the_references_to_the_bit(cmu_set: Mark
         now, swapped = kernels.pair_costs(a, cand, where, (labeller._expect, labeller._tol, labeller.rigid))
         np.testing.assert_array_equal(now, now_ref)  # the same sums, to the bit
         np.testing.assert_array_equal(swapped, swapped_ref)
+        assert labeller._symmetries  # the head and the pelvis: left and right exchanged keep their shapes
+        for symmetry in labeller._symmetries:
+            got = kernels.turn_costs(where, symmetry, (labeller._expect, labeller._tol))
+            assert got == labeller._turn_costs(where, symmetry)
 
 
 def _poses(scene_name: str, frames: range, seed: int) -> tuple[list[tuple[RigidBodyPose, ...]], int]:

@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from appliance.recording import RecordingReader
 from cli.main import main
-from fusion.labeling import LabelledTracker, Labeller, score_labels
+from fusion.labeling import LabelledTracker, Labeller, LabellingConfig, score_labels
 from fusion.markerset import MarkerSet, learn_markerset, save_markerset
 from mvcap.messages import FusedFrame
 from mvcap.world import get_scene
@@ -383,3 +384,28 @@ def test_a_foot_seen_two_of_four_is_labelled_when_its_two_tracks_are_the_only_fr
     out = label_all(cmu_set, frames)
     assert all({"Male:RANK", "Male:RHEE"} <= set(f.labels) for f in out[6:])
     assert score_labels(out, positions, scene.labels).wrong == 0.0
+
+
+def test_a_head_seeded_turned_over_is_turned_back_once_its_torso_is_labelled(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """85_02 from frame 500, upside down in a flip, through the mock on `ring`: the head's four markers are flat,
+    so it is first labelled as its mirror image turned over (left and right exchanged, upright); once the torso
+    is labelled the stable pairs between them say so and the head's labels are turned back (they were held
+    wrong for the rest of the take: 9.7 % of its samples)."""
+    path, out = tmp_path / "set.json", tmp_path / "take.mcap"
+    save_markerset(cmu_set, path)
+    argv = ["simulate", "--scene", f"c3d:{CMU}", "--rig", "ring", "--frames", "45", "--start", "500"]
+    assert main([*argv, "--markerset", str(path), "--out", str(out)]) == 0
+    scene = get_scene(f"c3d:{CMU}")
+    fused = list(RecordingReader(out).fused())
+    head = {"Male:LFHD", "Male:RFHD", "Male:LBHD", "Male:RBHD"}
+    assert any(head <= set(f.labels) for f in fused[:20])  # labelled early, turned over
+    assert score_labels(fused, scene.positions_mm, scene.labels).wrong > 0.03
+    late = score_labels(fused, scene.positions_mm, scene.labels, first_frame=535)
+    assert late.wrong == 0.0 and late.correct > 0.9, late.table()
+    assert all(head <= set(f.labels) for f in fused[35:])
+    # the same take labelled again without the turn keeps the mirrored head
+    labeller = Labeller(cmu_set, LabellingConfig(turn_segments=False))
+    kept = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels, first_frame=535)
+    assert kept.wrong > 0.05, kept.table()

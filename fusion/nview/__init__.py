@@ -12,7 +12,9 @@ every camera instead of averaging binocular 3D points (Eq. 11). Per frame set:
 4. Triangulate each marker from all its assigned views at once (batched DLT, one Gauss–Newton step), then drop
    the worst view while its reprojection error exceeds its threshold (k·σ of the blob, within
    [`reproj_min_px`, `reproj_px`]); a marker left with < `min_views` views
-   consistent is not measured this frame (the "wrong position" of §V is eliminated, not averaged in).
+   consistent is not measured this frame (the "wrong position" of §V is eliminated, not averaged in). A blob
+   that two predicted markers fall in (flagged merged or not) weighs as a merged one for the marker that took
+   it (`double_share`): the fix leans on the cameras that see the two apart.
 5. Update the filter with the triangulated point and its covariance from the viewing geometry,
    R = σ² (Σ_c J_cᵀ J_c)⁻¹ (§V's viewpoint factor: two cameras at a narrow angle weigh less along the depth).
 6. Acquire from the blobs no marker explained: pairwise ray intersections of blobs in different cameras, kept

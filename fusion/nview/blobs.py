@@ -29,8 +29,8 @@ class Frame:
     blob the detector left whole (one centroid for two touching markers; not one of the two halves it splits
     off a clearly double blob, which are flagged merged too but have half its area and the low roundness of
     the double), or a half too small (< `split_min_area_px`) for the split to find either marker's centroid: no
-    marker may be born from it. `spread` (C, B, 3): where any blob is merged, each blob's extent as second
-    moments σxx², σxy, σyy² (px²) of a disc of its radius r: r²/4, 0, r²/4 (NaN where no radius)."""
+    marker may be born from it. `spread` (C, B, 3): each blob's extent as second moments σxx², σxy, σyy² (px²)
+    of a disc of its radius r: r²/4, 0, r²/4 (NaN where no radius; None when no camera sent radii)."""
 
     uv: FloatArray
     usable: BoolArray
@@ -68,13 +68,15 @@ class Frame:
         whole = spread = None
         if merged.any():
             whole = np.zeros_like(merged)
-            spread = np.full((n_cam, b_max, 3), np.nan)
             for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
                 if k and b.roundness.size == k:  # halves of a split keep the double's roundness (< 1/split)
                     whole[c, :k] = merged[c, :k] & (b.roundness * _SPLIT_ELONGATION > 1.0)
                 if k and b.area_px.size == k:  # a half of a blob a few pixels across is no marker's centroid
                     whole[c, :k] |= merged[c, :k] & (b.area_px < split_min_area_px)
-                # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
+        # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
+        if any(len(b) and b.radius_px.size == len(b) for b in blobs):
+            spread = np.full((n_cam, b_max, 3), np.nan)
+            for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
                 if k and b.radius_px.size == k:
                     spread[c, :k] = (b.radius_px**2 / 4)[:, None] * _DISC
         return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()), whole, spread)

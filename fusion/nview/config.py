@@ -20,6 +20,11 @@ class NViewConfig:
         0.5  # a marker with no blob shares a merged blob its prediction lies within this many of the blob's
         # radii of (0 = off)
     )
+    # A blob a marker took that another marker with no blob in that camera predicts within this many of the blob's
+    # radii of, the pair's mean prediction nearer its centroid than the taker's, holds both (a double the detector
+    # may not have flagged): the taker's view weighs as a merged blob's (`merged_sigma_px`) (issue 12: the hand's
+    # RFIN/RWRB on 85_02 keep their IDs; cmu85_ring 4 -> 0, hybrid_ring 2 -> 0 switches; 0 = off)
+    double_share: float = 1.0
     # A newborn's fix that outlier rejection put outside its prediction's gate is fitted again, dropping the
     # view whose removal fits best with the prediction as a prior (dense_ring 13 → 11 switches; cmu85_ring's
     # RMSE 1.13 → 1.14 mm as a sample 32 mm off, a false positive, is now 25 mm off, a match;

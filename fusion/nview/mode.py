@@ -81,12 +81,14 @@ class NViewFusion(Births):
         if fr.any_merged:
             self._share_merged(fr, tracked, assign, uv)
             has = assign >= 0
-        w, thr = self._weights(fr, assign)
+        double = self._double_blobs(fr, assign)
+        w, thr = self._weights(fr, assign, double)
         res = triangulate_views(self.cams, uv, has, w, thr, cfg.min_views)
         if cfg.refit_far:
             self._refit_far(tracked, uv, has, w, thr, res)
         ok = consistent(res, thr, cfg.min_views)
-        self._adapt_sigma(res, ok, w, fr.any_merged)
+        # σ is one blob's noise, pooled as without doubles: their views weigh less in the fix, not in its model
+        self._adapt_sigma(res, ok, w if double is None else self._weights(fr, assign)[0], fr.any_merged)
         ok &= self._rigid_agrees(tracked, res.X)
         idx = tracked[ok]
         # The predictions, for `_prefer_more_views`, the frames since each was last measured, the fixes
@@ -154,7 +156,7 @@ class NViewFusion(Births):
         # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
         MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
         var = self.sigma_px**2 + cfg.gate_floor_px**2
-        self._uv_pred, self._uv_rows = uv_pred, tracked
+        self._uv_pred, self._uv_rows, self._z_pred = uv_pred, tracked, z
         if kernels.active():  # the compiled kernel; the code below is its reference
             k = kernels.gate_assign(
                 fr.uv, uv_pred, MT, JT, z, var, cfg.gate_chi2, cfg.max_gate_px, cfg.min_depth_mm
@@ -227,44 +229,105 @@ class NViewFusion(Births):
         self.uncertain[tracked[tx]] = True
         self.uncertain[tracked[tj]] = True
 
+    def _double_blobs(self, fr: Frame, assign: IntArray) -> BoolArray | None:
+        """The views (T, C) of blobs that hold two markers, flagged merged or not (a round blob of two markers
+        ~1 px apart is not): another tracked marker with no blob in that camera predicts within `double_share`
+        of the blob's radii (d² ≤ 4·share² on a disc's second moments, as in `_share_merged`), and the pair's
+        mean prediction is nearer the centroid than the taker's own (a marker hidden behind the taker leaves the
+        centroid on the taker). Such a view weighs as a merged blob's (`merged_sigma_px`): the fix leans on
+        the cameras that see the two apart instead of a centroid biased by half their separation at full
+        weight (§V: the viewpoint's weight). None where no view is such, or `double_share` = 0."""
+        cfg = self.config
+        if cfg.double_share <= 0 or fr.spread is None:
+            return None
+        r_max_px = 2.0 * float(np.sqrt(np.nanmax(fr.spread[..., 0], initial=0.0)))  # largest blob radius
+        if kernels.active():  # the same views, compiled
+            limits = ((cfg.double_share * r_max_px) ** 2, 4.0 * cfg.double_share**2, cfg.min_depth_mm)
+            return kernels.double_blobs(fr.uv, fr.spread, assign, (self._uv_pred, self._z_pred), limits)
+        n_t, n_cam = assign.shape
+        n_blob = fr.uv.shape[1]
+        owner = np.full((n_cam, n_blob), -1, dtype=np.int64)  # (C, B) row that took each blob
+        t_m, c_m = np.nonzero(assign >= 0)
+        owner[c_m, assign[t_m, c_m]] = t_m
+        # The markers with no blob in a camera they are in front of, and the blobs near their predictions
+        free = (assign < 0) & (self._z_pred > cfg.min_depth_mm)
+        e, ex, ey = gate_px(fr.uv, self._uv_pred, np.where(free, (cfg.double_share * r_max_px) ** 2, -1.0))
+        tc, blob = np.divmod(e, n_blob)
+        tx, cam = np.divmod(tc, n_cam)
+        tj = owner[cam, blob]
+        keep = tj >= 0  # a blob another marker took
+        tx, cam, blob, tj, ex, ey = tx[keep], cam[keep], blob[keep], tj[keep], ex[keep], ey[keep]
+        if tx.size == 0:
+            return None
+        sxx, sxy, syy = np.moveaxis(fr.spread[cam, blob], -1, 0)
+        det = sxx * syy - sxy * sxy
+        with np.errstate(divide="ignore", invalid="ignore"):  # rᵀ Σ⁻¹ r, r = centroid − other's prediction
+            d2 = (syy * ex * ex - 2 * sxy * ex * ey + sxx * ey * ey) / det
+        r_j = fr.uv[cam, blob] - self._uv_pred[tj, cam]  # centroid − the taker's prediction
+        r_mid = 0.5 * (r_j + np.stack([ex, ey], axis=1))  # centroid − the pair's mean prediction
+        hit = (det > 0) & (d2 <= 4.0 * cfg.double_share**2) & ((r_mid**2).sum(axis=1) < (r_j**2).sum(axis=1))
+        if not hit.any():
+            return None
+        double = np.zeros((n_t, n_cam), dtype=bool)
+        double[tj[hit], cam[hit]] = True
+        return double
+
     def _frame(self, frame_index: int, t_ns: int, cls: NDArray[np.int8]) -> FusedFrame:
         """The output: with a prior n, one row per ID (NaN where not output); with n unknown, one row per marker
         output this frame, in ID order (the row count varies from frame to frame)."""
         out = cls > 0
-        p = np.where(out[:, None], self.x[:, :3], np.nan)
-        sigma = np.sqrt(np.diagonal(self.P[:, :3, :3], axis1=1, axis2=2))
         measured = out & (cls != PREDICTED)
         n_meas = int(np.count_nonzero(measured))
+        n_out = int(np.count_nonzero(out))
         self._stats.update(
             {
                 "measured": n_meas,
-                "predicted": int((cls == PREDICTED).sum()),
-                "lost": int((self.alive & ~out).sum()),
+                "predicted": n_out - n_meas,
+                "lost": int(np.count_nonzero(self.alive & ~out)),
                 "views_mean": int(self.views[measured].sum()) / n_meas if n_meas else 0.0,
             }
         )
-        if self.known_n:
-            rows = np.arange(self.n)
-            labels = self.labels
-        else:
+        if not self.known_n:  # every row output: no NaN rows
             rows = np.flatnonzero(out)
             rows = rows[np.argsort(self.id_of[rows], kind="stable")]
-            labels = tuple(f"ID{i}" for i in self.id_of[rows].tolist())
-        m = measured[rows]
+            ids = self.id_of[rows]
+            names = self._id_names
+            if len(names) > 4 * self.n + 64:  # IDs are never reused: forget the dead ones' names now and then
+                names.clear()
+            labels = tuple([names.get(i) or names.setdefault(i, f"ID{i}") for i in ids.tolist()])
+            m = measured[rows]
+            return FusedFrame(
+                frame_index=frame_index,
+                ids=ids,
+                labels=labels,
+                p_mm=self.x[rows, :3],
+                v_mm_s=self.x[rows, 3:],
+                a_mm_s2=self.accel[rows],
+                err_p_mm=np.sqrt(np.diagonal(self.P[rows, :3, :3], axis1=1, axis2=2)),
+                marker_class=cls[rows],
+                n_sources=np.where(m, self.views[rows], 0).astype(np.int16),
+                timestamps_ns={"fused": t_ns},
+                residual_px=np.where(m, self.residual_px[rows], 0.0),
+                camera_mask=np.where(m, self.cam_mask[rows], 0).astype(np.int64),
+                uncertain=self.uncertain[rows],
+            )
+        p = np.where(out[:, None], self.x[:, :3], np.nan)
+        sigma = np.sqrt(np.diagonal(self.P[:, :3, :3], axis1=1, axis2=2))
+        m = measured
         return FusedFrame(
             frame_index=frame_index,
-            ids=self.id_of[rows].copy(),
-            labels=labels,
-            p_mm=p[rows],
-            v_mm_s=np.where(out[rows, None], self.x[rows, 3:], np.nan),
-            a_mm_s2=np.where(out[rows, None], self.accel[rows], np.nan),
-            err_p_mm=np.where(out[rows, None], sigma[rows], np.nan),
-            marker_class=cls[rows].copy(),
-            n_sources=np.where(m, self.views[rows], 0).astype(np.int16),
+            ids=self.id_of.copy(),
+            labels=self.labels,
+            p_mm=p,
+            v_mm_s=np.where(out[:, None], self.x[:, 3:], np.nan),
+            a_mm_s2=np.where(out[:, None], self.accel, np.nan),
+            err_p_mm=np.where(out[:, None], sigma, np.nan),
+            marker_class=cls.copy(),
+            n_sources=np.where(m, self.views, 0).astype(np.int16),
             timestamps_ns={"fused": t_ns},
-            residual_px=np.where(m, self.residual_px[rows], np.where(out[rows], 0.0, np.nan)),
-            camera_mask=np.where(m, self.cam_mask[rows], 0).astype(np.int64),
-            uncertain=self.uncertain[rows] & out[rows],
+            residual_px=np.where(m, self.residual_px, np.where(out, 0.0, np.nan)),
+            camera_mask=np.where(m, self.cam_mask, 0).astype(np.int64),
+            uncertain=self.uncertain & out,
         )
 
     def _feedback(self, local: Sequence[LocalTracks], fr: Frame, frame_index: int) -> list[Feedback]:

@@ -18,16 +18,22 @@ from fusion.nview.views import Views
 class BlobNoise(NViewState):
     """The views' weights and thresholds, and the blob noise σ estimated from the residuals."""
 
-    def _weights(self, fr: Frame, blob: IntArray) -> tuple[FloatArray, FloatArray]:
+    def _weights(
+        self, fr: Frame, blob: IntArray, double: BoolArray | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Inverse variances w (K, C), 1/px², of the blobs `blob` (K, C) (-1 = none: weight 0), and the views'
-        outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]."""
+        outlier thresholds (K, C), px: k·σ of each blob within [`reproj_min_px`, `reproj_px`]. A view flagged
+        merged, or in `double` (K, C) (a blob holding two markers, `NViewFusion._double_blobs`), has those of
+        `merged_sigma_px`."""
         cfg = self.config
         has = blob >= 0
         w_one, t_one = self._weight_of(self.sigma_px)
-        if not fr.any_merged:
+        if not fr.any_merged and double is None:
             return np.where(has, w_one, 0.0), np.where(has, t_one, cfg.reproj_px)
         merged = fr.merged[self._cam_index, np.maximum(blob, 0)]
         w_m, t_m = self._weight_of(cfg.merged_sigma_px)
+        if double is not None:
+            merged = merged | double
         w = np.where(has, np.where(merged, w_m, w_one), 0.0)
         return w, np.where(has, np.where(merged, t_m, t_one), cfg.reproj_px)
 

@@ -21,7 +21,10 @@ from fusion.nview.common import (
     pairs_of,
 )
 from fusion.nview.filter import KalmanSteps
+from mvcap import kernels
 from mvcap.geometry import proper_rotation
+
+_COMPILED_MAX_SLOTS = 128  # the compiled marker-set cost sums as NumPy does up to 128 terms
 
 
 class ReIdentification(KalmanSteps):
@@ -56,6 +59,23 @@ class ReIdentification(KalmanSteps):
         self._pair_stats(measured)
         lost = np.flatnonzero(self.alive & (self.since > self._max_predict))
         if k == 0 or lost.size == 0 or m.size == 0:
+            return
+        self._carry(lost, measured)
+
+    def _carry(self, lost: IntArray, measured: BoolArray) -> None:
+        """`_follow_anchors`' step for the lost markers (L,): each moved with its anchors measured now."""
+        k = self.config.anchors
+        if kernels.active():  # the same carry, compiled
+            cfg = self.config
+            kernels.follow_anchors(
+                lost,
+                (self.snap_of, self.snap_ok, self.snap_p),
+                measured,
+                self.last_p,
+                self.x,
+                (pair_index(self.n), self.pair_n, self.pair_m2, self.pair_mean),
+                (k, cfg.rigid_min_frames, cfg.rigid_std_mm, cfg.rigid_max_mm),
+            )
             return
         rec = self.snap_of[lost]
         ok = self.snap_ok[rec] & measured[None, :]  # (L, n) neighbours then and now (never itself)
@@ -95,6 +115,9 @@ class ReIdentification(KalmanSteps):
         measured (every pair of them is evidence of the marker set); the other pairs' entries stay as they were."""
         m = np.flatnonzero(measured)
         if m.size < 2:
+            return
+        if kernels.active():  # the same arithmetic, compiled
+            kernels.pair_stats(self.x, m, (pair_index(self.n), self.pair_n, self.pair_mean, self.pair_m2))
             return
         if m.size < self.n:
             a, b = pairs_of(m.size)
@@ -166,6 +189,23 @@ class ReIdentification(KalmanSteps):
         a returning heel took the partnerless ankle's lost ID on the kinematic gate alone (13 → 4 switches).
         """
         cfg = self.config
+        if kernels.active() and self.n <= _COMPILED_MAX_SLOTS:  # the same costs, compiled
+            return kernels.rigid_cost(
+                slots,
+                X,
+                paired,
+                (self.x, self.alive, self.since, since),
+                (pair_index(self.n), self.pair_n, self.pair_m2, self.pair_mean),
+                (
+                    cfg.rigid_min_frames,
+                    cfg.rigid_std_mm,
+                    cfg.rigid_max_mm,
+                    cfg.rigid_floor_mm**2,
+                    cfg.rigid_z2_cap,
+                    cfg.rigid_missing_cost,
+                    cfg.anchors,
+                ),
+            )
         std, mean = self._pair_rows(slots)  # (S, n)
         part = (std <= cfg.rigid_std_mm) & (self.alive & (self.since == since))[None, :]
         n_rig = np.asarray(part.sum(axis=1), dtype=np.int64)

@@ -63,8 +63,10 @@ class NViewState:
         self.residual_px = np.full(n, np.nan)  # RMS reprojection residual of the views used, px
         self.cam_mask = np.zeros(n, dtype=np.int64)  # bit c: camera c's blob was used
         self.uncertain = np.zeros(n, dtype=bool)  # the tracker chose between close hypotheses this frame
+        self._id_names: dict[int, str] = {}  # ID -> its row's name in the output ("ID12"), made once
         self._uv_pred: FloatArray = np.zeros((0, len(self.rig.cameras), 2))  # tracked markers' projections
         self._uv_rows: IntArray = np.zeros(0, dtype=np.int64)  # ... of these markers
+        self._z_pred: FloatArray = np.zeros((0, len(self.rig.cameras)))  # ... and their depths, mm
         self.x = np.zeros((n, 6))  # position mm, velocity mm/s
         self.P = np.tile(np.eye(6), (n, 1, 1))
         self.alive = np.zeros(n, dtype=bool)  # has a state (acquired at least once)

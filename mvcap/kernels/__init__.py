@@ -4,12 +4,15 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - detection of one frame (`detect_frame`: components and every blob, the batched and the slow path's);
 - undistortion of many cameras' points (`undistort`, Newton per point);
 - the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
-- `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`);
+- `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`), and its blobs that hold two markers
+  (`double_blobs`);
 - the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`);
+- nview's re-identification: the pairs' distance statistics, the lost markers carried by their rigid
+  partners and the marker-set cost of a candidate (`pair_stats`, `follow_anchors`, `rigid_cost`);
 - the mock camera's blob stamps, max-blended into its frame (`draw_stamps`; `drivers.mock`);
 - the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
   (`rigid_gate`, `rigid_correct`; the usual frame set whole: `rigid_track`), the labeller's rigid-pair check
-  and swap costs (`label_check`, `pair_costs`).
+  and swap costs (`label_check`, `pair_costs`, `turn_costs`).
 The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview`, `fusion.filter`,
 `fusion.rigid` and `fusion.labeling` stay the reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
 the two equal.
@@ -313,6 +316,86 @@ def gate_assign(
     return GatedEdges(rows, cams, cols, costs, assign, left)
 
 
+# -- re-identification ----------------------------------------------------------------------------------------
+def follow_anchors(
+    lost: IntArray,
+    snaps: tuple[IntArray, BoolArray, FloatArray],
+    measured: BoolArray,
+    last_p: FloatArray,
+    x: FloatArray,
+    pairs: tuple[IntArray, FloatArray, FloatArray, FloatArray],
+    limits: tuple[int, float, float, float],
+) -> None:
+    """`fusion.nview.reid.ReIdentification._follow_anchors`' carry of the lost markers `lost` (L,) by their
+    anchors: `snaps` each marker's snapshot (n,), the snapshots' measured masks (R, n) and positions (R, n, 3);
+    `last_p` (n, 3) where each was last measured; `x` (n, 6) the states, updated in place; `pairs` the packed
+    pair index (n, n) and distance statistics (count, M2, mean); `limits` the anchors, the frames a pair needs,
+    the rigid σ and the longest rigid pair (mm, 0 = none)."""
+    snap_of, snap_ok, snap_p = snaps
+    pidx, pair_n, pair_m2, pair_mean = pairs
+    k, min_frames, rigid_std_mm, rigid_max_mm = limits
+    _kp().follow_anchors(
+        np.ascontiguousarray(lost, dtype=np.int64), snap_of, snap_ok, snap_p, measured, last_p, x, pidx, pair_n,
+        pair_m2, pair_mean, int(k), float(min_frames), float(rigid_std_mm), float(rigid_max_mm),
+    )  # fmt: skip
+
+
+def pair_stats(
+    x: FloatArray, measured_rows: IntArray, pairs: tuple[IntArray, FloatArray, FloatArray, FloatArray]
+) -> None:
+    """`fusion.nview.reid.ReIdentification._pair_stats`: Welford's update, in place, of the distance statistics
+    (`pairs`: the packed pair index (n, n), count, mean, M2) of every pair of the markers `measured_rows` (K,),
+    ascending, at their positions x (n, ≥ 3) mm; the same arithmetic, the same bits."""
+    pidx, pair_n, pair_mean, pair_m2 = pairs
+    _kp().pair_stats(x, np.ascontiguousarray(measured_rows, dtype=np.int64), pidx, pair_n, pair_mean, pair_m2)
+
+
+def rigid_cost(
+    slots: IntArray,
+    X: FloatArray,
+    paired: bool,
+    state: tuple[FloatArray, BoolArray, IntArray, int],
+    pairs: tuple[IntArray, FloatArray, FloatArray, FloatArray],
+    limits: tuple[float, float, float, float, float, float, int],
+) -> tuple[FloatArray, IntArray, BoolArray]:
+    """`fusion.nview.reid.ReIdentification._rigid_cost` (n ≤ 128 markers: its sums in NumPy's order, the same
+    bits): `state` the positions x (n, ≥ 3), alive (n,), frames since measured (n,) and the `since` partners
+    count at; `pairs` the packed pair index (n, n) and distance statistics (count, M2, mean); `limits` frames a
+    pair needs, rigid σ, longest rigid pair (0 = none), floor², z² cap, missing partner's cost, anchors.
+    → cost (S, K), partners (S,), test (S, K) (K = 1 when `paired`)."""
+    x, alive, since_now, since = state
+    pidx, pair_n, pair_m2, pair_mean = pairs
+    n_s, n_k = slots.size, 1 if paired else X.shape[0]
+    cost, n_rig, ok = np.empty((n_s, n_k)), np.empty(n_s, np.int64), np.empty((n_s, n_k), np.bool_)
+    lim = (*(float(v) for v in limits[:6]), int(limits[6]))
+    _kp().rigid_cost(
+        np.ascontiguousarray(slots, dtype=np.int64), np.ascontiguousarray(X, dtype=np.float64), bool(paired), x,
+        alive, since_now, int(since), pidx, pair_n, pair_m2, pair_mean, lim, cost, n_rig, ok,
+    )  # fmt: skip
+    return cost, n_rig, ok
+
+
+def double_blobs(
+    uv: FloatArray,
+    spread: FloatArray,
+    assign: IntArray,
+    predicted: tuple[FloatArray, FloatArray],
+    limits: tuple[float, float, float],
+) -> BoolArray | None:
+    """`fusion.nview.mode.NViewFusion._double_blobs`: the views (T, C) of blobs uv (C, B, 2) (second moments
+    `spread` (C, B, 3)) taken by `assign` (T, C) that hold a second tracked marker; `predicted` the markers'
+    projections (T, C, 2) px and depths (T, C) mm; `limits` the gate (px²), 4·share² and the least depth (mm).
+    None where no view is such."""
+    pred, z = predicted
+    lim_sq, share_sq4, min_depth = limits
+    double = np.zeros(assign.shape, np.bool_)
+    found = _k().double_blobs(
+        uv, spread, np.ascontiguousarray(assign, dtype=np.int64), pred, z, float(lim_sq), float(share_sq4),
+        float(min_depth), double,
+    )  # fmt: skip
+    return double if found else None
+
+
 # -- the α-β filter ------------------------------------------------------------------------------------------
 def ab_predict(
     state: tuple[FloatArray, ...], dt_s: float, use_acceleration: bool
@@ -474,6 +557,20 @@ def pair_costs(
     return now, swapped
 
 
+def turn_costs(
+    where_mm: FloatArray,
+    symmetry: tuple[IntArray, IntArray, IntArray, BoolArray],
+    tables: tuple[FloatArray, FloatArray],
+) -> tuple[float, float]:
+    """`fusion.labeling.Labeller._turn_costs`: a segment's stable pairs across as labelled and permuted;
+    `symmetry` its markers (k,), them as labelled then permuted (2k,), the markers of other segments (P,) and
+    the stable-pair mask (2k, P) (k·P ≤ 128); `tables` the expected distances and tolerances (M, M)."""
+    idx, both, near, soft = symmetry
+    expect, tol = tables
+    out = _kp().turn_costs(where_mm, idx, both, near, soft, expect, tol, np.empty(idx.size * near.size))
+    return float(out[0]), float(out[1])
+
+
 # -- start-up ------------------------------------------------------------------------------------------------
 def warm_up_in_background(name: str = "mvcap-kernels-warm-up") -> threading.Thread | None:
     """`warm_up` on a daemon thread, so that a service starts at once on the reference and switches to the
@@ -589,6 +686,18 @@ def _load_every_kernel() -> None:
     uv = np.array([[[1.0, 1.0], [1.2, 1.0], [np.nan, np.nan]]])  # (1, 3, 2): a conflict, a NaN blob
     JT = np.ones((2, 3, 2))
     gate_assign(uv, np.ones((2, 1, 2)), JT, JT, np.full((2, 1), 10.0), 1.0, 9.0, 5.0, 1.0)
+    pidx = np.array([[6, 0, 1, 2], [0, 6, 3, 4], [1, 3, 6, 5], [2, 4, 5, 6]], dtype=np.int64)
+    pidx.flags.writeable = False  # as `fusion.nview.common.pair_index` hands it over
+    stats = (pidx, np.full(7, 30.0), np.ones(7), np.ones(7))
+    snaps = (np.zeros(4, np.int64), np.ones((1, 4), np.bool_), np.eye(4, 3)[None] * 300.0)
+    follow_anchors(np.zeros(1, np.int64), snaps, np.ones(4, np.bool_), np.zeros((4, 3)), np.zeros((4, 6)), stats,
+                   (3, 20, 12.0, 0.0))  # fmt: skip
+    pair_stats(np.zeros((4, 6)), np.arange(4), (pidx, np.zeros(7), np.zeros(7), np.zeros(7)))
+    for paired in (False, True):
+        rigid_cost(np.arange(2), np.ones((2, 3)), paired, (np.zeros((4, 6)), np.ones(4, np.bool_),
+                   np.zeros(4, np.int64), 0), stats, (20, 12.0, 0.0, 1.0, 25.0, 4.0, 3))  # fmt: skip
+    double_blobs(np.ones((2, 1, 2)), np.ones((2, 1, 3)), np.array([[0, -1]]), (np.ones((1, 2, 2)), np.ones((1, 2))),
+                 (4.0, 4.0, 0.0))  # fmt: skip
     z = np.zeros((1, 3))
     state = tuple(z.copy() for _ in range(6))
     ab_predict(state, 0.01, True)
@@ -615,6 +724,9 @@ def _load_every_kernel() -> None:
     where, pair = np.zeros((2, 3)), np.zeros(1, np.int64)
     label_check(where, (pair, pair + 1, np.ones(1, np.bool_), ones, ones), np.zeros(2, np.int64), 3)
     pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))
+    turn_costs(
+        where, (pair, np.zeros(2, np.int64), pair + 1, np.ones((2, 1), np.bool_)), (np.ones((2, 2)),) * 2
+    )
     one = np.ones(1, np.int64)
     draw_stamps(
         np.zeros((4, 4), np.uint8),

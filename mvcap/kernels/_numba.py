@@ -913,6 +913,46 @@ def assign_edges(rows, cams, cols, costs, n_cam, n_row, n_col, out):
     return left[:n_left]
 
 
+@njit(**_JIT)
+def double_blobs(uv, spread, assign, pred, z, lim_sq, share_sq4, min_depth, double):
+    """`fusion.nview.mode.NViewFusion._double_blobs`: for each blob a tracked marker took (`assign` (T, C)), the
+    other markers with no blob in that camera, in front of it (`z` (T, C) > `min_depth`), whose prediction
+    (`pred` (T, C, 2)) lies within `lim_sq` px² of the centroid and, on the blob's second moments `spread`
+    (C, B, 3), d² ≤ `share_sq4`, with the pair's mean prediction nearer the centroid than the taker's: the
+    taker's view set in `double` (T, C), in place. The reference's arithmetic, term by term; True if any."""
+    n_t, n_cam = assign.shape
+    owner = np.full((n_cam, uv.shape[1]), -1, np.int64)  # the row that took each blob (the last, as NumPy's)
+    for tj in range(n_t):
+        for c in range(n_cam):
+            if assign[tj, c] >= 0:
+                owner[c, assign[tj, c]] = tj
+    found = False
+    for c in range(n_cam):
+        for tj in range(n_t):
+            b = assign[tj, c]
+            if b < 0 or owner[c, b] != tj:
+                continue
+            u, v = uv[c, b, 0], uv[c, b, 1]
+            sxx, sxy, syy = spread[c, b, 0], spread[c, b, 1], spread[c, b, 2]
+            det = sxx * syy - sxy * sxy
+            if not det > 0:
+                continue
+            jx, jy = u - pred[tj, c, 0], v - pred[tj, c, 1]  # centroid − the taker's prediction
+            for tx in range(n_t):
+                if assign[tx, c] >= 0 or not z[tx, c] > min_depth:
+                    continue
+                ex, ey = u - pred[tx, c, 0], v - pred[tx, c, 1]  # centroid − the other's prediction
+                if not ex * ex + ey * ey <= lim_sq:
+                    continue
+                d2 = (syy * ex * ex - 2 * sxy * ex * ey + sxx * ey * ey) / det
+                mx, my = 0.5 * (jx + ex), 0.5 * (jy + ey)
+                if d2 <= share_sq4 and mx * mx + my * my < jx * jx + jy * jy:
+                    double[tj, c] = True
+                    found = True
+                    break
+    return found
+
+
 # -- the mock camera's blobs -----------------------------------------------------------------------------------
 @njit(**_JIT)
 def draw_stamps(img, flat, offset, size, q, xi, yi, ix, iy, sub):

@@ -1,7 +1,8 @@
-"""The compiled kernels of the post-fusion stages (rigid bodies, marker-set labelling): numba `@njit` functions
-on plain arrays and scalars, as `mvcap.kernels._numba` (kept apart so that its cache stays valid when these
-change). Each mirrors one NumPy reference (named in its docstring) operation for operation, so that the two
-agree to rounding; `mvcap.kernels` wraps them with types. Untyped for mypy: only `mvcap.kernels` calls these.
+"""The compiled kernels of the post-fusion stages (rigid bodies, marker-set labelling) and of `nview`'s
+re-identification, which shares their sums and their Kabsch rotation: numba `@njit` functions on plain arrays
+and scalars, as `mvcap.kernels._numba` (kept apart so that its cache stays valid when these change). Each
+mirrors one NumPy reference (named in its docstring) operation for operation, so that the two agree to
+rounding; `mvcap.kernels` wraps them with types. Untyped for mypy: only `mvcap.kernels` calls these.
 """
 
 # mypy: ignore-errors
@@ -543,6 +544,186 @@ def label_check(where, edge_a, edge_b, edge_hard, edge_expect, edge_gate, strike
         soft = s_bad[i] >= min_bad_soft and s_bad[i] > 2 * s_good[i] + h_good[i]
         strikes[i] = strikes[i] + 1 if hard or soft else 0
     return h_bad
+
+
+@njit(**_JIT)
+def turn_costs(where, idx, both, near, soft, expect, tol, buf):
+    """`Labeller._turn_costs`: segment markers `idx` (k,) at `where` (M, 3; NaN unlabelled) against the
+    markers `near` (P,) of other segments: Σ over the stable pairs `soft` (2k, P) of min(|distance − expected| /
+    tol, 3)², as labelled (`both[:k]`) and permuted (`both[k:]`); k·P ≤ 128 (`buf` (k·P,))."""
+    k, n_p = idx.shape[0], near.shape[0]
+    out = np.empty(2)
+    for half in range(2):
+        n = 0
+        for i in range(k):
+            a, mark = idx[i], both[half * k + i]
+            for j in range(n_p):
+                b = near[j]
+                dx, dy, dz = where[a, 0] - where[b, 0], where[a, 1] - where[b, 1], where[a, 2] - where[b, 2]
+                r = abs(math.sqrt(dx * dx + dy * dy + dz * dz) - expect[mark, b]) / tol[mark, b]
+                if soft[half * k + i, j] and np.isfinite(r):
+                    r = min(r, 3.0)
+                    buf[n] = r * r
+                else:
+                    buf[n] = 0.0
+                n += 1
+        out[half] = _sum_row(buf, n)
+    return out
+
+
+# -- nview's re-identification (reference: fusion.nview.reid.ReIdentification) ------------------------------
+@njit(**_JIT)
+def follow_anchors(lost, snap_of, snap_ok, snap_p, measured, last_p, x, pidx, pair_n, pair_m2, pair_mean, k_anchors,
+                   min_frames, rigid_std_mm, rigid_max_mm):  # fmt: skip
+    """`_follow_anchors`' carry: each lost marker (L,) moved by its `k_anchors` snapshot neighbours measured now,
+    rigid partners first (distance σ ≤ `rigid_std_mm` over ≥ `min_frames`, within `rigid_max_mm` if > 0), then
+    the nearest: their mean translation, turned by their Kabsch rotation on 3 or more well spread ones; x (n, 6)
+    updated in place. The SVD is LAPACK's, as `mvcap.geometry.proper_rotation` (`_proper_rotation_lapack`)."""
+    n = x.shape[0]
+    diag = pair_n.shape[0] - 1
+    key = np.empty(n)
+    chosen = np.empty(max(k_anchors, 1), np.int64)
+    h = np.empty((3, 3))
+    r = np.empty((3, 3))
+    for li in range(lost.shape[0]):
+        m = lost[li]
+        rec = snap_of[m]
+        for j in range(n):
+            if j == m or not (snap_ok[rec, j] and measured[j]):
+                key[j] = np.inf
+                continue
+            at = pidx[m, j]
+            cnt = pair_n[at]
+            std = math.sqrt(pair_m2[at] / max(cnt - 1.0, 1.0))
+            if not (cnt >= min_frames and at < diag):
+                std = np.inf
+            if rigid_max_mm > 0 and not pair_mean[at] <= rigid_max_mm:
+                std = np.inf
+            if std <= rigid_std_mm:
+                key[j] = std
+            else:
+                dx, dy = snap_p[rec, j, 0] - last_p[m, 0], snap_p[rec, j, 1] - last_p[m, 1]
+                dz = snap_p[rec, j, 2] - last_p[m, 2]
+                key[j] = 1e6 + math.sqrt(dx * dx + dy * dy + dz * dz)
+        n_sel = 0  # the k smallest keys, ascending
+        for _t in range(k_anchors):
+            best, best_key = -1, np.inf
+            for j in range(n):
+                if key[j] < best_key:
+                    best, best_key = j, key[j]
+            if best < 0:
+                break
+            chosen[n_sel] = best
+            n_sel += 1
+            key[best] = np.inf
+        if n_sel == 0:
+            continue
+        w = 1.0 / n_sel
+        ca = np.zeros(3)
+        cb = np.zeros(3)
+        for t in range(n_sel):
+            j = chosen[t]
+            for i in range(3):
+                ca[i] += w * snap_p[rec, j, i]
+                cb[i] += w * x[j, i]
+        off = np.empty(3)
+        for i in range(3):
+            off[i] = last_p[m, i] - ca[i]
+        if n_sel >= 3:
+            for i in range(3):
+                for k in range(3):
+                    acc = 0.0
+                    for t in range(n_sel):
+                        j = chosen[t]
+                        acc += (snap_p[rec, j, i] - ca[i]) * w * (x[j, k] - cb[k])
+                    h[i, k] = acc
+            sv = np.linalg.svd(h)[1]
+            if sv[1] > 1e-3 * max(sv[0], 1e-9) and sv[1] > 100.0:  # well spread: a rotation is fixed
+                _proper_rotation_lapack(h, r)
+                turned = np.empty(3)
+                for i in range(3):
+                    turned[i] = r[i, 0] * off[0] + r[i, 1] * off[1] + r[i, 2] * off[2]
+                off = turned
+        for i in range(3):
+            x[m, i] = cb[i] + off[i]
+
+
+@njit(**_JIT)
+def pair_stats(x, m, pidx, pair_n, pair_mean, pair_m2):
+    """`ReIdentification._pair_stats`: Welford's update of the distance statistics of every pair of the measured
+    markers `m` (K,), ascending, packed at `pidx` (n, n); the same arithmetic, in place."""
+    k = m.shape[0]
+    for a in range(k):
+        i = m[a]
+        for b in range(a + 1, k):
+            j = m[b]
+            dx, dy, dz = x[i, 0] - x[j, 0], x[i, 1] - x[j, 1], x[i, 2] - x[j, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            at = pidx[i, j]
+            cnt = pair_n[at] + 1.0
+            delta = d - pair_mean[at]
+            mean = pair_mean[at] + delta / cnt
+            pair_m2[at] += delta * (d - mean)
+            pair_mean[at] = mean
+            pair_n[at] = cnt
+
+
+@njit(**_JIT)
+def rigid_cost(slots, X, paired, x, alive, since_now, since, pidx, pair_n, pair_m2, pair_mean, limits, cost, n_rig,
+               ok):  # fmt: skip
+    """`fusion.nview.reid.ReIdentification._rigid_cost`: candidates X (K, 3) (`paired`: one per slot, X (S, 3))
+    for `slots` (S,) against each slot's rigid partners measured `since` frames ago (`since_now` (n,)): Σ
+    min(z², cap) over them, z = (|X − partner| − d̄)/σ with σ² + floor², plus the missing partners' cost, into
+    `cost` (S, K); the partner count into `n_rig` (S,); median z² ≤ 9 into `ok` (S, K). `limits`: frames a pair
+    needs, rigid σ, longest rigid pair (0 = none), floor², z² cap, missing cost, anchors. n ≤ 128 (the sum's
+    order is NumPy's: the same bits)."""
+    min_frames, rigid_std, rigid_max, floor2, cap, missing, anchors = limits
+    n = x.shape[0]
+    n_k = 1 if paired else X.shape[0]
+    diag = pair_n.shape[0] - 1
+    std = np.empty(n)
+    mean = np.empty(n)
+    part = np.empty(n, np.bool_)
+    row = np.empty(n)
+    vals = np.empty(n)
+    for si in range(slots.shape[0]):
+        s = slots[si]
+        nr = 0
+        for j in range(n):
+            at = pidx[s, j]
+            cnt = pair_n[at]
+            sd = math.sqrt(pair_m2[at] / max(cnt - 1.0, 1.0))
+            if not (cnt >= min_frames and at < diag):
+                sd = np.inf
+            mu = pair_mean[at]
+            if rigid_max > 0 and not mu <= rigid_max:
+                sd = np.inf
+            std[j], mean[j] = sd, mu
+            part[j] = sd <= rigid_std and alive[j] and since_now[j] == since
+            if part[j]:
+                nr += 1
+        n_rig[si] = nr
+        for k in range(n_k):
+            c = si if paired else k
+            nv = 0
+            for j in range(n):
+                if nr == 0:
+                    row[j] = 0.0  # no partner: no cost, no objection
+                    vals[nv] = 0.0
+                    nv += 1
+                elif part[j]:
+                    dx, dy, dz = X[c, 0] - x[j, 0], X[c, 1] - x[j, 1], X[c, 2] - x[j, 2]
+                    e = math.sqrt(dx * dx + dy * dy + dz * dz) - mean[j]
+                    z2 = min(e * e / (std[j] * std[j] + floor2), cap)
+                    row[j] = z2
+                    vals[nv] = z2
+                    nv += 1
+                else:
+                    row[j] = 0.0  # NaN in the reference, which `nansum` counts as 0
+            cost[si, k] = _sum_row(row, n) + missing * max(anchors - nr, 0)
+            v = np.sort(vals[:nv])
+            ok[si, k] = nv > 0 and (v[(nv - 1) // 2] + v[nv // 2]) / 2 <= 9.0
+    return cost
 
 
 @njit(**_JIT)
