@@ -435,3 +435,40 @@ def test_finger_and_wrist_sharing_blobs_in_most_views_keep_their_ids(tmp_path: P
         assert len(set(ids.tolist())) == 1, f"{scene.labels[j]} changed ID: output columns {sorted(set(ids))}"
         owners.append(int(ids[0]))
     assert owners[0] != owners[1]
+
+
+@pytest.mark.parametrize("partner_velocity", [True, False])
+def test_a_marker_taken_back_after_an_occlusion_moves_with_its_segment_at_once(
+    partner_velocity: bool,
+) -> None:
+    """A 4-marker segment crossing the volume at 1 m/s, one marker hidden for 30 frame sets (a quarter second:
+    lost, carried by its rigid partners): it comes back under its own ID, and from its first frame back its
+    velocity is its partners' (the output's `v_mm_s`), not 0 as for a marker seen for the first time (the next
+    prediction would trail it by 8 mm a frame set at 120 Hz)."""
+    rate = 120.0
+    offsets = np.array([[0.0, 0.0, 0.0], [120.0, 0.0, 0.0], [0.0, 90.0, 0.0], [40.0, 40.0, 70.0]])
+    t = np.arange(130) / rate
+    centre = np.stack([-500.0 + 1000.0 * t, np.zeros_like(t), np.full_like(t, 1000.0)], axis=1)
+    truth = centre[:, None, :] + offsets[None]  # (F, 4, 3)
+    truth[60:90, 0] = np.nan  # marker 0 hidden
+    rig = ring_rig(8)
+    tracker = Tracker(
+        rig, [], mode="nview", rate_hz=rate, config={"reacquire_partner_velocity": partner_velocity}
+    )
+    frames = [
+        tracker.step(b, f, round(f * 1e9 / rate)) for f, b in enumerate(synthetic_blobs(rig, truth, rate))
+    ]
+
+    def row_of_marker0(f: int) -> int:
+        d = np.linalg.norm(frames[f].p_mm - truth[f, 0], axis=1)
+        assert d.min() < 3.0, f"frame {f}: marker 0 not fused"
+        return int(np.argmin(d))
+
+    before = int(frames[59].ids[row_of_marker0(59)])
+    back = row_of_marker0(90)
+    assert int(frames[90].ids[back]) == before  # its own ID
+    vx = float(frames[90].v_mm_s[back, 0])
+    if partner_velocity:
+        assert abs(vx - 1000.0) < 100.0, vx
+    else:
+        assert abs(vx) < 1.0, vx  # the old start: at rest

@@ -111,7 +111,7 @@ class Births(ReIdentification):
             r, s = r[~wait], s[~wait]
             idx = slots[s]
             far = self.since[idx] > self._max_predict
-            self._init(idx[far], cand.X[r[far]], R[r[far]])
+            self._init(idx[far], cand.X[r[far]], R[r[far]], self._partners_velocity(idx[far], measured))
             self._update(idx[~far], cand.X[r[~far]], R[r[~far]])
             self._mark(idx, cand, blob, r, cls)
             self.uncertain[idx] = close[~wait]
@@ -339,9 +339,21 @@ class Births(ReIdentification):
         r, s = linear_sum_assignment(cost.T)
         good = cost.T[r, s] < BIG
         r, s = r[good], s[good]
-        self._init(lost[s], cand.X[rows[r]], R[rows[r]])
+        measured = self.alive & (self.since == 0)
+        self._init(lost[s], cand.X[rows[r]], R[rows[r]], self._partners_velocity(lost[s], measured))
         self._mark(lost[s], cand, blob, rows[r], cls)
         return np.asarray(rows[r], dtype=np.int64)
+
+    def _partners_velocity(self, slots: IntArray, measured: BoolArray) -> FloatArray | None:
+        """A lost marker taken back moves with its segment: the mean velocity (S, 3) mm/s of its rigid partners
+        measured now (0 with fewer than 2), so that its next prediction is not left behind; None when off."""
+        if not self.config.reacquire_partner_velocity or slots.size == 0:
+            return None
+        std, _mean = self._pair_rows(slots)
+        part = (std <= self.config.rigid_std_mm) & measured[None, :]  # (S, n)
+        cnt = part.sum(axis=1)
+        v = (part[:, :, None] * self.x[None, :, 3:]).sum(axis=1) / np.maximum(cnt, 1)[:, None]
+        return np.asarray(np.where((cnt >= 2)[:, None], v, 0.0), dtype=np.float64)
 
     def _near_coasting(self, X: FloatArray) -> BoolArray:
         """(K,) candidates within `birth_clear` marker diameters of a tracked marker (n unknown): that marker

@@ -48,6 +48,7 @@ class NViewConfig:
     )
     accel_step_mm: float = 5.0  # ... while ½·that·Δt² (its share of a frame's motion) stays within this
     init_vel_sigma_mm_s: float = 1500.0  # velocity uncertainty of a newly acquired marker
+    reacquire_partner_velocity: bool = True  # a lost marker taken back starts at its rigid partners' velocity
     calib_sigma_mm: float = 0.3  # floor of the measurement covariance (calibration error)
     max_predict_s: float = 0.1  # a marker not measured is output as its prediction this long, then lost
     reacquire_chi2: float = 16.0  # 3D Mahalanobis gate (3 dof) to take a coasting or lost marker back

@@ -82,11 +82,12 @@ class KalmanSteps(BlobNoise):
             cont[:, None], 0.7 * self.accel[idx] + 0.3 * (self.x[idx, 3:] - v_old) / dt, 0.0
         )
 
-    def _init(self, idx: IntArray, z: FloatArray, R: FloatArray) -> None:
-        """A new identity (or a lost one taken back far away): position z, velocity 0 ± `init_vel_sigma`."""
+    def _init(self, idx: IntArray, z: FloatArray, R: FloatArray, v: FloatArray | None = None) -> None:
+        """A new identity (or a lost one taken back far away): position z, velocity 0 (or `v` (K, 3) mm/s, a lost
+        marker's partners') ± `init_vel_sigma`."""
         if idx.size == 0:
             return
-        self.x[idx, :3], self.x[idx, 3:] = z, 0.0
+        self.x[idx, :3], self.x[idx, 3:] = z, 0.0 if v is None else v
         P = np.zeros((idx.size, 6, 6))
         P[:, :3, :3] = R
         P[:, 3:, 3:] = self.config.init_vel_sigma_mm_s**2 * EYE3
