@@ -347,8 +347,7 @@ class Labeller:
     def _check(self, ids: IntArray, p: FloatArray, marks: IntArray | None = None) -> None:
         if marks is None:  # the labels of `ids` (the caller's, when it has them)
             marks = np.array([self.label_of[i] for i in ids.tolist()], dtype=np.int64)
-        where = self._unseen.copy()  # (M, 3) NaN: no track
-        where[marks] = p
+        where = self._where(marks, p)
         if kernels.active():  # the same counts and strikes, compiled
             h_bad = kernels.label_check(where, self._edges, self._strikes, _SOFT_BAD)
         else:
@@ -369,6 +368,12 @@ class Labeller:
                     self._unlabel(track)
         if self._frames % 10 == 1:
             self._update_scales(marks, p)
+
+    def _where(self, marks: IntArray, p: FloatArray) -> FloatArray:
+        """(M, 3) the positions `p` (N, 3) of the labelled markers `marks` (N,), NaN for every other marker."""
+        where = self._unseen.copy()
+        where[marks] = p
+        return where
 
     def _costs(self, x: FloatArray, cand: IntArray, where: FloatArray, skip: IntArray) -> FloatArray:
         """Cost (X, K) of positions `x` (X, 3) as markers `cand` (K,): the sum over their rigid pairs to the
@@ -471,8 +476,7 @@ class Labeller:
     def _update_scales(self, marks: IntArray, p: FloatArray) -> None:
         """Each segment's scale from its labelled tracks `p` (N, 3) of markers `marks` (N,): the median ratio
         measured / learned of its pairs over 30 mm that keep their tolerance, smoothed (0.7 old, 0.3 new)."""
-        where = np.full((len(self.names), 3), np.nan)
-        where[marks] = p
+        where = self._where(marks, p)
         a, b = self._scale_a, self._scale_b  # a segment's pairs over 30 mm, each once
         dist = np.linalg.norm(where[a] - where[b], axis=1)
         good = np.abs(dist - self._expect[a, b]) <= self._tol[a, b]  # NaN (a marker unlabelled): False
@@ -802,8 +806,7 @@ class Labeller:
         idx, c = self._seg_idx[s], self.config
         if (self.rigid[np.ix_(idx, marks)].sum(axis=1) < c.sub_pair_anchors).any():
             return False  # a marker of the segment that its neighbours cannot refute
-        where = np.full((len(self.names), 3), np.nan)
-        where[marks] = p[rows]
+        where = self._where(marks, p[rows])
         got: dict[int, int] = {}  # marker -> free row
         for i in range(idx.size):
             for j in range(i + 1, idx.size):
@@ -861,8 +864,7 @@ class Labeller:
         if free_rows.size < 2:
             return None
         idx = np.array([a, b], dtype=np.int64)
-        where = np.full((len(self.names), 3), np.nan)
-        where[marks] = p[rows]
+        where = self._where(marks, p[rows])
         q = p[free_rows]
         k = np.flatnonzero(np.all(np.isfinite(where), axis=1))
         n_pairs = self.rigid[np.ix_(idx, k)].sum(axis=1)  # (2,)

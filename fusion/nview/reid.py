@@ -73,7 +73,7 @@ class ReIdentification(KalmanSteps):
                 measured,
                 self.last_p,
                 self.x,
-                (pair_index(self.n), self.pair_n, self.pair_m2, self.pair_mean),
+                self._pair_tables(),
                 (k, cfg.rigid_min_frames, cfg.rigid_std_mm, cfg.rigid_max_mm),
             )
             return
@@ -117,7 +117,7 @@ class ReIdentification(KalmanSteps):
         if m.size < 2:
             return
         if kernels.active():  # the same arithmetic, compiled
-            kernels.pair_stats(self.x, m, (pair_index(self.n), self.pair_n, self.pair_mean, self.pair_m2))
+            kernels.pair_stats(self.x, m, self._pair_tables())
             return
         if m.size < self.n:
             a, b = pairs_of(m.size)
@@ -143,6 +143,11 @@ class ReIdentification(KalmanSteps):
         d -= mean
         d *= delta
         self.pair_m2[: i.size] += d
+
+    def _pair_tables(self) -> tuple[IntArray, FloatArray, FloatArray, FloatArray]:
+        """The packed pair index (n, n) and the pairs' distance statistics (count, M2, mean), as the kernels
+        take them."""
+        return pair_index(self.n), self.pair_n, self.pair_m2, self.pair_mean
 
     def _pair_rows(self, rows: IntArray) -> tuple[FloatArray, FloatArray]:
         """σ (R, n) and mean (R, n) of the distances of markers `rows` (R,) to every marker, mm; σ = +inf for a
@@ -195,7 +200,7 @@ class ReIdentification(KalmanSteps):
                 X,
                 paired,
                 (self.x, self.alive, self.since, since),
-                (pair_index(self.n), self.pair_n, self.pair_m2, self.pair_mean),
+                self._pair_tables(),
                 (
                     cfg.rigid_min_frames,
                     cfg.rigid_std_mm,

@@ -344,9 +344,9 @@ def pair_stats(
     x: FloatArray, measured_rows: IntArray, pairs: tuple[IntArray, FloatArray, FloatArray, FloatArray]
 ) -> None:
     """`fusion.nview.reid.ReIdentification._pair_stats`: Welford's update, in place, of the distance statistics
-    (`pairs`: the packed pair index (n, n), count, mean, M2) of every pair of the markers `measured_rows` (K,),
+    (`pairs`: the packed pair index (n, n), count, M2, mean) of every pair of the markers `measured_rows` (K,),
     ascending, at their positions x (n, ≥ 3) mm; the same arithmetic, the same bits."""
-    pidx, pair_n, pair_mean, pair_m2 = pairs
+    pidx, pair_n, pair_m2, pair_mean = pairs
     _kp().pair_stats(x, np.ascontiguousarray(measured_rows, dtype=np.int64), pidx, pair_n, pair_mean, pair_m2)
 
 
