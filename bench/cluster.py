@@ -287,11 +287,13 @@ def _window_counts(status: dict[str, Any]) -> int:
     return int(sum(n["lost_messages"] + n["late_frames"] + n["detect_dropped"] for n in nodes))
 
 
-def _p99_transit_ms(status: dict[str, Any], names: Sequence[str] | None = None) -> float | None:
+def _p99_transit_ms(
+    status: dict[str, Any], names: Sequence[str] | None = None, key: str = "transit_p99_ms"
+) -> float | None:
     values = [
-        n["transit_p99_ms"]
+        n[key]
         for n in status["cluster"]["nodes"]
-        if n["transit_p99_ms"] is not None and (names is None or n["name"] in names)
+        if n[key] is not None and (names is None or n["name"] in names)
     ]
     return max(values) if values else None
 
@@ -389,6 +391,7 @@ def run_cluster_bench(
         result["p99_added_ms"] = _p99_transit_ms(after)
         result["p99_added_namespaces_ms"] = _p99_transit_ms(after, names[:in_ns]) if in_ns else None
         result["p99_added_same_host_ms"] = _p99_transit_ms(after, names[in_ns:])
+        result["p99_wire_ms"] = _p99_transit_ms(after, key="wire_p99_ms")
         result["added_latency_definition"] = (
             "node's CLOCK_MONOTONIC when it publishes a frame set → the centre's, once those frames are in their "
             "frame sets (p99 over the last 5 s, worst node)"
@@ -635,6 +638,7 @@ def run_handover_bench(transport: str, n_sets: int = 1200) -> dict[str, Any]:
 if __name__ == "__main__":
     # python -m bench.cluster handover [pipe|zenoh]: one host's hand-over, both ways
     # python -m bench.cluster scale [SECONDS]: the full level's 32 replay cameras over 4 nodes (default 60 s)
+    # python -m bench.cluster quick [SECONDS]: `mvcap bench --quick`'s cluster row alone (2 nodes, default 5 s)
     import sys
     import tempfile
 
@@ -645,5 +649,9 @@ if __name__ == "__main__":
         with tempfile.TemporaryDirectory(prefix="mvcap-scale-") as tmp:
             seconds = float(sys.argv[2]) if len(sys.argv) > 2 else 60.0
             print(json.dumps(run_scale_bench(seconds, Path(tmp))), flush=True)
+    elif sys.argv[1:2] == ["quick"]:
+        with tempfile.TemporaryDirectory(prefix="mvcap-cluster-") as tmp:
+            seconds = float(sys.argv[2]) if len(sys.argv) > 2 else 5.0
+            print(json.dumps(run_cluster_bench(seconds, Path(tmp), lambda *_: None)), flush=True)
     else:
-        sys.exit("usage: python -m bench.cluster handover [pipe|zenoh] | scale [SECONDS]")
+        sys.exit("usage: python -m bench.cluster handover [pipe|zenoh] | scale [SECONDS] | quick [SECONDS]")

@@ -381,6 +381,36 @@ def test_a_newborn_next_to_a_touching_neighbour_keeps_its_id(tmp_path: Path) -> 
             assert now == track and dist < 10.0, (marker, frame, dist)
 
 
+@pytest.mark.parametrize("nearer", [True, False])
+def test_a_reacquired_ankle_keeps_to_its_own_pair_when_the_heel_falls_in_its_gate(
+    tmp_path: Path, nearer: bool
+) -> None:
+    """Issue 12: paper_scene at 30 fps, frame 30: the left ankle, hidden for 4 frames, is taken back from 2
+    cameras with its velocity unknown, so at frame 31 its gate is ~50 mm wide. Cameras 6 and 7 see the ankle 36
+    mm from its prediction, cameras 0 and 1 the heel 93 mm off; outlier rejection kept the heel's pair (the
+    two-two split is decided by which view reprojects worst) and the ankle's ID moved onto the heel. The views
+    it dropped, fitted on their own, lie nearer the prediction: that fix is kept (`refit_nearer`)."""
+    out = tmp_path / "paper.mcap"
+    args = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "40", "--mode", "nview"]
+    assert main([*args, "--option", f"refit_nearer={str(nearer).lower()}", "--out", str(out)]) == 0
+    scene = get_scene("paper")
+    frames, points, _cls, _, _ = fused_arrays(out, include_predicted=True)
+    row = {int(f): k for k, f in enumerate(frames)}
+    ank, hee = scene.labels.index("LANK"), scene.labels.index("LHEE")
+
+    def dist(frame: int, column: int, marker: int) -> float:
+        return float(np.linalg.norm(points[row[frame], column] - scene.positions_mm[frame, marker]))
+
+    d30 = np.linalg.norm(points[row[30]] - scene.positions_mm[30, ank], axis=1)
+    column = int(np.nanargmin(d30))  # the ankle's ID as it is taken back
+    assert d30[column] < 5.0
+    on_ankle = [dist(f, column, ank) < 5.0 for f in range(31, 37)]
+    if nearer:
+        assert all(on_ankle), on_ankle
+    else:  # the old choice, kept as the option's off state: the ID jumps to the heel
+        assert dist(31, column, hee) < 5.0
+
+
 def test_paper_scene_feet_keep_their_ids_through_the_second_stride(tmp_path: Path) -> None:
     """Issue 12: paper_scene's feet, seen by two cameras at a time at 30 fps, are lost and found every stride.
     From the second stride on each foot marker keeps one ID: a lost marker that never learnt rigid partners

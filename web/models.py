@@ -421,6 +421,10 @@ class NodeOut(_Out):
         description="p99 added latency over the last 5 s of frame messages, ms: the node's publish time to its frames "
         "sitting in their frame sets here (meaningful when node and centre share a clock: one machine, or PTP)."
     )
+    wire_p99_ms: float | None = Field(
+        description="The first part of transit_p99_ms, ms: the node's publish time to the centre's receiving "
+        "callback (the network, Zenoh's threads and this process's GIL), before decoding and assembly."
+    )
     dropped: int = Field(description="Frames lost on the way: lost messages + late frames + detection drops.")
     lost_messages: int = Field(description="Frame messages that never arrived (sequence gaps).")
     late_frames: int = Field(description="Frames that arrived after their frame set was fused (dropped).")

@@ -62,6 +62,7 @@ class NodeStatus:
     last_seen_s: float | None
     lag_ms: float
     transit_p99_ms: float | None
+    wire_p99_ms: float | None
     dropped: int
     lost_messages: int
     late_frames: int
@@ -282,10 +283,11 @@ class ClusterCapture:
             state = "connected"
         else:
             state = "disconnected" if r.seen else "never seen"
-        transit = None
-        recent = [d for t, d, _w in r.transit_ns if now_ns - t < _TRANSIT_WINDOW_NS]
+        transit = wire_ms = None
+        recent = [(d, w) for t, d, w in r.transit_ns if now_ns - t < _TRANSIT_WINDOW_NS]
         if recent:
-            transit = round(float(np.percentile(np.asarray(recent, dtype=np.int64), 99)) / 1e6, 3)
+            p99 = np.percentile(np.asarray(recent, dtype=np.int64), 99, axis=0)
+            transit, wire_ms = round(float(p99[0]) / 1e6, 3), round(float(p99[1]) / 1e6, 3)
         lag = (
             max(0, newest - r.newest_trigger) * self.period_ns / 1e6
             if r.connected and r.newest_trigger >= 0
@@ -300,6 +302,7 @@ class ClusterCapture:
             last_seen_s=round((now_ns - r.last_seen_ns) / 1e9, 3) if r.seen else None,
             lag_ms=round(lag, 3),
             transit_p99_ms=transit,
+            wire_p99_ms=wire_ms,
             dropped=r.lost + r.late + r.detect_dropped,
             lost_messages=r.lost,
             late_frames=r.late,
