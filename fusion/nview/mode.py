@@ -127,8 +127,14 @@ class NViewFusion(Births):
             return
         Pinv = inv3(self.P[tracked[dropped], :3, :3] + self._calib_cov)
         x = self.x[tracked[dropped], :3]
-        dx = res.X[dropped] - x
-        d2 = np.einsum("ki,kij,kj->k", dx, Pinv, dx)
+
+        def d2_of(
+            X: FloatArray, k: BoolArray | slice = slice(None)
+        ) -> FloatArray:  # d² on P⁻ to the predictions
+            dx = X - x[k]
+            return np.asarray(np.einsum("ki,kij,kj->k", dx, Pinv[k], dx), dtype=np.float64)
+
+        d2 = d2_of(res.X[dropped])
         far = d2 > cfg.gate_chi2
         if cfg.refit_nearer:
             far |= np.isfinite(d2)  # every such fix: the refit is kept only when it lies nearer
@@ -138,8 +144,7 @@ class NViewFusion(Births):
         alt = triangulate_views(
             self.cams, uv[rows], has[rows], w[rows], thr[rows], cfg.min_views, (x[far], Pinv[far])
         )
-        da = alt.X - x[far]
-        alt_d2 = np.einsum("ki,kij,kj->k", da, Pinv[far], da)
+        alt_d2 = d2_of(alt.X, far)
         good = consistent(alt, thr[rows], cfg.min_views)
         good &= alt_d2 <= np.minimum(cfg.gate_chi2, d2[far])
         good &= alt.n_views >= res.n_views[rows]  # never fewer views: a track gone astray keeps no wrong pair
@@ -148,8 +153,7 @@ class NViewFusion(Births):
             other = triangulate_views(
                 self.cams, uv[rows], has[rows] & ~res.used[rows], w[rows], thr[rows], cfg.min_views
             )
-            do = other.X - x[far]
-            other_d2 = np.einsum("ki,kij,kj->k", do, Pinv[far], do)
+            other_d2 = d2_of(other.X, far)
             better = consistent(other, thr[rows], cfg.min_views) & (other.n_views >= res.n_views[rows])
             better &= other_d2 <= np.minimum(cfg.gate_chi2, np.where(good, alt_d2, d2[far]))
             if better.any():
