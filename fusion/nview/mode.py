@@ -112,10 +112,10 @@ class NViewFusion(Births):
         the prediction (`triangulate_views` with a prior), and kept if that fit is consistent and inside the
         gate: dropping the view that reprojects worst can drop a right one (an outlier pulls the fit towards
         itself) and leave a wrong pair that agrees tens of mm off in depth (dense_ring, frame 12: a newborn
-        thrown onto its neighbour). With `refit_nearer` every such fix is tried so, and also the views it dropped
-        fitted on their own (a two-two split between two markers: paper_scene frame 31, a re-acquired ankle took
-        the heel's pair 93 mm off while its own lay 36 mm off); the fit nearest the prediction is kept, inside
-        the gate and with as many views. Edits `res` in place."""
+        thrown onto its neighbour). With `refit_nearer`, the views a young fix dropped are also fitted on their
+        own, and that fit replaces it when it is consistent, inside the gate, nearer the prediction and has as
+        many views (a two-two split between two markers: paper_scene frame 31, a re-acquired ankle took the
+        heel's pair 93 mm off while its own lay 36 mm off). Edits `res` in place."""
         cfg = self.config
         self._stats["refit"] = 0
         # Only a marker whose velocity is still unknown (a newborn, or one re-initialised): a wrong pair throws it
@@ -128,41 +128,42 @@ class NViewFusion(Births):
         Pinv = inv3(self.P[tracked[dropped], :3, :3] + self._calib_cov)
         x = self.x[tracked[dropped], :3]
 
-        def d2_of(
-            X: FloatArray, k: BoolArray | slice = slice(None)
-        ) -> FloatArray:  # d² on P⁻ to the predictions
+        def d2_of(X: FloatArray, k: BoolArray | slice = slice(None)) -> FloatArray:
+            """d² on P⁻ of fixes X to the predictions (`k`: of which rows)."""
             dx = X - x[k]
             return np.asarray(np.einsum("ki,kij,kj->k", dx, Pinv[k], dx), dtype=np.float64)
 
         d2 = d2_of(res.X[dropped])
         far = d2 > cfg.gate_chi2
-        if cfg.refit_nearer:
-            far |= np.isfinite(d2)  # every such fix: the refit is kept only when it lies nearer
-        if not far.any():
-            return
-        rows = dropped[far]
-        alt = triangulate_views(
-            self.cams, uv[rows], has[rows], w[rows], thr[rows], cfg.min_views, (x[far], Pinv[far])
-        )
-        alt_d2 = d2_of(alt.X, far)
-        good = consistent(alt, thr[rows], cfg.min_views)
-        good &= alt_d2 <= np.minimum(cfg.gate_chi2, d2[far])
-        good &= alt.n_views >= res.n_views[rows]  # never fewer views: a track gone astray keeps no wrong pair
-        if cfg.refit_nearer:
-            # the views outlier rejection dropped, on their own: the other marker's pair of a two-two split
-            other = triangulate_views(
-                self.cams, uv[rows], has[rows] & ~res.used[rows], w[rows], thr[rows], cfg.min_views
+        if far.any():
+            rows = dropped[far]
+            alt = triangulate_views(
+                self.cams, uv[rows], has[rows], w[rows], thr[rows], cfg.min_views, (x[far], Pinv[far])
             )
-            other_d2 = d2_of(other.X, far)
-            better = consistent(other, thr[rows], cfg.min_views) & (other.n_views >= res.n_views[rows])
-            better &= other_d2 <= np.minimum(cfg.gate_chi2, np.where(good, alt_d2, d2[far]))
-            if better.any():
-                for name in ("X", "used", "err", "cov"):
-                    getattr(alt, name)[better] = getattr(other, name)[better]
-                good |= better
-        r, g = rows[good], np.flatnonzero(good)
-        res.X[r], res.used[r], res.err[r], res.cov[r] = alt.X[g], alt.used[g], alt.err[g], alt.cov[g]
-        self._stats["refit"] = int(g.size)
+            alt_d2 = d2_of(alt.X, far)
+            good = consistent(alt, thr[rows], cfg.min_views) & (alt_d2 <= cfg.gate_chi2)
+            good &= (
+                alt.n_views >= res.n_views[rows]
+            )  # never fewer views: a track gone astray keeps no wrong pair
+            r, g = rows[good], np.flatnonzero(good)
+            res.X[r], res.used[r], res.err[r], res.cov[r] = alt.X[g], alt.used[g], alt.err[g], alt.cov[g]
+            d2[np.flatnonzero(far)[good]] = alt_d2[good]
+            self._stats["refit"] = int(g.size)
+        if cfg.refit_nearer:
+            # The views outlier rejection dropped, on their own: the other marker's pair of a two-two split.
+            # (Not the prior's leave-one-out inside the gate: a newborn placed on a ghost keeps to it so.)
+            left = ~res.used[dropped] & has[dropped]
+            other = triangulate_views(self.cams, uv[dropped], left, w[dropped], thr[dropped], cfg.min_views)
+            better = consistent(other, thr[dropped], cfg.min_views) & (other.n_views >= res.n_views[dropped])
+            better &= d2_of(other.X) <= np.minimum(cfg.gate_chi2, d2)
+            r, g = dropped[better], np.flatnonzero(better)
+            res.X[r], res.used[r], res.err[r], res.cov[r] = (
+                other.X[g],
+                other.used[g],
+                other.err[g],
+                other.cov[g],
+            )
+            self._stats["refit"] += int(g.size)
 
     def _assign_2d(self, fr: Frame, tracked: IntArray) -> IntArray:
         """Steps 2–3: blob of every tracked marker (T) in every camera, (T, C), -1 = none.
