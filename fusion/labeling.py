@@ -111,6 +111,10 @@ class LabellingConfig:
     joint_confirm: int = 4  # ... confirmed by this many stable pairs between them, none broken,
     joint_residual: float = 0.25  # ... their mean min(z, 3)² at most this (z: residual / tolerance),
     joint_markers: int = 7  # ... placing this many markers between them, their scales within 10 %
+    # A segment seeded alone with nothing labelled, still alone `challenge_frames` later, is searched body-wide
+    # again over every track, its own too (`_challenge`): a joint placement that disagrees with it replaces it
+    challenge_lone: bool = True
+    challenge_frames: int = 3
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
@@ -223,6 +227,9 @@ class Labeller:
         self.seg_scale = np.full(len(self.markerset.segments), np.nan)
         self._last_key: tuple[frozenset[int], frozenset[int]] | None = None
         self._pending: dict[int, tuple[tuple[int, ...], int]] = {}  # segment -> (track IDs, wins in a row)
+        self._lone: tuple[int, int] | None = (
+            None  # (segment, frame) of a segment seeded with nothing labelled
+        )
         self._refresh()
 
     # --- the stage ---------------------------------------------------------------------------------------
@@ -280,6 +287,8 @@ class Labeller:
         if key == self._last_key and not periodic:
             return  # nothing changed since the last attempt: try again at the next period
         self._last_key = key
+        if periodic and self._lone is not None and self.config.challenge_lone:
+            self._challenge(ids, p)
         self._predict_from_neighbours(ids, p)
         self._grow(ids, p)
         # A segment seeded narrows the scale range and anchors its neighbours: search the rest again at once
@@ -665,6 +674,7 @@ class Labeller:
             return False
         del self._pending[s]
         idx = self._seg_idx[s]
+        self._lone = (s, self._frames) if not self.holder else None
         for k, u in enumerate(mapping.tolist()):
             if u >= 0:
                 self._assign(int(ids[free_rows[u]]), int(idx[k]))
@@ -699,7 +709,37 @@ class Labeller:
             return None
         return sel[fits], cost[fits], scale[fits]
 
+    def _against(self, joint: dict[int, int], now: dict[int, int], p: FloatArray) -> int:
+        """A body-wide placement `joint` against the lone segment's labels `now` (marker → row of `p`): 1 when
+        it refutes them (a track of either as another marker, or the stable pairs between the two breaking more
+        than they keep, two at least), -1 when it confirms them (`joint_confirm` pairs kept, none broken), else
+        0 (nothing between them to tell)."""
+        if not _maps_agree(joint, now):
+            return 1
+        a = np.array(list(joint), dtype=np.int64)
+        b = np.array(list(now), dtype=np.int64)
+        expect, tol, _rigid = self._tolerance(a, b)
+        d = np.linalg.norm(
+            p[[joint[m] for m in a.tolist()]][:, None] - p[[now[m] for m in b.tolist()]][None], axis=2
+        )
+        soft = self.soft[np.ix_(a, b)]
+        res = np.abs(d - expect) / tol
+        kept, broken = int((soft & (res < 1.0)).sum()), int((soft & (res > 2.0)).sum())
+        if broken >= 2 and broken > kept:
+            return 1
+        return -1 if kept >= self.config.joint_confirm and broken == 0 else 0
+
     def _seed_joint(self, ids: IntArray, p: FloatArray) -> bool:
+        """Step 3b (`_joint_search`) on the unlabelled tracks `p` of `ids`: the joint placement labelled. True
+        when labelled."""
+        marks_of = self._joint_search(p)
+        if marks_of is None:
+            return False
+        for m, u in marks_of.items():
+            self._assign(int(ids[u]), m)
+        return True
+
+    def _joint_search(self, p: FloatArray) -> dict[int, int] | None:
         """Step 3b, a body-wide hypothesis for a subject none of whose segments is labelled and none of which
         decides alone (its first frame in view: the torso 4 of 6, the arm's 3-marker segment with no neighbour
         labelled): two segments placed together, each a fit (`_joint_candidates`) on other tracks, one of them
@@ -708,7 +748,7 @@ class Labeller:
         pairs' residuals. The least-cost pair is labelled when no other confirmed pair of placements (of any two
         segments) within `margin` of it places a marker on another track or a track as another marker (a twin,
         a turned arm: unlabelled). Two triangles alone (6 markers) are never enough: they fitted a pelvis and an
-        arm on the ×0.85 subject's chest and shoulder. True when labelled."""
+        arm on the ×0.85 subject's chest and shoulder. → marker → row of `p`, or None."""
         c = self.config
         cands: dict[int, tuple[IntArray, FloatArray, FloatArray]] = {}
         for s, idx in enumerate(self._seg_idx):
@@ -748,22 +788,52 @@ class Labeller:
                 for t1, t2 in np.argwhere(ok).tolist():
                     joints.append((float(c1[t1] + c2[t2] + across[t1, t2]), s1, s2, m1[t1], m2[t2]))
         if not joints:
-            return False
+            return None
         joints.sort(key=lambda j: j[0])
         best = joints[0]
         marks_of = self._joint_map(best)
         for other in joints[1:]:
             if other[0] >= best[0] + c.margin:
                 break
-            o = self._joint_map(other)
-            tracks_b, tracks_o = {u: m for m, u in marks_of.items()}, {u: m for m, u in o.items()}
-            if any(marks_of.get(m, u) != u for m, u in o.items()) or any(
-                tracks_b.get(u, m) != m for u, m in tracks_o.items()
-            ):
-                return False  # two body-wide hypotheses fit alike: unlabelled rather than a guess
-        for m, u in marks_of.items():
+            if not _maps_agree(marks_of, self._joint_map(other)):
+                return None  # two body-wide hypotheses fit alike: unlabelled rather than a guess
+        return marks_of
+
+    def _challenge(self, ids: IntArray, p: FloatArray) -> None:
+        """A segment seeded alone (`_lone`) that no other segment has joined `challenge_frames` later (a pelvis
+        placed on the head and shoulders of a subject upside down, which then refutes every right placement
+        beside it): the body-wide search (`_joint_search`) over every track, its own too, at the unknown scale. A
+        joint placement that refutes it (`_against`) replaces it; one that confirms it ends the challenges; with
+        none, or nothing between them to tell, it is challenged again at the next search."""
+        if self._lone is None:
+            return
+        seg, since = self._lone
+        if any(self.seg_of[m] != seg for m in self.holder):
+            self._lone = None  # others joined it (placed consistent with it)
+            return
+        if self._frames - since < self.config.challenge_frames:
+            return
+        row_of = {int(i): r for r, i in enumerate(ids.tolist())}
+        now = {m: row_of[t] for m, t in self.holder.items() if t in row_of}
+        if not now:
+            return
+        scales = self.seg_scale.copy()  # searched as with nothing labelled: its scale may be as wrong as it
+        self.seg_scale[:] = np.nan
+        self._refresh()
+        joint = self._joint_search(p)
+        verdict = 0 if joint is None else self._against(joint, now, p)
+        if joint is None or verdict <= 0:
+            self.seg_scale = scales
+            self._refresh()
+            if verdict < 0:
+                self._lone = None  # the body-wide placement sits beside it as a body does: confirmed
+            return
+        self._lone = None
+        for track in list(self.label_of):
+            self._unlabel(track)
+        for m, u in joint.items():
             self._assign(int(ids[u]), m)
-        return True
+        self._refresh()
 
     def _joint_map(self, joint: tuple[float, int, int, IntArray, IntArray]) -> dict[int, int]:
         """Marker → track row of a joint placement (`_seed_joint`)."""
@@ -1078,6 +1148,14 @@ class Labeller:
             return None
         won = _unique_winner(hyps, c.margin, need, k if three else 0)  # (sorts `hyps`: the winner's first)
         return None if won is None or _stray_rival(won[0], k, strays, hyps[0][0] + c.margin) else won
+
+
+def _maps_agree(a: dict[int, int], b: dict[int, int]) -> bool:
+    """Two marker → track maps place no marker on another track and no track as another marker."""
+    tracks_a, tracks_b = {u: m for m, u in a.items()}, {u: m for m, u in b.items()}
+    return all(a.get(m, u) == u for m, u in b.items()) and all(
+        tracks_a.get(u, m) == m for u, m in tracks_b.items()
+    )
 
 
 def _median(x: FloatArray) -> float:

@@ -30,10 +30,10 @@ class NViewConfig:
     # RMSE 1.13 → 1.14 mm as a sample 32 mm off, a false positive, is now 25 mm off, a match;
     # docs/fusion-modes.md step 4)
     refit_far: bool = True
-    # ... and one whose fix dropped views inside the gate, when the refit (the same prior) is consistent, has as
-    # many views and lies nearer the prediction: its views split two and two between two markers, the pair that
-    # reprojects worse may be its own (paper_scene frame 31: LANK's re-acquired track took LHEE's pair 93 mm off
-    # where LANK's lay 36 mm off; docs/fusion-modes.md step 4)
+    # ... and the views a newborn's fix dropped, fitted on their own, replace it when consistent, inside the gate,
+    # nearer the prediction and as many: views split two and two between two markers, the pair that reprojects
+    # worse may be its own (paper_scene frame 31: LANK's re-acquired track took LHEE's pair 93 mm off where
+    # LANK's lay 36 mm off; docs/fusion-modes.md step 4)
     refit_nearer: bool = True
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
