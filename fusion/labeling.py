@@ -115,6 +115,7 @@ class LabellingConfig:
     # again over every track, its own too (`_challenge`): a joint placement that disagrees with it replaces it
     challenge_lone: bool = True
     challenge_frames: int = 3
+    challenge_window: int = 120  # ... for at most this many frames after it was seeded
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
@@ -812,6 +813,9 @@ class Labeller:
             self._lone = None  # others joined it (placed consistent with it)
             return
         if self._frames - since < self.config.challenge_frames:
+            return
+        if self._frames - since > self.config.challenge_window:
+            self._lone = None
             return
         row_of = {int(i): r for r, i in enumerate(ids.tolist())}
         now = {m: row_of[t] for m, t in self.holder.items() if t in row_of}
