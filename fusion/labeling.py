@@ -50,10 +50,11 @@ NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -116,6 +117,12 @@ class LabellingConfig:
     challenge_lone: bool = True
     challenge_frames: int = 3
     challenge_window: int = 120  # ... for at most this many frames after it was seeded
+    # Nothing labelled and the usual search labels no body: every other way to start (each segment that wins
+    # alone, the two-segment placement) is grown in a sandbox, the one that holds together best kept (`_body_start`)
+    body_start: bool = True
+    body_start_share: float = (
+        0.5  # ... when the usual search labels fewer of the set's markers, or breaks a pair
+    )
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
@@ -290,6 +297,13 @@ class Labeller:
         self._last_key = key
         if periodic and self._lone is not None and self.config.challenge_lone:
             self._challenge(ids, p)
+        if periodic and n_labelled == 0 and not self.holder and self.config.body_start:
+            self._body_start(ids, p)
+        else:
+            self._grow_and_seed(ids, p, periodic)
+
+    def _grow_and_seed(self, ids: IntArray, p: FloatArray, periodic: bool) -> None:
+        """Steps 2 and 3: labels grown from the labelled tracks, then (`periodic`) whole segments searched."""
         self._predict_from_neighbours(ids, p)
         self._grow(ids, p)
         # A segment seeded narrows the scale range and anchors its neighbours: search the rest again at once
@@ -300,6 +314,98 @@ class Labeller:
             if self.config.seed_predict:
                 self._predict_from_neighbours(ids, p, grown_only=True)
             self._grow(ids, p)
+
+    # --- 3c. a body-wide start ----------------------------------------------------------------------------
+
+    def _snapshot(self) -> tuple[Any, ...]:
+        return (
+            dict(self.label_of),
+            dict(self.holder),
+            self._strikes.copy(),
+            self.seg_scale.copy(),
+            dict(self._pending),
+            self._lone,
+            self._changes,
+            self._placed,
+        )
+
+    def _restore(self, snap: tuple[Any, ...]) -> None:
+        label_of, holder, strikes, scale, pending, lone, changes, placed = snap
+        self.label_of, self.holder, self._strikes = dict(label_of), dict(holder), strikes.copy()
+        self.seg_scale, self._pending, self._lone = scale.copy(), dict(pending), lone
+        self._changes, self._placed = changes, placed
+        self._refresh()
+
+    def _starts(self, ids: IntArray, p: FloatArray) -> list[tuple[dict[int, int], int, float]]:
+        """The ways labelling may start with nothing labelled: each segment's placement that wins alone
+        (`_seed_segment`: marker → row, its segment, its scale) and the two-segment one (`_joint_search`, -1)."""
+        out: list[tuple[dict[int, int], int, float]] = []
+        none, empty = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        rows = np.arange(ids.size)
+        for s, idx in enumerate(self._seg_idx):
+            if idx.size < 4:  # a triangle or pair alone never starts (`_seed`)
+                continue
+            best = self._seed_segment(s, p, none, empty)
+            if best is not None:
+                mapping, scale = best
+                out.append(
+                    ({int(idx[k]): int(rows[u]) for k, u in enumerate(mapping.tolist()) if u >= 0}, s, scale)
+                )
+        joint = self._joint_search(p)
+        if joint is not None:
+            out.append((joint, -1, math.nan))
+        return out
+
+    def _body_score(self, ids: IntArray, p: FloatArray) -> tuple[int, int]:
+        """How the labels of the tracks `ids` hold together as one body: (labelled tracks, stable pairs between
+        them broken)."""
+        row_of = {int(i): r for r, i in enumerate(ids.tolist())}
+        marks = np.full(ids.size, -1, dtype=np.int64)
+        for t, m in self.label_of.items():
+            if t in row_of:
+                marks[row_of[t]] = m
+        got = marks >= 0
+        where = self._where(marks[got], p[got])
+        a, b = self._edge_a, self._edge_b
+        dist = np.linalg.norm(where[a] - where[b], axis=1)
+        broken = np.abs(dist - self._edge_expect) > self._edge_gate  # NaN (unlabelled): False
+        return int(got.sum()), int(broken.sum())
+
+    def _body_start(self, ids: IntArray, p: FloatArray) -> None:
+        """Step 3c: nothing labelled. The usual search (`_grow_and_seed`) first; when its labels are not yet a
+        body (under `body_start_share` of the set's markers, or a stable pair between them broken), each other
+        way to start (`_starts`), when two of them disagree (`_against`), is grown too, in a sandbox (the labeller's state saved and put back), and the
+        one whose labels hold together best (labelled tracks − 2 per pair broken) is kept: a segment that wins
+        alone in a pose far from the learned one (a head on the pelvis of a subject upside down) grows a few
+        segments around it; the right start grows the body."""
+        snap = self._snapshot()
+        self._grow_and_seed(ids, p, True)
+        n, broken = self._body_score(ids, p)
+        if broken == 0 and n >= self.config.body_start_share * len(self.names):
+            return  # the usual case: the body labelled at once
+        usual = (n - 2.0 * broken, self._snapshot())
+        self._restore(snap)
+        starts = self._starts(ids, p)
+        if all(self._against(a[0], b[0], p) != 1 for a, b in itertools.combinations(starts, 2)):
+            self._restore(usual[1])  # every way to start places one body: the usual search's labels
+            return
+        scored = [usual]
+        for start in starts:
+            self._restore(snap)
+            self._take(ids, start)
+            self._grow_and_seed(ids, p, True)
+            n, broken = self._body_score(ids, p)
+            scored.append((n - 2.0 * broken, self._snapshot()))
+        self._restore(max(scored, key=lambda x: x[0])[1])  # the first of the best: the usual one on a tie
+
+    def _take(self, ids: IntArray, start: tuple[dict[int, int], int, float]) -> None:
+        marks_of, s, scale = start
+        if s >= 0:
+            self._lone = (s, self._frames)
+            self.seg_scale[s] = scale
+        for m, u in marks_of.items():
+            self._assign(int(ids[u]), m)
+        self._refresh()
 
     # --- 1. check ------------------------------------------------------------------------------------------
 

@@ -435,3 +435,25 @@ def test_a_pelvis_seeded_alone_on_the_head_of_a_subject_upside_down_gives_way_to
     labeller = Labeller(cmu_set, LabellingConfig(challenge_lone=False))
     kept = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels, first_frame=60)
     assert kept.wrong > 0.05, kept.table()
+
+
+def test_a_subject_that_comes_in_upside_down_is_labelled_from_the_start_that_grows_a_body(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """A new subject (×0.9) first seen in 85_02's twist (from frame 550): the usual search starts from the
+    segment that wins alone, which there is wrong, and grows a few wrong segments around it that agree with each
+    other (it held 29 % of the take's samples wrong, none correct). With nothing labelled and the usual
+    search's labels no body, each other way to start is grown in a sandbox and the one that holds together best
+    is kept (`body_start`)."""
+    spec = f"subject:{CMU}?scale=0.9&start=550"
+    out = tmp_path / "take.mcap"
+    argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
+    assert main([*argv, "--out", str(out)]) == 0
+    scene = get_scene(spec, 5)
+    fused = list(RecordingReader(out).fused())
+    scores = {}
+    for on in (True, False):
+        labeller = Labeller(cmu_set, LabellingConfig(body_start=on))
+        scores[on] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
+    assert scores[True].wrong < 0.01 and scores[True].correct > 0.85, scores[True].table()
+    assert scores[False].wrong > 0.2, scores[False].table()
