@@ -123,6 +123,7 @@ class LabellingConfig:
     body_start_share: float = (
         0.5  # ... when the usual search labels fewer of the set's markers, or breaks a pair
     )
+    body_reject_broken: int = 3  # ... and none kept when the best breaks this many stable pairs (0 = off)
     flat_needs_up: bool = False  # a flat segment is seeded alone only standing as it stood (its mirror image)
     rival_rms: float = 1.5  # a segment fit up to this × `fit_rms_mm` is a rival (never a winner past 1×)
     rival_short: bool = True  # a segment fit one marker short is a rival on other tracks (a twin)
@@ -383,20 +384,23 @@ class Labeller:
         n, broken = self._body_score(ids, p)
         if broken == 0 and n >= self.config.body_start_share * len(self.names):
             return  # the usual case: the body labelled at once
-        usual = (n - 2.0 * broken, self._snapshot())
+        usual = (n - 2.0 * broken, broken, self._snapshot())
         self._restore(snap)
         starts = self._starts(ids, p)
         if all(self._against(a[0], b[0], p) != 1 for a, b in itertools.combinations(starts, 2)):
-            self._restore(usual[1])  # every way to start places one body: the usual search's labels
-            return
-        scored = [usual]
-        for start in starts:
-            self._restore(snap)
-            self._take(ids, start)
-            self._grow_and_seed(ids, p, True)
-            n, broken = self._body_score(ids, p)
-            scored.append((n - 2.0 * broken, self._snapshot()))
-        self._restore(max(scored, key=lambda x: x[0])[1])  # the first of the best: the usual one on a tie
+            best = usual  # every way to start places one body: the usual search's labels
+        else:
+            scored = [usual]
+            for start in starts:
+                self._restore(snap)
+                self._take(ids, start)
+                self._grow_and_seed(ids, p, True)
+                n, broken = self._body_score(ids, p)
+                scored.append((n - 2.0 * broken, broken, self._snapshot()))
+            best = max(scored, key=lambda x: x[0])  # the first of the best: the usual one on a tie
+        # labels that break `body_reject_broken` stable pairs between them are no body: none, searched again
+        reject = 0 < self.config.body_reject_broken <= best[1]
+        self._restore(snap if reject else best[2])
 
     def _take(self, ids: IntArray, start: tuple[dict[int, int], int, float]) -> None:
         marks_of, s, scale = start

@@ -457,3 +457,25 @@ def test_a_subject_that_comes_in_upside_down_is_labelled_from_the_start_that_gro
         scores[on] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
     assert scores[True].wrong < 0.01 and scores[True].correct > 0.85, scores[True].table()
     assert scores[False].wrong > 0.2, scores[False].table()
+
+
+def test_a_first_labelling_that_breaks_its_own_stable_pairs_is_not_kept(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """A new subject (×0.85) first seen mid-jump (85_02 from frame 450): in its first frame every way to start
+    labels a few segments whose stable pairs to each other break (the head on three pelvis tracks: 10 labels,
+    11 pairs broken), and those labels were held for the whole take (35.5 % wrong, none correct). Labels that
+    break `body_reject_broken` stable pairs between them are no body: nothing is labelled, and the next frames
+    are searched again."""
+    spec = f"subject:{CMU}?scale=0.85&start=450"
+    out = tmp_path / "take.mcap"
+    argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
+    assert main([*argv, "--out", str(out)]) == 0
+    scene = get_scene(spec, 5)
+    fused = list(RecordingReader(out).fused())
+    scores = {}
+    for reject in (3, 0):
+        labeller = Labeller(cmu_set, LabellingConfig(body_reject_broken=reject))
+        scores[reject] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
+    assert scores[3].wrong < 0.01 and scores[3].correct > 0.9, scores[3].table()
+    assert scores[0].wrong > 0.2, scores[0].table()
