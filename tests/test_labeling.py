@@ -13,7 +13,7 @@ import pytest
 
 from appliance.recording import RecordingReader
 from cli.main import main
-from fusion.labeling import LabelledTracker, Labeller, LabellingConfig, score_labels
+from fusion.labeling import LabelledTracker, Labeller, LabellingConfig, LabelScore, score_labels
 from fusion.markerset import MarkerSet, learn_markerset, save_markerset
 from mvcap.messages import FusedFrame
 from mvcap.world import get_scene
@@ -437,6 +437,24 @@ def test_a_pelvis_seeded_alone_on_the_head_of_a_subject_upside_down_gives_way_to
     assert kept.wrong > 0.05, kept.table()
 
 
+def _far_start(
+    cmu_set: MarkerSet, tmp_path: Path, scale: float, start: int, option: str, values: tuple[object, object]
+) -> dict[object, LabelScore]:
+    """A new subject (85_02's segments × `scale`) from frame `start`, 120 frames through the mock on `ring`
+    (`--seed 5`, as `bench/far_starts.py`), labelled with the `LabellingConfig` field `option` at each value."""
+    spec = f"subject:{CMU}?scale={scale}&start={start}"
+    out = tmp_path / "take.mcap"
+    argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
+    assert main([*argv, "--out", str(out)]) == 0
+    scene = get_scene(spec, 5)
+    fused = list(RecordingReader(out).fused())
+    scores = {}
+    for value in values:
+        labeller = Labeller(cmu_set, LabellingConfig(**{option: value}))  # type: ignore[arg-type]
+        scores[value] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
+    return scores
+
+
 def test_a_subject_that_comes_in_upside_down_is_labelled_from_the_start_that_grows_a_body(
     cmu_set: MarkerSet, tmp_path: Path
 ) -> None:
@@ -445,16 +463,7 @@ def test_a_subject_that_comes_in_upside_down_is_labelled_from_the_start_that_gro
     other (it held 29 % of the take's samples wrong, none correct). With nothing labelled and the usual
     search's labels no body, each other way to start is grown in a sandbox and the one that holds together best
     is kept (`body_start`)."""
-    spec = f"subject:{CMU}?scale=0.9&start=550"
-    out = tmp_path / "take.mcap"
-    argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
-    assert main([*argv, "--out", str(out)]) == 0
-    scene = get_scene(spec, 5)
-    fused = list(RecordingReader(out).fused())
-    scores = {}
-    for on in (True, False):
-        labeller = Labeller(cmu_set, LabellingConfig(body_start=on))
-        scores[on] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
+    scores = _far_start(cmu_set, tmp_path, 0.9, 550, "body_start", (True, False))
     assert scores[True].wrong < 0.01 and scores[True].correct > 0.85, scores[True].table()
     assert scores[False].wrong > 0.2, scores[False].table()
 
@@ -467,15 +476,6 @@ def test_a_first_labelling_that_breaks_its_own_stable_pairs_is_not_kept(
     11 pairs broken), and those labels were held for the whole take (35.5 % wrong, none correct). Labels that
     break `body_reject_broken` stable pairs between them are no body: nothing is labelled, and the next frames
     are searched again."""
-    spec = f"subject:{CMU}?scale=0.85&start=450"
-    out = tmp_path / "take.mcap"
-    argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
-    assert main([*argv, "--out", str(out)]) == 0
-    scene = get_scene(spec, 5)
-    fused = list(RecordingReader(out).fused())
-    scores = {}
-    for reject in (3, 0):
-        labeller = Labeller(cmu_set, LabellingConfig(body_reject_broken=reject))
-        scores[reject] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
+    scores = _far_start(cmu_set, tmp_path, 0.85, 450, "body_reject_broken", (3, 0))
     assert scores[3].wrong < 0.01 and scores[3].correct > 0.9, scores[3].table()
     assert scores[0].wrong > 0.2, scores[0].table()
