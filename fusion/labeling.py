@@ -236,9 +236,8 @@ class Labeller:
         self.seg_scale = np.full(len(self.markerset.segments), np.nan)
         self._last_key: tuple[frozenset[int], frozenset[int]] | None = None
         self._pending: dict[int, tuple[tuple[int, ...], int]] = {}  # segment -> (track IDs, wins in a row)
-        self._lone: tuple[int, int] | None = (
-            None  # (segment, frame) of a segment seeded with nothing labelled
-        )
+        # (segment, frame) of a segment seeded with nothing labelled (`_challenge`)
+        self._lone: tuple[int, int] | None = None
         self._refresh()
 
     # --- the stage ---------------------------------------------------------------------------------------
@@ -342,16 +341,13 @@ class Labeller:
         (`_seed_segment`: marker → row, its segment, its scale) and the two-segment one (`_joint_search`, -1)."""
         out: list[tuple[dict[int, int], int, float]] = []
         none, empty = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-        rows = np.arange(ids.size)
         for s, idx in enumerate(self._seg_idx):
             if idx.size < 4:  # a triangle or pair alone never starts (`_seed`)
                 continue
             best = self._seed_segment(s, p, none, empty)
             if best is not None:
                 mapping, scale = best
-                out.append(
-                    ({int(idx[k]): int(rows[u]) for k, u in enumerate(mapping.tolist()) if u >= 0}, s, scale)
-                )
+                out.append(({int(idx[k]): u for k, u in enumerate(mapping.tolist()) if u >= 0}, s, scale))
         joint = self._joint_search(p)
         if joint is not None:
             out.append((joint, -1, math.nan))
@@ -360,25 +356,18 @@ class Labeller:
     def _body_score(self, ids: IntArray, p: FloatArray) -> tuple[int, int]:
         """How the labels of the tracks `ids` hold together as one body: (labelled tracks, stable pairs between
         them broken)."""
-        row_of = {int(i): r for r, i in enumerate(ids.tolist())}
-        marks = np.full(ids.size, -1, dtype=np.int64)
-        for t, m in self.label_of.items():
-            if t in row_of:
-                marks[row_of[t]] = m
-        got = marks >= 0
-        where = self._where(marks[got], p[got])
-        a, b = self._edge_a, self._edge_b
-        dist = np.linalg.norm(where[a] - where[b], axis=1)
-        broken = np.abs(dist - self._edge_expect) > self._edge_gate  # NaN (unlabelled): False
-        return int(got.sum()), int(broken.sum())
+        rows, marks, _free = self._split(ids)
+        _seen, off = self._edges_off(self._where(marks, p[rows]))
+        return int(rows.size), int(off.sum())
 
     def _body_start(self, ids: IntArray, p: FloatArray) -> None:
         """Step 3c: nothing labelled. The usual search (`_grow_and_seed`) first; when its labels are not yet a
-        body (under `body_start_share` of the set's markers, or a stable pair between them broken), each other
-        way to start (`_starts`), when two of them disagree (`_against`), is grown too, in a sandbox (the labeller's state saved and put back), and the
-        one whose labels hold together best (labelled tracks − 2 per pair broken) is kept: a segment that wins
-        alone in a pose far from the learned one (a head on the pelvis of a subject upside down) grows a few
-        segments around it; the right start grows the body."""
+        body (under `body_start_share` of the set's markers, or a stable pair between them broken) and two ways
+        to start (`_starts`) disagree (`_against`), each is grown too, in a sandbox (the labeller's state saved
+        and put back), and the one whose labels hold together best (labelled tracks − 2 per pair broken) is
+        kept: a segment that wins alone in a pose far from the learned one (a head on the pelvis of a subject
+        upside down) grows a few segments around it; the right start grows the body. Labels that break
+        `body_reject_broken` pairs between them are not kept at all."""
         snap = self._snapshot()
         self._grow_and_seed(ids, p, True)
         n, broken = self._body_score(ids, p)
@@ -403,6 +392,7 @@ class Labeller:
         self._restore(snap if reject else best[2])
 
     def _take(self, ids: IntArray, start: tuple[dict[int, int], int, float]) -> None:
+        """Label a placement (marker → row of `ids`; a segment seeded alone with its scale, or -1 and NaN)."""
         marks_of, s, scale = start
         if s >= 0:
             self._lone = (s, self._frames)
@@ -451,10 +441,7 @@ class Labeller:
         Returns each marker's segment pairs broken (M,)."""
         m = len(self.names)
         a, b, hard = self._edge_a, self._edge_b, self._edge_hard
-        diff = where[a] - where[b]
-        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        seen = np.isfinite(dist)
-        off = np.abs(dist - self._edge_expect) > self._edge_gate  # NaN (unseen): False
+        seen, off = self._edges_off(where)
         # Per marker, its seen edges counted by kind (one bincount): kept or broken, across or inside a segment.
         kind = (2 * off + hard)[seen] * m
         counts = np.bincount(np.concatenate([kind + a[seen], kind + b[seen]]), minlength=4 * m).reshape(4, m)
@@ -463,6 +450,13 @@ class Labeller:
         suspect = ((h_bad >= 1) & (h_bad > h_good)) | ((s_bad >= _SOFT_BAD) & (s_bad > 2 * s_good + h_good))
         self._strikes = np.where(suspect, self._strikes + 1, 0)
         return np.asarray(h_bad, dtype=np.int64)
+
+    def _edges_off(self, where: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+        """Per rigid pair (edge) between the labelled `where` (M, 3; NaN none): both ends seen, and its distance
+        off the expected beyond its gate (False where unseen)."""
+        diff = where[self._edge_a] - where[self._edge_b]
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        return np.isfinite(dist), np.abs(dist - self._edge_expect) > self._edge_gate
 
     def _check(self, ids: IntArray, p: FloatArray, marks: IntArray | None = None) -> None:
         if marks is None:  # the labels of `ids` (the caller's, when it has them)
@@ -821,10 +815,10 @@ class Labeller:
         return sel[fits], cost[fits], scale[fits]
 
     def _against(self, joint: dict[int, int], now: dict[int, int], p: FloatArray) -> int:
-        """A body-wide placement `joint` against the lone segment's labels `now` (marker → row of `p`): 1 when
-        it refutes them (a track of either as another marker, or the stable pairs between the two breaking more
-        than they keep, two at least), -1 when it confirms them (`joint_confirm` pairs kept, none broken), else
-        0 (nothing between them to tell)."""
+        """A placement `joint` against labels `now` (both marker → row of `p`): 1 when it refutes them (a track
+        of either as another marker, or the stable pairs between the two breaking more than they keep, two at
+        least), -1 when it confirms them (`joint_confirm` pairs kept, none broken), else 0 (nothing between them
+        to tell)."""
         if not _maps_agree(joint, now):
             return 1
         a = np.array(list(joint), dtype=np.int64)
@@ -846,8 +840,7 @@ class Labeller:
         marks_of = self._joint_search(p)
         if marks_of is None:
             return False
-        for m, u in marks_of.items():
-            self._assign(int(ids[u]), m)
+        self._take(ids, (marks_of, -1, math.nan))
         return True
 
     def _joint_search(self, p: FloatArray) -> dict[int, int] | None:
@@ -927,8 +920,8 @@ class Labeller:
         if self._frames - since > self.config.challenge_window:
             self._lone = None
             return
-        row_of = {int(i): r for r, i in enumerate(ids.tolist())}
-        now = {m: row_of[t] for m, t in self.holder.items() if t in row_of}
+        rows, marks, _free = self._split(ids)
+        now = dict(zip(marks.tolist(), rows.tolist(), strict=True))
         if not now:
             return
         scales = self.seg_scale.copy()  # searched as with nothing labelled: its scale may be as wrong as it
@@ -945,9 +938,7 @@ class Labeller:
         self._lone = None
         for track in list(self.label_of):
             self._unlabel(track)
-        for m, u in joint.items():
-            self._assign(int(ids[u]), m)
-        self._refresh()
+        self._take(ids, (joint, -1, math.nan))
 
     def _joint_map(self, joint: tuple[float, int, int, IntArray, IntArray]) -> dict[int, int]:
         """Marker → track row of a joint placement (`_seed_joint`)."""

@@ -81,7 +81,7 @@ class Births(ReIdentification):
             d = norm3(res.X[sel][:, None] - res.X[sel][None])
             dup = np.any(np.tril(d < self.min_sep_mm, -1), axis=1)
             sel = sel[~dup]
-        return Views(res.X[sel], res.used[sel], res.err[sel], res.cov[sel]), blob[sel]
+        return take_views(res, sel), blob[sel]
 
     def _acquire(self, fr: Frame, measured: BoolArray, cls: NDArray[np.int8]) -> None:
         """Step 6: candidates take back coasting/lost markers by 3D Mahalanobis distance, else a free ID."""

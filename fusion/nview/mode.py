@@ -16,7 +16,15 @@ from fusion.nview.births import Births
 from fusion.nview.blobs import Frame, blob_keys, lookup
 from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray, IntArray, expand
 from fusion.nview.gating import assign_sparse, gate_px, hungarian_cameras
-from fusion.nview.views import Views, camera_mask, consistent, rms_residual, take_views, triangulate_views
+from fusion.nview.views import (
+    Views,
+    camera_mask,
+    consistent,
+    put_views,
+    rms_residual,
+    take_views,
+    triangulate_views,
+)
 from fusion.subsystem import GHOST_ID
 from mvcap import kernels
 from mvcap.errors import ConfigError
@@ -142,13 +150,11 @@ class NViewFusion(Births):
             )
             alt_d2 = d2_of(alt.X, far)
             good = consistent(alt, thr[rows], cfg.min_views) & (alt_d2 <= cfg.gate_chi2)
-            good &= (
-                alt.n_views >= res.n_views[rows]
-            )  # never fewer views: a track gone astray keeps no wrong pair
-            r, g = rows[good], np.flatnonzero(good)
-            res.X[r], res.used[r], res.err[r], res.cov[r] = alt.X[g], alt.used[g], alt.err[g], alt.cov[g]
+            # never fewer views: a track gone astray keeps no wrong pair
+            good &= alt.n_views >= res.n_views[rows]
+            put_views(res, rows[good], alt, np.flatnonzero(good))
             d2[np.flatnonzero(far)[good]] = alt_d2[good]
-            self._stats["refit"] = int(g.size)
+            self._stats["refit"] = int(good.sum())
         if cfg.refit_nearer:
             # The views outlier rejection dropped, on their own: the other marker's pair of a two-two split.
             # (Not the prior's leave-one-out inside the gate: a newborn placed on a ghost keeps to it so.)
@@ -156,14 +162,8 @@ class NViewFusion(Births):
             other = triangulate_views(self.cams, uv[dropped], left, w[dropped], thr[dropped], cfg.min_views)
             better = consistent(other, thr[dropped], cfg.min_views) & (other.n_views >= res.n_views[dropped])
             better &= d2_of(other.X) <= np.minimum(cfg.gate_chi2, d2)
-            r, g = dropped[better], np.flatnonzero(better)
-            res.X[r], res.used[r], res.err[r], res.cov[r] = (
-                other.X[g],
-                other.used[g],
-                other.err[g],
-                other.cov[g],
-            )
-            self._stats["refit"] += int(g.size)
+            put_views(res, dropped[better], other, np.flatnonzero(better))
+            self._stats["refit"] += int(better.sum())
 
     def _assign_2d(self, fr: Frame, tracked: IntArray) -> IntArray:
         """Steps 2–3: blob of every tracked marker (T) in every camera, (T, C), -1 = none.

@@ -80,7 +80,7 @@ def triangulate_views(
             sub = solve_points(cams, uv[rows], res.used[rows], w[rows])
         else:
             sub = _drop_best(cams, uv[rows], res.used[rows], w[rows], (prior[0][rows], prior[1][rows]))
-        res.X[rows], res.used[rows], res.err[rows], res.cov[rows] = sub.X, sub.used, sub.err, sub.cov
+        put_views(res, rows, sub)
     return res
 
 
@@ -141,3 +141,13 @@ def no_views(n_cam: int) -> Views:
 
 def take_views(v: Views, mask: BoolArray | IntArray) -> Views:
     return Views(v.X[mask], v.used[mask], v.err[mask], v.cov[mask])
+
+
+def put_views(dst: Views, rows: IntArray, src: Views, sel: IntArray | slice = slice(None)) -> None:
+    """Rows `rows` of `dst` replaced by the points `sel` of `src`, in place."""
+    dst.X[rows], dst.used[rows], dst.err[rows], dst.cov[rows] = (
+        src.X[sel],
+        src.used[sel],
+        src.err[sel],
+        src.cov[sel],
+    )
