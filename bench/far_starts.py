@@ -24,6 +24,7 @@ from appliance.recording import RecordingReader
 from bench.harness import mvcap_command
 from fusion.labeling import Labeller, LabellingConfig, score_labels
 from fusion.markerset import learn_markerset
+from mvcap.options import parse_options
 from mvcap.world import get_scene
 
 CMU = Path(__file__).resolve().parent.parent / "tests" / "data" / "c3d" / "85_02.c3d"
@@ -31,14 +32,11 @@ LEARN_FRAMES = 240  # the first 2 s at 120 Hz
 
 
 def _config(options: list[str]) -> LabellingConfig:
-    fields = {f.name: f for f in dataclasses.fields(LabellingConfig)}
-    values: dict[str, Any] = {}
-    for opt in options:
-        key, _, raw = opt.partition("=")
+    values = parse_options(options)
+    fields = {f.name for f in dataclasses.fields(LabellingConfig)}
+    for key in values:
         if key not in fields:
-            raise SystemExit(f"--option {opt}: LabellingConfig has no field {key!r}")
-        kind = type(getattr(LabellingConfig(), key))
-        values[key] = raw.lower() in ("1", "true", "yes") if kind is bool else kind(raw)
+            raise SystemExit(f"--option {key}: LabellingConfig has no field {key!r}")
     return LabellingConfig(**values)
 
 

@@ -1,28 +1,9 @@
-"""The `--option KEY=VALUE` arguments that `mvcap process` and `mvcap simulate` pass to the tracker."""
+"""argparse types for the CLI's numbers (the `--option KEY=VALUE` items: `mvcap.options`)."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-from collections.abc import Iterable
-from typing import Any
-
-from mvcap.errors import ConfigError
-
-
-def parse_options(items: Iterable[str]) -> dict[str, Any]:
-    """`KEY=VALUE` items as a dict; a VALUE that parses as JSON is that value (30 → int), else the string."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--option {item!r}: expected KEY=VALUE, e.g. eps1_mm=30")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
 
 
 def positive_int(text: str) -> int:

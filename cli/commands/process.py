@@ -13,7 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from cli.options import non_negative_int, parse_options, positive_float, positive_int
+from cli.options import non_negative_int, positive_float, positive_int
+from mvcap.options import parse_options
 
 NAME = "process"
 HELP = "retrack recorded 2D blobs (detections .npz or an MCAP recording) into fused marker tracks"

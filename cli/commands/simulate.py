@@ -13,7 +13,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from cli.options import non_negative_float, parse_options
+from cli.options import non_negative_float
+from mvcap.options import parse_options
 
 NAME = "simulate"
 HELP = "simulate a take: mock cameras, blob detection, binocular subsystems and fusion into an MCAP recording"
