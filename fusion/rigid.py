@@ -33,7 +33,10 @@ rows and predicted rows are ignored):
 4. *Weighted*: the matches kept are refitted with each fused marker weighted by how well its cameras agree on
    it, w = 1 / (`RESIDUAL_FLOOR_PX`² + r²) with r its RMS reprojection residual (`FusedFrame.residual_px`),
    when the weights differ by more than `WEIGHT_SPREAD` (a marker whose blobs merge with a neighbour's in some
-   views sits a few mm off with a residual ten times the others'; it then barely moves the pose).
+   views sits a few mm off with a residual ten times the others'; it then barely moves the pose). A marker
+   triangulated from only 2 or 3 cameras (`FusedFrame.camera_mask`) is weighted as if r were at least
+   `TWO_VIEW_PX` or `THREE_VIEW_PX`: with 2 views a bias along the epipolar line shows no residual at all (the
+   prop held against the walker: its 2-view markers 0.56 mm median, 1.7 mm RMS off, against 0.08 mm for 8).
 
 **Filter**: constant velocity on SE(3), an α-β filter on position and on rotation: predict p + v·dt and
 exp(ω·dt)·R; correct with the position residual and the rotation-vector residual log(R_meas · R_predᵀ).
@@ -78,6 +81,10 @@ SIMILARITY_FACTOR = 2.0  # bodies (or triangles) closer than this × distance_to
 FAST_ACCEPT = 0.25
 TRIM_MM, TRIM_FACTOR = 1.0, 3.0  # a marker whose residual exceeds both (mm, × the others' median) is dropped
 RESIDUAL_FLOOR_PX = 0.05  # a marker's weight is 1 / (floor² + residual²); good mock markers: ~0.03 px
+# A marker triangulated from 2 views has 1 degree of freedom of residual (3 views: 3): a blob biased along the
+# epipolar line (a neighbour's merged with it, a partly hidden disc) moves it mm with next to no residual. Such a
+# marker is weighted as if its residual were at least this (px); ~2,000× (3 views ~100×) below a clean one.
+TWO_VIEW_PX, THREE_VIEW_PX = 2.5, 0.6
 WEIGHT_SPREAD = 2.0  # refit weighted only when the matched markers' weights differ by more than this factor
 _NAN3 = np.full(3, np.nan)
 _NAN4 = np.full(4, np.nan)
@@ -541,6 +548,19 @@ class _Fit:
     point_idx: IntArray  # (k,) rows of the candidate points
 
 
+def _weight_residual_px(fused: FusedFrame) -> FloatArray | None:
+    """The residual each fused marker is weighted by (4. Weighted): its own, at least `TWO_VIEW_PX` when it was
+    triangulated from 2 views and `THREE_VIEW_PX` from 3; None when the mode gives no residual."""
+    if len(fused.residual_px) != len(fused):
+        return None
+    res = fused.residual_px
+    if len(fused.camera_mask) == len(fused):
+        views = np.bitwise_count(fused.camera_mask)
+        floor = np.where(views == 2, TWO_VIEW_PX, np.where(views == 3, THREE_VIEW_PX, 0.0))
+        res = np.fmax(res, floor)
+    return res
+
+
 class RigidBodyTracker:
     """The poses of `bodies` from each `FusedFrame` (module docstring). `rate_hz` times a step when frames
     carry no time. One thread; `set_bodies` keeps the tracks of bodies whose name and geometry stay."""
@@ -619,7 +639,8 @@ class RigidBodyTracker:
         points = fused.p_mm[rows]
         ids = fused.ids[rows]
         used = np.zeros(rows.size, dtype=bool)
-        res_px = fused.residual_px[rows] if len(fused.residual_px) == len(fused) else None
+        res_all = _weight_residual_px(fused)
+        res_px = None if res_all is None else res_all[rows]
         # a marker's weight in the pose (4. Weighted); NaN (a mode that gives no residual): the floor's
         self._weights = (
             None if res_px is None else 1.0 / (RESIDUAL_FLOOR_PX**2 + np.nan_to_num(res_px, nan=0.0) ** 2)
@@ -657,7 +678,8 @@ class RigidBodyTracker:
             params = (self.rate_hz, o.gate_mm, o.gate_growth_mm, o.max_gate_mm, FAST_ACCEPT * o.distance_tol_mm,
                       o.alpha, o.beta, o.alpha_rotation, RESIDUAL_FLOOR_PX**2, WEIGHT_SPREAD)  # fmt: skip
             self._params = (self.rate_hz, np.array(params, dtype=np.float64))
-        res = fused.residual_px if len(fused.residual_px) == len(fused) else _EMPTY_F
+        res = _weight_residual_px(fused)
+        res = _EMPTY_F if res is None else res
         bt = self._batch
         clock = (int(t_ns), int(fused.frame_index), _PREDICTED)
         out = kernels.rigid_track(

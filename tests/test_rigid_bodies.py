@@ -363,6 +363,39 @@ def test_a_marker_its_cameras_disagree_on_barely_moves_the_pose() -> None:
     assert rot_u > 3 * rot_w and pos_u > 2 * pos_w
 
 
+def test_a_marker_only_two_cameras_saw_barely_moves_the_pose_even_with_no_residual() -> None:
+    """One drone marker 1.5 mm off along a line its two cameras cannot see (their residual is 0.02 px, the others'
+    0.03 px): weighted as a 2-view marker, the pose stays within 0.1° and 0.3 mm of the truth; the same point
+    reported by all 8 cameras (so its tiny residual is believed) pulls the pose several times further."""
+    from fusion.rigid import RigidBodyTracker, define_body
+
+    body = define_body("drone", DRONE_MM)
+    r_true = Rotation.from_euler("xyz", [-15.0, 25.0, 70.0], degrees=True).as_matrix()
+    t_true = np.array([-200.0, 300.0, 900.0])
+    world = body.markers_mm @ r_true.T + t_true
+    world[2] += np.array([0.0, 1.5, 0.0])
+    z = np.zeros((4, 3))
+    cls = np.full(4, MarkerClass.SUBSYSTEM, dtype=np.int8)
+    residual_px = np.array([0.03, 0.03, 0.02, 0.03])
+
+    def pose_error(mask_of_marker_2: int) -> tuple[float, float]:
+        tracker = RigidBodyTracker([body], 120.0)
+        mask = np.array([0xFF, 0xFF, mask_of_marker_2, 0xFF])
+        f = FusedFrame(0, np.arange(4), ("", "", "", ""), world, z, z, z, cls, np.full(4, 8, dtype=np.int16),
+                       residual_px=residual_px, camera_mask=mask)  # fmt: skip
+        [pose] = tracker.step(f, 1)
+        assert pose.status == BodyStatus.MEASURED and len(pose.marker_ids) == 4
+        rot = Rotation.from_quat(pose.q_xyzw).as_matrix() @ r_true.T
+        return float(np.degrees(np.linalg.norm(Rotation.from_matrix(rot).as_rotvec()))), float(
+            np.linalg.norm(pose.p_mm - t_true)
+        )
+
+    rot_2, pos_2 = pose_error(0b101)  # cameras 0 and 2
+    rot_8, pos_8 = pose_error(0xFF)
+    assert rot_2 < 0.1 and pos_2 < 0.3, (rot_2, pos_2)
+    assert rot_8 > 3 * rot_2 and pos_8 > 2 * pos_2, (rot_8, rot_2, pos_8, pos_2)
+
+
 def test_with_a_marker_missing_the_rotation_leans_on_the_filter_and_a_turn_still_is_not_lagged() -> None:
     """The drone flown on 3 of its 4 markers (marker 1 hidden throughout): the rotation of a 3-marker fit is
     noisier, so the filter's rotation gain for it is lower (`_rotation_gain`); the rotation RMS then stays under
