@@ -23,7 +23,7 @@ from fusion.subsystem import Subsystem
 from fusion.tracker import Tracker
 from mvcap.errors import ConfigError
 from mvcap.geometry import CameraStack, Rig
-from mvcap.messages import Blobs2D
+from mvcap.messages import Blobs2D, MarkerClass
 from mvcap.presets import make_preset
 from mvcap.world import get_scene
 
@@ -502,3 +502,29 @@ def test_a_marker_taken_back_after_an_occlusion_moves_with_its_segment_at_once(
         assert abs(vx - 1000.0) < 100.0, vx
     else:
         assert abs(vx) < 1.0, vx  # the old start: at rest
+
+
+def test_a_marker_one_camera_sees_is_predicted_along_that_cameras_ray(tmp_path: Path) -> None:
+    """Issue 12: the paper scene's feet at 30 fps are often seen by one camera only, for a few frames. Each such
+    marker is output as a prediction; corrected by its one blob (`one_view_chi2`, an extended Kalman update on
+    the pixel) the prediction stays on that blob's ray: its median error against the truth is less than half of
+    the plain prediction's, and no identity changes for it."""
+    scene = get_scene("paper")
+
+    def predicted_errors(option: str) -> tuple[np.ndarray, float]:
+        out = tmp_path / f"paper_{option.replace('=', '_')}.mcap"
+        args = ["simulate", "--scene", "paper", "--rig", "paper", "--frames", "120", "--mode", "nview"]
+        assert main([*args, "--option", option, "--out", str(out)]) == 0
+        frames, points, cls, _, _ = fused_arrays(out, include_predicted=True)
+        errors = [
+            float(np.nanmin(np.linalg.norm(scene.positions_mm[f] - points[k, j], axis=1)))
+            for k, f in enumerate(frames)
+            for j in np.flatnonzero(cls[k] == MarkerClass.PREDICTED)
+        ]
+        return np.asarray(errors), _score(tmp_path, out, "scene:paper")["id_switches"]
+
+    plain, plain_switches = predicted_errors("one_view_chi2=0")
+    on_ray, switches = predicted_errors("one_view_chi2=9")
+    assert plain.size > 40 and on_ray.size > 40  # the same moments: markers coasting with one camera's blob
+    assert np.median(on_ray) < 0.5 * np.median(plain), (np.median(on_ray), np.median(plain))
+    assert switches <= plain_switches

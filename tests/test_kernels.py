@@ -367,6 +367,37 @@ def test_blobs_holding_two_markers_are_the_references(
         assert seen["views"] > 0  # blobs holding two markers were met
 
 
+@pytest.mark.parametrize("take", [_mock_take, _bts_take], ids=["mock", "bts_gait9"])
+def test_markers_one_camera_sees_are_corrected_as_the_reference_corrects_them(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    """`_one_view` (a coasting marker corrected by the one blob a camera has of it) both ways from one state,
+    every frame set: the same markers corrected, the same states to 1e-9."""
+    rig, _labels, sets, rate = take()
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode = tracker.mode
+    one_view = mode._one_view  # type: ignore[attr-defined]
+    seen = {"corrected": 0}
+
+    def checked(fr: object, rows: np.ndarray, tracked: np.ndarray, assign: np.ndarray) -> None:
+        x0, p0 = mode.x.copy(), mode.P.copy()  # type: ignore[attr-defined]
+        with kernels.use("numba"):
+            one_view(fr, rows, tracked, assign)
+        out_x, out_p, n_out = mode.x.copy(), mode.P.copy(), mode._stats["one_view"]  # type: ignore[attr-defined]
+        mode.x[...], mode.P[...] = x0, p0  # type: ignore[attr-defined]
+        one_view(fr, rows, tracked, assign)  # the reference (the take runs under kernels.use("numpy"))
+        assert n_out == mode._stats["one_view"]  # type: ignore[attr-defined]
+        np.testing.assert_allclose(out_x, mode.x, rtol=0, atol=1e-9)  # type: ignore[attr-defined]
+        np.testing.assert_allclose(out_p, mode.P, rtol=1e-9, atol=1e-9)  # type: ignore[attr-defined]
+        seen["corrected"] += n_out
+
+    mode._one_view = checked  # type: ignore[attr-defined]
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["corrected"] > 0  # markers one camera saw were met
+
+
 @pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])
 def test_gating_and_assignment_give_the_references_blob_for_every_marker_and_camera(
     take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],

@@ -35,6 +35,10 @@ class NViewConfig:
     # worse may be its own (paper_scene frame 31: LANK's re-acquired track took LHEE's pair 93 mm off where
     # LANK's lay 36 mm off; docs/fusion-modes.md step 4)
     refit_nearer: bool = True
+    # A coasting marker that only one camera sees is corrected by that blob (the ray fixes 2 of its 3 directions),
+    # inside d² ≤ this on the pixel (2 dof; 0 = off); it stays a prediction (`max_predict_s` still ends it)
+    one_view_chi2: float = 9.0
+    one_view_clear: float = 3.0
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius

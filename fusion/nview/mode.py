@@ -110,7 +110,60 @@ class NViewFusion(Births):
         self.cam_mask[idx] = camera_mask(res.used[ok])
         measured[idx] = True
         self._stats["rejected_views"] = int(has.sum() - res.used.sum())
+        if cfg.one_view_chi2 > 0:
+            self._one_view(fr, np.flatnonzero(~ok & (has.sum(axis=1) == 1)), tracked, assign)
         return measured
+
+    def _one_view(self, fr: Frame, rows: IntArray, tracked: IntArray, assign: IntArray) -> None:
+        """A coasting marker that one camera sees (one blob in its 2D gate, no second view to triangulate with)
+        is corrected by that blob: an extended Kalman update on the pixel (h = the camera's projection, H its
+        Jacobian), the blob's ray pinning the two directions across it while the prediction keeps the depth.
+        It stays coasting (`since` runs on: it is output as a prediction and lost as before), but its
+        prediction no longer drifts across the ray. Only inside d² ≤ `one_view_chi2` on S = H P Hᵀ + σ², on
+        a blob not flagged merged, and with no other tracked marker predicted within `one_view_clear` × its
+        own distance (+ 3 gate floors) of the blob. The blob stays free: a new marker's views may use it."""
+        self._stats["one_view"] = 0
+        if rows.size == 0:
+            return
+        cam = assign[rows].argmax(axis=1)  # the one camera with a blob
+        blob = assign[rows, cam]
+        cfg = self.config
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            self._stats["one_view"] = kernels.one_view_update(
+                (self.x, self.P), (fr.uv, fr.merged), (self._uv_pred, self._jt_pred), (rows, tracked, cam, blob),
+                (self.sigma_px**2 + cfg.gate_floor_px**2, cfg.one_view_chi2, cfg.one_view_clear,
+                 3.0 * cfg.gate_floor_px),
+            )  # fmt: skip
+            return
+        idx = tracked[rows]
+        r = fr.uv[cam, blob] - self._uv_pred[rows, cam]  # (M, 2) px
+        HT = np.stack(
+            [self._jt_pred[rows, :, 2 * cam], self._jt_pred[rows, :, 2 * cam + 1]], axis=2
+        )  # (M, 3, 2)
+        P = self.P[idx]
+        PHT = P[:, :, :3] @ HT  # (M, 6, 2)
+        S = HT.transpose(0, 2, 1) @ PHT[:, :3] + (self.sigma_px**2 + self.config.gate_floor_px**2) * np.eye(2)
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        S_inv = (
+            np.stack([S[:, 1, 1], -S[:, 0, 1], -S[:, 1, 0], S[:, 0, 0]], axis=1).reshape(-1, 2, 2)
+            / det[:, None, None]
+        )
+        d2 = np.einsum("mi,mij,mj->m", r, S_inv, r)
+        ok = np.isfinite(d2) & (d2 <= self.config.one_view_chi2) & ~fr.merged[cam, blob]
+        if self.config.one_view_clear > 0:
+            # ... and no other tracked marker predicts itself near that blob (a neighbour's, with no view here)
+            other = np.linalg.norm(self._uv_pred[:, cam] - fr.uv[cam, blob][None], axis=2)  # (T, M)
+            other[rows, np.arange(rows.size)] = np.inf
+            near = np.nanmin(np.where(np.isfinite(other), other, np.inf), axis=0)
+            own = np.linalg.norm(r, axis=1)
+            ok &= near > self.config.one_view_clear * own + 3.0 * self.config.gate_floor_px
+        if not ok.any():
+            return
+        idx, K, r, HT, P = idx[ok], (PHT @ S_inv)[ok], r[ok], HT[ok], P[ok]
+        self.x[idx] += (K @ r[..., None])[..., 0]
+        P = P - K @ (HT.transpose(0, 2, 1) @ P[:, :3, :])
+        self.P[idx] = 0.5 * (P + P.transpose(0, 2, 1))
+        self._stats["one_view"] = int(ok.sum())
 
     def _refit_far(
         self, tracked: IntArray, uv: FloatArray, has: BoolArray, w: FloatArray, thr: FloatArray, res: Views
@@ -181,7 +234,7 @@ class NViewFusion(Births):
         # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
         MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
         var = self.sigma_px**2 + cfg.gate_floor_px**2
-        self._uv_pred, self._uv_rows, self._z_pred = uv_pred, tracked, z
+        self._uv_pred, self._uv_rows, self._z_pred, self._jt_pred = uv_pred, tracked, z, JT
         if kernels.active():  # the compiled kernel; the code below is its reference
             k = kernels.gate_assign(
                 fr.uv, uv_pred, MT, JT, z, var, cfg.gate_chi2, cfg.max_gate_px, cfg.min_depth_mm

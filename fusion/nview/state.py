@@ -65,6 +65,7 @@ class NViewState:
         self.uncertain = np.zeros(n, dtype=bool)  # the tracker chose between close hypotheses this frame
         self._id_names: dict[int, str] = {}  # ID -> its row's name in the output ("ID12"), made once
         self._uv_pred: FloatArray = np.zeros((0, len(self.rig.cameras), 2))  # tracked markers' projections
+        self._jt_pred: FloatArray = np.zeros((0, 3, 2 * len(self.rig.cameras)))  # ... their Jacobians Jᵀ
         self._uv_rows: IntArray = np.zeros(0, dtype=np.int64)  # ... of these markers
         self._z_pred: FloatArray = np.zeros((0, len(self.rig.cameras)))  # ... and their depths, mm
         self.x = np.zeros((n, 6))  # position mm, velocity mm/s

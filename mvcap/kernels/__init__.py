@@ -396,6 +396,36 @@ def double_blobs(
     return double if found else None
 
 
+def one_view_update(
+    state: tuple[FloatArray, FloatArray],
+    frame: tuple[FloatArray, BoolArray],
+    predicted: tuple[FloatArray, FloatArray],
+    views: tuple[IntArray, IntArray, IntArray, IntArray],
+    limits: tuple[float, float, float, float],
+) -> int:
+    """`fusion.nview.mode.NViewFusion._one_view` in place on `state` x (n, 6), P (n, 6, 6): `frame` the blobs
+    uv (C, B, 2) px and their merged flags (C, B); `predicted` the tracked markers' projections (T, C, 2) and
+    Jacobians Jᵀ (T, 3, 2C); `views` the rows (M,) of those with one blob, `tracked` (T,) their slots, and
+    each one's camera and blob (M,); `limits` the pixel variance, the d² gate, the clearance factor and its
+    floor (px). Returns how many were corrected."""
+    x, P = state
+    xc, Pc = np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(P, dtype=np.float64)
+    uv, merged = frame
+    rows, tracked, cam, blob = (np.ascontiguousarray(v, dtype=np.int64) for v in views)
+    count = int(
+        _k().one_view_update(
+            xc, Pc, np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(merged, dtype=np.bool_),
+            np.ascontiguousarray(predicted[0], dtype=np.float64), np.ascontiguousarray(predicted[1], dtype=np.float64),
+            rows, tracked, cam, blob, *(float(v) for v in limits),
+        )
+    )  # fmt: skip
+    if xc is not x:
+        x[...] = xc
+    if Pc is not P:
+        P[...] = Pc
+    return count
+
+
 # -- the α-β filter ------------------------------------------------------------------------------------------
 def ab_predict(
     state: tuple[FloatArray, ...], dt_s: float, use_acceleration: bool
@@ -698,6 +728,9 @@ def _load_every_kernel() -> None:
                    np.zeros(4, np.int64), 0), stats, (20, 12.0, 0.0, 1.0, 25.0, 4.0, 3))  # fmt: skip
     double_blobs(np.ones((2, 1, 2)), np.ones((2, 1, 3)), np.array([[0, -1]]), (np.ones((1, 2, 2)), np.ones((1, 2))),
                  (4.0, 4.0, 0.0))  # fmt: skip
+    one_view_update((np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1))), (np.ones((2, 1, 2)), np.zeros((2, 1), np.bool_)),
+                    (np.zeros((2, 2, 2)), np.ones((2, 3, 4))), (np.zeros(1, np.int64), np.arange(2), np.zeros(1, np.int64),
+                    np.zeros(1, np.int64)), (1.0, 9.0, 3.0, 3.0))  # fmt: skip
     z = np.zeros((1, 3))
     state = tuple(z.copy() for _ in range(6))
     ab_predict(state, 0.01, True)

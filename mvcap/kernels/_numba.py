@@ -953,6 +953,72 @@ def double_blobs(uv, spread, assign, pred, z, lim_sq, share_sq4, min_depth, doub
     return found
 
 
+@njit(**_JIT)
+def one_view_update(x, P, uv, merged, uv_pred, jt, rows, tracked, cam, blob, var, chi2, clear, floor3):
+    """`fusion.nview.mode.NViewFusion._one_view`: each coasting marker `tracked[rows[m]]` with one blob `blob[m]`
+    in camera `cam[m]` corrected by it in place (x (n, 6), P (n, 6, 6)): the EKF update on the pixel, where
+    d² ≤ `chi2`, the blob is not merged and no other tracked marker predicts within `clear` × its own distance
+    + `floor3` px of it. The reference's arithmetic, term by term; returns how many were corrected."""
+    n_t = uv_pred.shape[0]
+    count = 0
+    pht = np.empty((6, 2))
+    hp = np.empty((2, 6))
+    for m in range(rows.shape[0]):
+        row, c, b, i = rows[m], cam[m], blob[m], tracked[rows[m]]
+        if merged[c, b]:
+            continue
+        rx, ry = uv[c, b, 0] - uv_pred[row, c, 0], uv[c, b, 1] - uv_pred[row, c, 1]
+        for k in range(6):
+            for a in range(2):
+                acc = 0.0
+                for j in range(3):
+                    acc += P[i, k, j] * jt[row, j, 2 * c + a]
+                pht[k, a] = acc
+        s = np.zeros((2, 2))
+        for a in range(2):
+            for bb in range(2):
+                acc = 0.0
+                for k in range(3):
+                    acc += jt[row, k, 2 * c + a] * pht[k, bb]
+                s[a, bb] = acc + (var if a == bb else 0.0)
+        det = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]
+        i00, i01, i10, i11 = s[1, 1] / det, -s[0, 1] / det, -s[1, 0] / det, s[0, 0] / det
+        d2 = rx * (i00 * rx + i01 * ry) + ry * (i10 * rx + i11 * ry)
+        if not (np.isfinite(d2) and d2 <= chi2):
+            continue
+        if clear > 0:
+            near = np.inf
+            for t in range(n_t):
+                if t == row:
+                    continue
+                dx, dy = uv_pred[t, c, 0] - uv[c, b, 0], uv_pred[t, c, 1] - uv[c, b, 1]
+                d = math.sqrt(dx * dx + dy * dy)
+                if np.isfinite(d) and d < near:
+                    near = d
+            if not near > clear * math.sqrt(rx * rx + ry * ry) + floor3:
+                continue
+        for a in range(2):
+            for j in range(6):
+                acc = 0.0
+                for k in range(3):
+                    acc += jt[row, k, 2 * c + a] * P[i, k, j]
+                hp[a, j] = acc
+        gain = np.empty((6, 2))
+        for k in range(6):
+            gain[k, 0] = pht[k, 0] * i00 + pht[k, 1] * i10
+            gain[k, 1] = pht[k, 0] * i01 + pht[k, 1] * i11
+        new = np.empty((6, 6))
+        for k in range(6):
+            x[i, k] += gain[k, 0] * rx + gain[k, 1] * ry
+            for j in range(6):
+                new[k, j] = P[i, k, j] - (gain[k, 0] * hp[0, j] + gain[k, 1] * hp[1, j])
+        for k in range(6):
+            for j in range(6):
+                P[i, k, j] = 0.5 * (new[k, j] + new[j, k])
+        count += 1
+    return count
+
+
 # -- the mock camera's blobs -----------------------------------------------------------------------------------
 @njit(**_JIT)
 def draw_stamps(img, flat, offset, size, q, xi, yi, ix, iy, sub):
