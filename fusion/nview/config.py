@@ -39,6 +39,9 @@ class NViewConfig:
     # inside d² ≤ this on the pixel (2 dof; 0 = off); it stays a prediction (`max_predict_s` still ends it)
     one_view_chi2: float = 9.0
     one_view_clear: float = 3.0
+    # ... only this many frames after its last measurement (gait9: Mk20 coasting 7 frames, pulled onto a
+    # neighbour's ray, was taken back on the wrong point and its label swapped for 75 frames)
+    one_view_frames: int = 6
     gate_floor_px: float = 1.0  # added to the 2D gate's σ: calibration error, blob shape
     gate_chi2: float = 16.0  # 2D Mahalanobis gate (2 dof; 16 ≈ 4σ)
     max_gate_px: float = 30.0  # hard cap of the 2D gate radius

@@ -111,7 +111,8 @@ class NViewFusion(Births):
         measured[idx] = True
         self._stats["rejected_views"] = int(has.sum() - res.used.sum())
         if cfg.one_view_chi2 > 0:
-            self._one_view(fr, np.flatnonzero(~ok & (has.sum(axis=1) == 1)), tracked, assign)
+            one = ~ok & (has.sum(axis=1) == 1) & (self.since[tracked] <= cfg.one_view_frames)
+            self._one_view(fr, np.flatnonzero(one), tracked, assign)
         return measured
 
     def _one_view(self, fr: Frame, rows: IntArray, tracked: IntArray, assign: IntArray) -> None:
@@ -121,7 +122,9 @@ class NViewFusion(Births):
         It stays coasting (`since` runs on: it is output as a prediction and lost as before), but its
         prediction no longer drifts across the ray. Only inside d² ≤ `one_view_chi2` on S = H P Hᵀ + σ², on
         a blob not flagged merged, and with no other tracked marker predicted within `one_view_clear` × its
-        own distance (+ 3 gate floors) of the blob. The blob stays free: a new marker's views may use it."""
+        own distance (+ 3 gate floors) of the blob, and for `one_view_frames` after the last measurement (then the
+        gate is wide and a lone blob in it may be a neighbour's). The blob stays free: a new marker's views may
+        use it."""
         self._stats["one_view"] = 0
         if rows.size == 0:
             return
