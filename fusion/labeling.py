@@ -141,6 +141,14 @@ class LabellingConfig:
     lever_rel: float = 0.1  # a neighbourhood's prediction gate grows by this share of its distance to them
     swap_ratio: float = 0.7  # two labelled tracks swap labels when swapped they cost under this share of now
     swap_gain: float = 8.0  # ... and this much less (capped squared residuals, in tolerances: 2 pairs broken)
+    # Every `swap_loose_period` frames, a segment with a pair off by over this share of its gate (none broken) is
+    # fitted with each two of its markers exchanged (0 = off) ...
+    swap_loose: float = 0.7
+    swap_loose_ratio: float = (
+        0.5  # ... and the best exchange made when its fit RMS is under this share of now
+    )
+    swap_loose_every: int = 60  # ... tried again on the same tracks only this many frames later
+    swap_loose_period: int = 10  # frames between these checks
     turn_segments: bool = True  # a segment labelled as its mirror image (a flat head turned over) is turned
     turn_tol_mm: float = 10.0  # ... its near-symmetries keep every distance inside it within this
 
@@ -238,6 +246,8 @@ class Labeller:
         self._pending: dict[int, tuple[tuple[int, ...], int]] = {}  # segment -> (track IDs, wins in a row)
         # (segment, frame) of a segment seeded with nothing labelled (`_challenge`)
         self._lone: tuple[int, int] | None = None
+        # segment -> (frame, its tracks) when `_swap_loose` last tried it
+        self._loose_tried: dict[int, tuple[int, tuple[int, ...]]] = {}
         self._refresh()
 
     # --- the stage ---------------------------------------------------------------------------------------
@@ -327,13 +337,14 @@ class Labeller:
             self._lone,
             self._changes,
             self._placed,
+            dict(self._loose_tried),
         )
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
-        label_of, holder, strikes, scale, pending, lone, changes, placed = snap
+        label_of, holder, strikes, scale, pending, lone, changes, placed, tried = snap
         self.label_of, self.holder, self._strikes = dict(label_of), dict(holder), strikes.copy()
         self.seg_scale, self._pending, self._lone = scale.copy(), dict(pending), lone
-        self._changes, self._placed = changes, placed
+        self._changes, self._placed, self._loose_tried = changes, placed, dict(tried)
         self._refresh()
 
     def _starts(self, ids: IntArray, p: FloatArray) -> list[tuple[dict[int, int], int, float]]:
@@ -468,6 +479,9 @@ class Labeller:
             h_bad = self._check_counts(where)
         if h_bad.any():  # (counts: never negative)
             self._swap(marks, where, np.flatnonzero(h_bad))
+        c = self.config
+        if c.swap_loose > 0 and self._frames % c.swap_loose_period == 1:
+            self._swap_loose(marks, where, h_bad)
         if (
             self._symmetries
             and self.config.turn_segments
@@ -522,6 +536,49 @@ class Labeller:
         now = cost(d_a, e_a, t_a, r_a) + cost(d_b, e_b, t_b, r_b)
         swapped = cost(d_a, e_b, t_b, r_b) + cost(d_b, e_a, t_a, r_a)
         return now, swapped
+
+    def _swap_loose(self, marks: IntArray, where: FloatArray, h_bad: IntArray) -> None:
+        """Two markers of one segment exchanged so that no pair of it breaks (a foot's toe and 5th metatarsal,
+        their distances to the ankle 24 mm apart where a pair's gate is ~28 mm): every `swap_loose_period` frames,
+        a segment with a pair off by over `swap_loose` of its gate is fitted (proper similarity, `_fit_placements`)
+        as labelled and with each two of its labelled markers exchanged (the same tracks again only after
+        `swap_loose_every` frames); the best exchange is made when its RMS is under `swap_loose_ratio` of the
+        labelled one's and within `fit_rms_mm` at its scale."""
+        c = self.config
+        a, b, hard = self._edge_a, self._edge_b, self._edge_hard
+        diff = where[a] - where[b]
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        loose = hard & np.isfinite(dist) & (np.abs(dist - self._edge_expect) > c.swap_loose * self._edge_gate)
+        if not loose.any():
+            return
+        no_anchor = np.zeros(0, dtype=np.int64)
+        for s in np.unique(self.seg_of[a[loose]]).tolist():
+            idx = self._seg_idx[s]
+            got = np.all(np.isfinite(where[idx]), axis=1)
+            if idx.size < 4 or got.sum() < 4:
+                continue
+            # once per `swap_loose_every` frames a segment whose tracks keep their labels (a limb that bends)
+            held = tuple(self.holder.get(int(m), -1) for m in idx.tolist())
+            last = self._loose_tried.get(s)
+            if last is not None and last[1] == held and self._frames - last[0] < c.swap_loose_every:
+                continue
+            self._loose_tried[s] = (self._frames, held)
+            q = np.where(got[:, None], where[idx], 0.0)
+            ident = np.where(got, np.arange(idx.size), -1)
+            pairs = list(itertools.combinations(np.flatnonzero(got).tolist(), 2))
+            sel = np.tile(ident, (1 + len(pairs), 1))
+            for t, (i, j) in enumerate(pairs, start=1):
+                sel[t, i], sel[t, j] = j, i
+            scale, rms, *_ = self._fit_placements(s, sel, q, no_anchor, np.zeros((0, 3)))
+            best = 1 + int(np.argmin(rms[1:]))
+            if rms[best] < c.swap_loose_ratio * rms[0] and rms[best] <= c.fit_rms_mm * scale[best]:
+                i, j = pairs[best - 1]
+                mi, mj = int(idx[i]), int(idx[j])
+                ti, tj = self.holder[mi], self.holder[mj]
+                self._assign(ti, mj)
+                self._assign(tj, mi)
+                self._strikes[[mi, mj]] = 0
+                where[[mi, mj]] = where[[mj, mi]]
 
     def _swap(self, marks: IntArray, where: FloatArray, bad: IntArray) -> None:
         """Two labelled tracks the tracker swapped (an ID taking its neighbour's blob after an occlusion): each

@@ -479,3 +479,28 @@ def test_a_first_labelling_that_breaks_its_own_stable_pairs_is_not_kept(
     scores = _far_start(cmu_set, tmp_path, 0.85, 450, "body_reject_broken", (3, 0))
     assert scores[3].wrong < 0.01 and scores[3].correct > 0.9, scores[3].table()
     assert scores[0].wrong > 0.2, scores[0].table()
+
+
+@pytest.mark.parametrize("swap_loose", [0.7, 0.0])
+def test_a_toe_and_fifth_metatarsal_labelled_the_wrong_way_round_are_put_right(
+    cmu_set: MarkerSet, swap_loose: float
+) -> None:
+    """A ×0.9 subject (85_02 from frame 350): the right foot's toe and 5th metatarsal labelled on each other's
+    track, as a seed did on this take through the mock. Their distances to the ankle and heel differ by only
+    16–24 mm, inside every pair's gate, so no pair breaks; the foot's fit as labelled is poor and exchanged it
+    is good, so the labels change places within 20 frames (`swap_loose`). Without it they stay wrong."""
+    scene = get_scene(f"subject:{CMU}?scale=0.9&start=350")
+    frames = fused_frames(scene.positions_mm, seed=3)[:120]
+    labeller = Labeller(cmu_set, LabellingConfig(swap_loose=swap_loose))
+    toe, mt5 = cmu_set.markers.index("Male:RTOE"), cmu_set.markers.index("Male:RMT5")
+    out = [labeller.step(f) for f in frames[:40]]
+    assert labeller.holder.get(toe) is not None and labeller.holder.get(mt5) is not None
+    a, b = labeller.holder[toe], labeller.holder[mt5]
+    labeller._assign(a, mt5)  # the two labels on each other's track
+    labeller._assign(b, toe)
+    out += [labeller.step(f) for f in frames[40:]]
+    late = score_labels(out[60:], scene.positions_mm, scene.labels)
+    if swap_loose:
+        assert late.wrong == 0.0 and late.correct > 0.99, late.table()
+    else:
+        assert late.wrong > 0.04, late.table()
