@@ -440,6 +440,8 @@ class Labeller:
         self._edge_expect = self._expect[self._edge_a, self._edge_b]
         self._edge_gate = 1.5 * self._tol[self._edge_a, self._edge_b]
         self._edges = (self._edge_a, self._edge_b, self._edge_hard, self._edge_expect, self._edge_gate)
+        h = self._edge_hard  # the pairs inside a segment (`_swap_loose`)
+        self._hard_edges = (self._edge_a[h], self._edge_b[h], self._edge_expect[h], self._edge_gate[h])
 
     def _tolerance(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
         """Expected distances (A, B), their tolerances and the rigid mask of markers `a` × `b`."""
@@ -545,14 +547,14 @@ class Labeller:
         `swap_loose_every` frames); the best exchange is made when its RMS is under `swap_loose_ratio` of the
         labelled one's and within `fit_rms_mm` at its scale."""
         c = self.config
-        a, b, hard = self._edge_a, self._edge_b, self._edge_hard
+        a, b, expect, gate = self._hard_edges
         diff = where[a] - where[b]
         dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        loose = hard & np.isfinite(dist) & (np.abs(dist - self._edge_expect) > c.swap_loose * self._edge_gate)
+        loose = np.abs(dist - expect) > c.swap_loose * gate  # (False where unseen: NaN)
         if not loose.any():
             return
         no_anchor = np.zeros(0, dtype=np.int64)
-        for s in np.unique(self.seg_of[a[loose]]).tolist():
+        for s in set(self.seg_of[a[loose]].tolist()):
             idx = self._seg_idx[s]
             got = np.all(np.isfinite(where[idx]), axis=1)
             if idx.size < 4 or got.sum() < 4:
@@ -564,8 +566,10 @@ class Labeller:
                 continue
             self._loose_tried[s] = (self._frames, held)
             q = np.where(got[:, None], where[idx], 0.0)
+            pairs = self._exchanges_worth_fitting(idx, got, q)
+            if not pairs:
+                continue
             ident = np.where(got, np.arange(idx.size), -1)
-            pairs = list(itertools.combinations(np.flatnonzero(got).tolist(), 2))
             sel = np.tile(ident, (1 + len(pairs), 1))
             for t, (i, j) in enumerate(pairs, start=1):
                 sel[t, i], sel[t, j] = j, i
@@ -579,6 +583,27 @@ class Labeller:
                 self._assign(tj, mi)
                 self._strikes[[mi, mj]] = 0
                 where[[mi, mj]] = where[[mj, mi]]
+
+    def _exchanges_worth_fitting(
+        self, idx: IntArray, got: NDArray[np.bool_], q: FloatArray
+    ) -> list[tuple[int, int]]:
+        """`_swap_loose`'s cheap first test: the exchanges (i, j) of segment markers `idx` (k,; `got` seen, at
+        `q` (k, 3)) that cut its pairs' cost (Σ min(|d − expected| / tolerance, 3)² over its seen pairs) by at
+        least `swap_loose_ratio`: a limb that bends is helped by none, so it is not fitted."""
+        c = self.config
+        seen = np.flatnonzero(got)
+        pairs = list(itertools.combinations(seen.tolist(), 2))
+        perms = np.tile(np.arange(idx.size), (1 + len(pairs), 1))
+        for t, (i, j) in enumerate(pairs, start=1):
+            perms[t, i], perms[t, j] = j, i
+        d = np.linalg.norm(q[:, None] - q[None], axis=2)  # (k, k) between the tracks
+        expect, tol = self._expect[np.ix_(idx, idx)], self._tol[np.ix_(idx, idx)]
+        upper = np.triu(np.outer(got, got), 1)
+        res = np.minimum(np.abs(d[perms[:, :, None], perms[:, None, :]] - expect) / tol, 3.0) ** 2
+        cost = np.where(upper, res, 0.0).sum(axis=(1, 2))
+        return [
+            p for p, cp in zip(pairs, cost[1:].tolist(), strict=True) if cp < c.swap_loose_ratio * cost[0]
+        ]
 
     def _swap(self, marks: IntArray, where: FloatArray, bad: IntArray) -> None:
         """Two labelled tracks the tracker swapped (an ID taking its neighbour's blob after an occlusion): each
