@@ -467,9 +467,8 @@ class Labeller:
     def _edges_off(self, where: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
         """Per rigid pair (edge) between the labelled `where` (M, 3; NaN none): both ends seen, and its distance
         off the expected beyond its gate (False where unseen)."""
-        diff = where[self._edge_a] - where[self._edge_b]
-        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        return np.isfinite(dist), np.abs(dist - self._edge_expect) > self._edge_gate
+        off = _deviation_mm(where, self._edge_a, self._edge_b, self._edge_expect)
+        return np.isfinite(off), off > self._edge_gate
 
     def _check(self, ids: IntArray, p: FloatArray, marks: IntArray | None = None) -> None:
         if marks is None:  # the labels of `ids` (the caller's, when it has them)
@@ -548,9 +547,7 @@ class Labeller:
         labelled one's and within `fit_rms_mm` at its scale."""
         c = self.config
         a, b, expect, gate = self._hard_edges
-        diff = where[a] - where[b]
-        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        loose = np.abs(dist - expect) > c.swap_loose * gate  # (False where unseen: NaN)
+        loose = _deviation_mm(where, a, b, expect) > c.swap_loose * gate  # (False where unseen: NaN)
         if not loose.any():
             return
         no_anchor = np.zeros(0, dtype=np.int64)
@@ -569,20 +566,12 @@ class Labeller:
             pairs = self._exchanges_worth_fitting(idx, got, q)
             if not pairs:
                 continue
-            ident = np.where(got, np.arange(idx.size), -1)
-            sel = np.tile(ident, (1 + len(pairs), 1))
-            for t, (i, j) in enumerate(pairs, start=1):
-                sel[t, i], sel[t, j] = j, i
+            sel = _transposed(np.where(got, np.arange(idx.size), -1), pairs)
             scale, rms, *_ = self._fit_placements(s, sel, q, no_anchor, np.zeros((0, 3)))
             best = 1 + int(np.argmin(rms[1:]))
             if rms[best] < c.swap_loose_ratio * rms[0] and rms[best] <= c.fit_rms_mm * scale[best]:
                 i, j = pairs[best - 1]
-                mi, mj = int(idx[i]), int(idx[j])
-                ti, tj = self.holder[mi], self.holder[mj]
-                self._assign(ti, mj)
-                self._assign(tj, mi)
-                self._strikes[[mi, mj]] = 0
-                where[[mi, mj]] = where[[mj, mi]]
+                self._exchange(int(idx[i]), int(idx[j]), where)
 
     def _exchanges_worth_fitting(
         self, idx: IntArray, got: NDArray[np.bool_], q: FloatArray
@@ -593,9 +582,7 @@ class Labeller:
         c = self.config
         seen = np.flatnonzero(got)
         pairs = list(itertools.combinations(seen.tolist(), 2))
-        perms = np.tile(np.arange(idx.size), (1 + len(pairs), 1))
-        for t, (i, j) in enumerate(pairs, start=1):
-            perms[t, i], perms[t, j] = j, i
+        perms = _transposed(np.arange(idx.size), pairs)
         d = np.linalg.norm(q[:, None] - q[None], axis=2)  # (k, k) between the tracks
         expect, tol = self._expect[np.ix_(idx, idx)], self._tol[np.ix_(idx, idx)]
         upper = np.triu(np.outer(got, got), 1)
@@ -625,13 +612,16 @@ class Labeller:
             fits = (now_all - swapped_all > c.swap_gain) & (swapped_all < c.swap_ratio * now_all)
             for n in np.flatnonzero(fits)[:1].tolist():  # the first candidate that fits far better swapped
                 b = int(cand[n])
-                pair = np.array([a, b], dtype=np.int64)
-                ta, tb = self.holder[a], self.holder[b]
-                self._assign(ta, b)
-                self._assign(tb, a)
-                self._strikes[pair] = 0
-                where[pair] = where[pair[::-1]]
+                self._exchange(a, b, where)
                 done.update((a, b))
+
+    def _exchange(self, a: int, b: int, where: FloatArray) -> None:
+        """Markers `a` and `b` (both labelled) exchange their tracks; `where` (M, 3) follows."""
+        ta, tb = self.holder[a], self.holder[b]
+        self._assign(ta, b)
+        self._assign(tb, a)
+        self._strikes[[a, b]] = 0
+        where[[a, b]] = where[[b, a]]
 
     def _turn(self, where: FloatArray) -> None:
         """A labelled segment on its mirror image or otherwise permuted (its shape kept: a flat head seeded
@@ -1337,12 +1327,26 @@ class Labeller:
         return None if won is None or _stray_rival(won[0], k, strays, hyps[0][0] + c.margin) else won
 
 
+def _transposed(base: IntArray, pairs: Sequence[tuple[int, int]]) -> IntArray:
+    """(1 + P, k): the placement `base` (k,), then it with each pair (i, j) of `pairs` exchanged."""
+    out = np.tile(base, (1 + len(pairs), 1))
+    for t, (i, j) in enumerate(pairs, start=1):
+        out[t, i], out[t, j] = base[j], base[i]
+    return out
+
+
 def _maps_agree(a: dict[int, int], b: dict[int, int]) -> bool:
     """Two marker → track maps place no marker on another track and no track as another marker."""
     tracks_a, tracks_b = {u: m for m, u in a.items()}, {u: m for m, u in b.items()}
     return all(a.get(m, u) == u for m, u in b.items()) and all(
         tracks_a.get(u, m) == m for u, m in tracks_b.items()
     )
+
+
+def _deviation_mm(where: FloatArray, a: IntArray, b: IntArray, expect: FloatArray) -> FloatArray:
+    """|distance − expected| of the pairs (a, b) of the positions `where` (M, 3): NaN where one end is unseen."""
+    diff = where[a] - where[b]
+    return np.asarray(np.abs(np.sqrt(np.einsum("ij,ij->i", diff, diff)) - expect))
 
 
 def _median(x: FloatArray) -> float:

@@ -629,8 +629,9 @@ class RigidBodyTracker:
         tracker's); when 0 or not increasing, frame indices at `rate_hz` time the filter."""
         if not self._models:
             return ()
+        res_all = _weight_residual_px(fused)  # each marker's residual as weighted (4. Weighted)
         if kernels.active():  # the usual frame set whole, compiled (None: it is not one)
-            done = self._compiled_step(fused, t_ns)
+            done = self._compiled_step(fused, t_ns, _EMPTY_F if res_all is None else res_all)
             if done is not None:
                 return done
         ok = np.isfinite(fused.p_mm).all(axis=1)
@@ -639,7 +640,6 @@ class RigidBodyTracker:
         points = fused.p_mm[rows]
         ids = fused.ids[rows]
         used = np.zeros(rows.size, dtype=bool)
-        res_all = _weight_residual_px(fused)
         res_px = None if res_all is None else res_all[rows]
         # a marker's weight in the pose (4. Weighted); NaN (a mode that gives no residual): the floor's
         self._weights = (
@@ -669,17 +669,17 @@ class RigidBodyTracker:
             poses.update(self._correct_quick(quick, timing, fused, t_ns, ids))
         return tuple(poses[m.body.name] for m in self._models)
 
-    def _compiled_step(self, fused: FusedFrame, t_ns: int) -> tuple[RigidBodyPose, ...] | None:
+    def _compiled_step(
+        self, fused: FusedFrame, t_ns: int, res: FloatArray
+    ) -> tuple[RigidBodyPose, ...] | None:
         """The usual frame set whole, compiled (`mvcap.kernels.rigid_track`: every body tracked and found in its
-        gate, step 1's clean case, then 4. Weighted and the filter): what `step`'s Python path gives, or None
-        (nothing changed) when the frame set needs it."""
+        gate, step 1's clean case, then 4. Weighted by `res` (N,; (0,): no weights)) and the filter): what `step`'s
+        Python path gives, or None (nothing changed) when the frame set needs it."""
         o = self.options
         if self._params is None or self._params[0] != self.rate_hz:
             params = (self.rate_hz, o.gate_mm, o.gate_growth_mm, o.max_gate_mm, FAST_ACCEPT * o.distance_tol_mm,
                       o.alpha, o.beta, o.alpha_rotation, RESIDUAL_FLOOR_PX**2, WEIGHT_SPREAD)  # fmt: skip
             self._params = (self.rate_hz, np.array(params, dtype=np.float64))
-        res = _weight_residual_px(fused)
-        res = _EMPTY_F if res is None else res
         bt = self._batch
         clock = (int(t_ns), int(fused.frame_index), _PREDICTED)
         out = kernels.rigid_track(

@@ -131,12 +131,15 @@ class NViewFusion(Births):
         cam = assign[rows].argmax(axis=1)  # the one camera with a blob
         blob = assign[rows, cam]
         cfg = self.config
+        var = self.sigma_px**2 + cfg.gate_floor_px**2  # a blob's pixel variance, as the 2D gate's
         if kernels.active():  # the compiled kernel; the code below is its reference
             self._stats["one_view"] = kernels.one_view_update(
-                (self.x, self.P), (fr.uv, fr.merged), (self._uv_pred, self._jt_pred), (rows, tracked, cam, blob),
-                (self.sigma_px**2 + cfg.gate_floor_px**2, cfg.one_view_chi2, cfg.one_view_clear,
-                 3.0 * cfg.gate_floor_px),
-            )  # fmt: skip
+                (self.x, self.P),
+                (fr.uv, fr.merged),
+                (self._uv_pred, self._jt_pred),
+                (rows, tracked, cam, blob),
+                (var, cfg.one_view_chi2, cfg.one_view_clear, 3.0 * cfg.gate_floor_px),
+            )
             return
         idx = tracked[rows]
         r = fr.uv[cam, blob] - self._uv_pred[rows, cam]  # (M, 2) px
@@ -145,21 +148,21 @@ class NViewFusion(Births):
         )  # (M, 3, 2)
         P = self.P[idx]
         PHT = P[:, :, :3] @ HT  # (M, 6, 2)
-        S = HT.transpose(0, 2, 1) @ PHT[:, :3] + (self.sigma_px**2 + self.config.gate_floor_px**2) * np.eye(2)
+        S = HT.transpose(0, 2, 1) @ PHT[:, :3] + var * np.eye(2)
         det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
         S_inv = (
             np.stack([S[:, 1, 1], -S[:, 0, 1], -S[:, 1, 0], S[:, 0, 0]], axis=1).reshape(-1, 2, 2)
             / det[:, None, None]
         )
         d2 = np.einsum("mi,mij,mj->m", r, S_inv, r)
-        ok = np.isfinite(d2) & (d2 <= self.config.one_view_chi2) & ~fr.merged[cam, blob]
-        if self.config.one_view_clear > 0:
+        ok = np.isfinite(d2) & (d2 <= cfg.one_view_chi2) & ~fr.merged[cam, blob]
+        if cfg.one_view_clear > 0:
             # ... and no other tracked marker predicts itself near that blob (a neighbour's, with no view here)
             other = np.linalg.norm(self._uv_pred[:, cam] - fr.uv[cam, blob][None], axis=2)  # (T, M)
             other[rows, np.arange(rows.size)] = np.inf
             near = np.nanmin(np.where(np.isfinite(other), other, np.inf), axis=0)
             own = np.linalg.norm(r, axis=1)
-            ok &= near > self.config.one_view_clear * own + 3.0 * self.config.gate_floor_px
+            ok &= near > cfg.one_view_clear * own + 3.0 * cfg.gate_floor_px
         if not ok.any():
             return
         idx, K, r, HT, P = idx[ok], (PHT @ S_inv)[ok], r[ok], HT[ok], P[ok]
