@@ -24,6 +24,7 @@ unobserved value and propagates.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
@@ -580,6 +581,19 @@ class Triangulator:
             self._gn = (np.ascontiguousarray(hess), np.ascontiguousarray(grad.T), np.ascontiguousarray(proj))
         return self._gn
 
+    def views_constants(
+        self, ridge_per_mm2: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float, float, FloatArray]:
+        """What `mvcap.kernels.triangulate_views` solves with: the DLT and Gauss–Newton constants, the image
+        offsets (V, 2), the ridge in the conditioned frame (`solve_weighted`'s), the spread mm, the centre mm."""
+        return (
+            *self._kernel_constants(),
+            self._offset,
+            ridge_per_mm2 * self.spread_mm**2,
+            self.spread_mm,
+            self.centre_mm,
+        )
+
     def _kernel_constants(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """The DLT (10, 5V) and the Gauss–Newton constants, as `mvcap.kernels.triangulate` takes them."""
         hess, grad, rows = self._gn_constants()
@@ -1024,7 +1038,7 @@ class Undistorter:
         if self._pinhole:  # divides by f as `Camera.undistort` does (not × 1/f), so both give the same bits
             cam = np.repeat(np.arange(len(parts)), counts)
             ideal = (np.concatenate(parts) - self._c_px[cam]) / self._f_px[cam]
-            return np.split(ideal, np.cumsum(counts)[:-1])
+            return _pieces(ideal, counts)
         if not (kernels.active() or self._newton_pays(sum(counts))):
             return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
         flat = np.concatenate(parts)  # (M, 2)
@@ -1050,10 +1064,16 @@ class Undistorter:
                 return [c.undistort(p) for c, p in zip(self.cameras, parts, strict=True)]
         if not all_seen:
             out[~seen] = np.nan
-        pieces = np.split(out, np.cumsum(counts)[:-1])
+        pieces = _pieces(out, counts)
         for i in self._via_cv2:
             pieces[i] = self.cameras[i].undistort(parts[i])
         return pieces
+
+
+def _pieces(flat: FloatArray, counts: list[int]) -> list[FloatArray]:
+    """`flat` (M, ...) cut into consecutive views of `counts` rows each (`np.split` at their sums, faster)."""
+    ends = list(itertools.accumulate(counts))
+    return [flat[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
 
 
 @lru_cache(maxsize=8)

@@ -399,6 +399,145 @@ def test_markers_one_camera_sees_are_corrected_as_the_reference_corrects_them(
 
 
 @pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])
+def test_nview_triangulation_with_outlier_rejection_is_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`triangulate_views` (Step 4) both ways on every batch a take asks for, tracked markers' and new
+    candidates': the same views kept, the same points within 1e-6 mm, the same errors and covariances; and
+    their summaries (consistent, views, RMS residual, camera bits) the same."""
+    import fusion.nview.mode as nview_mode
+    from fusion.nview import births
+    from fusion.nview.views import summarize, triangulate_views
+
+    rig, _labels, sets, rate = take()
+    seen = {"points": 0, "dropped": 0}
+
+    def checked(*args: Any) -> Any:
+        ref, out = both(lambda: triangulate_views(*args))
+        np.testing.assert_array_equal(out.used, ref.used)
+        np.testing.assert_allclose(out.X, ref.X, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(out.err, ref.err, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(out.cov, ref.cov, rtol=1e-6, atol=1e-9)
+        ref_s, out_s = both(lambda: summarize(ref, args[4], args[5]))  # consistent, views, RMS px, cameras
+        for o, r in zip(out_s, ref_s, strict=True):
+            np.testing.assert_allclose(o, r, rtol=1e-12, atol=0, equal_nan=True)
+        seen["points"] += len(ref.X)
+        seen["dropped"] += int((args[2] & np.isfinite(args[1][..., 0])).sum() - ref.used.sum())
+        return ref
+
+    monkeypatch.setattr(nview_mode, "triangulate_views", checked)
+    monkeypatch.setattr(births, "triangulate_views", checked)
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["points"] > 0 and seen["dropped"] > 0  # outliers were rejected
+
+
+@pytest.mark.parametrize("n_points", [6, 60], ids=["every-pair", "epipolar-pruned"])
+def test_candidate_ray_pairs_are_the_references(n_points: int) -> None:
+    """The cross lines of new candidates' ray pairs (Step 6a) both ways on the 8 paper cameras: markers in
+    view plus stray blobs, few enough for every pair and so many that the epipolar constraint prunes them."""
+    from fusion.nview.candidates import _PAIR_LIMIT, pair_candidates
+    from mvcap.geometry import CameraStack
+
+    rig = make_preset("paper")
+    cams = CameraStack.of(rig.cameras)
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-800, -800, 200], [800, 800, 1800], (n_points, 3))
+    cam_of, xn = [], []
+    for c, cam in enumerate(rig.cameras):
+        uv, _ = cv2.projectPoints(X, cv2.Rodrigues(cam.R)[0], cam.t_mm, cam.K, None)
+        uv = np.concatenate([uv[:, 0] + rng.normal(0, 0.3, (n_points, 2)), rng.uniform(0, 480, (3, 2))])
+        xn.append((uv - cams.c[c]) / cams.f[c])
+        cam_of += [c] * len(uv)
+    cam, norm = np.array(cam_of), np.concatenate(xn)
+    pairs = (len(cam) ** 2 - int((np.bincount(cam) ** 2).sum())) // 2
+    assert (pairs > _PAIR_LIMIT) == (n_points == 60)
+    ref, out = both(lambda: pair_candidates(cams, cam, norm, 10.0, 0.05, 100.0))
+    assert len(ref[0]) >= n_points
+    for r, o in zip(ref, out, strict=True):
+        np.testing.assert_allclose(o, r, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("take", [_mock_take, _dense_take], ids=["mock", "dense"])
+def test_merged_blobs_shared_and_the_noise_estimate_are_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    """`_share_merged` (two predicted markers in one merged blob) and `_adapt_sigma` (σ from the residuals)
+    both ways from one state, every frame set: the same blobs shared, the same split centroids, the same
+    uncertain flags, the same σ."""
+    rig, _labels, sets, rate = take()
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode: Any = tracker.mode
+    share, adapt = mode._share_merged, mode._adapt_sigma
+    seen = {"shared": 0, "sigma": 0}
+
+    def shared(fr: Any, tracked: np.ndarray, assign: np.ndarray, uv: np.ndarray) -> None:
+        a0, uv0, u0 = assign.copy(), uv.copy(), mode.uncertain.copy()
+        with kernels.use("numba"):
+            share(fr, tracked, assign, uv)
+        out = (assign.copy(), uv.copy(), mode.uncertain.copy())
+        assign[...], uv[...], mode.uncertain[...] = a0, uv0, u0
+        share(fr, tracked, assign, uv)  # the reference (the take runs under kernels.use("numpy"))
+        np.testing.assert_array_equal(out[0], assign)
+        np.testing.assert_allclose(out[1], uv, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(out[2], mode.uncertain)
+        seen["shared"] += int((assign != a0).sum())
+
+    def adapted(*args: Any) -> None:
+        sigma0 = mode.sigma_px
+        with kernels.use("numba"):
+            adapt(*args)
+        out, mode.sigma_px = mode.sigma_px, sigma0
+        adapt(*args)
+        assert out == pytest.approx(mode.sigma_px, rel=1e-12)
+        seen["sigma"] += out != sigma0
+
+    mode._share_merged, mode._adapt_sigma = shared, adapted
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    if take is _dense_take:
+        assert seen["shared"] > 0  # merged blobs were shared (σ stays on its floor there)
+    else:
+        assert seen["sigma"] > 0  # σ moved
+
+
+@pytest.mark.parametrize("take", [_mock_take, _bts_take], ids=["mock", "bts_gait9"])
+def test_nview_kalman_predict_and_update_are_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
+) -> None:
+    """`nview`'s filter steps both ways from one state, every frame set: the same states, covariances and
+    smoothed accelerations to 1e-9 (mm, mm/s, mm²)."""
+    rig, _labels, sets, rate = take()
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    mode: Any = tracker.mode
+    seen = {"predicted": 0, "updated": 0}
+
+    def checked(step: Callable[..., None], key: str) -> Callable[..., None]:
+        def run(*args: Any) -> None:
+            before = (mode.x.copy(), mode.P.copy(), mode.accel.copy())
+            with kernels.use("numba"):
+                step(*args)
+            out = (mode.x.copy(), mode.P.copy(), mode.accel.copy())
+            mode.x[...], mode.P[...], mode.accel[...] = before
+            step(*args)  # the reference (the take runs under kernels.use("numpy"))
+            for o, r in zip(out, (mode.x, mode.P, mode.accel), strict=True):
+                np.testing.assert_allclose(o, r, rtol=1e-12, atol=1e-9)
+            seen[key] += 1
+
+        return run
+
+    mode._predict = checked(mode._predict, "predicted")
+    mode._update = checked(mode._update, "updated")
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["predicted"] == len(sets) and seen["updated"] >= len(sets)
+
+
+@pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])
 def test_gating_and_assignment_give_the_references_blob_for_every_marker_and_camera(
     take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]],
 ) -> None:
@@ -409,8 +548,14 @@ def test_gating_and_assignment_give_the_references_blob_for_every_marker_and_cam
     seen = {"pairs": 0, "contested": 0}
 
     def checked(fr: object, tracked: np.ndarray) -> np.ndarray:
-        ref, out = both(lambda: assign_2d(fr, tracked))
+        def run() -> tuple[np.ndarray, ...]:
+            assign = assign_2d(fr, tracked)
+            return assign, mode._uv_pred, mode._jt_pred, mode._z_pred  # type: ignore[attr-defined]
+
+        (ref, *ref_pred), (out, *out_pred) = both(run)
         np.testing.assert_array_equal(out, ref)  # the same blob of every marker in every camera
+        for o, r in zip(out_pred, ref_pred, strict=True):  # the projections the later steps read
+            np.testing.assert_allclose(o, r, rtol=1e-12, atol=1e-9)
         seen["pairs"] += int((ref >= 0).sum())
         seen["contested"] += int(_gated(mode, fr, tracked).left.size)
         return np.asarray(ref)

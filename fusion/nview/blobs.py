@@ -53,33 +53,30 @@ class Frame:
         b_max = int(counts.max(initial=0))
         uv = np.full((n_cam, b_max, 2), np.nan)
         merged = np.zeros((n_cam, b_max), dtype=bool)
-        if b_max:
-            cam = np.repeat(np.arange(n_cam), counts)
-            slot = np.arange(cam.size) - np.repeat(np.cumsum(counts) - counts, counts)
-            uv[cam, slot] = np.concatenate(norm) * cams.f[cam] + cams.c[cam]
-            # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
-            flags = [b.merged for b in blobs]
-            if [f.size for f in flags] == counts.tolist():
-                merged[cam, slot] = np.concatenate(flags)
-            else:  # some camera sent no flags (or the wrong number): use those that fit
-                for c, (f, k) in enumerate(zip(flags, counts.tolist(), strict=True)):
-                    if k and f.size == k:
-                        merged[c, :k] = f
         whole = spread = None
-        if merged.any():
+        if not b_max:
+            return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, False, whole, spread)
+        cam = np.repeat(np.arange(n_cam), counts)
+        at = np.arange(cam.size) + np.repeat(np.arange(n_cam) * b_max - (np.cumsum(counts) - counts), counts)
+        uv.reshape(-1, 2)[at] = np.concatenate(norm) * cams.f[cam] + cams.c[cam]  # at: (camera, slot) flat
+        # Blobs flagged merged stay usable, with less weight (`merged_sigma_px`): their centroid is biased.
+        m = _per_blob([b.merged for b in blobs], counts, False).astype(bool)
+        merged.reshape(-1)[at] = m
+        any_merged = bool(m.any())
+        if any_merged:
+            # Halves of a split keep the double's roundness (< 1/split); a half of a blob a few pixels across
+            # is no marker's centroid.
+            round_ = _per_blob([b.roundness for b in blobs], counts, 0.0)
+            area = _per_blob([b.area_px for b in blobs], counts, np.inf)
             whole = np.zeros_like(merged)
-            for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
-                if k and b.roundness.size == k:  # halves of a split keep the double's roundness (< 1/split)
-                    whole[c, :k] = merged[c, :k] & (b.roundness * _SPLIT_ELONGATION > 1.0)
-                if k and b.area_px.size == k:  # a half of a blob a few pixels across is no marker's centroid
-                    whole[c, :k] |= merged[c, :k] & (b.area_px < split_min_area_px)
+            whole.reshape(-1)[at] = m & ((round_ * _SPLIT_ELONGATION > 1.0) | (area < split_min_area_px))
         # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
-        if any(len(b) and b.radius_px.size == len(b) for b in blobs):
+        radius = [b.radius_px for b in blobs]
+        sizes = [r.size for r in radius]
+        if sizes == counts.tolist() or any(n and n == k for n, k in zip(sizes, counts.tolist(), strict=True)):
             spread = np.full((n_cam, b_max, 3), np.nan)
-            for c, (b, k) in enumerate(zip(blobs, counts.tolist(), strict=True)):
-                if k and b.radius_px.size == k:
-                    spread[c, :k] = (b.radius_px**2 / 4)[:, None] * _DISC
-        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, bool(merged.any()), whole, spread)
+            spread.reshape(-1, 3)[at] = (_per_blob(radius, counts, np.nan) ** 2 / 4)[:, None] * _DISC
+        return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, any_merged, whole, spread)
 
     def raw_px(self) -> FloatArray:
         """The blobs' raw (distorted) centroids (C, B, 2), NaN-padded like `uv`."""
@@ -88,6 +85,15 @@ class Frame:
             xy = b.xy_px.reshape(-1, 2)
             px[c, : len(xy)] = xy
         return px
+
+
+def _per_blob(parts: list[FloatArray] | list[BoolArray], counts: IntArray, fill: float | bool) -> FloatArray:
+    """Every camera's per-blob field concatenated (M,); `fill` for a camera that sent none or the wrong
+    number of values."""
+    k = counts.tolist()
+    if [p.size for p in parts] == k:
+        return np.concatenate(parts)
+    return np.concatenate([p if p.size == n else np.full(n, fill) for p, n in zip(parts, k, strict=True)])
 
 
 def _key(cam: int | IntArray, px: FloatArray) -> IntArray:

@@ -12,6 +12,7 @@ from functools import lru_cache
 import numpy as np
 
 from fusion.nview.common import EYE3, FloatArray, IntArray, dot3, expand, norm3, pairs_of
+from mvcap import kernels
 from mvcap.geometry import CameraStack, midpoint_two_rays
 
 
@@ -29,7 +30,11 @@ def pair_candidates(
     d = (np.column_stack([xn, np.ones(len(xn))])[:, None, :] @ cams.R[cam_of])[:, 0]  # Rᵀ on rows: world
     d /= norm3(d)[:, None]
     per_cam = np.bincount(cam_of)
-    if (len(xn) ** 2 - int((per_cam**2).sum())) // 2 > _PAIR_LIMIT:
+    pruned = (len(xn) ** 2 - int((per_cam**2).sum())) // 2 > _PAIR_LIMIT
+    if kernels.active():  # the compiled cross lines; the code below is their reference
+        pairs = _epipolar_pairs(cams, cam_of, d, per_cam, max_gap_mm) if pruned else None
+        return kernels.ray_pairs(cams.centers_mm, (cam_of, d), pairs, (min_sin, max_gap_mm, min_depth_mm))
+    if pruned:
         i, j = _epipolar_pairs(cams, cam_of, d, per_cam, max_gap_mm)
     else:
         i, j = pairs_of(len(xn))

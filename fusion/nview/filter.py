@@ -11,6 +11,7 @@ import numpy as np
 
 from fusion.nview.common import EYE3, FloatArray, IntArray
 from fusion.nview.noise import BlobNoise
+from mvcap import kernels
 from mvcap.geometry import inv3
 
 
@@ -24,7 +25,9 @@ class KalmanSteps(BlobNoise):
         # A whipping limb: the white acceleration's σ follows the marker's own (smoothed) acceleration, so its
         # gate (from P) opens while it accelerates and closes again when it moves steadily.
         scale = self._accel_scale()
-        if a.all():
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            kernels.kf_predict((self.x, self.P), a, (F, Q), scale)
+        elif a.all():
             self.x = self.x @ FT
             self.P = F @ self.P @ FT + scale[:, None, None] * Q
         else:
@@ -68,6 +71,9 @@ class KalmanSteps(BlobNoise):
     def _update(self, idx: IntArray, z: FloatArray, R: FloatArray) -> None:
         """Step 8 with a covariance: Kalman update of markers `idx` with 3D measurements z (K, 3), R (K, 3, 3)."""
         if idx.size == 0:
+            return
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            kernels.kf_update((self.x, self.P, self.accel), self.since, (idx, z, R), 1.0 / self.rate_hz)
             return
         P = self.P[idx]
         S = P[:, :3, :3] + R

@@ -18,11 +18,9 @@ from fusion.nview.common import NEW, PREDICTED, SUBSYSTEM, BoolArray, FloatArray
 from fusion.nview.gating import assign_sparse, gate_px, hungarian_cameras
 from fusion.nview.views import (
     Views,
-    camera_mask,
     consistent,
     put_views,
-    rms_residual,
-    take_views,
+    summarize,
     triangulate_views,
 )
 from fusion.subsystem import GHOST_ID
@@ -94,7 +92,7 @@ class NViewFusion(Births):
         res = triangulate_views(self.cams, uv, has, w, thr, cfg.min_views)
         if cfg.refit_far:
             self._refit_far(tracked, uv, has, w, thr, res)
-        ok = consistent(res, thr, cfg.min_views)
+        ok, n_views, rms_px, mask = summarize(res, thr, cfg.min_views)
         # σ is one blob's noise, pooled as without doubles: their views weigh less in the fix, not in its model
         self._adapt_sigma(res, ok, w if double is None else self._weights(fr, assign)[0], fr.any_merged)
         ok &= self._rigid_agrees(tracked, res.X)
@@ -104,10 +102,10 @@ class NViewFusion(Births):
         self._update(idx, res.X[ok], res.cov[ok] + self._calib_cov)
         cls[idx] = np.where(self.since[idx] <= 1, SUBSYSTEM, NEW)
         self.since[idx] = 0
-        self.views[idx] = res.n_views[ok]
+        self.views[idx] = n_views[ok]
         self.blob_of[idx] = np.where(res.used[ok], assign[ok], -1)
-        self.residual_px[idx] = rms_residual(take_views(res, ok))
-        self.cam_mask[idx] = camera_mask(res.used[ok])
+        self.residual_px[idx] = rms_px[ok]
+        self.cam_mask[idx] = mask[ok]
         measured[idx] = True
         self._stats["rejected_views"] = int(has.sum() - res.used.sum())
         if cfg.one_view_chi2 > 0:
@@ -235,18 +233,23 @@ class NViewFusion(Births):
         cfg = self.config
         n_cam, n_blob = fr.usable.shape
         n_t = tracked.size
-        uv_pred, JT, z = self.cams.project_kc(self.x[tracked, :3], jacobian=True)  # (T, C, 2), (T, 3, 2C)
-        # S (T, C, 2, 2) = J P Jᵀ + var·I by its entries: (J P)ᵀ = P Jᵀ per marker in one matmul, then the
-        # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
-        MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
         var = self.sigma_px**2 + cfg.gate_floor_px**2
-        self._uv_pred, self._uv_rows, self._z_pred, self._jt_pred = uv_pred, tracked, z, JT
-        if kernels.active():  # the compiled kernel; the code below is its reference
+        if kernels.active():  # the compiled kernels; the code below is their reference
+            c = self.cams
+            uv_pred, JT, z, MT = kernels.project_gate(
+                self.x[tracked, :3], self.P[tracked, :3, :3], (c.A01, c.R2, c.A2, c.t01, c.t2, c.f2, c.c2)
+            )
+            self._uv_pred, self._uv_rows, self._z_pred, self._jt_pred = uv_pred, tracked, z, JT
             k = kernels.gate_assign(
                 fr.uv, uv_pred, MT, JT, z, var, cfg.gate_chi2, cfg.max_gate_px, cfg.min_depth_mm
             )
             hungarian_cameras(k.cams, k.rows, k.cols, k.costs, k.left, k.assign)
             return k.assign
+        uv_pred, JT, z = self.cams.project_kc(self.x[tracked, :3], jacobian=True)  # (T, C, 2), (T, 3, 2C)
+        # S (T, C, 2, 2) = J P Jᵀ + var·I by its entries: (J P)ᵀ = P Jᵀ per marker in one matmul, then the
+        # diagonal (a, d) and the off-diagonal b as column products with Jᵀ.
+        MT = self.P[tracked, :3, :3] @ JT  # (T, 3, 2C)
+        self._uv_pred, self._uv_rows, self._z_pred, self._jt_pred = uv_pred, tracked, z, JT
         p = MT * JT
         ad = (p[:, 0] + p[:, 1] + p[:, 2] + var).reshape(n_t, n_cam, 2)
         q = MT[:, :, 0::2] * JT[:, :, 1::2]  # (T, 3, C)
@@ -278,6 +281,13 @@ class NViewFusion(Births):
         if share <= 0 or fr.spread is None:
             return
         pred = self._uv_pred  # (T, C, 2)
+        if kernels.active():  # the compiled kernel; the code below is its reference
+            few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views
+            frame = (fr.merged, fr.uv, fr.spread)
+            kernels.share_merged(
+                (assign, uv), pred, frame, few, 4.0 * share * share, (tracked, self.uncertain)
+            )
+            return
         taken = (assign >= 0) & fr.merged[self._cam_index, np.maximum(assign, 0)]
         t_m, c_m = np.nonzero(taken)
         few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views  # the ones short of views

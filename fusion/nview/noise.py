@@ -7,12 +7,15 @@ the residuals. Not here: the triangulation that uses them (`fusion.nview.views`)
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from fusion.nview.blobs import Frame
 from fusion.nview.common import BoolArray, FloatArray, IntArray
 from fusion.nview.state import NViewState
 from fusion.nview.views import Views
+from mvcap import kernels
 
 
 class BlobNoise(NViewState):
@@ -41,7 +44,7 @@ class BlobNoise(NViewState):
         """Inverse variance, 1/px², and outlier threshold, px, of a blob of noise σ = `sigma_px`."""
         cfg = self.config
         w = sigma_px**-2
-        thr = np.clip(cfg.reproj_k_sigma * (1.0 / np.sqrt(w)), cfg.reproj_min_px, cfg.reproj_px)
+        thr = min(max(cfg.reproj_k_sigma * (1.0 / math.sqrt(w)), cfg.reproj_min_px), cfg.reproj_px)
         return w, float(thr)
 
     def _adapt_sigma(self, res: Views, ok: BoolArray, w: FloatArray, any_merged: bool) -> None:
@@ -49,12 +52,21 @@ class BlobNoise(NViewState):
         merged view (`any_merged`: the frame has some), smoothed over frames."""
         if not self.config.adapt_sigma:
             return
+        if kernels.active():  # the compiled sums; the code below is their reference
+            w_min = self.sigma_px**-2 * 0.999 if any_merged else None
+            dof, sq = kernels.sigma_sums(res.used, res.err, w, ok, w_min)
+            if dof >= 4:
+                self._set_sigma(sq / dof)
+            return
         if any_merged:
             ok = ok & np.all(~res.used | (w >= self.sigma_px**-2 * 0.999), axis=1)
         dof = int((2 * res.n_views[ok] - 3).sum())
         if dof < 4:
             return
         sq = np.nansum(np.where(res.used[ok], res.err[ok], 0.0) ** 2)
-        est = float(sq / dof)
+        self._set_sigma(float(sq / dof))
+
+    def _set_sigma(self, est: float) -> None:
+        """σ smoothed over frames towards this frame's estimate `est` (px²)."""
         self.sigma_px = float(np.sqrt(max(0.95 * self.sigma_px**2 + 0.05 * est, self.config.min_sigma_px**2)))
         self._stats["sigma_px"] = round(self.sigma_px, 4)

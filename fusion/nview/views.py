@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion.nview.common import BIG, BoolArray, FloatArray, IntArray
+from mvcap import kernels
 from mvcap.geometry import CameraStack
 
 
@@ -66,6 +67,10 @@ def triangulate_views(
     views any two agree: the outlier's pair then triangulates tens of mm off in depth). A point whose views
     still disagree keeps them; the caller rejects it by `consistent`.
     """
+    if prior is None and kernels.active():  # the compiled kernel; the code below is its reference
+        proj = (cams.A01, cams.t01, cams.A2, cams.t2, cams.f2, cams.c2)
+        const = cams.triangulator.views_constants(_RIDGE_PER_MM2)
+        return Views(*kernels.triangulate_views(uv, used, (w, thr_px), min_keep, const, proj))
     used = used & np.isfinite(uv[..., 0]) & np.isfinite(uv[..., 1])
     res = solve_points(cams, uv, used, w)
     for _ in range(uv.shape[1]):
@@ -118,6 +123,15 @@ def consistent(res: Views, thr_px: FloatArray, min_views: int) -> BoolArray:
         (res.n_views >= min_views) & (worst_ratio(res, thr_px) <= 1.0) & np.isfinite(res.X[:, 0]),
         dtype=np.bool_,
     )
+
+
+def summarize(
+    res: Views, thr_px: FloatArray, min_views: int
+) -> tuple[BoolArray, IntArray, FloatArray, IntArray]:
+    """Of every point (K,): `consistent`, its views used, `rms_residual` px and `camera_mask`, in one pass."""
+    if kernels.active():  # the compiled pass; the code below is its reference
+        return kernels.views_summary(res.used, res.err, res.X, thr_px, min_views)
+    return consistent(res, thr_px, min_views), res.n_views, rms_residual(res), camera_mask(res.used)
 
 
 def rms_residual(res: Views) -> FloatArray:

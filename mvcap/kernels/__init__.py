@@ -3,9 +3,13 @@
 Owns which backend runs the per-frame-set work and the typed entry points the stages call:
 - detection of one frame (`detect_frame`: components and every blob, the batched and the slow path's);
 - undistortion of many cameras' points (`undistort`, Newton per point);
-- the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`);
-- `nview`'s gating and per-camera assignment, Steps 2–3 (`gate_assign`), and its blobs that hold two markers
+- the conditioned N-view DLT with its Gauss–Newton step and covariance (`triangulate`), and `nview`'s N-view
+  triangulation with outlier rejection, Step 4 (`triangulate_views`), and the cross lines of its new
+  candidates' ray pairs, Step 6a (`ray_pairs`);
+- `nview`'s projection of its tracked markers with the Jacobians (`project_gate`), its gating and per-camera
+  assignment, Steps 2–3 (`gate_assign`), and its blobs that hold two markers
   (`double_blobs`);
+- `nview`'s constant-velocity Kalman filter, predict and update (`kf_predict`, `kf_update`);
 - the paper's α-β filter, Eqs. (2)–(7) (`ab_predict`, `ab_update`);
 - nview's re-identification: the pairs' distance statistics, the lost markers carried by their rigid
   partners and the marker-set cost of a candidate (`pair_stats`, `follow_anchors`, `rigid_cost`);
@@ -270,7 +274,89 @@ def triangulate(
     return out, (cov if mode == 2 else None)
 
 
+def triangulate_views(
+    uv: FloatArray,
+    used: BoolArray,
+    weights: tuple[FloatArray, FloatArray],
+    min_keep: int,
+    triangulator: tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float, float, FloatArray],
+    projection: tuple[FloatArray, ...],
+) -> tuple[FloatArray, BoolArray, FloatArray, FloatArray]:
+    """`fusion.nview.views.triangulate_views` without a prior: points (K) seen in views uv (K, C, 2) px,
+    `used` (K, C), `weights` their inverse variances (K, C) 1/px² and thresholds (K, C) px. `triangulator`:
+    `mvcap.geometry.Triangulator.views_constants`; `projection`: a `CameraStack`'s A01, t01, A2, t2, f2, c2.
+    → X (K, 3) mm, the views used (K, C), their reprojection errors (K, C) px (NaN where not used) and the
+    covariances (K, 3, 3) mm²."""
+    w, thr = weights
+    k, n_cam = used.shape
+    X, err, cov = np.empty((k, 3)), np.empty((k, n_cam)), np.empty((k, 3, 3))
+    out = np.array(used, dtype=np.bool_, order="C")  # the kernel drops views in place
+    _k().triangulate_views(
+        np.ascontiguousarray(uv, dtype=np.float64), out, np.ascontiguousarray(w, dtype=np.float64),
+        np.ascontiguousarray(thr, dtype=np.float64), int(min_keep), triangulator, projection, X, cov, err,
+    )  # fmt: skip
+    return X, out, err, cov
+
+
+def views_summary(
+    used: BoolArray, err: FloatArray, X: FloatArray, thr: FloatArray, min_views: int
+) -> tuple[BoolArray, IntArray, FloatArray, IntArray]:
+    """`fusion.nview.views.summarize` of points X (K, 3) mm seen in views `used` (K, C) with errors `err` and
+    thresholds `thr` (K, C) px: consistent (K,), views used (K,), RMS error (K,) px, camera bits (K,)."""
+    k = used.shape[0]
+    ok, n, rms, mask = np.empty(k, np.bool_), np.empty(k, np.int64), np.empty(k), np.empty(k, np.int64)
+    _k().views_summary(
+        np.ascontiguousarray(used, dtype=np.bool_), np.ascontiguousarray(err, dtype=np.float64),
+        np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(thr, dtype=np.float64), int(min_views),
+        ok, n, rms, mask,
+    )  # fmt: skip
+    return ok, n, rms, mask
+
+
+def ray_pairs(
+    centers_mm: FloatArray,
+    rays: tuple[IntArray, FloatArray],
+    pairs: tuple[IntArray, IntArray] | None,
+    limits: tuple[float, float, float],
+) -> tuple[FloatArray, FloatArray, IntArray, IntArray]:
+    """`fusion.nview.candidates.pair_candidates`' cross lines: `rays` the cameras (G,) and unit directions
+    (G, 3) of the free blobs, from the cameras' centres (C, 3) mm; of every pair i < j in different cameras
+    (`pairs` None) or of the given pairs (E,) each; `limits` min sin of their angle, max gap mm, min depth mm.
+    → the kept pairs' midpoints (M, 3) mm, gaps (M,) mm, and i, j (M,), in pair order."""
+    cam_of, d = rays
+    per_cam = np.bincount(cam_of)
+    n = (cam_of.size**2 - int((per_cam * per_cam).sum())) // 2 if pairs is None else pairs[0].size
+    i_in, j_in = (_NO_INDEX, _NO_INDEX) if pairs is None else pairs
+    X, gap = np.empty((n, 3)), np.empty(n)
+    i_out, j_out = np.empty(n, np.int64), np.empty(n, np.int64)
+    m = _k().ray_pairs(
+        centers_mm, np.ascontiguousarray(cam_of, dtype=np.int64), np.ascontiguousarray(d, dtype=np.float64),
+        np.ascontiguousarray(i_in, dtype=np.int64), np.ascontiguousarray(j_in, dtype=np.int64), pairs is None,
+        *(float(v) for v in limits), X, gap, i_out, j_out,
+    )  # fmt: skip
+    return X[:m], gap[:m], i_out[:m], j_out[:m]
+
+
+_NO_INDEX = np.zeros(0, np.int64)
+
+
 # -- gating and assignment -----------------------------------------------------------------------------------
+def project_gate(
+    X: FloatArray, P: FloatArray, stack: tuple[FloatArray, ...]
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Points X (T, 3) mm with position covariances P (T, 3, 3) into the cameras of `stack` (a `CameraStack`'s
+    A01, R2, A2, t01, t2, f2, c2): ideal pixels (T, C, 2), Jᵀ (T, 3, 2C), depths (T, C) mm and P Jᵀ (T, 3, 2C),
+    as `CameraStack.project_kc(X, jacobian=True)` and `P @ Jᵀ` give them."""
+    n_t, n_cam = len(X), stack[2].shape[1]
+    uv, z = np.empty((n_t, n_cam, 2)), np.empty((n_t, n_cam))
+    JT, MT = np.empty((n_t, 3, 2 * n_cam)), np.empty((n_t, 3, 2 * n_cam))
+    _k().project_gate(
+        np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(P, dtype=np.float64),
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in stack), uv, JT, z, MT,
+    )  # fmt: skip
+    return uv, JT, z, MT
+
+
 class GatedEdges(NamedTuple):
     """`gate_assign`'s result: the gated (marker row, camera, blob) edges (E,) each and their costs
     d² + log det S (E,), in (row, camera, blob) order; the assignment (T, C) (-1 = none) of every camera the
@@ -396,6 +482,43 @@ def double_blobs(
     return double if found else None
 
 
+def share_merged(
+    views: tuple[IntArray, FloatArray],
+    pred_px: FloatArray,
+    frame: tuple[BoolArray, FloatArray, FloatArray],
+    few: BoolArray,
+    lim: float,
+    flags: tuple[IntArray, BoolArray],
+) -> None:
+    """`fusion.nview.mode.NViewFusion._share_merged` in place on `views` assign (T, C) and uv (T, C, 2) and on
+    `flags`' uncertain (n,) (the tracked markers' slots (T,) first): `pred_px` their predictions (T, C, 2),
+    `frame` the blobs' merged flags (C, B), centroids (C, B, 2) px and disc moments (C, B, 3) px², `few` (T,)
+    the markers short of views, `lim` the d² bound."""
+    assign, uv = views
+    merged, centroid, spread = frame
+    tracked, uncertain = flags
+    _k().share_merged(
+        assign, uv, np.ascontiguousarray(pred_px, dtype=np.float64), np.ascontiguousarray(merged, dtype=np.bool_),
+        np.ascontiguousarray(centroid, dtype=np.float64), np.ascontiguousarray(spread, dtype=np.float64),
+        np.ascontiguousarray(few, dtype=np.bool_), float(lim), np.ascontiguousarray(tracked, dtype=np.int64),
+        uncertain,
+    )  # fmt: skip
+
+
+def sigma_sums(
+    used: BoolArray, err: FloatArray, w: FloatArray, ok: BoolArray, w_min: float | None
+) -> tuple[int, float]:
+    """`fusion.nview.noise.BlobNoise._adapt_sigma`'s degrees of freedom and Σ r² (px²) over the points `ok`
+    (K,) of views `used` (K, C) with errors `err` px and weights `w` (K, C); with `w_min`, only points whose
+    used views all weigh ≥ it."""
+    dof, sq = _k().sigma_sums(
+        np.ascontiguousarray(used, dtype=np.bool_), np.ascontiguousarray(err, dtype=np.float64),
+        np.ascontiguousarray(w, dtype=np.float64), np.ascontiguousarray(ok, dtype=np.bool_), w_min is not None,
+        float(w_min or 0.0),
+    )  # fmt: skip
+    return int(dof), float(sq)
+
+
 def one_view_update(
     state: tuple[FloatArray, FloatArray],
     frame: tuple[FloatArray, BoolArray],
@@ -424,6 +547,33 @@ def one_view_update(
     if Pc is not P:
         P[...] = Pc
     return count
+
+
+# -- nview's Kalman filter -----------------------------------------------------------------------------------
+def kf_predict(state: tuple[FloatArray, FloatArray], alive: BoolArray, model: tuple[FloatArray, FloatArray],
+               scale: FloatArray) -> None:  # fmt: skip
+    """`fusion.nview.filter.KalmanSteps._predict`'s x ← F x, P ← F P Fᵀ + scale Q in place on `state` x (n, 6),
+    P (n, 6, 6) for the `alive` (n,) markers; `model` F and Q (6, 6), `scale` (n,) Q's factor per marker."""
+    x, P = state
+    F, Q = model
+    _k().kf_predict(x, P, np.ascontiguousarray(alive, dtype=np.bool_), F, Q, np.ascontiguousarray(scale))
+
+
+def kf_update(
+    state: tuple[FloatArray, FloatArray, FloatArray],
+    since: IntArray,
+    measurement: tuple[IntArray, FloatArray, FloatArray],
+    dt_s: float,
+) -> None:
+    """`fusion.nview.filter.KalmanSteps._update` in place on `state` x (n, 6), P (n, 6, 6), the smoothed
+    acceleration (n, 3): `measurement` the markers idx (K,), points z (K, 3) mm and covariances R (K, 3, 3);
+    `since` (n,) frames since each was last measured, `dt_s` one frame."""
+    x, P, accel = state
+    idx, z, R = measurement
+    _k().kf_update(
+        x, P, accel, np.ascontiguousarray(since, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
+        np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64), float(dt_s),
+    )  # fmt: skip
 
 
 # -- the α-β filter ------------------------------------------------------------------------------------------
@@ -713,9 +863,19 @@ def _load_every_kernel() -> None:
     coef = np.zeros((5, 2, 1))
     for refine, w in ((False, None), (True, None), (True, np.zeros((1, 2)))):
         triangulate(consts, coef, (1.0, np.zeros(3)), refine, w, 0.0)
+    views = (*consts, np.zeros((2, 2)), 0.0, 1.0, np.zeros(3))
+    ones2 = np.ones((1, 2))
+    projection = (np.ones((3, 4)), np.ones(4), np.ones((3, 2)), np.ones(2), np.ones(4), np.ones(4))
+    triangulate_views(np.ones((1, 2, 2)), np.ones((1, 2), np.bool_), (ones2, ones2), 2, views, projection)
+    views_summary(np.ones((1, 2), np.bool_), ones2, np.ones((1, 3)), ones2, 2)
+    rays = (np.arange(2, dtype=np.int64), np.eye(3)[:2].copy())
+    for pairs in (None, (np.zeros(1, np.int64), np.ones(1, np.int64))):
+        ray_pairs(np.eye(3), rays, pairs, (1e-3, 10.0, 0.0))
     uv = np.array([[[1.0, 1.0], [1.2, 1.0], [np.nan, np.nan]]])  # (1, 3, 2): a conflict, a NaN blob
     JT = np.ones((2, 3, 2))
     gate_assign(uv, np.ones((2, 1, 2)), JT, JT, np.full((2, 1), 10.0), 1.0, 9.0, 5.0, 1.0)
+    project_gate(np.ones((2, 3)), np.ones((2, 3, 3)), (np.ones((3, 2)), np.ones((3, 2)), np.ones((3, 1)),
+                 *(np.ones(n) for n in (2, 1, 2, 2))))  # fmt: skip
     pidx = np.array([[6, 0, 1, 2], [0, 6, 3, 4], [1, 3, 6, 5], [2, 4, 5, 6]], dtype=np.int64)
     pidx.flags.writeable = False  # as `fusion.nview.common.pair_index` hands it over
     stats = (pidx, np.full(7, 30.0), np.ones(7), np.ones(7))
@@ -728,9 +888,18 @@ def _load_every_kernel() -> None:
                    np.zeros(4, np.int64), 0), stats, (20, 12.0, 0.0, 1.0, 25.0, 4.0, 3))  # fmt: skip
     double_blobs(np.ones((2, 1, 2)), np.ones((2, 1, 3)), np.array([[0, -1]]), (np.ones((1, 2, 2)), np.ones((1, 2))),
                  (4.0, 4.0, 0.0))  # fmt: skip
+    share_merged((np.array([[0, -1], [-1, 0]]), np.ones((2, 2, 2))), np.ones((2, 2, 2)),
+                 (np.ones((2, 1), np.bool_), np.ones((2, 1, 2)), np.ones((2, 1, 3))), np.ones(2, np.bool_), 4.0,
+                 (np.arange(2), np.zeros(2, np.bool_)))  # fmt: skip
+    for w_min in (None, 1.0):
+        sigma_sums(np.ones((1, 2), np.bool_), np.ones((1, 2)), np.ones((1, 2)), np.ones(1, np.bool_), w_min)
     one_view_update((np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1))), (np.ones((2, 1, 2)), np.zeros((2, 1), np.bool_)),
                     (np.zeros((2, 2, 2)), np.ones((2, 3, 4))), (np.zeros(1, np.int64), np.arange(2), np.zeros(1, np.int64),
                     np.zeros(1, np.int64)), (1.0, 9.0, 3.0, 3.0))  # fmt: skip
+    x6, p6, eye6 = np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1)), np.eye(6)
+    kf_predict((x6, p6), np.ones(2, np.bool_), (eye6, eye6), np.ones(2))
+    kf_update((x6, p6, np.zeros((2, 3))), np.zeros(2, np.int64), (np.zeros(1, np.int64), np.zeros((1, 3)),
+              np.tile(np.eye(3), (1, 1, 1))), 0.01)  # fmt: skip
     z = np.zeros((1, 3))
     state = tuple(z.copy() for _ in range(6))
     ab_predict(state, 0.01, True)

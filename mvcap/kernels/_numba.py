@@ -689,6 +689,373 @@ def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, c
             out[n, i] = X[i] * spread + centre[i]
 
 
+@njit(**_JIT)
+def _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, hess, grad):
+    """`fusion.nview.views.solve_points` for point k on its `used[k]` views: the conditioned DLT, one weighted
+    Gauss–Newton step and the covariance into X[k], cov[k] (`triangulate` mode 2 on one point), then each used
+    view's reprojection error into err[k] (NaN elsewhere)."""
+    dlt, hess_c, grad_c, rows, offset, ridge, spread, centre = tri
+    A01, t01, A2, t2, f2, c2 = proj
+    V = uv.shape[1]
+    for v in range(V):
+        if used[k, v]:
+            x, y = uv[k, v, 0] - offset[v, 0], uv[k, v, 1] - offset[v, 1]
+            coef[0, v, 0], coef[1, v, 0], coef[2, v, 0], coef[3, v, 0], coef[4, v, 0] = (
+                x * x,
+                y * y,
+                x,
+                y,
+                1.0,
+            )
+            wk[0, v] = w[k, v]
+        else:
+            for r in range(5):
+                coef[r, v, 0] = 0.0
+            wk[0, v] = 0.0
+    S[:] = 0.0
+    for r5 in range(5):
+        for v in range(V):
+            c = coef[r5, v, 0]
+            if c != 0.0:
+                for r in range(10):
+                    S[r] += dlt[r, r5 * V + v] * c
+    det = _cofactors(S, cof)
+    if S[9] < 1.5:
+        det = np.nan
+    for i in range(3):
+        Xc[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
+    _gn_system(Xc, coef, 0, wk, hess_c, grad_c, rows, hess, grad)
+    hess[0] += ridge
+    hess[3] += ridge
+    hess[5] += ridge
+    det = _cofactors(hess, cof)
+    for i in range(3):
+        Xc[i] += (cof[_ADJ[i][0]] * grad[0] + cof[_ADJ[i][1]] * grad[1] + cof[_ADJ[i][2]] * grad[2]) / det
+    s2 = spread * spread
+    for i in range(3):
+        for j in range(3):
+            cov[k, i, j] = cof[_ADJ[i][j]] / det * s2
+    for i in range(3):
+        X[k, i] = Xc[i] * spread + centre[i]
+    for v in range(V):  # `CameraStack.project_kc`: ideal pixels of X in every used view
+        if not used[k, v]:
+            err[k, v] = np.nan
+            continue
+        z = X[k, 0] * A2[0, v] + X[k, 1] * A2[1, v] + X[k, 2] * A2[2, v] + t2[v]
+        iz = 1.0 / z
+        e2 = 0.0
+        for a in range(2):
+            col = 2 * v + a
+            q = (X[k, 0] * A01[0, col] + X[k, 1] * A01[1, col] + X[k, 2] * A01[2, col] + t01[col]) * iz
+            d = q * f2[col] + c2[col] - uv[k, v, a]
+            e2 += d * d
+        err[k, v] = math.sqrt(e2)
+
+
+@njit(**_JIT)
+def triangulate_views(uv, used, w, thr, min_keep, tri, proj, X, cov, err):
+    """`fusion.nview.views.triangulate_views` without a prior, in place on `used` (K, C) and into X (K, 3),
+    cov (K, 3, 3), err (K, C): each point solved on its finite used views, and while one reprojects beyond
+    its threshold `thr` and more than `min_keep` remain, the worst view (ratio err / thr; ties: the lower
+    camera; NaN errors never chosen) is dropped and the point solved again (§V: the wrong position is
+    eliminated)."""
+    K, V = uv.shape[0], uv.shape[1]
+    coef = np.zeros((5, V, 1))
+    wk = np.zeros((1, V))
+    S = np.empty(10)
+    cof = np.empty(6)
+    Xc = np.empty(3)
+    hess = np.empty(6)
+    grad = np.empty(3)
+    for k in range(K):
+        n = 0
+        for v in range(V):
+            used[k, v] = used[k, v] and np.isfinite(uv[k, v, 0]) and np.isfinite(uv[k, v, 1])
+            n += used[k, v]
+        _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, hess, grad)
+        for _ in range(V):
+            worst, top = -1, -1.0
+            for v in range(V):
+                if used[k, v]:
+                    ratio = err[k, v] / thr[k, v]
+                    if ratio > top:  # NaN never compares greater (np.fmax and nanargmax skip it)
+                        worst, top = v, ratio
+            if not (top > 1.0 and n > min_keep):
+                break
+            used[k, worst] = False
+            n -= 1
+            _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, hess, grad)
+
+
+@njit(**_JIT)
+def ray_pairs(origin, cam_of, d, i_in, j_in, all_pairs, min_sin, max_gap, min_depth, X, gap, i_out, j_out):
+    """`fusion.nview.candidates.pair_candidates`' cross lines (`mvcap.geometry.midpoint_two_rays`): of the ray
+    pairs i < j of different cameras (`all_pairs`) or of the pairs (i_in, j_in), those whose gap is ≤ `max_gap`
+    with both feet beyond `min_depth`, in pair order into X (E, 3), gap, i_out, j_out (E,). Returns E."""
+    G = cam_of.shape[0]
+    n_in = i_in.shape[0]
+    total = G * (G - 1) // 2 if all_pairs else n_in
+    m = 0
+    a_i, b_i = 0, 0
+    for e in range(total):
+        if all_pairs:
+            if e == 0:
+                a_i, b_i = 0, 1
+            else:
+                b_i += 1
+                if b_i == G:
+                    a_i += 1
+                    b_i = a_i + 1
+            if cam_of[a_i] == cam_of[b_i]:
+                continue
+            i, j = a_i, b_i
+        else:
+            i, j = i_in[e], j_in[e]
+        ci, cj = cam_of[i], cam_of[j]
+        w0 = origin[ci, 0] - origin[cj, 0]
+        w1 = origin[ci, 1] - origin[cj, 1]
+        w2 = origin[ci, 2] - origin[cj, 2]
+        a = d[i, 0] * d[i, 0] + d[i, 1] * d[i, 1] + d[i, 2] * d[i, 2]
+        b = d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1] + d[i, 2] * d[j, 2]
+        c = d[j, 0] * d[j, 0] + d[j, 1] * d[j, 1] + d[j, 2] * d[j, 2]
+        dd = d[i, 0] * w0 + d[i, 1] * w1 + d[i, 2] * w2
+        ee = d[j, 0] * w0 + d[j, 1] * w1 + d[j, 2] * w2
+        ac = a * c
+        den = ac - b * b
+        if not den > ac * (min_sin * min_sin):  # near-parallel rays: NaN there, never kept
+            continue
+        s = (b * ee - c * dd) / den
+        t = (a * ee - b * dd) / den
+        if not (s > min_depth and t > min_depth):
+            continue
+        g2 = 0.0
+        for k in range(3):
+            p1 = origin[ci, k] + s * d[i, k]
+            p2 = origin[cj, k] + t * d[j, k]
+            X[m, k] = (p1 + p2) * 0.5
+            g2 += (p1 - p2) * (p1 - p2)
+        g = math.sqrt(g2)
+        if not g <= max_gap:
+            continue
+        gap[m], i_out[m], j_out[m] = g, i, j
+        m += 1
+    return m
+
+
+@njit(**_JIT)
+def project_gate(X, P, A01, R2, A2, t01, t2, f2, c2, uv, JT, z, MT):
+    """`mvcap.geometry.CameraStack.project_kc` with its Jacobian for points X (T, 3) into uv (T, C, 2), JT
+    (T, 3, 2C), z (T, C), and MT = P Jᵀ (T, 3, 2C) for their position covariances P (T, 3, 3): what
+    `fusion.nview.mode.NViewFusion._assign_2d` gates with."""
+    T, C = z.shape
+    for k in range(T):
+        for c in range(C):
+            zz = X[k, 0] * A2[0, c] + X[k, 1] * A2[1, c] + X[k, 2] * A2[2, c] + t2[c]
+            z[k, c] = zz
+            iz = 1.0 / zz
+            for a in range(2):
+                col = 2 * c + a
+                xy = (X[k, 0] * A01[0, col] + X[k, 1] * A01[1, col] + X[k, 2] * A01[2, col] + t01[col]) * iz
+                uv[k, c, a] = xy * f2[col] + c2[col]
+                fz = f2[col] * iz
+                for r in range(3):
+                    JT[k, r, col] = fz * (A01[r, col] - xy * R2[r, col])
+        for r in range(3):
+            for col in range(2 * C):
+                MT[k, r, col] = (
+                    P[k, r, 0] * JT[k, 0, col] + P[k, r, 1] * JT[k, 1, col] + P[k, r, 2] * JT[k, 2, col]
+                )
+
+
+@njit(**_JIT)
+def sigma_sums(used, err, w, ok, any_merged, w_min):
+    """`fusion.nview.noise.BlobNoise._adapt_sigma`'s sums over the points `ok` (K,) (with `any_merged`, only
+    those whose used views all weigh ≥ `w_min`): the degrees of freedom Σ (2N − 3) and Σ r² of the used views'
+    finite errors."""
+    dof = 0
+    sq = 0.0
+    for k in range(used.shape[0]):
+        if not ok[k]:
+            continue
+        if any_merged:
+            light = False
+            for v in range(used.shape[1]):
+                if used[k, v] and not w[k, v] >= w_min:
+                    light = True
+            if light:
+                continue
+        n = 0
+        for v in range(used.shape[1]):
+            if used[k, v]:
+                n += 1
+                e = err[k, v]
+                if np.isfinite(e):
+                    sq += e * e
+        dof += 2 * n - 3
+    return dof, sq
+
+
+@njit(**_JIT)
+def share_merged(assign, uv, pred, merged, centroid, spread, few, lim, tracked, uncertain):
+    """`fusion.nview.mode.NViewFusion._share_merged` in place on `assign` (T, C), `uv` (T, C, 2) and
+    `uncertain` (n,): each marker with `few` views and no blob in a camera takes the nearest merged blob
+    (flags `merged` (C, B)) another marker took there whose disc moments `spread` (C, B, 3) hold its
+    prediction within d² ≤ `lim`; one sharer per blob (the first marker); both get the centroid shifted by
+    their own offset from the pair's mean prediction."""
+    T, C = assign.shape
+    takers = np.empty((C, T), np.int64)  # each camera's rows that took a merged blob, ascending
+    n_takers = np.zeros(C, np.int64)
+    for t in range(T):
+        for c in range(C):
+            b = assign[t, c]
+            if b >= 0 and merged[c, b]:
+                takers[c, n_takers[c]] = t
+                n_takers[c] += 1
+    best = np.full((T, C), -1, np.int64)  # the taker (row) whose blob each (marker, camera) would share
+    for tx in range(T):
+        if not few[tx]:
+            continue
+        for c in range(C):
+            if assign[tx, c] >= 0:
+                continue
+            top = np.inf
+            for q in range(n_takers[c]):
+                tj = takers[c, q]
+                b = assign[tj, c]
+                sxx, sxy, syy = spread[c, b, 0], spread[c, b, 1], spread[c, b, 2]
+                det = sxx * syy - sxy * sxy
+                r0 = pred[tx, c, 0] - centroid[c, b, 0]
+                r1 = pred[tx, c, 1] - centroid[c, b, 1]
+                d2 = (syy * r0 * r0 - 2 * sxy * r0 * r1 + sxx * r1 * r1) / det
+                if det > 0 and d2 <= lim and d2 < top:
+                    best[tx, c], top = tj, d2
+    claimed = np.zeros((T, C), np.bool_)  # (taker, camera): its blob has its sharer
+    for tx in range(T):
+        for c in range(C):
+            tj = best[tx, c]
+            if tj < 0 or claimed[tj, c]:
+                continue
+            claimed[tj, c] = True
+            b = assign[tj, c]
+            assign[tx, c] = b
+            for a in range(2):
+                mid = 0.5 * (pred[tx, c, a] + pred[tj, c, a])
+                uv[tx, c, a] = centroid[c, b, a] + (pred[tx, c, a] - mid)
+                uv[tj, c, a] = centroid[c, b, a] + (pred[tj, c, a] - mid)
+            uncertain[tracked[tx]] = True
+            uncertain[tracked[tj]] = True
+
+
+@njit(**_JIT)
+def views_summary(used, err, X, thr, min_views, ok, n_views, rms, mask):
+    """`fusion.nview.views.summarize` into ok, n_views, rms, mask (K,): `consistent` (≥ `min_views` views, all
+    within their thresholds `thr`, a finite point), the views used, their RMS error (`rms_residual`, NaN where
+    none is finite) and their camera bits (`camera_mask`)."""
+    for k in range(used.shape[0]):
+        n, n_fin, worst, sq, bits = 0, 0, -1.0, 0.0, 0
+        for v in range(used.shape[1]):
+            if not used[k, v]:
+                continue
+            n += 1
+            bits |= 1 << v
+            e = err[k, v]
+            r = e / thr[k, v]
+            if np.isnan(r):
+                worst = np.inf  # a used view without an error fails (`worst_ratio`)
+            elif r > worst:
+                worst = r
+            if np.isfinite(e):
+                n_fin += 1
+                sq += e * e
+        n_views[k] = n
+        mask[k] = bits
+        rms[k] = math.sqrt(sq / n_fin) if n_fin > 0 else np.nan
+        ok[k] = n >= min_views and worst <= 1.0 and np.isfinite(X[k, 0])
+
+
+# -- nview's constant-velocity Kalman filter (reference: fusion.nview.filter.KalmanSteps) -------------------
+
+
+@njit(**_JIT)
+def kf_predict(x, P, alive, F, Q, scale):
+    """x ← F x, P ← F P Fᵀ + scale Q in place for the `alive` markers (x (n, 6), P (n, 6, 6))."""
+    xo = np.empty(6)
+    FP = np.empty((6, 6))
+    for i in range(x.shape[0]):
+        if not alive[i]:
+            continue
+        for r in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += x[i, k] * F[r, k]
+            xo[r] = acc
+        x[i, :] = xo
+        for r in range(6):
+            for c in range(6):
+                acc = 0.0
+                for k in range(6):
+                    acc += F[r, k] * P[i, k, c]
+                FP[r, c] = acc
+        for r in range(6):
+            for c in range(6):
+                acc = 0.0
+                for k in range(6):
+                    acc += FP[r, k] * F[c, k]
+                P[i, r, c] = acc + scale[i] * Q[r, c]
+
+
+@njit(**_JIT)
+def kf_update(x, P, accel, since, idx, z, R, dt):
+    """Markers `idx` (K,) updated with 3D measurements z (K, 3), R (K, 3, 3) in place: K = P Hᵀ S⁻¹ (S = P₃₃ +
+    R, inverted by its adjugate), x += K (z − x₃), P ← sym(P − K P₃·); the smoothed acceleration follows the
+    velocity's change where the marker was measured in the previous frame too, else resets."""
+    S = np.empty(9)
+    Si = np.empty((3, 3))
+    Kg = np.empty((6, 3))
+    Pn = np.empty((6, 6))
+    v_old = np.empty(3)
+    for m in range(idx.shape[0]):
+        i = idx[m]
+        for r in range(3):
+            for c in range(3):
+                S[3 * r + c] = P[i, r, c] + R[m, r, c]
+        a0 = S[4] * S[8] - S[5] * S[7]
+        a1 = S[2] * S[7] - S[1] * S[8]
+        a2 = S[1] * S[5] - S[2] * S[4]
+        a3 = S[5] * S[6] - S[3] * S[8]
+        a4 = S[0] * S[8] - S[2] * S[6]
+        a5 = S[2] * S[3] - S[0] * S[5]
+        a6 = S[3] * S[7] - S[4] * S[6]
+        a7 = S[1] * S[6] - S[0] * S[7]
+        a8 = S[0] * S[4] - S[1] * S[3]
+        det = S[0] * a0 + S[1] * a3 + S[2] * a6
+        Si[0, 0], Si[0, 1], Si[0, 2] = a0 / det, a1 / det, a2 / det
+        Si[1, 0], Si[1, 1], Si[1, 2] = a3 / det, a4 / det, a5 / det
+        Si[2, 0], Si[2, 1], Si[2, 2] = a6 / det, a7 / det, a8 / det
+        for r in range(6):  # K[r, c] = (S⁻¹ P₃·)[c, r]
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += Si[c, k] * P[i, k, r]
+                Kg[r, c] = acc
+        for k in range(3):
+            v_old[k] = x[i, 3 + k]
+        d0, d1, d2 = z[m, 0] - x[i, 0], z[m, 1] - x[i, 1], z[m, 2] - x[i, 2]
+        for r in range(6):
+            x[i, r] += Kg[r, 0] * d0 + Kg[r, 1] * d1 + Kg[r, 2] * d2
+        for r in range(6):
+            for c in range(6):
+                Pn[r, c] = P[i, r, c] - (
+                    Kg[r, 0] * P[i, 0, c] + Kg[r, 1] * P[i, 1, c] + Kg[r, 2] * P[i, 2, c]
+                )
+        for r in range(6):
+            for c in range(6):
+                P[i, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+        cont = since[i] <= 1  # measured in the previous frame too
+        for k in range(3):
+            accel[i, k] = 0.7 * accel[i, k] + 0.3 * (x[i, 3 + k] - v_old[k]) / dt if cont else 0.0
+
+
 # -- the α-β filter (reference: fusion.filter.AlphaBetaFilter, Eqs. 2–7) ------------------------------------
 
 
