@@ -418,6 +418,20 @@ def inv3(M: FloatArray) -> FloatArray:
     return np.asarray((adj / det[:, None]).reshape(-1, 3, 3), dtype=np.float64)
 
 
+def mahalanobis(d: FloatArray, S: FloatArray) -> FloatArray:
+    """Squared Mahalanobis distances dᵀ S⁻¹ d (...) of differences d (..., 3) on invertible covariances S
+    (..., 3, 3), their leading axes broadcast."""
+    if d.shape[:-1] == S.shape[:-2]:
+        shape, dd, SS = d.shape[:-1], d, S
+    else:
+        shape = np.broadcast_shapes(d.shape[:-1], S.shape[:-2])
+        dd, SS = np.broadcast_to(d, (*shape, 3)), np.broadcast_to(S, (*shape, 3, 3))
+    if kernels.active():  # the compiled kernel; the code below is its reference
+        return kernels.mahalanobis(dd.reshape(-1, 3), SS.reshape(-1, 3, 3)).reshape(shape)
+    inv = inv3(SS.reshape(-1, 3, 3)).reshape(SS.shape)
+    return np.asarray((dd[..., None, :] @ inv @ dd[..., None])[..., 0, 0], dtype=np.float64)
+
+
 # -- rigid fits (Kabsch) ---------------------------------------------------------------------------------------
 def proper_rotation(h: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Kabsch's rotation from cross-covariances H = Σ w (a − ā)(b − b̄)ᵀ (..., 3, 3) of source points a and

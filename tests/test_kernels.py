@@ -434,6 +434,65 @@ def test_nview_triangulation_with_outlier_rejection_is_the_references(
     assert seen["points"] > 0 and seen["dropped"] > 0  # outliers were rejected
 
 
+@pytest.mark.parametrize("take", [_mock_take, _bts_take, _dense_take], ids=["mock", "bts_gait9", "dense"])
+def test_frame_of_every_cameras_blobs_is_the_references(
+    take: Callable[[], tuple[object, list[str], list[list[Blobs2D]], float]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`Frame.build` both ways on every frame set of a take, and with one camera's shape fields missing: the
+    same ideal pixels, usable, merged and whole flags, and blob moments."""
+    from dataclasses import replace
+
+    from fusion.nview.blobs import Frame
+
+    rig, _labels, sets, rate = take()
+    build = Frame.build
+    seen = {"sets": 0, "merged": 0}
+
+    def same(*args: Any) -> None:
+        ref, out = both(lambda: build(*args))
+        assert out.any_merged == ref.any_merged
+        for key in ("uv", "usable", "merged", "whole", "spread"):
+            r, o = getattr(ref, key), getattr(out, key)
+            assert (r is None) == (o is None), key
+            if r is not None:
+                np.testing.assert_array_equal(o, r, err_msg=key)
+        seen["sets"] += 1
+        seen["merged"] += ref.any_merged
+
+    def checked(cams: Any, blobs: Any, norm: Any, split: float = 0.0) -> Frame:
+        same(cams, blobs, norm, split)
+        bare = replace(blobs[0], radius_px=np.zeros(0), roundness=np.zeros(0), merged=np.zeros(0, bool))
+        same(cams, [bare, *blobs[1:]], norm, split)  # a camera that sent no shapes
+        return build(cams, blobs, norm, split)
+
+    monkeypatch.setattr(Frame, "build", checked)
+    tracker = Tracker(rig, [], mode="nview", rate_hz=rate)  # type: ignore[arg-type]
+    with kernels.use("numpy"):
+        for b in sets:
+            tracker.step(b, b[0].frame_index, b[0].t_ns)
+    assert seen["sets"] == 2 * len(sets)
+    if take is _dense_take:
+        assert seen["merged"] > 0
+
+
+def test_mahalanobis_distances_are_the_references_with_broadcast_axes() -> None:
+    """dᵀ S⁻¹ d both ways, as the births gate ask for it: one covariance per difference, and every marker's
+    prediction against every candidate (M, K)."""
+    from mvcap.geometry import mahalanobis
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(0, 3, (4, 6, 3, 3))
+    S = A @ A.transpose(0, 1, 3, 2) + np.eye(3)  # (M, K, 3, 3) positive definite, mm²
+    for d, cov in (
+        (rng.normal(0, 5, (4, 6, 3)), S),
+        (rng.normal(0, 5, (4, 1, 3)), S),
+        (rng.normal(0, 5, (6, 3)), S[0]),
+    ):
+        ref, out = both(lambda d=d, cov=cov: mahalanobis(d, cov))
+        assert ref.shape == out.shape == np.broadcast_shapes(d.shape[:-1], cov.shape[:-2])
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("n_points", [6, 60], ids=["every-pair", "epipolar-pruned"])
 def test_candidate_ray_pairs_are_the_references(n_points: int) -> None:
     """The cross lines of new candidates' ray pairs (Step 6a) both ways on the 8 paper cameras: markers in

@@ -27,7 +27,7 @@ from fusion.nview.views import (
     triangulate_views,
     worst_ratio,
 )
-from mvcap.geometry import inv3
+from mvcap.geometry import mahalanobis
 
 
 class Births(ReIdentification):
@@ -140,11 +140,13 @@ class Births(ReIdentification):
         ≥ `acquire_views` cameras support near its prediction, is measured by that point instead: the two-view
         fix was a wrong pairing (a newborn's wide gate at a low frame rate takes a neighbour's blobs)."""
         weak = measured & (self.views == 2) & (self.since == 0)
+        if not weak.any():
+            return
         rows_of, x_prior, P_prior, _since, fix = self._prior
         at = np.searchsorted(rows_of, np.flatnonzero(weak))
         off = fix[at] - x_prior[at, :3]
         # ... only where the fix left its prediction by more than 1σ (d² on P⁻): else a point nearer it hardly is
-        d2 = (off[:, None, :] @ inv3(P_prior[at, :3, :3] + self._calib_cov) @ off[:, :, None])[:, 0, 0]
+        d2 = mahalanobis(off, P_prior[at, :3, :3] + self._calib_cov)
         weak[np.flatnonzero(weak)[d2 <= 1.0]] = False
         if not weak.any():
             return
@@ -194,11 +196,11 @@ class Births(ReIdentification):
         R = cand.cov[strong] + self._calib_cov
         S = P_prior[at, None, :3, :3] + R[None]  # (M, K, 3, 3)
         diff = cand.X[strong][None] - x_prior[at, None, :3]
-        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
+        d2 = mahalanobis(diff, S)
         own = (lender[strong][None, :] == -1) | (lender[strong][None, :] == two[:, None])
         if closer:
             off = fix[at] - x_prior[at, :3]
-            d2_fix = (off[:, None, None, :] @ inv3(S).reshape(S.shape) @ off[:, None, :, None])[..., 0, 0]
+            d2_fix = mahalanobis(off[:, None, :], S)
             own &= d2 < d2_fix
         c = np.where((d2 <= cfg.reacquire_chi2) & own, d2, BIG)
         r, k = linear_sum_assignment(c)
@@ -251,7 +253,7 @@ class Births(ReIdentification):
         vague to tell a ghost from the marker)."""
         S = self.P[slots, None, :3, :3] + R[None]  # (S, K, 3, 3)
         diff = cand.X[None] - self.x[slots, None, :3]
-        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
+        d2 = mahalanobis(diff, S)
         cfg = self.config
         # The partners measure where the marker is: they may widen the kinematic gate (a coasting foot's
         # prediction is poor), and a slot without them pays for the missing evidence (in `rig`).
@@ -327,7 +329,7 @@ class Births(ReIdentification):
             return rows[:0]
         S = self.P[lost, None, :3, :3] + R[rows][None]
         diff = cand.X[rows][None] - self.x[lost, None, :3]
-        d2 = (diff[..., None, :] @ inv3(S).reshape(S.shape) @ diff[..., None])[..., 0, 0]
+        d2 = mahalanobis(diff, S)
         rig, n_rig, rig_ok = self._rigid_cost(lost, cand.X[rows])
         cost = np.minimum(d2, 4 * self.config.reacquire_chi2) + rig
         if plausible_only:

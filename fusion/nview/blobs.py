@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion.nview.common import BoolArray, FloatArray, IntArray
+from mvcap import kernels
 from mvcap.detection import DetectionConfig
 from mvcap.geometry import CameraStack
 from mvcap.messages import Blobs2D
@@ -51,11 +52,29 @@ class Frame:
         n_cam = len(norm)
         counts = np.array([len(x) for x in norm], dtype=np.int64)
         b_max = int(counts.max(initial=0))
-        uv = np.full((n_cam, b_max, 2), np.nan)
-        merged = np.zeros((n_cam, b_max), dtype=bool)
         whole = spread = None
         if not b_max:
-            return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, False, whole, spread)
+            return cls(
+                np.zeros((n_cam, 0, 2)), np.zeros((n_cam, 0), bool), np.zeros((n_cam, 0), bool), blobs, False
+            )
+        # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
+        radius = [b.radius_px for b in blobs]
+        sizes, k_of = [r.size for r in radius], counts.tolist()
+        has_spread = sizes == k_of or any(n and n == k for n, k in zip(sizes, k_of, strict=True))
+        if kernels.active():  # the compiled fill; the code below is its reference
+            fields = (
+                _per_blob([b.merged for b in blobs], counts, False).astype(bool),
+                _per_blob([b.roundness for b in blobs], counts, 0.0),
+                _per_blob([b.area_px for b in blobs], counts, np.inf),
+                _per_blob(radius, counts, np.nan),
+            )
+            k = kernels.frame_fill(
+                np.concatenate(norm), counts, (cams.f, cams.c), fields, (_SPLIT_ELONGATION, split_min_area_px)
+            )
+            whole, spread = (k.whole if k.any_merged else None), (k.spread if has_spread else None)
+            return cls(k.uv, k.usable, k.merged, blobs, k.any_merged, whole, spread)
+        uv = np.full((n_cam, b_max, 2), np.nan)
+        merged = np.zeros((n_cam, b_max), dtype=bool)
         cam = np.repeat(np.arange(n_cam), counts)
         at = np.arange(cam.size) + np.repeat(np.arange(n_cam) * b_max - (np.cumsum(counts) - counts), counts)
         uv.reshape(-1, 2)[at] = np.concatenate(norm) * cams.f[cam] + cams.c[cam]  # at: (camera, slot) flat
@@ -70,10 +89,7 @@ class Frame:
             area = _per_blob([b.area_px for b in blobs], counts, np.inf)
             whole = np.zeros_like(merged)
             whole.reshape(-1)[at] = m & ((round_ * _SPLIT_ELONGATION > 1.0) | (area < split_min_area_px))
-        # A disc's moments: a gate on the blob's own shared worse on `dense` (RMSE 3.75 vs 3.58 mm).
-        radius = [b.radius_px for b in blobs]
-        sizes = [r.size for r in radius]
-        if sizes == counts.tolist() or any(n and n == k for n, k in zip(sizes, counts.tolist(), strict=True)):
+        if has_spread:
             spread = np.full((n_cam, b_max, 3), np.nan)
             spread.reshape(-1, 3)[at] = (_per_blob(radius, counts, np.nan) ** 2 / 4)[:, None] * _DISC
         return cls(uv, np.isfinite(uv[..., 0]), merged, blobs, any_merged, whole, spread)

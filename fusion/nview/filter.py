@@ -24,15 +24,17 @@ class KalmanSteps(BlobNoise):
         a = self.alive
         # A whipping limb: the white acceleration's σ follows the marker's own (smoothed) acceleration, so its
         # gate (from P) opens while it accelerates and closes again when it moves steadily.
-        scale = self._accel_scale()
-        if kernels.active():  # the compiled kernel; the code below is its reference
-            kernels.kf_predict((self.x, self.P), a, (F, Q), scale)
-        elif a.all():
-            self.x = self.x @ FT
-            self.P = F @ self.P @ FT + scale[:, None, None] * Q
+        if kernels.active():  # the compiled kernel (the scale too); the code below is its reference
+            top = self._accel_top()
+            kernels.kf_predict((self.x, self.P), a, (F, Q), self.accel, (self.config.accel_sigma_mm_s2, top))
         else:
-            self.x[a] = self.x[a] @ FT
-            self.P[a] = F @ self.P[a] @ FT + scale[a, None, None] * Q
+            scale = self._accel_scale()
+            if a.all():
+                self.x = self.x @ FT
+                self.P = F @ self.P @ FT + scale[:, None, None] * Q
+            else:
+                self.x[a] = self.x[a] @ FT
+                self.P[a] = F @ self.P[a] @ FT + scale[a, None, None] * Q
         lost = a & (self.since > self._max_predict)
         if lost.any():
             # A lost marker stops moving; its uncertainty grows to a cap (the gate to take it back).
@@ -44,15 +46,19 @@ class KalmanSteps(BlobNoise):
     def _accel_scale(self) -> FloatArray:
         """Per-marker factor (n,) on the process noise Q: (|a| / `accel_sigma_mm_s2`)², within [1,
         `accel_scale_max`²]; a the marker's smoothed finite-difference acceleration."""
-        cfg = self.config
-        # ... and the acceleration's share of one frame's motion, ½ s σ Δt², stays ≤ `accel_step_mm` (at a low
-        # frame rate the finite-difference acceleration is mostly noise, and the gate is wide already).
-        step_mm = 0.5 * cfg.accel_sigma_mm_s2 * self._dt_s**2
-        top = min(cfg.accel_scale_max, cfg.accel_step_mm / max(step_mm, 1e-12))
+        top = self._accel_top()
         if top <= 1.0:
             return np.ones(self.n)
-        a = np.sqrt((self.accel * self.accel).sum(axis=1)) / cfg.accel_sigma_mm_s2
+        a = np.sqrt((self.accel * self.accel).sum(axis=1)) / self.config.accel_sigma_mm_s2
         return np.asarray(np.clip(a, 1.0, top) ** 2, dtype=np.float64)
+
+    def _accel_top(self) -> float:
+        """The bound on `_accel_scale`'s |a| / σ: `accel_scale_max`, and the acceleration's share of one frame's
+        motion, ½ s σ Δt², stays ≤ `accel_step_mm` (at a low frame rate the finite-difference acceleration is
+        mostly noise, and the gate is wide already)."""
+        cfg = self.config
+        step_mm = 0.5 * cfg.accel_sigma_mm_s2 * self._dt_s**2
+        return float(min(cfg.accel_scale_max, cfg.accel_step_mm / max(step_mm, 1e-12)))
 
     def _transition(self, dt_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """F (6, 6), Fᵀ and Q (6, 6) of the constant-velocity model over dt_s, built once per distinct dt."""

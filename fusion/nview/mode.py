@@ -185,9 +185,11 @@ class NViewFusion(Births):
         self._stats["refit"] = 0
         # Only a marker whose velocity is still unknown (a newborn, or one re-initialised): a wrong pair throws it
         # far, and its prediction is all there is to tell; an established track's drift is the data's to correct
-        vel_var = np.trace(self.P[tracked, 3:, 3:], axis1=1, axis2=2) / 3.0
-        young = vel_var > (0.5 * cfg.init_vel_sigma_mm_s) ** 2
-        dropped = np.flatnonzero(np.any(has & ~res.used, axis=1) & np.isfinite(res.X[:, 0]) & young)
+        dropped = np.flatnonzero(np.any(has & ~res.used, axis=1) & np.isfinite(res.X[:, 0]))
+        if dropped.size == 0:
+            return
+        vel_var = np.trace(self.P[tracked[dropped], 3:, 3:], axis1=1, axis2=2) / 3.0
+        dropped = dropped[vel_var > (0.5 * cfg.init_vel_sigma_mm_s) ** 2]
         if dropped.size == 0:
             return
         Pinv = inv3(self.P[tracked[dropped], :3, :3] + self._calib_cov)

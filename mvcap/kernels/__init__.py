@@ -313,6 +313,48 @@ def views_summary(
     return ok, n, rms, mask
 
 
+def mahalanobis(d: FloatArray, S: FloatArray) -> FloatArray:
+    """dᵀ S⁻¹ d (K,) of differences d (K, 3) on invertible covariances S (K, 3, 3) (`mvcap.geometry.mahalanobis`)."""
+    out = np.empty(len(d))
+    _k().mahalanobis(
+        np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(S, dtype=np.float64), out
+    )
+    return out
+
+
+class FrameArrays(NamedTuple):
+    """`frame_fill`'s result: ideal pixels (C, B, 2), usable, merged and whole (C, B), spread (C, B, 3)."""
+
+    uv: FloatArray
+    usable: BoolArray
+    merged: BoolArray
+    whole: BoolArray
+    spread: FloatArray
+    any_merged: bool
+
+
+def frame_fill(
+    norm: FloatArray,
+    counts: IntArray,
+    pinhole: tuple[FloatArray, FloatArray],
+    fields: tuple[BoolArray, FloatArray, FloatArray, FloatArray],
+    limits: tuple[float, float],
+) -> FrameArrays:
+    """`fusion.nview.blobs.Frame.build` from the cameras' blobs concatenated: normalised points (M, 2),
+    `counts` (C,) per camera, `pinhole` their focal lengths and centres (C, 2) px, `fields` the merged flags,
+    roundness, areas px and radii px (M,) each, `limits` the split elongation and minimum area px."""
+    n_cam, b_max = counts.size, int(counts.max(initial=0))
+    uv, spread = np.empty((n_cam, b_max, 2)), np.empty((n_cam, b_max, 3))
+    usable, merged, whole = (np.empty((n_cam, b_max), np.bool_) for _ in range(3))
+    any_merged = _k().frame_fill(
+        np.ascontiguousarray(norm, dtype=np.float64), np.ascontiguousarray(counts, dtype=np.int64),
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in pinhole), np.ascontiguousarray(fields[0], np.bool_),
+        *(np.ascontiguousarray(a, dtype=np.float64) for a in fields[1:]), (float(limits[0]), float(limits[1])),
+        uv, usable, merged, whole, spread,
+    )  # fmt: skip
+    return FrameArrays(uv, usable, merged, whole, spread, bool(any_merged))
+
+
 def ray_pairs(
     centers_mm: FloatArray,
     rays: tuple[IntArray, FloatArray],
@@ -550,13 +592,22 @@ def one_view_update(
 
 
 # -- nview's Kalman filter -----------------------------------------------------------------------------------
-def kf_predict(state: tuple[FloatArray, FloatArray], alive: BoolArray, model: tuple[FloatArray, FloatArray],
-               scale: FloatArray) -> None:  # fmt: skip
-    """`fusion.nview.filter.KalmanSteps._predict`'s x ← F x, P ← F P Fᵀ + scale Q in place on `state` x (n, 6),
-    P (n, 6, 6) for the `alive` (n,) markers; `model` F and Q (6, 6), `scale` (n,) Q's factor per marker."""
+def kf_predict(
+    state: tuple[FloatArray, FloatArray],
+    alive: BoolArray,
+    model: tuple[FloatArray, FloatArray],
+    accel_mm_s2: FloatArray,
+    scale: tuple[float, float],
+) -> None:
+    """`fusion.nview.filter.KalmanSteps._predict`'s x ← F x, P ← F P Fᵀ + s Q in place on `state` x (n, 6),
+    P (n, 6, 6) for the `alive` (n,) markers; `model` F and Q (6, 6); s each marker's `_accel_scale` from its
+    smoothed acceleration (n, 3) mm/s² and `scale` = (σ mm/s², the bound on |a| / σ)."""
     x, P = state
     F, Q = model
-    _k().kf_predict(x, P, np.ascontiguousarray(alive, dtype=np.bool_), F, Q, np.ascontiguousarray(scale))
+    _k().kf_predict(
+        x, P, np.ascontiguousarray(alive, dtype=np.bool_), F, Q, np.ascontiguousarray(accel_mm_s2),
+        float(scale[0]), float(scale[1]),
+    )  # fmt: skip
 
 
 def kf_update(
@@ -868,6 +919,9 @@ def _load_every_kernel() -> None:
     projection = (np.ones((3, 4)), np.ones(4), np.ones((3, 2)), np.ones(2), np.ones(4), np.ones(4))
     triangulate_views(np.ones((1, 2, 2)), np.ones((1, 2), np.bool_), (ones2, ones2), 2, views, projection)
     views_summary(np.ones((1, 2), np.bool_), ones2, np.ones((1, 3)), ones2, 2)
+    mahalanobis(np.ones((1, 3)), np.eye(3)[None].copy())
+    frame_fill(np.ones((2, 2)), np.array([1, 1]), (np.ones((2, 2)), np.ones((2, 2))),
+               (np.zeros(2, np.bool_), np.ones(2), np.ones(2), np.ones(2)), (1.5, 4.0))  # fmt: skip
     rays = (np.arange(2, dtype=np.int64), np.eye(3)[:2].copy())
     for pairs in (None, (np.zeros(1, np.int64), np.ones(1, np.int64))):
         ray_pairs(np.eye(3), rays, pairs, (1e-3, 10.0, 0.0))
@@ -897,7 +951,7 @@ def _load_every_kernel() -> None:
                     (np.zeros((2, 2, 2)), np.ones((2, 3, 4))), (np.zeros(1, np.int64), np.arange(2), np.zeros(1, np.int64),
                     np.zeros(1, np.int64)), (1.0, 9.0, 3.0, 3.0))  # fmt: skip
     x6, p6, eye6 = np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1)), np.eye(6)
-    kf_predict((x6, p6), np.ones(2, np.bool_), (eye6, eye6), np.ones(2))
+    kf_predict((x6, p6), np.ones(2, np.bool_), (eye6, eye6), np.zeros((2, 3)), (1.0, 2.0))
     kf_update((x6, p6, np.zeros((2, 3))), np.zeros(2, np.int64), (np.zeros(1, np.int64), np.zeros((1, 3)),
               np.tile(np.eye(3), (1, 1, 1))), 0.01)  # fmt: skip
     z = np.zeros((1, 3))

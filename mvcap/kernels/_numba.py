@@ -973,17 +973,78 @@ def views_summary(used, err, X, thr, min_views, ok, n_views, rms, mask):
         ok[k] = n >= min_views and worst <= 1.0 and np.isfinite(X[k, 0])
 
 
+@njit(**_JIT)
+def mahalanobis(d, S, out):
+    """dᵀ S⁻¹ d into out (K,) for differences d (K, 3) and invertible S (K, 3, 3), S⁻¹ by its adjugate
+    (`mvcap.geometry.mahalanobis`)."""
+    inv = np.empty(9)
+    for k in range(d.shape[0]):
+        h0, h1, h2 = S[k, 0, 0], S[k, 0, 1], S[k, 0, 2]
+        h3, h4, h5 = S[k, 1, 0], S[k, 1, 1], S[k, 1, 2]
+        h6, h7, h8 = S[k, 2, 0], S[k, 2, 1], S[k, 2, 2]
+        inv[0], inv[1], inv[2] = h4 * h8 - h5 * h7, h2 * h7 - h1 * h8, h1 * h5 - h2 * h4
+        inv[3], inv[4], inv[5] = h5 * h6 - h3 * h8, h0 * h8 - h2 * h6, h2 * h3 - h0 * h5
+        inv[6], inv[7], inv[8] = h3 * h7 - h4 * h6, h1 * h6 - h0 * h7, h0 * h4 - h1 * h3
+        det = h0 * inv[0] + h1 * inv[3] + h2 * inv[6]
+        acc = 0.0
+        for i in range(3):
+            row = (
+                (inv[3 * i] / det) * d[k, 0]
+                + (inv[3 * i + 1] / det) * d[k, 1]
+                + (inv[3 * i + 2] / det) * d[k, 2]
+            )
+            acc += d[k, i] * row
+        out[k] = acc
+
+
+@njit(**_JIT)
+def frame_fill(norm, counts, f, c, merged, roundness, area, radius, limits, uv, usable, flags, whole, spread):
+    """`fusion.nview.blobs.Frame.build` from every camera's blobs concatenated (M,): ideal pixels uv (C, B, 2)
+    = norm (M, 2) · f + c per camera (`counts` (C,) blobs each), NaN-padded, `usable` where finite; the merged
+    `flags` (C, B); `whole` (C, B) the merged blobs the detector left whole (roundness · split elongation > 1)
+    or too small (area < split minimum; `limits` those two); `spread` (C, B, 3) a disc's moments r²/4 (1, 0,
+    1). Returns whether any blob is flagged merged."""
+    split_elongation, split_min_area = limits
+    C, B = usable.shape
+    any_merged = False
+    m = 0
+    for cam in range(C):
+        for b in range(B):
+            if b < counts[cam]:
+                for a in range(2):
+                    uv[cam, b, a] = norm[m, a] * f[cam, a] + c[cam, a]
+                usable[cam, b] = np.isfinite(uv[cam, b, 0])
+                mg = merged[m]
+                flags[cam, b] = mg
+                any_merged |= mg
+                whole[cam, b] = mg and (roundness[m] * split_elongation > 1.0 or area[m] < split_min_area)
+                q = radius[m] * radius[m] / 4
+                spread[cam, b, 0], spread[cam, b, 1], spread[cam, b, 2] = q, q * 0.0, q
+                m += 1
+            else:
+                uv[cam, b, 0] = uv[cam, b, 1] = np.nan
+                usable[cam, b] = flags[cam, b] = whole[cam, b] = False
+                spread[cam, b, 0] = spread[cam, b, 1] = spread[cam, b, 2] = np.nan
+    return any_merged
+
+
 # -- nview's constant-velocity Kalman filter (reference: fusion.nview.filter.KalmanSteps) -------------------
 
 
 @njit(**_JIT)
-def kf_predict(x, P, alive, F, Q, scale):
-    """x ← F x, P ← F P Fᵀ + scale Q in place for the `alive` markers (x (n, 6), P (n, 6, 6))."""
+def kf_predict(x, P, alive, F, Q, accel, accel_sigma, top):
+    """x ← F x, P ← F P Fᵀ + s Q in place for the `alive` markers (x (n, 6), P (n, 6, 6)); s = (|a| / σ)² of
+    each marker's smoothed acceleration a (n, 3) within [1, top²] (`KalmanSteps._accel_scale`; 1 if top ≤ 1)."""
     xo = np.empty(6)
     FP = np.empty((6, 6))
     for i in range(x.shape[0]):
         if not alive[i]:
             continue
+        scale = 1.0
+        if top > 1.0:
+            r = math.sqrt(accel[i, 0] * accel[i, 0] + accel[i, 1] * accel[i, 1] + accel[i, 2] * accel[i, 2])
+            r = min(max(r / accel_sigma, 1.0), top)
+            scale = r * r
         for r in range(6):
             acc = 0.0
             for k in range(6):
@@ -1001,7 +1062,7 @@ def kf_predict(x, P, alive, F, Q, scale):
                 acc = 0.0
                 for k in range(6):
                     acc += FP[r, k] * F[c, k]
-                P[i, r, c] = acc + scale[i] * Q[r, c]
+                P[i, r, c] = acc + scale * Q[r, c]
 
 
 @njit(**_JIT)
