@@ -1,18 +1,27 @@
 """Benchmark: each compiled kernel (`mvcap.kernels`, numba) against its NumPy reference, µs per call.
 
-    .venv/bin/python bench/kernels.py [--repeats 5]
+    .venv/bin/python -m bench.kernels [--repeats 5]
 
 Detection of one 752×480 mock frame (8 paper cameras, walk scene), undistortion of 8 cameras × 25 blobs (a
 radial k1, k2 rig), the 8-view triangulation of 25 points (DLT + one Gauss–Newton step; weighted, with the
 covariance, as `nview` calls it), the α-β filter's predict + update for 25 markers and `nview`'s gating and
 assignment (Steps 2–3) of 25 tracked markers in 8 cameras. CPU time per call
 (`time.process_time`), median of `--repeats` runs; the figures for docs/DEVELOPING.md.
+
+    .venv/bin/python -m bench.kernels --fusion [--repeats 8]
+
+`nview` fusion from 2D (`mvcap bench`'s walk data: 8 paper cameras, 25 markers) with every kernel, with none
+(the NumPy reference), and with each group of `nview`'s kernels switched back to its reference (the group's
+modules see `kernels.active()` False), interleaved: each frame set's least wall time over the repeats, µs per
+set. What each group buys, in one process, on the same sets.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -42,8 +51,12 @@ def _per_call_us(fn: Callable[[], object], n: int, repeats: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--fusion", action="store_true", help="nview from 2D, each kernel group switched off")
     args = parser.parse_args()
     print(f"warm-up (load or compile every kernel): {kernels.warm_up():.2f} s")
+    if args.fusion:
+        _fusion_groups(args.repeats)
+        return
     rig = make_preset("paper")
     scene = get_scene("walk")
     renderer = MockRenderer(rig, scene, seed=0)
@@ -103,6 +116,60 @@ def _gating_case(rig: Rig, scene: Scene, images: list[NDArray[np.uint8]]) -> Cal
         tracker.step(blobs, f, t_ns)
     fr, tracked = last[0]
     return lambda: assign_2d(fr, tracked)
+
+
+# nview's kernel groups by the modules that call them (their `kernels.active()` is what a group switch turns off)
+FUSION_GROUPS = {
+    "frame set's blobs (`Frame.build`)": ("fusion.nview.blobs",),
+    "Kalman predict + update": ("fusion.nview.filter",),
+    "projection, gating, merged blobs, one-view (`mode`)": ("fusion.nview.mode",),
+    "Step 4 triangulation + its summary (`views`)": ("fusion.nview.views",),
+    "σ sums (`noise`)": ("fusion.nview.noise",),
+    "candidates' ray pairs": ("fusion.nview.candidates",),
+    "d² gates, DLT, undistortion (`mvcap.geometry`)": ("mvcap.geometry",),
+}
+
+
+def _fusion_groups(repeats: int) -> None:
+    from bench.offline import LEVELS, _t_ns, _tracker, prepare_offline
+
+    data = prepare_offline(LEVELS["quick"])
+    off = types.SimpleNamespace(**{k: getattr(kernels, k) for k in dir(kernels) if not k.startswith("__")})
+    off.active = lambda: False
+    arms: dict[str, tuple[str, ...]] = {"every kernel": (), **FUSION_GROUPS}
+    every = tuple(m for mods in FUSION_GROUPS.values() for m in mods)
+
+    def run(mods: tuple[str, ...]) -> NDArray[np.int64]:
+        for m in every:
+            setattr(importlib.import_module(m), "kernels", off if m in mods else kernels)  # noqa: B010
+        tracker, ts = _tracker(data, "nview"), []
+        for blobs in data.fusion_blobs:
+            f = blobs[0].frame_index
+            t0 = time.perf_counter_ns()
+            tracker.step(blobs, f, _t_ns(f, data.rate_hz))
+            ts.append(time.perf_counter_ns() - t0)
+        return np.array(ts)
+
+    best: dict[str, NDArray[np.int64]] = {}
+    for _ in range(repeats):
+        for name, mods in arms.items():
+            ts = run(mods)
+            best[name] = np.minimum(best[name], ts) if name in best else ts
+        with kernels.use("numpy"):
+            ts = run(())
+        best["none (NumPy reference)"] = np.minimum(best.get("none (NumPy reference)", ts), ts)
+    for m in every:
+        setattr(importlib.import_module(m), "kernels", kernels)  # noqa: B010
+    base = best["every kernel"].mean() / 1e3
+    print(f"nview from 2D, {len(data.fusion_blobs)} sets, least of {repeats} interleaved runs per set")
+    print("| kernels | µs a set | sets/s | the group's share |")
+    print("|---|---|---|---|")
+    for name, ts in best.items():
+        us = ts.mean() / 1e3
+        share = "" if name == "every kernel" else f"{us - base:+.0f} µs"
+        print(
+            f"| {name if name in ('every kernel', 'none (NumPy reference)') else name + ' off'} | {us:.0f} | {1e6 / us:.0f} | {share} |"
+        )
 
 
 if __name__ == "__main__":

@@ -670,6 +670,58 @@ def test_the_reference_runs_until_the_background_warm_up_has_loaded_every_kernel
     assert int(res.stdout) >= 5  # every live argument type loaded up front (detect: writable and read-only)
 
 
+_NO_NEW_SPECIALISATION = """
+import sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from drivers.mock import MockRenderer
+from fusion.tracker import Tracker
+from mvcap import kernels
+from mvcap.detection import detect_blobs
+from mvcap.kernels import _numba, _numba_post
+from mvcap.messages import Blobs2D
+from mvcap.presets import make_preset
+from mvcap.world import get_scene
+
+kernels.warm_up()
+every = [(m.__name__, n, d) for m in (_numba, _numba_post) for n, d in vars(m).items() if isinstance(d, CPUDispatcher)]
+before = {n: len(d.signatures) for _, n, d in every}
+rig = make_preset("paper")
+for name, ghosts, labelled in (("dense", 3.0, False), ("walk", 1.0, True)):
+    scene = get_scene(name)
+    renderer = MockRenderer(rig, scene, seed=1, ghosts_per_frame=ghosts)
+    tracker = Tracker(rig, list(scene.labels) if labelled else [], mode="nview", rate_hz=scene.rate_hz)
+    for f in range(0, 60):
+        t_ns = round(f / scene.rate_hz * 1e9)
+        # as a capture node delivers them: decoded from the wire, every array read-only
+        blobs = [Blobs2D.from_bytes(detect_blobs(renderer.render(c, f), cam.id, f, t_ns).to_bytes())
+                 for c, cam in enumerate(rig.cameras)]
+        tracker.step(blobs, f, t_ns)
+from mvcap.geometry import mahalanobis  # the births' gates: broadcast (read-only) views of their covariances
+S = np.tile(np.eye(3), (2, 4, 1, 1))
+mahalanobis(np.ones((2, 1, 3)), S), mahalanobis(np.ones((4, 3)), S), mahalanobis(np.ones((2, 4, 3)), S)
+new = {n: len(d.signatures) - before[n] for _, n, d in every if len(d.signatures) != before[n]}
+print(new)
+sys.exit(1 if new else 0)
+"""
+
+
+def test_the_fusion_centre_on_decoded_blobs_compiles_nothing_after_the_warm_up() -> None:
+    """A fresh process: warm_up, then `nview` with n unknown on the dense cluster with ghosts and with a prior
+    n on the walk, from blobs decoded as a capture node sends them (read-only arrays): no kernel gains a
+    specialisation (a new argument type or layout would be compiled in the live path)."""
+    root = Path(__file__).resolve().parent.parent
+    run = subprocess.run(
+        [sys.executable, "-c", _NO_NEW_SPECIALISATION],
+        check=False,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, f"compiled after the warm-up: {run.stdout} {run.stderr[-2000:]}"
+
+
 def test_odd_widths_and_unaligned_buffers_detect_the_same_and_compile_nothing_new() -> None:
     from mvcap.kernels import _numba
 

@@ -292,8 +292,8 @@ def triangulate_views(
     X, err, cov = np.empty((k, 3)), np.empty((k, n_cam)), np.empty((k, 3, 3))
     out = np.array(used, dtype=np.bool_, order="C")  # the kernel drops views in place
     _k().triangulate_views(
-        np.ascontiguousarray(uv, dtype=np.float64), out, np.ascontiguousarray(w, dtype=np.float64),
-        np.ascontiguousarray(thr, dtype=np.float64), int(min_keep), triangulator, projection, X, cov, err,
+        _own(uv, _F64), out, _own(w, _F64),
+        _own(thr, _F64), int(min_keep), triangulator, projection, X, cov, err,
     )  # fmt: skip
     return X, out, err, cov
 
@@ -306,8 +306,8 @@ def views_summary(
     k = used.shape[0]
     ok, n, rms, mask = np.empty(k, np.bool_), np.empty(k, np.int64), np.empty(k), np.empty(k, np.int64)
     _k().views_summary(
-        np.ascontiguousarray(used, dtype=np.bool_), np.ascontiguousarray(err, dtype=np.float64),
-        np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(thr, dtype=np.float64), int(min_views),
+        _own(used, _B1), _own(err, _F64),
+        _own(X, _F64), _own(thr, _F64), int(min_views),
         ok, n, rms, mask,
     )  # fmt: skip
     return ok, n, rms, mask
@@ -316,9 +316,7 @@ def views_summary(
 def mahalanobis(d: FloatArray, S: FloatArray) -> FloatArray:
     """dᵀ S⁻¹ d (K,) of differences d (K, 3) on invertible covariances S (K, 3, 3) (`mvcap.geometry.mahalanobis`)."""
     out = np.empty(len(d))
-    _k().mahalanobis(
-        np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(S, dtype=np.float64), out
-    )
+    _k().mahalanobis(_own(d, _F64), _own(S, _F64), out)
     return out
 
 
@@ -347,9 +345,9 @@ def frame_fill(
     uv, spread = np.empty((n_cam, b_max, 2)), np.empty((n_cam, b_max, 3))
     usable, merged, whole = (np.empty((n_cam, b_max), np.bool_) for _ in range(3))
     any_merged = _k().frame_fill(
-        np.ascontiguousarray(norm, dtype=np.float64), np.ascontiguousarray(counts, dtype=np.int64),
-        *(np.ascontiguousarray(a, dtype=np.float64) for a in pinhole), np.ascontiguousarray(fields[0], np.bool_),
-        *(np.ascontiguousarray(a, dtype=np.float64) for a in fields[1:]), (float(limits[0]), float(limits[1])),
+        _own(norm, _F64), _own(counts, _I64),
+        *(_own(a, _F64) for a in pinhole), _own(fields[0], _B1),
+        *(_own(a, _F64) for a in fields[1:]), (float(limits[0]), float(limits[1])),
         uv, usable, merged, whole, spread,
     )  # fmt: skip
     return FrameArrays(uv, usable, merged, whole, spread, bool(any_merged))
@@ -372,8 +370,8 @@ def ray_pairs(
     X, gap = np.empty((n, 3)), np.empty(n)
     i_out, j_out = np.empty(n, np.int64), np.empty(n, np.int64)
     m = _k().ray_pairs(
-        centers_mm, np.ascontiguousarray(cam_of, dtype=np.int64), np.ascontiguousarray(d, dtype=np.float64),
-        np.ascontiguousarray(i_in, dtype=np.int64), np.ascontiguousarray(j_in, dtype=np.int64), pairs is None,
+        _own(centers_mm, _F64), _own(cam_of, _I64), _own(d, _F64),
+        _own(i_in, _I64), _own(j_in, _I64), pairs is None,
         *(float(v) for v in limits), X, gap, i_out, j_out,
     )  # fmt: skip
     return X[:m], gap[:m], i_out[:m], j_out[:m]
@@ -393,8 +391,8 @@ def project_gate(
     uv, z = np.empty((n_t, n_cam, 2)), np.empty((n_t, n_cam))
     JT, MT = np.empty((n_t, 3, 2 * n_cam)), np.empty((n_t, 3, 2 * n_cam))
     _k().project_gate(
-        np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(P, dtype=np.float64),
-        *(np.ascontiguousarray(a, dtype=np.float64) for a in stack), uv, JT, z, MT,
+        _own(X, _F64), _own(P, _F64),
+        *(_own(a, _F64) for a in stack), uv, JT, z, MT,
     )  # fmt: skip
     return uv, JT, z, MT
 
@@ -540,9 +538,9 @@ def share_merged(
     merged, centroid, spread = frame
     tracked, uncertain = flags
     _k().share_merged(
-        assign, uv, np.ascontiguousarray(pred_px, dtype=np.float64), np.ascontiguousarray(merged, dtype=np.bool_),
-        np.ascontiguousarray(centroid, dtype=np.float64), np.ascontiguousarray(spread, dtype=np.float64),
-        np.ascontiguousarray(few, dtype=np.bool_), float(lim), np.ascontiguousarray(tracked, dtype=np.int64),
+        assign, uv, _own(pred_px, _F64), _own(merged, _B1),
+        _own(centroid, _F64), _own(spread, _F64),
+        _own(few, _B1), float(lim), _own(tracked, _I64),
         uncertain,
     )  # fmt: skip
 
@@ -554,8 +552,8 @@ def sigma_sums(
     (K,) of views `used` (K, C) with errors `err` px and weights `w` (K, C); with `w_min`, only points whose
     used views all weigh ≥ it."""
     dof, sq = _k().sigma_sums(
-        np.ascontiguousarray(used, dtype=np.bool_), np.ascontiguousarray(err, dtype=np.float64),
-        np.ascontiguousarray(w, dtype=np.float64), np.ascontiguousarray(ok, dtype=np.bool_), w_min is not None,
+        _own(used, _B1), _own(err, _F64),
+        _own(w, _F64), _own(ok, _B1), w_min is not None,
         float(w_min or 0.0),
     )  # fmt: skip
     return int(dof), float(sq)
@@ -605,7 +603,7 @@ def kf_predict(
     x, P = state
     F, Q = model
     _k().kf_predict(
-        x, P, np.ascontiguousarray(alive, dtype=np.bool_), F, Q, np.ascontiguousarray(accel_mm_s2),
+        x, P, _own(alive, _B1), F, Q, _own(accel_mm_s2, _F64),
         float(scale[0]), float(scale[1]),
     )  # fmt: skip
 
@@ -622,8 +620,8 @@ def kf_update(
     x, P, accel = state
     idx, z, R = measurement
     _k().kf_update(
-        x, P, accel, np.ascontiguousarray(since, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64),
-        np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64), float(dt_s),
+        x, P, accel, _own(since, _I64), _own(idx, _I64),
+        _own(z, _F64), _own(R, _F64), float(dt_s),
     )  # fmt: skip
 
 
@@ -733,7 +731,7 @@ def _own(a: NDArray[Any], dtype: np.dtype[Any]) -> NDArray[Any]:
     return np.array(a, dtype=dtype, order="C")
 
 
-_F64, _I64, _I8 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.int8)
+_F64, _I64, _I8, _B1 = np.dtype(np.float64), np.dtype(np.int64), np.dtype(np.int8), np.dtype(np.bool_)
 
 
 def rigid_track(
