@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion.assignment import linear_sum_assignment
+from mvcap import kernels
 from mvcap.geometry import Rig, midpoint_two_rays
 from mvcap.messages import Blobs2D, Feedback, LocalTracks, TrackState
 
@@ -92,6 +93,8 @@ def pairwise_distance(a: FloatArray, b: FloatArray) -> FloatArray:
     The same arithmetic as `np.linalg.norm(a[:, None] - b[None], axis=2)` (squares added column by column, in
     order), without reducing over a length-K last axis, which numpy does slowly.
     """
+    if kernels.active():  # the compiled kernel; the code below is its reference (the same bits)
+        return kernels.pairwise_distance(a, b)
     d = a[:, :1] - b[:, 0]
     total = d * d
     for k in range(1, a.shape[1]):

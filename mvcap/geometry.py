@@ -300,6 +300,8 @@ def midpoint_two_rays(
     parallel rays is scale-free). Pairs whose rays meet at an angle with sin ≤ `min_sin` give NaN. The binocular
     subsystems, the `paper` mode's cross lines and the `nview` mode's acquisition all intersect rays here.
     """
+    if kernels.active():  # the compiled kernel; the code below is its reference
+        return CrossLine(*kernels.cross_lines(o1, d1, o2, d2, min_sin))
     w0 = o1 - o2
     a = np.add.reduce(d1 * d1, axis=1)
     b = np.add.reduce(d1 * d2, axis=1)

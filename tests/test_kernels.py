@@ -475,6 +475,32 @@ def test_frame_of_every_cameras_blobs_is_the_references(
         assert seen["merged"] > 0
 
 
+def test_cross_lines_and_pairwise_distances_are_the_references() -> None:
+    """The rays' common perpendiculars (shared and per-pair origins, a parallel pair, a NaN ray) and the
+    distances between rows (2D pixels and 3D points, a NaN row) both ways: the same midpoints, gaps and feet
+    to 1e-9 mm, the same distances to the bit."""
+    from fusion.subsystem import pairwise_distance
+    from mvcap.geometry import midpoint_two_rays
+
+    rng = np.random.default_rng(9)
+    d1, d2 = rng.normal(size=(40, 3)), rng.normal(size=(40, 3))
+    d2[3] = 2.0 * d1[3]  # parallel: NaN
+    d1[5] = np.nan
+    for o1, o2 in (
+        (np.array([0.0, 0, 0]), np.array([1000.0, 0, 0])),
+        (rng.normal(size=(40, 3)), rng.normal(size=(40, 3))),
+    ):
+        ref, out = both(lambda o1=o1, o2=o2: midpoint_two_rays(o1, d1, o2, d2, 1e-3))
+        assert np.isnan(ref.gap_mm[[3, 5]]).all()
+        for r, o in zip(ref, out, strict=True):
+            np.testing.assert_allclose(o, r, rtol=1e-12, atol=1e-9, equal_nan=True)
+    for k in (2, 3):
+        a, b = rng.normal(size=(7, k)) * 100, rng.normal(size=(5, k)) * 100
+        a[2] = np.nan
+        ref, out = both(lambda a=a, b=b: pairwise_distance(a, b))
+        np.testing.assert_array_equal(out, ref)
+
+
 def test_mahalanobis_distances_are_the_references_with_broadcast_axes() -> None:
     """dᵀ S⁻¹ d both ways, as the births gate ask for it: one covariance per difference, and every marker's
     prediction against every candidate (M, K)."""

@@ -353,6 +353,27 @@ def frame_fill(
     return FrameArrays(uv, usable, merged, whole, spread, bool(any_merged))
 
 
+def cross_lines(
+    o1: FloatArray, d1: FloatArray, o2: FloatArray, d2: FloatArray, min_sin: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """`mvcap.geometry.midpoint_two_rays`: origins (3,) or (N, 3) mm, directions (N, 3) → midpoints (N, 3) mm,
+    gaps (N,) mm, feet s, t (N,); NaN for rays within asin(`min_sin`) of parallel."""
+    n = len(d1)
+    points, gap, s, t = np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n)
+    _k().cross_lines(
+        _own(o1.reshape(-1, 3), _F64), _own(d1, _F64), _own(o2.reshape(-1, 3), _F64), _own(d2, _F64),
+        float(min_sin), points, gap, s, t,
+    )  # fmt: skip
+    return points, gap, s, t
+
+
+def pairwise_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Euclidean distances (A, B) between the rows of a (A, K) and b (B, K) (`fusion.subsystem.pairwise_distance`)."""
+    out = np.empty((len(a), len(b)))
+    _k().pairwise_distance(_own(a, _F64), _own(b, _F64), out)
+    return out
+
+
 def ray_pairs(
     centers_mm: FloatArray,
     rays: tuple[IntArray, FloatArray],
@@ -896,6 +917,37 @@ def draw_stamps(
     _k().draw_stamps(img, *bank, q, xi, yi, ix, iy, int(sub))
 
 
+def _load_nview_kernels(consts: tuple[FloatArray, FloatArray, FloatArray, FloatArray]) -> None:
+    """`nview`'s per-frame-set kernels and the geometry's (`_load_every_kernel`'s share), on tiny inputs of
+    the live path's argument types; `consts` a triangulator's constants as `triangulate` takes them."""
+    views = (*consts, np.zeros((2, 2)), 0.0, 1.0, np.zeros(3))
+    ones2 = np.ones((1, 2))
+    projection = (np.ones((3, 4)), np.ones(4), np.ones((3, 2)), np.ones(2), np.ones(4), np.ones(4))
+    triangulate_views(np.ones((1, 2, 2)), np.ones((1, 2), np.bool_), (ones2, ones2), 2, views, projection)
+    views_summary(np.ones((1, 2), np.bool_), ones2, np.ones((1, 3)), ones2, 2)
+    mahalanobis(np.ones((1, 3)), np.eye(3)[None].copy())
+    for origin in (np.zeros(3), np.zeros((2, 3))):
+        cross_lines(origin, np.eye(3)[:2].copy(), origin + 1.0, np.eye(3)[1:].copy(), 1e-6)
+    for k in (2, 3):
+        pairwise_distance(np.ones((2, k)), np.zeros((3, k)))
+    frame_fill(np.ones((2, 2)), np.array([1, 1]), (np.ones((2, 2)), np.ones((2, 2))),
+               (np.zeros(2, np.bool_), np.ones(2), np.ones(2), np.ones(2)), (1.5, 4.0))  # fmt: skip
+    rays = (np.arange(2, dtype=np.int64), np.eye(3)[:2].copy())
+    for pairs in (None, (np.zeros(1, np.int64), np.ones(1, np.int64))):
+        ray_pairs(np.eye(3), rays, pairs, (1e-3, 10.0, 0.0))
+    project_gate(np.ones((2, 3)), np.ones((2, 3, 3)), (np.ones((3, 2)), np.ones((3, 2)), np.ones((3, 1)),
+                 *(np.ones(n) for n in (2, 1, 2, 2))))  # fmt: skip
+    share_merged((np.array([[0, -1], [-1, 0]]), np.ones((2, 2, 2))), np.ones((2, 2, 2)),
+                 (np.ones((2, 1), np.bool_), np.ones((2, 1, 2)), np.ones((2, 1, 3))), np.ones(2, np.bool_), 4.0,
+                 (np.arange(2), np.zeros(2, np.bool_)))  # fmt: skip
+    for w_min in (None, 1.0):
+        sigma_sums(np.ones((1, 2), np.bool_), np.ones((1, 2)), np.ones((1, 2)), np.ones(1, np.bool_), w_min)
+    x6, p6, eye6 = np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1)), np.eye(6)
+    kf_predict((x6, p6), np.ones(2, np.bool_), (eye6, eye6), np.zeros((2, 3)), (1.0, 2.0))
+    kf_update((x6, p6, np.zeros((2, 3))), np.zeros(2, np.int64), (np.zeros(1, np.int64), np.zeros((1, 3)),
+              np.tile(np.eye(3), (1, 1, 1))), 0.01)  # fmt: skip
+
+
 def _load_every_kernel() -> None:
     for width in (32, 36):  # a width of 8k px (scanned 8 px a word) and one not (byte by byte)
         img = np.zeros((32, width), np.uint8)
@@ -912,22 +964,10 @@ def _load_every_kernel() -> None:
     coef = np.zeros((5, 2, 1))
     for refine, w in ((False, None), (True, None), (True, np.zeros((1, 2)))):
         triangulate(consts, coef, (1.0, np.zeros(3)), refine, w, 0.0)
-    views = (*consts, np.zeros((2, 2)), 0.0, 1.0, np.zeros(3))
-    ones2 = np.ones((1, 2))
-    projection = (np.ones((3, 4)), np.ones(4), np.ones((3, 2)), np.ones(2), np.ones(4), np.ones(4))
-    triangulate_views(np.ones((1, 2, 2)), np.ones((1, 2), np.bool_), (ones2, ones2), 2, views, projection)
-    views_summary(np.ones((1, 2), np.bool_), ones2, np.ones((1, 3)), ones2, 2)
-    mahalanobis(np.ones((1, 3)), np.eye(3)[None].copy())
-    frame_fill(np.ones((2, 2)), np.array([1, 1]), (np.ones((2, 2)), np.ones((2, 2))),
-               (np.zeros(2, np.bool_), np.ones(2), np.ones(2), np.ones(2)), (1.5, 4.0))  # fmt: skip
-    rays = (np.arange(2, dtype=np.int64), np.eye(3)[:2].copy())
-    for pairs in (None, (np.zeros(1, np.int64), np.ones(1, np.int64))):
-        ray_pairs(np.eye(3), rays, pairs, (1e-3, 10.0, 0.0))
+    _load_nview_kernels(consts)
     uv = np.array([[[1.0, 1.0], [1.2, 1.0], [np.nan, np.nan]]])  # (1, 3, 2): a conflict, a NaN blob
     JT = np.ones((2, 3, 2))
     gate_assign(uv, np.ones((2, 1, 2)), JT, JT, np.full((2, 1), 10.0), 1.0, 9.0, 5.0, 1.0)
-    project_gate(np.ones((2, 3)), np.ones((2, 3, 3)), (np.ones((3, 2)), np.ones((3, 2)), np.ones((3, 1)),
-                 *(np.ones(n) for n in (2, 1, 2, 2))))  # fmt: skip
     pidx = np.array([[6, 0, 1, 2], [0, 6, 3, 4], [1, 3, 6, 5], [2, 4, 5, 6]], dtype=np.int64)
     pidx.flags.writeable = False  # as `fusion.nview.common.pair_index` hands it over
     stats = (pidx, np.full(7, 30.0), np.ones(7), np.ones(7))
@@ -940,18 +980,9 @@ def _load_every_kernel() -> None:
                    np.zeros(4, np.int64), 0), stats, (20, 12.0, 0.0, 1.0, 25.0, 4.0, 3))  # fmt: skip
     double_blobs(np.ones((2, 1, 2)), np.ones((2, 1, 3)), np.array([[0, -1]]), (np.ones((1, 2, 2)), np.ones((1, 2))),
                  (4.0, 4.0, 0.0))  # fmt: skip
-    share_merged((np.array([[0, -1], [-1, 0]]), np.ones((2, 2, 2))), np.ones((2, 2, 2)),
-                 (np.ones((2, 1), np.bool_), np.ones((2, 1, 2)), np.ones((2, 1, 3))), np.ones(2, np.bool_), 4.0,
-                 (np.arange(2), np.zeros(2, np.bool_)))  # fmt: skip
-    for w_min in (None, 1.0):
-        sigma_sums(np.ones((1, 2), np.bool_), np.ones((1, 2)), np.ones((1, 2)), np.ones(1, np.bool_), w_min)
     one_view_update((np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1))), (np.ones((2, 1, 2)), np.zeros((2, 1), np.bool_)),
                     (np.zeros((2, 2, 2)), np.ones((2, 3, 4))), (np.zeros(1, np.int64), np.arange(2), np.zeros(1, np.int64),
                     np.zeros(1, np.int64)), (1.0, 9.0, 3.0, 3.0))  # fmt: skip
-    x6, p6, eye6 = np.zeros((2, 6)), np.tile(np.eye(6), (2, 1, 1)), np.eye(6)
-    kf_predict((x6, p6), np.ones(2, np.bool_), (eye6, eye6), np.zeros((2, 3)), (1.0, 2.0))
-    kf_update((x6, p6, np.zeros((2, 3))), np.zeros(2, np.int64), (np.zeros(1, np.int64), np.zeros((1, 3)),
-              np.tile(np.eye(3), (1, 1, 1))), 0.01)  # fmt: skip
     z = np.zeros((1, 3))
     state = tuple(z.copy() for _ in range(6))
     ab_predict(state, 0.01, True)

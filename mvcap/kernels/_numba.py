@@ -1028,6 +1028,50 @@ def frame_fill(norm, counts, f, c, merged, roundness, area, radius, limits, uv, 
     return any_merged
 
 
+@njit(**_JIT)
+def cross_lines(o1, d1, o2, d2, min_sin, points, gap, s_out, t_out):
+    """`mvcap.geometry.midpoint_two_rays` for N ray pairs: origins o1, o2 (1, 3) (shared) or (N, 3), directions
+    d1, d2 (N, 3) → the common perpendicular's midpoints (N, 3), lengths, and feet s, t (N,); NaN where the
+    rays meet at sin ≤ `min_sin`."""
+    shared1, shared2 = o1.shape[0] == 1, o2.shape[0] == 1
+    for n in range(d1.shape[0]):
+        i1 = 0 if shared1 else n
+        i2 = 0 if shared2 else n
+        w0 = o1[i1, 0] - o2[i2, 0]
+        w1 = o1[i1, 1] - o2[i2, 1]
+        w2 = o1[i1, 2] - o2[i2, 2]
+        a = d1[n, 0] * d1[n, 0] + d1[n, 1] * d1[n, 1] + d1[n, 2] * d1[n, 2]
+        b = d1[n, 0] * d2[n, 0] + d1[n, 1] * d2[n, 1] + d1[n, 2] * d2[n, 2]
+        c = d2[n, 0] * d2[n, 0] + d2[n, 1] * d2[n, 1] + d2[n, 2] * d2[n, 2]
+        dd = d1[n, 0] * w0 + d1[n, 1] * w1 + d1[n, 2] * w2
+        ee = d2[n, 0] * w0 + d2[n, 1] * w1 + d2[n, 2] * w2
+        ac = a * c
+        den = ac - b * b
+        if not den > ac * (min_sin * min_sin):
+            den = np.nan
+        s = (b * ee - c * dd) / den
+        t = (a * ee - b * dd) / den
+        g2 = 0.0
+        for k in range(3):
+            p1 = o1[i1, k] + s * d1[n, k]
+            p2 = o2[i2, k] + t * d2[n, k]
+            points[n, k] = (p1 + p2) * 0.5
+            g2 += (p1 - p2) * (p1 - p2)
+        gap[n], s_out[n], t_out[n] = math.sqrt(g2), s, t
+
+
+@njit(**_JIT)
+def pairwise_distance(a, b, out):
+    """Euclidean distances into out (A, B) between the rows of a (A, K) and b (B, K), squares added in order."""
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            total = 0.0
+            for k in range(a.shape[1]):
+                d = a[i, k] - b[j, k]
+                total += d * d
+            out[i, j] = math.sqrt(total)
+
+
 # -- nview's constant-velocity Kalman filter (reference: fusion.nview.filter.KalmanSteps) -------------------
 
 
