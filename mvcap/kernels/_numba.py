@@ -17,6 +17,10 @@ import numpy as np
 from numba import njit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+# The per-frame-set fusion steps run for microseconds: they keep the GIL. Released and taken back around every
+# one of them, the fusion thread queues behind the capture threads at each call (a convoy at the switch
+# interval): live replay at 240 fps, 16 cameras, dropped sets where it dropped none.
+_JIT_HOLD = {"cache": True, "nogil": False, "error_model": "numpy"}
 
 # -- detection (reference: mvcap.detection._prepare/_select/_fast_blobs) --------------------------------------
 _HALF = 6
@@ -689,7 +693,7 @@ def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, c
             out[n, i] = X[i] * spread + centre[i]
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, hess, grad):
     """`fusion.nview.views.solve_points` for point k on its `used[k]` views: the conditioned DLT, one weighted
     Gauss–Newton step and the covariance into X[k], cov[k] (`triangulate` mode 2 on one point), then each used
@@ -752,7 +756,7 @@ def _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, h
         err[k, v] = math.sqrt(e2)
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def triangulate_views(uv, used, w, thr, min_keep, tri, proj, X, cov, err):
     """`fusion.nview.views.triangulate_views` without a prior, in place on `used` (K, C) and into X (K, 3),
     cov (K, 3, 3), err (K, C): each point solved on its finite used views, and while one reprojects beyond
@@ -787,7 +791,7 @@ def triangulate_views(uv, used, w, thr, min_keep, tri, proj, X, cov, err):
             _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, hess, grad)
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def ray_pairs(origin, cam_of, d, i_in, j_in, all_pairs, min_sin, max_gap, min_depth, X, gap, i_out, j_out):
     """`fusion.nview.candidates.pair_candidates`' cross lines (`mvcap.geometry.midpoint_two_rays`): of the ray
     pairs i < j of different cameras (`all_pairs`) or of the pairs (i_in, j_in), those whose gap is ≤ `max_gap`
@@ -812,37 +816,15 @@ def ray_pairs(origin, cam_of, d, i_in, j_in, all_pairs, min_sin, max_gap, min_de
         else:
             i, j = i_in[e], j_in[e]
         ci, cj = cam_of[i], cam_of[j]
-        w0 = origin[ci, 0] - origin[cj, 0]
-        w1 = origin[ci, 1] - origin[cj, 1]
-        w2 = origin[ci, 2] - origin[cj, 2]
-        a = d[i, 0] * d[i, 0] + d[i, 1] * d[i, 1] + d[i, 2] * d[i, 2]
-        b = d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1] + d[i, 2] * d[j, 2]
-        c = d[j, 0] * d[j, 0] + d[j, 1] * d[j, 1] + d[j, 2] * d[j, 2]
-        dd = d[i, 0] * w0 + d[i, 1] * w1 + d[i, 2] * w2
-        ee = d[j, 0] * w0 + d[j, 1] * w1 + d[j, 2] * w2
-        ac = a * c
-        den = ac - b * b
-        if not den > ac * (min_sin * min_sin):  # near-parallel rays: NaN there, never kept
-            continue
-        s = (b * ee - c * dd) / den
-        t = (a * ee - b * dd) / den
-        if not (s > min_depth and t > min_depth):
-            continue
-        g2 = 0.0
-        for k in range(3):
-            p1 = origin[ci, k] + s * d[i, k]
-            p2 = origin[cj, k] + t * d[j, k]
-            X[m, k] = (p1 + p2) * 0.5
-            g2 += (p1 - p2) * (p1 - p2)
-        g = math.sqrt(g2)
-        if not g <= max_gap:
+        g, s, t = _cross_line(origin[ci], d[i], origin[cj], d[j], min_sin, X[m])
+        if not (s > min_depth and t > min_depth and g <= max_gap):  # NaN (near-parallel rays): never kept
             continue
         gap[m], i_out[m], j_out[m] = g, i, j
         m += 1
     return m
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def project_gate(X, P, A01, R2, A2, t01, t2, f2, c2, uv, JT, z, MT):
     """`mvcap.geometry.CameraStack.project_kc` with its Jacobian for points X (T, 3) into uv (T, C, 2), JT
     (T, 3, 2C), z (T, C), and MT = P Jᵀ (T, 3, 2C) for their position covariances P (T, 3, 3): what
@@ -867,7 +849,7 @@ def project_gate(X, P, A01, R2, A2, t01, t2, f2, c2, uv, JT, z, MT):
                 )
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def sigma_sums(used, err, w, ok, any_merged, w_min):
     """`fusion.nview.noise.BlobNoise._adapt_sigma`'s sums over the points `ok` (K,) (with `any_merged`, only
     those whose used views all weigh ≥ `w_min`): the degrees of freedom Σ (2N − 3) and Σ r² of the used views'
@@ -895,7 +877,7 @@ def sigma_sums(used, err, w, ok, any_merged, w_min):
     return dof, sq
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def share_merged(assign, uv, pred, merged, centroid, spread, few, lim, tracked, uncertain):
     """`fusion.nview.mode.NViewFusion._share_merged` in place on `assign` (T, C), `uv` (T, C, 2) and
     `uncertain` (n,): each marker with `few` views and no blob in a camera takes the nearest merged blob
@@ -946,7 +928,7 @@ def share_merged(assign, uv, pred, merged, centroid, spread, few, lim, tracked, 
             uncertain[tracked[tj]] = True
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def views_summary(used, err, X, thr, min_views, ok, n_views, rms, mask):
     """`fusion.nview.views.summarize` into ok, n_views, rms, mask (K,): `consistent` (≥ `min_views` views, all
     within their thresholds `thr`, a finite point), the views used, their RMS error (`rms_residual`, NaN where
@@ -973,7 +955,7 @@ def views_summary(used, err, X, thr, min_views, ok, n_views, rms, mask):
         ok[k] = n >= min_views and worst <= 1.0 and np.isfinite(X[k, 0])
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def mahalanobis(d, S, out):
     """dᵀ S⁻¹ d into out (K,) for differences d (K, 3) and invertible S (K, 3, 3), S⁻¹ by its adjugate
     (`mvcap.geometry.mahalanobis`)."""
@@ -997,7 +979,7 @@ def mahalanobis(d, S, out):
         out[k] = acc
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def frame_fill(norm, counts, f, c, merged, roundness, area, radius, limits, uv, usable, flags, whole, spread):
     """`fusion.nview.blobs.Frame.build` from every camera's blobs concatenated (M,): ideal pixels uv (C, B, 2)
     = norm (M, 2) · f + c per camera (`counts` (C,) blobs each), NaN-padded, `usable` where finite; the merged
@@ -1028,7 +1010,32 @@ def frame_fill(norm, counts, f, c, merged, roundness, area, radius, limits, uv, 
     return any_merged
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
+def _cross_line(o1, d1, o2, d2, min_sin, mid):
+    """The common perpendicular of the rays o1 + s d1, o2 + t d2 ((3,) each): its midpoint into mid (3,);
+    returns its length and the feet s, t, NaN where the rays meet at sin ≤ `min_sin`."""
+    w0, w1, w2 = o1[0] - o2[0], o1[1] - o2[1], o1[2] - o2[2]
+    a = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    b = d1[0] * d2[0] + d1[1] * d2[1] + d1[2] * d2[2]
+    c = d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]
+    dd = d1[0] * w0 + d1[1] * w1 + d1[2] * w2
+    ee = d2[0] * w0 + d2[1] * w1 + d2[2] * w2
+    ac = a * c
+    den = ac - b * b
+    if not den > ac * (min_sin * min_sin):
+        den = np.nan
+    s = (b * ee - c * dd) / den
+    t = (a * ee - b * dd) / den
+    g2 = 0.0
+    for k in range(3):
+        p1 = o1[k] + s * d1[k]
+        p2 = o2[k] + t * d2[k]
+        mid[k] = (p1 + p2) * 0.5
+        g2 += (p1 - p2) * (p1 - p2)
+    return math.sqrt(g2), s, t
+
+
+@njit(**_JIT_HOLD)
 def cross_lines(o1, d1, o2, d2, min_sin, points, gap, s_out, t_out):
     """`mvcap.geometry.midpoint_two_rays` for N ray pairs: origins o1, o2 (1, 3) (shared) or (N, 3), directions
     d1, d2 (N, 3) → the common perpendicular's midpoints (N, 3), lengths, and feet s, t (N,); NaN where the
@@ -1037,30 +1044,10 @@ def cross_lines(o1, d1, o2, d2, min_sin, points, gap, s_out, t_out):
     for n in range(d1.shape[0]):
         i1 = 0 if shared1 else n
         i2 = 0 if shared2 else n
-        w0 = o1[i1, 0] - o2[i2, 0]
-        w1 = o1[i1, 1] - o2[i2, 1]
-        w2 = o1[i1, 2] - o2[i2, 2]
-        a = d1[n, 0] * d1[n, 0] + d1[n, 1] * d1[n, 1] + d1[n, 2] * d1[n, 2]
-        b = d1[n, 0] * d2[n, 0] + d1[n, 1] * d2[n, 1] + d1[n, 2] * d2[n, 2]
-        c = d2[n, 0] * d2[n, 0] + d2[n, 1] * d2[n, 1] + d2[n, 2] * d2[n, 2]
-        dd = d1[n, 0] * w0 + d1[n, 1] * w1 + d1[n, 2] * w2
-        ee = d2[n, 0] * w0 + d2[n, 1] * w1 + d2[n, 2] * w2
-        ac = a * c
-        den = ac - b * b
-        if not den > ac * (min_sin * min_sin):
-            den = np.nan
-        s = (b * ee - c * dd) / den
-        t = (a * ee - b * dd) / den
-        g2 = 0.0
-        for k in range(3):
-            p1 = o1[i1, k] + s * d1[n, k]
-            p2 = o2[i2, k] + t * d2[n, k]
-            points[n, k] = (p1 + p2) * 0.5
-            g2 += (p1 - p2) * (p1 - p2)
-        gap[n], s_out[n], t_out[n] = math.sqrt(g2), s, t
+        gap[n], s_out[n], t_out[n] = _cross_line(o1[i1], d1[n], o2[i2], d2[n], min_sin, points[n])
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def pairwise_distance(a, b, out):
     """Euclidean distances into out (A, B) between the rows of a (A, K) and b (B, K), squares added in order."""
     for i in range(a.shape[0]):
@@ -1075,7 +1062,7 @@ def pairwise_distance(a, b, out):
 # -- nview's constant-velocity Kalman filter (reference: fusion.nview.filter.KalmanSteps) -------------------
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def kf_predict(x, P, alive, F, Q, accel, accel_sigma, top):
     """x ← F x, P ← F P Fᵀ + s Q in place for the `alive` markers (x (n, 6), P (n, 6, 6)); s = (|a| / σ)² of
     each marker's smoothed acceleration a (n, 3) within [1, top²] (`KalmanSteps._accel_scale`; 1 if top ≤ 1)."""
@@ -1109,7 +1096,7 @@ def kf_predict(x, P, alive, F, Q, accel, accel_sigma, top):
                 P[i, r, c] = acc + scale * Q[r, c]
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def kf_update(x, P, accel, since, idx, z, R, dt):
     """Markers `idx` (K,) updated with 3D measurements z (K, 3), R (K, 3, 3) in place: K = P Hᵀ S⁻¹ (S = P₃₃ +
     R, inverted by its adjugate), x += K (z − x₃), P ← sym(P − K P₃·); the smoothed acceleration follows the
