@@ -2,8 +2,9 @@
 
 Each mirrors one NumPy reference (named in its docstring) operation for operation, so that the two agree to
 rounding; `mvcap.kernels` wraps them with types and picks the backend. Compiled with `cache=True` into the
-cache directory `mvcap.kernels` sets before numba is imported, and `nogil=True` so that threads run them in
-parallel. Untyped for mypy (numba has no stubs): only `mvcap.kernels` calls these.
+cache directory `mvcap.kernels` sets before numba is imported. Detection and the mock's stamps release the
+GIL (`nogil=True`: the capture threads run them in parallel); the fusion centre's microsecond steps keep it
+(`_JIT_HOLD`). Untyped for mypy (numba has no stubs): only `mvcap.kernels` calls these.
 """
 
 # mypy: ignore-errors
@@ -17,9 +18,10 @@ import numpy as np
 from numba import njit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-# The per-frame-set fusion steps run for microseconds: they keep the GIL. Released and taken back around every
-# one of them, the fusion thread queues behind the capture threads at each call (a convoy at the switch
-# interval): live replay at 240 fps, 16 cameras, dropped sets where it dropped none.
+# The fusion centre's per-frame-set steps run for microseconds: they keep the GIL (as the NumPy code they replace
+# does). Released and taken back around each call, the fusion thread queued behind the capture threads (Python's
+# switch interval) at every one: live replay at 240 fps dropped more sets. Detection and the mock's stamps,
+# which run in the capture threads for longer, release it.
 _JIT_HOLD = {"cache": True, "nogil": False, "error_model": "numpy"}
 
 # -- detection (reference: mvcap.detection._prepare/_select/_fast_blobs) --------------------------------------
@@ -530,7 +532,7 @@ _STEP_TOL = 1e-6
 _MAX_ITER = 30
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def undistort(xd, yd, cam, dist, general, min_iter, out):
     """Ideal normalised (x, y) into `out` (2, M) of distorted normalised x_d, y_d (M,) of cameras `cam` (M,)
     with OpenCV coefficients `dist` (C, 8) k1 k2 p1 p2 k3 k4 k5 k6, by Newton per point (1-D on the scale for
@@ -648,7 +650,7 @@ def _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad):
             grad[r] += grad_c[r, 3 * V + v] * g3
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, centre, out, cov):
     """Points into `out` (N, 3) mm from the coefficients (5, V, N): the conditioned DLT, then (mode 1) one
     Gauss–Newton step, or (mode 2) one weighted by `weights` (N, V) with the covariance into `cov` (N, 3, 3)
@@ -1151,7 +1153,7 @@ def kf_update(x, P, accel, since, idx, z, R, dt):
 # -- the α-β filter (reference: fusion.filter.AlphaBetaFilter, Eqs. 2–7) ------------------------------------
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def ab_predict(p, v_hat, a_hat, dp, dv, da, dt, use_acc, p_hat, dp_hat):
     """Eqs. (2), (3) into p_hat, dp_hat (n, 3): p̂ = p + v̂ Δt + ½ â Δt², Δp̂ = Δp + Δv Δt + ½ Δa Δt²."""
     for i in range(p.shape[0]):
@@ -1162,7 +1164,7 @@ def ab_predict(p, v_hat, a_hat, dp, dv, da, dt, use_acc, p_hat, dp_hat):
             dp_hat[i, j] = dp[i, j] + dv[i, j] * dt + 0.5 * dacc * dt * dt
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def ab_update(
     meas, is_measured, target, alpha, beta, dt, v_decay, a_decay,
     p, p_hat, dp, dp_hat, v, v_hat, dv, a, a_hat, da, p_last, frames_since, n_measured,
@@ -1253,7 +1255,7 @@ def _gate_covariance(MT, JT, t, c, var):
     return a, b, d
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def gate_edges(uv, pred, MT, JT, z, var, chi2, max_gate_sq, min_depth):
     """Steps 2–3's gate: the (marker, camera, blob) triples with |r|² within chi2·λmax(S) (and `max_gate_sq`,
     the marker in front of the camera) and Mahalanobis d² = rᵀ S⁻¹ r ≤ chi2, in (marker, camera, blob) order:
@@ -1322,7 +1324,7 @@ def _grow(a, cap):
     return out
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def assign_edges(rows, cams, cols, costs, n_cam, n_row, n_col, out):
     """`gating.assign_sparse` on the gated edges (E,) in (row, camera, col) order, into out (n_row, n_cam)
     (-1 = none): an edge alone on its row and its blob in its camera is taken; a camera's conflicting edges
@@ -1372,7 +1374,7 @@ def assign_edges(rows, cams, cols, costs, n_cam, n_row, n_col, out):
     return left[:n_left]
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def double_blobs(uv, spread, assign, pred, z, lim_sq, share_sq4, min_depth, double):
     """`fusion.nview.mode.NViewFusion._double_blobs`: for each blob a tracked marker took (`assign` (T, C)), the
     other markers with no blob in that camera, in front of it (`z` (T, C) > `min_depth`), whose prediction
@@ -1412,7 +1414,7 @@ def double_blobs(uv, spread, assign, pred, z, lim_sq, share_sq4, min_depth, doub
     return found
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def one_view_update(x, P, uv, merged, uv_pred, jt, rows, tracked, cam, blob, var, chi2, clear, floor3):
     """`fusion.nview.mode.NViewFusion._one_view`: each coasting marker `tracked[rows[m]]` with one blob `blob[m]`
     in camera `cam[m]` corrected by it in place (x (n, 6), P (n, 6, 6)): the EKF update on the pixel, where

@@ -16,6 +16,11 @@ import numpy as np
 from numba import njit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
+_JIT_HOLD = {
+    "cache": True,
+    "nogil": False,
+    "error_model": "numpy",
+}  # the fusion thread keeps the GIL (`_numba`)
 
 
 # -- rigid bodies (reference: fusion.rigid.RigidBodyTracker._batch_gated) ----------------------------------------
@@ -210,7 +215,7 @@ def _gate_fit(b, points, cand, n_p, far, centred, centroid, centred_sq, count, p
     return True
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def rigid_gate(points, far, centred, centroid, centred_sq, count, p, r, v, w, dt, gate, fast_rms):
     """Step 1 of `fusion.rigid` for every tracked body at once (`RigidBodyTracker._batch_gated`): the
     prediction p + v·dt, exp(ω·dt)·R of each body (B,), its markers' nearest points (N, 3) and whether every
@@ -306,7 +311,7 @@ def _quat3(r, q):
         q[m] = sign * (q[m] / n)
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def rigid_correct(p_m, r_m, p_pred, r_pred, v, w, dt, alpha, beta, alpha_r, p_out, r_out, q_out):
     """`fusion.rigid._Track.correct` and `quat_from_matrix` for bodies (B,): the α-β update on SE(3) with the
     position residual and the rotation-vector residual log(R_m R_predᵀ) (gains (B,) each: the whole residual
@@ -347,7 +352,7 @@ def _correct_row(
     _quat3(r_out[b], q_out[b])
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def rigid_track(p_mm, cls, residual_px, ids, far, centred, centroid, centred_sq, count, st_p, st_r, st_v, st_w, st_i,
                 t_ns, frame, predicted, params, t_out, q_out, v_out, w_out, rms_out, ids_out):  # fmt: skip
     """The usual frame set of `fusion.rigid.RigidBodyTracker.step` in one call (reference: its Python path,
@@ -510,7 +515,7 @@ def _weighted_refit(
 # -- labelling (reference: fusion.labeling.Labeller._check, _pair_costs) ---------------------------------------
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def label_check(where, edge_a, edge_b, edge_hard, edge_expect, edge_gate, strikes, min_bad_soft):
     """`Labeller._check`'s counts: per marker (M,) its seen rigid pairs (edges (E,)) kept or broken
     (|distance − expected| > gate), inside a segment (hard) or across; a marker breaking more of its segment's
@@ -546,7 +551,7 @@ def label_check(where, edge_a, edge_b, edge_hard, edge_expect, edge_gate, strike
     return h_bad
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def turn_costs(where, idx, both, near, soft, expect, tol, buf):
     """`Labeller._turn_costs`: segment markers `idx` (k,) at `where` (M, 3; NaN unlabelled) against the
     markers `near` (P,) of other segments: Σ over the stable pairs `soft` (2k, P) of min(|distance − expected| /
@@ -572,7 +577,7 @@ def turn_costs(where, idx, both, near, soft, expect, tol, buf):
 
 
 # -- nview's re-identification (reference: fusion.nview.reid.ReIdentification) ------------------------------
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def follow_anchors(lost, snap_of, snap_ok, snap_p, measured, last_p, x, pidx, pair_n, pair_m2, pair_mean, k_anchors,
                    min_frames, rigid_std_mm, rigid_max_mm):  # fmt: skip
     """`_follow_anchors`' carry: each lost marker (L,) moved by its `k_anchors` snapshot neighbours measured now,
@@ -648,7 +653,7 @@ def follow_anchors(lost, snap_of, snap_ok, snap_p, measured, last_p, x, pidx, pa
             x[m, i] = cb[i] + off[i]
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def pair_stats(x, m, pidx, pair_n, pair_mean, pair_m2):
     """`ReIdentification._pair_stats`: Welford's update of the distance statistics of every pair of the measured
     markers `m` (K,), ascending, packed at `pidx` (n, n); the same arithmetic, in place."""
@@ -668,7 +673,7 @@ def pair_stats(x, m, pidx, pair_n, pair_mean, pair_m2):
             pair_n[at] = cnt
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def rigid_cost(slots, X, paired, x, alive, since_now, since, pidx, pair_n, pair_m2, pair_mean, limits, cost, n_rig,
                ok):  # fmt: skip
     """`fusion.nview.reid.ReIdentification._rigid_cost`: candidates X (K, 3) (`paired`: one per slot, X (S, 3))
@@ -761,7 +766,7 @@ def _pair_cost(x, mark, where, k, n_k, expect, tol, rigid, buf):
     return _sum_row(buf, n_k)
 
 
-@njit(**_JIT)
+@njit(**_JIT_HOLD)
 def pair_costs(a, cand, where, expect, tol, rigid):
     """`Labeller._pair_costs`: for each b in `cand` (n,), the costs (n,) of tracks a and b as labelled (a as a,
     b as b) and swapped, against every labelled marker (finite `where` row) but a and b."""
