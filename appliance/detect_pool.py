@@ -44,7 +44,7 @@ def _worker(
     from mvcap import kernels
     from mvcap.detection import detect_blobs
 
-    kernels.warm_up()
+    kernels.warm_up(capture_only=True)
     shm = SharedMemory(name=shm_name)
     try:
         slots = np.ndarray(shape, np.uint8, buffer=shm.buf)

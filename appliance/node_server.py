@@ -73,7 +73,7 @@ def _preload() -> None:
     from mvcap import kernels
 
     if kernels.is_cached():
-        kernels.warm_up()
+        kernels.warm_up(capture_only=True)  # a node detects and fuses nothing
 
 
 if os.environ.get(_PARENT_ENV) == str(os.getppid()):

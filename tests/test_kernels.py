@@ -748,6 +748,48 @@ def test_the_fusion_centre_on_decoded_blobs_compiles_nothing_after_the_warm_up()
     assert run.returncode == 0, f"compiled after the warm-up: {run.stdout} {run.stderr[-2000:]}"
 
 
+_CAPTURE_ONLY = """
+import sys
+import numpy as np
+from drivers.mock import MockRenderer
+from mvcap import kernels
+from mvcap.detection import detect_blobs
+from mvcap.kernels import _numba
+from mvcap.presets import make_preset
+from mvcap.world import get_scene
+
+assert kernels.is_cached()
+kernels.warm_up(capture_only=True)
+assert kernels.active()
+loaded = len(_numba.detect.signatures)
+assert loaded > 0 and len(_numba.triangulate_views.signatures) == 0  # the fusion kernels not loaded
+rig = make_preset("paper")
+renderer = MockRenderer(rig, get_scene("walk"), seed=0)
+for c in range(len(rig.cameras)):
+    img = renderer.render(c, 80)
+    img.flags.writeable = False  # as a replay or shared memory hands frames over
+    assert len(detect_blobs(img, c, 80, 0)) > 0
+sys.exit(0 if len(_numba.detect.signatures) == loaded else 1)
+"""
+
+
+def test_a_capture_node_loads_its_own_kernels_and_detects_with_them() -> None:
+    """`warm_up(capture_only=True)`, as the capture nodes' fork server and each node start: detection and the
+    mock's stamps loaded and active, the fusion kernels left in the cache, frames detected by the loaded
+    kernel with nothing compiled."""
+    kernels.warm_up()  # the cache filled from this source (the stamp `is_cached` reads)
+    root = Path(__file__).resolve().parent.parent
+    run = subprocess.run(
+        [sys.executable, "-c", _CAPTURE_ONLY],
+        check=False,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
 def test_odd_widths_and_unaligned_buffers_detect_the_same_and_compile_nothing_new() -> None:
     from mvcap.kernels import _numba
 

@@ -836,11 +836,15 @@ def warm_up_in_background(name: str = "mvcap-kernels-warm-up") -> threading.Thre
         return _warm_thread
 
 
-def warm_up() -> float:
+def warm_up(capture_only: bool = False) -> float:
     """Load (or compile, on a fresh machine) every kernel with the argument types the live path passes, then
     switch the callers to them (`active`), so that no JIT compilation ever happens later. Returns the seconds
     it took; 0 with the NumPy backend. A kernel that cannot load (no writable cache, a numba error) is logged
-    and this process stays on the NumPy reference: same results, slower."""
+    and this process stays on the NumPy reference: same results, slower.
+
+    `capture_only` (a capture node, which detects and draws mock frames and fuses nothing): load those kernels
+    only, when the cache holds every kernel (`is_cached`), so that any other one a node calls is a cache hit
+    on its first call, never a compile; with no usable cache every kernel is compiled as without it."""
     global _warm, _backend  # noqa: PLW0603  (the process-wide switch `active` reads)
     if _backend != "numba":
         return 0.0
@@ -848,7 +852,10 @@ def warm_up() -> float:
     with _warm_lock:
         if not _warm:
             try:
-                _load_every_kernel()
+                if capture_only and is_cached():
+                    _load_capture_kernels()
+                else:
+                    _load_every_kernel()
             except Exception as err:  # any numba failure: the reference is always there
                 log.warning(
                     "compiled kernels unavailable (%s: %s); the NumPy reference runs", type(err).__name__, err
@@ -886,14 +893,15 @@ def is_cached() -> bool:
         return False
 
 
-def warm_up_before_live() -> None:
-    """The live path's start (a capture node, the fusion thread), before frames flow: load cached kernels now;
-    with no usable cache, compile on a background thread instead and run the reference meanwhile, so that a
-    minute of compiling never holds up capture or the watchdog (`./dev` fills the cache at install)."""
+def warm_up_before_live(capture_only: bool = False) -> None:
+    """The live path's start (a capture node, the fusion thread), before frames flow: load cached kernels now
+    (a capture node its own, `warm_up`'s `capture_only`); with no usable cache, compile every kernel on a
+    background thread instead and run the reference meanwhile, so that a minute of compiling never holds up
+    capture or the watchdog (`./dev` fills the cache at install)."""
     if _backend != "numba" or _warm:
         return
     if is_cached():
-        warm_up()
+        warm_up(capture_only)
         return
     log.warning(
         "compiled kernels not in the cache %s: compiling in the background; the NumPy reference runs until then",
@@ -949,6 +957,12 @@ def _load_nview_kernels(consts: tuple[FloatArray, FloatArray, FloatArray, FloatA
 
 
 def _load_every_kernel() -> None:
+    _load_capture_kernels()
+    _load_fusion_kernels()
+
+
+def _load_capture_kernels() -> None:
+    """A capture node's kernels: detection, and the mock camera's stamps."""
     for width in (32, 36):  # a width of 8k px (scanned 8 px a word) and one not (byte by byte)
         img = np.zeros((32, width), np.uint8)
         img[10:13, 10:13] = 200
@@ -956,6 +970,13 @@ def _load_every_kernel() -> None:
         detect_frame(img, 60, None, None, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
         img.flags.writeable = False  # frames in shared memory or from a replay are read-only: their own type
         detect_frame(img, 60, 10.0, 2.0, 2.5, 2, (4.0, 400.0), (3.0, 1.5, 1.8, 2.8))
+    one = np.ones(1, np.int64)
+    draw_stamps(np.zeros((4, 4), np.uint8), (np.ones(4, np.uint8), one * 0, one * 2), one * 0, one, one, one * 0,
+                one * 0, 1)  # fmt: skip
+
+
+def _load_fusion_kernels() -> None:
+    """Every kernel but a capture node's: undistortion, triangulation, the fusion modes', the post stages'."""
     xy = np.zeros(2)
     cam = np.zeros(2, np.int64)
     for general in (False, True):
@@ -1011,15 +1032,4 @@ def _load_every_kernel() -> None:
     pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))
     turn_costs(
         where, (pair, np.zeros(2, np.int64), pair + 1, np.ones((2, 1), np.bool_)), (np.ones((2, 2)),) * 2
-    )
-    one = np.ones(1, np.int64)
-    draw_stamps(
-        np.zeros((4, 4), np.uint8),
-        (np.ones(4, np.uint8), one * 0, one * 2),
-        one * 0,
-        one,
-        one,
-        one * 0,
-        one * 0,
-        1,
     )
