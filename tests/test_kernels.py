@@ -736,15 +736,7 @@ def test_the_fusion_centre_on_decoded_blobs_compiles_nothing_after_the_warm_up()
     """A fresh process: warm_up, then `nview` with n unknown on the dense cluster with ghosts and with a prior
     n on the walk, from blobs decoded as a capture node sends them (read-only arrays): no kernel gains a
     specialisation (a new argument type or layout would be compiled in the live path)."""
-    root = Path(__file__).resolve().parent.parent
-    run = subprocess.run(
-        [sys.executable, "-c", _NO_NEW_SPECIALISATION],
-        check=False,
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    run = _fresh_process(_NO_NEW_SPECIALISATION)
     assert run.returncode == 0, f"compiled after the warm-up: {run.stdout} {run.stderr[-2000:]}"
 
 
@@ -778,16 +770,16 @@ def test_a_capture_node_loads_its_own_kernels_and_detects_with_them() -> None:
     mock's stamps loaded and active, the fusion kernels left in the cache, frames detected by the loaded
     kernel with nothing compiled."""
     kernels.warm_up()  # the cache filled from this source (the stamp `is_cached` reads)
-    root = Path(__file__).resolve().parent.parent
-    run = subprocess.run(
-        [sys.executable, "-c", _CAPTURE_ONLY],
-        check=False,
-        cwd=root,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    run = _fresh_process(_CAPTURE_ONLY)
     assert run.returncode == 0, run.stderr[-2000:]
+
+
+def _fresh_process(code: str) -> subprocess.CompletedProcess[str]:
+    """`code` run by a new interpreter in the checkout's root (its own kernels' state: nothing loaded yet)."""
+    root = Path(__file__).resolve().parent.parent
+    return subprocess.run(
+        [sys.executable, "-c", code], check=False, cwd=root, capture_output=True, text=True, timeout=600
+    )
 
 
 def test_odd_widths_and_unaligned_buffers_detect_the_same_and_compile_nothing_new() -> None:

@@ -650,31 +650,39 @@ def _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad):
             grad[r] += grad_c[r, 3 * V + v] * g3
 
 
+@njit(**_JIT)
+def _dlt_point(dlt, coef, n, S, cof, X):
+    """The conditioned DLT of point n of the coefficients (5, V, N) into X (3,): its normal equations into S
+    (10,), solved by the cofactors `cof` (6,); NaN where fewer than two views see it (S[9], the view count)."""
+    V = coef.shape[1]
+    S[:] = 0.0
+    for k in range(5):
+        for v in range(V):
+            c = coef[k, v, n]
+            if c != 0.0:
+                for r in range(10):
+                    S[r] += dlt[r, k * V + v] * c
+    det = _cofactors(S, cof)
+    if S[9] < 1.5:
+        det = np.nan
+    for i in range(3):
+        X[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
+
+
 @njit(**_JIT_HOLD)
 def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, centre, out, cov):
     """Points into `out` (N, 3) mm from the coefficients (5, V, N): the conditioned DLT, then (mode 1) one
     Gauss–Newton step, or (mode 2) one weighted by `weights` (N, V) with the covariance into `cov` (N, 3, 3)
     (`ridge` added to the diagonal in the conditioned frame); mode 0 the DLT alone. NaN where fewer than two
     views see a point."""
-    V, N = coef.shape[1], coef.shape[2]
+    N = coef.shape[2]
     S = np.empty(10)
     cof = np.empty(6)
     X = np.empty(3)
     hess = np.empty(6)
     grad = np.empty(3)
     for n in range(N):
-        S[:] = 0.0
-        for k in range(5):
-            for v in range(V):
-                c = coef[k, v, n]
-                if c != 0.0:
-                    for r in range(10):
-                        S[r] += dlt[r, k * V + v] * c
-        det = _cofactors(S, cof)
-        if S[9] < 1.5:
-            det = np.nan
-        for i in range(3):
-            X[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
+        _dlt_point(dlt, coef, n, S, cof, X)
         if mode > 0:
             _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad)
             if mode == 2:
@@ -718,18 +726,7 @@ def _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, h
             for r in range(5):
                 coef[r, v, 0] = 0.0
             wk[0, v] = 0.0
-    S[:] = 0.0
-    for r5 in range(5):
-        for v in range(V):
-            c = coef[r5, v, 0]
-            if c != 0.0:
-                for r in range(10):
-                    S[r] += dlt[r, r5 * V + v] * c
-    det = _cofactors(S, cof)
-    if S[9] < 1.5:
-        det = np.nan
-    for i in range(3):
-        Xc[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
+    _dlt_point(dlt, coef, 0, S, cof, Xc)
     _gn_system(Xc, coef, 0, wk, hess_c, grad_c, rows, hess, grad)
     hess[0] += ridge
     hess[3] += ridge
