@@ -669,6 +669,29 @@ def _dlt_point(dlt, coef, n, S, cof, X):
         X[i] = (cof[_ADJ[i][0]] * S[6] + cof[_ADJ[i][1]] * S[7] + cof[_ADJ[i][2]] * S[8]) / det
 
 
+@njit(**_JIT)
+def _gn_solve(X, hess, grad, cof, ridge):
+    """One Gauss–Newton step on the conditioned X (3,) from Σ JᵀJ `hess` (6,), `ridge` added to its diagonal,
+    and Σ Jᵀr `grad` (3,), by its cofactors into `cof` (6,). Returns its determinant (the covariance is
+    cof / det)."""
+    hess[0] += ridge
+    hess[3] += ridge
+    hess[5] += ridge
+    det = _cofactors(hess, cof)
+    for i in range(3):
+        X[i] += (cof[_ADJ[i][0]] * grad[0] + cof[_ADJ[i][1]] * grad[1] + cof[_ADJ[i][2]] * grad[2]) / det
+    return det
+
+
+@njit(**_JIT)
+def _cov_into(cov, n, cof, det, spread):
+    """Point n's covariance into cov (N, 3, 3) mm² from the step's cofactors and determinant (conditioned)."""
+    s2 = spread * spread
+    for i in range(3):
+        for j in range(3):
+            cov[n, i, j] = cof[_ADJ[i][j]] / det * s2
+
+
 @njit(**_JIT_HOLD)
 def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, centre, out, cov):
     """Points into `out` (N, 3) mm from the coefficients (5, V, N): the conditioned DLT, then (mode 1) one
@@ -685,20 +708,9 @@ def triangulate(dlt, coef, weights, hess_c, grad_c, rows, mode, ridge, spread, c
         _dlt_point(dlt, coef, n, S, cof, X)
         if mode > 0:
             _gn_system(X, coef, n, weights, hess_c, grad_c, rows, hess, grad)
+            det = _gn_solve(X, hess, grad, cof, ridge if mode == 2 else 0.0)
             if mode == 2:
-                hess[0] += ridge
-                hess[3] += ridge
-                hess[5] += ridge
-            det = _cofactors(hess, cof)
-            for i in range(3):
-                X[i] += (
-                    cof[_ADJ[i][0]] * grad[0] + cof[_ADJ[i][1]] * grad[1] + cof[_ADJ[i][2]] * grad[2]
-                ) / det
-            if mode == 2:
-                s2 = spread * spread
-                for i in range(3):
-                    for j in range(3):
-                        cov[n, i, j] = cof[_ADJ[i][j]] / det * s2
+                _cov_into(cov, n, cof, det, spread)
         for i in range(3):
             out[n, i] = X[i] * spread + centre[i]
 
@@ -728,16 +740,7 @@ def _views_solve(k, uv, used, w, tri, proj, coef, wk, X, cov, err, S, cof, Xc, h
             wk[0, v] = 0.0
     _dlt_point(dlt, coef, 0, S, cof, Xc)
     _gn_system(Xc, coef, 0, wk, hess_c, grad_c, rows, hess, grad)
-    hess[0] += ridge
-    hess[3] += ridge
-    hess[5] += ridge
-    det = _cofactors(hess, cof)
-    for i in range(3):
-        Xc[i] += (cof[_ADJ[i][0]] * grad[0] + cof[_ADJ[i][1]] * grad[1] + cof[_ADJ[i][2]] * grad[2]) / det
-    s2 = spread * spread
-    for i in range(3):
-        for j in range(3):
-            cov[k, i, j] = cof[_ADJ[i][j]] / det * s2
+    _cov_into(cov, k, cof, _gn_solve(Xc, hess, grad, cof, ridge), spread)
     for i in range(3):
         X[k, i] = Xc[i] * spread + centre[i]
     for v in range(V):  # `CameraStack.project_kc`: ideal pixels of X in every used view
