@@ -488,7 +488,14 @@ def test_a_take_of_a_drone_replays_with_its_axes_and_settings_are_set_from_the_p
         )
         view = driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]')
         wait_until(lambda: int(view.get_attribute("data-blobs")) > 0, what="camera 1's blobs")
-        view.send_keys(Keys.ENTER)
+        # the grid may be re-rendered by the status poll: Enter on the view as it is now, until it takes it
+        wait_until(
+            lambda: (
+                driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]').send_keys(Keys.ENTER)
+                or True
+            ),
+            what="the camera's view taking Enter",
+        )
         rate = wait_until(lambda: _by_id(driver, "setting-fps_hz"), what="the frame rate field")
         assert rate.get_attribute("readonly") is not None and rate.get_attribute("value") == "30"
         assert "read-only: set by the trigger" in _by_id(driver, "setting-fps_hz-hint").text
@@ -524,9 +531,7 @@ def test_the_aravis_fake_cameras_frame_rate_is_set_from_the_page(
     with mvcap_run(tmp_path / "mvcap.toml") as (_proc, base):
         driver.get(base + "/")
         _by_id(driver, "tab-cameras").click()
-        view = wait_until(
-            lambda: driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]'), what="view"
-        )
+        wait_until(lambda: driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]'), what="view")
         seen: list[dict[str, Any]] = []
 
         def streaming() -> (
@@ -546,7 +551,14 @@ def test_the_aravis_fake_cameras_frame_rate_is_set_from_the_page(
             ),
             what="the fake camera's own frame-rate range on the page",
         )
-        view.send_keys(Keys.ENTER)
+        # the grid may be re-rendered by the status poll: Enter on the view as it is now, until it takes it
+        wait_until(
+            lambda: (
+                driver.find_element(By.CSS_SELECTOR, '.cam-view[data-camera="1"]').send_keys(Keys.ENTER)
+                or True
+            ),
+            what="the camera's view taking Enter",
+        )
         rate = wait_until(lambda: _by_id(driver, "setting-fps_hz"), what="the frame rate field")
         assert rate.get_attribute("readonly") is None
         assert "0.1 … 1000 Hz" in _by_id(driver, "setting-fps_hz-hint").text
