@@ -410,9 +410,8 @@ def node_main(setup: NodeSetup, data: Connection, commands: Connection) -> None:
     sys.setswitchinterval(setup.switch_interval_s)
     from mvcap import kernels
 
-    kernels.warm_up_before_live(
-        capture_only=True
-    )  # before the cameras stream: loading the kernels holds the GIL for about a second
+    # before the cameras stream: loading the kernels holds the GIL for about a second
+    kernels.warm_up_before_live(capture_only=True)
     node = CaptureNode(setup, PipeSink(data))
     node.start()
     try:

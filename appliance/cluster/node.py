@@ -244,9 +244,8 @@ def serve_node(
     `mvcap node` and of a single host's capture nodes (`appliance.cluster.local`)."""
     from mvcap import kernels
 
-    kernels.warm_up_before_live(
-        capture_only=True
-    )  # before the cameras stream: loading the kernels holds the GIL for about a second
+    # before the cameras stream: loading the kernels holds the GIL for about a second
+    kernels.warm_up_before_live(capture_only=True)
     session = open_session(cluster, "node", name)
     pub = Publisher(session, cluster.rig, name)
     commands = _Commands(name)

@@ -283,8 +283,8 @@ class NViewFusion(Births):
         if share <= 0 or fr.spread is None:
             return
         pred = self._uv_pred  # (T, C, 2)
+        few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views  # the ones short of views
         if kernels.active():  # the compiled kernel; the code below is its reference
-            few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views
             frame = (fr.merged, fr.uv, fr.spread)
             kernels.share_merged(
                 (assign, uv), pred, frame, few, 4.0 * share * share, (tracked, self.uncertain)
@@ -292,7 +292,6 @@ class NViewFusion(Births):
             return
         taken = (assign >= 0) & fr.merged[self._cam_index, np.maximum(assign, 0)]
         t_m, c_m = np.nonzero(taken)
-        few = np.count_nonzero(assign >= 0, axis=1) <= self.config.min_views  # the ones short of views
         t_x, c_x = np.nonzero((assign < 0) & few[:, None])
         if t_m.size == 0 or t_x.size == 0:
             return
