@@ -10,7 +10,9 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    below `rigid_sd_mm`); a track that breaks more of them than it keeps for `strikes` frames loses its label;
    two labelled tracks that fit far better swapped (the tracker exchanged their IDs) exchange labels (`_swap`);
    a segment whose labels permuted keep its shape (a flat head or pelvis, left and right exchanged: its mirror
-   image turned over) is relabelled so when its stable pairs to other segments fit far better (`_turn`).
+   image turned over) is relabelled so when its stable pairs to other segments fit far better (`_turn`). Such a
+   segment placed whole (seeded) is held but not given out until those pairs fit it `turn_confirm` better as
+   labelled than turned: with nothing to tell it from its mirror image, its labels would be a guess.
 2. Grow: each free label (held by no track seen now) × each unlabelled track is scored by its distances to the
    labelled tracks over the rigid pairs; a pair is taken when it agrees with 2 or more partners, breaks none, and
    is the only plausible track for the label and the only plausible label for the track (the margin test), or,
@@ -35,7 +37,9 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    alone (its first frame in view) is searched body-wide (`_seed_joint`): two segments' placements together, one
    of them whole, 7 markers or more, at one scale, confirmed by 4 stable pairs between them, none broken, their
    residuals within a half tolerance; the least-cost pair is taken when no other confirmed pair disagrees
-   within the margin.
+   within the margin. A first labelling that stays short of the tracks seen (a pose far from the learned one:
+   a shank placed on an arm blocks the arm and the torso) meets rivals, the same labeller started afresh some
+   frames later, and the rival's labels replace it when they hold together better (`_rivals`).
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
 use the median of those known; a segment pair's tolerance grows with its scale over 1. A label once given sticks
 to its ID; a label whose track has gone is free for a new ID that fits it (re-labelling from the neighbours after
@@ -49,12 +53,13 @@ NOT here: the tracker and its IDs (`fusion.nview`), the marker set and its file 
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -151,6 +156,19 @@ class LabellingConfig:
     swap_loose_period: int = 10  # frames between these checks
     turn_segments: bool = True  # a segment labelled as its mirror image (a flat head turned over) is turned
     turn_tol_mm: float = 10.0  # ... its near-symmetries keep every distance inside it within this
+    # ... and such a segment placed whole (seeded) is not published until its stable pairs to other segments
+    # fit this much better (capped squared residuals, in tolerances) as labelled than as each symmetry (`_turn`)
+    turn_confirm: float = 4.0
+    # While the labels have covered under `rival_complete` of the tracks seen for `rival_every` frames, in the
+    # first `rival_window` frames after labelling began, a fresh labeller (a rival) runs beside this one; after
+    # `rival_trial` frames it replaces it when it held `rival_gain` more per frame (labelled tracks − 2 per
+    # segment pair broken) and labels as many now, else the next rival starts (`_rivals`)
+    rival_restart: bool = True
+    rival_complete: float = 0.9
+    rival_every: int = 10
+    rival_trial: int = 10
+    rival_gain: float = 3.0
+    rival_window: int = 600
 
 
 class Labeller:
@@ -216,6 +234,13 @@ class Labeller:
                 both = np.concatenate([idx, idx[perm]])  # (2k,)
                 near = np.flatnonzero(self.soft[both].any(axis=0))
                 self._symmetries.append((idx, both, near, self.soft[np.ix_(both, near)]))
+        self._symmetry_seg = [int(self.seg_of[sym[0][0]]) for sym in self._symmetries]
+        # the segments whose mirror image only pairs to other segments tell apart (`_turn`)
+        self._mirrored_segs = {
+            s
+            for s, sym in zip(self._symmetry_seg, self._symmetries, strict=True)
+            if sym[2].size and c.turn_confirm > 0 and c.turn_segments
+        }
         self._seg_hoods: list[tuple[int, IntArray, FloatArray]] = []
         for seg, idx in zip(ms.segments, self._seg_idx, strict=True):
             if len(seg.markers) == 4 and c.seed_three_of_four:
@@ -235,6 +260,7 @@ class Labeller:
         self._placed = False  # the last segment searched had a placement (`_seed_segment`)
         self._turn_changes = -1  # `_changes` at the last `_turn`
         self.last_ns = 0
+        self.rivals_taken = 0  # rivals that replaced this labeller's labels (`_rivals`)
         self.reset()
 
     def reset(self) -> None:
@@ -246,8 +272,15 @@ class Labeller:
         self._pending: dict[int, tuple[tuple[int, ...], int]] = {}  # segment -> (track IDs, wins in a row)
         # (segment, frame) of a segment seeded with nothing labelled (`_challenge`)
         self._lone: tuple[int, int] | None = None
+        # segments with a near-symmetry placed whole, not yet told from their mirror image: held, not published
+        self._unsure: set[int] = set()
         # segment -> (frame, its tracks) when `_swap_loose` last tried it
         self._loose_tried: dict[int, tuple[int, tuple[int, ...]]] = {}
+        # the rival (`_rivals`): it, and this labeller's and its scores per frame since it started
+        self._rival: tuple[Labeller, list[float], list[float]] | None = None
+        self._body_since = -1  # `_frames` when labels were first held (since none were), -1: none held
+        self._short_since = -1  # `_frames` since when the labels have covered too few tracks
+        self._n_labelled = 0  # tracks seen in the last frame that were labelled when it came
         self._refresh()
 
     # --- the stage ---------------------------------------------------------------------------------------
@@ -257,7 +290,7 @@ class Labeller:
         t0 = time.perf_counter_ns()
         ids = np.asarray(fused.ids, dtype=np.int64)
         p = np.asarray(fused.p_mm, dtype=np.float64)
-        measured = np.isfinite(p).all(axis=1)
+        measured = cast("NDArray[np.bool_]", np.isfinite(p).all(axis=1))
         if len(fused.marker_class) == len(ids):
             measured &= fused.marker_class != _PREDICTED
         self._frames += 1
@@ -266,9 +299,13 @@ class Labeller:
                 self._label(ids, p)
         elif measured.any():
             self._label(ids[measured], p[measured])
+        if self.config.rival_restart:
+            self._rivals(fused, ids, p, measured)
         id_list = ids.tolist()
         old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in id_list]
         get, marker = self.label_of.get, self.names
+        if self._unsure:  # a segment not yet told from its mirror image: its labels are held, not given
+            get = {i: m for i, m in self.label_of.items() if int(self.seg_of[m]) not in self._unsure}.get
         names = tuple(
             [name if (m := get(i)) is None else marker[m] for i, name in zip(id_list, old, strict=True)]
         )
@@ -290,6 +327,7 @@ class Labeller:
             if self._changes != changes:  # a label taken off or swapped
                 labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
                 n_labelled = int(np.count_nonzero(labelled))
+        self._n_labelled = n_labelled  # (`_rivals`: the labels may grow below, never past those seen)
         if n_labelled == ids.size or n_labelled == len(self.names):
             return  # every track labelled, or every label held by a track seen now: nothing free
         present = set(id_list)
@@ -311,6 +349,9 @@ class Labeller:
             self._body_start(ids, p)
         else:
             self._grow_and_seed(ids, p, periodic)
+        if self._unsure:  # a segment seeded now is told from its mirror image in this frame when it can be
+            rows, marks, _free = self._split(ids)
+            self._turn(self._where(marks, p[rows]))
 
     def _grow_and_seed(self, ids: IntArray, p: FloatArray, periodic: bool) -> None:
         """Steps 2 and 3: labels grown from the labelled tracks, then (`periodic`) whole segments searched."""
@@ -325,6 +366,59 @@ class Labeller:
                 self._predict_from_neighbours(ids, p, grown_only=True)
             self._grow(ids, p)
 
+    # --- 3d. a rival start ----------------------------------------------------------------------------------
+
+    def _rivals(self, fused: FusedFrame, ids: IntArray, p: FloatArray, measured: NDArray[np.bool_]) -> None:
+        """Step 3d: a first labelling in a pose far from the learned one may hold a few segments placed wrong (a
+        head mirrored, a shank on an arm), which block the right placement of the rest; the same search started
+        some frames later, in another pose, often labels the whole body. While this labeller's labels have
+        covered under `rival_complete` of the tracks seen (at most the set's markers) for `rival_every` frames,
+        in the first `rival_window` frames after labels were first held, a rival (a fresh labeller) runs beside
+        it, and the next once it is judged. After `rival_trial` frames the rival's labels replace this one's
+        when they held `rival_gain` more per frame (labelled tracks − 2 per segment pair broken between them:
+        the segments' own pairs, as pairs across segments were learned in one pose) and label at least as many
+        tracks now (the rival's labels whole: the two are never mixed)."""
+        if not self.label_of:
+            self._body_since, self._rival = -1, None
+            return
+        if self._body_since < 0:
+            self._body_since = self._short_since = self._frames
+        c = self.config
+        if self._rival is None:
+            if self._frames - self._body_since > c.rival_window:
+                return
+            if self._n_labelled >= c.rival_complete * min(int(np.count_nonzero(measured)), len(self.names)):
+                self._short_since = self._frames
+                return
+            if self._frames - self._short_since < c.rival_every:
+                return
+            rival = copy.copy(self)  # the marker set's tables are shared; the state is its own (`reset`)
+            rival.config = replace(c, rival_restart=False)
+            rival._changes, rival._turn_changes, rival.rivals_taken = 0, -1, 0
+            rival.reset()  # (its frames count on from ours)
+            self._rival = (rival, [], [])
+        rival, mine, theirs = self._rival
+        rival.step(fused)
+        ids, p = ids[measured], p[measured]
+        mine.append(self._frame_score(ids, p))
+        theirs.append(rival._frame_score(ids, p))
+        if len(mine) < c.rival_trial:
+            return
+        self._rival = None
+        better = sum(theirs) / len(theirs) >= sum(mine) / len(mine) + c.rival_gain
+        if better and theirs[-1] >= mine[-1]:
+            self._restore(rival._snapshot())
+            self._last_key = None
+            self.rivals_taken += 1
+
+    def _frame_score(self, ids: IntArray, p: FloatArray) -> float:
+        """This frame's labels of the tracks `ids` as one body: labelled tracks − 2 per segment pair broken."""
+        rows, marks, _free = self._split(ids)
+        if rows.size == 0:
+            return 0.0
+        _seen, off = self._edges_off(self._where(marks, p[rows]))
+        return float(rows.size - 2 * np.count_nonzero(off & self._edge_hard))
+
     # --- 3c. a body-wide start ----------------------------------------------------------------------------
 
     def _snapshot(self) -> tuple[Any, ...]:
@@ -338,13 +432,15 @@ class Labeller:
             self._changes,
             self._placed,
             dict(self._loose_tried),
+            set(self._unsure),
         )
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
-        label_of, holder, strikes, scale, pending, lone, changes, placed, tried = snap
+        label_of, holder, strikes, scale, pending, lone, changes, placed, tried, unsure = snap
         self.label_of, self.holder, self._strikes = dict(label_of), dict(holder), strikes.copy()
         self.seg_scale, self._pending, self._lone = scale.copy(), dict(pending), lone
         self._changes, self._placed, self._loose_tried = changes, placed, dict(tried)
+        self._unsure = set(unsure)
         self._refresh()
 
     def _starts(self, ids: IntArray, p: FloatArray) -> list[tuple[dict[int, int], int, float]]:
@@ -410,6 +506,7 @@ class Labeller:
             self.seg_scale[s] = scale
         for m, u in marks_of.items():
             self._assign(int(ids[u]), m)
+        self._unsure |= {int(self.seg_of[m]) for m in marks_of} & self._mirrored_segs
         self._refresh()
 
     # --- 1. check ------------------------------------------------------------------------------------------
@@ -629,13 +726,16 @@ class Labeller:
         its stable pairs to the labelled tracks of other segments (`where` (M, 3), NaN none) fit far better so
         (`swap_ratio`, `swap_gain`, as `_swap`)."""
         c = self.config
-        for symmetry in self._symmetries:
+        unsure = {s: True for s in self._unsure}  # each stays unsure unless every symmetry of it is refuted
+        for s, symmetry in zip(self._symmetry_seg, self._symmetries, strict=True):
             idx, both, near, _soft = symmetry
             k = idx.size
             if kernels.active() and k * near.size <= _COMPILED_MAX_TERMS:
                 now, turned = kernels.turn_costs(where, symmetry, (self._expect, self._tol))
             else:
                 now, turned = self._turn_costs(where, symmetry)
+            if s in unsure:
+                unsure[s] = unsure[s] and not turned - now > c.turn_confirm
             if now - turned > c.swap_gain and turned < c.swap_ratio * now:
                 x = where[idx]
                 seen = np.isfinite(x).all(axis=1)
@@ -644,6 +744,8 @@ class Labeller:
                     self._assign(track, int(mark))
                 self._strikes[idx] = 0
                 where[both[k:][seen]] = x[seen]
+                unsure[s] = False  # turned on the evidence of its pairs: told apart
+        self._unsure = {s for s, still in unsure.items() if still}
 
     def _turn_costs(
         self, where: FloatArray, symmetry: tuple[IntArray, IntArray, IntArray, NDArray[np.bool_]]
@@ -855,6 +957,8 @@ class Labeller:
         for k, u in enumerate(mapping.tolist()):
             if u >= 0:
                 self._assign(int(ids[free_rows[u]]), int(idx[k]))
+        if s in self._mirrored_segs:
+            self._unsure.add(s)
         self.seg_scale[s] = scale
         self._refresh()
         return True

@@ -390,9 +390,11 @@ def test_a_head_seeded_turned_over_is_turned_back_once_its_torso_is_labelled(
     cmu_set: MarkerSet, tmp_path: Path
 ) -> None:
     """85_02 from frame 500, upside down in a flip, through the mock on `ring`: the head's four markers are flat,
-    so it is first labelled as its mirror image turned over (left and right exchanged, upright); once the torso
-    is labelled the stable pairs between them say so and the head's labels are turned back (they were held
-    wrong for the rest of the take: 9.7 % of its samples)."""
+    so it is first seeded as its mirror image turned over (left and right exchanged, upright). Nothing tells the
+    two apart until the torso is labelled, so the head's labels are held but not given out (`turn_confirm`);
+    then the stable pairs between them say it is turned over, and its labels are turned back and given. Given at
+    once, the mirrored head was wrong for 28 frames (6 % of the take's samples); without the turn it stayed
+    wrong for the rest of the take (9.7 %)."""
     path, out = tmp_path / "set.json", tmp_path / "take.mcap"
     save_markerset(cmu_set, path)
     argv = ["simulate", "--scene", f"c3d:{CMU}", "--rig", "ring", "--frames", "45", "--start", "500"]
@@ -400,13 +402,19 @@ def test_a_head_seeded_turned_over_is_turned_back_once_its_torso_is_labelled(
     scene = get_scene(f"c3d:{CMU}")
     fused = list(RecordingReader(out).fused())
     head = {"Male:LFHD", "Male:RFHD", "Male:LBHD", "Male:RBHD"}
-    assert any(head <= set(f.labels) for f in fused[:20])  # labelled early, turned over
-    assert score_labels(fused, scene.positions_mm, scene.labels).wrong > 0.03
+    score = score_labels(fused, scene.positions_mm, scene.labels)
+    assert score.wrong == 0.0 and score.ghost_labelled == 0, score.table()
     late = score_labels(fused, scene.positions_mm, scene.labels, first_frame=535)
     assert late.wrong == 0.0 and late.correct > 0.9, late.table()
     assert all(head <= set(f.labels) for f in fused[35:])
-    # the same take labelled again without the turn keeps the mirrored head
-    labeller = Labeller(cmu_set, LabellingConfig(turn_segments=False))
+    # the same take labelled again, the head given at once: mirrored first, then turned back
+    labeller = Labeller(cmu_set, LabellingConfig(turn_confirm=0.0))
+    given = [labeller.step(f) for f in fused]
+    assert any(head <= set(f.labels) for f in given[:10])
+    assert score_labels(given, scene.positions_mm, scene.labels).wrong > 0.03
+    assert score_labels(given, scene.positions_mm, scene.labels, first_frame=535).wrong == 0.0
+    # ... and without the turn it keeps the mirrored head
+    labeller = Labeller(cmu_set, LabellingConfig(turn_confirm=0.0, turn_segments=False))
     kept = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels, first_frame=535)
     assert kept.wrong > 0.05, kept.table()
 
@@ -431,17 +439,28 @@ def test_a_pelvis_seeded_alone_on_the_head_of_a_subject_upside_down_gives_way_to
     assert score.wrong < 0.02, score.table()
     late = score_labels(fused, scene.positions_mm, scene.labels, first_frame=60)
     assert late.wrong == 0.0 and late.correct > 0.99, late.table()
-    # the same take labelled again without the challenge keeps wrong labels
-    labeller = Labeller(cmu_set, LabellingConfig(challenge_lone=False))
+    # the same take labelled again without the challenge (nor the rivals that would also mend it) keeps wrong labels
+    labeller = Labeller(cmu_set, LabellingConfig(challenge_lone=False, rival_restart=False, turn_confirm=0.0))
     kept = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels, first_frame=60)
     assert kept.wrong > 0.05, kept.table()
 
 
+# the rules that came after a start's own: each older rule is shown on its own, without them
+_ALONE = {"rival_restart": False, "turn_confirm": 0.0}
+
+
 def _far_start(
-    cmu_set: MarkerSet, tmp_path: Path, scale: float, start: int, option: str, values: tuple[object, object]
+    cmu_set: MarkerSet,
+    tmp_path: Path,
+    scale: float,
+    start: int,
+    option: str,
+    values: tuple[object, object],
+    base: dict[str, object] | None = None,
 ) -> dict[object, LabelScore]:
     """A new subject (85_02's segments × `scale`) from frame `start`, 120 frames through the mock on `ring`
-    (`--seed 5`, as `bench/far_starts.py`), labelled with the `LabellingConfig` field `option` at each value."""
+    (`--seed 5`, as `bench/far_starts.py`), labelled with the `LabellingConfig` field `option` at each value
+    (the other fields `base`, else the defaults)."""
     spec = f"subject:{CMU}?scale={scale}&start={start}"
     out = tmp_path / "take.mcap"
     argv = ["simulate", "--scene", spec, "--rig", "ring", "--frames", "120", "--seed", "5"]
@@ -450,7 +469,7 @@ def _far_start(
     fused = list(RecordingReader(out).fused())
     scores = {}
     for value in values:
-        labeller = Labeller(cmu_set, LabellingConfig(**{option: value}))  # type: ignore[arg-type]
+        labeller = Labeller(cmu_set, LabellingConfig(**{**(base or {}), option: value}))  # type: ignore[arg-type]
         scores[value] = score_labels([labeller.step(f) for f in fused], scene.positions_mm, scene.labels)
     return scores
 
@@ -463,7 +482,7 @@ def test_a_subject_that_comes_in_upside_down_is_labelled_from_the_start_that_gro
     other (it held 29 % of the take's samples wrong, none correct). With nothing labelled and the usual
     search's labels no body, each other way to start is grown in a sandbox and the one that holds together best
     is kept (`body_start`)."""
-    scores = _far_start(cmu_set, tmp_path, 0.9, 550, "body_start", (True, False))
+    scores = _far_start(cmu_set, tmp_path, 0.9, 550, "body_start", (True, False), _ALONE)
     assert scores[True].wrong < 0.01 and scores[True].correct > 0.85, scores[True].table()
     assert scores[False].wrong > 0.2, scores[False].table()
 
@@ -476,9 +495,29 @@ def test_a_first_labelling_that_breaks_its_own_stable_pairs_is_not_kept(
     11 pairs broken), and those labels were held for the whole take (35.5 % wrong, none correct). Labels that
     break `body_reject_broken` stable pairs between them are no body: nothing is labelled, and the next frames
     are searched again."""
-    scores = _far_start(cmu_set, tmp_path, 0.85, 450, "body_reject_broken", (3, 0))
+    scores = _far_start(cmu_set, tmp_path, 0.85, 450, "body_reject_broken", (3, 0), _ALONE)
     assert scores[3].wrong < 0.01 and scores[3].correct > 0.9, scores[3].table()
     assert scores[0].wrong > 0.2, scores[0].table()
+
+
+def test_a_first_labelling_that_blocks_the_body_gives_way_to_a_rival_started_later(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """85_02 itself (×1.0) first seen mid-jump (from frame 500): the first labelling places the left shank on
+    the right arm (its triangle fits there at 7.1 mm RMS, on its own markers at 9.1) and holds the head
+    mirrored, and so blocks the arm and the torso: it stayed short of the tracks seen for the whole take (late
+    in it 39 % correct, 20 % wrong). A fresh labeller started beside it while it is short labels the body
+    whole in another pose, and its labels replace the first ones (`_rivals`)."""
+    scores = _far_start(cmu_set, tmp_path, 1.0, 500, "rival_restart", (True, False))
+    assert scores[True].wrong < 0.05, scores[True].table()
+    assert scores[False].wrong > 0.1, scores[False].table()
+    spec = f"subject:{CMU}?scale=1.0&start=500"
+    scene = get_scene(spec, 5)
+    labeller = Labeller(cmu_set)
+    out = [labeller.step(f) for f in RecordingReader(tmp_path / "take.mcap").fused()]
+    assert labeller.rivals_taken >= 1
+    late = score_labels(out, scene.positions_mm, scene.labels, first_frame=60)
+    assert late.wrong == 0.0 and late.correct > 0.95, late.table()
 
 
 @pytest.mark.parametrize("swap_loose", [0.7, 0.0])
