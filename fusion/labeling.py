@@ -160,14 +160,16 @@ class LabellingConfig:
     # fit this much better (capped squared residuals, in tolerances) as labelled than as each symmetry (`_turn`)
     turn_confirm: float = 4.0
     # While the labels have covered under `rival_complete` of the tracks seen for `rival_every` frames, in the
-    # first `rival_window` frames after labelling began, a fresh labeller (a rival) runs beside this one; after
-    # `rival_trial` frames it replaces it when it held `rival_gain` more per frame (labelled tracks − 2 per
-    # segment pair broken) and labels as many now, else the next rival starts (`_rivals`)
+    # first `rival_window` frames after labelling began, a fresh labeller (a rival) runs beside this one; its
+    # labels replace these when over its last `rival_recent` frames it held `rival_gain` more per frame
+    # (labelled tracks − 2 per segment pair broken) and labels as many now; after `rival_trial` frames without
+    # that the next rival starts (`_rivals`)
     rival_restart: bool = True
     rival_complete: float = 0.9
     rival_every: int = 10
-    rival_trial: int = 10
+    rival_trial: int = 30
     rival_gain: float = 3.0
+    rival_recent: int = 5
     rival_window: int = 600
 
 
@@ -374,10 +376,11 @@ class Labeller:
         some frames later, in another pose, often labels the whole body. While this labeller's labels have
         covered under `rival_complete` of the tracks seen (at most the set's markers) for `rival_every` frames,
         in the first `rival_window` frames after labels were first held, a rival (a fresh labeller) runs beside
-        it, and the next once it is judged. After `rival_trial` frames the rival's labels replace this one's
-        when they held `rival_gain` more per frame (labelled tracks − 2 per segment pair broken between them:
+        it. Its labels replace this one's (whole: the two are never mixed) when over its last `rival_recent`
+        frames they held `rival_gain` more per frame (labelled tracks − 2 per segment pair broken between them:
         the segments' own pairs, as pairs across segments were learned in one pose) and label at least as many
-        tracks now (the rival's labels whole: the two are never mixed)."""
+        tracks now: a rival labels in steps, so its last frames, not its first, judge it. One that has not won
+        in `rival_trial` frames gives way to the next."""
         if not self.label_of:
             self._body_since, self._rival = -1, None
             return
@@ -402,14 +405,16 @@ class Labeller:
         ids, p = ids[measured], p[measured]
         mine.append(self._frame_score(ids, p))
         theirs.append(rival._frame_score(ids, p))
-        if len(mine) < c.rival_trial:
+        k = c.rival_recent
+        if len(mine) < k:
             return
-        self._rival = None
-        better = sum(theirs) / len(theirs) >= sum(mine) / len(mine) + c.rival_gain
-        if better and theirs[-1] >= mine[-1]:
+        better = sum(theirs[-k:]) >= sum(mine[-k:]) + k * c.rival_gain and theirs[-1] >= mine[-1]
+        if better:
             self._restore(rival._snapshot())
             self._last_key = None
             self.rivals_taken += 1
+        if better or len(mine) >= c.rival_trial:
+            self._rival = None
 
     def _frame_score(self, ids: IntArray, p: FloatArray) -> float:
         """This frame's labels of the tracks `ids` as one body: labelled tracks − 2 per segment pair broken."""
