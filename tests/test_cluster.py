@@ -248,15 +248,17 @@ def test_cluster_fuses_on_through_a_killed_node_a_restarted_centre_and_refuses_a
             assert {n["name"]: n["restarts"] for n in s["cluster"]["nodes"]} == {"n0": 0, "n1": 1}
             wait_until(lambda: all(c["connected"] for c in _status(run)["cameras"]), 10, "n1's cameras back")
             complete = _status(run)["capture"]["complete_sets"]
-            wait_until(
-                lambda: _status(run)["capture"]["complete_sets"] > complete + 5, 60, "complete sets again"
+            wait_until(  # (a few sets just after its return may still miss it: its first frames in flight)
+                lambda: _status(run)["capture"]["complete_sets"] > complete + 30, 60, "complete sets again"
             )
             httpx.post(f"{run.url}/api/v1/recordings/{take}/stop", json={}, timeout=30).raise_for_status()
             sets = list(RecordingReader(tmp_path / "takes" / f"{take}.mcap").framesets())  # the take reads
             missing = [tuple(d["missing"]) for d in sets]
             assert (4, 5, 6, 7) in missing, "sets fused while n1 was dead, without its cameras"
             last_dead = max(i for i, m in enumerate(missing) if m == (4, 5, 6, 7))
-            assert missing[last_dead:].count(()) > 5, "and complete sets again once it was back"
+            assert missing[last_dead:].count(()) > 5, (
+                f"and complete sets again once it was back: {missing[-40:]}"
+            )
             run.stop()  # SIGTERM, as systemd stops it
 
         pids = [n.proc.pid for n in nodes]
