@@ -352,8 +352,7 @@ class Labeller:
         else:
             self._grow_and_seed(ids, p, periodic)
         if self._unsure:  # a segment seeded now is told from its mirror image in this frame when it can be
-            rows, marks, _free = self._split(ids)
-            self._turn(self._where(marks, p[rows]))
+            self._turn(self._labelled_where(ids, p)[1])
 
     def _grow_and_seed(self, ids: IntArray, p: FloatArray, periodic: bool) -> None:
         """Steps 2 and 3: labels grown from the labelled tracks, then (`periodic`) whole segments searched."""
@@ -417,12 +416,13 @@ class Labeller:
             self._rival = None
 
     def _frame_score(self, ids: IntArray, p: FloatArray) -> float:
-        """This frame's labels of the tracks `ids` as one body: labelled tracks − 2 per segment pair broken."""
-        rows, marks, _free = self._split(ids)
-        if rows.size == 0:
+        """This frame's labels of the tracks `ids` as one body (`_body_score` on the segments' own pairs only):
+        labelled tracks − 2 per segment pair broken."""
+        n, where = self._labelled_where(ids, p)
+        if n == 0:
             return 0.0
-        _seen, off = self._edges_off(self._where(marks, p[rows]))
-        return float(rows.size - 2 * np.count_nonzero(off & self._edge_hard))
+        _seen, off = self._edges_off(where)
+        return float(n - 2 * np.count_nonzero(off & self._edge_hard))
 
     # --- 3c. a body-wide start ----------------------------------------------------------------------------
 
@@ -465,12 +465,17 @@ class Labeller:
             out.append((joint, -1, math.nan))
         return out
 
+    def _labelled_where(self, ids: IntArray, p: FloatArray) -> tuple[int, FloatArray]:
+        """The tracks `ids` at `p` that carry a label: how many, and their positions as `_where` gives them."""
+        rows, marks, _free = self._split(ids)
+        return int(rows.size), self._where(marks, p[rows])
+
     def _body_score(self, ids: IntArray, p: FloatArray) -> tuple[int, int]:
         """How the labels of the tracks `ids` hold together as one body: (labelled tracks, stable pairs between
         them broken)."""
-        rows, marks, _free = self._split(ids)
-        _seen, off = self._edges_off(self._where(marks, p[rows]))
-        return int(rows.size), int(off.sum())
+        n, where = self._labelled_where(ids, p)
+        _seen, off = self._edges_off(where)
+        return n, int(off.sum())
 
     def _body_start(self, ids: IntArray, p: FloatArray) -> None:
         """Step 3c: nothing labelled. The usual search (`_grow_and_seed`) first; when its labels are not yet a
@@ -731,7 +736,8 @@ class Labeller:
         its stable pairs to the labelled tracks of other segments (`where` (M, 3), NaN none) fit far better so
         (`swap_ratio`, `swap_gain`, as `_swap`)."""
         c = self.config
-        unsure = {s: True for s in self._unsure}  # each stays unsure unless every symmetry of it is refuted
+        refuted = dict.fromkeys(self._unsure, True)  # each is told apart when every symmetry of it is refuted
+        turned_now: set[int] = set()
         for s, symmetry in zip(self._symmetry_seg, self._symmetries, strict=True):
             idx, both, near, _soft = symmetry
             k = idx.size
@@ -739,8 +745,8 @@ class Labeller:
                 now, turned = kernels.turn_costs(where, symmetry, (self._expect, self._tol))
             else:
                 now, turned = self._turn_costs(where, symmetry)
-            if s in unsure:
-                unsure[s] = unsure[s] and not turned - now > c.turn_confirm
+            if s in refuted and not turned - now > c.turn_confirm:
+                refuted[s] = False
             if now - turned > c.swap_gain and turned < c.swap_ratio * now:
                 x = where[idx]
                 seen = np.isfinite(x).all(axis=1)
@@ -749,8 +755,8 @@ class Labeller:
                     self._assign(track, int(mark))
                 self._strikes[idx] = 0
                 where[both[k:][seen]] = x[seen]
-                unsure[s] = False  # turned on the evidence of its pairs: told apart
-        self._unsure = {s for s, still in unsure.items() if still}
+                turned_now.add(s)  # turned on the evidence of its pairs: told apart
+        self._unsure = {s for s, told in refuted.items() if not told and s not in turned_now}
 
     def _turn_costs(
         self, where: FloatArray, symmetry: tuple[IntArray, IntArray, IntArray, NDArray[np.bool_]]

@@ -16,11 +16,7 @@ import numpy as np
 from numba import njit
 
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
-_JIT_HOLD = {
-    "cache": True,
-    "nogil": False,
-    "error_model": "numpy",
-}  # the fusion thread keeps the GIL (`_numba`)
+_JIT_HOLD = {**_JIT, "nogil": False}  # the fusion thread keeps the GIL (`_numba`)
 
 
 # -- rigid bodies (reference: fusion.rigid.RigidBodyTracker._batch_gated) ----------------------------------------
