@@ -18,7 +18,11 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    is the only plausible track for the label and the only plausible label for the track (the margin test), or,
    for a label of no segment or of one already started, when every rival at the looser gate breaks the gate
    and costs 1.5× + 2 more (`_dominant`), or when two labels × two tracks meet no other and one pairing fits,
-   the crossed one not or at 1.5× + 2 more (`_closed_pairs`: a wrist's two markers on a bent hand).
+   the crossed one not or at 1.5× + 2 more (`_closed_pairs`: a wrist's two markers on a bent hand); a dominant
+   label needs `dominant_pairs` pairs. With half the set's markers given out, the last free labels are assigned
+   together (`_complete`, Hungarian on the same costs): each pair of the best assignment is taken when, that
+   pair forbidden, the next best costs `margin` × + 2 more over the pairs that change (a torso twisted away from
+   its learned shape, its markers each plausible on two tracks).
 3. Seed: a segment none of whose markers is labelled is searched whole: track triples matching its widest
    triangle up to scale (0.8–1.25), a proper similarity fit of its template predicting the rest, hypotheses
    costed by fit residual, markers missing and (planar or 3-marker segments, while the subject stands as in
@@ -40,6 +44,9 @@ Method, per frame set (measured rows only; predicted rows keep their ID's label 
    within the margin. A first labelling that stays short of the tracks seen (a pose far from the learned one:
    a shank placed on an arm blocks the arm and the torso) meets rivals, the same labeller started afresh some
    frames later, and the rival's labels replace it when they hold together better (`_rivals`).
+Given out: a group (a segment, or a marker of none) is given out once tied to the body: 4 or more of its markers
+labelled together, or stable pairs to tied groups kept well within their gates and few broken (`_hidden`). A
+triangle placed on another limb, or a marker grown from a mirrored head, waits (held, anchoring) until it is.
 Scale: each segment's scale is estimated from its labelled tracks (a new subject of other proportions), others
 use the median of those known; a segment pair's tolerance grows with its scale over 1. A label once given sticks
 to its ID; a label whose track has gone is free for a new ID that fits it (re-labelling from the neighbours after
@@ -64,6 +71,8 @@ from typing import Any, Protocol, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from fusion import assignment
+from fusion.assignment import linear_sum_assignment
 from fusion.markerset import MarkerSet
 from mvcap import kernels
 from mvcap.geometry import kabsch, proper_rotation
@@ -112,6 +121,7 @@ class LabellingConfig:
     grow_pairs: bool = True  # grow takes two labels × two tracks that fit only as one of their two pairings
     grow_dominant: bool = True  # ... and a label × track whose every rival fits far worse (`_dominant`),
     dominant_mean: float = 0.1  # ... its mean min(z, 3)² over its pairs at most this
+    dominant_pairs: int = 4  # ... over this many pairs or more (3: a shoulder grown onto the head)
     seed_joint: bool = True  # no segment labelled: two placed together (`_seed_joint`), ...
     joint_short: int = 2  # ... each up to this many markers short, one of the two whole,
     joint_confirm: int = 4  # ... confirmed by this many stable pairs between them, none broken,
@@ -171,6 +181,17 @@ class LabellingConfig:
     rival_gain: float = 3.0
     rival_recent: int = 5
     rival_window: int = 600
+    # With half the set's markers given out, the last free labels are assigned jointly by their stable pairs
+    # (`_complete`), a label staying free at this cost per pair (a pair 1.4 tolerances off)
+    complete: bool = True
+    complete_skip: float = 2.0
+    # A group's labels are given out once it is tied to the body (`_hidden`): this many of its markers labelled
+    # together, or this many stable pairs kept to tied groups (1 for a segment labelled whole; 0 = every label
+    # at once) and at most one broken in this many kept
+    tie_root: int = 4
+    tie_pairs: int = 3
+    tie_ratio: float = 1.5
+    tie_gate: float = 0.5  # ... a pair kept within this share of its gate (the check's 1.5 tolerances)
 
 
 class Labeller:
@@ -180,12 +201,18 @@ class Labeller:
         self.markerset = markerset
         self.config = config or LabellingConfig()
         ms, c = markerset, self.config
+        if c.complete:
+            assignment.load()  # `_complete`'s solver, imported now rather than at a frame set
         m = len(ms.markers)
         self.names = ms.markers
         self.seg_of = np.full(m, -1, dtype=np.int64)
         for s, seg in enumerate(ms.segments):
             for name in seg.markers:
                 self.seg_of[ms.index(name)] = s
+        # each marker's group: its segment, or its own (`len(segments) + m`) when in none (`_hidden`)
+        self._group = np.where(self.seg_of >= 0, self.seg_of, len(ms.segments) + np.arange(m))
+        self._n_groups = len(ms.segments) + m
+        self._group_size = np.bincount(self._group, minlength=self._n_groups)
         d, sd = ms.distance_mm, ms.spread_mm
         self.d_mm = np.where(np.isfinite(d), d, 0.0)
         self.sd_mm = np.where(np.isfinite(sd), sd, np.inf)
@@ -283,6 +310,8 @@ class Labeller:
         self._body_since = -1  # `_frames` when labels were first held (since none were), -1: none held
         self._short_since = -1  # `_frames` since when the labels have covered too few tracks
         self._n_labelled = 0  # tracks seen in the last frame that were labelled when it came
+        self._tied: set[int] = set()  # groups tied to the body (`_hidden`)
+        self._tie_changes = -1  # `_changes` when every labelled group was last found tied
         self._refresh()
 
     # --- the stage ---------------------------------------------------------------------------------------
@@ -306,13 +335,61 @@ class Labeller:
         id_list = ids.tolist()
         old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in id_list]
         get, marker = self.label_of.get, self.names
-        if self._unsure:  # a segment not yet told from its mirror image: its labels are held, not given
-            get = {i: m for i, m in self.label_of.items() if int(self.seg_of[m]) not in self._unsure}.get
+        hidden = self._hidden(ids, p, measured) if self.label_of else set()
+        if hidden:  # segments not told from their mirror image, or not tied to the body: held, not given
+            group = self._group
+            get = {i: m for i, m in self.label_of.items() if int(group[m]) not in hidden}.get
         names = tuple(
             [name if (m := get(i)) is None else marker[m] for i, name in zip(id_list, old, strict=True)]
         )
         self.last_ns = time.perf_counter_ns() - t0
         return replace(fused, labels=names)
+
+    def _hidden(self, ids: IntArray, p: FloatArray, measured: NDArray[np.bool_]) -> set[int]:
+        """Groups (a segment, or `len(segments) + m` for a marker `m` of none) whose labels are held, not given
+        out: a segment not yet told from its mirror image (`_unsure`), and a group not yet tied to the body. A
+        group is tied when `tie_root` or more of its markers are labelled together (a rigid placement), or when
+        its stable pairs to tied groups' labelled tracks keep `tie_pairs` or more (1 for a segment labelled
+        whole) within `tie_gate` of their gate and break at most one in `tie_ratio` of those kept; once tied it
+        stays so while it holds labels. In a pose far from the learned
+        one a triangle may be placed on another limb's tracks, or a marker grown from a mirrored head: nothing
+        ties them to the body, so they wait for what does (×1.0 from frame 500: a shank on the right arm)."""
+        c = self.config
+        if c.tie_pairs <= 0:
+            return self._unsure
+        if self._changes == self._tie_changes and not self._unsure:
+            return set()  # no label changed since every group was tied
+        groups = {int(g) for g in self._group[list(self.label_of.values())].tolist()}
+        self._tied &= groups
+        if groups <= self._tied and not self._unsure:
+            self._tie_changes = self._changes
+            return set()
+        _n, where = self._labelled_where(ids[measured], p[measured])
+        g = self._group
+        have = np.flatnonzero(np.isfinite(where[:, 0]))
+        count = np.bincount(g[have], minlength=self._n_groups)
+        for grp in groups - self._tied:
+            if grp not in self._unsure and count[grp] >= c.tie_root:
+                self._tied.add(grp)
+        dev = _deviation_mm(where, self._edge_a, self._edge_b, self._edge_expect)
+        cross = np.isfinite(dev) & ~self._edge_hard
+        off = dev > self._edge_gate
+        near = dev <= c.tie_gate * self._edge_gate
+        ga, gb = g[self._edge_a], g[self._edge_b]
+        grew = True
+        while grew:
+            grew = False
+            tied = np.zeros(self._n_groups, dtype=bool)
+            tied[list(self._tied)] = True
+            for grp in groups - self._tied - self._unsure:
+                link = cross & (((ga == grp) & tied[gb]) | ((gb == grp) & tied[ga]))
+                kept = int(np.count_nonzero(link & near))
+                broken = int(np.count_nonzero(link & off))
+                whole = count[grp] == self._group_size[grp] > 1  # every marker of its segment labelled
+                if kept >= (1 if whole else c.tie_pairs) and broken * c.tie_ratio <= kept:
+                    self._tied.add(grp)
+                    grew = True
+        return (groups - self._tied) | self._unsure
 
     def _label(self, ids: IntArray, p: FloatArray) -> None:
         id_list = ids.tolist()
@@ -365,6 +442,8 @@ class Labeller:
                 break
             if self.config.seed_predict:
                 self._predict_from_neighbours(ids, p, grown_only=True)
+            self._grow(ids, p)
+        if self.config.complete and self._complete(ids, p):
             self._grow(ids, p)
 
     # --- 3d. a rival start ----------------------------------------------------------------------------------
@@ -438,14 +517,15 @@ class Labeller:
             self._placed,
             dict(self._loose_tried),
             set(self._unsure),
+            set(self._tied),
         )
 
     def _restore(self, snap: tuple[Any, ...]) -> None:
-        label_of, holder, strikes, scale, pending, lone, changes, placed, tried, unsure = snap
+        label_of, holder, strikes, scale, pending, lone, changes, placed, tried, unsure, tied = snap
         self.label_of, self.holder, self._strikes = dict(label_of), dict(holder), strikes.copy()
         self.seg_scale, self._pending, self._lone = scale.copy(), dict(pending), lone
         self._changes, self._placed, self._loose_tried = changes, placed, dict(tried)
-        self._unsure = set(unsure)
+        self._unsure, self._tied, self._tie_changes = set(unsure), set(tied), -1
         self._refresh()
 
     def _starts(self, ids: IntArray, p: FloatArray) -> list[tuple[dict[int, int], int, float]]:
@@ -819,6 +899,19 @@ class Labeller:
         marks = np.array([self.label_of[int(ids[r])] for r in rows.tolist()], dtype=np.int64)
         return rows, marks, np.flatnonzero(~lab)
 
+    def _given_split(self, ids: IntArray, p: FloatArray) -> tuple[IntArray, IntArray, IntArray]:
+        """`_split` with the rows whose labels are held, not given out (`_hidden`), left out of the labelled
+        ones (still not free). (`_grow` keeps them: a flat segment held is told from its mirror image by the
+        segments grown beside it, ×1.1 from frame 550: 0 → 2.08 % wrong without.)"""
+        rows, marks, free_rows = self._split(ids)
+        if not rows.size:
+            return rows, marks, free_rows
+        hidden = self._hidden(ids, p, np.ones(ids.size, dtype=bool))
+        if hidden:
+            given = ~np.isin(self._group[marks], list(hidden))
+            rows, marks = rows[given], marks[given]
+        return rows, marks, free_rows
+
     def _grow(self, ids: IntArray, p: FloatArray) -> None:
         for _ in range(4):
             rows, marks, free_rows = self._split(ids)
@@ -828,27 +921,19 @@ class Labeller:
             )
             if not rows.size or not free_rows.size or not free.size:
                 return
-            expect, tol, _rigid = self._tolerance(free, marks)  # (L, A)
-            dist = np.linalg.norm(p[free_rows][:, None, :] - p[rows][None, :, :], axis=2)  # (U, A)
-            res = np.abs(dist[None, :, :] - expect[:, None, :]) / tol[:, None, :]  # (L, U, A)
-            hard = self.hard[np.ix_(free, marks)][:, None, :]
-            soft = self.soft[np.ix_(free, marks)][:, None, :]
-            ok = _plausible(res, hard, soft, 1.0)
-            loose = _plausible(res, hard, soft, 1.5)  # the margin: no rival may come even this close
+            ok, loose, cost, n_pairs = self._pair_fits(free, marks, p[free_rows], p[rows])
             per_label, per_track = loose.sum(axis=1), loose.sum(axis=0)
             take = ok & (per_label[:, None] == 1) & (per_track[None, :] == 1)
             if self.config.grow_pairs or self.config.grow_dominant:
                 # Only labels of no segment or of one started: a lone label would keep its segment from being
                 # searched whole (85_02 from frame 500: 15 % of its samples left unlabelled).
-                seg = self.seg_of[free]
-                started = (seg < 0) | np.isin(seg, self.seg_of[marks])
-                cost = np.where(hard | soft, np.minimum(res, 3.0) ** 2, 0.0).sum(axis=2)  # (L, U)
+                started = self._started(free, marks)
                 extra = np.zeros(take.shape, dtype=bool)
                 if self.config.grow_dominant:
                     # ... agreeing closely on average with its pairs (a tenth of a tolerance² each)
-                    n_pairs = np.maximum((hard | soft).sum(axis=2), 1)  # (L, 1)
-                    close = cost <= self.config.dominant_mean * n_pairs
-                    extra |= _dominant(ok, loose, cost, self.config.margin) & close
+                    close = cost <= self.config.dominant_mean * np.maximum(n_pairs, 1)[:, None]
+                    enough = (n_pairs >= self.config.dominant_pairs)[:, None]
+                    extra |= _dominant(ok, loose, cost, self.config.margin) & close & enough
                 if self.config.grow_pairs:
                     extra |= _closed_pairs(ok, loose, per_label, per_track, cost, self.config.margin)
                 take |= extra & started[:, None]
@@ -857,6 +942,80 @@ class Labeller:
                 return
             for li, ui in hits.tolist():
                 self._assign(int(ids[free_rows[ui]]), int(free[li]))
+
+    def _started(self, free: IntArray, marks: IntArray) -> NDArray[np.bool_]:
+        """Per free label: in no segment, or in one with a marker labelled (`marks`)."""
+        seg = self.seg_of[free]
+        return np.asarray((seg < 0) | np.isin(seg, self.seg_of[marks]))
+
+    def _pair_fits(
+        self, free: IntArray, marks: IntArray, q: FloatArray, anchors: FloatArray
+    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], FloatArray, IntArray]:
+        """Labels `free` × tracks at `q` (U, 3) against the labelled `marks` at `anchors` (A, 3): plausible at
+        the gate and at the looser margin gate (L, U), the cost Σ min(z, 3)² over their stable pairs (L, U) and
+        the number of those pairs per label (L,)."""
+        expect, tol, _rigid = self._tolerance(free, marks)  # (L, A)
+        dist = np.linalg.norm(q[:, None, :] - anchors[None, :, :], axis=2)  # (U, A)
+        res = np.abs(dist[None, :, :] - expect[:, None, :]) / tol[:, None, :]  # (L, U, A)
+        hard = self.hard[np.ix_(free, marks)][:, None, :]
+        soft = self.soft[np.ix_(free, marks)][:, None, :]
+        ok = _plausible(res, hard, soft, 1.0)
+        loose = _plausible(res, hard, soft, 1.5)  # the margin: no rival may come even this close
+        cost = np.where(hard | soft, np.minimum(res, 3.0) ** 2, 0.0).sum(axis=2)
+        return ok, loose, cost, np.asarray((hard | soft).sum(axis=2)[:, 0], dtype=np.int64)
+
+    def _complete(self, ids: IntArray, p: FloatArray) -> bool:
+        """Step 2c: the last free labels of a labelled body, as one assignment. Each free label is costed on
+        every free track by its stable pairs to the labelled tracks (as `_grow`), plausible ones only; the least
+        costly assignment (Hungarian, a label may stay free at `complete_skip` per pair) gives each label of a
+        started segment its track when, that pair forbidden, the next best assignment costs `margin` × as much
+        plus 2 over the pairs that change. A torso that twists away from its learned shape fits no placement,
+        but its markers' pairs to the body still tell them apart (×1.1 from frame 500: 150 frames unlabelled).
+        True when a label was taken."""
+        c = self.config
+        rows, marks, free_rows = self._given_split(ids, p)
+        present = set(ids.tolist())
+        free = np.array(
+            [m for m in range(len(self.names)) if self.holder.get(m) not in present], dtype=np.int64
+        )
+        if not free.size or not free_rows.size or 2 * rows.size < len(self.names):
+            return False
+        started = self._started(free, marks)
+        if not started.any():
+            return False
+        ok, _loose, cost, n_pairs = self._pair_fits(free, marks, p[free_rows], p[rows])
+        n_l, n_u = ok.shape
+        if not ok[started].any():
+            return False
+        big = 1e9
+        skip = c.complete_skip * np.maximum(n_pairs, 1).astype(np.float64)
+        # Columns: the tracks, then one "stays free" column per label.
+        full = np.full((n_l, n_u + n_l), big)
+        full[:, :n_u] = np.where(ok, cost, big)
+        full[np.arange(n_l), n_u + np.arange(n_l)] = skip
+
+        def solve(m: FloatArray) -> tuple[IntArray, float]:
+            r, col = linear_sum_assignment(m)
+            out = np.empty(n_l, dtype=np.int64)
+            out[r] = col
+            return out, float(m[r, col].sum())
+
+        best, _total = solve(full)
+        taken = False
+        for li in np.flatnonzero(started & (best < n_u)).tolist():
+            ui = int(best[li])
+            other = full.copy()
+            other[li, ui] = big
+            alt, alt_total = solve(other)
+            if alt_total >= big:
+                continue  # (never: every label may stay free)
+            moved = np.flatnonzero(alt != best)
+            was = float(full[moved, best[moved]].sum())
+            now = float(full[moved, alt[moved]].sum())
+            if now >= c.margin * was + 2.0:
+                self._assign(int(ids[free_rows[ui]]), int(free[li]))
+                taken = True
+        return taken
 
     def _predict_from_neighbours(self, ids: IntArray, p: FloatArray, grown_only: bool = False) -> None:
         """Step 2a: a free label whose learned neighbourhood has 3 or more partners labelled now is predicted

@@ -446,7 +446,8 @@ def test_a_pelvis_seeded_alone_on_the_head_of_a_subject_upside_down_gives_way_to
 
 
 # the rules that came after a start's own: each older rule is shown on its own, without them
-_ALONE = {"rival_restart": False, "turn_confirm": 0.0}
+# the later rules off: what an earlier rule does alone (each later one has its own test)
+_ALONE = {"rival_restart": False, "turn_confirm": 0.0, "complete": False, "tie_pairs": 0, "dominant_pairs": 0}
 
 
 def _far_start(
@@ -510,7 +511,8 @@ def test_a_first_labelling_that_blocks_the_body_gives_way_to_a_rival_started_lat
     whole in another pose, and its labels replace the first ones (`_rivals`)."""
     scores = _far_start(cmu_set, tmp_path, 1.0, 500, "rival_restart", (True, False))
     assert scores[True].wrong < 0.05, scores[True].table()
-    assert scores[False].wrong > 0.1, scores[False].table()
+    # without: the wrong segments are mostly held, not given (`_hidden`), but the body stays unlabelled
+    assert scores[False].correct < 0.5 and scores[False].wrong > 0.02, scores[False].table()
     spec = f"subject:{CMU}?scale=1.0&start=500"
     scene = get_scene(spec, 5)
     labeller = Labeller(cmu_set)
@@ -543,3 +545,38 @@ def test_a_toe_and_fifth_metatarsal_labelled_the_wrong_way_round_are_put_right(
         assert late.wrong == 0.0 and late.correct > 0.99, late.table()
     else:
         assert late.wrong > 0.04, late.table()
+
+
+def test_the_last_free_labels_of_a_body_are_assigned_together_by_their_pairs(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """A new subject (×1.1) first seen in 85_02's twist (from frame 500): its torso (CLAV, STRN, C7, T10, RBAC,
+    RSHO) twists 14-26 mm RMS away from the shape learned standing, so no placement of it fits, and each of
+    its free labels is plausible on two or three of the five free tracks, so none is grown (the torso stayed
+    unlabelled for 150 frames). Costed together by their stable pairs to the labelled body, one assignment wins
+    by far (39 against 73 for the next), and each of its pairs holds when forbidden (`_complete`)."""
+    scores = _far_start(cmu_set, tmp_path, 1.1, 500, "complete", (True, False))
+    assert scores[True].wrong == 0.0 and scores[True].correct > 0.88, scores[True].table()
+    assert scores[False].correct < 0.8, scores[False].table()
+
+
+def test_a_segment_placed_on_another_limb_is_held_until_tied_to_the_body(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """85_02 (×1.0) first seen upside down (from frame 550): three of the head's markers are placed on a
+    shoulder, the sternum and the back of the head, beside a mirrored pelvis that is held (`turn_confirm`),
+    and were given out for 33 frames (2.3 % wrong). A group of markers is given out only once tied to the body:
+    4 or more placed together, or stable pairs to tied groups kept close (`_hidden`)."""
+    scores = _far_start(cmu_set, tmp_path, 1.0, 550, "tie_pairs", (3, 0))
+    assert scores[3].wrong == 0.0 and scores[3].wrong_runs_over_5 == 0, scores[3].table()
+    assert scores[0].wrong > 0.01, scores[0].table()
+
+
+def test_a_label_is_not_grown_on_three_pairs_alone(cmu_set: MarkerSet, tmp_path: Path) -> None:
+    """A new subject (×1.1) first seen mid-jump (from frame 450), its left arm labelled: the shoulder
+    marker's own track is 54 mm nearer the upper arm than learned (the arm raised), and the back of the head,
+    beside it, fits its three pairs (two on the arm, one to the forearm) within a third of a tolerance; it was
+    grown there as dominant for 12 frames. A dominant label needs `dominant_pairs` (4) pairs."""
+    scores = _far_start(cmu_set, tmp_path, 1.1, 450, "dominant_pairs", (4, 0))
+    assert scores[4].wrong == 0.0, scores[4].table()
+    assert scores[0].wrong > 0.001, scores[0].table()
