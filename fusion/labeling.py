@@ -121,6 +121,9 @@ class LabellingConfig:
     grow_pairs: bool = True  # grow takes two labels × two tracks that fit only as one of their two pairings
     grow_dominant: bool = True  # ... and a label × track whose every rival fits far worse (`_dominant`),
     dominant_mean: float = 0.1  # ... its mean min(z, 3)² over its pairs at most this
+    predict_ambiguous: float = (
+        0.5  # a segment's predicted marker takes no track when a second one is this near
+    )
     dominant_pairs: int = 4  # ... over this many pairs or more (3: a shoulder grown onto the head)
     seed_joint: bool = True  # no segment labelled: two placed together (`_seed_joint`), ...
     joint_short: int = 2  # ... each up to this many markers short, one of the two whole,
@@ -1466,7 +1469,7 @@ class Labeller:
             triples = _triangle_matches(template, tri, dist, c.seed_tol_mm, lo, hi)
             if triples.size:
                 base = np.array(tri, dtype=np.int64)
-                found_by.append(_predict(template, base, q, triples, 2.0 * c.fit_rms_mm))
+                found_by.append(_predict(template, base, q, triples, 2.0 * c.fit_rms_mm, c.predict_ambiguous))
         if not found_by:
             return None
         mappings = np.concatenate([f[0] for f in found_by])
@@ -1665,7 +1668,12 @@ def _unique_winner(
 
 
 def _predict(
-    template: FloatArray, base: IntArray, q: FloatArray, triples: IntArray, gate_mm: float
+    template: FloatArray,
+    base: IntArray,
+    q: FloatArray,
+    triples: IntArray,
+    gate_mm: float,
+    ambiguous: float = 0.0,
 ) -> tuple[IntArray, FloatArray, NDArray[np.bool_]]:
     """For each base-triangle match (T, 3): the similarity fit of the template's base onto it (proper rotation,
     batched Kabsch–Umeyama), the track nearest each predicted marker within `gate_mm`·scale (one track per
@@ -1682,6 +1690,11 @@ def _predict(
     near = np.argmin(dist, axis=2)
     nearest = np.take_along_axis(dist, near[..., None], axis=2)[..., 0]
     ok = nearest < gate_mm * scale[:, None]
+    if ambiguous > 0 and dist.shape[2] > 1:
+        # Two tracks near a predicted marker, the second not `ambiguous` × the gate further: neither (a torso
+        # twisted from its learned shape predicts C7 between C7 and the back of the head).
+        second = np.partition(dist, 1, axis=2)[..., 1]
+        ok &= second >= nearest + ambiguous * gate_mm * scale[:, None]
     close = nearest < 2.0 * gate_mm * scale[:, None]  # a track near, if not inside the gate
     mapping = np.where(ok, near, -1).astype(np.int64)
     mapping[:, base] = triples

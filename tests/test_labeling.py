@@ -580,3 +580,15 @@ def test_a_label_is_not_grown_on_three_pairs_alone(cmu_set: MarkerSet, tmp_path:
     scores = _far_start(cmu_set, tmp_path, 1.1, 450, "dominant_pairs", (4, 0))
     assert scores[4].wrong == 0.0, scores[4].table()
     assert scores[0].wrong > 0.001, scores[0].table()
+
+
+def test_a_placed_segment_leaves_a_marker_free_when_two_tracks_lie_near_its_prediction(
+    cmu_set: MarkerSet, tmp_path: Path
+) -> None:
+    """A new subject (×0.95) first seen crouched in 85_02's jump (from frame 425): the torso, twisted from the
+    shape learned standing, predicts C7 between C7's track and the back of the head's, and C7 took the head's
+    for 87 frames (0.9 % wrong). A predicted marker with a second track nearly as near takes neither
+    (`predict_ambiguous`); its label is grown from its pairs once they tell the two apart."""
+    scores = _far_start(cmu_set, tmp_path, 0.95, 425, "predict_ambiguous", (0.5, 0.0))
+    assert scores[0.5].wrong == 0.0, scores[0.5].table()
+    assert scores[0.0].wrong > 0.005, scores[0.0].table()
