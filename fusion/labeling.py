@@ -121,9 +121,6 @@ class LabellingConfig:
     grow_pairs: bool = True  # grow takes two labels × two tracks that fit only as one of their two pairings
     grow_dominant: bool = True  # ... and a label × track whose every rival fits far worse (`_dominant`),
     dominant_mean: float = 0.1  # ... its mean min(z, 3)² over its pairs at most this
-    predict_ambiguous: float = (
-        0.5  # a segment's predicted marker takes no track when a second one is this near
-    )
     dominant_pairs: int = 4  # ... over this many pairs or more (3: a shoulder grown onto the head)
     seed_joint: bool = True  # no segment labelled: two placed together (`_seed_joint`), ...
     joint_short: int = 2  # ... each up to this many markers short, one of the two whole,
@@ -156,6 +153,9 @@ class LabellingConfig:
         4.0  # a whole-segment hypothesis costing more than this is no hypothesis, even alone
     )
     seed_soft_ratio: float = 3.0  # ... nor one breaking more than 1 in this many of its stable pairs kept
+    # A placed segment's predicted marker takes no track when a second lies within this share of the prediction's
+    # gate further than the nearest (`_predict`)
+    predict_ambiguous: float = 0.5
     lever_rel: float = 0.1  # a neighbourhood's prediction gate grows by this share of its distance to them
     swap_ratio: float = 0.7  # two labelled tracks swap labels when swapped they cost under this share of now
     swap_gain: float = 8.0  # ... and this much less (capped squared residuals, in tolerances: 2 pairs broken)
@@ -354,9 +354,9 @@ class Labeller:
         group is tied when `tie_root` or more of its markers are labelled together (a rigid placement), or when
         its stable pairs to tied groups' labelled tracks keep `tie_pairs` or more (1 for a segment labelled
         whole) within `tie_gate` of their gate and break at most one in `tie_ratio` of those kept; once tied it
-        stays so while it holds labels. In a pose far from the learned
-        one a triangle may be placed on another limb's tracks, or a marker grown from a mirrored head: nothing
-        ties them to the body, so they wait for what does (×1.0 from frame 500: a shank on the right arm)."""
+        stays so while it holds labels. In a pose far from the learned one a triangle may be placed on another
+        limb's tracks, or a marker grown from a mirrored head: nothing ties them to the body, so they wait for
+        what does (×1.0 from frame 500: a shank on the right arm)."""
         c = self.config
         if c.tie_pairs <= 0:
             return self._unsure
