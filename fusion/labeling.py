@@ -412,11 +412,10 @@ class Labeller:
         self._n_labelled = n_labelled  # (`_rivals`: the labels may grow below, never past those seen)
         if n_labelled == ids.size or n_labelled == len(self.names):
             return  # every track labelled, or every label held by a track seen now: nothing free
-        present = set(id_list)
-        free = [m for m in range(len(self.names)) if self.holder.get(m) not in present]
-        if not free:
+        free = self._free_labels(ids)
+        if not free.size:
             return
-        key = (frozenset(ids[~labelled].tolist()), frozenset(free))
+        key = (frozenset(ids[~labelled].tolist()), frozenset(free.tolist()))
         # Whole segments are searched from the first frame on, every frame while under half the tracks seen
         # carry a label (a subject walking in), then every `seed_every` frames.
         periodic = self._frames % self.config.seed_every == 1 or (
@@ -895,6 +894,13 @@ class Labeller:
 
     # --- 2. grow -------------------------------------------------------------------------------------------
 
+    def _free_labels(self, ids: IntArray) -> IntArray:
+        """The marker indices held by no track among `ids` (free to be given)."""
+        present = set(ids.tolist())
+        return np.array(
+            [m for m in range(len(self.names)) if self.holder.get(m) not in present], dtype=np.int64
+        )
+
     def _split(self, ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
         """Rows labelled, their marker indices, and rows unlabelled."""
         lab = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
@@ -918,10 +924,7 @@ class Labeller:
     def _grow(self, ids: IntArray, p: FloatArray) -> None:
         for _ in range(4):
             rows, marks, free_rows = self._split(ids)
-            present = set(ids.tolist())
-            free = np.array(
-                [m for m in range(len(self.names)) if self.holder.get(m) not in present], dtype=np.int64
-            )
+            free = self._free_labels(ids)
             if not rows.size or not free_rows.size or not free.size:
                 return
             ok, loose, cost, n_pairs = self._pair_fits(free, marks, p[free_rows], p[rows])
@@ -977,10 +980,7 @@ class Labeller:
         True when a label was taken."""
         c = self.config
         rows, marks, free_rows = self._given_split(ids, p)
-        present = set(ids.tolist())
-        free = np.array(
-            [m for m in range(len(self.names)) if self.holder.get(m) not in present], dtype=np.int64
-        )
+        free = self._free_labels(ids)
         if not free.size or not free_rows.size or 2 * rows.size < len(self.names):
             return False
         started = self._started(free, marks)
@@ -997,21 +997,21 @@ class Labeller:
         full[:, :n_u] = np.where(ok, cost, big)
         full[np.arange(n_l), n_u + np.arange(n_l)] = skip
 
-        def solve(m: FloatArray) -> tuple[IntArray, float]:
+        def solve(
+            m: FloatArray,
+        ) -> IntArray:  # each label's column (always feasible: every label may stay free)
             r, col = linear_sum_assignment(m)
             out = np.empty(n_l, dtype=np.int64)
             out[r] = col
-            return out, float(m[r, col].sum())
+            return out
 
-        best, _total = solve(full)
+        best = solve(full)
         taken = False
         for li in np.flatnonzero(started & (best < n_u)).tolist():
             ui = int(best[li])
             other = full.copy()
             other[li, ui] = big
-            alt, alt_total = solve(other)
-            if alt_total >= big:
-                continue  # (never: every label may stay free)
+            alt = solve(other)
             moved = np.flatnonzero(alt != best)
             was = float(full[moved, best[moved]].sum())
             now = float(full[moved, alt[moved]].sum())
