@@ -335,18 +335,15 @@ class Labeller:
             self._label(ids[measured], p[measured])
         if self.config.rival_restart:
             self._rivals(fused, ids, p, measured)
-        id_list = ids.tolist()
-        old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in id_list]
-        get, marker = self.label_of.get, self.names
+        old = fused.labels if len(fused.labels) == len(ids) else [f"ID{i}" for i in ids.tolist()]
+        marks = self._marks_of(ids)
         hidden = self._hidden(ids, p, measured) if self.label_of else set()
         if hidden:  # segments not told from their mirror image, or not tied to the body: held, not given
-            group = self._group
-            get = {i: m for i, m in self.label_of.items() if int(group[m]) not in hidden}.get
-        names = tuple(
-            [name if (m := get(i)) is None else marker[m] for i, name in zip(id_list, old, strict=True)]
-        )
+            marks[(marks >= 0) & np.isin(self._group[marks], list(hidden))] = -1
+        marker = self.names
+        names = tuple([name if m < 0 else marker[m] for m, name in zip(marks.tolist(), old, strict=True)])
         self.last_ns = time.perf_counter_ns() - t0
-        return replace(fused, labels=names)
+        return fused.with_labels(names)
 
     def _hidden(self, ids: IntArray, p: FloatArray, measured: NDArray[np.bool_]) -> set[int]:
         """Groups (a segment, or `len(segments) + m` for a marker `m` of none) whose labels are held, not given
@@ -395,9 +392,7 @@ class Labeller:
         return (groups - self._tied) | self._unsure
 
     def _label(self, ids: IntArray, p: FloatArray) -> None:
-        id_list = ids.tolist()
-        get = self.label_of.get
-        marks = np.array([get(i, -1) for i in id_list], dtype=np.int64)
+        marks = self._marks_of(ids)
         labelled = marks >= 0
         n_labelled = int(np.count_nonzero(labelled))
         if n_labelled:
@@ -407,7 +402,7 @@ class Labeller:
             else:
                 self._check(ids[labelled], p[labelled], marks[labelled])
             if self._changes != changes:  # a label taken off or swapped
-                labelled = np.array([i in self.label_of for i in id_list], dtype=bool)
+                labelled = self._marks_of(ids) >= 0
                 n_labelled = int(np.count_nonzero(labelled))
         self._n_labelled = n_labelled  # (`_rivals`: the labels may grow below, never past those seen)
         if n_labelled == ids.size or n_labelled == len(self.names):
@@ -616,6 +611,13 @@ class Labeller:
     def _refresh(self) -> None:
         """Expected distances and tolerances (M, M) of every pair for the present segment scales."""
         c = self.config
+        if kernels.active():  # the same tables, compiled
+            self._expect, self._tol, self._edge_expect, self._edge_gate = kernels.label_tables(
+                self.seg_scale, self.seg_of, (c.tol_rel, c.tol_scales, c.tol_mm, c.unknown_scale_rel),
+                (self.d_mm, self.hard, self._sd_term, self._soft_rel), (self._edge_a, self._edge_b),
+            )  # fmt: skip
+            self._edge_tables()
+            return
         s, e = self._scale_of(np.arange(len(self.names)))
         rel = c.tol_rel + np.maximum.outer(e, e) + self._soft_rel
         pair_scale = 0.5 * (s[:, None] + s[None, :])
@@ -628,6 +630,9 @@ class Labeller:
         # the same per edge, for the check of every frame (`_check`)
         self._edge_expect = self._expect[self._edge_a, self._edge_b]
         self._edge_gate = 1.5 * self._tol[self._edge_a, self._edge_b]
+        self._edge_tables()
+
+    def _edge_tables(self) -> None:
         self._edges = (self._edge_a, self._edge_b, self._edge_hard, self._edge_expect, self._edge_gate)
         h = self._edge_hard  # the pairs inside a segment (`_swap_loose`)
         self._hard_edges = (self._edge_a[h], self._edge_b[h], self._edge_expect[h], self._edge_gate[h])
@@ -759,8 +764,9 @@ class Labeller:
             scale, rms, *_ = self._fit_placements(s, sel, q, no_anchor, np.zeros((0, 3)))
             best = 1 + int(np.argmin(rms[1:]))
             if rms[best] < c.swap_loose_ratio * rms[0] and rms[best] <= c.fit_rms_mm * scale[best]:
-                i, j = pairs[best - 1]
-                self._exchange(int(idx[i]), int(idx[j]), where)
+                a, b = int(idx[pairs[best - 1][0]]), int(idx[pairs[best - 1][1]])
+                self._exchange(a, b)
+                where[[a, b]] = where[[b, a]]
 
     def _exchanges_worth_fitting(
         self, idx: IntArray, got: NDArray[np.bool_], q: FloatArray
@@ -787,6 +793,11 @@ class Labeller:
         fit far better swapped than as labelled, their labels change places (both rigid fits say so: no
         guess)."""
         c = self.config
+        if kernels.active() and len(self.names) <= _COMPILED_MAX_MARKERS:  # the same loop, compiled
+            tables = (self._expect, self._tol, self.rigid)
+            for a, b in kernels.label_swaps(where, bad, self._swap_near, tables, (c.swap_gain, c.swap_ratio)):
+                self._exchange(a, b)  # (`where`'s rows: exchanged by the kernel)
+            return
         done: set[int] = set()
         seen = np.isfinite(where).all(axis=1)  # a swap exchanges two seen rows: the same rows stay seen
         for a in bad.tolist():
@@ -801,16 +812,16 @@ class Labeller:
             fits = (now_all - swapped_all > c.swap_gain) & (swapped_all < c.swap_ratio * now_all)
             for n in np.flatnonzero(fits)[:1].tolist():  # the first candidate that fits far better swapped
                 b = int(cand[n])
-                self._exchange(a, b, where)
+                self._exchange(a, b)
+                where[[a, b]] = where[[b, a]]
                 done.update((a, b))
 
-    def _exchange(self, a: int, b: int, where: FloatArray) -> None:
-        """Markers `a` and `b` (both labelled) exchange their tracks; `where` (M, 3) follows."""
+    def _exchange(self, a: int, b: int) -> None:
+        """Markers `a` and `b` (both labelled) exchange their tracks (the caller's positions follow)."""
         ta, tb = self.holder[a], self.holder[b]
         self._assign(ta, b)
         self._assign(tb, a)
         self._strikes[[a, b]] = 0
-        where[[a, b]] = where[[b, a]]
 
     def _turn(self, where: FloatArray) -> None:
         """A labelled segment on its mirror image or otherwise permuted (its shape kept: a flat head seeded
@@ -859,6 +870,12 @@ class Labeller:
         measured / learned of its pairs over 30 mm that keep their tolerance, smoothed (0.7 old, 0.3 new)."""
         where = self._where(marks, p)
         a, b = self._scale_a, self._scale_b  # a segment's pairs over 30 mm, each once
+        if kernels.active():  # the same medians, compiled
+            kernels.label_scales(
+                where, (a, b), (self._expect, self._tol, self.d_mm), self.seg_of, self.seg_scale
+            )
+            self._refresh()
+            return
         dist = np.linalg.norm(where[a] - where[b], axis=1)
         good = np.abs(dist - self._expect[a, b]) <= self._tol[a, b]  # NaN (a marker unlabelled): False
         if good.any():
@@ -903,10 +920,14 @@ class Labeller:
 
     def _split(self, ids: IntArray) -> tuple[IntArray, IntArray, IntArray]:
         """Rows labelled, their marker indices, and rows unlabelled."""
-        lab = np.array([int(i) in self.label_of for i in ids.tolist()], dtype=bool)
-        rows = np.flatnonzero(lab)
-        marks = np.array([self.label_of[int(ids[r])] for r in rows.tolist()], dtype=np.int64)
-        return rows, marks, np.flatnonzero(~lab)
+        all_marks = self._marks_of(ids)
+        lab = all_marks >= 0
+        return np.flatnonzero(lab), all_marks[lab], np.flatnonzero(~lab)
+
+    def _marks_of(self, ids: IntArray) -> IntArray:
+        """The marker index of each track of `ids` (N,), -1 where it has no label."""
+        get = self.label_of.get
+        return np.array([get(i, -1) for i in ids.tolist()], dtype=np.int64)
 
     def _given_split(self, ids: IntArray, p: FloatArray) -> tuple[IntArray, IntArray, IntArray]:
         """`_split` with the rows whose labels are held, not given out (`_hidden`), left out of the labelled

@@ -318,6 +318,14 @@ class FusedFrame:
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    def with_labels(self, labels: tuple[str, ...]) -> FusedFrame:
+        """This frame with `labels` replaced (the arrays shared, not copied): `dataclasses.replace` without
+        re-running `__init__` (2-4 µs a frame set less for the labeller)."""
+        out = object.__new__(FusedFrame)
+        out.__dict__.update(self.__dict__)
+        object.__setattr__(out, "labels", labels)
+        return out
+
     @property
     def predicted(self) -> NDArray[np.bool_]:
         """Rows whose position is a prediction, not a measurement (class 3)."""

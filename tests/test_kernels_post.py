@@ -100,6 +100,47 @@ def test_check_counts_and_swap_costs_are_the_references_to_the_bit(cmu_set: Mark
             assert got == labeller._turn_costs(where, symmetry)
 
 
+def test_swaps_tables_and_scales_are_the_references_to_the_bit(cmu_set: MarkerSet) -> None:
+    """`_swap`'s loop, `_refresh`'s tables and `_update_scales`' medians, compiled (`label_swaps`,
+    `label_tables`, `label_scales`) and in NumPy, on the same labels: two tracks swapped are exchanged back,
+    the same pairs in the same order, and the tables and scales agree to the bit."""
+    scene = get_scene(f"c3d:{CMU}")
+    rng = np.random.default_rng(7)
+    m = len(cmu_set.markers)
+    ids = np.arange(m, dtype=np.int64)
+    near = Labeller(cmu_set)._swap_near & ~np.eye(m, dtype=bool)
+    exchanged = 0
+    for f in range(LEARN_FRAMES, LEARN_FRAMES + 200, 10):
+        p = scene.positions_mm[f] * rng.uniform(0.9, 1.1) + rng.normal(0.0, 1.0, (m, 3))
+        known = rng.random(len(cmu_set.segments)) < 0.5  # some segments' scales known
+        a = int(rng.integers(m))  # the tracker swapped two tracks of neighbouring markers
+        b = int(rng.choice(np.flatnonzero(near[a])))
+        results = []
+        for backend in ("numpy", "numba"):
+            with kernels.use(backend):
+                labeller = Labeller(cmu_set)
+                labeller.seg_scale[known] = 1.05
+                labeller._refresh()
+                for i in range(m):
+                    labeller._assign(int(ids[i]), i)
+                marks = np.arange(m)
+                where = labeller._where(marks, p)
+                where[[a, b]] = where[[b, a]]
+                bad = np.flatnonzero(labeller._check_counts(where))
+                before = dict(labeller.label_of)
+                labeller._swap(marks, where, bad)
+                swaps = {k: v for k, v in labeller.label_of.items() if before[k] != v}
+                labeller._update_scales(marks, where)
+                results.append((swaps, where, labeller.seg_scale, labeller._expect, labeller._tol,
+                                labeller._edge_gate))  # fmt: skip
+        (swaps_ref, *ref), (swaps, *out) = results
+        assert swaps == swaps_ref
+        exchanged += bool(swaps)
+        for r, o in zip(ref, out, strict=True):
+            np.testing.assert_array_equal(o, r)
+    assert exchanged >= 15  # most of the swapped pairs are told apart and exchanged back
+
+
 def _poses(scene_name: str, frames: range, seed: int) -> tuple[list[tuple[RigidBodyPose, ...]], int]:
     """Every frame's poses, and how many frame sets the compiled whole-set step (`kernels.rigid_track`) did."""
     scene = get_scene(scene_name)

@@ -16,7 +16,8 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - the mock camera's blob stamps, max-blended into its frame (`draw_stamps`; `drivers.mock`);
 - the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
   (`rigid_gate`, `rigid_correct`; the usual frame set whole: `rigid_track`), the labeller's rigid-pair check
-  and swap costs (`label_check`, `pair_costs`, `turn_costs`).
+  and swap costs (`label_check`, `pair_costs`, `label_swaps`, `turn_costs`), its tables and segment scales
+  (`label_tables`, `label_scales`).
 The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview`, `fusion.filter`,
 `fusion.rigid` and `fusion.labeling` stay the reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
 the two equal.
@@ -807,6 +808,62 @@ def pair_costs(
     return now, swapped
 
 
+def label_tables(
+    seg_scale: FloatArray,
+    seg_of: IntArray,
+    rel: tuple[float, bool, float, float],
+    pair_tables: tuple[FloatArray, BoolArray, FloatArray, FloatArray],
+    edges: tuple[IntArray, IntArray],
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """`fusion.labeling.Labeller._refresh`: the expected distances and tolerances (M, M) of every pair for the
+    segment scales `seg_scale` (S,; NaN unknown) of the markers' segments `seg_of` (M,; -1 none), and the
+    expected distance and gate of each edge a–b (E,). `rel` the config's `tol_rel`, `tol_scales`, `tol_mm`,
+    `unknown_scale_rel`; `pair_tables` the learned distances, the segment mask, the spread term and the
+    stable pairs' extra tolerance (M, M). New arrays every call (a rival labeller shares the old ones)."""
+    d_mm, hard, sd_term, soft_rel = pair_tables
+    m, n_e = seg_of.shape[0], edges[0].shape[0]
+    out = (np.empty((m, m)), np.empty((m, m)), np.empty(n_e), np.empty(n_e))
+    params = np.array([rel[0], 1.0 if rel[1] else 0.0, rel[2], rel[3]])
+    _kp().label_tables(seg_scale, seg_of, params, d_mm, hard, sd_term, soft_rel, edges[0], edges[1], out)
+    return out
+
+
+def label_scales(
+    where_mm: FloatArray,
+    pairs: tuple[IntArray, IntArray],
+    tables: tuple[FloatArray, FloatArray, FloatArray],
+    seg_of: IntArray,
+    seg_scale: FloatArray,
+) -> None:
+    """`fusion.labeling.Labeller._update_scales`' smoothing of `seg_scale` (S,), in place, from the segments'
+    pairs a–b (P,) between the labelled `where_mm` (M, 3); `tables` the expected distances, tolerances and
+    learned distances (M, M)."""
+    expect, tol, d_mm = tables
+    _kp().label_scales(where_mm, pairs[0], pairs[1], expect, tol, d_mm, seg_of, seg_scale)
+
+
+def label_swaps(
+    where_mm: FloatArray,
+    bad: IntArray,
+    near: BoolArray,
+    tables: tuple[FloatArray, FloatArray, BoolArray],
+    gain_ratio: tuple[float, float],
+) -> list[tuple[int, int]]:
+    """`fusion.labeling.Labeller._swap`'s loop: the exchanges (a, b), in order, of labelled markers whose tracks
+    fit far better swapped; `where_mm` (M, 3) (C-contiguous float64: its rows are exchanged in place), `bad`
+    (n,) the markers breaking a segment pair, `near` (M, M) the markers each may be exchanged with; `tables`
+    the expected distances, tolerances and rigid mask (M, M); `gain_ratio` the `swap_gain` and `swap_ratio`."""
+    if where_mm.dtype is not _F64 or not where_mm.flags.c_contiguous:
+        raise ValueError("label_swaps: where_mm must be C-contiguous float64 (it is updated in place)")
+    expect, tol, rigid = tables
+    pairs = np.empty((where_mm.shape[0], 2), dtype=np.int64)
+    n = _kp().label_swaps(
+        where_mm, np.ascontiguousarray(bad, dtype=np.int64), near, expect, tol, rigid,
+        float(gain_ratio[0]), float(gain_ratio[1]), pairs,
+    )  # fmt: skip
+    return [(int(a), int(b)) for a, b in pairs[:n].tolist()]
+
+
 def turn_costs(
     where_mm: FloatArray,
     symmetry: tuple[IntArray, IntArray, IntArray, BoolArray],
@@ -1030,6 +1087,13 @@ def _load_fusion_kernels() -> None:
     where, pair = np.zeros((2, 3)), np.zeros(1, np.int64)
     label_check(where, (pair, pair + 1, np.ones(1, np.bool_), ones, ones), np.zeros(2, np.int64), 3)
     pair_costs(0, pair + 1, where, (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)))
+    two, yes = np.ones((2, 2)), np.ones((2, 2), np.bool_)
+    label_tables(
+        np.ones(1), np.zeros(2, np.int64), (0.1, True, 1.0, 0.1), (two, yes, two, two), (pair, pair + 1)
+    )
+    label_scales(where, (pair, pair + 1), (two, two, two), np.zeros(2, np.int64), np.ones(1))
+    label_swaps(where, pair, np.ones((2, 2), np.bool_), (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)),
+                (1.0, 0.5))  # fmt: skip
     turn_costs(
         where, (pair, np.zeros(2, np.int64), pair + 1, np.ones((2, 1), np.bool_)), (np.ones((2, 2)),) * 2
     )

@@ -790,3 +790,128 @@ def pair_costs(a, cand, where, expect, tol, rigid):
         ba = _pair_cost(xb, a, where, k, n_k, expect, tol, rigid, buf)
         now[c], swapped[c] = aa + bb, ab + ba
     return now, swapped
+
+
+@njit(**_JIT)
+def _median_sorted(v):
+    """`fusion.labeling._median` of a sorted 1-D array (n ≥ 1)."""
+    n = v.shape[0]
+    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2.0
+
+
+@njit(**_JIT_HOLD)
+def label_tables(seg_scale, seg_of, rel, d_mm, hard, sd_term, soft_rel, edge_a, edge_b, tables):
+    """`Labeller._refresh` (with `_scale_of`): each marker's scale (its segment's, else the median of those
+    known, else 1) and extra relative tolerance (0 with its own, else 0.03 with any known, else `rel[3]`);
+    then every pair's expected distance `tables[0]` (M, M) = mean scale × learned, tolerance `tables[1]` (M, M)
+    = `rel[2]` (mm) + grow × (`sd_term` + (`rel[0]` + the larger extra + `soft_rel`) × learned), grow the
+    pair's scale ≥ 1 inside a segment when `rel[1]` else 1; and per edge (E,) `tables[2]` its expected
+    distance and `tables[3]` its gate (1.5 × tolerance)."""
+    expect, tol, edge_expect, edge_gate = tables
+    m = seg_of.shape[0]
+    n_seg = seg_scale.shape[0]
+    known = np.empty(n_seg)
+    n_known = 0
+    for g in range(n_seg):
+        if np.isfinite(seg_scale[g]):
+            known[n_known] = seg_scale[g]
+            n_known += 1
+    default = _median_sorted(np.sort(known[:n_known])) if n_known else 1.0
+    s, e = np.empty(m), np.empty(m)
+    for i in range(m):
+        own = seg_scale[seg_of[i]] if seg_of[i] >= 0 else np.nan
+        if np.isfinite(own):
+            s[i], e[i] = own, 0.0
+        else:
+            s[i], e[i] = default, (0.03 if n_known else rel[3])
+    for i in range(m):
+        for j in range(m):
+            pair_scale = 0.5 * (s[i] + s[j])
+            expect[i, j] = pair_scale * d_mm[i, j]
+            r = (rel[0] + max(e[i], e[j])) + soft_rel[i, j]
+            grow = max(pair_scale, 1.0) if rel[1] > 0.0 and hard[i, j] else 1.0
+            tol[i, j] = rel[2] + grow * (sd_term[i, j] + r * d_mm[i, j])
+    for k in range(edge_a.shape[0]):
+        edge_expect[k] = expect[edge_a[k], edge_b[k]]
+        edge_gate[k] = 1.5 * tol[edge_a[k], edge_b[k]]
+
+
+@njit(**_JIT_HOLD)
+def label_scales(where, a, b, expect, tol, d_mm, seg_of, seg_scale):
+    """`Labeller._update_scales`: per segment, the median ratio measured / learned of its pairs a–b (P,) between
+    the labelled `where` (M, 3; NaN none) that keep their tolerance; `seg_scale` (S,) smoothed to it in place
+    (0.7 old + 0.3 new; the new alone where unknown). Returns whether any pair was good."""
+    n_p = a.shape[0]
+    group = np.empty(n_p, np.int64)
+    ratio = np.empty(n_p)
+    n_good = 0
+    for k in range(n_p):
+        i, j = a[k], b[k]
+        dx, dy, dz = where[i, 0] - where[j, 0], where[i, 1] - where[j, 1], where[i, 2] - where[j, 2]
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if abs(dist - expect[i, j]) <= tol[i, j]:  # (NaN: False)
+            group[n_good] = seg_of[i]
+            ratio[n_good] = dist / d_mm[i, j]
+            n_good += 1
+    buf = np.empty(n_good)
+    for g in range(seg_scale.shape[0]):
+        n = 0
+        for k in range(n_good):
+            if group[k] == g:
+                buf[n] = ratio[k]
+                n += 1
+        if n:
+            median = _median_sorted(np.sort(buf[:n]))
+            old = seg_scale[g]
+            seg_scale[g] = 0.7 * old + 0.3 * median if np.isfinite(old) else median
+    return n_good > 0
+
+
+@njit(**_JIT_HOLD)
+def label_swaps(where, bad, near, expect, tol, rigid, gain, ratio, pairs):
+    """`Labeller._swap`'s loop: each marker of `bad` (ascending) not yet exchanged is tried against the seen
+    markers (finite `where` rows) `near` it (M, M), ascending, not yet exchanged; the first whose tracks cost
+    (`pair_costs`) far less swapped (now − swapped > `gain` and swapped < `ratio` · now) exchanges its row of
+    `where` (M, 3) with it, in place. The exchanges (a, b) in order go to `pairs` (M, 2); returns how many."""
+    m = where.shape[0]
+    seen = np.empty(m, np.bool_)
+    lab = np.empty(m, np.int64)
+    n_lab = 0
+    for j in range(m):
+        seen[j] = np.isfinite(where[j, 0]) and np.isfinite(where[j, 1]) and np.isfinite(where[j, 2])
+        if seen[j]:
+            lab[n_lab] = j
+            n_lab += 1
+    done = np.zeros(m, np.bool_)
+    k = np.empty(m, np.int64)
+    buf = np.empty(m)
+    n_pairs = 0
+    for i in range(bad.shape[0]):
+        a = bad[i]
+        if done[a]:
+            continue
+        for b in range(m):
+            if not (near[a, b] and seen[b]) or done[b]:
+                continue
+            n_k = 0
+            for t in range(n_lab):
+                if lab[t] != a and lab[t] != b:
+                    k[n_k] = lab[t]
+                    n_k += 1
+            xa, xb = where[a], where[b]
+            now = _pair_cost(xa, a, where, k, n_k, expect, tol, rigid, buf) + _pair_cost(
+                xb, b, where, k, n_k, expect, tol, rigid, buf
+            )
+            swapped = _pair_cost(xa, b, where, k, n_k, expect, tol, rigid, buf) + _pair_cost(
+                xb, a, where, k, n_k, expect, tol, rigid, buf
+            )
+            if now - swapped > gain and swapped < ratio * now:
+                for c in range(3):
+                    where[a, c], where[b, c] = where[b, c], where[a, c]
+                done[a] = True
+                done[b] = True
+                pairs[n_pairs, 0] = a
+                pairs[n_pairs, 1] = b
+                n_pairs += 1
+                break
+    return n_pairs
