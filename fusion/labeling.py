@@ -1699,6 +1699,8 @@ def _predict(
     """For each base-triangle match (T, 3): the similarity fit of the template's base onto it (proper rotation,
     batched Kabsch–Umeyama), the track nearest each predicted marker within `gate_mm`·scale (one track per
     marker; -1 none), as mappings (T, k), the scales (T,), and where a track lies within 2 × the gate (T, k)."""
+    if kernels.active():  # the same, compiled (its rotations LAPACK's to rounding)
+        return kernels.label_predict(template, base, q, triples, (gate_mm, ambiguous))
     src = template[base]
     dst = q[triples]  # (T, 3, 3)
     cs, cd = src.mean(axis=0), dst.mean(axis=1)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from appliance.offline import scene_body_definitions
+from fusion import labeling
 from fusion.labeling import Labeller
 from fusion.markerset import MarkerSet, learn_markerset
 from fusion.rigid import RigidBodyTracker
@@ -139,6 +140,39 @@ def test_swaps_tables_and_scales_are_the_references_to_the_bit(cmu_set: MarkerSe
         for r, o in zip(ref, out, strict=True):
             np.testing.assert_array_equal(o, r)
     assert exchanged >= 15  # most of the swapped pairs are told apart and exchanged back
+
+
+def test_segment_placements_are_the_references() -> None:
+    """`_predict` compiled (`kernels.label_predict`) and in NumPy on random segments and tracks, a true placement
+    among them: the same track for every marker of every placement (ambiguity rule on and off), the same
+    tracks near, and the scales within rounding (the rotations by Jacobi, not LAPACK)."""
+    rng = np.random.default_rng(1)
+    placed = 0
+    for _ in range(200):
+        k = int(rng.integers(3, 7))
+        template = rng.normal(0.0, 100.0, (k, 3))
+        base = np.sort(rng.choice(k, 3, replace=False)).astype(np.int64)
+        q = rng.normal(0.0, 300.0, (int(rng.integers(k, 30)), 3))
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        rot *= np.sign(np.linalg.det(rot))
+        q[:k] = (
+            rng.uniform(0.8, 1.25) * template @ rot.T
+            + rng.normal(0.0, 300.0, 3)
+            + rng.normal(0.0, 2.0, (k, 3))
+        )
+        triples = np.array(
+            [rng.choice(q.shape[0], 3, replace=False) for _ in range(int(rng.integers(1, 40)))]
+        )
+        triples[0] = base  # the true placement's base
+        for ambiguous in (0.0, 0.5):
+            with kernels.use("numpy"):
+                ref = labeling._predict(template, base, q, triples, 8.0, ambiguous)
+            out = labeling._predict(template, base, q, triples, 8.0, ambiguous)
+            np.testing.assert_array_equal(out[0], ref[0])
+            np.testing.assert_array_equal(out[2], ref[2])
+            np.testing.assert_allclose(out[1], ref[1], rtol=1e-12)
+            placed += int((ref[0][0] >= 0).all())
+    assert placed >= 250  # most true placements are found whole (302 of the 400)
 
 
 def _poses(scene_name: str, frames: range, seed: int) -> tuple[list[tuple[RigidBodyPose, ...]], int]:

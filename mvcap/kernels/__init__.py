@@ -17,7 +17,7 @@ Owns which backend runs the per-frame-set work and the typed entry points the st
 - the post-fusion stages (`_numba_post`): the rigid bodies' batched gate and fit and their SE(3) filter update
   (`rigid_gate`, `rigid_correct`; the usual frame set whole: `rigid_track`), the labeller's rigid-pair check
   and swap costs (`label_check`, `pair_costs`, `label_swaps`, `turn_costs`), its tables and segment scales
-  (`label_tables`, `label_scales`).
+  (`label_tables`, `label_scales`) and a segment's placements from its triangles (`label_predict`).
 The NumPy implementations in `mvcap.detection`, `mvcap.geometry`, `fusion.nview`, `fusion.filter`,
 `fusion.rigid` and `fusion.labeling` stay the reference: each of them asks `active()` and, when it is False, runs its own code; `tests/test_kernels.py` holds
 the two equal.
@@ -842,6 +842,26 @@ def label_scales(
     _kp().label_scales(where_mm, pairs[0], pairs[1], expect, tol, d_mm, seg_of, seg_scale)
 
 
+def label_predict(
+    template_mm: FloatArray,
+    base: IntArray,
+    q_mm: FloatArray,
+    triples: IntArray,
+    gates: tuple[float, float],
+) -> tuple[IntArray, FloatArray, BoolArray]:
+    """`fusion.labeling._predict`: a segment's placements from its base triangle's matches `triples` (T, 3) on
+    the tracks `q_mm` (U, 3): the track rows of its k markers (T, k; -1 none), the scales (T,) and where a track
+    lies within twice the gate (T, k); `gates` the prediction's gate (mm at scale 1) and the ambiguity share.
+    The rotations by the kernels' Jacobi SVD: LAPACK's to rounding."""
+    k, n_t = template_mm.shape[0], triples.shape[0]
+    mapping, scale, close = np.empty((n_t, k), np.int64), np.empty(n_t), np.empty((n_t, k), np.bool_)
+    _kp().label_predict(
+        _own(template_mm, _F64), _own(base, _I64), _own(q_mm, _F64), _own(triples, _I64),
+        float(gates[0]), float(gates[1]), mapping, scale, close,
+    )  # fmt: skip
+    return mapping, scale, close
+
+
 def label_swaps(
     where_mm: FloatArray,
     bad: IntArray,
@@ -1092,6 +1112,8 @@ def _load_fusion_kernels() -> None:
         np.ones(1), np.zeros(2, np.int64), (0.1, True, 1.0, 0.1), (two, yes, two, two), (pair, pair + 1)
     )
     label_scales(where, (pair, pair + 1), (two, two, two), np.zeros(2, np.int64), np.ones(1))
+    tri = np.array([[0.0, 0, 0], [100, 0, 0], [0, 80, 0], [50, 50, 20]])
+    label_predict(tri, np.arange(3), tri, np.arange(3)[None], (8.0, 0.5))
     label_swaps(where, pair, np.ones((2, 2), np.bool_), (np.ones((2, 2)), np.ones((2, 2)), np.ones((2, 2), np.bool_)),
                 (1.0, 0.5))  # fmt: skip
     turn_costs(

@@ -868,6 +868,81 @@ def label_scales(where, a, b, expect, tol, d_mm, seg_of, seg_scale):
 
 
 @njit(**_JIT_HOLD)
+def label_predict(template, base, q, triples, gate_mm, ambiguous, mapping, scale, close):
+    """`fusion.labeling._predict`: per base-triangle match t (T, 3 track rows), the similarity fit of the
+    template's base (3 of its k markers) onto it (proper rotation, Umeyama's scale) and the track of `q` (U, 3)
+    nearest each predicted marker within `gate_mm` · scale (none, -1, when a second is not `ambiguous` · the
+    gate further), as `mapping` (T, k), `scale` (T,) and `close` (T, k): a track within twice the gate. One
+    track per marker: a track taken twice in a placement is no match for either (the base markers kept)."""
+    k, n_u, n_t = template.shape[0], q.shape[0], triples.shape[0]
+    cs = np.zeros(3)
+    for m in range(3):
+        for i in range(3):
+            cs[i] += template[base[m], i]
+    for i in range(3):
+        cs[i] /= 3.0
+    a = np.empty((3, 3))
+    a2 = 0.0
+    for m in range(3):
+        for i in range(3):
+            a[m, i] = template[base[m], i] - cs[i]
+            a2 += a[m, i] * a[m, i]
+    a2 = max(a2, 1e-12)
+    h = np.empty((3, 3))
+    r = np.empty((3, 3))
+    cd = np.empty(3)
+    tr = np.empty(3)
+    pred = np.empty(3)
+    for t in range(n_t):
+        for i in range(3):
+            cd[i] = (q[triples[t, 0], i] + q[triples[t, 1], i] + q[triples[t, 2], i]) / 3.0
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for m in range(3):
+                    acc += a[m, i] * (q[triples[t, m], j] - cd[j])
+                h[i, j] = acc
+        sc = _proper_rotation(h, r) / a2
+        scale[t] = sc
+        for i in range(3):
+            tr[i] = cd[i] - sc * (r[i, 0] * cs[0] + r[i, 1] * cs[1] + r[i, 2] * cs[2])
+        gate, wide, apart = gate_mm * sc, (2.0 * gate_mm) * sc, (ambiguous * gate_mm) * sc  # (NumPy's order)
+        orig = mapping[t]
+        for m in range(k):
+            for i in range(3):
+                pred[i] = (
+                    sc * (r[i, 0] * template[m, 0] + r[i, 1] * template[m, 1] + r[i, 2] * template[m, 2])
+                    + tr[i]
+                )
+            best, second, near = np.inf, np.inf, -1
+            for u in range(n_u):
+                dx, dy, dz = pred[0] - q[u, 0], pred[1] - q[u, 1], pred[2] - q[u, 2]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                if d < best:
+                    best, second, near = d, best, u
+                elif d < second:
+                    second = d
+            ok = best < gate
+            if ambiguous > 0 and n_u > 1:
+                ok = ok and second >= best + apart
+            orig[m] = near if ok else -1
+            close[t, m] = best < wide
+        for m in range(3):
+            orig[base[m]] = triples[t, m]
+        dup = np.zeros(k, np.bool_)
+        for m in range(k):  # one track per marker (the base markers kept)
+            if orig[m] >= 0:
+                for j in range(k):
+                    if j != m and orig[j] == orig[m]:
+                        dup[m] = True
+        for b in range(3):
+            dup[base[b]] = False
+        for m in range(k):
+            if dup[m]:
+                mapping[t, m] = -1
+
+
+@njit(**_JIT_HOLD)
 def label_swaps(where, bad, near, expect, tol, rigid, gain, ratio, pairs):
     """`Labeller._swap`'s loop: each marker of `bad` (ascending) not yet exchanged is tried against the seen
     markers (finite `where` rows) `near` it (M, M), ascending, not yet exchanged; the first whose tracks cost
