@@ -777,19 +777,26 @@ def pair_costs(a, cand, where, expect, tol, rigid):
     k = np.empty(m, np.int64)
     buf = np.empty(m)
     for c in range(cand.shape[0]):
-        b = cand[c]
-        n_k = 0
-        for i in range(n_lab):
-            if lab[i] != a and lab[i] != b:
-                k[n_k] = lab[i]
-                n_k += 1
-        xa, xb = where[a], where[b]
-        aa = _pair_cost(xa, a, where, k, n_k, expect, tol, rigid, buf)
-        bb = _pair_cost(xb, b, where, k, n_k, expect, tol, rigid, buf)
-        ab = _pair_cost(xa, b, where, k, n_k, expect, tol, rigid, buf)
-        ba = _pair_cost(xb, a, where, k, n_k, expect, tol, rigid, buf)
-        now[c], swapped[c] = aa + bb, ab + ba
+        now[c], swapped[c] = _as_is_and_swapped(a, cand[c], where, lab, n_lab, (expect, tol, rigid), k, buf)
     return now, swapped
+
+
+@njit(**_JIT)
+def _as_is_and_swapped(a, b, where, lab, n_lab, tables, k, buf):
+    """The costs of tracks a and b as labelled (a as a, b as b) and swapped, against the labelled markers
+    lab[:n_lab] but a and b (`k`, `buf` (M,): scratch)."""
+    expect, tol, rigid = tables
+    n_k = 0
+    for i in range(n_lab):
+        if lab[i] != a and lab[i] != b:
+            k[n_k] = lab[i]
+            n_k += 1
+    xa, xb = where[a], where[b]
+    aa = _pair_cost(xa, a, where, k, n_k, expect, tol, rigid, buf)
+    bb = _pair_cost(xb, b, where, k, n_k, expect, tol, rigid, buf)
+    ab = _pair_cost(xa, b, where, k, n_k, expect, tol, rigid, buf)
+    ba = _pair_cost(xb, a, where, k, n_k, expect, tol, rigid, buf)
+    return aa + bb, ab + ba
 
 
 @njit(**_JIT)
@@ -968,18 +975,7 @@ def label_swaps(where, bad, near, expect, tol, rigid, gain, ratio, pairs):
         for b in range(m):
             if not (near[a, b] and seen[b]) or done[b]:
                 continue
-            n_k = 0
-            for t in range(n_lab):
-                if lab[t] != a and lab[t] != b:
-                    k[n_k] = lab[t]
-                    n_k += 1
-            xa, xb = where[a], where[b]
-            now = _pair_cost(xa, a, where, k, n_k, expect, tol, rigid, buf) + _pair_cost(
-                xb, b, where, k, n_k, expect, tol, rigid, buf
-            )
-            swapped = _pair_cost(xa, b, where, k, n_k, expect, tol, rigid, buf) + _pair_cost(
-                xb, a, where, k, n_k, expect, tol, rigid, buf
-            )
+            now, swapped = _as_is_and_swapped(a, b, where, lab, n_lab, (expect, tol, rigid), k, buf)
             if now - swapped > gain and swapped < ratio * now:
                 for c in range(3):
                     where[a, c], where[b, c] = where[b, c], where[a, c]
