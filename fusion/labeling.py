@@ -764,9 +764,8 @@ class Labeller:
             scale, rms, *_ = self._fit_placements(s, sel, q, no_anchor, np.zeros((0, 3)))
             best = 1 + int(np.argmin(rms[1:]))
             if rms[best] < c.swap_loose_ratio * rms[0] and rms[best] <= c.fit_rms_mm * scale[best]:
-                a, b = int(idx[pairs[best - 1][0]]), int(idx[pairs[best - 1][1]])
-                self._exchange(a, b)
-                where[[a, b]] = where[[b, a]]
+                i, j = pairs[best - 1]
+                self._exchange(int(idx[i]), int(idx[j]), where)
 
     def _exchanges_worth_fitting(
         self, idx: IntArray, got: NDArray[np.bool_], q: FloatArray
@@ -796,7 +795,7 @@ class Labeller:
         if kernels.active() and len(self.names) <= _COMPILED_MAX_MARKERS:  # the same loop, compiled
             tables = (self._expect, self._tol, self.rigid)
             for a, b in kernels.label_swaps(where, bad, self._swap_near, tables, (c.swap_gain, c.swap_ratio)):
-                self._exchange(a, b)  # (`where`'s rows: exchanged by the kernel)
+                self._exchange(a, b, where)
             return
         done: set[int] = set()
         seen = np.isfinite(where).all(axis=1)  # a swap exchanges two seen rows: the same rows stay seen
@@ -812,16 +811,16 @@ class Labeller:
             fits = (now_all - swapped_all > c.swap_gain) & (swapped_all < c.swap_ratio * now_all)
             for n in np.flatnonzero(fits)[:1].tolist():  # the first candidate that fits far better swapped
                 b = int(cand[n])
-                self._exchange(a, b)
-                where[[a, b]] = where[[b, a]]
+                self._exchange(a, b, where)
                 done.update((a, b))
 
-    def _exchange(self, a: int, b: int) -> None:
-        """Markers `a` and `b` (both labelled) exchange their tracks (the caller's positions follow)."""
+    def _exchange(self, a: int, b: int, where: FloatArray) -> None:
+        """Markers `a` and `b` (both labelled) exchange their tracks; `where` (M, 3) follows."""
         ta, tb = self.holder[a], self.holder[b]
         self._assign(ta, b)
         self._assign(tb, a)
         self._strikes[[a, b]] = 0
+        where[[a, b]] = where[[b, a]]
 
     def _turn(self, where: FloatArray) -> None:
         """A labelled segment on its mirror image or otherwise permuted (its shape kept: a flat head seeded

@@ -870,15 +870,13 @@ def label_swaps(
     gain_ratio: tuple[float, float],
 ) -> list[tuple[int, int]]:
     """`fusion.labeling.Labeller._swap`'s loop: the exchanges (a, b), in order, of labelled markers whose tracks
-    fit far better swapped; `where_mm` (M, 3) (C-contiguous float64: its rows are exchanged in place), `bad`
-    (n,) the markers breaking a segment pair, `near` (M, M) the markers each may be exchanged with; `tables`
-    the expected distances, tolerances and rigid mask (M, M); `gain_ratio` the `swap_gain` and `swap_ratio`."""
-    if where_mm.dtype is not _F64 or not where_mm.flags.c_contiguous:
-        raise ValueError("label_swaps: where_mm must be C-contiguous float64 (it is updated in place)")
+    fit far better swapped (`where_mm` (M, 3) is left as it is: the caller exchanges its rows), `bad` (n,) the
+    markers breaking a segment pair, `near` (M, M) the markers each may be exchanged with; `tables` the
+    expected distances, tolerances and rigid mask (M, M); `gain_ratio` the `swap_gain` and `swap_ratio`."""
     expect, tol, rigid = tables
     pairs = np.empty((where_mm.shape[0], 2), dtype=np.int64)
     n = _kp().label_swaps(
-        where_mm, np.ascontiguousarray(bad, dtype=np.int64), near, expect, tol, rigid,
+        _own(where_mm, _F64), np.ascontiguousarray(bad, dtype=np.int64), near, expect, tol, rigid,
         float(gain_ratio[0]), float(gain_ratio[1]), pairs,
     )  # fmt: skip
     return [(int(a), int(b)) for a, b in pairs[:n].tolist()]

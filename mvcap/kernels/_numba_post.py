@@ -847,7 +847,7 @@ def label_tables(seg_scale, seg_of, rel, d_mm, hard, sd_term, soft_rel, edge_a, 
 def label_scales(where, a, b, expect, tol, d_mm, seg_of, seg_scale):
     """`Labeller._update_scales`: per segment, the median ratio measured / learned of its pairs a–b (P,) between
     the labelled `where` (M, 3; NaN none) that keep their tolerance; `seg_scale` (S,) smoothed to it in place
-    (0.7 old + 0.3 new; the new alone where unknown). Returns whether any pair was good."""
+    (0.7 old + 0.3 new; the new alone where unknown)."""
     n_p = a.shape[0]
     group = np.empty(n_p, np.int64)
     ratio = np.empty(n_p)
@@ -871,7 +871,6 @@ def label_scales(where, a, b, expect, tol, d_mm, seg_of, seg_scale):
             median = _median_sorted(np.sort(buf[:n]))
             old = seg_scale[g]
             seg_scale[g] = 0.7 * old + 0.3 * median if np.isfinite(old) else median
-    return n_good > 0
 
 
 @njit(**_JIT_HOLD)
@@ -953,8 +952,10 @@ def label_predict(template, base, q, triples, gate_mm, ambiguous, mapping, scale
 def label_swaps(where, bad, near, expect, tol, rigid, gain, ratio, pairs):
     """`Labeller._swap`'s loop: each marker of `bad` (ascending) not yet exchanged is tried against the seen
     markers (finite `where` rows) `near` it (M, M), ascending, not yet exchanged; the first whose tracks cost
-    (`pair_costs`) far less swapped (now − swapped > `gain` and swapped < `ratio` · now) exchanges its row of
-    `where` (M, 3) with it, in place. The exchanges (a, b) in order go to `pairs` (M, 2); returns how many."""
+    (`pair_costs`) far less swapped (now − swapped > `gain` and swapped < `ratio` · now) is exchanged with it
+    (in a copy of `where` (M, 3): the later pairs are costed on the exchanged rows). The exchanges (a, b) in
+    order go to `pairs` (M, 2); returns how many."""
+    where = where.copy()
     m = where.shape[0]
     seen = np.empty(m, np.bool_)
     lab = np.empty(m, np.int64)
